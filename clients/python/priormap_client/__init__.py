@@ -1,0 +1,1 @@
+"""priormap_client package."""

@@ -1,0 +1,1 @@
+"""The `priormap` command line."""

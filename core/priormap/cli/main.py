@@ -1,0 +1,67 @@
+"""Entry point of the `priormap` command: dispatches to one module per command group.
+
+Each command module exposes `register(subparsers)`, which adds its sub-commands and binds each to a
+function `run(args) -> int`. Modules are imported lazily, so `priormap patch` on a vehicle does not import
+torch or zarr. Bad input exits with code 2 and one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from priormap.errors import PriormapError
+
+# (module, help) for each command group, in the order `priormap --help` lists them.
+COMMAND_MODULES: tuple[str, ...] = (
+    "priormap.cli.serve",
+    "priormap.cli.mapcmds",
+    "priormap.cli.bench",
+    "priormap.cli.world",
+    "priormap.cli.ingest",
+    "priormap.cli.train",
+    "priormap.cli.evaluate",
+)
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]  # argparse types it NoReturn
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full parser; command modules that are not installed in this role are skipped."""
+    parser = _ArgumentParser(prog="priormap", description=__doc__.splitlines()[0] if __doc__ else None)
+    subparsers = parser.add_subparsers(dest="command", required=True, parser_class=_ArgumentParser)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # the command group does not exist (yet); others are real errors
+                continue
+            raise
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.run(args)
+    except PriormapError as exc:
+        sys.stderr.write(f"priormap: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

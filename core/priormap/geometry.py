@@ -1,0 +1,188 @@
+"""Rigid transforms (SE3) with validation at construction, named `dst_T_src` by convention.
+
+A transform `city_T_ego` maps points from the ego frame into the city frame:
+`p_city = R @ p_ego + t`. Rotations are checked (orthonormal, det +1) whenever a transform is built,
+so an invalid pose is rejected at the boundary where it enters the system.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from priormap.errors import InvalidArgument
+from priormap.typing import NDArrayF32, NDArrayF64
+
+ROTATION_TOLERANCE = 1e-6
+
+
+def validate_rotation(rotation: NDArrayF64, field_name: str = "rotation") -> None:
+    """Raise `InvalidArgument` unless `rotation` is a finite 3x3 matrix with R^T R = I and det R = +1.
+
+    Args:
+        rotation: candidate rotation matrix.
+        field_name: name used in the error message.
+    """
+    if rotation.shape != (3, 3):
+        raise InvalidArgument(field_name, f"expected shape (3, 3), got {rotation.shape}")
+    if not np.all(np.isfinite(rotation)):
+        raise InvalidArgument(field_name, "contains NaN or infinite values")
+    gram_error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
+    if gram_error > ROTATION_TOLERANCE:
+        raise InvalidArgument(field_name, f"not orthonormal (max |R^T R - I| = {gram_error:.3g})")
+    det = float(np.linalg.det(rotation))
+    if det < 0:
+        raise InvalidArgument(field_name, f"determinant {det:.6f} < 0 (a reflection, not a rotation)")
+
+
+@dataclass(frozen=True, eq=False)
+class SE3:
+    """A rigid transform `dst_T_src`; immutable and validated on construction.
+
+    Attributes:
+        rotation: (3, 3) rotation matrix, float64, read-only.
+        translation: (3,) translation in metres, float64, read-only.
+    """
+
+    rotation: NDArrayF64
+    translation: NDArrayF64
+    _field: str = field(default="pose", repr=False)
+
+    def __post_init__(self) -> None:
+        rotation = np.array(self.rotation, dtype=np.float64)
+        translation = np.array(self.translation, dtype=np.float64).reshape(-1)
+        validate_rotation(rotation, f"{self._field}.rotation")
+        if translation.shape != (3,):
+            raise InvalidArgument(f"{self._field}.translation", f"expected 3 values, got {translation.size}")
+        if not np.all(np.isfinite(translation)):
+            raise InvalidArgument(f"{self._field}.translation", "contains NaN or infinite values")
+        rotation.setflags(write=False)
+        translation.setflags(write=False)
+        object.__setattr__(self, "rotation", rotation)
+        object.__setattr__(self, "translation", translation)
+
+    @classmethod
+    def identity(cls) -> SE3:
+        """The identity transform."""
+        return cls(np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_matrix(cls, matrix: NDArrayF64, field_name: str = "pose") -> SE3:
+        """Build from a (4, 4) homogeneous matrix whose last row must be [0, 0, 0, 1]."""
+        matrix = np.asarray(matrix, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise InvalidArgument(field_name, f"expected a (4, 4) matrix, got {matrix.shape}")
+        if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0]):
+            raise InvalidArgument(field_name, "last row of a homogeneous transform must be [0, 0, 0, 1]")
+        return cls(matrix[:3, :3], matrix[:3, 3], field_name)
+
+    @classmethod
+    def from_quaternion(
+        cls, qw: float, qx: float, qy: float, qz: float, translation: NDArrayF64, field_name: str = "pose"
+    ) -> SE3:
+        """Build from a unit quaternion (scalar first, as in AV2's feathers) and a translation.
+
+        The quaternion must have unit norm within 1e-3; it is then normalised exactly.
+        """
+        q = np.array([qw, qx, qy, qz], dtype=np.float64)
+        if not np.all(np.isfinite(q)):
+            raise InvalidArgument(f"{field_name}.quaternion", "contains NaN or infinite values")
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-3:
+            raise InvalidArgument(f"{field_name}.quaternion", f"norm {norm:.6f} is not 1")
+        w, x, y, z = q / norm
+        rotation = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        return cls(rotation, np.asarray(translation, dtype=np.float64), field_name)
+
+    @classmethod
+    def from_yaw(cls, yaw_rad: float, translation: NDArrayF64) -> SE3:
+        """A rotation about +z by `yaw_rad` followed by `translation`."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return cls(rotation, np.asarray(translation, dtype=np.float64))
+
+    def as_matrix(self) -> NDArrayF64:
+        """The (4, 4) homogeneous matrix."""
+        matrix = np.eye(4)
+        matrix[:3, :3] = self.rotation
+        matrix[:3, 3] = self.translation
+        return matrix
+
+    def as_quaternion(self) -> tuple[float, float, float, float]:
+        """The rotation as a unit quaternion (qw, qx, qy, qz) with qw >= 0."""
+        r = self.rotation
+        trace = float(np.trace(r))
+        if trace > 0:
+            s = 2.0 * math.sqrt(trace + 1.0)
+            q = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
+        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+            s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+            q = ((r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s)
+        elif r[1, 1] > r[2, 2]:
+            s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+            q = ((r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s)
+        else:
+            s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+            q = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
+        qw, qx, qy, qz = (float(v) for v in q)
+        if qw < 0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        return qw, qx, qy, qz
+
+    @property
+    def yaw_rad(self) -> float:
+        """Heading of the x axis in the xy plane of the destination frame."""
+        return math.atan2(float(self.rotation[1, 0]), float(self.rotation[0, 0]))
+
+    def inverse(self) -> SE3:
+        """`src_T_dst` for this `dst_T_src`."""
+        rotation_t = self.rotation.T
+        return SE3(rotation_t, -(rotation_t @ self.translation))
+
+    def compose(self, other: SE3) -> SE3:
+        """`a_T_c = a_T_b.compose(b_T_c)`."""
+        return SE3(self.rotation @ other.rotation, self.rotation @ other.translation + self.translation)
+
+    def __matmul__(self, other: SE3) -> SE3:
+        return self.compose(other)
+
+    def transform_points(self, points: NDArrayF64 | NDArrayF32) -> NDArrayF64:
+        """Apply to (N, 3) points; returns float64 (N, 3)."""
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise InvalidArgument("points", f"expected shape (N, 3), got {points.shape}")
+        out: NDArrayF64 = points.astype(np.float64) @ self.rotation.T + self.translation
+        return out
+
+
+def transform_points_f32(dst_T_src: SE3, points: NDArrayF32) -> NDArrayF32:
+    """Apply a transform to float32 (N, 3) points with a fixed, documented arithmetic.
+
+    Each output coordinate is computed in float64 as `((R[i,0]*x + R[i,1]*y) + R[i,2]*z) + t[i]` with
+    elementwise operations only, then rounded to float32. Unlike a BLAS matmul, whose summation order
+    depends on the kernel and the array shape, this gives bit-identical results on every machine and for
+    every batch size, so a client cropping locally gets exactly what the service returns.
+
+    Args:
+        dst_T_src: the transform.
+        points: (N, 3) float32 points in the source frame.
+
+    Returns:
+        (N, 3) float32 points in the destination frame.
+    """
+    out = np.empty(points.shape, dtype=np.float32)
+    x = points[:, 0].astype(np.float64)
+    y = points[:, 1].astype(np.float64)
+    z = points[:, 2].astype(np.float64)
+    r, t = dst_T_src.rotation, dst_T_src.translation
+    for i in range(3):
+        out[:, i] = ((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i]
+    return out

@@ -1,0 +1,1 @@
+"""priormap_mapbuilder package."""

@@ -1,0 +1,1 @@
+"""priormap_perception package."""
