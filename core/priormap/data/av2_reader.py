@@ -1,0 +1,389 @@
+"""Reader of AV2 sensor-dataset logs (real AV2 and the synthetic world) into typed `Sample`s.
+
+The on-disk layout is `<root>/<split>/<log_id>/...` (DESIGN.md §3). Files are read with the official
+`av2` devkit (`AV2SensorDataLoader` for log listing, LiDAR paths, image/LiDAR synchronisation and city
+name; `read_feather`; `ArgoverseStaticMap`); every failure is turned into an error that names the file.
+"""
+
+# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# ruff: noqa: N802, N806, N815
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
+from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
+from av2.map.map_api import ArgoverseStaticMap
+from av2.utils.io import read_feather
+from PIL import Image
+
+from priormap.data.boxes import LogAnnotations
+from priormap.data.depth import project_to_camera
+from priormap.data.mapgt import MapGTConfig, find_map_file, load_vector_map, map_polylines
+from priormap.data.samples import RING_CAMERAS, Boxes3D, CameraFrame, PinholeIntrinsics, Sample, SparseDepth
+from priormap.errors import InvalidArgument, NotFound, PriormapError
+from priormap.geometry import SE3
+from priormap.typing import NDArrayF64, NDArrayI64, NDArrayU8
+
+logger = logging.getLogger(__name__)
+
+POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+INTRINSICS_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
+EXTRINSICS_COLUMNS = ("sensor_name", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+
+
+def read_feather_checked(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFrame:
+    """Read a feather file with av2's `read_feather`, checking that it exists, parses and has `columns`.
+
+    Raises:
+        NotFound: the file does not exist (the field is the path).
+        InvalidArgument: the file is not a readable feather table or lacks a column.
+    """
+    if not path.is_file():
+        raise NotFound(str(path), "file not found")
+    try:
+        table = read_feather(path)
+    except Exception as exc:  # pyarrow raises several unrelated types for a corrupt file
+        raise InvalidArgument(str(path), f"cannot read feather file: {exc}") from exc
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise InvalidArgument(str(path), f"missing columns {missing}")
+    return table
+
+
+def read_image(path: Path) -> NDArrayU8:
+    """Decode a JPEG (or any image PIL reads) into an (H, W, 3) uint8 RGB array.
+
+    Raises:
+        NotFound: the file does not exist.
+        InvalidArgument: the file cannot be decoded completely.
+    """
+    if not path.is_file():
+        raise NotFound(str(path), "image file not found")
+    try:
+        with Image.open(path) as image:
+            image.load()
+            rgb = np.asarray(image.convert("RGB"), dtype=np.uint8)
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise InvalidArgument(str(path), f"cannot decode image: {exc}") from exc
+    return rgb
+
+
+class PoseTable:
+    """The `city_SE3_egovehicle.feather` of one log: exact-timestamp lookup of `city_T_ego`."""
+
+    def __init__(self, path: Path) -> None:
+        """Read and validate the pose table at `path` (quaternions unit norm, values finite)."""
+        table = read_feather_checked(path, POSE_COLUMNS)
+        values = table.loc[:, list(POSE_COLUMNS[1:])].to_numpy(dtype=np.float64)
+        if not np.all(np.isfinite(values)):
+            raise InvalidArgument(str(path), "poses contain NaN or infinite values")
+        self.path = path
+        self.timestamps_ns: NDArrayI64 = table["timestamp_ns"].to_numpy(dtype=np.int64)
+        self._values = values
+        self._row = {int(t): i for i, t in enumerate(self.timestamps_ns)}
+        self._cache: dict[int, SE3] = {}
+
+    def has(self, timestamp_ns: int) -> bool:
+        """Whether a pose is recorded at exactly `timestamp_ns`."""
+        return int(timestamp_ns) in self._row
+
+    def city_T_ego(self, timestamp_ns: int) -> SE3:
+        """The ego pose recorded at exactly `timestamp_ns` (AV2 records one per sensor timestamp).
+
+        Raises:
+            NotFound: no pose at that timestamp (the field is the pose file).
+            InvalidArgument: the stored rotation is not a unit quaternion.
+        """
+        timestamp_ns = int(timestamp_ns)
+        if timestamp_ns not in self._cache:
+            row = self._row.get(timestamp_ns)
+            if row is None:
+                raise NotFound(str(self.path), f"no pose at timestamp_ns={timestamp_ns}")
+            qw, qx, qy, qz, tx, ty, tz = self._values[row]
+            try:
+                self._cache[timestamp_ns] = SE3.from_quaternion(qw, qx, qy, qz, np.array([tx, ty, tz]))
+            except InvalidArgument as exc:
+                raise InvalidArgument(str(self.path), f"pose at timestamp_ns={timestamp_ns}: {exc}") from exc
+        return self._cache[timestamp_ns]
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Intrinsics and `ego_T_cam` of one camera, as stored in a log's `calibration/`."""
+
+    intrinsics: PinholeIntrinsics
+    ego_T_cam: SE3
+
+
+def read_calibration(log_dir: Path) -> dict[str, CameraCalibration]:
+    """The 7 ring cameras' calibration from `calibration/{intrinsics,egovehicle_SE3_sensor}.feather`.
+
+    Raises:
+        NotFound: a file or a ring camera's row is missing.
+        InvalidArgument: a file is corrupt or holds an invalid value (the field names the file).
+    """
+    intrinsics_path = log_dir / "calibration" / "intrinsics.feather"
+    extrinsics_path = log_dir / "calibration" / "egovehicle_SE3_sensor.feather"
+    intrinsics = read_feather_checked(intrinsics_path, INTRINSICS_COLUMNS).set_index("sensor_name")
+    extrinsics = read_feather_checked(extrinsics_path, EXTRINSICS_COLUMNS).set_index("sensor_name")
+    out: dict[str, CameraCalibration] = {}
+    for cam in RING_CAMERAS:
+        for table, path in ((intrinsics, intrinsics_path), (extrinsics, extrinsics_path)):
+            if cam not in table.index:
+                raise NotFound(str(path), f"no calibration row for camera {cam}")
+        k = intrinsics.loc[cam]
+        e = extrinsics.loc[cam]
+        try:
+            out[cam] = CameraCalibration(
+                intrinsics=PinholeIntrinsics(
+                    fx_px=float(k["fx_px"]),
+                    fy_px=float(k["fy_px"]),
+                    cx_px=float(k["cx_px"]),
+                    cy_px=float(k["cy_px"]),
+                    width_px=int(k["width_px"]),
+                    height_px=int(k["height_px"]),
+                ),
+                ego_T_cam=SE3.from_quaternion(
+                    float(e["qw"]),
+                    float(e["qx"]),
+                    float(e["qy"]),
+                    float(e["qz"]),
+                    np.array([e["tx_m"], e["ty_m"], e["tz_m"]], dtype=np.float64),
+                    field_name=f"{cam}.ego_T_cam",
+                ),
+            )
+        except (InvalidArgument, ValueError, TypeError) as exc:
+            raise InvalidArgument(str(log_dir / "calibration"), f"camera {cam}: {exc}") from exc
+    return out
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    """What a `AV2Reader` reads per sample.
+
+    Attributes:
+        read_images: decode the 7 JPEGs (False gives `CameraFrame.image = None`).
+        read_depth: project the LiDAR sweep into every camera.
+        read_map: derive the map ground truth (needs the vector map).
+        read_boxes: read the annotations (a log without `annotations.feather` gives `boxes = None`).
+        map_gt: region and sampling of the map ground truth.
+    """
+
+    read_images: bool = True
+    read_depth: bool = True
+    read_map: bool = True
+    read_boxes: bool = True
+    map_gt: MapGTConfig = field(default_factory=MapGTConfig)
+
+
+@dataclass
+class _LogCache:
+    """What is read once per log."""
+
+    poses: PoseTable
+    calibration: dict[str, CameraCalibration]
+    city_name: str
+    annotations: LogAnnotations | None = None
+    annotations_read: bool = False
+    vector_map: ArgoverseStaticMap | None = None
+
+
+class AV2Reader:
+    """Reads samples (one per LiDAR sweep) from `<root>/<split>/<log_id>/` in the AV2 sensor layout."""
+
+    def __init__(self, root: Path, split: str, config: ReaderConfig | None = None) -> None:
+        """Open one split directory.
+
+        Args:
+            root: dataset root holding split directories.
+            split: split directory name ("train", "val", "test", or any directory, e.g. "logs").
+            config: what to read per sample.
+
+        Raises:
+            NotFound: `root / split` is not a directory.
+        """
+        self.root = Path(root)
+        self.split = split
+        self.split_dir = self.root / split
+        if not self.split_dir.is_dir():
+            raise NotFound(str(self.split_dir), "split directory not found")
+        self.config = config or ReaderConfig()
+        self._loader = AV2SensorDataLoader(data_dir=self.split_dir, labels_dir=self.split_dir)
+        self._logs: dict[str, _LogCache] = {}
+
+    def log_ids(self) -> list[str]:
+        """All log ids of the split, sorted."""
+        return [str(log_id) for log_id in self._loader.get_log_ids()]
+
+    def log_dir(self, log_id: str) -> Path:
+        """The directory of one log.
+
+        Raises:
+            NotFound: the log does not exist in this split.
+        """
+        log_dir = self.split_dir / log_id
+        if not log_dir.is_dir():
+            raise NotFound(str(log_dir), f"log {log_id} not in split {self.split}")
+        return log_dir
+
+    def lidar_timestamps(self, log_id: str) -> list[int]:
+        """The log's LiDAR sweep timestamps in chronological order (one sample each)."""
+        self.log_dir(log_id)
+        return [int(t) for t in self._loader.get_ordered_log_lidar_timestamps(log_id)]
+
+    def _log(self, log_id: str) -> _LogCache:
+        if log_id not in self._logs:
+            log_dir = self.log_dir(log_id)
+            map_file = find_map_file(log_dir)
+            try:
+                city_name = self._loader.get_city_name(log_id)
+            except (RuntimeError, IndexError) as exc:
+                raise InvalidArgument(str(map_file), "map file name carries no city name") from exc
+            self._logs[log_id] = _LogCache(
+                poses=PoseTable(log_dir / "city_SE3_egovehicle.feather"),
+                calibration=read_calibration(log_dir),
+                city_name=city_name,
+            )
+        return self._logs[log_id]
+
+    def city_name(self, log_id: str) -> str:
+        """The log's city code, taken by av2 from the vector-map file name."""
+        return self._log(log_id).city_name
+
+    def calibration(self, log_id: str) -> dict[str, CameraCalibration]:
+        """Intrinsics and `ego_T_cam` of the 7 ring cameras."""
+        return self._log(log_id).calibration
+
+    def city_T_ego(self, log_id: str, timestamp_ns: int) -> SE3:
+        """The ego pose at exactly `timestamp_ns` (raises `NotFound` naming the pose file)."""
+        return self._log(log_id).poses.city_T_ego(timestamp_ns)
+
+    def annotations(self, log_id: str) -> LogAnnotations | None:
+        """The log's annotations, or None when it has no `annotations.feather` (test split)."""
+        cache = self._log(log_id)
+        if not cache.annotations_read:
+            path = self.log_dir(log_id) / "annotations.feather"
+            if path.exists():
+                cache.annotations = LogAnnotations(read_feather_checked(path), str(path))
+            cache.annotations_read = True
+        return cache.annotations
+
+    def boxes(self, log_id: str, timestamp_ns: int) -> Boxes3D | None:
+        """Boxes of one sweep in its ego frame, or None for an unannotated log.
+
+        Raises:
+            NotFound: the log is annotated but this sweep is not, or a pose needed for velocity is missing.
+        """
+        annotations = self.annotations(log_id)
+        if annotations is None:
+            return None
+        poses = self._log(log_id).poses
+        return annotations.boxes_at(timestamp_ns, poses.city_T_ego)
+
+    def vector_map(self, log_id: str) -> ArgoverseStaticMap:
+        """The log's vector map (read once)."""
+        cache = self._log(log_id)
+        if cache.vector_map is None:
+            cache.vector_map = load_vector_map(find_map_file(self.log_dir(log_id)))
+        return cache.vector_map
+
+    def image_path(self, log_id: str, camera: str, lidar_timestamp_ns: int) -> Path:
+        """The image of `camera` nearest to a sweep, as av2's synchronisation database matches them.
+
+        Raises:
+            NotFound: no image of that camera within av2's tolerance (half a ring-camera frame).
+        """
+        path = self._loader.get_closest_img_fpath(log_id, camera, lidar_timestamp_ns)
+        if path is None:
+            cam_dir = self.log_dir(log_id) / "sensors" / "cameras" / camera
+            raise NotFound(str(cam_dir), f"no {camera} image near lidar timestamp_ns={lidar_timestamp_ns}")
+        return Path(path)
+
+    def lidar_points(self, log_id: str, timestamp_ns: int) -> NDArrayF64:
+        """(N, 3) LiDAR points of a sweep in the ego frame at the sweep time."""
+        path = self._loader.get_lidar_fpath(log_id, timestamp_ns)
+        table = read_feather_checked(Path(path), ("x", "y", "z"))
+        points: NDArrayF64 = table.loc[:, ["x", "y", "z"]].to_numpy(dtype=np.float64)
+        return points
+
+    def read_sample(self, log_id: str, timestamp_ns: int) -> Sample:
+        """Read one sample: the 7 ring images, calibration, pose, boxes, sparse depth and map GT.
+
+        Args:
+            log_id: log id in this split.
+            timestamp_ns: a LiDAR sweep timestamp of the log.
+
+        Returns:
+            The sample, with everything in the ego frame at `timestamp_ns`.
+
+        Raises:
+            NotFound: a file, camera image, pose or annotation the sample needs is missing.
+            InvalidArgument: a file is corrupt or holds invalid values; the field or message names it.
+        """
+        timestamp_ns = int(timestamp_ns)
+        cache = self._log(log_id)
+        lidar_path = self.log_dir(log_id) / "sensors" / "lidar" / f"{timestamp_ns}.feather"
+        if not lidar_path.is_file():
+            raise NotFound(str(lidar_path), "no LiDAR sweep at this timestamp")
+        city_T_ego = cache.poses.city_T_ego(timestamp_ns)
+        points = self.lidar_points(log_id, timestamp_ns) if self.config.read_depth else None
+
+        cameras = []
+        for cam in RING_CAMERAS:
+            path = self.image_path(log_id, cam, timestamp_ns)
+            calib = cache.calibration[cam]
+            image = read_image(path) if self.config.read_images else None
+            if image is not None and image.shape[:2] != (
+                calib.intrinsics.height_px,
+                calib.intrinsics.width_px,
+            ):
+                raise InvalidArgument(
+                    str(path),
+                    f"image is {image.shape[1]}x{image.shape[0]} px, calibration says "
+                    f"{calib.intrinsics.width_px}x{calib.intrinsics.height_px}",
+                )
+            cam_timestamp_ns = int(path.stem)
+            depth: SparseDepth | None = None
+            if points is not None:
+                city_T_ego_cam = (
+                    cache.poses.city_T_ego(cam_timestamp_ns) if cache.poses.has(cam_timestamp_ns) else None
+                )
+                depth = project_to_camera(
+                    points, calib.intrinsics, calib.ego_T_cam, city_T_ego, city_T_ego_cam
+                )
+            cameras.append(
+                CameraFrame(
+                    name=cam,
+                    timestamp_ns=cam_timestamp_ns,
+                    image=image,
+                    intrinsics=calib.intrinsics,
+                    ego_T_cam=calib.ego_T_cam,
+                    image_path=str(path),
+                    depth=depth,
+                )
+            )
+
+        boxes = self.boxes(log_id, timestamp_ns) if self.config.read_boxes else None
+        polylines = (
+            map_polylines(self.vector_map(log_id), city_T_ego, self.config.map_gt)
+            if self.config.read_map
+            else None
+        )
+        try:
+            return Sample(
+                log_id=log_id,
+                split=self.split,
+                city_name=cache.city_name,
+                timestamp_ns=timestamp_ns,
+                city_T_ego=city_T_ego,
+                cameras=tuple(cameras),
+                boxes=boxes,
+                map_polylines=polylines,
+            )
+        except PriormapError as exc:
+            raise InvalidArgument(str(self.log_dir(log_id)), f"sample {timestamp_ns}: {exc}") from exc
