@@ -1,0 +1,596 @@
+"""The map-tile service object: catalog, layer writes, retrieval and differential tile fetch.
+
+Every transport (gRPC, REST, Zenoh) is a thin adapter over one `MapTileService`. Methods are
+synchronous and thread-safe; the asyncio transports call them in worker threads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+from priormap.geometry import SE3
+from priormap.mapformat import (
+    STORED_COLUMNS,
+    LayerPoints,
+    LayerRecord,
+    TileKey,
+    TraversalManifest,
+    TraversalMeta,
+    column_specs,
+    tiles_in_square,
+    validate_city,
+    validate_id,
+)
+from priormap.retrieval import Patch, PatchQuery, assemble_patch, select_layers
+from priormap.typing import NDArrayAny
+from priormap_maptile.cache import ByteLRU
+from priormap_maptile.store import MapStore, StoreCorrupt
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TileEvent:
+    """Published on every commit and delete: which tiles changed and their new versions."""
+
+    kind: str  # "commit" | "delete"
+    city: str
+    traversal_id: str
+    tiles: tuple[TileKey, ...]
+    versions: Mapping[TileKey, str]  # "" for a tile that became empty
+    time_ns: int
+
+
+@dataclass(frozen=True)
+class TileCoverage:
+    """How many traversals cover a tile."""
+
+    key: TileKey
+    traversal_count: int
+    point_count: int
+    version: str
+
+
+@dataclass(frozen=True, eq=False)
+class TileData:
+    """A whole tile as a caching client receives it: every committed layer with its columns."""
+
+    key: TileKey
+    version: str
+    layers: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
+
+
+@dataclass(frozen=True, eq=False)
+class TileDiff:
+    """Answer of a differential fetch (Autoware's semantics, plus versions)."""
+
+    tiles: tuple[TileData, ...]  # new or changed
+    remove: tuple[TileKey, ...]  # cached, but out of range or now empty
+    unchanged: tuple[TileKey, ...]  # cached and current
+    columns: tuple[str, ...]
+
+
+@dataclass
+class LayerUpload:
+    """A layer arriving in chunks; becomes a layer only when every declared byte has arrived."""
+
+    session_id: str
+    tile: TileKey
+    point_count: int
+    descriptor_dim: int
+    buffers: dict[str, bytearray] = field(default_factory=dict)
+    received: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, (dtype, width) in column_specs(self.descriptor_dim).items():
+            self.buffers[name] = bytearray(self.point_count * width * dtype.itemsize)
+            self.received[name] = 0
+
+    def write(self, column: str, byte_offset: int, data: bytes | memoryview) -> None:
+        """Append a chunk; chunks of a column arrive in order."""
+        if column not in self.buffers:
+            raise InvalidArgument("column", f"unknown column {column!r}; expected one of {', '.join(STORED_COLUMNS)}")
+        buffer = self.buffers[column]
+        if byte_offset != self.received[column]:
+            raise InvalidArgument(
+                f"{column}.byte_offset", f"chunk at {byte_offset}, expected {self.received[column]} (in order)"
+            )
+        end = byte_offset + len(data)
+        if end > len(buffer):
+            raise InvalidArgument(column, f"{end} bytes exceed the declared {len(buffer)} ({self.point_count} points)")
+        buffer[byte_offset:end] = data
+        self.received[column] = end
+
+    def missing(self) -> list[str]:
+        """Columns that have not received every byte, as 'name: got/expected'."""
+        return [
+            f"{name}: {self.received[name]}/{len(buf)} bytes"
+            for name, buf in self.buffers.items()
+            if self.received[name] != len(buf)
+        ]
+
+    def to_points(self) -> LayerPoints:
+        """The validated points (raises InvalidArgument naming the field)."""
+        specs = column_specs(self.descriptor_dim)
+        arrays: dict[str, NDArrayAny] = {}
+        for name, (dtype, width) in specs.items():
+            flat = np.frombuffer(self.buffers[name], dtype=dtype.newbyteorder("<"))
+            arrays[name] = flat.reshape(self.point_count) if name == "confidence" else flat.reshape(self.point_count, width)
+        return LayerPoints.from_columns(arrays)
+
+
+@dataclass
+class WriteSession:
+    """An open traversal write: layers written but not yet visible."""
+
+    session_id: str
+    meta: TraversalMeta
+    layers: dict[str, LayerRecord] = field(default_factory=dict)
+    open_uploads: dict[int, TileKey] = field(default_factory=dict)
+    last_active_s: float = field(default_factory=time.monotonic)
+
+
+def tile_version(layer_ids: Iterable[str]) -> str:
+    """Version of a tile: a digest of the ids of its committed layers (identical on every replica)."""
+    ids = sorted(layer_ids)
+    if not ids:
+        return ""
+    return hashlib.blake2b("\n".join(ids).encode(), digest_size=8).hexdigest()
+
+
+class MapTileService:
+    """The sole owner of the tiled global prior map."""
+
+    def __init__(
+        self,
+        store: MapStore,
+        *,
+        cache_bytes: int = 1 << 30,
+        exclude_window_s: float = 120.0,
+        max_range_m: float = 500.0,
+        cities: Iterable[str] | None = None,
+        session_ttl_s: float = 3600.0,
+        read_threads: int = 4,
+    ) -> None:
+        self.store = store
+        self.descriptor_dim = store.descriptor_dim
+        self.cache = ByteLRU(cache_bytes)
+        self.exclude_window_s = exclude_window_s
+        self.max_range_m = max_range_m
+        self.cities = frozenset(validate_city(c) for c in cities) if cities else None
+        self.session_ttl_s = session_ttl_s
+        self._lock = threading.RLock()
+        self._manifests: dict[str, TraversalManifest] = {}
+        self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
+        self._versions: dict[TileKey, str] = {}
+        self._sessions: dict[str, WriteSession] = {}
+        self._listeners: list[Callable[[TileEvent], None]] = []
+        self._reader = ThreadPoolExecutor(max_workers=read_threads, thread_name_prefix="maptile-read")
+        self.refresh()
+
+    # ------------------------------------------------------------- lifecycle
+
+    def close(self) -> None:
+        """Stop worker threads and release the store."""
+        self._reader.shutdown(wait=True)
+        self.store.close()
+
+    def add_listener(self, callback: Callable[[TileEvent], None]) -> None:
+        """Call `callback` after every commit and delete (outside the service lock)."""
+        self._listeners.append(callback)
+
+    def _emit(self, event: TileEvent) -> None:
+        for callback in list(self._listeners):
+            try:
+                callback(event)
+            except Exception:  # a broken listener must not fail the write that already committed
+                log.exception("tile event listener failed")
+
+    # ----------------------------------------------------------------- index
+
+    def refresh(self) -> list[TileKey]:
+        """Reload the catalog from the store (commits by other replicas); returns changed tiles."""
+        manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
+        with self._lock:
+            before = dict(self._versions)
+            self._manifests = manifests
+            self._rebuild_index()
+            changed = sorted(k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k))
+        return changed
+
+    def _rebuild_index(self) -> None:
+        by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
+        for manifest in self._manifests.values():
+            for layer in manifest.layers:
+                by_tile.setdefault(layer.tile.city, {}).setdefault(layer.tile, []).append(layer)
+        self._by_tile = by_tile
+        self._versions = {
+            key: tile_version(layer.layer_id for layer in layers)
+            for tiles in by_tile.values()
+            for key, layers in tiles.items()
+        }
+
+    def _check_city_readable(self, city: str) -> None:
+        validate_city(city)
+        if self.cities is not None:
+            if city not in self.cities:
+                raise NotFound("city", f"{city!r} is not served by this map (cities: {', '.join(sorted(self.cities))})")
+        elif city not in self._by_tile:
+            raise NotFound("city", f"{city!r} has no traversals in this map")
+
+    # ---------------------------------------------------------------- writes
+
+    def begin_traversal(self, meta: TraversalMeta) -> str:
+        """Open a write session for a traversal; nothing is visible until `commit_traversal`."""
+        if self.cities is not None and meta.city not in self.cities:
+            raise InvalidArgument("meta.city", f"{meta.city!r} is not a city of this map")
+        if meta.descriptor_dim != self.descriptor_dim:
+            raise FailedPrecondition(
+                "meta.descriptor_dim", f"{meta.descriptor_dim} differs from the map's D={self.descriptor_dim}"
+            )
+        session = WriteSession(uuid.uuid4().hex, meta)
+        with self._lock:
+            self._expire_sessions()
+            self._sessions[session.session_id] = session
+        return session.session_id
+
+    def _expire_sessions(self) -> None:
+        now = time.monotonic()
+        for sid, session in list(self._sessions.items()):
+            if now - session.last_active_s > self.session_ttl_s:
+                self._discard_session(sid)
+
+    def _session(self, session_id: str) -> WriteSession:
+        session = self._sessions.get(session_id)
+        if session is None:
+            raise NotFound("session_id", f"no open write session {session_id!r} (expired, committed or aborted)")
+        session.last_active_s = time.monotonic()
+        return session
+
+    def open_layer(self, session_id: str, tile: TileKey, point_count: int) -> LayerUpload:
+        """Start a layer upload; the session cannot commit until it finishes."""
+        with self._lock:
+            session = self._session(session_id)
+            if tile.city != session.meta.city:
+                raise InvalidArgument("tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}")
+            if any(layer.tile == tile for layer in session.layers.values()) or tile in session.open_uploads.values():
+                raise InvalidArgument("tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})")
+            if point_count <= 0:
+                raise InvalidArgument("point_count", f"{point_count} must be >= 1")
+            from priormap.mapformat import MAX_LAYER_POINTS
+
+            if point_count > MAX_LAYER_POINTS:
+                raise InvalidArgument("point_count", f"{point_count} exceeds the limit of {MAX_LAYER_POINTS}")
+            upload = LayerUpload(session_id, tile, point_count, self.descriptor_dim)
+            session.open_uploads[id(upload)] = tile
+            return upload
+
+    def cancel_layer(self, upload: LayerUpload) -> None:
+        """Forget an upload that will not finish (its stream broke)."""
+        with self._lock:
+            session = self._sessions.get(upload.session_id)
+            if session is not None:
+                session.open_uploads.pop(id(upload), None)
+
+    def finish_layer(self, upload: LayerUpload) -> LayerRecord:
+        """Validate a completed upload and write it to the store (still invisible)."""
+        missing = upload.missing()
+        if missing:
+            self.cancel_layer(upload)
+            raise FailedPrecondition("layer", f"incomplete layer for tile ({upload.tile.tx}, {upload.tile.ty}): "
+                                     + "; ".join(missing))
+        try:
+            points = upload.to_points()
+        except InvalidArgument:
+            self.cancel_layer(upload)
+            raise
+        try:
+            return self._write_layer(upload.session_id, upload.tile, points)
+        finally:
+            self.cancel_layer(upload)
+
+    def put_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
+        """In-process layer write (the gRPC path goes through open/finish_layer)."""
+        with self._lock:
+            session = self._session(session_id)
+            if tile.city != session.meta.city:
+                raise InvalidArgument("tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}")
+            if any(layer.tile == tile for layer in session.layers.values()) or tile in session.open_uploads.values():
+                raise InvalidArgument("tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})")
+            token = object()
+            session.open_uploads[id(token)] = tile
+        try:
+            return self._write_layer(session_id, tile, points)
+        finally:
+            with self._lock:
+                session.open_uploads.pop(id(token), None)
+
+    def _write_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
+        if points.descriptor_dim != self.descriptor_dim:
+            raise InvalidArgument("descriptor", f"width {points.descriptor_dim} differs from the map's D={self.descriptor_dim}")
+        points.check_in_tile(tile)
+        points = points.sorted_by_x()
+        with self._lock:
+            meta = self._session(session_id).meta
+        layer_id = self.store.new_layer_id()
+        self.store.write_layer(layer_id, tile, meta.traversal_id, points)
+        record = LayerRecord(
+            layer_id=layer_id,
+            traversal_id=meta.traversal_id,
+            log_id=meta.log_id,
+            tile=tile,
+            point_count=points.point_count,
+            start_time_ns=meta.start_time_ns,
+            end_time_ns=meta.end_time_ns,
+            bbox=points.bbox(),
+            descriptor_dim=points.descriptor_dim,
+        )
+        with self._lock:
+            session = self._sessions.get(session_id)
+            if session is None:  # aborted while writing
+                self.store.delete_layer(layer_id)
+                raise NotFound("session_id", f"session {session_id!r} ended while the layer was written")
+            session.layers[layer_id] = record
+        return record
+
+    def commit_traversal(self, session_id: str, layer_ids: Sequence[str]) -> TraversalManifest:
+        """Make every layer of the session visible at once, replacing an earlier ingest of the traversal.
+
+        Args:
+            session_id: from `begin_traversal`.
+            layer_ids: the layers the writer put; must be exactly the session's layers.
+
+        Returns:
+            The committed manifest.
+        """
+        with self._lock:
+            session = self._session(session_id)
+            if session.open_uploads:
+                tiles = ", ".join(f"({t.tx}, {t.ty})" for t in session.open_uploads.values())
+                raise FailedPrecondition("layer_ids", f"layers still being written for tiles {tiles}")
+            wanted, have = set(layer_ids), set(session.layers)
+            if wanted - have:
+                raise FailedPrecondition("layer_ids", f"unknown or incomplete layers: {', '.join(sorted(wanted - have))}")
+            if have - wanted:
+                raise FailedPrecondition("layer_ids", f"the session also holds layers {', '.join(sorted(have - wanted))}")
+            if not have:
+                raise FailedPrecondition("layer_ids", "a traversal needs at least one layer")
+            layers = tuple(sorted(session.layers.values(), key=lambda r: (r.tile, r.layer_id)))
+            manifest = TraversalManifest(
+                meta=session.meta,
+                layers=layers,
+                committed_time_ns=time.time_ns(),
+                version=uuid.uuid4().hex,
+                tiles=tuple(sorted({r.tile for r in layers})),
+            )
+            self.store.put_manifest(manifest)  # the commit point
+            previous = self._manifests.get(session.meta.traversal_id)
+            self._manifests[session.meta.traversal_id] = manifest
+            del self._sessions[session_id]
+            self._rebuild_index()
+            touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
+            event = self._event("commit", manifest.meta, touched)
+        if previous is not None:
+            self._drop_layer_data(layer.layer_id for layer in previous.layers)
+        self._emit(event)
+        return manifest
+
+    def abort_traversal(self, session_id: str) -> None:
+        """Drop an open session and the layers it wrote."""
+        with self._lock:
+            self._session(session_id)
+            self._discard_session(session_id)
+
+    def _discard_session(self, session_id: str) -> None:
+        session = self._sessions.pop(session_id)
+        for layer_id in session.layers:
+            try:
+                self.store.delete_layer(layer_id)
+            except Exception:  # left to garbage collection
+                log.warning("could not delete layer %s of aborted session", layer_id)
+
+    def delete_traversal(self, traversal_id: str) -> tuple[TileKey, ...]:
+        """Remove a committed traversal from retrieval at once; returns the tiles it covered."""
+        validate_id(traversal_id, "traversal_id")
+        with self._lock:
+            manifest = self._manifests.get(traversal_id)
+            if manifest is None:
+                raise NotFound("traversal_id", f"no committed traversal {traversal_id!r}")
+            self.store.delete_manifest(traversal_id)
+            del self._manifests[traversal_id]
+            self._rebuild_index()
+            event = self._event("delete", manifest.meta, set(manifest.tiles))
+        self._drop_layer_data(layer.layer_id for layer in manifest.layers)
+        self._emit(event)
+        return manifest.tiles
+
+    def _event(self, kind: str, meta: TraversalMeta, tiles: set[TileKey]) -> TileEvent:
+        ordered = tuple(sorted(tiles))
+        return TileEvent(kind, meta.city, meta.traversal_id, ordered,
+                         {t: self._versions.get(t, "") for t in ordered}, time.time_ns())
+
+    def _drop_layer_data(self, layer_ids: Iterable[str]) -> None:
+        for layer_id in layer_ids:
+            self.cache.discard_prefix(layer_id)
+            try:
+                self.store.delete_layer(layer_id)
+            except Exception:  # unreferenced data is removed later by garbage_collect
+                log.warning("could not delete layer %s; garbage collection will", layer_id)
+
+    def garbage_collect(self, grace_s: float = 3600.0) -> list[str]:
+        """Delete layers no manifest names and no open session owns, older than `grace_s`.
+
+        These are left by crashed writers, abandoned sessions and replaced traversals. Layers younger
+        than the grace period may belong to a writer on another replica that has not committed yet.
+        """
+        with self._lock:
+            referenced = {layer.layer_id for m in self._manifests.values() for layer in m.layers}
+            referenced |= {lid for s in self._sessions.values() for lid in s.layers}
+        now_ns = time.time_ns()
+        removed = []
+        for layer_id in self.store.list_layer_ids():
+            if layer_id in referenced:
+                continue
+            attrs = self.store.layer_attributes(layer_id)
+            created = int(attrs.get("created_time_ns", 0)) if attrs else 0
+            if now_ns - created >= grace_s * 1e9:
+                self.store.delete_layer(layer_id)
+                removed.append(layer_id)
+        return removed
+
+    # ------------------------------------------------------------- catalog
+
+    def list_traversals(self, city: str = "") -> list[TraversalManifest]:
+        """Committed traversals, optionally of one city, by id."""
+        if city:
+            validate_city(city)
+        with self._lock:
+            manifests = list(self._manifests.values())
+        return sorted((m for m in manifests if not city or m.meta.city == city), key=lambda m: m.meta.traversal_id)
+
+    def get_traversal(self, traversal_id: str) -> TraversalManifest:
+        """One committed traversal."""
+        validate_id(traversal_id, "traversal_id")
+        with self._lock:
+            manifest = self._manifests.get(traversal_id)
+        if manifest is None:
+            raise NotFound("traversal_id", f"no committed traversal {traversal_id!r}")
+        return manifest
+
+    def coverage(self, city: str) -> list[TileCoverage]:
+        """Per tile of a city: traversals covering it, points and version."""
+        with self._lock:
+            self._check_city_readable(city)
+            tiles = self._by_tile.get(city, {})
+            return [
+                TileCoverage(key, len({r.traversal_id for r in layers}), sum(r.point_count for r in layers),
+                             self._versions[key])
+                for key, layers in sorted(tiles.items())
+            ]
+
+    def cities_served(self) -> list[str]:
+        """Cities with traversals (or configured)."""
+        with self._lock:
+            found = set(self._by_tile)
+        return sorted(found | set(self.cities or ()))
+
+    def layer_count(self) -> int:
+        """Committed layers."""
+        with self._lock:
+            return sum(len(m.layers) for m in self._manifests.values())
+
+    # ------------------------------------------------------------ retrieval
+
+    def make_query(self, **kwargs: object) -> PatchQuery:
+        """A PatchQuery with this service's defaults (window, maximum range)."""
+        kwargs.setdefault("exclude_window_s", self.exclude_window_s)
+        return PatchQuery(max_range_m=self.max_range_m, **kwargs)  # type: ignore[arg-type]  # validated there
+
+    def get_patch(self, query: PatchQuery) -> Patch:
+        """The paper's query: prior points around the ego pose, excluding adjacent traversals."""
+        for attempt in range(2):
+            with self._lock:
+                self._check_city_readable(query.city)
+                selected, excluded, considered = select_layers(self._by_tile.get(query.city, {}), query)
+            try:
+                columns = self._read_columns(selected, query.stored_columns())
+            except StoreCorrupt:
+                if attempt:
+                    raise
+                self.refresh()  # another replica replaced or deleted a layer meanwhile
+                continue
+            sources = [(layer, columns[layer.layer_id]) for layer in selected]
+            return assemble_patch(sources, query, self.descriptor_dim, excluded, considered)
+        raise AssertionError("unreachable")
+
+    def _read_columns(
+        self, layers: Sequence[LayerRecord], names: Sequence[str]
+    ) -> dict[str, dict[str, NDArrayAny]]:
+        """Columns of each layer, from the cache or (in parallel) from the store."""
+        out: dict[str, dict[str, NDArrayAny]] = {}
+        missing: list[tuple[LayerRecord, tuple[str, ...]]] = []
+        for layer in layers:
+            cols: dict[str, NDArrayAny] = {}
+            absent = []
+            for name in names:
+                value = self.cache.get((layer.layer_id, name))
+                if value is None:
+                    absent.append(name)
+                else:
+                    cols[name] = value
+            out[layer.layer_id] = cols
+            if absent:
+                missing.append((layer, tuple(absent)))
+        if missing:
+            def load(item: tuple[LayerRecord, tuple[str, ...]]) -> tuple[str, dict[str, NDArrayAny]]:
+                layer, absent = item
+                return layer.layer_id, self.store.read_layer_columns(layer.layer_id, layer.point_count, absent)
+
+            for layer_id, loaded in self._reader.map(load, missing):
+                for name, value in loaded.items():
+                    self.cache.put((layer_id, name), value)
+                    out[layer_id][name] = value
+        return out
+
+    def get_tiles(
+        self,
+        city: str,
+        city_T_ego: SE3,
+        range_m: float,
+        cached: Mapping[TileKey, str],
+        columns: Sequence[str] = (),
+    ) -> TileDiff:
+        """Differential fetch: tiles in range that the client lacks or holds in an old version.
+
+        Args:
+            city: city code.
+            city_T_ego: the client's pose.
+            range_m: L-infinity half width of the area the client keeps.
+            cached: tile -> version the client holds.
+            columns: stored columns to send (default: all).
+
+        Returns:
+            New or changed tiles in full, cached tiles to remove, and cached tiles that are current.
+        """
+        names = tuple(columns) or STORED_COLUMNS
+        unknown = [c for c in names if c not in STORED_COLUMNS]
+        if unknown:
+            raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}")
+        if "xyz_city" not in names:
+            raise InvalidArgument("columns", "xyz_city is always sent; include it")
+        probe = self.make_query(city=city, city_T_ego=city_T_ego, range_m=range_m)
+        for key in cached:
+            if key.city != city:
+                raise InvalidArgument("cached", f"tile {key} is not in city {city}")
+        cx, cy = probe.center_xy
+        with self._lock:
+            self._check_city_readable(city)
+            tiles = self._by_tile.get(city, {})
+            in_range = {k: list(tiles[k]) for k in tiles_in_square(city, cx, cy, range_m) if k in tiles}
+            versions = {k: self._versions[k] for k in in_range}
+        send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
+        unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
+        remove = tuple(sorted(k for k in cached if k not in versions))
+        layers = [layer for k in send for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))]
+        data = self._read_columns(layers, names)
+        out = tuple(
+            TileData(k, versions[k], tuple((layer, data[layer.layer_id]) for layer in
+                                             sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))))
+            for k in send
+        )
+        return TileDiff(out, remove, unchanged, names)
+
+    def tile_version(self, key: TileKey) -> str:
+        """Current version of a tile ('' when empty)."""
+        with self._lock:
+            return self._versions.get(key, "")
