@@ -199,7 +199,9 @@ def get_ped_crossing_contour(polygon: Polygon, patch: Polygon) -> LineString | N
 
     The exterior is made counter-clockwise and intersected with the patch; point pieces are dropped, the
     line pieces line-merged (concatenated when they stay disconnected) and the result closed
-    (first point = last point) unless it already is.
+    (first point = last point) unless it already is. Deviation: the polyline is closed also when the clip
+    is a single piece (perception.md §3.4 says "closes the polyline"; StreamMapNet's code does so only
+    for multi-piece clips).
 
     Returns:
         The contour, or None when the crossing lies outside the patch.
@@ -217,9 +219,11 @@ def get_ped_crossing_contour(polygon: Polygon, patch: Polygon) -> LineString | N
         lines = ops.linemerge(pieces)
         if lines.geom_type != "LineString":
             lines = LineString(np.concatenate([np.asarray(g.coords) for g in lines.geoms], axis=0))
-        coords = np.asarray(lines.coords)
-        if not np.allclose(coords[0], coords[-1], atol=1e-3):
-            lines = LineString(np.concatenate([coords, coords[:1]], axis=0))
+    # Closed in every case, as §3.4 states; StreamMapNet's code closes only multi-piece clips, so a
+    # crossing cut once by the region edge would stay open there.
+    coords = np.asarray(lines.coords)
+    if not np.allclose(coords[0], coords[-1], atol=1e-3):
+        lines = LineString(np.concatenate([coords, coords[:1]], axis=0))
     return lines if not lines.is_empty else None
 
 
