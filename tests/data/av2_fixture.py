@@ -30,6 +30,7 @@ def make_log_copy(
     extra_sweeps: int = 0,
     cameras: tuple[str, ...] = RING_CAMERAS,
     seed: int = 0,
+    also_at: tuple[int, ...] = (),
 ) -> Path:
     """Copy the fixture log to `tmp_path/<split>/<log>` with small random JPEGs for `cameras`.
 
@@ -37,7 +38,7 @@ def make_log_copy(
     self-consistent); each image is stamped with the recorded pose time nearest to sweep time + 10 ms
     (within av2's half-frame tolerance), so LiDAR-to-image motion compensation is exercised.
     `extra_sweeps` more LiDAR sweeps (copies of the one real sweep) are added at the next annotated
-    timestamps, giving a 10 Hz log of `1 + extra_sweeps` sweeps.
+    timestamps, giving a 10 Hz log of `1 + extra_sweeps` sweeps; `also_at` adds sweeps at given times.
 
     Returns:
         The dataset root (`tmp_path`).
@@ -57,7 +58,7 @@ def make_log_copy(
     sizes = intrinsics.set_index("sensor_name")
 
     pose_ts = read_feather(log_dir / "city_SE3_egovehicle.feather")["timestamp_ns"].to_numpy()
-    sweeps = [LIDAR_TS, *[t for t in annotated_timestamps() if t > LIDAR_TS][:extra_sweeps]]
+    sweeps = [LIDAR_TS, *[t for t in annotated_timestamps() if t > LIDAR_TS][:extra_sweeps], *also_at]
     lidar_src = log_dir / "sensors" / "lidar" / f"{LIDAR_TS}.feather"
     for sweep in sweeps[1:]:
         shutil.copy(lidar_src, log_dir / "sensors" / "lidar" / f"{sweep}.feather")
