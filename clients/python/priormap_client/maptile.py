@@ -1,0 +1,280 @@
+"""Vehicle-side client of the map-tile service: patches, a local tile cache with differential updates,
+and layer writes. Needs only the base install (grpcio, protobuf, numpy): no torch, no zarr.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import grpc
+
+from priormap import wire
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.geometry import SE3
+from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalMeta
+from priormap.retrieval import Patch, PatchQuery, assemble_patch, select_layers
+from priormap.typing import NDArrayAny
+from priormap.v1 import maptile_pb2, maptile_pb2_grpc
+from priormap_client.errors import ServiceUnavailable
+
+T = TypeVar("T")
+
+_RETRYABLE = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED}
+_ERRORS: dict[grpc.StatusCode, type[PriormapError]] = {
+    grpc.StatusCode.INVALID_ARGUMENT: InvalidArgument,
+    grpc.StatusCode.NOT_FOUND: NotFound,
+    grpc.StatusCode.FAILED_PRECONDITION: FailedPrecondition,
+    grpc.StatusCode.UNAUTHENTICATED: PermissionDenied,
+    grpc.StatusCode.PERMISSION_DENIED: PermissionDenied,
+}
+
+
+def channel_options(max_message_bytes: int) -> list[tuple[str, Any]]:
+    """Client channel arguments matching the server's limits and keepalive."""
+    return [
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+    ]
+
+
+def translate(error: grpc.RpcError) -> Exception:
+    """A priormap error for a status the caller can act on; ServiceUnavailable otherwise."""
+    code = error.code()
+    details = error.details() or ""
+    kind = _ERRORS.get(code)
+    if kind is not None:
+        field, _, message = details.partition(": ")
+        return kind(field, message or details)
+    return ServiceUnavailable(code.name, details)
+
+
+class MapTileClient:
+    """Typed gRPC client with deadlines and retries of idempotent reads."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        token: str = "",
+        timeout_s: float = 30.0,
+        retries: int = 3,
+        max_message_bytes: int = 64 << 20,
+    ) -> None:
+        self.target = target
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._stub = maptile_pb2_grpc.MapTileServiceStub(self._channel)
+
+    def close(self) -> None:
+        """Close the channel."""
+        self._channel.close()
+
+    def __enter__(self) -> MapTileClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _retry(self, call: Callable[[float], T], timeout_s: float | None) -> T:
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        attempt = 0
+        while True:
+            try:
+                return call(max(0.001, deadline - time.monotonic()))
+            except grpc.RpcError as exc:
+                attempt += 1
+                retry = exc.code() in _RETRYABLE and attempt <= self.retries
+                pause = min(2.0, 0.1 * 2**attempt) * (0.5 + random.random())
+                if not retry or time.monotonic() + pause >= deadline:
+                    raise translate(exc) from exc
+                time.sleep(pause)
+
+    # ------------------------------------------------------------------ reads
+
+    def get_patch(self, query: PatchQuery, timeout_s: float | None = None) -> Patch:
+        """The patch of `query`, assembled from the streamed chunks."""
+        request = wire.query_to_proto(query)
+        return self._retry(
+            lambda t: wire.patch_from_chunks(self._stub.GetPatch(request, timeout=t, metadata=self._metadata)),
+            timeout_s,
+        )
+
+    def list_traversals(self, city: str = "", timeout_s: float | None = None) -> list[maptile_pb2.TraversalInfo]:
+        """The traversal catalog."""
+        request = maptile_pb2.ListTraversalsRequest(city=city)
+        response = self._retry(lambda t: self._stub.ListTraversals(request, timeout=t, metadata=self._metadata),
+                               timeout_s)
+        return list(response.traversals)
+
+    def coverage(self, city: str, timeout_s: float | None = None) -> list[maptile_pb2.TileCoverage]:
+        """Traversals per tile of a city."""
+        request = maptile_pb2.CoverageRequest(city=city)
+        response = self._retry(lambda t: self._stub.GetCoverage(request, timeout=t, metadata=self._metadata),
+                               timeout_s)
+        return list(response.tiles)
+
+    def map_info(self, timeout_s: float | None = None) -> maptile_pb2.MapInfo:
+        """Map-level facts."""
+        request = maptile_pb2.MapInfoRequest()
+        return self._retry(lambda t: self._stub.GetMapInfo(request, timeout=t, metadata=self._metadata), timeout_s)
+
+    def get_tiles(
+        self,
+        city: str,
+        city_T_ego: SE3,
+        range_m: float,
+        cached: Mapping[TileKey, str],
+        columns: Sequence[str] = (),
+        timeout_s: float | None = None,
+    ) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
+        """Differential fetch: the header and the columns of every layer of new or changed tiles."""
+        request = maptile_pb2.TilesRequest(
+            city=city,
+            city_T_ego=wire.se3_to_proto(city_T_ego),
+            range_m=range_m,
+            cached=[maptile_pb2.CachedTile(key=wire.tile_to_proto(k), version=v) for k, v in cached.items()],
+            columns=list(columns),
+        )
+
+        def call(t: float) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
+            stream: Iterator[maptile_pb2.TilesChunk] = self._stub.GetTiles(request, timeout=t,
+                                                                            metadata=self._metadata)
+            first = next(stream, None)
+            if first is None or first.WhichOneof("part") != "header":
+                raise FailedPrecondition("stream", "tiles stream did not start with a header")
+            layers = wire.layers_from_tile_stream(first.header, (c.data for c in stream))
+            return first.header, layers
+
+        return self._retry(call, timeout_s)
+
+    # ----------------------------------------------------------------- writes
+
+    def begin_traversal(self, meta: TraversalMeta, timeout_s: float | None = None) -> str:
+        """Open a write session."""
+        request = maptile_pb2.BeginTraversalRequest(meta=wire.meta_to_proto(meta))
+        response = self._retry(lambda t: self._stub.BeginTraversal(request, timeout=t, metadata=self._metadata),
+                               timeout_s)
+        return response.session_id
+
+    def put_layer(self, session_id: str, tile: TileKey, points: LayerPoints, timeout_s: float | None = None) -> str:
+        """Stream one layer; returns its id."""
+        try:
+            response = self._stub.PutLayer(wire.put_layer_chunks(session_id, tile, points),
+                                           timeout=timeout_s or self.timeout_s, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise translate(exc) from exc
+        return response.layer_id
+
+    def commit_traversal(self, session_id: str, layer_ids: Sequence[str],
+                         timeout_s: float | None = None) -> maptile_pb2.TraversalInfo:
+        """Make the session's layers visible at once."""
+        request = maptile_pb2.CommitTraversalRequest(session_id=session_id, layer_ids=list(layer_ids))
+        try:
+            return self._stub.CommitTraversal(request, timeout=timeout_s or self.timeout_s, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise translate(exc) from exc
+
+    def abort_traversal(self, session_id: str) -> None:
+        """Drop a write session."""
+        try:
+            self._stub.AbortTraversal(maptile_pb2.AbortTraversalRequest(session_id=session_id),
+                                      timeout=self.timeout_s, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise translate(exc) from exc
+
+    def delete_traversal(self, traversal_id: str) -> list[TileKey]:
+        """Remove a traversal; returns the tiles it covered."""
+        try:
+            response = self._stub.DeleteTraversal(maptile_pb2.DeleteTraversalRequest(traversal_id=traversal_id),
+                                                  timeout=self.timeout_s, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise translate(exc) from exc
+        return [wire.tile_from_proto(t) for t in response.tiles]
+
+    def ingest_traversal(self, meta: TraversalMeta, layers: Mapping[TileKey, LayerPoints]) -> maptile_pb2.TraversalInfo:
+        """Write and commit a whole traversal; aborts the session if any layer fails."""
+        session = self.begin_traversal(meta)
+        try:
+            ids = [self.put_layer(session, tile, points) for tile, points in layers.items()]
+            return self.commit_traversal(session, ids)
+        except BaseException:
+            try:
+                self.abort_traversal(session)
+            except Exception:  # the server expires abandoned sessions anyway
+                pass
+            raise
+
+
+@dataclass
+class CacheStats:
+    """What one differential update did."""
+
+    received_tiles: int
+    removed_tiles: int
+    unchanged_tiles: int
+    received_bytes: int
+
+
+class TileCache:
+    """A vehicle's local copy of the tiles around it, kept current by differential fetches.
+
+    `patch(query)` crops the cached tiles with the same library function the service uses, so the
+    result equals the service's patch for the same query and map version.
+    """
+
+    def __init__(self, client: MapTileClient, city: str, descriptor_dim: int, columns: Sequence[str] = ()) -> None:
+        self.client = client
+        self.city = city
+        self.descriptor_dim = descriptor_dim
+        self.columns = tuple(columns)
+        self._lock = threading.Lock()
+        self._tiles: dict[TileKey, tuple[str, list[tuple[LayerRecord, dict[str, NDArrayAny]]]]] = {}
+
+    @property
+    def versions(self) -> dict[TileKey, str]:
+        """Tile -> version held."""
+        with self._lock:
+            return {k: v for k, (v, _) in self._tiles.items()}
+
+    def invalidate(self, tile: TileKey) -> None:
+        """Forget a tile (e.g. on a Zenoh `tile updated` event); the next update fetches it again."""
+        with self._lock:
+            self._tiles.pop(tile, None)
+
+    def update(self, city_T_ego: SE3, range_m: float, timeout_s: float | None = None) -> CacheStats:
+        """Fetch new or changed tiles around the pose and drop those out of range."""
+        header, layers = self.client.get_tiles(self.city, city_T_ego, range_m, self.versions, self.columns, timeout_s)
+        received = 0
+        with self._lock:
+            for key in header.remove:
+                self._tiles.pop(wire.tile_from_proto(key), None)
+            for tile in header.tiles:
+                entries = []
+                for info in tile.layers:
+                    cols = layers[info.layer_id]
+                    received += sum(int(a.nbytes) for a in cols.values())
+                    record = wire.layer_info_from_proto(info, wire.bbox_of(cols["xyz_city"]), self.descriptor_dim)
+                    entries.append((record, cols))
+                self._tiles[wire.tile_from_proto(tile.key)] = (tile.version, entries)
+        return CacheStats(len(header.tiles), len(header.remove), len(header.unchanged), received)
+
+    def patch(self, query: PatchQuery) -> Patch:
+        """The query answered from the cache alone."""
+        if query.city != self.city:
+            raise InvalidArgument("city", f"this cache holds {self.city}, not {query.city}")
+        with self._lock:
+            by_tile = {k: [rec for rec, _ in entries] for k, (_, entries) in self._tiles.items()}
+            data = {rec.layer_id: cols for _, entries in self._tiles.values() for rec, cols in entries}
+        selected, excluded, considered = select_layers(by_tile, query)
+        return assemble_patch([(rec, data[rec.layer_id]) for rec in selected], query, self.descriptor_dim,
+                              excluded, considered)

@@ -1,0 +1,46 @@
+"""`priormap serve <service>`: run one of the three services in the foreground."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add the `serve` command group."""
+    serve = subparsers.add_parser("serve", help="run a service")
+    services = serve.add_subparsers(dest="service", required=True, parser_class=type(serve))
+    maptile = services.add_parser("maptile", help="the map-tile service (gRPC, REST, Zenoh)")
+    maptile.add_argument("--store", help="local directory or s3://bucket/prefix (default ./data/map.zarr)")
+    maptile.add_argument("--grpc-host")
+    maptile.add_argument("--grpc-port", type=int)
+    maptile.add_argument("--http-host")
+    maptile.add_argument("--http-port", type=int)
+    maptile.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
+    maptile.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+    maptile.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
+    maptile.add_argument("--no-zenoh", action="store_true", help="disable the Zenoh transport")
+    maptile.add_argument("--descriptor-dim", type=int, help="D of a new store")
+    maptile.add_argument("--cache-bytes", type=int)
+    maptile.set_defaults(run=_serve_maptile)
+
+
+def _serve_maptile(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from priormap.errors import InvalidArgument
+    from priormap_maptile.main import run
+    from priormap_maptile.settings import load_settings
+
+    try:
+        settings = load_settings(
+            store=args.store, grpc_host=args.grpc_host, grpc_port=args.grpc_port, http_host=args.http_host,
+            http_port=args.http_port, zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect,
+            zenoh_mode=args.zenoh_mode, zenoh_enabled=False if args.no_zenoh else None,
+            descriptor_dim=args.descriptor_dim, cache_bytes=args.cache_bytes,
+        )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise InvalidArgument(".".join(str(p) for p in first["loc"]), first["msg"]) from exc
+    run(settings)
+    return 0

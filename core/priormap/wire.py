@@ -1,0 +1,381 @@
+"""Codecs between the core types and the protobuf wire contract (`proto/priormap/v1`).
+
+Arrays travel as little-endian bytes in `ColumnChunk`s of at most `CHUNK_BYTES`; a stream starts
+with a header that declares every column (name, dtype, width) and the number of points, so the
+receiver preallocates its arrays and copies each chunk once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap.geometry import SE3
+from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalManifest, TraversalMeta
+from priormap.retrieval import Patch, PatchLayer, PatchQuery
+from priormap.typing import NDArrayAny
+from priormap.v1 import common_pb2, maptile_pb2
+
+CHUNK_BYTES = 4 << 20
+
+_POLICY_TO_PROTO = {"all": maptile_pb2.LAYER_POLICY_ALL, "largest_k": maptile_pb2.LAYER_POLICY_LARGEST_K}
+_POLICY_FROM_PROTO = {v: k for k, v in _POLICY_TO_PROTO.items()}
+
+
+# ------------------------------------------------------------------ small types
+
+
+def se3_to_proto(pose: SE3) -> common_pb2.SE3:
+    """Pose message."""
+    return common_pb2.SE3(
+        rotation_row_major=[float(v) for v in pose.rotation.reshape(-1)],
+        translation_m=[float(v) for v in pose.translation],
+    )
+
+
+def se3_from_proto(message: common_pb2.SE3, field: str) -> SE3:
+    """Validated pose; errors name `field`."""
+    if len(message.rotation_row_major) != 9:
+        raise InvalidArgument(f"{field}.rotation_row_major", f"expected 9 values, got {len(message.rotation_row_major)}")
+    if len(message.translation_m) != 3:
+        raise InvalidArgument(f"{field}.translation_m", f"expected 3 values, got {len(message.translation_m)}")
+    rotation = np.array(message.rotation_row_major, dtype=np.float64).reshape(3, 3)
+    return SE3(rotation, np.array(message.translation_m, dtype=np.float64), field)
+
+
+def tile_to_proto(key: TileKey) -> common_pb2.TileKey:
+    """Tile key message."""
+    return common_pb2.TileKey(city=key.city, tx=key.tx, ty=key.ty)
+
+
+def tile_from_proto(message: common_pb2.TileKey) -> TileKey:
+    """Tile key."""
+    return TileKey(message.city, int(message.tx), int(message.ty))
+
+
+def meta_to_proto(meta: TraversalMeta) -> maptile_pb2.TraversalMeta:
+    """Traversal metadata message."""
+    return maptile_pb2.TraversalMeta(
+        traversal_id=meta.traversal_id,
+        log_id=meta.log_id,
+        city=meta.city,
+        start_time_ns=meta.start_time_ns,
+        end_time_ns=meta.end_time_ns,
+        builder_version=meta.builder_version,
+        feature_backend=meta.feature_backend,
+        pca_basis_version=meta.pca_basis_version,
+        descriptor_dim=meta.descriptor_dim,
+        reconstruction_backend=meta.reconstruction_backend,
+    )
+
+
+def meta_from_proto(message: maptile_pb2.TraversalMeta) -> TraversalMeta:
+    """Validated traversal metadata (errors name the `meta.` field)."""
+    try:
+        return TraversalMeta(
+            traversal_id=message.traversal_id,
+            log_id=message.log_id,
+            city=message.city,
+            start_time_ns=int(message.start_time_ns),
+            end_time_ns=int(message.end_time_ns),
+            builder_version=message.builder_version,
+            feature_backend=message.feature_backend or "none",
+            pca_basis_version=message.pca_basis_version,
+            descriptor_dim=int(message.descriptor_dim),
+            reconstruction_backend=message.reconstruction_backend,
+        )
+    except InvalidArgument as exc:
+        raise InvalidArgument(f"meta.{exc.field}", exc.message) from exc
+
+
+def manifest_to_proto(manifest: TraversalManifest) -> maptile_pb2.TraversalInfo:
+    """Catalog entry message."""
+    return maptile_pb2.TraversalInfo(
+        meta=meta_to_proto(manifest.meta),
+        status=manifest.status,
+        tiles=[tile_to_proto(t) for t in manifest.tiles],
+        point_count=manifest.point_count,
+        committed_time_ns=manifest.committed_time_ns,
+        version=manifest.version,
+    )
+
+
+def layer_info_to_proto(layer: LayerRecord) -> maptile_pb2.LayerInfo:
+    """Layer description message."""
+    return maptile_pb2.LayerInfo(
+        layer_id=layer.layer_id,
+        traversal_id=layer.traversal_id,
+        log_id=layer.log_id,
+        tile=tile_to_proto(layer.tile),
+        point_count=layer.point_count,
+        start_time_ns=layer.start_time_ns,
+        end_time_ns=layer.end_time_ns,
+    )
+
+
+def layer_info_from_proto(message: maptile_pb2.LayerInfo, bbox: tuple[float, float, float, float],
+                          descriptor_dim: int) -> LayerRecord:
+    """Layer record on the client side (bbox recomputed from the received points)."""
+    return LayerRecord(
+        layer_id=message.layer_id,
+        traversal_id=message.traversal_id,
+        log_id=message.log_id,
+        tile=tile_from_proto(message.tile),
+        point_count=int(message.point_count),
+        start_time_ns=int(message.start_time_ns),
+        end_time_ns=int(message.end_time_ns),
+        bbox=bbox,
+        descriptor_dim=descriptor_dim,
+    )
+
+
+# --------------------------------------------------------------------- queries
+
+
+def query_to_proto(query: PatchQuery) -> maptile_pb2.PatchRequest:
+    """Patch request message."""
+    return maptile_pb2.PatchRequest(
+        city=query.city,
+        city_T_ego=se3_to_proto(query.city_T_ego),
+        range_m=query.range_m,
+        query_time_ns=query.query_time_ns,
+        current_log_id=query.current_log_id,
+        exclude_window_s=query.exclude_window_s,
+        exclude_traversal_ids=sorted(query.exclude_traversal_ids),
+        layer_policy=_POLICY_TO_PROTO[query.layer_policy],
+        k=query.k,
+        merge_voxel_m=query.merge_voxel_m,
+        columns=list(query.columns),
+    )
+
+
+def query_from_proto(
+    message: maptile_pb2.PatchRequest, *, default_window_s: float, max_range_m: float
+) -> PatchQuery:
+    """Validated query (errors name the request field)."""
+    if message.layer_policy not in _POLICY_FROM_PROTO:
+        raise InvalidArgument("layer_policy", f"unknown value {message.layer_policy}")
+    return PatchQuery(
+        city=message.city,
+        city_T_ego=se3_from_proto(message.city_T_ego, "city_T_ego"),
+        range_m=float(message.range_m),
+        query_time_ns=int(message.query_time_ns),
+        current_log_id=message.current_log_id,
+        exclude_window_s=float(message.exclude_window_s) if message.HasField("exclude_window_s") else default_window_s,
+        exclude_traversal_ids=frozenset(message.exclude_traversal_ids),
+        layer_policy=_POLICY_FROM_PROTO[message.layer_policy],
+        k=int(message.k),
+        merge_voxel_m=float(message.merge_voxel_m),
+        columns=tuple(message.columns) if message.columns else ("xyz_ego", "confidence", "rgb", "descriptor"),
+        max_range_m=max_range_m,
+    )
+
+
+# --------------------------------------------------------------- column streams
+
+
+def column_spec(name: str, array: NDArrayAny) -> common_pb2.ColumnSpec:
+    """Declaration of a column array with N rows."""
+    width = 1 if array.ndim == 1 else int(math.prod(array.shape[1:]))
+    return common_pb2.ColumnSpec(name=name, dtype=array.dtype.name, width=width)
+
+
+def _le_bytes_view(array: NDArrayAny) -> memoryview:
+    """A byte view of the array in little-endian C order (copies only if it must)."""
+    if array.dtype.byteorder == ">":
+        array = array.astype(array.dtype.newbyteorder("<"))
+    return memoryview(np.ascontiguousarray(array)).cast("B")
+
+
+def iter_column_chunks(
+    columns: Mapping[str, NDArrayAny], layer_id: str = "", chunk_bytes: int = CHUNK_BYTES
+) -> Iterator[common_pb2.ColumnChunk]:
+    """Split every column into ColumnChunks in order."""
+    for name, array in columns.items():
+        view = _le_bytes_view(array)
+        for offset in range(0, len(view), chunk_bytes):
+            yield common_pb2.ColumnChunk(column=name, byte_offset=offset,
+                                         data=bytes(view[offset : offset + chunk_bytes]), layer_id=layer_id)
+
+
+class ColumnAssembler:
+    """Receives ColumnChunks into preallocated arrays declared by a header; checks completeness."""
+
+    def __init__(self, specs: Iterable[common_pb2.ColumnSpec], point_count: int, what: str) -> None:
+        self.what = what
+        self.arrays: dict[str, NDArrayAny] = {}
+        self._filled: dict[str, int] = {}
+        for spec in specs:
+            try:
+                dtype = np.dtype(spec.dtype)
+            except TypeError as exc:
+                raise InvalidArgument(f"columns.{spec.name}.dtype", f"unknown dtype {spec.dtype!r}") from exc
+            if spec.width < 0:
+                raise InvalidArgument(f"columns.{spec.name}.width", "must be >= 0")
+            shape = (point_count,) if spec.name == "confidence" else (point_count, int(spec.width))
+            self.arrays[spec.name] = np.empty(shape, dtype=dtype.newbyteorder("<"))
+            self._filled[spec.name] = 0
+
+    def add(self, chunk: common_pb2.ColumnChunk) -> None:
+        """Copy one chunk into place; chunks of a column arrive in order."""
+        array = self.arrays.get(chunk.column)
+        if array is None:
+            raise InvalidArgument("data.column", f"undeclared column {chunk.column!r} in {self.what}")
+        if chunk.byte_offset != self._filled[chunk.column]:
+            raise InvalidArgument("data.byte_offset", f"{chunk.column} chunk at {chunk.byte_offset}, "
+                                  f"expected {self._filled[chunk.column]}")
+        flat = array.reshape(-1).view(np.uint8)
+        end = chunk.byte_offset + len(chunk.data)
+        if end > flat.size:
+            raise InvalidArgument("data", f"{chunk.column} overflows its declared {flat.size} bytes in {self.what}")
+        flat[chunk.byte_offset : end] = np.frombuffer(chunk.data, dtype=np.uint8)
+        self._filled[chunk.column] = end
+
+    def finish(self) -> dict[str, NDArrayAny]:
+        """The arrays; raises FailedPrecondition if any byte is missing."""
+        for name, array in self.arrays.items():
+            if self._filled[name] != array.nbytes:
+                raise FailedPrecondition("data", f"{self.what}: column {name} incomplete "
+                                         f"({self._filled[name]}/{array.nbytes} bytes)")
+        return self.arrays
+
+
+# ----------------------------------------------------------------------- patches
+
+
+def patch_chunks(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[maptile_pb2.PatchChunk]:
+    """A patch as a stream: header, then the column bytes."""
+    header = maptile_pb2.PatchHeader(
+        point_count=patch.point_count,
+        columns=[column_spec(n, a) for n, a in patch.columns.items()],
+        layers=[
+            maptile_pb2.PatchLayer(
+                layer_id=pl.layer.layer_id,
+                traversal_id=pl.layer.traversal_id,
+                log_id=pl.layer.log_id,
+                tile=tile_to_proto(pl.layer.tile),
+                point_count=pl.point_count,
+                row_offset=pl.row_offset,
+            )
+            for pl in patch.layers
+        ],
+        merged=patch.merged,
+        excluded_traversal_ids=list(patch.excluded_traversal_ids),
+        tiles_considered=patch.tiles_considered,
+    )
+    yield maptile_pb2.PatchChunk(header=header)
+    for chunk in iter_column_chunks(patch.columns, chunk_bytes=chunk_bytes):
+        yield maptile_pb2.PatchChunk(data=chunk)
+
+
+def patch_from_chunks(chunks: Iterable[maptile_pb2.PatchChunk]) -> Patch:
+    """Reassemble a streamed patch (client side)."""
+    iterator = iter(chunks)
+    first = next(iterator, None)
+    if first is None or first.WhichOneof("part") != "header":
+        raise FailedPrecondition("stream", "patch stream did not start with a header")
+    header = first.header
+    assembler = ColumnAssembler(header.columns, int(header.point_count), "patch")
+    for chunk in iterator:
+        if chunk.WhichOneof("part") != "data":
+            raise FailedPrecondition("stream", "second header in a patch stream")
+        assembler.add(chunk.data)
+    columns = assembler.finish()
+    layers = tuple(
+        PatchLayer(
+            LayerRecord(pl.layer_id, pl.traversal_id, pl.log_id, tile_from_proto(pl.tile), int(pl.point_count),
+                        0, 0, (0.0, 0.0, 0.0, 0.0), 0),
+            int(pl.row_offset),
+            int(pl.point_count),
+        )
+        for pl in header.layers
+    )
+    return Patch(columns, layers, header.merged, tuple(header.excluded_traversal_ids), int(header.tiles_considered))
+
+
+def patch_to_blob(patch: Patch) -> bytes:
+    """A whole patch as one self-describing message (Zenoh replies): the chunks, length-prefixed."""
+    parts = []
+    for chunk in patch_chunks(patch):
+        payload = chunk.SerializeToString()
+        parts.append(len(payload).to_bytes(8, "little"))
+        parts.append(payload)
+    return b"".join(parts)
+
+
+def patch_from_blob(blob: bytes | memoryview) -> Patch:
+    """Inverse of `patch_to_blob`."""
+    view = memoryview(blob)
+
+    def chunks() -> Iterator[maptile_pb2.PatchChunk]:
+        offset = 0
+        while offset < len(view):
+            if offset + 8 > len(view):
+                raise FailedPrecondition("blob", "truncated patch blob")
+            size = int.from_bytes(view[offset : offset + 8], "little")
+            offset += 8
+            if offset + size > len(view):
+                raise FailedPrecondition("blob", "truncated patch blob")
+            message = maptile_pb2.PatchChunk()
+            message.ParseFromString(bytes(view[offset : offset + size]))
+            offset += size
+            yield message
+
+    return patch_from_chunks(chunks())
+
+
+# ------------------------------------------------------------------- layer writes
+
+
+def put_layer_chunks(
+    session_id: str, tile: TileKey, points: LayerPoints, chunk_bytes: int = CHUNK_BYTES
+) -> Iterator[maptile_pb2.PutLayerChunk]:
+    """A layer as a PutLayer client stream."""
+    cols = points.columns()
+    header = maptile_pb2.LayerHeader(
+        session_id=session_id,
+        tile=tile_to_proto(tile),
+        point_count=points.point_count,
+        columns=[column_spec(n, a) for n, a in cols.items()],
+    )
+    yield maptile_pb2.PutLayerChunk(header=header)
+    for chunk in iter_column_chunks(cols, chunk_bytes=chunk_bytes):
+        yield maptile_pb2.PutLayerChunk(data=chunk)
+
+
+# -------------------------------------------------------------------- tile fetch
+
+
+def tile_records_from_header(header: maptile_pb2.TilesHeader) -> dict[str, maptile_pb2.LayerInfo]:
+    """Layer id -> description, for every layer a tiles stream will carry."""
+    return {layer.layer_id: layer for tile in header.tiles for layer in tile.layers}
+
+
+def layers_from_tile_stream(
+    header: maptile_pb2.TilesHeader, chunks: Iterable[common_pb2.ColumnChunk]
+) -> dict[str, dict[str, NDArrayAny]]:
+    """Reassemble the per-layer columns of a tiles stream."""
+    infos = tile_records_from_header(header)
+    assemblers = {lid: ColumnAssembler(header.columns, int(info.point_count), f"layer {lid}")
+                  for lid, info in infos.items()}
+    for chunk in chunks:
+        assembler = assemblers.get(chunk.layer_id)
+        if assembler is None:
+            raise InvalidArgument("data.layer_id", f"undeclared layer {chunk.layer_id!r}")
+        assembler.add(chunk)
+    return {lid: a.finish() for lid, a in assemblers.items()}
+
+
+def bbox_of(xyz_city: NDArrayAny) -> tuple[float, float, float, float]:
+    """Exact (x_min, y_min, x_max, y_max) of stored float32 points."""
+    lo, hi = xyz_city[:, :2].min(axis=0), xyz_city[:, :2].max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def as_str_list(values: Sequence[Any]) -> list[str]:
+    """Plain list of strings (protobuf repeated fields)."""
+    return [str(v) for v in values]

@@ -1,0 +1,294 @@
+"""gRPC transport of the map-tile service: a thin `grpc.aio` adapter over `MapTileService`."""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import time
+from collections.abc import AsyncIterator, Callable
+from typing import Any, TypeVar
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from priormap import wire
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.mapformat import TileKey
+from priormap.v1 import maptile_pb2, maptile_pb2_grpc
+from priormap_maptile.metrics import Metrics
+from priormap_maptile.service import MapTileService
+from priormap_maptile.settings import MapTileSettings
+
+SERVICE_NAME = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
+
+_CODES: dict[type[PriormapError], grpc.StatusCode] = {
+    InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
+    NotFound: grpc.StatusCode.NOT_FOUND,
+    FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
+    PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
+}
+
+T = TypeVar("T")
+
+
+def status_of(exc: PriormapError) -> grpc.StatusCode:
+    """The gRPC status of a priormap error."""
+    for kind, code in _CODES.items():
+        if isinstance(exc, kind):
+            return code
+    return grpc.StatusCode.INTERNAL
+
+
+def server_options(settings: MapTileSettings) -> list[tuple[str, Any]]:
+    """Channel arguments of the server: explicit message limits and keepalive for vehicle links."""
+    return [
+        ("grpc.max_receive_message_length", settings.max_message_bytes),
+        ("grpc.max_send_message_length", settings.max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+    ]
+
+
+class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
+    """Maps RPCs to service calls, errors to status codes, and checks tokens and deadlines."""
+
+    def __init__(self, service: MapTileService, settings: MapTileSettings, metrics: Metrics) -> None:
+        self.service = service
+        self.settings = settings
+        self.metrics = metrics
+        self._write_token = settings.write_token.get_secret_value()
+        self._read_token = settings.read_token.get_secret_value()
+
+    # ------------------------------------------------------------- plumbing
+
+    def _authorize(self, context: grpc.aio.ServicerContext[Any, Any], write: bool) -> None:
+        wanted = self._write_token if write else self._read_token
+        if not wanted:
+            return
+        metadata = dict(context.invocation_metadata() or ())
+        given = str(metadata.get("authorization", ""))
+        if not hmac.compare_digest(given.encode(), f"Bearer {wanted}".encode()):
+            raise PermissionDenied("authorization", f"a valid {'write' if write else 'read'} token is required")
+
+    async def _abort(self, context: grpc.aio.ServicerContext[Any, Any], method: str, exc: PriormapError) -> None:
+        code = status_of(exc)
+        self.metrics.requests.labels("grpc", method, code.name).inc()
+        await context.abort(code, str(exc))
+
+    @staticmethod
+    def _check_deadline(context: grpc.aio.ServicerContext[Any, Any]) -> None:
+        remaining = context.time_remaining()
+        if remaining is not None and remaining <= 0:
+            raise asyncio.CancelledError
+
+    async def _call(
+        self, context: grpc.aio.ServicerContext[Any, Any], method: str, write: bool, fn: Callable[[], T]
+    ) -> T:
+        start = time.perf_counter()
+        try:
+            self._authorize(context, write)
+            result = await asyncio.to_thread(fn)
+        except PriormapError as exc:
+            await self._abort(context, method, exc)
+            raise AssertionError("abort returned") from exc
+        self.metrics.requests.labels("grpc", method, "OK").inc()
+        self.metrics.latency.labels("grpc", method).observe(time.perf_counter() - start)
+        return result
+
+    # ------------------------------------------------------------ retrieval
+
+    async def GetPatch(  # noqa: N802  (gRPC method names)
+        self, request: maptile_pb2.PatchRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> AsyncIterator[maptile_pb2.PatchChunk]:
+        """Stream a patch: header, then column chunks."""
+        start = time.perf_counter()
+
+        def run() -> Any:
+            query = wire.query_from_proto(
+                request, default_window_s=self.settings.exclude_window_s, max_range_m=self.settings.max_range_m
+            )
+            return self.service.get_patch(query)
+
+        patch = await self._call(context, "GetPatch", False, run)
+        self._check_deadline(context)
+        self.metrics.patch_points.inc(patch.point_count)
+        self.metrics.patch_bytes.inc(patch.nbytes)
+        for chunk in wire.patch_chunks(patch, self.settings.chunk_bytes):
+            yield chunk
+        self.metrics.latency.labels("grpc", "GetPatch.stream").observe(time.perf_counter() - start)
+
+    async def GetTiles(  # noqa: N802
+        self, request: maptile_pb2.TilesRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> AsyncIterator[maptile_pb2.TilesChunk]:
+        """Differential tile fetch."""
+
+        def run() -> Any:
+            pose = wire.se3_from_proto(request.city_T_ego, "city_T_ego")
+            cached: dict[TileKey, str] = {}
+            for item in request.cached:
+                cached[wire.tile_from_proto(item.key)] = item.version
+            return self.service.get_tiles(request.city, pose, float(request.range_m), cached, tuple(request.columns))
+
+        diff = await self._call(context, "GetTiles", False, run)
+        header = maptile_pb2.TilesHeader(
+            tiles=[
+                maptile_pb2.TileInfo(key=wire.tile_to_proto(t.key), version=t.version,
+                                     layers=[wire.layer_info_to_proto(layer) for layer, _ in t.layers])
+                for t in diff.tiles
+            ],
+            remove=[wire.tile_to_proto(k) for k in diff.remove],
+            unchanged=[wire.tile_to_proto(k) for k in diff.unchanged],
+        )
+        first_cols = next((cols for t in diff.tiles for _, cols in t.layers), None)
+        if first_cols is not None:
+            header.columns.extend(wire.column_spec(n, first_cols[n]) for n in diff.columns)
+        yield maptile_pb2.TilesChunk(header=header)
+        for tile in diff.tiles:
+            for layer, cols in tile.layers:
+                self._check_deadline(context)
+                for chunk in wire.iter_column_chunks({n: cols[n] for n in diff.columns}, layer.layer_id,
+                                                     self.settings.chunk_bytes):
+                    yield maptile_pb2.TilesChunk(data=chunk)
+
+    # --------------------------------------------------------------- writes
+
+    async def BeginTraversal(  # noqa: N802
+        self, request: maptile_pb2.BeginTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.BeginTraversalResponse:
+        """Open a write session."""
+        session_id = await self._call(
+            context, "BeginTraversal", True, lambda: self.service.begin_traversal(wire.meta_from_proto(request.meta))
+        )
+        return maptile_pb2.BeginTraversalResponse(session_id=session_id)
+
+    async def PutLayer(  # noqa: N802
+        self,
+        request_iterator: AsyncIterator[maptile_pb2.PutLayerChunk],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> maptile_pb2.PutLayerResponse:
+        """Receive one layer (header, then every byte of every column), then write it."""
+        start = time.perf_counter()
+        upload = None
+        try:
+            self._authorize(context, True)
+            first = await anext(aiter(request_iterator), None)
+            if first is None or first.WhichOneof("part") != "header":
+                raise InvalidArgument("header", "a PutLayer stream starts with a LayerHeader")
+            header = first.header
+            declared = {c.name: (c.dtype, c.width) for c in header.columns}
+            from priormap.mapformat import column_specs
+
+            for name, (dtype, width) in column_specs(self.service.descriptor_dim).items():
+                if declared.get(name) != (dtype.name, width):
+                    raise InvalidArgument(
+                        f"columns.{name}", f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})"
+                    )
+            upload = self.service.open_layer(header.session_id, wire.tile_from_proto(header.tile),
+                                             int(header.point_count))
+            async for message in request_iterator:
+                if message.WhichOneof("part") != "data":
+                    raise InvalidArgument("header", "a second LayerHeader in one PutLayer stream")
+                upload.write(message.data.column, int(message.data.byte_offset), message.data.data)
+            finishing, upload = upload, None
+            record = await asyncio.to_thread(self.service.finish_layer, finishing)
+        except PriormapError as exc:
+            if upload is not None:
+                self.service.cancel_layer(upload)
+            await self._abort(context, "PutLayer", exc)
+            raise AssertionError("abort returned") from exc
+        except BaseException:
+            if upload is not None:
+                self.service.cancel_layer(upload)
+            raise
+        self.metrics.requests.labels("grpc", "PutLayer", "OK").inc()
+        self.metrics.latency.labels("grpc", "PutLayer").observe(time.perf_counter() - start)
+        return maptile_pb2.PutLayerResponse(layer_id=record.layer_id, point_count=record.point_count)
+
+    async def CommitTraversal(  # noqa: N802
+        self, request: maptile_pb2.CommitTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.TraversalInfo:
+        """Make the session's layers visible."""
+        manifest = await self._call(
+            context, "CommitTraversal", True,
+            lambda: self.service.commit_traversal(request.session_id, list(request.layer_ids)),
+        )
+        return wire.manifest_to_proto(manifest)
+
+    async def AbortTraversal(  # noqa: N802
+        self, request: maptile_pb2.AbortTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.AbortTraversalResponse:
+        """Drop a write session."""
+        await self._call(context, "AbortTraversal", True, lambda: self.service.abort_traversal(request.session_id))
+        return maptile_pb2.AbortTraversalResponse()
+
+    async def DeleteTraversal(  # noqa: N802
+        self, request: maptile_pb2.DeleteTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.DeleteTraversalResponse:
+        """Remove a traversal from the map."""
+        tiles = await self._call(context, "DeleteTraversal", True,
+                                 lambda: self.service.delete_traversal(request.traversal_id))
+        return maptile_pb2.DeleteTraversalResponse(tiles=[wire.tile_to_proto(t) for t in tiles])
+
+    # -------------------------------------------------------------- catalog
+
+    async def ListTraversals(  # noqa: N802
+        self, request: maptile_pb2.ListTraversalsRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.ListTraversalsResponse:
+        """The traversal catalog."""
+        manifests = await self._call(context, "ListTraversals", False,
+                                     lambda: self.service.list_traversals(request.city))
+        return maptile_pb2.ListTraversalsResponse(traversals=[wire.manifest_to_proto(m) for m in manifests])
+
+    async def GetCoverage(  # noqa: N802
+        self, request: maptile_pb2.CoverageRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.CoverageResponse:
+        """Traversals per tile."""
+        rows = await self._call(context, "GetCoverage", False, lambda: self.service.coverage(request.city))
+        return maptile_pb2.CoverageResponse(
+            tiles=[
+                maptile_pb2.TileCoverage(key=wire.tile_to_proto(r.key), traversal_count=r.traversal_count,
+                                         point_count=r.point_count, version=r.version)
+                for r in rows
+            ]
+        )
+
+    async def GetMapInfo(  # noqa: N802
+        self, request: maptile_pb2.MapInfoRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.MapInfo:
+        """Map-level facts."""
+        from priormap.mapformat import FORMAT_VERSION, TILE_SIZE_M
+
+        def run() -> maptile_pb2.MapInfo:
+            return maptile_pb2.MapInfo(
+                cities=self.service.cities_served(),
+                traversal_count=len(self.service.list_traversals()),
+                layer_count=self.service.layer_count(),
+                format_version=FORMAT_VERSION,
+                tile_size_m=TILE_SIZE_M,
+            )
+
+        return await self._call(context, "GetMapInfo", False, run)
+
+
+async def start_grpc_server(
+    service: MapTileService, settings: MapTileSettings, metrics: Metrics
+) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
+    """Build and start the server; returns it with the bound port and its health servicer."""
+    server = grpc.aio.server(options=server_options(settings))
+    maptile_pb2_grpc.add_MapTileServiceServicer_to_server(MapTileGrpc(service, settings, metrics), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
+    if port == 0:
+        raise OSError(f"cannot bind gRPC on {settings.grpc_host}:{settings.grpc_port}")
+    await server.start()
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    return server, port, health_servicer
+

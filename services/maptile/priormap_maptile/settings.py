@@ -1,0 +1,53 @@
+"""Typed settings of the map-tile service (environment prefix PRIORMAP_MAPTILE_)."""
+
+from __future__ import annotations
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class MapTileSettings(BaseSettings):
+    """Every knob of the service; secrets are SecretStr and never logged."""
+
+    model_config = SettingsConfigDict(env_prefix="PRIORMAP_MAPTILE_", extra="forbid")
+
+    store: str = Field("./data/map.zarr", description="local directory or s3://bucket/prefix")
+    descriptor_dim: int = Field(64, ge=0, le=1024, description="D of a new store (an existing store keeps its own)")
+    s3_endpoint_url: str = ""
+    s3_access_key: SecretStr = SecretStr("")
+    s3_secret_key: SecretStr = SecretStr("")
+    s3_region: str = ""
+
+    grpc_host: str = "127.0.0.1"
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    http_host: str = "127.0.0.1"
+    http_port: int = Field(8081, ge=0, le=65535)
+    zenoh_enabled: bool = True
+    zenoh_mode: str = Field("peer", pattern="^(peer|client|router)$")
+    zenoh_connect: list[str] = Field(default_factory=list, description="e.g. tcp/10.0.0.5:7447")
+    zenoh_listen: list[str] = Field(default_factory=list)
+    zenoh_multicast_scouting: bool = False
+
+    write_token: SecretStr = Field(SecretStr(""), description="required for writes and deletes when set")
+    read_token: SecretStr = Field(SecretStr(""), description="required for reads when set")
+
+    cache_bytes: int = Field(1 << 30, ge=0, description="byte budget of decoded layers")
+    max_message_bytes: int = Field(64 << 20, ge=1 << 20, description="gRPC send/receive limit per message")
+    chunk_bytes: int = Field(4 << 20, ge=64 << 10, description="column chunk size in streams")
+    exclude_window_s: float = Field(120.0, ge=0)
+    max_range_m: float = Field(500.0, gt=0)
+    cities: list[str] = Field(default_factory=list, description="cities accepted for writes (empty: any)")
+    refresh_interval_s: float = Field(10.0, ge=0, description="catalog reload period (other replicas' commits)")
+    gc_grace_s: float = Field(3600.0, ge=0, description="age before an unreferenced layer is deleted")
+    grace_s: float = Field(5.0, ge=0, description="shutdown grace period of in-flight calls")
+
+    @field_validator("cities")
+    @classmethod
+    def _upper(cls, value: list[str]) -> list[str]:
+        return [c.strip() for c in value if c.strip()]
+
+
+def load_settings(**overrides: object) -> MapTileSettings:
+    """Settings from the environment, with explicit overrides (e.g. from the command line)."""
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    return MapTileSettings(**clean)  # type: ignore[arg-type]  # pydantic validates the values
