@@ -93,17 +93,18 @@ class PinholeIntrinsics:
         return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
 
     def resized_cropped(
-        self, scale: float, crop_x_px: float, crop_y_px: float, width_px: int, height_px: int
+        self, scale_x: float, scale_y: float, *, crop_x_px: int, crop_y_px: int, width_px: int, height_px: int
     ) -> PinholeIntrinsics:
-        """Intrinsics after resizing the image by `scale` and then cropping at (crop_x_px, crop_y_px).
+        """Intrinsics after resizing the image by (scale_x, scale_y), then cropping at (crop_x_px, crop_y_px).
 
-        A pixel (u, v) of the original image moves to (u * scale - crop_x_px, v * scale - crop_y_px).
+        Pixel coordinates are continuous, pixel (i, j) covering [i, i + 1) x [j, j + 1), so a point at
+        (u, v) moves to (u * scale_x - crop_x_px, v * scale_y - crop_y_px).
         """
         return PinholeIntrinsics(
-            fx_px=self.fx_px * scale,
-            fy_px=self.fy_px * scale,
-            cx_px=self.cx_px * scale - crop_x_px,
-            cy_px=self.cy_px * scale - crop_y_px,
+            fx_px=self.fx_px * scale_x,
+            fy_px=self.fy_px * scale_y,
+            cx_px=self.cx_px * scale_x - crop_x_px,
+            cy_px=self.cy_px * scale_y - crop_y_px,
             width_px=width_px,
             height_px=height_px,
         )
@@ -114,7 +115,8 @@ class SparseDepth:
     """LiDAR points projected into one camera: pixel positions and depth along the optical axis.
 
     Attributes:
-        uv_px: (N, 2) float32 pixel coordinates (u right, v down), each inside [0, W) x [0, H).
+        uv_px: (N, 2) float32 pixel coordinates (u right, v down), each inside [0, W) x [0, H); pixel
+            (i, j) covers [i, i + 1) x [j, j + 1).
         depth_m: (N,) float32 depth along the camera's optical axis (camera-frame z), > 0.
         width_px: image width the pixels refer to.
         height_px: image height the pixels refer to.
