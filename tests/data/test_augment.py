@@ -91,7 +91,7 @@ def test_image_aug_moves_projections_with_the_pixels(sample: Sample, cam_index: 
         np.testing.assert_allclose(new, old, atol=255 / 48 * 2.5)
 
 
-def test_image_aug_moves_depth_with_the_intrinsics(sample: Sample) -> None:
+def test_image_aug_moves_depth_with_the_intrinsics(reader: AV2Reader, sample: Sample) -> None:
     camera = sample.cameras[2]
     aug = ImageAug(
         resized_width_px=160, resized_height_px=120, crop_x_px=30, crop_y_px=40, width_px=96, height_px=64

@@ -106,10 +106,19 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         if wanted and not hmac.compare_digest((authorization or "").encode(), f"Bearer {wanted}".encode()):
             raise PermissionDenied("authorization", f"a valid {'write' if write else 'read'} token is required")
 
+    @app.middleware("http")
+    async def _count(request: Request, call_next: Any) -> Response:
+        start = time.perf_counter()
+        response: Response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        metrics.requests.labels("http", path, str(response.status_code)).inc()
+        metrics.latency.labels("http", path).observe(time.perf_counter() - start)
+        return response
+
     @app.exception_handler(PriormapError)
     async def _priormap_error(request: Request, exc: PriormapError) -> JSONResponse:
         status = next((code for kind, code in _HTTP_STATUS.items() if isinstance(exc, kind)), 500)
-        metrics.requests.labels("http", request.url.path, str(status)).inc()
         return JSONResponse(status_code=status,
                             content={"error": type(exc).__name__, "field": exc.field, "message": exc.message})
 
@@ -185,7 +194,6 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         authorization: Annotated[str | None, Header()] = None,
     ) -> Response:
         """Prior points around `city_T_ego` (AV2 convention: quaternion qw qx qy qz, translation) as .npz."""
-        start = time.perf_counter()
         authorize(authorization, write=False)
         pose = SE3.from_quaternion(qw, qx, qy, qz, np.array([tx_m, ty_m, tz_m]), "city_T_ego")
         query = service.make_query(
@@ -200,8 +208,6 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         layer_rows = np.array([[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64).reshape(-1, 2)
         layer_ids = np.array([pl.layer.traversal_id for pl in result.layers], dtype=np.str_)
         np.savez(buffer, **result.columns, layer_rows=layer_rows, layer_traversal_ids=layer_ids)
-        metrics.requests.labels("http", "/v1/patch", "200").inc()
-        metrics.latency.labels("http", "/v1/patch").observe(time.perf_counter() - start)
         return Response(
             buffer.getvalue(),
             media_type=NPZ_MEDIA_TYPE,

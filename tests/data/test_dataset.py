@@ -1,0 +1,137 @@
+"""Splits, 2 Hz index, torch Dataset and collate on a copy of the real fixture log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from priormap.data.augment import BevAugConfig, ImageAugConfig
+from priormap.data.av2_reader import AV2Reader
+from priormap.data.dataset import DETECTION_CLASSES, AV2Dataset, DatasetConfig, collate
+from priormap.data.samples import Sample
+from priormap.data.splits import SampleKey, build_index, read_log_list, subsample
+from priormap.errors import InvalidArgument, NotFound
+
+from .av2_fixture import LIDAR_TS, LOG_ID, annotated_timestamps, make_log_copy
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_log_copy(tmp_path_factory.mktemp("ds"), extra_sweeps=10)
+
+
+def test_index_keeps_every_fifth_sweep(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    sweeps = reader.lidar_timestamps(LOG_ID)
+    assert sweeps == annotated_timestamps()[:11]
+    keys = build_index(reader)
+    assert [k.timestamp_ns for k in keys] == [sweeps[0], sweeps[5], sweeps[10]]
+    # 10 Hz sweeps become 2 Hz samples.
+    assert np.allclose(np.diff([k.timestamp_ns for k in keys]) * 1e-9, 0.5, atol=0.01)
+    assert build_index(reader, [LOG_ID], interval=1) == [SampleKey("train", LOG_ID, t) for t in sweeps]
+    with pytest.raises(NotFound):
+        build_index(reader, ["missing-log"])
+    with pytest.raises(InvalidArgument):
+        subsample([3, 1, 2])
+
+
+def test_log_list(tmp_path: Path) -> None:
+    path = tmp_path / "val.txt"
+    path.write_text(f"# val logs\n{LOG_ID}\n\nother-log  # note\n")
+    assert read_log_list(path) == (LOG_ID, "other-log")
+    path.write_text(f"{LOG_ID}\n{LOG_ID}\n")
+    with pytest.raises(InvalidArgument):
+        read_log_list(path)
+    with pytest.raises(NotFound):
+        read_log_list(tmp_path / "none.txt")
+
+
+def prior_of(sample: Sample) -> np.ndarray:
+    n = 10 + int(sample.timestamp_ns % 7)
+    points = np.zeros((n, 7), np.float32)
+    points[:, 0] = np.arange(n)
+    return points
+
+
+def test_dataset_and_collate_shapes_and_masks(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    config = DatasetConfig(image=ImageAugConfig(64, 48), train=False)
+    dataset = AV2Dataset([reader], keys, config, prior_provider=prior_of)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=2, collate_fn=collate)
+    batch = next(iter(loader))
+    assert batch.images.shape == (2, 7, 3, 48, 64) and batch.images.dtype == torch.uint8
+    assert batch.intrinsics.shape == (2, 7, 3, 3)
+    assert batch.ego_T_cam.shape == (2, 7, 4, 4) and batch.city_T_ego.shape == (2, 4, 4)
+    assert batch.depth.shape == (2, 7, 48, 64) and (batch.depth > 0).any()
+    assert batch.timestamps_ns.tolist() == [k.timestamp_ns for k in keys[:2]]
+    samples = [dataset[0], dataset[1]]
+    for i, sample in enumerate(samples):
+        assert sample.boxes is not None and sample.map_polylines is not None
+        n = len(sample.boxes)
+        evaluated = np.array([c in DETECTION_CLASSES for c in sample.boxes.category])
+        assert batch.box_mask[i].sum().item() == evaluated.sum()
+        assert not batch.box_mask[i, n:].any()
+        np.testing.assert_allclose(batch.box_center_m[i, :n].numpy(), sample.boxes.center_m, atol=1e-5)
+        np.testing.assert_allclose(
+            batch.box_velocity_mps[i, :n].numpy(), sample.boxes.velocity_mps, atol=1e-5
+        )
+        p = len(sample.map_polylines)
+        assert batch.polyline_mask[i].sum().item() == p
+        np.testing.assert_array_equal(batch.polylines_m[i, :p].numpy(), sample.map_polylines.points_m)
+        assert batch.prior_points is not None and batch.prior_mask is not None
+        assert batch.prior_mask[i].sum().item() == len(prior_of(sample))
+        np.testing.assert_allclose(batch.ego_T_cam[i, 0].numpy(), sample.aug_T_cam(0), atol=1e-6)
+        np.testing.assert_array_equal(batch.images[i, 3].permute(1, 2, 0).numpy(), sample.cameras[3].image)
+        np.testing.assert_allclose(batch.depth[i, 3].numpy(), sample.cameras[3].depth.to_dense())
+    assert batch.polylines_m.shape[2:] == (20, 2)
+    assert batch.box_mask.shape[1] == max(len(s.boxes) for s in samples if s.boxes is not None)
+
+
+def test_training_augmentation_is_seeded_and_consistent(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    config = DatasetConfig(
+        image=ImageAugConfig(64, 48, scale_range=(1.0, 1.3), crop_jitter=1.0),
+        bev=BevAugConfig(),
+        train=True,
+        seed=7,
+    )
+    dataset = AV2Dataset([reader], keys, config, prior_provider=prior_of)
+    a, b = dataset[0], dataset[0]
+    np.testing.assert_array_equal(a.aug_matrix, b.aug_matrix)
+    assert not np.allclose(a.aug_matrix, np.eye(4))
+    dataset.set_epoch(1)
+    c = dataset[0]
+    assert not np.allclose(a.aug_matrix, c.aug_matrix)
+    plain = AV2Dataset([reader], keys, DatasetConfig(image=ImageAugConfig(64, 48)))[0]
+    assert a.boxes is not None and plain.boxes is not None
+    linear = a.aug_matrix[:3, :3]
+    np.testing.assert_allclose(a.boxes.center_m, plain.boxes.center_m @ linear.T, atol=1e-9)
+    assert a.prior_points is not None
+    np.testing.assert_allclose(
+        a.prior_points[:, :3], prior_of(plain)[:, :3] @ linear.T.astype(np.float32), atol=1e-4
+    )
+    batch = collate([a, c])
+    np.testing.assert_allclose(batch.aug_T_ego[0].numpy(), a.aug_matrix, atol=1e-6)
+    np.testing.assert_allclose(batch.city_T_ego[0].numpy(), a.city_T_ego.as_matrix())
+
+
+def test_collate_rejects_mixed_input(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    with_prior = AV2Dataset(
+        [reader], keys, DatasetConfig(image=ImageAugConfig(64, 48)), prior_provider=prior_of
+    )
+    without = AV2Dataset([reader], keys, DatasetConfig(image=ImageAugConfig(64, 48)))
+    with pytest.raises(InvalidArgument, match="prior"):
+        collate([with_prior[0], without[1]])
+    other_size = AV2Dataset([reader], keys, DatasetConfig(image=ImageAugConfig(32, 32)))
+    with pytest.raises(InvalidArgument, match="size"):
+        collate([without[0], other_size[0]])
+    with pytest.raises(InvalidArgument):
+        collate([])
+    with pytest.raises(NotFound):
+        AV2Dataset([reader], [SampleKey("val", LOG_ID, LIDAR_TS)])
