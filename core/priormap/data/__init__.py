@@ -1,8 +1,7 @@
-"""Data layer: AV2-layout drives (real AV2 and the synthetic world) read into typed samples and tensors."""
+"""Data layer: AV2-layout drives (real AV2, synthetic world) read into typed samples; torch in `.dataset`."""
 
 from priormap.data.augment import BevAug, BevAugConfig, ImageAug, ImageAugConfig
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
-from priormap.data.dataset import DETECTION_CLASSES, AV2Dataset, Batch, DatasetConfig, collate
 from priormap.data.mapgt import MapGTConfig
 from priormap.data.samples import (
     MAP_CLASSES,
@@ -17,18 +16,14 @@ from priormap.data.samples import (
 from priormap.data.splits import SPLITS, SampleKey, build_index, read_log_list, subsample
 
 __all__ = [
-    "DETECTION_CLASSES",
     "MAP_CLASSES",
     "RING_CAMERAS",
     "SPLITS",
-    "AV2Dataset",
     "AV2Reader",
-    "Batch",
     "BevAug",
     "BevAugConfig",
     "Boxes3D",
     "CameraFrame",
-    "DatasetConfig",
     "ImageAug",
     "ImageAugConfig",
     "MapGTConfig",
@@ -39,7 +34,6 @@ __all__ = [
     "SampleKey",
     "SparseDepth",
     "build_index",
-    "collate",
     "read_log_list",
     "subsample",
 ]
