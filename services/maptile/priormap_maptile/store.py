@@ -85,7 +85,8 @@ class MapStore:
         self.url = url
         self._local_root: Path | None = None
         if url.startswith("s3://"):
-            options: dict[str, Any] = {"asynchronous": True}
+            # Listings must reflect other writers at once: no s3fs listing cache.
+            options: dict[str, Any] = {"asynchronous": True, "use_listings_cache": False}
             s3 = s3 or S3Options()
             if s3.endpoint_url:
                 options["endpoint_url"] = s3.endpoint_url
@@ -271,8 +272,21 @@ class MapStore:
         self._delete_prefix(f"layers/{layer_id}")
 
     def list_layer_ids(self) -> list[str]:
-        """Every layer id present in the store, committed or not."""
-        return [name for name in self._list_dir("layers") if name != "zarr.json"]
+        """Every layer id with data in the store, committed or not.
+
+        Ids come from the keys themselves, not from directory listings: object stores with a filer
+        (SeaweedFS) keep empty directory entries after a delete.
+        """
+
+        async def collect() -> set[str]:
+            ids = set()
+            async for key in self._store.list_prefix("layers/"):
+                parts = key.split("/")
+                if len(parts) > 2:
+                    ids.add(parts[1])
+            return ids
+
+        return sorted(sync(collect()))
 
     def layer_attributes(self, layer_id: str) -> dict[str, Any] | None:
         """The layer group's attributes, or None when its metadata was never written."""
