@@ -22,7 +22,8 @@ from priormap.typing import NDArrayF64, NDArrayI64
 from priormap.world import av2io, scene
 from priormap.world.agents import Agent, EgoTrajectory, agent_boxes, make_agents, plan_route, trajectory
 from priormap.world.city import City, CityConfig, build_city
-from priormap.world.render import Lighting, raycast, shade, tile_order
+from priormap.world.noise import value_noise
+from priormap.world.render import ImageCuller, Lighting, classify, raycast, shade, tile_order
 from priormap.world.scene import BoxSet
 from priormap.world.sensors import LIDAR_NAME, CameraModel, LidarModel, build_rig, extrinsic, landscape_height_px
 
@@ -244,7 +245,9 @@ def render_camera(cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, 
     city_T_cam = city_T_ego @ cam.ego_T_cam
     order = tile_order(cam.height_px, cam.width_px)
     dirs = (cam.ray_directions() @ city_T_cam.rotation.T)[order]
-    hits = raycast(city_T_cam.translation, dirs, boxes, CAMERA_MAX_RANGE_M)
+    culler = ImageCuller(city_T_cam.rotation.T, city_T_cam.translation, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
+                         cam.width_px, cam.height_px)
+    hits = raycast(city_T_cam.translation, dirs, boxes, CAMERA_MAX_RANGE_M, image=culler)
     rgb, sem = shade(hits, dirs, boxes, city.ground, lighting, seed)
     hw = (cam.height_px, cam.width_px)
     out_rgb = np.empty_like(rgb)
@@ -265,11 +268,9 @@ def render_lidar(lidar: LidarModel, city_T_ego: SE3, boxes: BoxSet, city: City,
     dirs = dirs_lidar @ city_T_lidar.rotation.T
     hits = raycast(city_T_lidar.translation, dirs, boxes, lidar.max_range_m, group=32)
     keep = np.isfinite(hits.t) & (hits.t >= lidar.min_range_m) & (hits.t <= lidar.max_range_m)
-    _, sem = shade(hits, dirs, boxes, city.ground, Lighting(), seed)
+    sem = classify(hits, boxes, city.ground)
     pts_lidar = dirs_lidar[keep] * hits.t[keep, None]
     xyz_ego = ego_T_lidar.transform_points(pts_lidar)
-    from priormap.world.noise import value_noise
-
     jitter = value_noise(np.arange(keep.sum()) * 0.37, hits.t[keep] * 3.0, seed + 99) - 0.5
     intensity = np.clip(_INTENSITY[sem[keep]] * (1.0 + 0.3 * jitter), 0, 255).astype(np.uint8)
     return xyz_ego, intensity, laser[keep]

@@ -60,12 +60,132 @@ def tile_order(height: int, width: int, tile: int = 8) -> NDArrayI64:
     return out
 
 
+def _cone_candidates(
+    dn: NDArrayF64, dist: NDArrayF64, radius: NDArrayF64, v: NDArrayF64, sel: NDArrayI64, group: int
+) -> tuple[NDArrayI64, NDArrayI64]:
+    """(box, ray) pairs whose group cone meets the box's bounding sphere."""
+    n = dn.shape[0]
+    num_groups = (n + group - 1) // group
+    pad = num_groups * group - n
+    dn_pad = np.concatenate([dn, np.repeat(dn[-1:], pad, axis=0)]) if pad else dn
+    dg = dn_pad.reshape(num_groups, group, 3)
+    axis = dg.sum(axis=1)
+    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+    half = np.arccos(np.clip(np.einsum("gkc,gc->gk", dg, axis).min(axis=1), -1.0, 1.0))  # (G,)
+    if sel.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    vs = v[sel] / np.maximum(dist[sel], 1e-9)[:, None]
+    sin_r = np.clip(radius[sel] / np.maximum(dist[sel], 1e-9), 0.0, 1.0)
+    ang = np.arccos(np.clip(vs @ axis.T, -1.0, 1.0))  # (B', G)
+    inside = dist[sel] <= radius[sel]
+    meet = (ang <= half[None, :] + np.arcsin(sin_r)[:, None] + 1e-6) | inside[:, None]
+    bs, gi = np.nonzero(meet)
+    bi = np.repeat(sel[bs], group)
+    ri = (gi[:, None] * group + np.arange(group)[None, :]).ravel()
+    valid = ri < n
+    return bi[valid], ri[valid]
+
+
+def _expand(box: NDArrayI64, start: NDArrayI64, count: NDArrayI64) -> tuple[NDArrayI64, NDArrayI64]:
+    """Pairs (box[k], start[k] + j) for j < count[k]."""
+    total = int(count.sum())
+    offsets = np.cumsum(count) - count
+    ri = np.arange(total, dtype=np.int64) - np.repeat(offsets - start, count)
+    return np.repeat(box, count), ri
+
+
+# Corner index pairs of the 12 edges of a box whose corners are ordered by signs (x, y, z) in {-1, 1}^3.
+_BOX_EDGES = np.array(
+    [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1], dtype=np.int64
+)
+
+
+@dataclass(frozen=True, eq=False)
+class ImageCuller:
+    """Culls boxes for the rays of one pinhole camera, ordered by `tile_order(height, width, tile)`.
+
+    Attributes:
+        cam_R_city: (3, 3) rotation from the city frame into the camera frame.
+        cam_origin_m: (3,) camera centre in the city frame.
+        fx_px: focal length x.
+        fy_px: focal length y.
+        cx_px: principal point x.
+        cy_px: principal point y.
+        width_px: image width.
+        height_px: image height.
+        tile: tile size of the ray order.
+    """
+
+    cam_R_city: NDArrayF64
+    cam_origin_m: NDArrayF64
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    width_px: int
+    height_px: int
+    tile: int = 8
+
+    def candidates(self, boxes: BoxSet, sel: NDArrayI64, n: int) -> tuple[NDArrayI64, NDArrayI64]:
+        """(box, ray) pairs: every ray of every tile that the box's projected corners' rectangle touches."""
+        t = self.tile
+        ntx = (self.width_px + t - 1) // t
+        nty = (self.height_px + t - 1) // t
+        # Rays per tile in tile order (edge tiles are smaller).
+        tw = np.minimum(t, self.width_px - np.arange(ntx) * t)
+        th = np.minimum(t, self.height_px - np.arange(nty) * t)
+        tile_count = (th[:, None] * tw[None, :]).ravel()
+        tile_start = np.cumsum(tile_count) - tile_count
+        if sel.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        b = sel
+        c, s = np.cos(boxes.yaw_rad[b]), np.sin(boxes.yaw_rad[b])
+        local = signs[None, :, :] * boxes.half_m[b][:, None, :]  # (B', 8, 3)
+        world = np.stack(
+            [c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
+             s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
+             local[..., 2]], axis=-1,
+        ) + boxes.center_m[b][:, None, :]
+        cam = (world - self.cam_origin_m) @ self.cam_R_city.T  # (B', 8, 3)
+        # Clip against the near plane: project the corners in front and the points where box edges
+        # cross the plane, so a box beside or behind the camera keeps a tight rectangle.
+        near = 0.05
+        z = cam[..., 2]
+        i0, i1 = _BOX_EDGES[:, 0], _BOX_EDGES[:, 1]
+        za, zb = z[:, i0], z[:, i1]  # (B', 12)
+        frac = np.clip((near - za) / np.where(np.abs(zb - za) < 1e-12, 1e-12, zb - za), 0.0, 1.0)
+        cross_pts = cam[:, i0] + frac[..., None] * (cam[:, i1] - cam[:, i0])  # (B', 12, 3)
+        crosses = (za - near) * (zb - near) < 0
+        pts = np.concatenate([cam, cross_pts], axis=1)  # (B', 20, 3)
+        valid = np.concatenate([z >= near, crosses], axis=1)
+        zc = np.maximum(pts[..., 2], near)
+        u = self.fx_px * pts[..., 0] / zc + self.cx_px
+        v = self.fy_px * pts[..., 1] / zc + self.cy_px
+        big = 1e9
+        u0 = np.floor(np.where(valid, u, big).min(axis=1))
+        u1 = np.ceil(np.where(valid, u, -big).max(axis=1))
+        v0 = np.floor(np.where(valid, v, big).min(axis=1))
+        v1 = np.ceil(np.where(valid, v, -big).max(axis=1))
+        keep = valid.any(axis=1) & (u1 >= 0) & (v1 >= 0) & (u0 <= self.width_px - 1) & (v0 <= self.height_px - 1)
+        b, u0, u1, v0, v1 = b[keep], u0[keep], u1[keep], v0[keep], v1[keep]
+        tx0 = (np.clip(u0, 0, self.width_px - 1) // t).astype(np.int64)
+        tx1 = (np.clip(u1, 0, self.width_px - 1) // t).astype(np.int64)
+        ty0 = (np.clip(v0, 0, self.height_px - 1) // t).astype(np.int64)
+        ty1 = (np.clip(v1, 0, self.height_px - 1) // t).astype(np.int64)
+        wt, ht = tx1 - tx0 + 1, ty1 - ty0 + 1
+        nb, k = _expand(np.arange(b.size), np.zeros(b.size, np.int64), wt * ht)
+        tiles = (ty0[nb] + k // wt[nb]) * ntx + tx0[nb] + k % wt[nb]
+        return _expand(b[nb], tile_start[tiles], tile_count[tiles])
+
+
 def raycast(
     origin_m: NDArrayF64,
     dirs: NDArrayF64,
     boxes: BoxSet,
     max_range_m: float,
     group: int = 64,
+    image: ImageCuller | None = None,
 ) -> Hits:
     """Cast rays from one origin against the ground plane and `boxes`.
 
@@ -79,6 +199,7 @@ def raycast(
         boxes: candidate boxes.
         max_range_m: Euclidean range beyond which boxes are ignored.
         group: rays per culling group.
+        image: for camera rays in `tile_order`: cull by each box's projected pixel rectangle instead.
 
     Returns:
         The nearest hit per ray.
@@ -103,34 +224,21 @@ def raycast(
         dist = np.linalg.norm(v, axis=1)
         radius = np.linalg.norm(boxes.half_m, axis=1)
         sel = np.flatnonzero(dist - radius < max_range_m)
-        # Group cones: axis = mean direction, half angle = widest ray from it.
-        num_groups = (n + group - 1) // group
-        pad = num_groups * group - n
-        dn_pad = np.concatenate([dn, np.repeat(dn[-1:], pad, axis=0)]) if pad else dn
-        dg = dn_pad.reshape(num_groups, group, 3)
-        axis = dg.sum(axis=1)
-        axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
-        cos_half = np.clip(np.einsum("gkc,gc->gk", dg, axis).min(axis=1), -1.0, 1.0)
-        half = np.arccos(cos_half)  # (G,)
-        if sel.size:
-            vs = v[sel] / np.maximum(dist[sel], 1e-9)[:, None]
-            sin_r = np.clip(radius[sel] / np.maximum(dist[sel], 1e-9), 0.0, 1.0)
-            ang = np.arccos(np.clip(vs @ axis.T, -1.0, 1.0))  # (B', G)
-            inside = dist[sel] <= radius[sel]
-            meet = (ang <= half[None, :] + np.arcsin(sin_r)[:, None] + 1e-6) | inside[:, None]
-            bs, gi = np.nonzero(meet)
-            bi = np.repeat(sel[bs], group)
-            ri = (gi[:, None] * group + np.arange(group)[None, :]).ravel()
-            valid = ri < n
-            bi, ri = bi[valid], ri[valid]
-            # Exact ray / bounding-sphere test, and boxes whose sphere starts beyond the ray's ground hit.
+        if image is not None:
+            bi, ri = image.candidates(boxes, sel, n)
+        else:
+            bi, ri = _cone_candidates(dn, dist, radius, v, sel, group)
+        if bi.size and image is None:
+            # Exact ray / bounding-sphere test (the image culler's rectangles are already tight).
             unit_v = v / np.maximum(dist, 1e-9)[:, None]
             sin_all = np.clip(radius / np.maximum(dist, 1e-9), 0.0, 1.0)
             cos_thr = np.where(dist > radius, np.sqrt(1.0 - sin_all**2), -2.0) - 1e-6
-            cos_pair = np.einsum("pc,pc->p", dn[ri], unit_v[bi])
-            keep = (cos_pair >= cos_thr[bi]) & (dist[bi] - radius[bi] < t_ground[ri] * norm[ri])
+            keep = np.einsum("pc,pc->p", dn[ri], unit_v[bi]) >= cos_thr[bi]
             bi, ri = bi[keep], ri[keep]
-            import builtins; builtins.PAIRS = getattr(builtins, "PAIRS", 0) + bi.size
+        if bi.size:
+            # A box whose bounding sphere starts beyond a ray's ground hit is hidden from that ray.
+            keep = dist[bi] - radius[bi] < t_ground[ri] * norm[ri]
+            bi, ri = bi[keep], ri[keep]
             t_pair, ok = _slab(origin_m, dirs[ri], boxes, bi)
             bi, ri, t_pair = bi[ok], ri[ok], t_pair[ok]
             if bi.size:
@@ -291,6 +399,17 @@ def _box_color(hits: Hits, on: np.ndarray, boxes: BoxSet) -> NDArrayF64:  # type
     col[m] = base[m] * (1.0 + 0.3 * detail[m] + 0.15 * grain[m])[:, None]
     out: NDArrayF64 = col
     return out
+
+
+def classify(hits: Hits, boxes: BoxSet, ground: GroundRaster) -> NDArrayU8:
+    """Semantic class id of each ray's hit (0 = sky)."""
+    sem = np.zeros(hits.t.shape[0], dtype=np.uint8)
+    g = hits.kind == KIND_GROUND
+    mat = ground.lookup(hits.point_city_m[g, 0], hits.point_city_m[g, 1])
+    sem[g] = np.asarray(scene.GROUND_MATERIAL_CLASS, dtype=np.uint8)[mat]
+    on = hits.kind == KIND_BOX
+    sem[on] = boxes.semantic[hits.box[on]].astype(np.uint8)
+    return sem
 
 
 def shade(
