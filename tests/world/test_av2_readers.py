@@ -11,7 +11,6 @@ from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.datasets.sensor.constants import RingCameras
 from av2.map.map_api import ArgoverseStaticMap, RasterLayerType
 from av2.structures.sweep import Sweep
-
 from priormap.world.generate import CITY_CODE
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "av2" / "logs" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
@@ -105,7 +104,10 @@ def test_static_map_reads_lanes_crossings_drivable_areas(tiny_world: Path) -> No
     assert len(areas) > 0
     # The ego drives inside the drivable area raster at every pose.
     loader = AV2SensorDataLoader(data_dir=map_dir.parents[1], labels_dir=map_dir.parents[1])
-    poses = [loader.get_city_SE3_ego(str(log["log_id"]), ts) for ts in loader.get_ordered_log_lidar_timestamps(str(log["log_id"]))]
+    poses = [
+        loader.get_city_SE3_ego(str(log["log_id"]), ts)
+        for ts in loader.get_ordered_log_lidar_timestamps(str(log["log_id"]))
+    ]
     xyz = np.array([p.translation for p in poses])
     assert avm.get_raster_layer_points_boolean(xyz, layer_name=RasterLayerType.DRIVABLE_AREA).all()
     assert np.allclose(avm.append_height_to_2d_city_pt_cloud(xyz[:, :2])[:, 2], 0.0)

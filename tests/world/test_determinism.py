@@ -1,15 +1,16 @@
+# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """Same seed, same bytes; another seed, another world. Plus depth/semantic/world.json contract checks."""
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
-
 from priormap.cli.main import main
 from priormap.errors import InvalidArgument
 from priormap.world.generate import WorldConfig, generate_world
@@ -30,7 +31,9 @@ def test_same_seed_gives_identical_bytes(tiny_world: Path, tiny_config: WorldCon
     assert any(k.endswith(".jpg") for k in a) and any(k.endswith(".feather") for k in a)
 
 
-def test_different_seed_gives_a_different_world(tiny_world: Path, tiny_config: WorldConfig, tmp_path: Path) -> None:
+def test_different_seed_gives_a_different_world(
+    tiny_world: Path, tiny_config: WorldConfig, tmp_path: Path
+) -> None:
     other = tmp_path / "other"
     cfg = dataclasses.replace(tiny_config, seed=tiny_config.seed + 1)
     generate_world(cfg, other)
@@ -70,7 +73,7 @@ def test_revisits_share_streets(tiny_world: Path) -> None:
     edges = []
     for log in desc["logs"]:
         nodes = [tuple(n) for n in log["route_nodes"]]
-        edges.append({frozenset(e) for e in zip(nodes[:-1], nodes[1:], strict=True)})
+        edges.append({frozenset(e) for e in itertools.pairwise(nodes)})
     assert edges[0] & edges[1]
 
 
@@ -90,7 +93,10 @@ def test_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_show_writes_pictures(tiny_world: Path, tmp_path: Path) -> None:
     out = tmp_path / "bev.png"
-    assert main(["world", "show", "--world", str(tiny_world), "--out", str(out), "--log", "1", "--frame", "2"]) == 0
+    assert (
+        main(["world", "show", "--world", str(tiny_world), "--out", str(out), "--log", "1", "--frame", "2"])
+        == 0
+    )
     assert Image.open(out).size[0] > 300
     mosaic = Image.open(tmp_path / "bev_cameras.png")
     assert mosaic.size[0] > 7 * 48

@@ -1,3 +1,4 @@
+# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """`priormap world`: generate a synthetic multi-traversal world in the AV2 layout, and picture it."""
 
 from __future__ import annotations
@@ -22,8 +23,14 @@ def register(subparsers: Any) -> None:
     gen.add_argument("--val-logs", type=int, default=0, help="how many of the last logs go to split val")
     gen.add_argument("--frame-rate", type=float, default=10.0, help="synchronized frame rate in Hz")
     gen.add_argument("--density", type=float, default=1.0, help="multiplier of dynamic objects")
-    gen.add_argument("--streets", type=int, nargs=2, default=(4, 4), metavar=("NX", "NY"),
-                     help="streets along y and along x")
+    gen.add_argument(
+        "--streets",
+        type=int,
+        nargs=2,
+        default=(4, 4),
+        metavar=("NX", "NY"),
+        help="streets along y and along x",
+    )
     gen.add_argument("--workers", type=int, default=2, help="rendering processes")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing world in --out")
     gen.set_defaults(run=run_generate)
@@ -38,7 +45,7 @@ def register(subparsers: Any) -> None:
 
 def run_generate(args: argparse.Namespace) -> int:
     """Generate the world described by the arguments."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # type: ignore[import-untyped]  # no tqdm stubs in the environment
 
     from priormap.errors import InvalidArgument
     from priormap.world.city import CityConfig
@@ -58,7 +65,9 @@ def run_generate(args: argparse.Namespace) -> int:
         city=CityConfig(num_x_streets=args.streets[0], num_y_streets=args.streets[1]),
     )
     with tqdm(total=cfg.num_logs * cfg.num_frames, unit="frame", desc="world") as bar:
-        desc = generate_world(cfg, args.out, workers=args.workers, overwrite=args.overwrite, progress=bar.update)
+        desc = generate_world(
+            cfg, args.out, workers=args.workers, overwrite=args.overwrite, progress=bar.update
+        )
     print(f"wrote {len(desc['logs'])} logs of {cfg.num_frames} frames to {args.out}")
     return 0
 

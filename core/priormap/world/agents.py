@@ -121,13 +121,17 @@ def route_polyline(city: City, nodes: list[Node], rng: np.random.Generator) -> N
         if k + 2 < len(nodes):
             nxt = city.node_xy(*nodes[k + 2]) - pb
             cross = u[0] * nxt[1] - u[1] * nxt[0]
-            lane = 0 if cross > 1e-6 else st.lanes_per_dir - 1 if cross < -1e-6 else int(rng.integers(st.lanes_per_dir))
+            lane = (
+                0
+                if cross > 1e-6
+                else st.lanes_per_dir - 1
+                if cross < -1e-6
+                else int(rng.integers(st.lanes_per_dir))
+            )
         else:
             lane = st.lanes_per_dir - 1
         lane_start = lane if lane_prev is None else min(lane_prev, st.lanes_per_dir - 1)
         # Half widths of the crossing streets at both ends of the edge.
-        wa = _edge_street(city, a, (a[0] + (1 if a[0] == b[0] else 0), a[1] + (0 if a[0] == b[0] else 1)))
-        del wa
         other_a = city.y_streets[a[1]] if a[0] == b[0] else city.x_streets[a[0]]
         other_b = city.y_streets[b[1]] if a[0] == b[0] else city.x_streets[b[0]]
         s0 = other_a.half_width_m + 2.0
@@ -156,8 +160,9 @@ def route_polyline(city: City, nodes: list[Node], rng: np.random.Generator) -> N
     return np.concatenate(pts)
 
 
-def trajectory(city: City, nodes: list[Node], rng: np.random.Generator, num_frames: int, dt_s: float,
-               speed_mps: float) -> EgoTrajectory:
+def trajectory(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+    city: City, nodes: list[Node], rng: np.random.Generator, num_frames: int, dt_s: float, speed_mps: float
+) -> EgoTrajectory:
     """Sample the route at `num_frames` frames `dt_s` apart at `speed_mps` (slower in turns)."""
     line = route_polyline(city, nodes, rng)
     seg = np.diff(line, axis=0)
@@ -182,10 +187,24 @@ def trajectory(city: City, nodes: list[Node], rng: np.random.Generator, num_fram
     return EgoTrajectory(np.stack([x, y], axis=1), np.arctan2(ya, xa), tuple(nodes))
 
 
-_CAR_COLORS = ((0.75, 0.1, 0.1), (0.1, 0.2, 0.6), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55),
-               (0.2, 0.45, 0.25), (0.9, 0.75, 0.2), (0.35, 0.2, 0.15))
-_CLOTH_COLORS = ((0.2, 0.2, 0.5), (0.6, 0.1, 0.1), (0.15, 0.15, 0.15), (0.7, 0.7, 0.6), (0.2, 0.45, 0.3),
-                 (0.8, 0.5, 0.1))
+_CAR_COLORS = (
+    (0.75, 0.1, 0.1),
+    (0.1, 0.2, 0.6),
+    (0.85, 0.85, 0.85),
+    (0.1, 0.1, 0.1),
+    (0.5, 0.5, 0.55),
+    (0.2, 0.45, 0.25),
+    (0.9, 0.75, 0.2),
+    (0.35, 0.2, 0.15),
+)
+_CLOTH_COLORS = (
+    (0.2, 0.2, 0.5),
+    (0.6, 0.1, 0.1),
+    (0.15, 0.15, 0.15),
+    (0.7, 0.7, 0.6),
+    (0.2, 0.45, 0.3),
+    (0.8, 0.5, 0.1),
+)
 _CATEGORY_SIZE = {
     "REGULAR_VEHICLE": ((4.2, 4.9), (1.8, 2.0), (1.45, 1.8)),
     "BOX_TRUCK": ((6.5, 8.0), (2.3, 2.5), (3.0, 3.4)),
@@ -200,7 +219,9 @@ def _size(category: str, rng: np.random.Generator) -> tuple[float, float, float]
     return (float(rng.uniform(*lo_hi[0])), float(rng.uniform(*lo_hi[1])), float(rng.uniform(*lo_hi[2])))
 
 
-def make_agents(city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: float, density: float) -> list[Agent]:
+def make_agents(
+    city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: float, density: float
+) -> list[Agent]:
     """Dynamic objects of one log: parked and moving vehicles, buses, pedestrians, cyclists.
 
     Agents whose path comes too close to the ego at any frame are dropped, so nothing drives through it.
@@ -217,7 +238,7 @@ def make_agents(city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: 
     """
     agents: list[Agent] = []
     n_frames = ego.xy_m.shape[0]
-    times = np.arange(n_frames) * dt_s
+    times: NDArrayF64 = np.arange(n_frames, dtype=np.float64) * dt_s
     duration = float(times[-1]) if n_frames else 0.0
 
     def color(palette: tuple[tuple[float, float, float], ...]) -> tuple[float, float, float]:
@@ -229,12 +250,21 @@ def make_agents(city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: 
     for k in np.flatnonzero(occupied):
         x, y, yaw = city.parking_slots[k]
         cat = "BOX_TRUCK" if rng.random() < 0.08 else "REGULAR_VEHICLE"
-        agents.append(Agent(f"parked-{k}", cat, _size(cat, rng), (float(x), float(y)),
-                            float(yaw + (math.pi if rng.random() < 0.1 else 0.0)), 0.0, color(_CAR_COLORS),
-                            int(rng.integers(1 << 30))))
+        agents.append(
+            Agent(
+                f"parked-{k}",
+                cat,
+                _size(cat, rng),
+                (float(x), float(y)),
+                float(yaw + (math.pi if rng.random() < 0.1 else 0.0)),
+                0.0,
+                color(_CAR_COLORS),
+                int(rng.integers(1 << 30)),
+            )
+        )
     streets = city.streets
     # Moving traffic along lanes, cyclists near the kerb, pedestrians on sidewalks.
-    for idx in range(int(round(28 * density))):
+    for idx in range(round(28 * density)):
         st = streets[int(rng.integers(len(streets)))]
         direction = 1 if rng.random() < 0.5 else -1
         r = rng.random()
@@ -245,16 +275,36 @@ def make_agents(city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: 
         else:
             lane = int(rng.integers(st.lanes_per_dir))
             cat, across, speed = "REGULAR_VEHICLE", _lane_offset(st, lane), float(rng.uniform(6, 13))
-        _add_mover(agents, st, direction, across, speed, cat, f"mover-{idx}", duration, rng,
-                   color(_CLOTH_COLORS if cat == "BICYCLIST" else _CAR_COLORS))
-    for idx in range(int(round(45 * density))):
+        _add_mover(
+            agents,
+            st,
+            direction,
+            across,
+            speed,
+            cat,
+            f"mover-{idx}",
+            duration,
+            rng,
+            color(_CLOTH_COLORS if cat == "BICYCLIST" else _CAR_COLORS),
+        )
+    for idx in range(round(45 * density)):
         st = streets[int(rng.integers(len(streets)))]
         direction = 1 if rng.random() < 0.5 else -1
         side = 1.0 if rng.random() < 0.5 else -1.0
         across = side * (st.half_width_m + 1.7 + float(rng.uniform(-0.5, 0.5))) * st.right_sign(direction)
         speed = 0.0 if rng.random() < 0.25 else float(rng.uniform(0.9, 1.7))
-        _add_mover(agents, st, direction, across / st.right_sign(direction), speed, "PEDESTRIAN",
-                   f"pedestrian-{idx}", duration, rng, color(_CLOTH_COLORS))
+        _add_mover(
+            agents,
+            st,
+            direction,
+            across / st.right_sign(direction),
+            speed,
+            "PEDESTRIAN",
+            f"pedestrian-{idx}",
+            duration,
+            rng,
+            color(_CLOTH_COLORS),
+        )
     kept = []
     for ag in agents:
         gap = np.linalg.norm(ag.positions(times) - ego.xy_m, axis=1).min()
@@ -263,9 +313,18 @@ def make_agents(city: City, ego: EgoTrajectory, rng: np.random.Generator, dt_s: 
     return kept
 
 
-def _add_mover(agents: list[Agent], st: Street, direction: int, across_right_m: float, speed: float,
-               category: str, key: str, duration: float, rng: np.random.Generator,
-               color: tuple[float, float, float]) -> None:
+def _add_mover(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+    agents: list[Agent],
+    st: Street,
+    direction: int,
+    across_right_m: float,
+    speed: float,
+    category: str,
+    key: str,
+    duration: float,
+    rng: np.random.Generator,
+    color: tuple[float, float, float],
+) -> None:
     """An agent moving along `st` in `direction`, `across_right_m` to the right of its centre line."""
     travel = speed * duration
     lo, hi = st.start_m - st.half_width_m, st.end_m + st.half_width_m
@@ -274,17 +333,27 @@ def _add_mover(agents: list[Agent], st: Street, direction: int, across_right_m: 
         a0 = lo + hi - a0
     xy = st.to_xy(a0, st.right_sign(direction) * across_right_m)
     u = st.unit(direction)
-    agents.append(Agent(key, category, _size(category, rng), (float(xy[0]), float(xy[1])),
-                        math.atan2(u[1], u[0]), speed, color, int(rng.integers(1 << 30))))
+    agents.append(
+        Agent(
+            key,
+            category,
+            _size(category, rng),
+            (float(xy[0]), float(xy[1])),
+            math.atan2(u[1], u[0]),
+            speed,
+            color,
+            int(rng.integers(1 << 30)),
+        )
+    )
 
 
 def agent_boxes(agents: list[Agent], time_s: float, id_base: int = 5_000_000) -> BoxSet:
     """Boxes of every agent at `time_s`: vehicles as body + cabin, people as legs, torso and head."""
     b = BoxBuilder()
     sem = scene.CLASS_ID
-    t = np.array([time_s])
+    t = np.array([time_s], dtype=np.float64)
     for k, ag in enumerate(agents):
-        (x, y), = ag.positions(t)
+        ((x, y),) = ag.positions(t)
         length, width, height = ag.size_m
         yaw = ag.heading_rad
         c, s = math.cos(yaw), math.sin(yaw)
@@ -293,39 +362,110 @@ def agent_boxes(agents: list[Agent], time_s: float, id_base: int = 5_000_000) ->
             cls = sem["bus"] if ag.category == "BUS" else sem["vehicle"]
             if ag.category == "REGULAR_VEHICLE":
                 body_h = 0.58 * height
-                b.add((x, y, 0.15 + (body_h - 0.15) / 2), (length, width, body_h - 0.15), yaw, scene.MAT_CAR_BODY,
-                      cls, ag.color, ag.seed, oid)
+                b.add(
+                    (x, y, 0.15 + (body_h - 0.15) / 2),
+                    (length, width, body_h - 0.15),
+                    yaw,
+                    scene.MAT_CAR_BODY,
+                    cls,
+                    ag.color,
+                    ag.seed,
+                    oid,
+                )
                 cab_l = 0.55 * length
                 off = -0.05 * length
-                b.add((x + off * c, y + off * s, body_h + (height - body_h) / 2), (cab_l, 0.9 * width, height - body_h),
-                      yaw, scene.MAT_CAR_CABIN, cls, ag.color, ag.seed + 1, oid)
+                b.add(
+                    (x + off * c, y + off * s, body_h + (height - body_h) / 2),
+                    (cab_l, 0.9 * width, height - body_h),
+                    yaw,
+                    scene.MAT_CAR_CABIN,
+                    cls,
+                    ag.color,
+                    ag.seed + 1,
+                    oid,
+                )
             elif ag.category == "BOX_TRUCK":
                 cab_l = 2.0
                 fx = 0.5 * length - cab_l / 2
-                b.add((x + fx * c, y + fx * s, 0.2 + (0.75 * height - 0.2) / 2), (cab_l, width, 0.75 * height - 0.2),
-                      yaw, scene.MAT_CAR_CABIN, cls, ag.color, ag.seed, oid)
+                b.add(
+                    (x + fx * c, y + fx * s, 0.2 + (0.75 * height - 0.2) / 2),
+                    (cab_l, width, 0.75 * height - 0.2),
+                    yaw,
+                    scene.MAT_CAR_CABIN,
+                    cls,
+                    ag.color,
+                    ag.seed,
+                    oid,
+                )
                 bx = -cab_l / 2
-                b.add((x + bx * c, y + bx * s, 0.3 + (height - 0.3) / 2), (length - cab_l, width, height - 0.3), yaw,
-                      scene.MAT_CONCRETE, cls, (0.85, 0.85, 0.82), ag.seed + 1, oid)
+                b.add(
+                    (x + bx * c, y + bx * s, 0.3 + (height - 0.3) / 2),
+                    (length - cab_l, width, height - 0.3),
+                    yaw,
+                    scene.MAT_CONCRETE,
+                    cls,
+                    (0.85, 0.85, 0.82),
+                    ag.seed + 1,
+                    oid,
+                )
             else:
-                b.add((x, y, 0.25 + (height - 0.25) / 2), (length, width, height - 0.25), yaw, scene.MAT_BUS, cls,
-                      ag.color, ag.seed, oid)
+                b.add(
+                    (x, y, 0.25 + (height - 0.25) / 2),
+                    (length, width, height - 0.25),
+                    yaw,
+                    scene.MAT_BUS,
+                    cls,
+                    ag.color,
+                    ag.seed,
+                    oid,
+                )
         elif ag.category == "PEDESTRIAN":
             cls = sem["pedestrian"]
             legs = 0.48 * height
             torso = 0.36 * height
-            b.add((x, y, legs / 2), (0.3, 0.4, legs), yaw, scene.MAT_CLOTH, cls, (0.15, 0.15, 0.2), ag.seed, oid)
-            b.add((x, y, legs + torso / 2), (0.32, 0.5, torso), yaw, scene.MAT_CLOTH, cls, ag.color, ag.seed + 1, oid)
+            b.add(
+                (x, y, legs / 2), (0.3, 0.4, legs), yaw, scene.MAT_CLOTH, cls, (0.15, 0.15, 0.2), ag.seed, oid
+            )
+            b.add(
+                (x, y, legs + torso / 2),
+                (0.32, 0.5, torso),
+                yaw,
+                scene.MAT_CLOTH,
+                cls,
+                ag.color,
+                ag.seed + 1,
+                oid,
+            )
             head = height - legs - torso
-            b.add((x, y, legs + torso + head / 2), (0.22, 0.2, head), yaw, scene.MAT_SKIN, cls,
-                  (0.78, 0.6, 0.48), ag.seed + 2, oid)
+            b.add(
+                (x, y, legs + torso + head / 2),
+                (0.22, 0.2, head),
+                yaw,
+                scene.MAT_SKIN,
+                cls,
+                (0.78, 0.6, 0.48),
+                ag.seed + 2,
+                oid,
+            )
         else:  # BICYCLIST: bicycle, rider torso and head
             cls = sem["cyclist"]
-            b.add((x, y, 0.5), (length, 0.12, 1.0), yaw, scene.MAT_METAL, cls, (0.15, 0.15, 0.17), ag.seed, oid)
-            b.add((x, y, 1.0 + 0.28), (0.45, 0.5, 0.56), yaw, scene.MAT_CLOTH, cls, ag.color, ag.seed + 1, oid)
+            b.add(
+                (x, y, 0.5), (length, 0.12, 1.0), yaw, scene.MAT_METAL, cls, (0.15, 0.15, 0.17), ag.seed, oid
+            )
+            b.add(
+                (x, y, 1.0 + 0.28), (0.45, 0.5, 0.56), yaw, scene.MAT_CLOTH, cls, ag.color, ag.seed + 1, oid
+            )
             head = max(0.15, height - 1.56)
-            b.add((x, y, 1.56 + head / 2), (0.22, 0.2, head), yaw, scene.MAT_SKIN, cls, (0.78, 0.6, 0.48),
-                  ag.seed + 2, oid)
+            b.add(
+                (x, y, 1.56 + head / 2),
+                (0.22, 0.2, head),
+                yaw,
+                scene.MAT_SKIN,
+                cls,
+                (0.78, 0.6, 0.48),
+                ag.seed + 2,
+                oid,
+            )
     return b.build()
 
 

@@ -1,3 +1,4 @@
+# ruff: noqa: N803  # transforms are named dst_T_src (DESIGN.md section 3)
 """Writers of the Argoverse 2 sensor-dataset files (feathers, vector map, raster map) for the synthetic world.
 
 Column names, order and dtypes match the AV2 files (see `tests/fixtures/av2/`), so the official `av2`
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.feather as feather
+from pyarrow import feather
 
 from priormap.geometry import SE3
 from priormap.typing import NDArrayF64, NDArrayI64
@@ -59,7 +60,10 @@ def write_calibration(log_dir: Path, rig: tuple[CameraModel, ...]) -> None:
         {
             "sensor_name": pa.array(names, pa.string()),
             **{k: pa.array([q[i] for q in quats], f64) for i, k in enumerate(("qw", "qx", "qy", "qz"))},
-            **{k: pa.array([float(p.translation[i]) for p in poses], f64) for i, k in enumerate(("tx_m", "ty_m", "tz_m"))},
+            **{
+                k: pa.array([float(p.translation[i]) for p in poses], f64)
+                for i, k in enumerate(("tx_m", "ty_m", "tz_m"))
+            },
         },
     )
 
@@ -73,8 +77,10 @@ def write_poses(log_dir: Path, timestamps_ns: NDArrayI64, city_T_ego: list[SE3])
         {
             "timestamp_ns": pa.array(timestamps_ns, pa.int64()),
             **{k: pa.array([q[i] for q in quats], f64) for i, k in enumerate(("qw", "qx", "qy", "qz"))},
-            **{k: pa.array([float(p.translation[i]) for p in city_T_ego], f64)
-               for i, k in enumerate(("tx_m", "ty_m", "tz_m"))},
+            **{
+                k: pa.array([float(p.translation[i]) for p in city_T_ego], f64)
+                for i, k in enumerate(("tx_m", "ty_m", "tz_m"))
+            },
         },
     )
 
@@ -121,7 +127,7 @@ def write_annotations(log_dir: Path, rows: list[CuboidRow]) -> None:
     )
 
 
-def write_sweep(path: Path, xyz_ego_m: NDArrayF64, intensity: np.ndarray, laser_number: np.ndarray) -> None:  # type: ignore[type-arg]  # uint8 arrays
+def write_sweep(path: Path, xyz_ego_m: NDArrayF64, intensity: np.ndarray, laser_number: np.ndarray) -> None:
     """`sensors/lidar/<ts>.feather`: float16 x, y, z in the ego frame, uint8 intensity and laser number.
 
     `offset_ns` is 0: every point is taken at the sweep timestamp (no rolling motion).
@@ -145,7 +151,7 @@ def map_file_name(log_id: str, city_code: str, city_id: int) -> str:
     return f"log_map_archive_{log_id}____{city_code}_city_{city_id}.json"
 
 
-def write_map(
+def write_map(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     log_dir: Path,
     log_id: str,
     city_code: str,

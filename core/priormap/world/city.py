@@ -7,6 +7,7 @@ the city frame has z up and the ground at z = 0.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -202,7 +203,7 @@ class _Painter:
         r1 = max(0, round((max(ya, yb) - self.y0) / RASTER_RES_M))
         self.raster[r0:r1, c0:c1] = material
 
-    def street_rect(self, st: Street, a0: float, a1: float, c0: float, c1: float, material: int) -> None:
+    def street_rect(self, st: Street, a0: float, a1: float, c0: float, c1: float, material: int) -> None:  # noqa: PLR0917  # scene-building helper; arguments read in natural order
         """Fill along [a0, a1] x across [c0, c1] of a street."""
         p0 = st.to_xy(a0, c0)
         p1 = st.to_xy(a1, c1)
@@ -210,8 +211,12 @@ class _Painter:
 
 
 def _make_streets(cfg: CityConfig, rng: np.random.Generator) -> tuple[tuple[Street, ...], tuple[Street, ...]]:
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(cfg.min_block_m, cfg.max_block_m, cfg.num_x_streets - 1))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(cfg.min_block_m, cfg.max_block_m, cfg.num_y_streets - 1))])
+    xs = np.concatenate(
+        [[0.0], np.cumsum(rng.uniform(cfg.min_block_m, cfg.max_block_m, cfg.num_x_streets - 1))]
+    )
+    ys = np.concatenate(
+        [[0.0], np.cumsum(rng.uniform(cfg.min_block_m, cfg.max_block_m, cfg.num_y_streets - 1))]
+    )
     x_lanes = rng.integers(1, 3, cfg.num_x_streets)
     y_lanes = rng.integers(1, 3, cfg.num_y_streets)
     x_streets = tuple(
@@ -235,7 +240,7 @@ def _centre_mark(st: Street) -> str:
 def _paint_street(p: _Painter, st: Street, crossings: list[tuple[float, float]]) -> None:
     hw = st.half_width_m
     p.street_rect(st, st.start_m - hw, st.end_m + hw, -hw, hw, scene.GM_ASPHALT)
-    for (a_prev, w_prev), (a_next, w_next) in zip(crossings[:-1], crossings[1:], strict=True):
+    for (a_prev, w_prev), (a_next, w_next) in itertools.pairwise(crossings):
         s0, s1 = a_prev + w_prev, a_next - w_next
         # Continental crossings at both ends: stripes parallel to traffic.
         for cs in (s0, s1 - CROSSWALK_LENGTH_M):
@@ -286,9 +291,7 @@ def _offset_polyline(centre: NDArrayF64, offset_left_m: float) -> NDArrayF64:
     return out
 
 
-def _build_vector_map(
-    x_streets: tuple[Street, ...], y_streets: tuple[Street, ...]
-) -> dict[str, Any]:
+def _build_vector_map(x_streets: tuple[Street, ...], y_streets: tuple[Street, ...]) -> dict[str, Any]:
     """AV2 vector map: lane segments (with connectors), crossings and drivable areas."""
     lane_id = _IdGen(10_000_000)
     crossing_id = _IdGen(20_000_000)
@@ -392,7 +395,9 @@ def _build_vector_map(
                                     "id": cid,
                                     "is_intersection": True,
                                     "lane_type": "VEHICLE",
-                                    "left_lane_boundary": _polyline(_offset_polyline(centre, LANE_WIDTH_M / 2)),
+                                    "left_lane_boundary": _polyline(
+                                        _offset_polyline(centre, LANE_WIDTH_M / 2)
+                                    ),
                                     "left_lane_mark_type": "NONE",
                                     "right_lane_boundary": _polyline(
                                         _offset_polyline(centre, -LANE_WIDTH_M / 2)
@@ -425,7 +430,6 @@ _FACADE_COLORS = (
 
 def _intervals(streets: tuple[Street, ...], lo: float, hi: float) -> list[tuple[float, float, bool, bool]]:
     """Block intervals across a set of parallel streets: (start, end, road before, road after)."""
-    edges = [(lo, False)]
     out = []
     prev = lo
     prev_road = False
@@ -434,11 +438,10 @@ def _intervals(streets: tuple[Street, ...], lo: float, hi: float) -> list[tuple[
         prev = st.coord_m + st.half_width_m
         prev_road = True
     out.append((prev, hi, prev_road, False))
-    del edges
     return out
 
 
-def _populate_blocks(
+def _populate_blocks(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     p: _Painter,
     city_streets: tuple[tuple[Street, ...], tuple[Street, ...]],
     bounds: tuple[float, float, float, float],
@@ -468,22 +471,37 @@ def _populate_blocks(
                 yaw = math.atan2(along[1], along[0])
                 a = origin + inward * SIDEWALK_WIDTH_M
                 b = origin + along * length
-                p.rect(float(min(origin[0], a[0], b[0])), float(max(origin[0], a[0], b[0])),
-                       float(min(origin[1], a[1], b[1])), float(max(origin[1], a[1], b[1])),
-                       scene.GM_SIDEWALK)
+                p.rect(
+                    float(min(origin[0], a[0], b[0])),
+                    float(max(origin[0], a[0], b[0])),
+                    float(min(origin[1], a[1], b[1])),
+                    float(max(origin[1], a[1], b[1])),
+                    scene.GM_SIDEWALK,
+                )
                 # The sidewalk band also wraps around the corners of the side.
                 corner_b = b + inward * SIDEWALK_WIDTH_M
-                p.rect(float(min(a[0], corner_b[0], origin[0])), float(max(a[0], corner_b[0], origin[0])),
-                       float(min(a[1], corner_b[1], origin[1])), float(max(a[1], corner_b[1], origin[1])),
-                       scene.GM_SIDEWALK)
+                p.rect(
+                    float(min(a[0], corner_b[0], origin[0])),
+                    float(max(a[0], corner_b[0], origin[0])),
+                    float(min(a[1], corner_b[1], origin[1])),
+                    float(max(a[1], corner_b[1], origin[1])),
+                    scene.GM_SIDEWALK,
+                )
                 # Curbs in short pieces, so that each piece has a tight bounding sphere for culling.
                 pieces = max(1, math.ceil(length / CURB_PIECE_M))
                 curb_id = obj()
                 for q in range(pieces):
                     mid = origin + along * (length * (q + 0.5) / pieces) + inward * CURB_WIDTH_M / 2
-                    boxes.add((float(mid[0]), float(mid[1]), CURB_HEIGHT_M / 2),
-                              (length / pieces, CURB_WIDTH_M, CURB_HEIGHT_M), yaw, scene.MAT_CONCRETE, sem["curb"],
-                              (0.72, 0.71, 0.68), int(rng.integers(1 << 30)), curb_id)
+                    boxes.add(
+                        (float(mid[0]), float(mid[1]), CURB_HEIGHT_M / 2),
+                        (length / pieces, CURB_WIDTH_M, CURB_HEIGHT_M),
+                        yaw,
+                        scene.MAT_CONCRETE,
+                        sem["curb"],
+                        (0.72, 0.71, 0.68),
+                        int(rng.integers(1 << 30)),
+                        curb_id,
+                    )
                 # Buildings.
                 if depth_limit >= 4.0:
                     t = SIDEWALK_WIDTH_M + 1.0
@@ -494,14 +512,27 @@ def _populate_blocks(
                         w = float(min(rng.uniform(8.0, 22.0), length - SIDEWALK_WIDTH_M - 1.0 - t))
                         if w < 4.0:
                             break
-                        d = float(rng.uniform(6.0, min(16.0, depth_limit))) if depth_limit > 6.0 else depth_limit
+                        d = (
+                            float(rng.uniform(6.0, min(16.0, depth_limit)))
+                            if depth_limit > 6.0
+                            else depth_limit
+                        )
                         h = float(rng.uniform(5.0, 28.0))
                         c = origin + along * (t + w / 2) + inward * (SIDEWALK_WIDTH_M + 0.5 + d / 2)
                         col = _FACADE_COLORS[int(rng.integers(len(_FACADE_COLORS)))]
                         tint = rng.uniform(0.9, 1.1, 3)
-                        color = tuple(float(v) for v in np.clip(np.array(col) * tint, 0, 1))
-                        boxes.add((float(c[0]), float(c[1]), h / 2), (w, d, h), yaw, scene.MAT_FACADE,
-                                  sem["building"], color, int(rng.integers(1 << 30)), obj())  # type: ignore[arg-type]  # 3-tuple
+                        cv = np.clip(np.array(col) * tint, 0, 1)
+                        color = (float(cv[0]), float(cv[1]), float(cv[2]))
+                        boxes.add(
+                            (float(c[0]), float(c[1]), h / 2),
+                            (w, d, h),
+                            yaw,
+                            scene.MAT_FACADE,
+                            sem["building"],
+                            color,
+                            int(rng.integers(1 << 30)),
+                            obj(),
+                        )
                         t += w + float(rng.uniform(0.0, 1.5))
                 # Street furniture along the curb.
                 t = SIDEWALK_WIDTH_M + 4.0 + float(rng.uniform(0, 6))
@@ -512,38 +543,80 @@ def _populate_blocks(
                         seed = int(rng.integers(1 << 30))
                         trunk_h = float(rng.uniform(2.0, 3.0))
                         canopy = float(rng.uniform(2.0, 3.6))
-                        boxes.add((float(pos[0]), float(pos[1]), trunk_h / 2), (0.3, 0.3, trunk_h), yaw,
-                                  scene.MAT_BARK, sem["vegetation"], (0.36, 0.27, 0.18), seed, oid)
+                        boxes.add(
+                            (float(pos[0]), float(pos[1]), trunk_h / 2),
+                            (0.3, 0.3, trunk_h),
+                            yaw,
+                            scene.MAT_BARK,
+                            sem["vegetation"],
+                            (0.36, 0.27, 0.18),
+                            seed,
+                            oid,
+                        )
                         g = float(rng.uniform(0.8, 1.15))
-                        boxes.add((float(pos[0]), float(pos[1]), trunk_h + canopy / 2 - 0.3),
-                                  (canopy, canopy * float(rng.uniform(0.8, 1.0)), canopy), yaw + float(rng.uniform(0, 1.5)),
-                                  scene.MAT_FOLIAGE, sem["vegetation"], (0.22 * g, 0.42 * g, 0.16 * g), seed + 1, oid)
+                        boxes.add(
+                            (float(pos[0]), float(pos[1]), trunk_h + canopy / 2 - 0.3),
+                            (canopy, canopy * float(rng.uniform(0.8, 1.0)), canopy),
+                            yaw + float(rng.uniform(0, 1.5)),
+                            scene.MAT_FOLIAGE,
+                            sem["vegetation"],
+                            (0.22 * g, 0.42 * g, 0.16 * g),
+                            seed + 1,
+                            oid,
+                        )
                     t += float(rng.uniform(11.0, 17.0))
                 t = SIDEWALK_WIDTH_M + 8.0
                 while t < length - SIDEWALK_WIDTH_M - 6.0:
                     pos = origin + along * t + inward * 0.5
-                    boxes.add((float(pos[0]), float(pos[1]), 3.75), (0.2, 0.2, 7.5), yaw, scene.MAT_METAL,
-                              sem["pole"], (0.45, 0.46, 0.48), int(rng.integers(1 << 30)), obj())
+                    boxes.add(
+                        (float(pos[0]), float(pos[1]), 3.75),
+                        (0.2, 0.2, 7.5),
+                        yaw,
+                        scene.MAT_METAL,
+                        sem["pole"],
+                        (0.45, 0.46, 0.48),
+                        int(rng.integers(1 << 30)),
+                        obj(),
+                    )
                     t += float(rng.uniform(25.0, 35.0))
                     # Occasionally a sign on the pole's neighbour.
                     if rng.random() < 0.4 and t < length - SIDEWALK_WIDTH_M - 6.0:
                         sp = origin + along * (t - 12.0) + inward * 0.6
-                        _add_sign(boxes, statics, sp, yaw, "SIGN", rng, obj(), f"sign-{bx}-{by}-{len(statics)}")
+                        _add_sign(
+                            boxes, statics, sp, yaw, "SIGN", rng, obj(), f"sign-{bx}-{by}-{len(statics)}"
+                        )
                 # Corners: stop sign and bollards near the crossing.
                 corner = origin + along * (length - SIDEWALK_WIDTH_M + 0.5) + inward * 0.6
                 if rng.random() < 0.6:
-                    _add_sign(boxes, statics, corner, yaw, "STOP_SIGN", rng, obj(), f"stop-{bx}-{by}-{len(statics)}")
+                    _add_sign(
+                        boxes, statics, corner, yaw, "STOP_SIGN", rng, obj(), f"stop-{bx}-{by}-{len(statics)}"
+                    )
                 if rng.random() < 0.6:
                     for q in range(3):
                         bp = origin + along * (SIDEWALK_WIDTH_M + 0.6 + 1.2 * q) + inward * 0.45
                         oid = obj()
-                        boxes.add((float(bp[0]), float(bp[1]), 0.45), (0.2, 0.2, 0.9), 0.0, scene.MAT_BOLLARD,
-                                  sem["bollard"], (0.85, 0.72, 0.15), int(rng.integers(1 << 30)), oid)
-                        statics.append(StaticObject(f"bollard-{bx}-{by}-{len(statics)}", "BOLLARD",
-                                                    (float(bp[0]), float(bp[1]), 0.45), (0.2, 0.2, 0.9), 0.0))
+                        boxes.add(
+                            (float(bp[0]), float(bp[1]), 0.45),
+                            (0.2, 0.2, 0.9),
+                            0.0,
+                            scene.MAT_BOLLARD,
+                            sem["bollard"],
+                            (0.85, 0.72, 0.15),
+                            int(rng.integers(1 << 30)),
+                            oid,
+                        )
+                        statics.append(
+                            StaticObject(
+                                f"bollard-{bx}-{by}-{len(statics)}",
+                                "BOLLARD",
+                                (float(bp[0]), float(bp[1]), 0.45),
+                                (0.2, 0.2, 0.9),
+                                0.0,
+                            )
+                        )
 
 
-def _add_sign(
+def _add_sign(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     boxes: BoxBuilder,
     statics: list[StaticObject],
     pos: NDArrayF64,
@@ -554,22 +627,38 @@ def _add_sign(
     key: str,
 ) -> None:
     sem = scene.CLASS_ID
-    boxes.add((float(pos[0]), float(pos[1]), 1.1), (0.08, 0.08, 2.2), yaw, scene.MAT_METAL, sem["pole"],
-              (0.5, 0.5, 0.52), int(rng.integers(1 << 30)), oid)
+    boxes.add(
+        (float(pos[0]), float(pos[1]), 1.1),
+        (0.08, 0.08, 2.2),
+        yaw,
+        scene.MAT_METAL,
+        sem["pole"],
+        (0.5, 0.5, 0.52),
+        int(rng.integers(1 << 30)),
+        oid,
+    )
     size = 0.75 if category == "STOP_SIGN" else float(rng.uniform(0.5, 0.9))
-    color = (0.75, 0.08, 0.08) if category == "STOP_SIGN" else ((0.1, 0.3, 0.7), (0.1, 0.5, 0.2), (0.9, 0.8, 0.1))[
-        int(rng.integers(3))
-    ]
+    color = (
+        (0.75, 0.08, 0.08)
+        if category == "STOP_SIGN"
+        else ((0.1, 0.3, 0.7), (0.1, 0.5, 0.2), (0.9, 0.8, 0.1))[int(rng.integers(3))]
+    )
     # The plate faces along the street (towards traffic): its thin axis is the box's x.
     cz = 2.2 + size / 2
-    boxes.add((float(pos[0]), float(pos[1]), cz), (0.05, size, size), yaw, scene.MAT_SIGN, sem["traffic_sign"],
-              color, int(rng.integers(1 << 30)), oid)
+    boxes.add(
+        (float(pos[0]), float(pos[1]), cz),
+        (0.05, size, size),
+        yaw,
+        scene.MAT_SIGN,
+        sem["traffic_sign"],
+        color,
+        int(rng.integers(1 << 30)),
+        oid,
+    )
     statics.append(StaticObject(key, category, (float(pos[0]), float(pos[1]), cz), (0.05, size, size), yaw))
 
 
-def _parking_slots(
-    x_streets: tuple[Street, ...], y_streets: tuple[Street, ...]
-) -> NDArrayF64:
+def _parking_slots(x_streets: tuple[Street, ...], y_streets: tuple[Street, ...]) -> NDArrayF64:
     slots = []
     for streets, others in ((y_streets, x_streets), (x_streets, y_streets)):
         for st in streets:
@@ -617,8 +706,13 @@ def build_city(cfg: CityConfig, seed: int) -> City:
     # Intersections are plain asphalt (paint of the crossing street must not run through them).
     for xs in x_streets:
         for ys in y_streets:
-            painter.rect(xs.coord_m - xs.half_width_m, xs.coord_m + xs.half_width_m,
-                         ys.coord_m - ys.half_width_m, ys.coord_m + ys.half_width_m, scene.GM_ASPHALT)
+            painter.rect(
+                xs.coord_m - xs.half_width_m,
+                xs.coord_m + xs.half_width_m,
+                ys.coord_m - ys.half_width_m,
+                ys.coord_m + ys.half_width_m,
+                scene.GM_ASPHALT,
+            )
     ground = GroundRaster(painter.raster, bounds[0], bounds[1], RASTER_RES_M)
     return City(
         x_streets=x_streets,

@@ -1,3 +1,4 @@
+# ruff: noqa: N802, N803, N806  # transforms are named dst_T_src (DESIGN.md section 3)
 """Generation of a synthetic multi-traversal world in the Argoverse 2 sensor-dataset layout."""
 
 from __future__ import annotations
@@ -25,7 +26,14 @@ from priormap.world.city import City, CityConfig, build_city
 from priormap.world.noise import value_noise
 from priormap.world.render import ImageCuller, Lighting, classify, raycast, shade, tile_order
 from priormap.world.scene import BoxSet
-from priormap.world.sensors import LIDAR_NAME, CameraModel, LidarModel, build_rig, extrinsic, landscape_height_px
+from priormap.world.sensors import (
+    LIDAR_NAME,
+    CameraModel,
+    LidarModel,
+    build_rig,
+    extrinsic,
+    landscape_height_px,
+)
 
 GENERATOR_VERSION = "1.0.0"
 CITY_CODE = "SYN"
@@ -138,7 +146,11 @@ def _lighting(rng: np.random.Generator, start_ns: int) -> Lighting:
     day = (hour - 7.0) / 11.0
     elevation = math.radians(15.0 + 50.0 * math.sin(math.pi * day))
     azimuth = math.radians(90.0 + 180.0 * day) + float(rng.uniform(-0.2, 0.2))
-    sun = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation))
+    sun = (
+        math.cos(elevation) * math.cos(azimuth),
+        math.cos(elevation) * math.sin(azimuth),
+        math.sin(elevation),
+    )
     warm = 1.0 - math.sin(math.pi * day)
     tint = (1.0 + 0.08 * warm, 1.0, 1.0 - 0.12 * warm)
     return Lighting(sun, float(rng.uniform(0.5, 0.75)), float(rng.uniform(0.38, 0.5)), tint)
@@ -222,13 +234,14 @@ class CameraFrame:
         semantic: (H, W) uint8 class ids.
     """
 
-    rgb: np.ndarray  # type: ignore[type-arg]  # (H, W, 3) uint8
+    rgb: np.ndarray
     depth_m: NDArrayF64
-    semantic: np.ndarray  # type: ignore[type-arg]  # (H, W) uint8
+    semantic: np.ndarray
 
 
-def render_camera(cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, lighting: Lighting,
-                  seed: int) -> CameraFrame:
+def render_camera(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+    cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, lighting: Lighting, seed: int
+) -> CameraFrame:
     """Render one camera of the rig.
 
     Args:
@@ -245,8 +258,16 @@ def render_camera(cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, 
     city_T_cam = city_T_ego @ cam.ego_T_cam
     order = tile_order(cam.height_px, cam.width_px)
     dirs = (cam.ray_directions() @ city_T_cam.rotation.T)[order]
-    culler = ImageCuller(city_T_cam.rotation.T, city_T_cam.translation, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
-                         cam.width_px, cam.height_px)
+    culler = ImageCuller(
+        city_T_cam.rotation.T,
+        city_T_cam.translation,
+        cam.fx_px,
+        cam.fy_px,
+        cam.cx_px,
+        cam.cy_px,
+        cam.width_px,
+        cam.height_px,
+    )
     hits = raycast(city_T_cam.translation, dirs, boxes, CAMERA_MAX_RANGE_M, image=culler)
     rgb, sem = shade(hits, dirs, boxes, city.ground, lighting, seed)
     hw = (cam.height_px, cam.width_px)
@@ -259,8 +280,9 @@ def render_camera(cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, 
     return CameraFrame(out_rgb.reshape(*hw, 3), depth.reshape(hw), out_sem.reshape(hw))
 
 
-def render_lidar(lidar: LidarModel, city_T_ego: SE3, boxes: BoxSet, city: City,
-                 seed: int) -> tuple[NDArrayF64, np.ndarray, np.ndarray]:  # type: ignore[type-arg]  # uint8 arrays
+def render_lidar(
+    lidar: LidarModel, city_T_ego: SE3, boxes: BoxSet, city: City, seed: int
+) -> tuple[NDArrayF64, np.ndarray, np.ndarray]:
     """Ray-cast one sweep; returns ego-frame points (N, 3), intensity and laser number (uint8)."""
     ego_T_lidar = extrinsic(LIDAR_NAME)
     city_T_lidar = city_T_ego @ ego_T_lidar
@@ -282,7 +304,7 @@ def _annotations(plan: LogPlan, city: City, frame: int, xyz_ego: NDArrayF64) -> 
     time_s = float(plan.timestamps_ns[frame] - plan.timestamps_ns[0]) * 1e-9
     keys, cats, sizes, centers, yaws = [], [], [], [], []
     for ag in plan.agents:
-        (x, y), = ag.positions(np.array([time_s]))
+        ((x, y),) = ag.positions(np.array([time_s]))
         keys.append(ag.key)
         cats.append(ag.category)
         sizes.append(ag.size_m)
@@ -320,9 +342,19 @@ def _annotations(plan: LogPlan, city: City, frame: int, xyz_ego: NDArrayF64) -> 
             counts[k] = int(inside.sum())
     ts = int(plan.timestamps_ns[frame])
     return [
-        av2io.CuboidRow(ts, track_uuid(plan.log_id, keys[i]), cats[i], float(size_arr[k, 0]), float(size_arr[k, 1]),
-                        float(size_arr[k, 2]), float(yaw_ego[k]), float(centers_ego[k, 0]), float(centers_ego[k, 1]),
-                        float(centers_ego[k, 2]), int(counts[k]))
+        av2io.CuboidRow(
+            ts,
+            track_uuid(plan.log_id, keys[i]),
+            cats[i],
+            float(size_arr[k, 0]),
+            float(size_arr[k, 1]),
+            float(size_arr[k, 2]),
+            float(yaw_ego[k]),
+            float(centers_ego[k, 0]),
+            float(centers_ego[k, 1]),
+            float(centers_ego[k, 2]),
+            int(counts[k]),
+        )
         for k, i in enumerate(idx)
     ]
 
@@ -344,19 +376,30 @@ def _render_frame(task: tuple[int, int]) -> tuple[int, int, list[av2io.CuboidRow
     boxes = _frame_boxes(ctx.city, plan, frame, city_T_ego.translation[:2])
     for cam in ctx.rig:
         cf = render_camera(cam, city_T_ego, boxes, ctx.city, plan.lighting, ctx.cfg.seed)
-        depth_mm = np.where(np.isfinite(cf.depth_m) & (cf.depth_m < DEPTH_MAX_M), np.round(cf.depth_m * 1000.0), 0)
-        _imwrite(ldir / "sensors" / "cameras" / cam.name / f"{ts}.jpg", cf.rgb[:, :, ::-1],
-                 [cv2.IMWRITE_JPEG_QUALITY, ctx.cfg.jpeg_quality])
-        _imwrite(ldir / "synthetic" / "depth" / cam.name / f"{ts}.png", depth_mm.astype(np.uint16),
-                 [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        _imwrite(ldir / "synthetic" / "semantic" / cam.name / f"{ts}.png", cf.semantic,
-                 [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        depth_mm = np.where(
+            np.isfinite(cf.depth_m) & (cf.depth_m < DEPTH_MAX_M), np.round(cf.depth_m * 1000.0), 0
+        )
+        _imwrite(
+            ldir / "sensors" / "cameras" / cam.name / f"{ts}.jpg",
+            cf.rgb[:, :, ::-1],
+            [cv2.IMWRITE_JPEG_QUALITY, ctx.cfg.jpeg_quality],
+        )
+        _imwrite(
+            ldir / "synthetic" / "depth" / cam.name / f"{ts}.png",
+            depth_mm.astype(np.uint16),
+            [cv2.IMWRITE_PNG_COMPRESSION, 3],
+        )
+        _imwrite(
+            ldir / "synthetic" / "semantic" / cam.name / f"{ts}.png",
+            cf.semantic,
+            [cv2.IMWRITE_PNG_COMPRESSION, 3],
+        )
     xyz, intensity, laser = render_lidar(ctx.cfg.lidar, city_T_ego, boxes, ctx.city, ctx.cfg.seed)
     av2io.write_sweep(ldir / "sensors" / "lidar" / f"{ts}.feather", xyz, intensity, laser)
     return li, frame, _annotations(plan, ctx.city, frame, xyz)
 
 
-def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:  # type: ignore[type-arg]  # any image
+def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), image, params):
         raise OSError(f"could not write {path}")
@@ -374,8 +417,13 @@ def world_description(cfg: WorldConfig, city: City, plans: list[LogPlan]) -> dic
         "classes": {str(k): v for k, v in scene.CLASS_NAMES.items()},
         "cameras": {"landscape_width_px": cfg.width_px, "landscape_height_px": cfg.image_height_px},
         "frame_rate_hz": cfg.frame_rate_hz,
-        "depth_png": {"dtype": "uint16", "unit": "mm", "along": "optical axis", "invalid": 0,
-                      "max_m": DEPTH_MAX_M},
+        "depth_png": {
+            "dtype": "uint16",
+            "unit": "mm",
+            "along": "optical axis",
+            "invalid": 0,
+            "max_m": DEPTH_MAX_M,
+        },
         "semantic_png": {"dtype": "uint8", "table": "classes"},
         "config": asdict(cfg),
         "logs": [
@@ -419,7 +467,9 @@ def generate_world(
         if not overwrite:
             raise InvalidArgument("out", f"{out_dir} is not empty (pass --overwrite to replace it)")
         if not (out_dir / "world.json").exists():
-            raise InvalidArgument("out", f"{out_dir} is not empty and holds no world.json; refusing to delete it")
+            raise InvalidArgument(
+                "out", f"{out_dir} is not empty and holds no world.json; refusing to delete it"
+            )
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     city = build_city(cfg.city, cfg.seed)

@@ -1,3 +1,4 @@
+# ruff: noqa: N815  # transforms are named dst_T_src (DESIGN.md section 3)
 """Vectorised numpy ray caster and procedural shader for the synthetic world (cameras and LiDAR).
 
 Rays hit the ground plane z = 0 and yaw-oriented boxes. Culling is per box: a bounding-sphere test
@@ -6,7 +7,6 @@ against every ray (one matrix product), then an exact slab test on the surviving
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,14 +53,16 @@ def tile_order(height: int, width: int, tile: int = 8) -> NDArrayI64:
     """
     rows = np.arange(height)[:, None]
     cols = np.arange(width)[None, :]
-    key = ((rows // tile) * ((width + tile - 1) // tile) + cols // tile) * (tile * tile) + (rows % tile) * tile + (
-        cols % tile
+    key = (
+        ((rows // tile) * ((width + tile - 1) // tile) + cols // tile) * (tile * tile)
+        + (rows % tile) * tile
+        + (cols % tile)
     )
     out: NDArrayI64 = np.argsort(key.ravel(), kind="stable")
     return out
 
 
-def _cone_candidates(
+def _cone_candidates(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     dn: NDArrayF64, dist: NDArrayF64, radius: NDArrayF64, v: NDArrayF64, sel: NDArrayI64, group: int
 ) -> tuple[NDArrayI64, NDArrayI64]:
     """(box, ray) pairs whose group cone meets the box's bounding sphere."""
@@ -138,15 +140,23 @@ class ImageCuller:
         tile_start = np.cumsum(tile_count) - tile_count
         if sel.size == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        signs = np.array(
+            [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64
+        )
         b = sel
         c, s = np.cos(boxes.yaw_rad[b]), np.sin(boxes.yaw_rad[b])
         local = signs[None, :, :] * boxes.half_m[b][:, None, :]  # (B', 8, 3)
-        world = np.stack(
-            [c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
-             s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
-             local[..., 2]], axis=-1,
-        ) + boxes.center_m[b][:, None, :]
+        world = (
+            np.stack(
+                [
+                    c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
+                    s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
+                    local[..., 2],
+                ],
+                axis=-1,
+            )
+            + boxes.center_m[b][:, None, :]
+        )
         cam = (world - self.cam_origin_m) @ self.cam_R_city.T  # (B', 8, 3)
         # Clip against the near plane: project the corners in front and the points where box edges
         # cross the plane, so a box beside or behind the camera keeps a tight rectangle.
@@ -167,7 +177,9 @@ class ImageCuller:
         u1 = np.ceil(np.where(valid, u, -big).max(axis=1))
         v0 = np.floor(np.where(valid, v, big).min(axis=1))
         v1 = np.ceil(np.where(valid, v, -big).max(axis=1))
-        keep = valid.any(axis=1) & (u1 >= 0) & (v1 >= 0) & (u0 <= self.width_px - 1) & (v0 <= self.height_px - 1)
+        keep = (
+            valid.any(axis=1) & (u1 >= 0) & (v1 >= 0) & (u0 <= self.width_px - 1) & (v0 <= self.height_px - 1)
+        )
         b, u0, u1, v0, v1 = b[keep], u0[keep], u1[keep], v0[keep], v1[keep]
         tx0 = (np.clip(u0, 0, self.width_px - 1) // t).astype(np.int64)
         tx1 = (np.clip(u1, 0, self.width_px - 1) // t).astype(np.int64)
@@ -179,7 +191,7 @@ class ImageCuller:
         return _expand(b[nb], tile_start[tiles], tile_count[tiles])
 
 
-def raycast(
+def raycast(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     origin_m: NDArrayF64,
     dirs: NDArrayF64,
     boxes: BoxSet,
@@ -276,7 +288,9 @@ def _slab(
     """
     c_box, s_box = np.cos(boxes.yaw_rad), np.sin(boxes.yaw_rad)
     rel = origin_m - boxes.center_m
-    o_box = np.stack([c_box * rel[:, 0] + s_box * rel[:, 1], -s_box * rel[:, 0] + c_box * rel[:, 1], rel[:, 2]], 1)
+    o_box = np.stack(
+        [c_box * rel[:, 0] + s_box * rel[:, 1], -s_box * rel[:, 0] + c_box * rel[:, 1], rel[:, 2]], 1
+    )
     lo_box = (-boxes.half_m - o_box).astype(np.float32)  # (B, 3) slab planes relative to the origin
     hi_box = (boxes.half_m - o_box).astype(np.float32)
     c = c_box.astype(np.float32)[bi]
@@ -340,7 +354,7 @@ def _ground_color(mat: NDArrayU8, x: NDArrayF64, y: NDArrayF64, seed: int) -> ND
     return col
 
 
-def _box_color(hits: Hits, on: np.ndarray, boxes: BoxSet) -> NDArrayF64:  # type: ignore[type-arg]  # bool mask
+def _box_color(hits: Hits, on: np.ndarray, boxes: BoxSet) -> NDArrayF64:
     b = hits.box[on]
     loc = hits.point_local_m[on]
     ax = hits.face_axis[on]
@@ -363,7 +377,10 @@ def _box_color(hits: Hits, on: np.ndarray, boxes: BoxSet) -> NDArrayF64:  # type
         uu = u[m] + half[m, 0]  # from the facade's corner
         win = (_frac(uu / 2.6) > 0.22) & (_frac(uu / 2.6) < 0.78)
         win &= (_frac(z_world[m] / 3.2) > 0.3) & (_frac(z_world[m] / 3.2) < 0.82) & (z_world[m] > 3.0)
-        glass = np.array([0.16, 0.19, 0.24]) * (0.8 + 0.6 * fbm(u[m] * 0.2, z_world[m] * 0.2, seed[m] + 3, 2))[:, None]
+        glass = (
+            np.array([0.16, 0.19, 0.24])
+            * (0.8 + 0.6 * fbm(u[m] * 0.2, z_world[m] * 0.2, seed[m] + 3, 2))[:, None]
+        )
         col[m] = np.where(win[:, None], glass, col[m])
     m = (mat == scene.MAT_FACADE) & ~side
     col[m] = np.array([0.30, 0.30, 0.31]) * shade[m, None]
@@ -383,12 +400,18 @@ def _box_color(hits: Hits, on: np.ndarray, boxes: BoxSet) -> NDArrayF64:  # type
     col[low] = np.array([0.08, 0.08, 0.09]) * (1.0 + grain[low])[:, None]
     m = (mat == scene.MAT_CAR_CABIN) & side
     if np.any(m):
-        frame = (np.abs(u[m]) > np.where(ax[m] == 0, half[m, 1], half[m, 0]) - 0.08) | (v[m] < -0.8 * half[m, 2])
+        frame = (np.abs(u[m]) > np.where(ax[m] == 0, half[m, 1], half[m, 0]) - 0.08) | (
+            v[m] < -0.8 * half[m, 2]
+        )
         glass = np.array([0.10, 0.12, 0.16]) * (1.0 + 0.6 * detail[m])[:, None]
         col[m] = np.where(frame[:, None], col[m], glass)
     m = (mat == scene.MAT_BUS) & side
     if np.any(m):
-        band = (v[m] > 0.05 * half[m, 2]) & (v[m] < 0.65 * half[m, 2]) & (_frac((u[m] + half[m, 0]) / 1.6) > 0.08)
+        band = (
+            (v[m] > 0.05 * half[m, 2])
+            & (v[m] < 0.65 * half[m, 2])
+            & (_frac((u[m] + half[m, 0]) / 1.6) > 0.08)
+        )
         col[m] = np.where(band[:, None], np.array([0.09, 0.11, 0.14]), col[m])
     m = mat == scene.MAT_CLOTH
     col[m] = base[m] * (0.85 + 0.5 * (fbm(u[m] * 6.0, v[m] * 6.0, seed[m], 2) - 0.5))[:, None]
@@ -412,7 +435,7 @@ def classify(hits: Hits, boxes: BoxSet, ground: GroundRaster) -> NDArrayU8:
     return sem
 
 
-def shade(
+def shade(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
     hits: Hits,
     dirs: NDArrayF64,
     boxes: BoxSet,

@@ -126,7 +126,7 @@ class BoxSet:
             np.zeros(0, np.int64),
         )
 
-    def select(self, mask: NDArrayI64 | np.ndarray) -> BoxSet:  # type: ignore[type-arg]  # bool or index
+    def select(self, mask: NDArrayI64 | np.ndarray) -> BoxSet:
         """The boxes picked by a boolean mask or an index array."""
         return BoxSet(
             self.center_m[mask],
@@ -162,7 +162,7 @@ class BoxBuilder:
     def __init__(self) -> None:
         self._rows: list[tuple[float, ...]] = []
 
-    def add(
+    def add(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
         self,
         center_m: tuple[float, float, float],
         size_m: tuple[float, float, float],

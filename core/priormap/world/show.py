@@ -1,3 +1,5 @@
+# ruff: noqa: N806  # transforms are named dst_T_src (DESIGN.md section 3)
+# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """Pictures of a generated world: a bird's-eye view of map, routes and objects, and a camera mosaic."""
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ def show_world(world_dir: Path, out_png: Path, log: str | None = None, frame: in
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import pandas as pd
+    import pandas as pd  # type: ignore[import-untyped]  # no pandas stubs in the environment
     from PIL import Image
 
     from priormap.geometry import SE3
@@ -72,15 +74,29 @@ def show_world(world_dir: Path, out_png: Path, log: str | None = None, frame: in
     city_T_ego = SE3.from_quaternion(row.qw, row.qx, row.qy, row.qz, np.array([row.tx_m, row.ty_m, row.tz_m]))
 
     palette = np.array(
-        [[0.36, 0.55, 0.25], [0.35, 0.35, 0.37], [0.95, 0.95, 0.95], [0.95, 0.8, 0.2], [0.85, 0.85, 0.85],
-         [0.7, 0.68, 0.64]]
+        [
+            [0.36, 0.55, 0.25],
+            [0.35, 0.35, 0.37],
+            [0.95, 0.95, 0.95],
+            [0.95, 0.8, 0.2],
+            [0.85, 0.85, 0.85],
+            [0.7, 0.68, 0.64],
+        ]
     )
-    step = max(1, int(round(0.5 / city.ground.res_m)))
+    step = max(1, round(0.5 / city.ground.res_m))
     ground = palette[city.ground.materials[::step, ::step]]
     x0, y0, x1, y1 = city.bounds_m
     fig, ax = plt.subplots(figsize=(10, 10 * (y1 - y0) / (x1 - x0)), dpi=110)
-    ax.imshow(ground, origin="lower", extent=(x0, x0 + ground.shape[1] * step * city.ground.res_m,
-                                               y0, y0 + ground.shape[0] * step * city.ground.res_m))
+    ax.imshow(
+        ground,
+        origin="lower",
+        extent=(
+            x0,
+            x0 + ground.shape[1] * step * city.ground.res_m,
+            y0,
+            y0 + ground.shape[0] * step * city.ground.res_m,
+        ),
+    )
     boxes = city.boxes
     for k in np.flatnonzero(boxes.semantic == 7):  # buildings
         c, h, yaw = boxes.center_m[k], boxes.half_m[k], boxes.yaw_rad[k]
@@ -100,7 +116,13 @@ def show_world(world_dir: Path, out_png: Path, log: str | None = None, frame: in
     colors = plt.get_cmap("tab10")
     for i, lg in enumerate(desc["logs"]):
         lp = pd.read_feather(world_dir / lg["split"] / lg["log_id"] / "city_SE3_egovehicle.feather")
-        ax.plot(lp["tx_m"], lp["ty_m"], color=colors(i % 10), lw=2.0, label=f"{i}: {lg['log_id'][:8]} ({lg['split']})")
+        ax.plot(
+            lp["tx_m"],
+            lp["ty_m"],
+            color=colors(i % 10),
+            lw=2.0,
+            label=f"{i}: {lg['log_id'][:8]} ({lg['split']})",
+        )
     ann = pd.read_feather(log_dir / "annotations.feather")
     ann = ann[ann["timestamp_ns"] == ts]
     if len(ann):
