@@ -20,7 +20,7 @@ layer, so the result is deterministic.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -255,6 +255,72 @@ def crop_rows(xyz_city: NDArrayF32, bbox: tuple[float, float, float, float], cx:
     return _Crop(start, stop, mask, count)
 
 
+@dataclass(frozen=True, eq=False)
+class PatchPlan:
+    """The crops of a patch, computed before any point is copied (so a stream can send a header first)."""
+
+    query: PatchQuery
+    sources: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
+    crops: tuple[_Crop, ...]
+    descriptor_dim: int
+    excluded_traversal_ids: tuple[str, ...]
+    tiles_considered: int
+
+    @property
+    def point_count(self) -> int:
+        """Rows of the patch (before any merge)."""
+        return sum(c.count for c in self.crops)
+
+    def layers(self) -> tuple[PatchLayer, ...]:
+        """Row ranges of every layer that contributes points."""
+        placed, row = [], 0
+        for (layer, _), crop in zip(self.sources, self.crops, strict=True):
+            if crop.count:
+                placed.append(PatchLayer(layer, row, crop.count))
+                row += crop.count
+        return tuple(placed)
+
+    def column_shapes(self) -> dict[str, tuple[type[np.generic], tuple[int, ...]]]:
+        """Output column -> (dtype, shape after the row axis)."""
+        shapes: dict[str, tuple[type[np.generic], tuple[int, ...]]] = {
+            "xyz_ego": (np.float32, (3,)), "confidence": (np.float16, ()), "rgb": (np.uint8, (3,)),
+            "descriptor": (np.float16, (self.descriptor_dim,)),
+        }
+        return {c: shapes[c] for c in self.query.columns}
+
+    def iter_layers(self) -> Iterator[tuple[PatchLayer, dict[str, NDArrayAny]]]:
+        """Each contributing layer's rows of the patch, cropped and in the ego frame, in order."""
+        ego_T_city = self.query.city_T_ego.inverse()
+        placed = iter(self.layers())
+        for (_layer, cols), crop in zip(self.sources, self.crops, strict=True):
+            if crop.count == 0:
+                continue
+            out: dict[str, NDArrayAny] = {}
+            for name in self.query.columns:
+                stored = cols["xyz_city" if name == "xyz_ego" else name][crop.start : crop.stop]
+                part = stored if crop.mask is None else np.compress(crop.mask, stored, axis=0)
+                out[name] = transform_points_f32(ego_T_city, part) if name == "xyz_ego" else part
+            yield next(placed), out
+
+
+def plan_patch(
+    sources: Sequence[tuple[LayerRecord, Mapping[str, NDArrayAny]]],
+    query: PatchQuery,
+    descriptor_dim: int,
+    excluded_traversal_ids: Sequence[str] = (),
+    tiles_considered: int = 0,
+) -> PatchPlan:
+    """Crop every selected layer to the query square (row ranges and masks only)."""
+    cx, cy = query.center_xy
+    crops = []
+    for layer, cols in sources:
+        if "descriptor" in query.columns and cols["descriptor"].shape[1] != descriptor_dim:
+            raise InvalidArgument("descriptor", f"layer {layer.layer_id} has D={cols['descriptor'].shape[1]}")
+        crops.append(crop_rows(cols["xyz_city"], layer.bbox, cx, cy, query.range_m))
+    return PatchPlan(query, tuple(sources), tuple(crops), descriptor_dim, tuple(excluded_traversal_ids),
+                     tiles_considered)
+
+
 def assemble_patch(
     sources: Sequence[tuple[LayerRecord, Mapping[str, NDArrayAny]]],
     query: PatchQuery,
@@ -275,24 +341,17 @@ def assemble_patch(
     Returns:
         The patch (merged into voxels when the query asks for it).
     """
-    cx, cy = query.center_xy
-    r = query.range_m
-    crops = []
-    for layer, cols in sources:
-        if "descriptor" in query.columns and cols["descriptor"].shape[1] != descriptor_dim:
-            raise InvalidArgument("descriptor", f"layer {layer.layer_id} has D={cols['descriptor'].shape[1]}")
-        crops.append(crop_rows(cols["xyz_city"], layer.bbox, cx, cy, r))
-    total = sum(c.count for c in crops)
+    plan = plan_patch(sources, query, descriptor_dim, excluded_traversal_ids, tiles_considered)
+    total = plan.point_count
     wanted = ("xyz_city", *[c for c in query.columns if c != "xyz_ego"])
-    out: dict[str, NDArrayAny] = {}
     widths = {"xyz_city": (np.float32, (3,)), "confidence": (np.float16, ()), "rgb": (np.uint8, (3,)),
               "descriptor": (np.float16, (descriptor_dim,))}
+    out: dict[str, NDArrayAny] = {}
     for name in wanted:
         dtype, tail = widths[name]
         out[name] = np.empty((total, *tail), dtype=dtype)
-    placed: list[PatchLayer] = []
     row = 0
-    for (layer, cols), crop in zip(sources, crops, strict=True):
+    for (_layer, cols), crop in zip(plan.sources, plan.crops, strict=True):
         if crop.count == 0:
             continue
         for name in wanted:
@@ -302,7 +361,6 @@ def assemble_patch(
                 dst[...] = src
             else:
                 np.compress(crop.mask, src, axis=0, out=dst)
-        placed.append(PatchLayer(layer, row, crop.count))
         row += crop.count
     xyz_city = out.pop("xyz_city")
     if query.merge_voxel_m > 0:
@@ -311,7 +369,7 @@ def assemble_patch(
     columns.update(out)
     return Patch(
         {c: columns[c] for c in query.columns},
-        tuple(placed),
+        plan.layers(),
         False,
         tuple(excluded_traversal_ids),
         tiles_considered,
@@ -394,11 +452,13 @@ __all__ = [
     "PATCH_COLUMNS",
     "Patch",
     "PatchLayer",
+    "PatchPlan",
     "PatchQuery",
     "assemble_patch",
     "crop_rows",
     "is_excluded",
     "merge_voxels",
+    "plan_patch",
     "points_in_square",
     "select_layers",
 ]

@@ -16,7 +16,7 @@ import numpy as np
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalManifest, TraversalMeta
-from priormap.retrieval import Patch, PatchLayer, PatchQuery
+from priormap.retrieval import Patch, PatchLayer, PatchPlan, PatchQuery
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, maptile_pb2
 
@@ -203,12 +203,17 @@ def iter_column_chunks(
 
 
 class ColumnAssembler:
-    """Receives ColumnChunks into preallocated arrays declared by a header; checks completeness."""
+    """Receives ColumnChunks into preallocated arrays declared by a header; checks completeness.
+
+    Chunks of a column arrive in increasing byte order, interleaved with other columns (a patch
+    stream sends layer by layer); an overlap is rejected at once and a gap makes `finish` fail.
+    """
 
     def __init__(self, specs: Iterable[common_pb2.ColumnSpec], point_count: int, what: str) -> None:
         self.what = what
         self.arrays: dict[str, NDArrayAny] = {}
         self._filled: dict[str, int] = {}
+        self._end: dict[str, int] = {}
         for spec in specs:
             try:
                 dtype = np.dtype(spec.dtype)
@@ -219,21 +224,23 @@ class ColumnAssembler:
             shape = (point_count,) if spec.name == "confidence" else (point_count, int(spec.width))
             self.arrays[spec.name] = np.empty(shape, dtype=dtype.newbyteorder("<"))
             self._filled[spec.name] = 0
+            self._end[spec.name] = 0
 
     def add(self, chunk: common_pb2.ColumnChunk) -> None:
-        """Copy one chunk into place; chunks of a column arrive in order."""
+        """Copy one chunk into place."""
         array = self.arrays.get(chunk.column)
         if array is None:
             raise InvalidArgument("data.column", f"undeclared column {chunk.column!r} in {self.what}")
-        if chunk.byte_offset != self._filled[chunk.column]:
-            raise InvalidArgument("data.byte_offset", f"{chunk.column} chunk at {chunk.byte_offset}, "
-                                  f"expected {self._filled[chunk.column]}")
         flat = array.reshape(-1).view(np.uint8)
         end = chunk.byte_offset + len(chunk.data)
         if end > flat.size:
             raise InvalidArgument("data", f"{chunk.column} overflows its declared {flat.size} bytes in {self.what}")
+        if chunk.byte_offset < self._end[chunk.column]:
+            raise InvalidArgument("data.byte_offset", f"{chunk.column} chunk at {chunk.byte_offset} overlaps "
+                                  f"bytes already received (up to {self._end[chunk.column]})")
         flat[chunk.byte_offset : end] = np.frombuffer(chunk.data, dtype=np.uint8)
-        self._filled[chunk.column] = end
+        self._filled[chunk.column] += len(chunk.data)
+        self._end[chunk.column] = end
 
     def finish(self) -> dict[str, NDArrayAny]:
         """The arrays; raises FailedPrecondition if any byte is missing."""
@@ -244,11 +251,111 @@ class ColumnAssembler:
         return self.arrays
 
 
+# ------------------------------------------------------------ encoded frames
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def column_chunk_frame(outer_field: int, column: str, byte_offset: int, payload: memoryview,
+                       layer_id: str = "") -> bytes:
+    """A serialized `PatchChunk`/`TilesChunk` whose `data` (field `outer_field`) is a ColumnChunk.
+
+    Produces exactly the bytes protobuf's SerializeToString would (fields in number order, defaults
+    omitted), with a single copy of the payload instead of the two a message object costs. The wire
+    contract is unchanged: any protobuf decoder reads these frames.
+    """
+    name = column.encode()
+    head = b""
+    if name:
+        head += b"\x0a" + _varint(len(name)) + name
+    if byte_offset:
+        head += b"\x10" + _varint(byte_offset)
+    data_head = b"\x1a" + _varint(len(payload)) if len(payload) else b""
+    lid = layer_id.encode()
+    tail = b"\x22" + _varint(len(lid)) + lid if lid else b""
+    inner = len(head) + len(data_head) + len(payload) + len(tail)
+    return b"".join((bytes([outer_field << 3 | 2]) + _varint(inner) + head + data_head, payload, tail))
+
+
+def iter_column_frames(outer_field: int, columns: Mapping[str, NDArrayAny], base_offsets: Mapping[str, int],
+                       layer_id: str = "", chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """Encoded ColumnChunk frames of every column, starting at `base_offsets[column]` bytes."""
+    for name, array in columns.items():
+        view = _le_bytes_view(array)
+        base = base_offsets.get(name, 0)
+        for offset in range(0, len(view), chunk_bytes):
+            yield column_chunk_frame(outer_field, name, base + offset, view[offset : offset + chunk_bytes], layer_id)
+
+
+PATCH_DATA_FIELD = maptile_pb2.PatchChunk.DESCRIPTOR.fields_by_name["data"].number
+TILES_DATA_FIELD = maptile_pb2.TilesChunk.DESCRIPTOR.fields_by_name["data"].number
+
+
 # ----------------------------------------------------------------------- patches
 
 
+def _patch_header(point_count: int, columns: Sequence[common_pb2.ColumnSpec], layers: Sequence[PatchLayer],
+                  merged: bool, excluded: Sequence[str], tiles_considered: int) -> maptile_pb2.PatchHeader:
+    return maptile_pb2.PatchHeader(
+        point_count=point_count,
+        columns=list(columns),
+        layers=[
+            maptile_pb2.PatchLayer(
+                layer_id=pl.layer.layer_id,
+                traversal_id=pl.layer.traversal_id,
+                log_id=pl.layer.log_id,
+                tile=tile_to_proto(pl.layer.tile),
+                point_count=pl.point_count,
+                row_offset=pl.row_offset,
+            )
+            for pl in layers
+        ],
+        merged=merged,
+        excluded_traversal_ids=list(excluded),
+        tiles_considered=tiles_considered,
+    )
+
+
+def plan_frames(plan: PatchPlan, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """A planned patch as encoded PatchChunk frames: the header, then each layer's rows as it is cropped.
+
+    Layers are cropped one at a time while earlier ones are on the wire, so the sender never holds
+    the whole patch; the receiver places each chunk at its byte offset.
+    """
+    specs = []
+    row_bytes = {}
+    for name, (dtype, tail) in plan.column_shapes().items():
+        width = int(math.prod(tail)) if tail else 1
+        specs.append(common_pb2.ColumnSpec(name=name, dtype=np.dtype(dtype).name, width=width))
+        row_bytes[name] = width * np.dtype(dtype).itemsize
+    header = _patch_header(plan.point_count, specs, plan.layers(), False, plan.excluded_traversal_ids,
+                           plan.tiles_considered)
+    yield maptile_pb2.PatchChunk(header=header).SerializeToString()
+    for placed, cols in plan.iter_layers():
+        offsets = {name: placed.row_offset * row_bytes[name] for name in cols}
+        yield from iter_column_frames(PATCH_DATA_FIELD, cols, offsets, chunk_bytes=chunk_bytes)
+
+
+def patch_frames(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """An assembled patch (e.g. merged) as encoded PatchChunk frames."""
+    header = _patch_header(patch.point_count, [column_spec(n, a) for n, a in patch.columns.items()], patch.layers,
+                           patch.merged, patch.excluded_traversal_ids, patch.tiles_considered)
+    yield maptile_pb2.PatchChunk(header=header).SerializeToString()
+    yield from iter_column_frames(PATCH_DATA_FIELD, patch.columns, {}, chunk_bytes=chunk_bytes)
+
+
 def patch_chunks(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[maptile_pb2.PatchChunk]:
-    """A patch as a stream: header, then the column bytes."""
+    """A patch as a stream of messages: header, then the column bytes."""
     header = maptile_pb2.PatchHeader(
         point_count=patch.point_count,
         columns=[column_spec(n, a) for n, a in patch.columns.items()],

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import itertools
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, TypeVar
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from google.protobuf import message_factory
 
 from priormap import wire
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
@@ -102,28 +104,40 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
     async def GetPatch(  # noqa: N802  (gRPC method names)
         self, request: maptile_pb2.PatchRequest, context: grpc.aio.ServicerContext[Any, Any]
-    ) -> AsyncIterator[maptile_pb2.PatchChunk]:
-        """Stream a patch: header, then column chunks."""
+    ) -> AsyncIterator[bytes]:
+        """Stream a patch: header, then column chunks (pre-encoded PatchChunk frames)."""
         start = time.perf_counter()
 
-        def run() -> Any:
+        def frames() -> Any:
             query = wire.query_from_proto(
                 request, default_window_s=self.settings.exclude_window_s, max_range_m=self.settings.max_range_m
             )
-            return self.service.get_patch(query)
+            if query.merge_voxel_m > 0:  # a merge needs every point first
+                patch = self.service.get_patch(query)
+                self.metrics.patch_points.inc(patch.point_count)
+                return wire.patch_frames(patch, self.settings.chunk_bytes)
+            plan = self.service.plan_patch(query)
+            self.metrics.patch_points.inc(plan.point_count)
+            return wire.plan_frames(plan, self.settings.chunk_bytes)
 
-        patch = await self._call(context, "GetPatch", False, run)
-        self._check_deadline(context)
-        self.metrics.patch_points.inc(patch.point_count)
-        self.metrics.patch_bytes.inc(patch.nbytes)
-        for chunk in wire.patch_chunks(patch, self.settings.chunk_bytes):
-            yield chunk
+        stream = await self._call(context, "GetPatch", False, frames)
+        sent = 0
+        # Layers are cropped in a worker thread, a batch of frames at a time, while the loop sends.
+        while True:
+            batch = await asyncio.to_thread(_take, stream, 8)
+            if not batch:
+                break
+            self._check_deadline(context)
+            for frame in batch:
+                sent += len(frame)
+                yield frame
+        self.metrics.patch_bytes.inc(sent)
         self.metrics.latency.labels("grpc", "GetPatch.stream").observe(time.perf_counter() - start)
 
     async def GetTiles(  # noqa: N802
         self, request: maptile_pb2.TilesRequest, context: grpc.aio.ServicerContext[Any, Any]
-    ) -> AsyncIterator[maptile_pb2.TilesChunk]:
-        """Differential tile fetch."""
+    ) -> AsyncIterator[bytes]:
+        """Differential tile fetch (pre-encoded TilesChunk frames)."""
 
         def run() -> Any:
             pose = wire.se3_from_proto(request.city_T_ego, "city_T_ego")
@@ -145,13 +159,13 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         first_cols = next((cols for t in diff.tiles for _, cols in t.layers), None)
         if first_cols is not None:
             header.columns.extend(wire.column_spec(n, first_cols[n]) for n in diff.columns)
-        yield maptile_pb2.TilesChunk(header=header)
+        yield maptile_pb2.TilesChunk(header=header).SerializeToString()
         for tile in diff.tiles:
             for layer, cols in tile.layers:
                 self._check_deadline(context)
-                for chunk in wire.iter_column_chunks({n: cols[n] for n in diff.columns}, layer.layer_id,
-                                                     self.settings.chunk_bytes):
-                    yield maptile_pb2.TilesChunk(data=chunk)
+                for frame in wire.iter_column_frames(wire.TILES_DATA_FIELD, {n: cols[n] for n in diff.columns}, {},
+                                                     layer.layer_id, self.settings.chunk_bytes):
+                    yield frame
 
     # --------------------------------------------------------------- writes
 
@@ -273,12 +287,47 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         return await self._call(context, "GetMapInfo", False, run)
 
 
+def _take(iterator: Iterator[bytes], n: int) -> list[bytes]:
+    return list(itertools.islice(iterator, n))
+
+
+def _serialize(message: Any) -> bytes:
+    """Response serializer that also passes pre-encoded frames through unchanged."""
+    if isinstance(message, bytes | bytearray):
+        return bytes(message)
+    data: bytes = message.SerializeToString()
+    return data
+
+
+def add_servicer(servicer: MapTileGrpc, server: grpc.aio.Server) -> None:
+    """Register every method of the service, like the generated helper, but with `_serialize`.
+
+    Streams of large patches send frames encoded by `priormap.wire` (one payload copy instead of
+    protobuf's two); the bytes on the wire are the same PatchChunk/TilesChunk messages.
+    """
+    descriptor = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"]
+    handlers = {}
+    for method in descriptor.methods:
+        request_type = message_factory.GetMessageClass(method.input_type)
+        behaviour = getattr(servicer, method.name)
+        kind = {
+            (False, False): grpc.unary_unary_rpc_method_handler,
+            (False, True): grpc.unary_stream_rpc_method_handler,
+            (True, False): grpc.stream_unary_rpc_method_handler,
+            (True, True): grpc.stream_stream_rpc_method_handler,
+        }[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = kind(behaviour, request_deserializer=request_type.FromString,
+                                     response_serializer=_serialize)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(descriptor.full_name, handlers),))
+    server.add_registered_method_handlers(descriptor.full_name, handlers)
+
+
 async def start_grpc_server(
     service: MapTileService, settings: MapTileSettings, metrics: Metrics
 ) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
     """Build and start the server; returns it with the bound port and its health servicer."""
     server = grpc.aio.server(options=server_options(settings))
-    maptile_pb2_grpc.add_MapTileServiceServicer_to_server(MapTileGrpc(service, settings, metrics), server)
+    add_servicer(MapTileGrpc(service, settings, metrics), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

@@ -31,7 +31,7 @@ from priormap.mapformat import (
     validate_city,
     validate_id,
 )
-from priormap.retrieval import Patch, PatchQuery, assemble_patch, select_layers
+from priormap.retrieval import Patch, PatchPlan, PatchQuery, assemble_patch, plan_patch, select_layers
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.store import MapStore, StoreCorrupt
@@ -498,6 +498,17 @@ class MapTileService:
 
     def get_patch(self, query: PatchQuery) -> Patch:
         """The paper's query: prior points around the ego pose, excluding adjacent traversals."""
+        sources, excluded, considered = self._patch_sources(query)
+        return assemble_patch(sources, query, self.descriptor_dim, excluded, considered)
+
+    def plan_patch(self, query: PatchQuery) -> PatchPlan:
+        """The crops of a patch without copying points (streaming transports send layer by layer)."""
+        sources, excluded, considered = self._patch_sources(query)
+        return plan_patch(sources, query, self.descriptor_dim, excluded, considered)
+
+    def _patch_sources(
+        self, query: PatchQuery
+    ) -> tuple[list[tuple[LayerRecord, dict[str, NDArrayAny]]], list[str], int]:
         for attempt in range(2):
             with self._lock:
                 self._check_city_readable(query.city)
@@ -509,8 +520,7 @@ class MapTileService:
                     raise
                 self.refresh()  # another replica replaced or deleted a layer meanwhile
                 continue
-            sources = [(layer, columns[layer.layer_id]) for layer in selected]
-            return assemble_patch(sources, query, self.descriptor_dim, excluded, considered)
+            return [(layer, columns[layer.layer_id]) for layer in selected], excluded, considered
         raise AssertionError("unreachable")
 
     def _read_columns(
