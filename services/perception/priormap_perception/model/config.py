@@ -1,0 +1,425 @@
+"""Typed configuration of the perception model: one frozen dataclass per module, and named presets.
+
+Presets (`PRESETS`, `preset(name)`):
+    paper: 7 cameras at 480x704, VoVNet-99, LSS at stride 8, 0.2 m prior voxels, 900 box / 100 map anchors.
+    paper-16: the same with LSS at stride 16 (the lighter setting).
+    tiny: the same code paths at CPU size (small ResNet, 64x96 images, a 32x32 BEV, few anchors).
+    Each has the variants `<name>:no-prior` (camera only), `<name>:geometry` (prior without descriptors) and
+    `<name>:full` (= `<name>`, prior with descriptors).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from priormap.errors import InvalidArgument
+
+
+@dataclass(frozen=True)
+class BevGridConfig:
+    """The shared BEV grid in the (augmented) ego frame; rows index y, columns index x.
+
+    Attributes:
+        x_range_m: (min, max) along ego x (forward).
+        y_range_m: (min, max) along ego y (left).
+        z_range_m: (min, max) height kept when lifting camera features (one z bin).
+        size: cells per side (128 in the paper: 0.8 m cells over +-51.2 m).
+    """
+
+    x_range_m: tuple[float, float] = (-51.2, 51.2)
+    y_range_m: tuple[float, float] = (-51.2, 51.2)
+    z_range_m: tuple[float, float] = (-5.0, 3.0)
+    size: int = 128
+
+    @property
+    def cell_m(self) -> tuple[float, float]:
+        """Cell edge along x and y."""
+        return (
+            (self.x_range_m[1] - self.x_range_m[0]) / self.size,
+            (self.y_range_m[1] - self.y_range_m[0]) / self.size,
+        )
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Image backbone.
+
+    Attributes:
+        arch: "vovnet" (VoVNetV2 with eSE, the FCOS3D-pretrained detector backbone) or "resnet".
+        stem_channels: VoVNet stem widths (3 convs).
+        stage_channels: VoVNet per-stage conv width / ResNet per-stage base width.
+        stage_out_channels: VoVNet per-stage output width (ResNet: derived from the block type).
+        layers_per_block: VoVNet convs per OSA module.
+        blocks_per_stage: OSA modules (VoVNet) or residual blocks (ResNet) per stage.
+        resnet_block: "basic" (ResNet-18/34) or "bottleneck" (ResNet-50/101).
+        frozen_stages: stages (stem = 0) whose weights are not trained.
+        norm_eval: keep BatchNorm statistics frozen in training (the usual setting with pretrained weights).
+        checkpoint: local path of pretrained weights, or "" for random initialisation.
+    """
+
+    arch: Literal["vovnet", "resnet"] = "vovnet"
+    stem_channels: tuple[int, int, int] = (64, 64, 128)
+    stage_channels: tuple[int, int, int, int] = (128, 160, 192, 224)
+    stage_out_channels: tuple[int, int, int, int] = (256, 512, 768, 1024)
+    layers_per_block: int = 5
+    blocks_per_stage: tuple[int, int, int, int] = (1, 3, 9, 3)
+    resnet_block: Literal["basic", "bottleneck"] = "basic"
+    frozen_stages: int = -1
+    norm_eval: bool = False
+    checkpoint: str = ""
+
+
+@dataclass(frozen=True)
+class FPNConfig:
+    """Feature pyramid over backbone strides 4, 8, 16, 32.
+
+    Attributes:
+        channels: output width of every level.
+    """
+
+    channels: int = 256
+
+
+@dataclass(frozen=True)
+class LSSConfig:
+    """Lift-splat view transform (BEVDepth-style depth supervision).
+
+    Attributes:
+        stride: FPN level the depth net reads (8, or 16 for the larger setting).
+        depth_range_m: (min, max, step) of the depth bins (1-60 m in 0.5 m: 118 bins).
+        channels: camera BEV width.
+        mid_channels: width of the depth net's hidden convs.
+        depth_loss_weight: weight of the LiDAR depth loss.
+        pool_chunk: frustum points pooled per chunk (bounds the (points, C) product in memory).
+    """
+
+    stride: Literal[8, 16] = 8
+    depth_range_m: tuple[float, float, float] = (1.0, 60.0, 0.5)
+    channels: int = 80
+    mid_channels: int = 256
+    depth_loss_weight: float = 0.15
+    pool_chunk: int = 1 << 18
+
+    @property
+    def num_bins(self) -> int:
+        """D."""
+        lo, hi, step = self.depth_range_m
+        return int(math.floor((hi - lo) / step + 1e-6))
+
+
+@dataclass(frozen=True)
+class MapEncoderConfig:
+    """Prior-patch voxelisation and SECOND-style sparse encoder.
+
+    Attributes:
+        voxel_m: voxel edge (x, y, z); the prior map is stored at 0.2 m.
+        z_range_m: heights kept.
+        use_descriptor: feed the D-d descriptor (False: the geometry-only variant).
+        descriptor_dim: D of the prior patch.
+        input_channels: width of the per-voxel input MLP output.
+        stage_channels: width of each sparse stage; every stage after the first starts with a stride-2
+            sparse conv, so the BEV stride is 2 ** (len - 1).
+        blocks_per_stage: submanifold residual blocks per stage.
+        channels: map BEV width.
+    """
+
+    voxel_m: tuple[float, float, float] = (0.2, 0.2, 0.2)
+    z_range_m: tuple[float, float] = (-3.0, 5.0)
+    use_descriptor: bool = True
+    descriptor_dim: int = 64
+    input_channels: int = 16
+    stage_channels: tuple[int, ...] = (16, 32, 64)
+    blocks_per_stage: int = 1
+    channels: int = 128
+
+    @property
+    def point_channels(self) -> int:
+        """Per-point features after xyz: confidence, RGB and (optionally) the descriptor."""
+        return 1 + 3 + (self.descriptor_dim if self.use_descriptor else 0)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Camera-map BEV fusion: concat, 3x3 Conv-BN-ReLU, light ResNet stages and an FPN back to full size.
+
+    Attributes:
+        channels: width after the fusing conv.
+        stage_channels: ResNet BEV stages (the first at stride 1, the others at stride 2 each).
+        blocks_per_stage: basic blocks per stage.
+        out_channels: fused BEV width (the heads' embed dims).
+    """
+
+    channels: int = 256
+    stage_channels: tuple[int, ...] = (128, 256, 512)
+    blocks_per_stage: int = 2
+    out_channels: int = 256
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """A SparseDrive-style sparse decoder (shared by the detection and map heads).
+
+    Attributes:
+        embed_dims: instance feature width (must equal the fused BEV and FPN widths).
+        num_heads: attention heads.
+        num_groups: deformable aggregation weight groups.
+        num_layers: decoder layers (each ends with a refinement and a loss).
+        ffn_ratio: FFN hidden width / embed_dims.
+        dropout: attention / FFN dropout.
+        attn_drop: deformable-weight dropout in training (whole sampling points).
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    num_groups: int = 8
+    num_layers: int = 6
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    attn_drop: float = 0.15
+
+
+@dataclass(frozen=True)
+class DetectionHeadConfig:
+    """Box head (Sparse4D/SparseDrive).
+
+    Attributes:
+        decoder: decoder settings.
+        num_anchors: box anchors (k-means of training box centres).
+        num_temporal: instances carried to the next frame by the instance bank (0: none).
+        confidence_decay: decay of a carried instance's confidence per frame.
+        max_time_interval_s: older memory is dropped.
+        num_classes: detection classes (26 AV2 categories).
+        num_learnable_points: learnable key points per box (plus 7 fixed).
+        fixed_point_scale: fixed key points at +-scale x size along each axis.
+        range_m: detection radius (targets beyond it are ignored).
+        num_output: boxes kept by top-k decoding.
+        cls_weight, box_weight: loss weights (focal, L1).
+        match_cls_weight, match_box_weight: Hungarian cost weights.
+        cls_threshold_to_reg: matched predictions regress only above this max class probability.
+    """
+
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    num_anchors: int = 900
+    num_temporal: int = 600
+    confidence_decay: float = 0.6
+    max_time_interval_s: float = 2.0
+    num_classes: int = 26
+    num_learnable_points: int = 6
+    fixed_point_scale: float = 0.45
+    range_m: float = 50.0
+    num_output: int = 300
+    cls_weight: float = 2.0
+    box_weight: float = 0.25
+    match_cls_weight: float = 2.0
+    match_box_weight: float = 0.25
+    cls_threshold_to_reg: float = 0.05
+
+
+@dataclass(frozen=True)
+class MapHeadConfig:
+    """Polyline head.
+
+    Attributes:
+        decoder: decoder settings.
+        num_anchors: polyline anchors.
+        num_points: points per polyline.
+        num_classes: divider / boundary / ped_crossing (`MAP_CLASSES` order).
+        roi_m: (x half-range, y half-range) of the mapping region (x +-30 m, y +-15 m).
+        num_learnable_points: learnable offsets per polyline point.
+        fixed_heights_m: heights (above `ground_height_m`) sampled in the images.
+        ground_height_m: ground height in the ego frame (AV2's ego origin is near the ground).
+        num_output: polylines kept by top-k decoding.
+        cls_weight, line_weight, line_beta: loss weights (focal, smooth L1 on roi-normalised points).
+    """
+
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    num_anchors: int = 100
+    num_points: int = 20
+    num_classes: int = 3
+    roi_m: tuple[float, float] = (30.0, 15.0)
+    num_learnable_points: int = 3
+    fixed_heights_m: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0)
+    ground_height_m: float = 0.0
+    num_output: int = 100
+    cls_weight: float = 1.0
+    line_weight: float = 10.0
+    line_beta: float = 0.01
+
+
+@dataclass(frozen=True)
+class GridMaskConfig:
+    """Image and prior-point grid masking in training (DualViewMapDet's GridMask / GridMaskPcl).
+
+    Attributes:
+        prob: probability of masking a batch.
+        ratio: fraction of each image period that is masked.
+        point_period_m: (min, max) period of the point stripes.
+    """
+
+    prob: float = 0.7
+    ratio: float = 0.5
+    point_period_m: tuple[float, float] = (1.0, 20.0)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The whole model.
+
+    Attributes:
+        name: preset name (recorded in checkpoints).
+        num_cameras: cameras per sample.
+        image_hw: network input size.
+        image_mean, image_std: RGB normalisation (0-255 scale).
+        grid: the BEV grid.
+        backbone, fpn, lss: camera branch.
+        map_encoder: prior branch, or None for the camera-only model.
+        fusion: BEV fusion.
+        detection, mapping: heads.
+        grid_mask: training-time masking.
+    """
+
+    name: str = "paper"
+    num_cameras: int = 7
+    image_hw: tuple[int, int] = (480, 704)
+    image_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
+    image_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
+    grid: BevGridConfig = field(default_factory=BevGridConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    fpn: FPNConfig = field(default_factory=FPNConfig)
+    lss: LSSConfig = field(default_factory=LSSConfig)
+    map_encoder: MapEncoderConfig | None = field(default_factory=MapEncoderConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    detection: DetectionHeadConfig = field(default_factory=DetectionHeadConfig)
+    mapping: MapHeadConfig = field(default_factory=MapHeadConfig)
+    grid_mask: GridMaskConfig = field(default_factory=GridMaskConfig)
+
+    def __post_init__(self) -> None:
+        dims = {self.fpn.channels, self.fusion.out_channels, self.detection.decoder.embed_dims,
+                self.mapping.decoder.embed_dims}
+        if len(dims) != 1:
+            raise InvalidArgument("config", f"FPN, fused BEV and decoder widths must agree, got {sorted(dims)}")
+        if self.map_encoder is not None:
+            stride = 2 ** (len(self.map_encoder.stage_channels) - 1)
+            span = self.grid.x_range_m[1] - self.grid.x_range_m[0]
+            cells = round(span / self.map_encoder.voxel_m[0])
+            if cells != self.grid.size * stride:
+                raise InvalidArgument(
+                    "map_encoder", f"{cells} voxels / stride {stride} do not give the {self.grid.size} BEV grid"
+                )
+        h, w = self.image_hw
+        if h % 32 or w % 32:
+            raise InvalidArgument("image_hw", f"{self.image_hw} must be multiples of 32")
+
+
+def paper(stride: Literal[8, 16] = 8) -> ModelConfig:
+    """The paper's configuration: 7 cameras, 480x704, VoVNet-99 (FCOS3D init), prior with descriptors."""
+    name = "paper" if stride == 8 else "paper-16"
+    return ModelConfig(name=name, lss=LSSConfig(stride=stride))
+
+
+def tiny() -> ModelConfig:
+    """CPU-sized configuration with the same code paths (small ResNet, 64x96 images, 32x32 BEV)."""
+    dims = 32
+    decoder = DecoderConfig(embed_dims=dims, num_heads=4, num_groups=4, num_layers=2, ffn_ratio=2,
+                            dropout=0.0, attn_drop=0.0)
+    return ModelConfig(
+        name="tiny",
+        image_hw=(64, 96),
+        grid=BevGridConfig(size=32),
+        backbone=BackboneConfig(
+            arch="resnet", stage_channels=(8, 16, 32, 32), blocks_per_stage=(1, 1, 1, 1), stem_channels=(8, 8, 8)
+        ),
+        fpn=FPNConfig(channels=dims),
+        lss=LSSConfig(stride=8, depth_range_m=(1.0, 60.0, 2.0), channels=16, mid_channels=32),
+        map_encoder=MapEncoderConfig(
+            voxel_m=(0.8, 0.8, 0.8), descriptor_dim=8, input_channels=8, stage_channels=(8, 16, 16), channels=16
+        ),
+        fusion=FusionConfig(channels=32, stage_channels=(32, 32), blocks_per_stage=1, out_channels=dims),
+        detection=DetectionHeadConfig(decoder=decoder, num_anchors=32, num_temporal=8, num_output=16,
+                                      cls_threshold_to_reg=0.0),
+        mapping=MapHeadConfig(decoder=decoder, num_anchors=16, num_points=20, num_learnable_points=1,
+                              fixed_heights_m=(0.0, 1.0), num_output=16),
+    )
+
+
+Variant = Literal["full", "geometry", "no-prior"]
+
+
+def with_variant(config: ModelConfig, variant: Variant) -> ModelConfig:
+    """`config` as the camera-only baseline, the geometry-only prior or the full prior."""
+    if variant == "full":
+        return config
+    if variant == "no-prior":
+        return dataclasses.replace(config, name=f"{config.name}:no-prior", map_encoder=None)
+    if variant == "geometry":
+        if config.map_encoder is None:
+            raise InvalidArgument("variant", "the geometry variant needs a map encoder")
+        encoder = dataclasses.replace(config.map_encoder, use_descriptor=False)
+        return dataclasses.replace(config, name=f"{config.name}:geometry", map_encoder=encoder)
+    raise InvalidArgument("variant", f"unknown variant {variant!r}")
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": paper(8),
+    "paper-16": paper(16),
+    "tiny": tiny(),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    """A preset by name: `paper`, `paper-16`, `tiny`, optionally with `:full`, `:geometry` or `:no-prior`.
+
+    Raises:
+        InvalidArgument: unknown preset or variant.
+    """
+    base, _, variant = name.partition(":")
+    if base not in PRESETS:
+        raise InvalidArgument("config", f"unknown preset {base!r}; known: {', '.join(PRESETS)}")
+    if variant and variant not in ("full", "geometry", "no-prior"):
+        raise InvalidArgument("config", f"unknown variant {variant!r}; known: full, geometry, no-prior")
+    return with_variant(PRESETS[base], variant or "full")  # type: ignore[arg-type]  # checked just above
+
+
+def config_to_dict(config: ModelConfig) -> dict[str, object]:
+    """A JSON-able nested dict of `config` (for checkpoints)."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(data: dict[str, object]) -> ModelConfig:
+    """Inverse of `config_to_dict`.
+
+    Raises:
+        InvalidArgument: unknown or missing fields.
+    """
+    sections: dict[str, type] = {
+        "grid": BevGridConfig, "backbone": BackboneConfig, "fpn": FPNConfig, "lss": LSSConfig,
+        "map_encoder": MapEncoderConfig, "fusion": FusionConfig, "grid_mask": GridMaskConfig,
+    }
+    heads: dict[str, type] = {"detection": DetectionHeadConfig, "mapping": MapHeadConfig}
+
+    def build(cls: type, values: object) -> object:
+        if not isinstance(values, dict):
+            raise InvalidArgument("config", f"{cls.__name__} expects a mapping")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - names
+        if unknown:
+            raise InvalidArgument("config", f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        if "decoder" in kwargs:
+            kwargs["decoder"] = build(DecoderConfig, kwargs["decoder"])
+        return cls(**kwargs)
+
+    top: dict[str, object] = {}
+    for key, value in data.items():
+        if key in sections:
+            top[key] = None if value is None else build(sections[key], value)
+        elif key in heads:
+            top[key] = build(heads[key], value)
+        else:
+            top[key] = tuple(value) if isinstance(value, list) else value
+    out = build(ModelConfig, top)
+    assert isinstance(out, ModelConfig)
+    return out

@@ -1,0 +1,1 @@
+"""Sparse heads: 3D boxes and map polylines (SparseDrive)."""

@@ -1,0 +1,125 @@
+"""Vectorised map head (SparseDrive map branch): polyline anchors refined through BEV-then-PV aggregation.
+
+Notation:
+    B: batch size; Q: polyline anchors; K: points per polyline (20); E: embed dims; C: classes (3).
+"""
+
+# ruff: noqa: N806
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from priormap_perception.model.config import BevGridConfig, MapHeadConfig
+from priormap_perception.model.deform import Cameras
+from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
+from priormap_perception.model.heads.detection import PRIOR_PROB
+
+
+@dataclass(frozen=True, eq=False)
+class MapLayerOutput:
+    """Predictions of one decoder layer.
+
+    Attributes:
+        cls_logits: (B, Q, C) class logits (sigmoid), classes in `MAP_CLASSES` order.
+        points_m: (B, Q, K, 2) polyline vertices in the (augmented) ego frame.
+    """
+
+    cls_logits: Tensor
+    points_m: Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class MapOutput:
+    """All decoder layers.
+
+    Attributes:
+        layers: one output per decoder layer.
+    """
+
+    layers: tuple[MapLayerOutput, ...]
+
+    @property
+    def final(self) -> MapLayerOutput:
+        """The last layer."""
+        return self.layers[-1]
+
+
+class PolylineKeyPoints(nn.Module):
+    """Learnable xy offsets around every polyline vertex; the PV points also span fixed heights."""
+
+    def __init__(self, embed_dims: int, num_points: int, num_learnable: int, heights_m: Sequence[float],
+                 ground_m: float) -> None:
+        super().__init__()
+        self.num_points, self.num_learnable = num_points, num_learnable
+        self.offset_fc = nn.Linear(embed_dims, num_points * num_learnable * 2)
+        nn.init.zeros_(self.offset_fc.weight)
+        nn.init.zeros_(self.offset_fc.bias)
+        self.register_buffer("heights_m", torch.tensor([ground_m + h for h in heights_m]), persistent=False)
+
+    heights_m: Tensor
+
+    def forward(self, points_m: Tensor, feature: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, Q, K, 2), (B, Q, E) -> BEV points (B, Q, K Lp, 3) and PV points (B, Q, K Lp Z, 3)."""
+        B, Q, K, _ = points_m.shape
+        offsets = self.offset_fc(feature).view(B, Q, K, self.num_learnable, 2)  # (B, Q, K, Lp, 2)
+        xy = (points_m[:, :, :, None] + offsets).flatten(2, 3)  # (B, Q, K Lp, 2)
+        zero = xy.new_zeros(*xy.shape[:-1], 1)
+        bev = torch.cat([xy, zero], dim=-1)  # (B, Q, K Lp, 3)
+        z = self.heights_m.view(1, 1, 1, -1, 1).expand(B, Q, xy.shape[2], -1, 1)  # (B, Q, K Lp, Z, 1)
+        pv = torch.cat([xy[:, :, :, None].expand(-1, -1, -1, z.shape[3], -1), z], dim=-1).flatten(2, 3)
+        return bev, pv  # pv: (B, Q, K Lp Z, 3)
+
+
+class MapHead(nn.Module):
+    """Sparse polyline decoder (no temporal memory, plain attention, as SparseDrive's map head)."""
+
+    def __init__(self, config: MapHeadConfig, grid: BevGridConfig, num_levels: int, anchors: Tensor) -> None:
+        super().__init__()
+        self.config = config
+        e = config.decoder.embed_dims
+        if anchors.shape != (config.num_anchors, config.num_points, 2):
+            raise ValueError(f"expected ({config.num_anchors}, {config.num_points}, 2) anchors")
+        self.anchors = nn.Parameter(anchors.clone().float())
+        self.instance_feature = nn.Parameter(torch.empty(config.num_anchors, e))
+        nn.init.xavier_uniform_(self.instance_feature)
+        self.register_buffer("roi_m", torch.tensor(config.roi_m, dtype=torch.float32), persistent=False)
+        self.anchor_encoder = linear_relu_ln(e, 1, 2, in_dims=2 * config.num_points)
+        self.key_points = PolylineKeyPoints(e, config.num_points, config.num_learnable_points,
+                                            config.fixed_heights_m, config.ground_height_m)
+        kl = config.num_points * config.num_learnable_points
+        self.layers = nn.ModuleList(
+            DecoderLayer(config.decoder, grid, kl, kl * len(config.fixed_heights_m), num_levels, temporal=False,
+                         self_attention=True, decoupled=False)
+            for _ in range(config.decoder.num_layers)
+        )
+        self.reg = nn.ModuleList(nn.Sequential(linear_relu_ln(e, 2, 2), nn.Linear(e, 2 * config.num_points))
+                                 for _ in range(config.decoder.num_layers))
+        self.cls = nn.ModuleList(nn.Sequential(linear_relu_ln(e, 1, 2), nn.Linear(e, config.num_classes))
+                                 for _ in range(config.decoder.num_layers))
+        for head in self.cls:
+            bias = head[-1].bias
+            assert bias is not None
+            nn.init.constant_(bias, -float(torch.log(torch.tensor((1 - PRIOR_PROB) / PRIOR_PROB))))
+
+    roi_m: Tensor
+
+    def forward(self, bev: Tensor, pv: Sequence[Tensor], cameras: Cameras) -> MapOutput:
+        """(B, E, S, S) fused BEV and L maps (B, N, E, h, w) -> per-layer polylines."""
+        B = bev.shape[0]
+        points = self.anchors[None].expand(B, -1, -1, -1)  # (B, Q, K, 2)
+        x = self.instance_feature[None].expand(B, -1, -1).to(bev.dtype)  # (B, Q, E)
+        outputs = []
+        for layer, reg, cls in zip(self.layers, self.reg, self.cls, strict=True):
+            embed = self.anchor_encoder((points / self.roi_m).flatten(2))  # (B, Q, E)
+            points_bev, points_pv = self.key_points(points, x)
+            x = layer(x, embed, points_bev, points_pv, bev, pv, cameras, None)
+            delta = reg(x + embed).view(B, -1, self.config.num_points, 2) * self.roi_m  # metres
+            refined = points + delta
+            outputs.append(MapLayerOutput(cls(x), refined))
+            points = refined.detach()
+        return MapOutput(tuple(outputs))
