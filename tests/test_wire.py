@@ -16,9 +16,15 @@ from priormap.v1 import common_pb2, maptile_pb2
 @pytest.mark.parametrize("layer_id", ["", "abc123"])
 def test_frames_are_byte_identical_to_protobuf(offset, size, layer_id):
     payload = np.random.default_rng(size).bytes(size)
-    for outer, cls in ((wire.PATCH_DATA_FIELD, maptile_pb2.PatchChunk), (wire.TILES_DATA_FIELD, maptile_pb2.TilesChunk)):
-        expected = cls(data=common_pb2.ColumnChunk(column="descriptor", byte_offset=offset, data=payload,
-                                                   layer_id=layer_id)).SerializeToString()
+    for outer, cls in (
+        (wire.PATCH_DATA_FIELD, maptile_pb2.PatchChunk),
+        (wire.TILES_DATA_FIELD, maptile_pb2.TilesChunk),
+    ):
+        expected = cls(
+            data=common_pb2.ColumnChunk(
+                column="descriptor", byte_offset=offset, data=payload, layer_id=layer_id
+            )
+        ).SerializeToString()
         assert wire.column_chunk_frame(outer, "descriptor", offset, memoryview(payload), layer_id) == expected
 
 

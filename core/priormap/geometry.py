@@ -156,10 +156,10 @@ class SE3:
 
     def transform_points(self, points: NDArrayF64 | NDArrayF32) -> NDArrayF64:
         """Apply to (N, 3) points; returns float64 (N, 3)."""
-        points = np.asarray(points)
-        if points.ndim != 2 or points.shape[1] != 3:
-            raise InvalidArgument("points", f"expected shape (N, 3), got {points.shape}")
-        out: NDArrayF64 = points.astype(np.float64) @ self.rotation.T + self.translation
+        array = np.asarray(points)
+        if array.ndim != 2 or array.shape[1] != 3:
+            raise InvalidArgument("points", f"expected shape (N, 3), got {array.shape}")
+        out: NDArrayF64 = array.astype(np.float64) @ self.rotation.T + self.translation
         return out
 
 

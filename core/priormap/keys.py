@@ -26,5 +26,5 @@ def parse_tile_event_key(key: str) -> TileKey:
     prefix = TILE_EVENTS + "/"
     if not key.startswith(prefix):
         raise ValueError(f"not a tile event key: {key}")
-    city, tx, ty = key[len(prefix):].split("/")
+    city, tx, ty = key[len(prefix) :].split("/")
     return TileKey(city, int(tx), int(ty))

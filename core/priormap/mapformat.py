@@ -127,7 +127,9 @@ class LayerPoints:
         if n == 0:
             raise InvalidArgument("point_count", "a layer needs at least one point")
         if n > MAX_LAYER_POINTS:
-            raise InvalidArgument("point_count", f"{n} points exceed the limit of {MAX_LAYER_POINTS} per layer")
+            raise InvalidArgument(
+                "point_count", f"{n} points exceed the limit of {MAX_LAYER_POINTS} per layer"
+            )
         for name in ("xyz_city", "confidence", "descriptor"):
             values = getattr(self, name)
             if not np.all(np.isfinite(values)):

@@ -51,7 +51,9 @@ def generate(out_root: Path) -> list[Path]:
     if protoc.main(args) != 0:
         raise SystemExit("protogen: protoc failed")
     init = out_root / STUB_DIR / "__init__.py"
-    init.write_text('"""Generated protobuf/gRPC stubs of proto/priormap/v1 (do not edit; run make stubs)."""\n')
+    init.write_text(
+        '"""Generated protobuf/gRPC stubs of proto/priormap/v1 (do not edit; run make stubs)."""\n'
+    )
     return sorted(p.relative_to(out_root) for p in (out_root / STUB_DIR).iterdir() if p.is_file())
 
 
@@ -60,8 +62,12 @@ def stale_files() -> list[str]:
     with tempfile.TemporaryDirectory() as tmp:
         fresh = generate(Path(tmp))
         committed = {p.name for p in (OUT_ROOT / STUB_DIR).iterdir() if p.is_file()}
-        stale = [str(p) for p in fresh if not filecmp.cmp(Path(tmp) / p, OUT_ROOT / p, shallow=False)
-                 if (OUT_ROOT / p).exists()]
+        stale = [
+            str(p)
+            for p in fresh
+            if not filecmp.cmp(Path(tmp) / p, OUT_ROOT / p, shallow=False)
+            if (OUT_ROOT / p).exists()
+        ]
         stale += [str(p) for p in fresh if not (OUT_ROOT / p).exists()]
         stale += [str(STUB_DIR / n) for n in committed - {p.name for p in fresh}]
     return sorted(set(stale))

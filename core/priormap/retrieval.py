@@ -89,7 +89,9 @@ class PatchQuery:
             raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} m voxels are too small (>= 0.01)")
         unknown = [c for c in self.columns if c not in PATCH_COLUMNS]
         if unknown:
-            raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(PATCH_COLUMNS)}")
+            raise InvalidArgument(
+                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(PATCH_COLUMNS)}"
+            )
         if "xyz_ego" not in self.columns:
             raise InvalidArgument("columns", "xyz_ego is always returned; include it")
         object.__setattr__(self, "columns", tuple(c for c in PATCH_COLUMNS if c in self.columns))
@@ -227,7 +229,9 @@ class _Crop:
     count: int
 
 
-def crop_rows(xyz_city: NDArrayF32, bbox: tuple[float, float, float, float], cx: float, cy: float, r: float) -> _Crop:
+def crop_rows(
+    xyz_city: NDArrayF32, bbox: tuple[float, float, float, float], cx: float, cy: float, r: float
+) -> _Crop:
     """Rows of an x-sorted layer inside the L-infinity square, as a row range and an optional mask."""
     n = int(xyz_city.shape[0])
     x0, y0, x1, y1 = bbox
@@ -283,7 +287,9 @@ class PatchPlan:
     def column_shapes(self) -> dict[str, tuple[type[np.generic], tuple[int, ...]]]:
         """Output column -> (dtype, shape after the row axis)."""
         shapes: dict[str, tuple[type[np.generic], tuple[int, ...]]] = {
-            "xyz_ego": (np.float32, (3,)), "confidence": (np.float16, ()), "rgb": (np.uint8, (3,)),
+            "xyz_ego": (np.float32, (3,)),
+            "confidence": (np.float16, ()),
+            "rgb": (np.uint8, (3,)),
             "descriptor": (np.float16, (self.descriptor_dim,)),
         }
         return {c: shapes[c] for c in self.query.columns}
@@ -317,8 +323,9 @@ def plan_patch(
         if "descriptor" in query.columns and cols["descriptor"].shape[1] != descriptor_dim:
             raise InvalidArgument("descriptor", f"layer {layer.layer_id} has D={cols['descriptor'].shape[1]}")
         crops.append(crop_rows(cols["xyz_city"], layer.bbox, cx, cy, query.range_m))
-    return PatchPlan(query, tuple(sources), tuple(crops), descriptor_dim, tuple(excluded_traversal_ids),
-                     tiles_considered)
+    return PatchPlan(
+        query, tuple(sources), tuple(crops), descriptor_dim, tuple(excluded_traversal_ids), tiles_considered
+    )
 
 
 def assemble_patch(
@@ -344,8 +351,12 @@ def assemble_patch(
     plan = plan_patch(sources, query, descriptor_dim, excluded_traversal_ids, tiles_considered)
     total = plan.point_count
     wanted = ("xyz_city", *[c for c in query.columns if c != "xyz_ego"])
-    widths = {"xyz_city": (np.float32, (3,)), "confidence": (np.float16, ()), "rgb": (np.uint8, (3,)),
-              "descriptor": (np.float16, (descriptor_dim,))}
+    widths = {
+        "xyz_city": (np.float32, (3,)),
+        "confidence": (np.float16, ()),
+        "rgb": (np.uint8, (3,)),
+        "descriptor": (np.float16, (descriptor_dim,)),
+    }
     out: dict[str, NDArrayAny] = {}
     for name in wanted:
         dtype, tail = widths[name]
@@ -396,7 +407,9 @@ def voxel_keys(xyz: NDArrayF32, voxel_m: float) -> NDArrayAny:
     return np.floor(xyz.astype(np.float64) / voxel_m).astype(np.int64)
 
 
-def merge_voxels(xyz_city: NDArrayF32, columns: Mapping[str, NDArrayAny], voxel_m: float) -> dict[str, NDArrayAny]:
+def merge_voxels(
+    xyz_city: NDArrayF32, columns: Mapping[str, NDArrayAny], voxel_m: float
+) -> dict[str, NDArrayAny]:
     """Average every column over the points of each voxel of edge `voxel_m` (city-frame grid).
 
     Means are accumulated in float64; rgb is rounded to the nearest integer (ties to even), the
@@ -425,7 +438,7 @@ def merge_voxels(xyz_city: NDArrayF32, columns: Mapping[str, NDArrayAny], voxel_
     def mean(values: NDArrayAny) -> NDArrayAny:
         v = values[order].astype(np.float64)
         sums = np.add.reduceat(v, starts, axis=0)
-        return sums / (counts if v.ndim == 1 else counts[:, None])  # type: ignore[no-any-return]
+        return sums / (counts if v.ndim == 1 else counts[:, None])
 
     out: dict[str, NDArrayAny] = {"xyz_city": mean(xyz_city).astype(np.float32)}
     for name, values in columns.items():

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalManifest, TraversalMeta
-from priormap.retrieval import Patch, PatchLayer, PatchPlan, PatchQuery
+from priormap.retrieval import LayerPolicy, Patch, PatchLayer, PatchPlan, PatchQuery
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, maptile_pb2
 
@@ -40,9 +40,13 @@ def se3_to_proto(pose: SE3) -> common_pb2.SE3:
 def se3_from_proto(message: common_pb2.SE3, field: str) -> SE3:
     """Validated pose; errors name `field`."""
     if len(message.rotation_row_major) != 9:
-        raise InvalidArgument(f"{field}.rotation_row_major", f"expected 9 values, got {len(message.rotation_row_major)}")
+        raise InvalidArgument(
+            f"{field}.rotation_row_major", f"expected 9 values, got {len(message.rotation_row_major)}"
+        )
     if len(message.translation_m) != 3:
-        raise InvalidArgument(f"{field}.translation_m", f"expected 3 values, got {len(message.translation_m)}")
+        raise InvalidArgument(
+            f"{field}.translation_m", f"expected 3 values, got {len(message.translation_m)}"
+        )
     rotation = np.array(message.rotation_row_major, dtype=np.float64).reshape(3, 3)
     return SE3(rotation, np.array(message.translation_m, dtype=np.float64), field)
 
@@ -117,8 +121,9 @@ def layer_info_to_proto(layer: LayerRecord) -> maptile_pb2.LayerInfo:
     )
 
 
-def layer_info_from_proto(message: maptile_pb2.LayerInfo, bbox: tuple[float, float, float, float],
-                          descriptor_dim: int) -> LayerRecord:
+def layer_info_from_proto(
+    message: maptile_pb2.LayerInfo, bbox: tuple[float, float, float, float], descriptor_dim: int
+) -> LayerRecord:
     """Layer record on the client side (bbox recomputed from the received points)."""
     return LayerRecord(
         layer_id=message.layer_id,
@@ -165,9 +170,11 @@ def query_from_proto(
         range_m=float(message.range_m),
         query_time_ns=int(message.query_time_ns),
         current_log_id=message.current_log_id,
-        exclude_window_s=float(message.exclude_window_s) if message.HasField("exclude_window_s") else default_window_s,
+        exclude_window_s=float(message.exclude_window_s)
+        if message.HasField("exclude_window_s")
+        else default_window_s,
         exclude_traversal_ids=frozenset(message.exclude_traversal_ids),
-        layer_policy=_POLICY_FROM_PROTO[message.layer_policy],
+        layer_policy=cast(LayerPolicy, _POLICY_FROM_PROTO[message.layer_policy]),
         k=int(message.k),
         merge_voxel_m=float(message.merge_voxel_m),
         columns=tuple(message.columns) if message.columns else ("xyz_ego", "confidence", "rgb", "descriptor"),
@@ -188,7 +195,7 @@ def _le_bytes_view(array: NDArrayAny) -> memoryview:
     """A byte view of the array in little-endian C order (copies only if it must)."""
     if array.dtype.byteorder == ">":
         array = array.astype(array.dtype.newbyteorder("<"))
-    return memoryview(np.ascontiguousarray(array)).cast("B")
+    return np.ascontiguousarray(array).data.cast("B")
 
 
 def iter_column_chunks(
@@ -198,8 +205,12 @@ def iter_column_chunks(
     for name, array in columns.items():
         view = _le_bytes_view(array)
         for offset in range(0, len(view), chunk_bytes):
-            yield common_pb2.ColumnChunk(column=name, byte_offset=offset,
-                                         data=bytes(view[offset : offset + chunk_bytes]), layer_id=layer_id)
+            yield common_pb2.ColumnChunk(
+                column=name,
+                byte_offset=offset,
+                data=bytes(view[offset : offset + chunk_bytes]),
+                layer_id=layer_id,
+            )
 
 
 class ColumnAssembler:
@@ -234,10 +245,15 @@ class ColumnAssembler:
         flat = array.reshape(-1).view(np.uint8)
         end = chunk.byte_offset + len(chunk.data)
         if end > flat.size:
-            raise InvalidArgument("data", f"{chunk.column} overflows its declared {flat.size} bytes in {self.what}")
+            raise InvalidArgument(
+                "data", f"{chunk.column} overflows its declared {flat.size} bytes in {self.what}"
+            )
         if chunk.byte_offset < self._end[chunk.column]:
-            raise InvalidArgument("data.byte_offset", f"{chunk.column} chunk at {chunk.byte_offset} overlaps "
-                                  f"bytes already received (up to {self._end[chunk.column]})")
+            raise InvalidArgument(
+                "data.byte_offset",
+                f"{chunk.column} chunk at {chunk.byte_offset} overlaps "
+                f"bytes already received (up to {self._end[chunk.column]})",
+            )
         flat[chunk.byte_offset : end] = np.frombuffer(chunk.data, dtype=np.uint8)
         self._filled[chunk.column] += len(chunk.data)
         self._end[chunk.column] = end
@@ -246,8 +262,10 @@ class ColumnAssembler:
         """The arrays; raises FailedPrecondition if any byte is missing."""
         for name, array in self.arrays.items():
             if self._filled[name] != array.nbytes:
-                raise FailedPrecondition("data", f"{self.what}: column {name} incomplete "
-                                         f"({self._filled[name]}/{array.nbytes} bytes)")
+                raise FailedPrecondition(
+                    "data",
+                    f"{self.what}: column {name} incomplete ({self._filled[name]}/{array.nbytes} bytes)",
+                )
         return self.arrays
 
 
@@ -266,8 +284,9 @@ def _varint(value: int) -> bytes:
             return bytes(out)
 
 
-def column_chunk_frame(outer_field: int, column: str, byte_offset: int, payload: memoryview,
-                       layer_id: str = "") -> bytes:
+def column_chunk_frame(
+    outer_field: int, column: str, byte_offset: int, payload: memoryview, layer_id: str = ""
+) -> bytes:
     """A serialized `PatchChunk`/`TilesChunk` whose `data` (field `outer_field`) is a ColumnChunk.
 
     Produces exactly the bytes protobuf's SerializeToString would (fields in number order, defaults
@@ -287,14 +306,21 @@ def column_chunk_frame(outer_field: int, column: str, byte_offset: int, payload:
     return b"".join((bytes([outer_field << 3 | 2]) + _varint(inner) + head + data_head, payload, tail))
 
 
-def iter_column_frames(outer_field: int, columns: Mapping[str, NDArrayAny], base_offsets: Mapping[str, int],
-                       layer_id: str = "", chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+def iter_column_frames(
+    outer_field: int,
+    columns: Mapping[str, NDArrayAny],
+    base_offsets: Mapping[str, int],
+    layer_id: str = "",
+    chunk_bytes: int = CHUNK_BYTES,
+) -> Iterator[bytes]:
     """Encoded ColumnChunk frames of every column, starting at `base_offsets[column]` bytes."""
     for name, array in columns.items():
         view = _le_bytes_view(array)
         base = base_offsets.get(name, 0)
         for offset in range(0, len(view), chunk_bytes):
-            yield column_chunk_frame(outer_field, name, base + offset, view[offset : offset + chunk_bytes], layer_id)
+            yield column_chunk_frame(
+                outer_field, name, base + offset, view[offset : offset + chunk_bytes], layer_id
+            )
 
 
 PATCH_DATA_FIELD = maptile_pb2.PatchChunk.DESCRIPTOR.fields_by_name["data"].number
@@ -304,8 +330,14 @@ TILES_DATA_FIELD = maptile_pb2.TilesChunk.DESCRIPTOR.fields_by_name["data"].numb
 # ----------------------------------------------------------------------- patches
 
 
-def _patch_header(point_count: int, columns: Sequence[common_pb2.ColumnSpec], layers: Sequence[PatchLayer],
-                  merged: bool, excluded: Sequence[str], tiles_considered: int) -> maptile_pb2.PatchHeader:
+def _patch_header(
+    point_count: int,
+    columns: Sequence[common_pb2.ColumnSpec],
+    layers: Sequence[PatchLayer],
+    merged: bool,
+    excluded: Sequence[str],
+    tiles_considered: int,
+) -> maptile_pb2.PatchHeader:
     return maptile_pb2.PatchHeader(
         point_count=point_count,
         columns=list(columns),
@@ -338,8 +370,9 @@ def plan_frames(plan: PatchPlan, chunk_bytes: int = CHUNK_BYTES) -> Iterator[byt
         width = int(math.prod(tail)) if tail else 1
         specs.append(common_pb2.ColumnSpec(name=name, dtype=np.dtype(dtype).name, width=width))
         row_bytes[name] = width * np.dtype(dtype).itemsize
-    header = _patch_header(plan.point_count, specs, plan.layers(), False, plan.excluded_traversal_ids,
-                           plan.tiles_considered)
+    header = _patch_header(
+        plan.point_count, specs, plan.layers(), False, plan.excluded_traversal_ids, plan.tiles_considered
+    )
     yield maptile_pb2.PatchChunk(header=header).SerializeToString()
     for placed, cols in plan.iter_layers():
         offsets = {name: placed.row_offset * row_bytes[name] for name in cols}
@@ -348,8 +381,14 @@ def plan_frames(plan: PatchPlan, chunk_bytes: int = CHUNK_BYTES) -> Iterator[byt
 
 def patch_frames(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
     """An assembled patch (e.g. merged) as encoded PatchChunk frames."""
-    header = _patch_header(patch.point_count, [column_spec(n, a) for n, a in patch.columns.items()], patch.layers,
-                           patch.merged, patch.excluded_traversal_ids, patch.tiles_considered)
+    header = _patch_header(
+        patch.point_count,
+        [column_spec(n, a) for n, a in patch.columns.items()],
+        patch.layers,
+        patch.merged,
+        patch.excluded_traversal_ids,
+        patch.tiles_considered,
+    )
     yield maptile_pb2.PatchChunk(header=header).SerializeToString()
     yield from iter_column_frames(PATCH_DATA_FIELD, patch.columns, {}, chunk_bytes=chunk_bytes)
 
@@ -394,14 +433,25 @@ def patch_from_chunks(chunks: Iterable[maptile_pb2.PatchChunk]) -> Patch:
     columns = assembler.finish()
     layers = tuple(
         PatchLayer(
-            LayerRecord(pl.layer_id, pl.traversal_id, pl.log_id, tile_from_proto(pl.tile), int(pl.point_count),
-                        0, 0, (0.0, 0.0, 0.0, 0.0), 0),
+            LayerRecord(
+                pl.layer_id,
+                pl.traversal_id,
+                pl.log_id,
+                tile_from_proto(pl.tile),
+                int(pl.point_count),
+                0,
+                0,
+                (0.0, 0.0, 0.0, 0.0),
+                0,
+            ),
             int(pl.row_offset),
             int(pl.point_count),
         )
         for pl in header.layers
     )
-    return Patch(columns, layers, header.merged, tuple(header.excluded_traversal_ids), int(header.tiles_considered))
+    return Patch(
+        columns, layers, header.merged, tuple(header.excluded_traversal_ids), int(header.tiles_considered)
+    )
 
 
 def patch_to_blob(patch: Patch) -> bytes:
@@ -467,8 +517,10 @@ def layers_from_tile_stream(
 ) -> dict[str, dict[str, NDArrayAny]]:
     """Reassemble the per-layer columns of a tiles stream."""
     infos = tile_records_from_header(header)
-    assemblers = {lid: ColumnAssembler(header.columns, int(info.point_count), f"layer {lid}")
-                  for lid, info in infos.items()}
+    assemblers = {
+        lid: ColumnAssembler(header.columns, int(info.point_count), f"layer {lid}")
+        for lid, info in infos.items()
+    }
     for chunk in chunks:
         assembler = assemblers.get(chunk.layer_id)
         if assembler is None:

@@ -12,7 +12,9 @@ from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore
 
 
-def ingest(service: MapTileService, meta: TraversalMeta, layers: dict[TileKey, LayerPoints]) -> TraversalManifest:
+def ingest(
+    service: MapTileService, meta: TraversalMeta, layers: dict[TileKey, LayerPoints]
+) -> TraversalManifest:
     """Write and commit one traversal in-process."""
     session = service.begin_traversal(meta)
     ids = [service.put_layer(session, tile, points).layer_id for tile, points in layers.items()]

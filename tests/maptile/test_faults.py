@@ -7,7 +7,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from priormap.geometry import SE3
 from priormap.retrieval import PatchQuery
@@ -63,18 +62,20 @@ def test_sigkill_mid_write_keeps_commits_and_hides_the_partial_traversal(tmp_pat
     finally:
         stop_process(mp.proc)
 
-    with maptile_process(store, tmp_path / "restart", zenoh=False) as mp2:
-        with MapTileClient(mp2.grpc_target) as client:
-            catalog = client.list_traversals()
-            assert [(t.meta.traversal_id, t.version) for t in catalog] == [(meta_a.traversal_id, info_a.version)]
-            after = client.get_patch(QUERY)
-            for name in before.columns:
-                assert np.array_equal(before.columns[name], after.columns[name])
-            # The retry succeeds and both are visible.
-            client.ingest_traversal(meta_b, layers_b)
-            assert {t.meta.traversal_id for t in client.list_traversals()} == {"trav-0000", "trav-0001"}
-            both = client.get_patch(QUERY)
-            assert {pl.layer.traversal_id for pl in both.layers} == {"trav-0000", "trav-0001"}
+    with (
+        maptile_process(store, tmp_path / "restart", zenoh=False) as mp2,
+        MapTileClient(mp2.grpc_target) as client,
+    ):
+        catalog = client.list_traversals()
+        assert [(t.meta.traversal_id, t.version) for t in catalog] == [(meta_a.traversal_id, info_a.version)]
+        after = client.get_patch(QUERY)
+        for name in before.columns:
+            assert np.array_equal(before.columns[name], after.columns[name])
+        # The retry succeeds and both are visible.
+        client.ingest_traversal(meta_b, layers_b)
+        assert {t.meta.traversal_id for t in client.list_traversals()} == {"trav-0000", "trav-0001"}
+        both = client.get_patch(QUERY)
+        assert {pl.layer.traversal_id for pl in both.layers} == {"trav-0000", "trav-0001"}
     # Garbage collection removes the killed writer's layers and nothing else.
     service = MapTileService(MapStore(str(store), create=False))
     try:
@@ -94,8 +95,10 @@ def info_a_layer_ids(store_path):
 def test_two_writer_processes_over_the_same_tiles(tmp_path):
     store = tmp_path / "map.zarr"
     MapStore(str(store))  # create it once, so both processes open the same root
-    with maptile_process(store, tmp_path / "w1", zenoh=False) as w1, \
-            maptile_process(store, tmp_path / "w2", zenoh=False) as w2:
+    with (
+        maptile_process(store, tmp_path / "w1", zenoh=False) as w1,
+        maptile_process(store, tmp_path / "w2", zenoh=False) as w2,
+    ):
         results: dict[str, object] = {}
 
         def ingest(target, first):
@@ -108,8 +111,10 @@ def test_two_writer_processes_over_the_same_tiles(tmp_path):
             except Exception as exc:
                 results[target] = exc
 
-        threads = [threading.Thread(target=ingest, args=(w1.grpc_target, 0)),
-                   threading.Thread(target=ingest, args=(w2.grpc_target, 10))]
+        threads = [
+            threading.Thread(target=ingest, args=(w1.grpc_target, 0)),
+            threading.Thread(target=ingest, args=(w2.grpc_target, 10)),
+        ]
         for t in threads:
             t.start()
         for t in threads:

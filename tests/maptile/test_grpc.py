@@ -3,18 +3,17 @@ reflection, streaming, deadlines, tokens, message limits and errors that leave t
 
 from __future__ import annotations
 
+import grpc
 import numpy as np
 import pytest
-import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
+from priormap import wire
+from priormap.errors import FailedPrecondition, NotFound, PermissionDenied
 from priormap.geometry import SE3
-from priormap.mapformat import LayerPoints, TileKey
 from priormap.retrieval import PatchQuery
 from priormap.v1 import common_pb2, maptile_pb2, maptile_pb2_grpc
-from priormap import wire
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
 from tests.support.procs import maptile_process
@@ -25,9 +24,15 @@ TOKEN = "s3cret-write"
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("grpc")
-    with maptile_process(root / "map.zarr", root, env={"PRIORMAP_MAPTILE_WRITE_TOKEN": TOKEN,
-                                                       "PRIORMAP_MAPTILE_MAX_MESSAGE_BYTES": str(8 << 20),
-                                                       "PRIORMAP_MAPTILE_CHUNK_BYTES": str(1 << 20)}) as mp:
+    with maptile_process(
+        root / "map.zarr",
+        root,
+        env={
+            "PRIORMAP_MAPTILE_WRITE_TOKEN": TOKEN,
+            "PRIORMAP_MAPTILE_MAX_MESSAGE_BYTES": str(8 << 20),
+            "PRIORMAP_MAPTILE_CHUNK_BYTES": str(1 << 20),
+        },
+    ) as mp:
         with MapTileClient(mp.grpc_target, token=TOKEN) as client:
             for i in range(3):
                 meta, layers = synthetic_traversal(i, city="PIT", points_per_tile=3000, descriptor_dim=64)
@@ -57,8 +62,9 @@ def test_health_and_reflection_list_the_service(server):
         reply = health.Check(health_pb2.HealthCheckRequest(service="priormap.v1.MapTileService"), timeout=5)
         assert reply.status == health_pb2.HealthCheckResponse.SERVING
         stub = reflection_pb2_grpc.ServerReflectionStub(channel)
-        responses = stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]),
-                                              timeout=5)
+        responses = stub.ServerReflectionInfo(
+            iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5
+        )
         names = {s.name for r in responses for s in r.list_services_response.service}
         assert "priormap.v1.MapTileService" in names
         assert "grpc.health.v1.Health" in names
@@ -108,9 +114,8 @@ def test_writes_require_the_token(server):
             anonymous.delete_traversal("trav-0000")
         # reads need no token unless configured
         assert len(anonymous.list_traversals()) == 3
-    with MapTileClient(server.grpc_target, token="wrong") as wrong:
-        with pytest.raises(PermissionDenied):
-            wrong.ingest_traversal(meta, layers)
+    with MapTileClient(server.grpc_target, token="wrong") as wrong, pytest.raises(PermissionDenied):
+        wrong.ingest_traversal(meta, layers)
     with MapTileClient(server.grpc_target, token=TOKEN) as good:
         assert _catalog_state(good) == before
 
@@ -130,8 +135,12 @@ def _bad_points(n=10, **replace):
 def _raw_put(channel, session, cols, point_count=None, tile=(0, 0)):
     stub = maptile_pb2_grpc.MapTileServiceStub(channel)
     n = point_count if point_count is not None else len(cols["xyz_city"])
-    header = maptile_pb2.LayerHeader(session_id=session, tile=common_pb2.TileKey(city="PIT", tx=tile[0], ty=tile[1]),
-                                     point_count=n, columns=[wire.column_spec(k, v) for k, v in cols.items()])
+    header = maptile_pb2.LayerHeader(
+        session_id=session,
+        tile=common_pb2.TileKey(city="PIT", tx=tile[0], ty=tile[1]),
+        point_count=n,
+        columns=[wire.column_spec(k, v) for k, v in cols.items()],
+    )
     chunks = [maptile_pb2.PutLayerChunk(header=header)]
     chunks += [maptile_pb2.PutLayerChunk(data=c) for c in wire.iter_column_chunks(cols)]
     return stub.PutLayer(iter(chunks), timeout=10, metadata=(("authorization", f"Bearer {TOKEN}"),))
@@ -154,9 +163,8 @@ def test_bad_layers_are_rejected_and_change_nothing(server, client, cols, count,
     before = _catalog_state(client)
     meta, _ = synthetic_traversal(42, city="PIT")
     session = client.begin_traversal(meta)
-    with grpc.insecure_channel(server.grpc_target) as channel:
-        with pytest.raises(grpc.RpcError) as err:
-            _raw_put(channel, session, cols, count)
+    with grpc.insecure_channel(server.grpc_target) as channel, pytest.raises(grpc.RpcError) as err:
+        _raw_put(channel, session, cols, count)
     assert err.value.code() in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.FAILED_PRECONDITION)
     assert err.value.details().startswith(field), err.value.details()
     # Nothing committed; committing the empty session fails; the catalog is unchanged.
@@ -173,13 +181,22 @@ def test_oversized_message_is_refused(server, client):
     n = 20000
     cols = _bad_points(n)
     cols["xyz_city"] = (np.random.default_rng(1).random((n, 3)) * 10).astype(np.float32)
-    stub_chunks = [maptile_pb2.PutLayerChunk(header=maptile_pb2.LayerHeader(
-        session_id=session, tile=common_pb2.TileKey(city="PIT", tx=0, ty=0), point_count=n,
-        columns=[wire.column_spec(k, v) for k, v in cols.items()]))]
+    stub_chunks = [
+        maptile_pb2.PutLayerChunk(
+            header=maptile_pb2.LayerHeader(
+                session_id=session,
+                tile=common_pb2.TileKey(city="PIT", tx=0, ty=0),
+                point_count=n,
+                columns=[wire.column_spec(k, v) for k, v in cols.items()],
+            )
+        )
+    ]
     # One 20 MB chunk: beyond the 8 MiB limit.
     big = np.concatenate([cols["descriptor"]] * 8).view(np.uint8).tobytes()
     stub_chunks.append(maptile_pb2.PutLayerChunk(data=common_pb2.ColumnChunk(column="descriptor", data=big)))
-    with grpc.insecure_channel(server.grpc_target, options=[("grpc.max_send_message_length", 64 << 20)]) as ch:
+    with grpc.insecure_channel(
+        server.grpc_target, options=[("grpc.max_send_message_length", 64 << 20)]
+    ) as ch:
         stub = maptile_pb2_grpc.MapTileServiceStub(ch)
         with pytest.raises(grpc.RpcError) as err:
             stub.PutLayer(iter(stub_chunks), timeout=10, metadata=(("authorization", f"Bearer {TOKEN}"),))
@@ -202,8 +219,14 @@ def test_bad_requests_name_the_field(server, client):
         assert err.value.details().startswith("city_T_ego.rotation")
         for r in (-5.0, 0.0, 1e9, float("nan")):
             with pytest.raises(grpc.RpcError) as err:
-                list(stub.GetPatch(maptile_pb2.PatchRequest(city="PIT", city_T_ego=wire.se3_to_proto(SE3.identity()),
-                                                            range_m=r), timeout=5))
+                list(
+                    stub.GetPatch(
+                        maptile_pb2.PatchRequest(
+                            city="PIT", city_T_ego=wire.se3_to_proto(SE3.identity()), range_m=r
+                        ),
+                        timeout=5,
+                    )
+                )
             assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
             assert err.value.details().startswith("range_m")
     with pytest.raises(NotFound) as nf:

@@ -59,15 +59,28 @@ def test_health_metrics_catalog_coverage(http):
 def test_patch_download_matches_grpc(server, http):
     yaw = 0.3
     qw, qz = np.cos(yaw / 2), np.sin(yaw / 2)
-    response = http.get("/v1/patch", params={"city": "PIT", "tx_m": 10.0, "ty_m": 5.0, "range_m": 40.0,
-                                              "qw": qw, "qz": qz, "exclude": ["trav-0001"]})
+    response = http.get(
+        "/v1/patch",
+        params={
+            "city": "PIT",
+            "tx_m": 10.0,
+            "ty_m": 5.0,
+            "range_m": 40.0,
+            "qw": qw,
+            "qz": qz,
+            "exclude": ["trav-0001"],
+        },
+    )
     assert response.status_code == 200
     assert response.headers["content-type"] == "application/x-npz"
     data = np.load(io.BytesIO(response.content))
     pose = SE3.from_quaternion(qw, 0, 0, qz, np.array([10.0, 5.0, 0.0]))
     with MapTileClient(server.grpc_target) as client:
-        expected = client.get_patch(PatchQuery(city="PIT", city_T_ego=pose, range_m=40.0,
-                                               exclude_traversal_ids=frozenset({"trav-0001"})))
+        expected = client.get_patch(
+            PatchQuery(
+                city="PIT", city_T_ego=pose, range_m=40.0, exclude_traversal_ids=frozenset({"trav-0001"})
+            )
+        )
     assert int(response.headers["X-Priormap-Point-Count"]) == expected.point_count > 0
     for name in ("xyz_ego", "confidence", "rgb", "descriptor"):
         assert np.array_equal(data[name], expected.columns[name])
@@ -92,9 +105,14 @@ def test_bad_patch_requests_get_json_errors(http, params, status, field):
 
 def test_delete_needs_the_token(http):
     assert http.delete("/v1/traversals/trav-0000").status_code == 401
-    assert http.delete("/v1/traversals/trav-0000", headers={"Authorization": "Bearer nope"}).status_code == 401
+    assert (
+        http.delete("/v1/traversals/trav-0000", headers={"Authorization": "Bearer nope"}).status_code == 401
+    )
     assert http.get("/healthz").json()["traversals"] == 2
-    assert http.delete("/v1/traversals/none-such", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 404
+    assert (
+        http.delete("/v1/traversals/none-such", headers={"Authorization": f"Bearer {TOKEN}"}).status_code
+        == 404
+    )
 
 
 def _session(server):
@@ -131,8 +149,11 @@ def test_zenoh_queryable_answers_patch_queries(server):
     query = PatchQuery(city="PIT", city_T_ego=pose, range_m=30.0, current_log_id="log-0000")
     with _session(server) as session:
         time.sleep(0.3)
-        replies = list(session.get(keys.PATCH_QUERYABLE, payload=wire.query_to_proto(query).SerializeToString(),
-                                   timeout=10.0))
+        replies = list(
+            session.get(
+                keys.PATCH_QUERYABLE, payload=wire.query_to_proto(query).SerializeToString(), timeout=10.0
+            )
+        )
         bad = wire.query_to_proto(PatchQuery(city="PIT", city_T_ego=pose, range_m=1.0))
         bad.range_m = -1
         errors = list(session.get(keys.PATCH_QUERYABLE, payload=bad.SerializeToString(), timeout=10.0))

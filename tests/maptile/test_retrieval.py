@@ -25,8 +25,13 @@ def _with_border_points(tile: TileKey, points: LayerPoints, rng: np.random.Gener
     """Add points exactly on the tile's lower borders and on round coordinates a query can hit."""
     x0, y0, _, _ = tile.bounds_m
     extra = np.array(
-        [[x0, y0, 0.0], [x0, y0 + 25.0, 1.0], [x0 + 25.0, y0, 2.0], [x0 + 10.0, y0 + 10.0, 0.5],
-         [x0 + 49.75, y0 + 49.75, 0.0]],
+        [
+            [x0, y0, 0.0],
+            [x0, y0 + 25.0, 1.0],
+            [x0 + 25.0, y0, 2.0],
+            [x0 + 10.0, y0 + 10.0, 0.5],
+            [x0 + 49.75, y0 + 49.75, 0.0],
+        ],
         dtype=np.float32,
     )
     k = len(extra)
@@ -48,8 +53,10 @@ def world(service: MapTileService) -> dict[str, tuple[TraversalMeta, dict[TileKe
         start = T0 + i * HOUR_NS if i != 5 else T0 + 60 * 10**9  # traversal 5: one minute after 0
         meta = TraversalMeta(f"trav-{i}", f"log-{i % 5}", "PIT", start, start + 20 * 10**9, descriptor_dim=D)
         tiles = [t for t in all_tiles if rng.random() < 0.7]
-        layers = {t: _with_border_points(t, synthetic_tile_layer(t, int(rng.integers(50, 400)), D, rng), rng)
-                  for t in tiles}
+        layers = {
+            t: _with_border_points(t, synthetic_tile_layer(t, int(rng.integers(50, 400)), D, rng), rng)
+            for t in tiles
+        }
         ingest(service, meta, layers)
         traversals[meta.traversal_id] = (meta, layers)
     return traversals
@@ -77,8 +84,11 @@ def reference_patch(traversals, query: PatchQuery) -> dict[str, np.ndarray]:
         by_tile = {}
         for item in per_layer:
             by_tile.setdefault(item[0], []).append(item)
-        per_layer = [it for items in by_tile.values()
-                     for it in sorted(items, key=lambda it: (-it[2], it[1]))[: query.k]]
+        per_layer = [
+            it
+            for items in by_tile.values()
+            for it in sorted(items, key=lambda it: (-it[2], it[1]))[: query.k]
+        ]
     rows = {"xyz_ego": [], "confidence": [], "rgb": [], "descriptor": []}
     for _tile, _tid, _n, pts, mask in per_layer:
         p = pts.xyz_city[mask].astype(np.float64)
@@ -97,8 +107,10 @@ def _sorted_rows(cols: dict[str, np.ndarray]) -> np.ndarray:
     n = len(cols["xyz_ego"])
     if n == 0:
         return np.empty((0,), dtype="V1")
-    parts = [np.ascontiguousarray(cols[c]).reshape(n, -1).view(np.uint8).reshape(n, -1)
-             for c in ("xyz_ego", "confidence", "rgb", "descriptor")]
+    parts = [
+        np.ascontiguousarray(cols[c]).reshape(n, -1).view(np.uint8).reshape(n, -1)
+        for c in ("xyz_ego", "confidence", "rgb", "descriptor")
+    ]
     rows = np.ascontiguousarray(np.concatenate(parts, axis=1))
     return np.sort(rows.view(f"V{rows.shape[1]}").ravel())
 
@@ -167,7 +179,9 @@ def test_exclusion_of_current_log_window_and_list(service, world):
     assert set(during.excluded_traversal_ids) == {"trav-0", "trav-5"}
     assert {pl.layer.traversal_id for pl in during.layers} == set(world) - {"trav-0", "trav-5"}
     # A 10 s window keeps trav-5 (it starts 50 s after the query time).
-    narrow = service.get_patch(service.make_query(**base, query_time_ns=T0 + 10 * 10**9, exclude_window_s=10.0))
+    narrow = service.get_patch(
+        service.make_query(**base, query_time_ns=T0 + 10 * 10**9, exclude_window_s=10.0)
+    )
     assert "trav-5" not in narrow.excluded_traversal_ids
     # Current log: log-0 covers trav-0 and trav-5 (i % 5).
     by_log = service.get_patch(service.make_query(**base, current_log_id="log-0"))
@@ -181,8 +195,9 @@ def test_exclusion_of_current_log_window_and_list(service, world):
 def test_column_selection_reads_only_what_is_asked(service, world):
     pose = SE3.from_yaw(0.0, np.array([10.0, -20.0, 0.0]))
     service.cache.clear()
-    patch = service.get_patch(service.make_query(city="PIT", city_T_ego=pose, range_m=40.0,
-                                                 columns=("xyz_ego", "rgb")))
+    patch = service.get_patch(
+        service.make_query(city="PIT", city_T_ego=pose, range_m=40.0, columns=("xyz_ego", "rgb"))
+    )
     assert set(patch.columns) == {"xyz_ego", "rgb"}
     assert all(key[1] != "descriptor" for key in service.cache._entries)
     full = service.get_patch(service.make_query(city="PIT", city_T_ego=pose, range_m=40.0))
@@ -200,7 +215,9 @@ def test_merge_into_voxels_matches_reference(service, world):
     xyz = np.concatenate([p.xyz_city for p in pts])
     conf = np.concatenate([p.confidence for p in pts]).astype(np.float64)
     desc = np.concatenate([p.descriptor for p in pts]).astype(np.float64)
-    inside = (np.abs(xyz[:, 0].astype(np.float64) - 5.0) <= 30.0) & (np.abs(xyz[:, 1].astype(np.float64) - 5.0) <= 30.0)
+    inside = (np.abs(xyz[:, 0].astype(np.float64) - 5.0) <= 30.0) & (
+        np.abs(xyz[:, 1].astype(np.float64) - 5.0) <= 30.0
+    )
     xyz, conf, desc = xyz[inside], conf[inside], desc[inside]
     keys = np.floor(xyz.astype(np.float64) / 0.2).astype(np.int64)
     uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
@@ -210,7 +227,9 @@ def test_merge_into_voxels_matches_reference(service, world):
     order = np.lexsort((uniq[:, 2], uniq[:, 1], uniq[:, 0]))  # the merged rows' order
     conf_ref = (np.bincount(inverse, weights=conf) / counts)[order]
     np.testing.assert_allclose(merged.columns["confidence"].astype(np.float64), conf_ref, atol=1e-3)
-    mean_xyz = np.stack([np.bincount(inverse, weights=xyz[:, i].astype(np.float64)) / counts for i in range(3)], 1)
+    mean_xyz = np.stack(
+        [np.bincount(inverse, weights=xyz[:, i].astype(np.float64)) / counts for i in range(3)], 1
+    )
     np.testing.assert_allclose(pose.transform_points(merged.columns["xyz_ego"]), mean_xyz[order], atol=1e-4)
     desc_ref = np.stack([np.bincount(inverse, weights=desc[:, j]) / counts for j in range(D)], 1)[order]
     np.testing.assert_allclose(merged.columns["descriptor"].astype(np.float64), desc_ref, atol=2e-3)

@@ -30,19 +30,23 @@ def test_service_process_on_s3_commits_serves_deletes_and_restarts(s3, tmp_path)
         "PRIORMAP_MAPTILE_S3_SECRET_KEY": s3.secret_key,
     }
     url = "s3://priormap/maps/service"
-    with maptile_process(url, tmp_path / "a", env=env, zenoh=False) as mp:
-        with MapTileClient(mp.grpc_target) as client:
-            for i in range(3):
-                meta, layers = synthetic_traversal(i, city="PIT", points_per_tile=1500)
-                client.ingest_traversal(meta, layers)
-            client.delete_traversal("trav-0002")
-            before = client.get_patch(QUERY)
-            assert {pl.layer.traversal_id for pl in before.layers} == {"trav-0000", "trav-0001"}
+    with (
+        maptile_process(url, tmp_path / "a", env=env, zenoh=False) as mp,
+        MapTileClient(mp.grpc_target) as client,
+    ):
+        for i in range(3):
+            meta, layers = synthetic_traversal(i, city="PIT", points_per_tile=1500)
+            client.ingest_traversal(meta, layers)
+        client.delete_traversal("trav-0002")
+        before = client.get_patch(QUERY)
+        assert {pl.layer.traversal_id for pl in before.layers} == {"trav-0000", "trav-0001"}
     # A restarted service (a stateless replica) reads the same catalog and points back from S3.
-    with maptile_process(url, tmp_path / "b", env=env, zenoh=False) as mp:
-        with MapTileClient(mp.grpc_target) as client:
-            assert sorted(t.meta.traversal_id for t in client.list_traversals()) == ["trav-0000", "trav-0001"]
-            after = client.get_patch(QUERY)
+    with (
+        maptile_process(url, tmp_path / "b", env=env, zenoh=False) as mp,
+        MapTileClient(mp.grpc_target) as client,
+    ):
+        assert sorted(t.meta.traversal_id for t in client.list_traversals()) == ["trav-0000", "trav-0001"]
+        after = client.get_patch(QUERY)
     for name in before.columns:
         assert np.array_equal(before.columns[name], after.columns[name])
 
@@ -68,7 +72,9 @@ def test_in_process_store_on_s3_matches_a_local_store(s3, tmp_path):
         meta, layers = synthetic_traversal(0, city="PIT", points_per_tile=100, seed=6)
         old = {layer.layer_id for layer in remote.get_traversal(meta.traversal_id).layers}
         session = remote.begin_traversal(meta)
-        remote.commit_traversal(session, [remote.put_layer(session, t, p).layer_id for t, p in layers.items()])
+        remote.commit_traversal(
+            session, [remote.put_layer(session, t, p).layer_id for t, p in layers.items()]
+        )
         assert old.isdisjoint(remote.store.list_layer_ids())
     finally:
         remote.close()

@@ -52,10 +52,13 @@ def test_local_crop_equals_the_service_patch(server):
         cache = TileCache(client, "PIT", descriptor_dim=64)
         rng = np.random.default_rng(3)
         for _ in range(8):
-            pose = SE3.from_yaw(rng.uniform(-3, 3), np.array([rng.uniform(-80, 80), rng.uniform(-30, 30), 0.0]))
+            pose = SE3.from_yaw(
+                rng.uniform(-3, 3), np.array([rng.uniform(-80, 80), rng.uniform(-30, 30), 0.0])
+            )
             cache.update(pose, 70.0)
-            query = PatchQuery(city="PIT", city_T_ego=pose, range_m=float(rng.uniform(10, 70)),
-                               current_log_id="log-0001")
+            query = PatchQuery(
+                city="PIT", city_T_ego=pose, range_m=float(rng.uniform(10, 70)), current_log_id="log-0001"
+            )
             local = cache.patch(query)
             remote = client.get_patch(query)
             assert local.point_count == remote.point_count > 0
@@ -91,7 +94,9 @@ def test_service_never_holds_more_than_its_budget(tmp_path):
         for i in range(3):
             meta, layers = synthetic_traversal(i, city="PIT", points_per_tile=2000)
             session = service.begin_traversal(meta)
-            service.commit_traversal(session, [service.put_layer(session, t, p).layer_id for t, p in layers.items()])
+            service.commit_traversal(
+                session, [service.put_layer(session, t, p).layer_id for t, p in layers.items()]
+            )
         patch = service.get_patch(service.make_query(city="PIT", city_T_ego=SE3.identity(), range_m=75.0))
         assert patch.nbytes > 5 << 20  # far more than the cache may hold
         assert service.cache.nbytes <= 2 << 20

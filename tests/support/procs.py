@@ -36,7 +36,9 @@ def stop_process(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
         proc.wait(timeout=grace_s)
 
 
-def wait_grpc_healthy(target: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None) -> None:
+def wait_grpc_healthy(
+    target: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None
+) -> None:
     """Poll the standard health service until it reports SERVING."""
     deadline = time.monotonic() + timeout_s
     with grpc.insecure_channel(target) as channel:
@@ -69,14 +71,29 @@ class MapTileProcess:
 
 
 def start_maptile(
-    store: Path | str, log_dir: Path, *, env: dict[str, str] | None = None, extra: Sequence[str] = (),
+    store: Path | str,
+    log_dir: Path,
+    *,
+    env: dict[str, str] | None = None,
+    extra: Sequence[str] = (),
     zenoh: bool = True,
 ) -> MapTileProcess:
     """Start the map-tile service as a process with free loopback ports and wait until healthy."""
     grpc_port, http_port, zenoh_port = free_port(), free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    args = [sys.executable, "-m", "priormap.cli.main", "serve", "maptile", "--store", str(store),
-            "--grpc-port", str(grpc_port), "--http-port", str(http_port)]
+    args = [
+        sys.executable,
+        "-m",
+        "priormap.cli.main",
+        "serve",
+        "maptile",
+        "--store",
+        str(store),
+        "--grpc-port",
+        str(grpc_port),
+        "--http-port",
+        str(http_port),
+    ]
     args += ["--zenoh-listen", endpoint] if zenoh else ["--no-zenoh"]
     args += list(extra)
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -62,22 +62,39 @@ def seaweed_s3(workdir: Path, bucket: str = "priormap", timeout_s: float = 60.0)
     master, volume, filer, s3 = _ports(4)
     data = workdir / "weed-data"
     data.mkdir(parents=True, exist_ok=True)
-    log = open(workdir / "weed.log", "wb")
-    proc = subprocess.Popen(
-        [weed_binary(), "server", "-ip=127.0.0.1", "-ip.bind=127.0.0.1", f"-master.port={master}",
-         f"-volume.port={volume}", f"-filer.port={filer}", "-s3", f"-s3.port={s3}", f"-dir={data}",
-         "-volume.max=4"],
-        stdout=log, stderr=subprocess.STDOUT,
-    )
+    with open(workdir / "weed.log", "wb") as log:  # the child keeps its own descriptor
+        proc = subprocess.Popen(
+            [
+                weed_binary(),
+                "server",
+                "-ip=127.0.0.1",
+                "-ip.bind=127.0.0.1",
+                f"-master.port={master}",
+                f"-volume.port={volume}",
+                f"-filer.port={filer}",
+                "-s3",
+                f"-s3.port={s3}",
+                f"-dir={data}",
+                "-volume.max=4",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     info = SeaweedS3(f"http://127.0.0.1:{s3}")
     try:
         deadline = time.monotonic() + timeout_s
         while True:
             if proc.poll() is not None:
-                raise RuntimeError(f"weed exited: {(workdir / 'weed.log').read_text(errors='replace')[-2000:]}")
+                raise RuntimeError(
+                    f"weed exited: {(workdir / 'weed.log').read_text(errors='replace')[-2000:]}"
+                )
             try:
-                fs = s3fs.S3FileSystem(key=info.access_key, secret=info.secret_key, endpoint_url=info.endpoint_url,
-                                       skip_instance_cache=True)
+                fs = s3fs.S3FileSystem(
+                    key=info.access_key,
+                    secret=info.secret_key,
+                    endpoint_url=info.endpoint_url,
+                    skip_instance_cache=True,
+                )
                 fs.mkdir(bucket)
                 fs.pipe(f"{bucket}/.probe", b"ok")
                 if fs.cat(f"{bucket}/.probe") == b"ok":
@@ -89,4 +106,3 @@ def seaweed_s3(workdir: Path, bucket: str = "priormap", timeout_s: float = 60.0)
         yield info
     finally:
         stop_process(proc, grace_s=5.0)  # SIGTERM, then SIGKILL after the grace period
-        log.close()

@@ -1,13 +1,15 @@
-"""Vehicle-side client of the map-tile service: patches, a local tile cache with differential updates,
-and layer writes. Needs only the base install (grpcio, protobuf, numpy): no torch, no zarr.
+"""Vehicle-side client of the map-tile service: patches, a tile cache, differential updates, writes.
+
+Needs only the base install (grpcio, protobuf, numpy): no torch, no zarr.
 """
 
 from __future__ import annotations
 
+import contextlib
 import random
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -105,28 +107,36 @@ class MapTileClient:
         """The patch of `query`, assembled from the streamed chunks."""
         request = wire.query_to_proto(query)
         return self._retry(
-            lambda t: wire.patch_from_chunks(self._stub.GetPatch(request, timeout=t, metadata=self._metadata)),
+            lambda t: wire.patch_from_chunks(
+                self._stub.GetPatch(request, timeout=t, metadata=self._metadata)
+            ),
             timeout_s,
         )
 
-    def list_traversals(self, city: str = "", timeout_s: float | None = None) -> list[maptile_pb2.TraversalInfo]:
+    def list_traversals(
+        self, city: str = "", timeout_s: float | None = None
+    ) -> list[maptile_pb2.TraversalInfo]:
         """The traversal catalog."""
         request = maptile_pb2.ListTraversalsRequest(city=city)
-        response = self._retry(lambda t: self._stub.ListTraversals(request, timeout=t, metadata=self._metadata),
-                               timeout_s)
+        response = self._retry(
+            lambda t: self._stub.ListTraversals(request, timeout=t, metadata=self._metadata), timeout_s
+        )
         return list(response.traversals)
 
     def coverage(self, city: str, timeout_s: float | None = None) -> list[maptile_pb2.TileCoverage]:
         """Traversals per tile of a city."""
         request = maptile_pb2.CoverageRequest(city=city)
-        response = self._retry(lambda t: self._stub.GetCoverage(request, timeout=t, metadata=self._metadata),
-                               timeout_s)
+        response = self._retry(
+            lambda t: self._stub.GetCoverage(request, timeout=t, metadata=self._metadata), timeout_s
+        )
         return list(response.tiles)
 
     def map_info(self, timeout_s: float | None = None) -> maptile_pb2.MapInfo:
         """Map-level facts."""
         request = maptile_pb2.MapInfoRequest()
-        return self._retry(lambda t: self._stub.GetMapInfo(request, timeout=t, metadata=self._metadata), timeout_s)
+        return self._retry(
+            lambda t: self._stub.GetMapInfo(request, timeout=t, metadata=self._metadata), timeout_s
+        )
 
     def get_tiles(
         self,
@@ -147,8 +157,7 @@ class MapTileClient:
         )
 
         def call(t: float) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
-            stream: Iterator[maptile_pb2.TilesChunk] = self._stub.GetTiles(request, timeout=t,
-                                                                            metadata=self._metadata)
+            stream = iter(self._stub.GetTiles(request, timeout=t, metadata=self._metadata))
             first = next(stream, None)
             if first is None or first.WhichOneof("part") != "header":
                 raise FailedPrecondition("stream", "tiles stream did not start with a header")
@@ -162,56 +171,71 @@ class MapTileClient:
     def begin_traversal(self, meta: TraversalMeta, timeout_s: float | None = None) -> str:
         """Open a write session."""
         request = maptile_pb2.BeginTraversalRequest(meta=wire.meta_to_proto(meta))
-        response = self._retry(lambda t: self._stub.BeginTraversal(request, timeout=t, metadata=self._metadata),
-                               timeout_s)
+        response = self._retry(
+            lambda t: self._stub.BeginTraversal(request, timeout=t, metadata=self._metadata), timeout_s
+        )
         return response.session_id
 
-    def put_layer(self, session_id: str, tile: TileKey, points: LayerPoints, timeout_s: float | None = None) -> str:
+    def put_layer(
+        self, session_id: str, tile: TileKey, points: LayerPoints, timeout_s: float | None = None
+    ) -> str:
         """Stream one layer; returns its id."""
         try:
-            response = self._stub.PutLayer(wire.put_layer_chunks(session_id, tile, points),
-                                           timeout=timeout_s or self.timeout_s, metadata=self._metadata)
+            response = self._stub.PutLayer(
+                wire.put_layer_chunks(session_id, tile, points),
+                timeout=timeout_s or self.timeout_s,
+                metadata=self._metadata,
+            )
         except grpc.RpcError as exc:
             raise translate(exc) from exc
         return response.layer_id
 
-    def commit_traversal(self, session_id: str, layer_ids: Sequence[str],
-                         timeout_s: float | None = None) -> maptile_pb2.TraversalInfo:
+    def commit_traversal(
+        self, session_id: str, layer_ids: Sequence[str], timeout_s: float | None = None
+    ) -> maptile_pb2.TraversalInfo:
         """Make the session's layers visible at once."""
         request = maptile_pb2.CommitTraversalRequest(session_id=session_id, layer_ids=list(layer_ids))
         try:
-            return self._stub.CommitTraversal(request, timeout=timeout_s or self.timeout_s, metadata=self._metadata)
+            return self._stub.CommitTraversal(
+                request, timeout=timeout_s or self.timeout_s, metadata=self._metadata
+            )
         except grpc.RpcError as exc:
             raise translate(exc) from exc
 
     def abort_traversal(self, session_id: str) -> None:
         """Drop a write session."""
         try:
-            self._stub.AbortTraversal(maptile_pb2.AbortTraversalRequest(session_id=session_id),
-                                      timeout=self.timeout_s, metadata=self._metadata)
+            self._stub.AbortTraversal(
+                maptile_pb2.AbortTraversalRequest(session_id=session_id),
+                timeout=self.timeout_s,
+                metadata=self._metadata,
+            )
         except grpc.RpcError as exc:
             raise translate(exc) from exc
 
     def delete_traversal(self, traversal_id: str) -> list[TileKey]:
         """Remove a traversal; returns the tiles it covered."""
         try:
-            response = self._stub.DeleteTraversal(maptile_pb2.DeleteTraversalRequest(traversal_id=traversal_id),
-                                                  timeout=self.timeout_s, metadata=self._metadata)
+            response = self._stub.DeleteTraversal(
+                maptile_pb2.DeleteTraversalRequest(traversal_id=traversal_id),
+                timeout=self.timeout_s,
+                metadata=self._metadata,
+            )
         except grpc.RpcError as exc:
             raise translate(exc) from exc
         return [wire.tile_from_proto(t) for t in response.tiles]
 
-    def ingest_traversal(self, meta: TraversalMeta, layers: Mapping[TileKey, LayerPoints]) -> maptile_pb2.TraversalInfo:
+    def ingest_traversal(
+        self, meta: TraversalMeta, layers: Mapping[TileKey, LayerPoints]
+    ) -> maptile_pb2.TraversalInfo:
         """Write and commit a whole traversal; aborts the session if any layer fails."""
         session = self.begin_traversal(meta)
         try:
             ids = [self.put_layer(session, tile, points) for tile, points in layers.items()]
             return self.commit_traversal(session, ids)
         except BaseException:
-            try:
+            with contextlib.suppress(Exception):  # the server expires abandoned sessions anyway
                 self.abort_traversal(session)
-            except Exception:  # the server expires abandoned sessions anyway
-                pass
             raise
 
 
@@ -232,7 +256,9 @@ class TileCache:
     result equals the service's patch for the same query and map version.
     """
 
-    def __init__(self, client: MapTileClient, city: str, descriptor_dim: int, columns: Sequence[str] = ()) -> None:
+    def __init__(
+        self, client: MapTileClient, city: str, descriptor_dim: int, columns: Sequence[str] = ()
+    ) -> None:
         self.client = client
         self.city = city
         self.descriptor_dim = descriptor_dim
@@ -253,7 +279,9 @@ class TileCache:
 
     def update(self, city_T_ego: SE3, range_m: float, timeout_s: float | None = None) -> CacheStats:
         """Fetch new or changed tiles around the pose and drop those out of range."""
-        header, layers = self.client.get_tiles(self.city, city_T_ego, range_m, self.versions, self.columns, timeout_s)
+        header, layers = self.client.get_tiles(
+            self.city, city_T_ego, range_m, self.versions, self.columns, timeout_s
+        )
         received = 0
         with self._lock:
             for key in header.remove:
@@ -263,7 +291,9 @@ class TileCache:
                 for info in tile.layers:
                     cols = layers[info.layer_id]
                     received += sum(int(a.nbytes) for a in cols.values())
-                    record = wire.layer_info_from_proto(info, wire.bbox_of(cols["xyz_city"]), self.descriptor_dim)
+                    record = wire.layer_info_from_proto(
+                        info, wire.bbox_of(cols["xyz_city"]), self.descriptor_dim
+                    )
                     entries.append((record, cols))
                 self._tiles[wire.tile_from_proto(tile.key)] = (tile.version, entries)
         return CacheStats(len(header.tiles), len(header.remove), len(header.unchanged), received)
@@ -276,5 +306,6 @@ class TileCache:
             by_tile = {k: [rec for rec, _ in entries] for k, (_, entries) in self._tiles.items()}
             data = {rec.layer_id: cols for _, entries in self._tiles.values() for rec, cols in entries}
         selected, excluded, considered = select_layers(by_tile, query)
-        return assemble_patch([(rec, data[rec.layer_id]) for rec in selected], query, self.descriptor_dim,
-                              excluded, considered)
+        return assemble_patch(
+            [(rec, data[rec.layer_id]) for rec in selected], query, self.descriptor_dim, excluded, considered
+        )

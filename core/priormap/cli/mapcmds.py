@@ -60,19 +60,24 @@ def _patch(args: argparse.Namespace) -> int:
     pose = SE3.from_yaw(math.radians(args.yaw_deg), np.array([args.x, args.y, args.z]))
     columns = tuple(c for c in PATCH_COLUMNS if not (args.no_descriptors and c == "descriptor"))
     query = PatchQuery(
-        city=args.city, city_T_ego=pose, range_m=args.range_m, query_time_ns=args.time_ns,
+        city=args.city,
+        city_T_ego=pose,
+        range_m=args.range_m,
+        query_time_ns=args.time_ns,
         current_log_id=args.log_id,
         exclude_window_s=DEFAULT_EXCLUDE_WINDOW_S if args.window_s is None else args.window_s,
         exclude_traversal_ids=frozenset(args.exclude),
-        layer_policy="largest_k" if args.largest_k else "all", k=args.largest_k,
-        merge_voxel_m=args.merge_voxel, columns=columns,
+        layer_policy="largest_k" if args.largest_k else "all",
+        k=args.largest_k,
+        merge_voxel_m=args.merge_voxel,
+        columns=columns,
     )
     with MapTileClient(args.maptile, token=args.token, timeout_s=args.timeout) as client:
         start = time.perf_counter()
         patch = client.get_patch(query)
         elapsed = time.perf_counter() - start
     if args.out:
-        np.savez(args.out, **patch.columns)
+        np.savez(args.out, allow_pickle=False, **patch.columns)
     traversals = sorted({pl.layer.traversal_id for pl in patch.layers})
     summary = {
         "points": patch.point_count,
@@ -86,9 +91,11 @@ def _patch(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{patch.point_count} points ({patch.nbytes / 1e6:.1f} MB) from {len(patch.layers)} layers of "
-              f"{len(traversals)} traversals in {elapsed * 1e3:.1f} ms; excluded: "
-              f"{', '.join(patch.excluded_traversal_ids) or 'none'}")
+        print(
+            f"{patch.point_count} points ({patch.nbytes / 1e6:.1f} MB) from {len(patch.layers)} layers of "
+            f"{len(traversals)} traversals in {elapsed * 1e3:.1f} ms; excluded: "
+            f"{', '.join(patch.excluded_traversal_ids) or 'none'}"
+        )
     return 0
 
 
@@ -98,14 +105,30 @@ def _catalog(args: argparse.Namespace) -> int:
     with MapTileClient(args.maptile, token=args.token, timeout_s=args.timeout) as client:
         rows = client.list_traversals(args.city)
     if args.json:
-        print(json.dumps([{"traversal_id": t.meta.traversal_id, "log_id": t.meta.log_id, "city": t.meta.city,
-                           "start_time_ns": t.meta.start_time_ns, "end_time_ns": t.meta.end_time_ns,
-                           "tiles": len(t.tiles), "points": t.point_count, "status": t.status} for t in rows]))
+        print(
+            json.dumps(
+                [
+                    {
+                        "traversal_id": t.meta.traversal_id,
+                        "log_id": t.meta.log_id,
+                        "city": t.meta.city,
+                        "start_time_ns": t.meta.start_time_ns,
+                        "end_time_ns": t.meta.end_time_ns,
+                        "tiles": len(t.tiles),
+                        "points": t.point_count,
+                        "status": t.status,
+                    }
+                    for t in rows
+                ]
+            )
+        )
         return 0
     print(f"{'traversal':<40} {'log':<38} {'city':<5} {'tiles':>5} {'points':>10} status")
     for t in rows:
-        print(f"{t.meta.traversal_id:<40} {t.meta.log_id:<38} {t.meta.city:<5} {len(t.tiles):>5} "
-              f"{t.point_count:>10} {t.status}")
+        print(
+            f"{t.meta.traversal_id:<40} {t.meta.log_id:<38} {t.meta.city:<5} {len(t.tiles):>5} "
+            f"{t.point_count:>10} {t.status}"
+        )
     print(f"{len(rows)} traversals")
     return 0
 
@@ -116,8 +139,14 @@ def _coverage(args: argparse.Namespace) -> int:
     with MapTileClient(args.maptile, token=args.token, timeout_s=args.timeout) as client:
         rows = client.coverage(args.city)
     if args.json:
-        print(json.dumps([{"tx": r.key.tx, "ty": r.key.ty, "traversals": r.traversal_count,
-                           "points": r.point_count} for r in rows]))
+        print(
+            json.dumps(
+                [
+                    {"tx": r.key.tx, "ty": r.key.ty, "traversals": r.traversal_count, "points": r.point_count}
+                    for r in rows
+                ]
+            )
+        )
         return 0
     for r in rows:
         print(f"tile ({r.key.tx:>4}, {r.key.ty:>4}): {r.traversal_count} traversals, {r.point_count} points")

@@ -34,10 +34,17 @@ def _serve_maptile(args: argparse.Namespace) -> int:
 
     try:
         settings = load_settings(
-            store=args.store, grpc_host=args.grpc_host, grpc_port=args.grpc_port, http_host=args.http_host,
-            http_port=args.http_port, zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect,
-            zenoh_mode=args.zenoh_mode, zenoh_enabled=False if args.no_zenoh else None,
-            descriptor_dim=args.descriptor_dim, cache_bytes=args.cache_bytes,
+            store=args.store,
+            grpc_host=args.grpc_host,
+            grpc_port=args.grpc_port,
+            http_host=args.http_host,
+            http_port=args.http_port,
+            zenoh_listen=args.zenoh_listen,
+            zenoh_connect=args.zenoh_connect,
+            zenoh_mode=args.zenoh_mode,
+            zenoh_enabled=False if args.no_zenoh else None,
+            descriptor_dim=args.descriptor_dim,
+            cache_bytes=args.cache_bytes,
         )
     except ValidationError as exc:
         first = exc.errors()[0]

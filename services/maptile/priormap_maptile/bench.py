@@ -37,8 +37,11 @@ from priormap.typing import NDArrayF32
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of the benchmark."""
-    parser.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "priormap-bench-maptile"),
-                        help="where the synthetic map and the baseline files are built (reused when present)")
+    parser.add_argument(
+        "--workdir",
+        default=os.path.join(tempfile.gettempdir(), "priormap-bench-maptile"),
+        help="where the synthetic map and the baseline files are built (reused when present)",
+    )
     parser.add_argument("--extent-m", type=float, default=300.0, help="map side length")
     parser.add_argument("--traversals", type=int, default=10, help="traversals per tile")
     parser.add_argument("--points", type=int, default=40_000, help="points per tile-layer")
@@ -69,7 +72,9 @@ def _build(args: argparse.Namespace) -> tuple[Path, Path, list[TileKey]]:
     store_path, npy_dir = root / "map.zarr", root / "npy"
     n_tiles = max(1, math.ceil(args.extent_m / TILE_SIZE_M))
     half = n_tiles // 2
-    tiles = [TileKey("SYN", tx, ty) for tx in range(-half, n_tiles - half) for ty in range(-half, n_tiles - half)]
+    tiles = [
+        TileKey("SYN", tx, ty) for tx in range(-half, n_tiles - half) for ty in range(-half, n_tiles - half)
+    ]
     done = root / "complete"
     if done.exists():
         _log(f"reusing {root}")
@@ -80,15 +85,22 @@ def _build(args: argparse.Namespace) -> tuple[Path, Path, list[TileKey]]:
     try:
         for i in range(args.traversals):
             start = time.perf_counter()
-            meta, layers = synthetic_traversal(i, city="SYN", tiles=tiles, points_per_tile=args.points,
-                                               descriptor_dim=args.descriptor_dim)
+            meta, layers = synthetic_traversal(
+                i, city="SYN", tiles=tiles, points_per_tile=args.points, descriptor_dim=args.descriptor_dim
+            )
             session = service.begin_traversal(meta)
             ids = []
             for tile, points in layers.items():
                 ids.append(service.put_layer(session, tile, points).layer_id)
                 table = np.concatenate(
-                    [points.xyz_city, points.confidence[:, None].astype(np.float32), points.rgb.astype(np.float32),
-                     points.descriptor.astype(np.float32)], axis=1)
+                    [
+                        points.xyz_city,
+                        points.confidence[:, None].astype(np.float32),
+                        points.rgb.astype(np.float32),
+                        points.descriptor.astype(np.float32),
+                    ],
+                    axis=1,
+                )
                 np.save(npy_dir / f"{tile.tx}_{tile.ty}_{meta.traversal_id}.npy", table)
             service.commit_traversal(session, ids)
             _log(f"traversal {i + 1}/{args.traversals} in {time.perf_counter() - start:.1f} s")
@@ -101,9 +113,13 @@ def _build(args: argparse.Namespace) -> tuple[Path, Path, list[TileKey]]:
 def _poses(args: argparse.Namespace, count: int, seed: int) -> list[SE3]:
     rng = np.random.default_rng(seed)
     inner = max(0.0, args.extent_m / 2 - args.range_m - 1.0)
-    return [SE3.from_yaw(float(rng.uniform(-math.pi, math.pi)),
-                         np.array([rng.uniform(-inner, inner), rng.uniform(-inner, inner), 0.0]))
-            for _ in range(count)]
+    return [
+        SE3.from_yaw(
+            float(rng.uniform(-math.pi, math.pi)),
+            np.array([rng.uniform(-inner, inner), rng.uniform(-inner, inner), 0.0]),
+        )
+        for _ in range(count)
+    ]
 
 
 def _stats(samples: list[float]) -> dict[str, float]:
@@ -143,8 +159,11 @@ def _baseline_patch(npy_dir: Path, pose: SE3, range_m: float, traversals: list[s
 
 
 def _memcpy_s(nbytes: int, repeats: int = 5) -> tuple[float, float]:
-    """Seconds to copy `nbytes` into a new buffer (what any retrieval that returns fresh arrays pays,
-    page faults included) and into an already-touched buffer (the bandwidth floor)."""
+    """Seconds to copy `nbytes` into a new buffer and into an already-touched one.
+
+    The first is what any retrieval that returns fresh arrays pays (page faults included), the second
+    the bandwidth floor.
+    """
     src = np.ones(nbytes, dtype=np.uint8)
     fresh, hot = [], []
     dst = np.empty_like(src)
@@ -172,11 +191,29 @@ def _serve(store: Path, cache_bytes: int, log_path: Path) -> tuple[subprocess.Po
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
     port, http = _free_port(), _free_port()
-    env = dict(os.environ, PRIORMAP_MAPTILE_CACHE_BYTES=str(cache_bytes), PRIORMAP_MAPTILE_REFRESH_INTERVAL_S="0")
+    env = dict(
+        os.environ, PRIORMAP_MAPTILE_CACHE_BYTES=str(cache_bytes), PRIORMAP_MAPTILE_REFRESH_INTERVAL_S="0"
+    )
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "priormap.cli.main", "serve", "maptile", "--store", str(store), "--grpc-port",
-             str(port), "--http-port", str(http), "--no-zenoh"], stdout=log, stderr=subprocess.STDOUT, env=env)
+            [
+                sys.executable,
+                "-m",
+                "priormap.cli.main",
+                "serve",
+                "maptile",
+                "--store",
+                str(store),
+                "--grpc-port",
+                str(port),
+                "--http-port",
+                str(http),
+                "--no-zenoh",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
     target = f"127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     with grpc.insecure_channel(target) as channel:
@@ -209,8 +246,13 @@ def run(args: argparse.Namespace) -> int:
     traversals = [f"trav-{i:04d}" for i in range(args.traversals)]
     poses = _poses(args, args.queries, seed=1)
     result: dict[str, Any] = {
-        "map": {"tiles": len(tiles), "traversals_per_tile": args.traversals, "points_per_layer": args.points,
-                "descriptor_dim": args.descriptor_dim, "range_m": args.range_m},
+        "map": {
+            "tiles": len(tiles),
+            "traversals_per_tile": args.traversals,
+            "points_per_layer": args.points,
+            "descriptor_dim": args.descriptor_dim,
+            "range_m": args.range_m,
+        },
     }
 
     def query(pose: SE3) -> PatchQuery:
@@ -232,7 +274,10 @@ def run(args: argparse.Namespace) -> int:
     result["bytes_per_patch"] = int(statistics.median(sizes))
     result["points_per_patch"] = int(statistics.median(points))
     result["inprocess_cold"] = _stats(cold)
-    _log(f"in-process cold p50 {result['inprocess_cold']['p50_ms']:.0f} ms, {result['bytes_per_patch'] / 1e6:.0f} MB")
+    _log(
+        f"in-process cold p50 {result['inprocess_cold']['p50_ms']:.0f} ms, "
+        f"{result['bytes_per_patch'] / 1e6:.0f} MB"
+    )
 
     # In-process, warm: one service, every pose served once to fill the cache, then measured.
     service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
@@ -283,8 +328,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _grpc_measurements(args: argparse.Namespace, store_path: Path, poses: list[SE3],
-                       query: Any) -> dict[str, Any]:
+def _grpc_measurements(
+    args: argparse.Namespace, store_path: Path, poses: list[SE3], query: Any
+) -> dict[str, Any]:
     from priormap_client import MapTileClient
 
     out: dict[str, Any] = {}
@@ -349,8 +395,11 @@ def _grpc_measurements(args: argparse.Namespace, store_path: Path, poses: list[S
 
 
 def _table(result: dict[str, Any]) -> str:
-    rows = [("in-process, cold", result["inprocess_cold"]), ("in-process, warm", result["inprocess_warm"]),
-            (".npy baseline (np.load + numpy)", result["npy_baseline"])]
+    rows = [
+        ("in-process, cold", result["inprocess_cold"]),
+        ("in-process, warm", result["inprocess_warm"]),
+        (".npy baseline (np.load + numpy)", result["npy_baseline"]),
+    ]
     for key, label in (("grpc_cold", "gRPC, cold"), ("grpc_warm", "gRPC, warm")):
         if key in result:
             rows.append((label, result[key]))
@@ -358,12 +407,16 @@ def _table(result: dict[str, Any]) -> str:
     lines += [f"{name:<34} {r['p50_ms']:>9.1f} {r['p99_ms']:>9.1f}" for name, r in rows]
     lines.append(f"{'memcpy of the returned bytes':<34} {result['memcpy_ms']:>9.1f}")
     lines.append(f"{'  (into a pre-touched buffer)':<34} {result['memcpy_hot_ms']:>9.1f}")
-    lines.append(f"bytes per patch: {result['bytes_per_patch'] / 1e6:.1f} MB "
-                 f"({result['points_per_patch']} points); baseline "
-                 f"{result['npy_baseline']['bytes_per_patch'] / 1e6:.1f} MB")
+    lines.append(
+        f"bytes per patch: {result['bytes_per_patch'] / 1e6:.1f} MB "
+        f"({result['points_per_patch']} points); baseline "
+        f"{result['npy_baseline']['bytes_per_patch'] / 1e6:.1f} MB"
+    )
     if "grpc_throughput" in result:
         t = result["grpc_throughput"]
-        lines.append(f"throughput, {t['clients']} gRPC clients: {t['patches_per_s']:.2f} patches/s, "
-                     f"{t['mb_per_s']:.0f} MB/s, p50 {t['p50_ms']:.0f} ms")
+        lines.append(
+            f"throughput, {t['clients']} gRPC clients: {t['patches_per_s']:.2f} patches/s, "
+            f"{t['mb_per_s']:.0f} MB/s, p50 {t['p50_ms']:.0f} ms"
+        )
     lines.append("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in result["goals"].items()))
     return "\n".join(lines)

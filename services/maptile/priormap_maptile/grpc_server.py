@@ -10,9 +10,10 @@ from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, TypeVar
 
 import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 from google.protobuf import message_factory
+from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_health's health.aio)
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
 
 from priormap import wire
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
@@ -73,9 +74,13 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         metadata = dict(context.invocation_metadata() or ())
         given = str(metadata.get("authorization", ""))
         if not hmac.compare_digest(given.encode(), f"Bearer {wanted}".encode()):
-            raise PermissionDenied("authorization", f"a valid {'write' if write else 'read'} token is required")
+            raise PermissionDenied(
+                "authorization", f"a valid {'write' if write else 'read'} token is required"
+            )
 
-    async def _abort(self, context: grpc.aio.ServicerContext[Any, Any], method: str, exc: PriormapError) -> None:
+    async def _abort(
+        self, context: grpc.aio.ServicerContext[Any, Any], method: str, exc: PriormapError
+    ) -> None:
         code = status_of(exc)
         self.metrics.requests.labels("grpc", method, code.name).inc()
         await context.abort(code, str(exc))
@@ -102,7 +107,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
     # ------------------------------------------------------------ retrieval
 
-    async def GetPatch(  # noqa: N802  (gRPC method names)
+    async def GetPatch(  # type: ignore[override]  # noqa: N802  (frames are pre-encoded PatchChunks, see add_servicer)
         self, request: maptile_pb2.PatchRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> AsyncIterator[bytes]:
         """Stream a patch: header, then column chunks (pre-encoded PatchChunk frames)."""
@@ -110,7 +115,9 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
         def frames() -> Any:
             query = wire.query_from_proto(
-                request, default_window_s=self.settings.exclude_window_s, max_range_m=self.settings.max_range_m
+                request,
+                default_window_s=self.settings.exclude_window_s,
+                max_range_m=self.settings.max_range_m,
             )
             if query.merge_voxel_m > 0:  # a merge needs every point first
                 patch = self.service.get_patch(query)
@@ -134,7 +141,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         self.metrics.patch_bytes.inc(sent)
         self.metrics.latency.labels("grpc", "GetPatch.stream").observe(time.perf_counter() - start)
 
-    async def GetTiles(  # noqa: N802
+    async def GetTiles(  # type: ignore[override]  # noqa: N802  (pre-encoded TilesChunks)
         self, request: maptile_pb2.TilesRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> AsyncIterator[bytes]:
         """Differential tile fetch (pre-encoded TilesChunk frames)."""
@@ -144,13 +151,18 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             cached: dict[TileKey, str] = {}
             for item in request.cached:
                 cached[wire.tile_from_proto(item.key)] = item.version
-            return self.service.get_tiles(request.city, pose, float(request.range_m), cached, tuple(request.columns))
+            return self.service.get_tiles(
+                request.city, pose, float(request.range_m), cached, tuple(request.columns)
+            )
 
         diff = await self._call(context, "GetTiles", False, run)
         header = maptile_pb2.TilesHeader(
             tiles=[
-                maptile_pb2.TileInfo(key=wire.tile_to_proto(t.key), version=t.version,
-                                     layers=[wire.layer_info_to_proto(layer) for layer, _ in t.layers])
+                maptile_pb2.TileInfo(
+                    key=wire.tile_to_proto(t.key),
+                    version=t.version,
+                    layers=[wire.layer_info_to_proto(layer) for layer, _ in t.layers],
+                )
                 for t in diff.tiles
             ],
             remove=[wire.tile_to_proto(k) for k in diff.remove],
@@ -163,8 +175,13 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         for tile in diff.tiles:
             for layer, cols in tile.layers:
                 self._check_deadline(context)
-                for frame in wire.iter_column_frames(wire.TILES_DATA_FIELD, {n: cols[n] for n in diff.columns}, {},
-                                                     layer.layer_id, self.settings.chunk_bytes):
+                for frame in wire.iter_column_frames(
+                    wire.TILES_DATA_FIELD,
+                    {n: cols[n] for n in diff.columns},
+                    {},
+                    layer.layer_id,
+                    self.settings.chunk_bytes,
+                ):
                     yield frame
 
     # --------------------------------------------------------------- writes
@@ -174,7 +191,10 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
     ) -> maptile_pb2.BeginTraversalResponse:
         """Open a write session."""
         session_id = await self._call(
-            context, "BeginTraversal", True, lambda: self.service.begin_traversal(wire.meta_from_proto(request.meta))
+            context,
+            "BeginTraversal",
+            True,
+            lambda: self.service.begin_traversal(wire.meta_from_proto(request.meta)),
         )
         return maptile_pb2.BeginTraversalResponse(session_id=session_id)
 
@@ -198,10 +218,12 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             for name, (dtype, width) in column_specs(self.service.descriptor_dim).items():
                 if declared.get(name) != (dtype.name, width):
                     raise InvalidArgument(
-                        f"columns.{name}", f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})"
+                        f"columns.{name}",
+                        f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})",
                     )
-            upload = self.service.open_layer(header.session_id, wire.tile_from_proto(header.tile),
-                                             int(header.point_count))
+            upload = self.service.open_layer(
+                header.session_id, wire.tile_from_proto(header.tile), int(header.point_count)
+            )
             async for message in request_iterator:
                 if message.WhichOneof("part") != "data":
                     raise InvalidArgument("header", "a second LayerHeader in one PutLayer stream")
@@ -226,7 +248,9 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
     ) -> maptile_pb2.TraversalInfo:
         """Make the session's layers visible."""
         manifest = await self._call(
-            context, "CommitTraversal", True,
+            context,
+            "CommitTraversal",
+            True,
             lambda: self.service.commit_traversal(request.session_id, list(request.layer_ids)),
         )
         return wire.manifest_to_proto(manifest)
@@ -235,15 +259,18 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         self, request: maptile_pb2.AbortTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> maptile_pb2.AbortTraversalResponse:
         """Drop a write session."""
-        await self._call(context, "AbortTraversal", True, lambda: self.service.abort_traversal(request.session_id))
+        await self._call(
+            context, "AbortTraversal", True, lambda: self.service.abort_traversal(request.session_id)
+        )
         return maptile_pb2.AbortTraversalResponse()
 
     async def DeleteTraversal(  # noqa: N802
         self, request: maptile_pb2.DeleteTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> maptile_pb2.DeleteTraversalResponse:
         """Remove a traversal from the map."""
-        tiles = await self._call(context, "DeleteTraversal", True,
-                                 lambda: self.service.delete_traversal(request.traversal_id))
+        tiles = await self._call(
+            context, "DeleteTraversal", True, lambda: self.service.delete_traversal(request.traversal_id)
+        )
         return maptile_pb2.DeleteTraversalResponse(tiles=[wire.tile_to_proto(t) for t in tiles])
 
     # -------------------------------------------------------------- catalog
@@ -252,8 +279,9 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         self, request: maptile_pb2.ListTraversalsRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> maptile_pb2.ListTraversalsResponse:
         """The traversal catalog."""
-        manifests = await self._call(context, "ListTraversals", False,
-                                     lambda: self.service.list_traversals(request.city))
+        manifests = await self._call(
+            context, "ListTraversals", False, lambda: self.service.list_traversals(request.city)
+        )
         return maptile_pb2.ListTraversalsResponse(traversals=[wire.manifest_to_proto(m) for m in manifests])
 
     async def GetCoverage(  # noqa: N802
@@ -263,8 +291,12 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         rows = await self._call(context, "GetCoverage", False, lambda: self.service.coverage(request.city))
         return maptile_pb2.CoverageResponse(
             tiles=[
-                maptile_pb2.TileCoverage(key=wire.tile_to_proto(r.key), traversal_count=r.traversal_count,
-                                         point_count=r.point_count, version=r.version)
+                maptile_pb2.TileCoverage(
+                    key=wire.tile_to_proto(r.key),
+                    traversal_count=r.traversal_count,
+                    point_count=r.point_count,
+                    version=r.version,
+                )
                 for r in rows
             ]
         )
@@ -316,22 +348,25 @@ def add_servicer(servicer: MapTileGrpc, server: grpc.aio.Server) -> None:
             (True, False): grpc.stream_unary_rpc_method_handler,
             (True, True): grpc.stream_stream_rpc_method_handler,
         }[(method.client_streaming, method.server_streaming)]
-        handlers[method.name] = kind(behaviour, request_deserializer=request_type.FromString,
-                                     response_serializer=_serialize)
+        handlers[method.name] = kind(
+            behaviour, request_deserializer=request_type.FromString, response_serializer=_serialize
+        )
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(descriptor.full_name, handlers),))
-    server.add_registered_method_handlers(descriptor.full_name, handlers)
+    # grpc-stubs predates registered handlers (grpcio >= 1.63)
+    server.add_registered_method_handlers(descriptor.full_name, handlers)  # type: ignore[attr-defined]
 
 
 async def start_grpc_server(
     service: MapTileService, settings: MapTileSettings, metrics: Metrics
-) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
+) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """Build and start the server; returns it with the bound port and its health servicer."""
     server = grpc.aio.server(options=server_options(settings))
     add_servicer(MapTileGrpc(service, settings, metrics), server)
-    health_servicer = health.aio.HealthServicer()
+    health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
+        server,
     )
     port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
     if port == 0:
@@ -340,4 +375,3 @@ async def start_grpc_server(
     for name in ("", SERVICE_NAME):
         await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
     return server, port, health_servicer
-

@@ -58,8 +58,11 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
     metrics = Metrics()
     server, grpc_port, health_servicer = await start_grpc_server(service, settings, metrics)
     app = create_app(service, settings, metrics)
-    http = uvicorn.Server(uvicorn.Config(app, host=settings.http_host, port=settings.http_port,
-                                         log_level="warning", lifespan="off"))
+    http = uvicorn.Server(
+        uvicorn.Config(
+            app, host=settings.http_host, port=settings.http_port, log_level="warning", lifespan="off"
+        )
+    )
     zenoh_adapter = ZenohAdapter(service, settings) if settings.zenoh_enabled else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -13,21 +13,33 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         self.requests = Counter(
-            "priormap_maptile_requests", "Requests handled", ["transport", "method", "code"], registry=self.registry
+            "priormap_maptile_requests",
+            "Requests handled",
+            ["transport", "method", "code"],
+            registry=self.registry,
         )
         self.latency = Histogram(
-            "priormap_maptile_request_seconds", "Request latency", ["transport", "method"],
-            buckets=_LATENCY_BUCKETS, registry=self.registry,
+            "priormap_maptile_request_seconds",
+            "Request latency",
+            ["transport", "method"],
+            buckets=_LATENCY_BUCKETS,
+            registry=self.registry,
         )
-        self.patch_points = Counter("priormap_maptile_patch_points", "Points returned in patches",
-                                    registry=self.registry)
-        self.patch_bytes = Counter("priormap_maptile_patch_bytes", "Bytes returned in patches",
-                                   registry=self.registry)
-        self.cache_bytes = Gauge("priormap_maptile_cache_bytes", "Bytes of decoded layers cached",
-                                 registry=self.registry)
-        self.cache_hits = Gauge("priormap_maptile_cache_hits", "Cache hits since start", registry=self.registry)
-        self.cache_misses = Gauge("priormap_maptile_cache_misses", "Cache misses since start",
-                                  registry=self.registry)
+        self.patch_points = Counter(
+            "priormap_maptile_patch_points", "Points returned in patches", registry=self.registry
+        )
+        self.patch_bytes = Counter(
+            "priormap_maptile_patch_bytes", "Bytes returned in patches", registry=self.registry
+        )
+        self.cache_bytes = Gauge(
+            "priormap_maptile_cache_bytes", "Bytes of decoded layers cached", registry=self.registry
+        )
+        self.cache_hits = Gauge(
+            "priormap_maptile_cache_hits", "Cache hits since start", registry=self.registry
+        )
+        self.cache_misses = Gauge(
+            "priormap_maptile_cache_misses", "Cache misses since start", registry=self.registry
+        )
         self.traversals = Gauge("priormap_maptile_traversals", "Committed traversals", registry=self.registry)
         self.layers = Gauge("priormap_maptile_layers", "Committed layers", registry=self.registry)
 

@@ -80,13 +80,21 @@ class ErrorOut(BaseModel):
 
 def _traversal_out(m: TraversalManifest) -> TraversalOut:
     return TraversalOut(
-        traversal_id=m.meta.traversal_id, log_id=m.meta.log_id, city=m.meta.city,
-        start_time_ns=m.meta.start_time_ns, end_time_ns=m.meta.end_time_ns, status=m.status,
-        point_count=m.point_count, layer_count=len(m.layers),
+        traversal_id=m.meta.traversal_id,
+        log_id=m.meta.log_id,
+        city=m.meta.city,
+        start_time_ns=m.meta.start_time_ns,
+        end_time_ns=m.meta.end_time_ns,
+        status=m.status,
+        point_count=m.point_count,
+        layer_count=len(m.layers),
         tiles=[TileOut(city=t.city, tx=t.tx, ty=t.ty) for t in m.tiles],
-        feature_backend=m.meta.feature_backend, reconstruction_backend=m.meta.reconstruction_backend,
-        builder_version=m.meta.builder_version, pca_basis_version=m.meta.pca_basis_version,
-        committed_time_ns=m.committed_time_ns, version=m.version,
+        feature_backend=m.meta.feature_backend,
+        reconstruction_backend=m.meta.reconstruction_backend,
+        builder_version=m.meta.builder_version,
+        pca_basis_version=m.meta.pca_basis_version,
+        committed_time_ns=m.committed_time_ns,
+        version=m.version,
     )
 
 
@@ -104,7 +112,9 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     def authorize(authorization: str | None, write: bool) -> None:
         wanted = write_token if write else read_token
         if wanted and not hmac.compare_digest((authorization or "").encode(), f"Bearer {wanted}".encode()):
-            raise PermissionDenied("authorization", f"a valid {'write' if write else 'read'} token is required")
+            raise PermissionDenied(
+                "authorization", f"a valid {'write' if write else 'read'} token is required"
+            )
 
     @app.middleware("http")
     async def _count(request: Request, call_next: Any) -> Response:
@@ -119,8 +129,10 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     @app.exception_handler(PriormapError)
     async def _priormap_error(request: Request, exc: PriormapError) -> JSONResponse:
         status = next((code for kind, code in _HTTP_STATUS.items() if isinstance(exc, kind)), 500)
-        return JSONResponse(status_code=status,
-                            content={"error": type(exc).__name__, "field": exc.field, "message": exc.message})
+        return JSONResponse(
+            status_code=status,
+            content={"error": type(exc).__name__, "field": exc.field, "message": exc.message},
+        )
 
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
@@ -146,7 +158,9 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         return [_traversal_out(m) for m in service.list_traversals(city)]
 
     @app.get("/v1/traversals/{traversal_id}", response_model=TraversalOut)
-    async def traversal(traversal_id: str, authorization: Annotated[str | None, Header()] = None) -> TraversalOut:
+    async def traversal(
+        traversal_id: str, authorization: Annotated[str | None, Header()] = None
+    ) -> TraversalOut:
         """One catalog entry."""
         authorize(authorization, write=False)
         return _traversal_out(service.get_traversal(traversal_id))
@@ -164,14 +178,27 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     async def coverage(city: str, authorization: Annotated[str | None, Header()] = None) -> list[CoverageOut]:
         """How many traversals cover each tile of a city."""
         authorize(authorization, write=False)
-        return [CoverageOut(city=r.key.city, tx=r.key.tx, ty=r.key.ty, traversal_count=r.traversal_count,
-                            point_count=r.point_count, version=r.version) for r in service.coverage(city)]
+        return [
+            CoverageOut(
+                city=r.key.city,
+                tx=r.key.tx,
+                ty=r.key.ty,
+                traversal_count=r.traversal_count,
+                point_count=r.point_count,
+                version=r.version,
+            )
+            for r in service.coverage(city)
+        ]
 
     @app.get(
         "/v1/patch",
         response_class=Response,
-        responses={200: {"content": {NPZ_MEDIA_TYPE: {}},
-                         "description": "numpy .npz with xyz_ego, confidence, rgb, descriptor, layer_rows"}},
+        responses={
+            200: {
+                "content": {NPZ_MEDIA_TYPE: {}},
+                "description": "numpy .npz with xyz_ego, confidence, rgb, descriptor, layer_rows",
+            }
+        },
     )
     async def patch(
         city: str,
@@ -197,17 +224,27 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         authorize(authorization, write=False)
         pose = SE3.from_quaternion(qw, qx, qy, qz, np.array([tx_m, ty_m, tz_m]), "city_T_ego")
         query = service.make_query(
-            city=city, city_T_ego=pose, range_m=range_m, query_time_ns=query_time_ns,
+            city=city,
+            city_T_ego=pose,
+            range_m=range_m,
+            query_time_ns=query_time_ns,
             current_log_id=current_log_id,
             exclude_window_s=settings.exclude_window_s if exclude_window_s is None else exclude_window_s,
-            exclude_traversal_ids=frozenset(exclude or ()), layer_policy=layer_policy, k=k,
-            merge_voxel_m=merge_voxel_m, columns=tuple(c for c in columns.split(",") if c),
+            exclude_traversal_ids=frozenset(exclude or ()),
+            layer_policy=layer_policy,
+            k=k,
+            merge_voxel_m=merge_voxel_m,
+            columns=tuple(c for c in columns.split(",") if c),
         )
         result = await asyncio.to_thread(service.get_patch, query)
         buffer = io.BytesIO()
-        layer_rows = np.array([[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64).reshape(-1, 2)
+        layer_rows = np.array(
+            [[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64
+        ).reshape(-1, 2)
         layer_ids = np.array([pl.layer.traversal_id for pl in result.layers], dtype=np.str_)
-        np.savez(buffer, **result.columns, layer_rows=layer_rows, layer_traversal_ids=layer_ids)
+        np.savez(
+            buffer, allow_pickle=False, **result.columns, layer_rows=layer_rows, layer_traversal_ids=layer_ids
+        )
         return Response(
             buffer.getvalue(),
             media_type=NPZ_MEDIA_TYPE,

@@ -99,15 +99,20 @@ class LayerUpload:
     def write(self, column: str, byte_offset: int, data: bytes | memoryview) -> None:
         """Append a chunk; chunks of a column arrive in order."""
         if column not in self.buffers:
-            raise InvalidArgument("column", f"unknown column {column!r}; expected one of {', '.join(STORED_COLUMNS)}")
+            raise InvalidArgument(
+                "column", f"unknown column {column!r}; expected one of {', '.join(STORED_COLUMNS)}"
+            )
         buffer = self.buffers[column]
         if byte_offset != self.received[column]:
             raise InvalidArgument(
-                f"{column}.byte_offset", f"chunk at {byte_offset}, expected {self.received[column]} (in order)"
+                f"{column}.byte_offset",
+                f"chunk at {byte_offset}, expected {self.received[column]} (in order)",
             )
         end = byte_offset + len(data)
         if end > len(buffer):
-            raise InvalidArgument(column, f"{end} bytes exceed the declared {len(buffer)} ({self.point_count} points)")
+            raise InvalidArgument(
+                column, f"{end} bytes exceed the declared {len(buffer)} ({self.point_count} points)"
+            )
         buffer[byte_offset:end] = data
         self.received[column] = end
 
@@ -125,7 +130,11 @@ class LayerUpload:
         arrays: dict[str, NDArrayAny] = {}
         for name, (dtype, width) in specs.items():
             flat = np.frombuffer(self.buffers[name], dtype=dtype.newbyteorder("<"))
-            arrays[name] = flat.reshape(self.point_count) if name == "confidence" else flat.reshape(self.point_count, width)
+            arrays[name] = (
+                flat.reshape(self.point_count)
+                if name == "confidence"
+                else flat.reshape(self.point_count, width)
+            )
         return LayerPoints.from_columns(arrays)
 
 
@@ -205,7 +214,9 @@ class MapTileService:
             before = dict(self._versions)
             self._manifests = manifests
             self._rebuild_index()
-            changed = sorted(k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k))
+            changed = sorted(
+                k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k)
+            )
         return changed
 
     def _rebuild_index(self) -> None:
@@ -224,7 +235,9 @@ class MapTileService:
         validate_city(city)
         if self.cities is not None:
             if city not in self.cities:
-                raise NotFound("city", f"{city!r} is not served by this map (cities: {', '.join(sorted(self.cities))})")
+                raise NotFound(
+                    "city", f"{city!r} is not served by this map (cities: {', '.join(sorted(self.cities))})"
+                )
         elif city not in self._by_tile:
             raise NotFound("city", f"{city!r} has no traversals in this map")
 
@@ -253,7 +266,9 @@ class MapTileService:
     def _session(self, session_id: str) -> WriteSession:
         session = self._sessions.get(session_id)
         if session is None:
-            raise NotFound("session_id", f"no open write session {session_id!r} (expired, committed or aborted)")
+            raise NotFound(
+                "session_id", f"no open write session {session_id!r} (expired, committed or aborted)"
+            )
         session.last_active_s = time.monotonic()
         return session
 
@@ -262,9 +277,16 @@ class MapTileService:
         with self._lock:
             session = self._session(session_id)
             if tile.city != session.meta.city:
-                raise InvalidArgument("tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}")
-            if any(layer.tile == tile for layer in session.layers.values()) or tile in session.open_uploads.values():
-                raise InvalidArgument("tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})")
+                raise InvalidArgument(
+                    "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
+                )
+            if (
+                any(layer.tile == tile for layer in session.layers.values())
+                or tile in session.open_uploads.values()
+            ):
+                raise InvalidArgument(
+                    "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
+                )
             if point_count <= 0:
                 raise InvalidArgument("point_count", f"{point_count} must be >= 1")
             from priormap.mapformat import MAX_LAYER_POINTS
@@ -287,8 +309,10 @@ class MapTileService:
         missing = upload.missing()
         if missing:
             self.cancel_layer(upload)
-            raise FailedPrecondition("layer", f"incomplete layer for tile ({upload.tile.tx}, {upload.tile.ty}): "
-                                     + "; ".join(missing))
+            raise FailedPrecondition(
+                "layer",
+                f"incomplete layer for tile ({upload.tile.tx}, {upload.tile.ty}): " + "; ".join(missing),
+            )
         try:
             points = upload.to_points()
         except InvalidArgument:
@@ -304,9 +328,16 @@ class MapTileService:
         with self._lock:
             session = self._session(session_id)
             if tile.city != session.meta.city:
-                raise InvalidArgument("tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}")
-            if any(layer.tile == tile for layer in session.layers.values()) or tile in session.open_uploads.values():
-                raise InvalidArgument("tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})")
+                raise InvalidArgument(
+                    "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
+                )
+            if (
+                any(layer.tile == tile for layer in session.layers.values())
+                or tile in session.open_uploads.values()
+            ):
+                raise InvalidArgument(
+                    "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
+                )
             token = object()
             session.open_uploads[id(token)] = tile
         try:
@@ -317,7 +348,9 @@ class MapTileService:
 
     def _write_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
         if points.descriptor_dim != self.descriptor_dim:
-            raise InvalidArgument("descriptor", f"width {points.descriptor_dim} differs from the map's D={self.descriptor_dim}")
+            raise InvalidArgument(
+                "descriptor", f"width {points.descriptor_dim} differs from the map's D={self.descriptor_dim}"
+            )
         points.check_in_tile(tile)
         points = points.sorted_by_x()
         with self._lock:
@@ -360,9 +393,13 @@ class MapTileService:
                 raise FailedPrecondition("layer_ids", f"layers still being written for tiles {tiles}")
             wanted, have = set(layer_ids), set(session.layers)
             if wanted - have:
-                raise FailedPrecondition("layer_ids", f"unknown or incomplete layers: {', '.join(sorted(wanted - have))}")
+                raise FailedPrecondition(
+                    "layer_ids", f"unknown or incomplete layers: {', '.join(sorted(wanted - have))}"
+                )
             if have - wanted:
-                raise FailedPrecondition("layer_ids", f"the session also holds layers {', '.join(sorted(have - wanted))}")
+                raise FailedPrecondition(
+                    "layer_ids", f"the session also holds layers {', '.join(sorted(have - wanted))}"
+                )
             if not have:
                 raise FailedPrecondition("layer_ids", "a traversal needs at least one layer")
             layers = tuple(sorted(session.layers.values(), key=lambda r: (r.tile, r.layer_id)))
@@ -416,8 +453,14 @@ class MapTileService:
 
     def _event(self, kind: str, meta: TraversalMeta, tiles: set[TileKey]) -> TileEvent:
         ordered = tuple(sorted(tiles))
-        return TileEvent(kind, meta.city, meta.traversal_id, ordered,
-                         {t: self._versions.get(t, "") for t in ordered}, time.time_ns())
+        return TileEvent(
+            kind,
+            meta.city,
+            meta.traversal_id,
+            ordered,
+            {t: self._versions.get(t, "") for t in ordered},
+            time.time_ns(),
+        )
 
     def _drop_layer_data(self, layer_ids: Iterable[str]) -> None:
         for layer_id in layer_ids:
@@ -456,7 +499,9 @@ class MapTileService:
             validate_city(city)
         with self._lock:
             manifests = list(self._manifests.values())
-        return sorted((m for m in manifests if not city or m.meta.city == city), key=lambda m: m.meta.traversal_id)
+        return sorted(
+            (m for m in manifests if not city or m.meta.city == city), key=lambda m: m.meta.traversal_id
+        )
 
     def get_traversal(self, traversal_id: str) -> TraversalManifest:
         """One committed traversal."""
@@ -473,8 +518,12 @@ class MapTileService:
             self._check_city_readable(city)
             tiles = self._by_tile.get(city, {})
             return [
-                TileCoverage(key, len({r.traversal_id for r in layers}), sum(r.point_count for r in layers),
-                             self._versions[key])
+                TileCoverage(
+                    key,
+                    len({r.traversal_id for r in layers}),
+                    sum(r.point_count for r in layers),
+                    self._versions[key],
+                )
                 for key, layers in sorted(tiles.items())
             ]
 
@@ -542,9 +591,12 @@ class MapTileService:
             if absent:
                 missing.append((layer, tuple(absent)))
         if missing:
+
             def load(item: tuple[LayerRecord, tuple[str, ...]]) -> tuple[str, dict[str, NDArrayAny]]:
                 layer, absent = item
-                return layer.layer_id, self.store.read_layer_columns(layer.layer_id, layer.point_count, absent)
+                return layer.layer_id, self.store.read_layer_columns(
+                    layer.layer_id, layer.point_count, absent
+                )
 
             for layer_id, loaded in self._reader.map(load, missing):
                 for name, value in loaded.items():
@@ -575,7 +627,9 @@ class MapTileService:
         names = tuple(columns) or STORED_COLUMNS
         unknown = [c for c in names if c not in STORED_COLUMNS]
         if unknown:
-            raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}")
+            raise InvalidArgument(
+                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}"
+            )
         if "xyz_city" not in names:
             raise InvalidArgument("columns", "xyz_city is always sent; include it")
         probe = self.make_query(city=city, city_T_ego=city_T_ego, range_m=range_m)
@@ -591,11 +645,19 @@ class MapTileService:
         send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
         unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
         remove = tuple(sorted(k for k in cached if k not in versions))
-        layers = [layer for k in send for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))]
+        layers = [
+            layer for k in send for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))
+        ]
         data = self._read_columns(layers, names)
         out = tuple(
-            TileData(k, versions[k], tuple((layer, data[layer.layer_id]) for layer in
-                                             sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))))
+            TileData(
+                k,
+                versions[k],
+                tuple(
+                    (layer, data[layer.layer_id])
+                    for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))
+                ),
+            )
             for k in send
         )
         return TileDiff(out, remove, unchanged, names)

@@ -12,7 +12,9 @@ class MapTileSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="PRIORMAP_MAPTILE_", extra="forbid")
 
     store: str = Field("./data/map.zarr", description="local directory or s3://bucket/prefix")
-    descriptor_dim: int = Field(64, ge=0, le=1024, description="D of a new store (an existing store keeps its own)")
+    descriptor_dim: int = Field(
+        64, ge=0, le=1024, description="D of a new store (an existing store keeps its own)"
+    )
     s3_endpoint_url: str = ""
     s3_access_key: SecretStr = SecretStr("")
     s3_secret_key: SecretStr = SecretStr("")
@@ -37,7 +39,9 @@ class MapTileSettings(BaseSettings):
     exclude_window_s: float = Field(120.0, ge=0)
     max_range_m: float = Field(500.0, gt=0)
     cities: list[str] = Field(default_factory=list, description="cities accepted for writes (empty: any)")
-    refresh_interval_s: float = Field(10.0, ge=0, description="catalog reload period (other replicas' commits)")
+    refresh_interval_s: float = Field(
+        10.0, ge=0, description="catalog reload period (other replicas' commits)"
+    )
     gc_grace_s: float = Field(3600.0, ge=0, description="age before an unreferenced layer is deleted")
     grace_s: float = Field(5.0, ge=0, description="shutdown grace period of in-flight calls")
 

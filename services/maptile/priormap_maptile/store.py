@@ -23,6 +23,7 @@ than the raw read) and read the chunk object directly; other encodings go throug
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -126,7 +127,9 @@ class MapStore:
             return attrs
         attrs = dict(root.get("attributes", {}))
         if attrs.get("format") != FORMAT_VERSION:
-            raise FailedPrecondition("store", f"{self.url} has format {attrs.get('format')!r}, want {FORMAT_VERSION}")
+            raise FailedPrecondition(
+                "store", f"{self.url} has format {attrs.get('format')!r}, want {FORMAT_VERSION}"
+            )
         return attrs
 
     @property
@@ -163,10 +166,8 @@ class MapStore:
         if self._local_root is not None:  # LocalStore leaves empty directories behind
             path = self._local_root / prefix
             for dirpath, _dirs, _files in sorted(os.walk(path, topdown=False), reverse=True):
-                try:
+                with contextlib.suppress(OSError):  # not empty: another writer's data
                     os.rmdir(dirpath)
-                except OSError:
-                    pass
 
     def _list_dir(self, prefix: str) -> list[str]:
         async def collect() -> list[str]:
@@ -238,7 +239,9 @@ class MapStore:
         if meta is None:
             raise StoreCorrupt(key, "array is missing")
         if tuple(meta["shape"]) != shape or np.dtype(meta["data_type"]) != dtype:
-            raise StoreCorrupt(key, f"array is {meta['shape']} {meta['data_type']}, catalog says {shape} {dtype}")
+            raise StoreCorrupt(
+                key, f"array is {meta['shape']} {meta['data_type']}, catalog says {shape} {dtype}"
+            )
         codecs = meta.get("codecs", [])
         chunk_shape = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
         raw_ok = (
@@ -261,7 +264,9 @@ class MapStore:
                 data = np.zeros(int(np.prod(shape)), dtype=dtype)  # an unwritten chunk is the fill value
         else:
             raw = self._get_bytes(chunk_key)
-            data = np.zeros(int(np.prod(shape)), dtype=dtype) if raw is None else np.frombuffer(raw, dtype=dtype)
+            data = (
+                np.zeros(int(np.prod(shape)), dtype=dtype) if raw is None else np.frombuffer(raw, dtype=dtype)
+            )
         if data.nbytes != expected:
             raise StoreCorrupt(chunk_key, f"chunk holds {data.nbytes} bytes, expected {expected}")
         return data.reshape(shape)

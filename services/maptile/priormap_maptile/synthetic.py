@@ -23,7 +23,9 @@ def synthetic_tile_layer(
     span = TILE_SIZE_M - 1e-3
     xy = rng.random((points, 2)) * span + np.array([x0, y0])
     ground = rng.random(points) < 0.8
-    z = np.where(ground, 0.05 * np.sin(xy[:, 0] / 7.0) + rng.normal(0, 0.02, points), rng.random(points) * 6.0)
+    z = np.where(
+        ground, 0.05 * np.sin(xy[:, 0] / 7.0) + rng.normal(0, 0.02, points), rng.random(points) * 6.0
+    )
     xyz = np.column_stack([xy, z]).astype(np.float32)
     confidence = (0.5 + 0.5 * rng.random(points)).astype(np.float16)
     rgb = rng.integers(0, 256, (points, 3), dtype=np.uint8)

@@ -25,7 +25,9 @@ from priormap_maptile.settings import MapTileSettings
 log = logging.getLogger(__name__)
 
 
-def zenoh_config(mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool) -> zenoh.Config:
+def zenoh_config(
+    mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool
+) -> zenoh.Config:
     """A Zenoh configuration from explicit settings (no config file needed)."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
@@ -63,8 +65,9 @@ class ZenohAdapter:
     def start(self) -> None:
         """Open the session, declare the queryable and subscribe to other replicas' events."""
         s = self.settings
-        self._session = zenoh.open(zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen,
-                                                s.zenoh_multicast_scouting))
+        self._session = zenoh.open(
+            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+        )
         self._queryable = self._session.declare_queryable(keys.PATCH_QUERYABLE)
         self._subscriber = self._session.declare_subscriber(keys.TILE_EVENTS_ALL, self._on_event)
         self.service.add_listener(self.publish)
@@ -80,7 +83,7 @@ class ZenohAdapter:
         if self._subscriber is not None:
             self._subscriber.undeclare()
         if self._session is not None:
-            self._session.close()
+            self._session.close()  # type: ignore[no-untyped-call]  # zenoh ships no annotation for close
         self._session = None
 
     def publish(self, event: TileEvent) -> None:
@@ -112,13 +115,16 @@ class ZenohAdapter:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             request.ParseFromString(payload)
             patch_query = wire.query_from_proto(
-                request, default_window_s=self.settings.exclude_window_s, max_range_m=self.settings.max_range_m
+                request,
+                default_window_s=self.settings.exclude_window_s,
+                max_range_m=self.settings.max_range_m,
             )
             patch = self.service.get_patch(patch_query)
             query.reply(keys.PATCH_QUERYABLE, wire.patch_to_blob(patch))
         except PriormapError as exc:
-            query.reply_err(json.dumps({"error": type(exc).__name__, "field": exc.field,
-                                        "message": exc.message}).encode())
+            query.reply_err(
+                json.dumps({"error": type(exc).__name__, "field": exc.field, "message": exc.message}).encode()
+            )
         except Exception as exc:  # the worker must survive any one bad query
             log.exception("zenoh patch query failed")
             query.reply_err(json.dumps({"error": "Internal", "field": "", "message": str(exc)}).encode())
