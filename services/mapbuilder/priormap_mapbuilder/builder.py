@@ -1,0 +1,206 @@
+"""One ingest, end to end: confine and open the drive, build its layers, write them through the map-tile
+service's gRPC API and commit the traversal. Shared by `priormap ingest` and the worker.
+
+The traversal id is the log id, so re-ingesting a drive replaces its layers (one atomic commit) and a drive
+is never in the map twice. Nothing is written before every chunk has been processed; a failure while
+writing aborts the session, so a failed ingest leaves the map as it was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from priormap.data import RING_CAMERAS
+from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap_mapbuilder.drive import Drive, DriveConfig, resolve_log_dir
+from priormap_mapbuilder.features.base import FEATURE_BACKENDS, make_feature_backend
+from priormap_mapbuilder.pca import PcaStore
+from priormap_mapbuilder.pipeline import BuildConfig, BuiltTraversal, StageCounts, TraversalBuilder
+from priormap_mapbuilder.reconstruction.base import ReconstructionBackend
+from priormap_mapbuilder.reconstruction.oracle import OracleBackend, OracleConfig
+from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
+
+RECONSTRUCTION_BACKENDS = ("planesweep", "pi3x", "oracle")
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """What a caller chooses per drive (a job request carries these).
+
+    Attributes:
+        reconstruction: `planesweep` (default, weight-free), `pi3x` (needs the `pi3` package and weights) or
+            `oracle` (synthetic ground truth; an upper bound, labelled in the traversal metadata).
+        features: `none`, `oracle-semantic` (synthetic classes; an upper bound) or `dinov3`.
+        cameras: cameras used.
+        frames_per_chunk: synchronized timestamps per chunk.
+        frame_stride: every n-th timestamp.
+        max_frames: at most this many timestamps (0: all).
+        oracle_noise_rel: depth noise of the oracle backend.
+        pca_version: use this stored basis (empty: the feature backend's current one, fitted if none).
+    """
+
+    reconstruction: str = "planesweep"
+    features: str = "none"
+    cameras: tuple[str, ...] = RING_CAMERAS
+    frames_per_chunk: int = 12
+    frame_stride: int = 1
+    max_frames: int = 0
+    oracle_noise_rel: float = 0.0
+    pca_version: str = ""
+
+    def __post_init__(self) -> None:
+        if self.reconstruction not in RECONSTRUCTION_BACKENDS:
+            raise InvalidArgument(
+                "backend", f"{self.reconstruction!r} is not one of {', '.join(RECONSTRUCTION_BACKENDS)}"
+            )
+        if self.features not in FEATURE_BACKENDS:
+            raise InvalidArgument(
+                "features", f"{self.features!r} is not one of {', '.join(FEATURE_BACKENDS)}"
+            )
+        DriveConfig(self.cameras, self.frames_per_chunk, self.frame_stride, self.max_frames)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form (job files)."""
+        return {
+            "reconstruction": self.reconstruction,
+            "features": self.features,
+            "cameras": list(self.cameras),
+            "frames_per_chunk": self.frames_per_chunk,
+            "frame_stride": self.frame_stride,
+            "max_frames": self.max_frames,
+            "oracle_noise_rel": self.oracle_noise_rel,
+            "pca_version": self.pca_version,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> IngestOptions:
+        """Inverse of `to_json`."""
+        return cls(**{**data, "cameras": tuple(data.get("cameras", RING_CAMERAS))})
+
+
+@dataclass(frozen=True)
+class BuilderEnvironment:
+    """Deployment facts an ingest needs (from the worker's settings or the CLI).
+
+    Attributes:
+        data_roots: drives must lie under one of these (empty: anywhere; the worker always sets them).
+        cities: accepted city codes (empty: any valid code).
+        pca_dir: directory of PCA bases.
+        pi3x_weights: local Pi3X weights (`model.safetensors` or its directory).
+        dinov3_weights: local DINOv3 weights directory (Hugging Face layout).
+        device: torch device of model backends.
+        build: filters and pooling.
+        planesweep: plane-sweep parameters.
+    """
+
+    data_roots: tuple[Path, ...] = ()
+    cities: tuple[str, ...] = ()
+    pca_dir: Path = Path("data/pca")
+    pi3x_weights: Path | None = None
+    dinov3_weights: Path | None = None
+    device: str = "cpu"
+    build: BuildConfig = field(default_factory=BuildConfig)
+    planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
+
+
+def make_reconstruction(options: IngestOptions, env: BuilderEnvironment) -> ReconstructionBackend:
+    """The reconstruction backend an ingest asks for."""
+    if options.reconstruction == "oracle":
+        return OracleBackend(OracleConfig(depth_noise_rel=options.oracle_noise_rel))
+    if options.reconstruction == "pi3x":
+        from priormap_mapbuilder.reconstruction.pi3x import Pi3XBackend
+
+        if env.pi3x_weights is None:
+            raise InvalidArgument(
+                "pi3x_weights", "the pi3x backend needs a local weights path (nothing downloads)"
+            )
+        return Pi3XBackend.from_weights(env.pi3x_weights, device=env.device)
+    return PlaneSweepBackend(replace(env.planesweep, device=env.device))
+
+
+def open_drive(log_dir: Path | str, options: IngestOptions, env: BuilderEnvironment) -> Drive:
+    """Confine the path to the data roots and open the drive (validates cameras, images, poses, city)."""
+    real = resolve_log_dir(log_dir, env.data_roots)
+    config = DriveConfig(options.cameras, options.frames_per_chunk, options.frame_stride, options.max_frames)
+    return Drive(real, config, env.cities)
+
+
+def build_drive(
+    log_dir: Path | str,
+    options: IngestOptions,
+    env: BuilderEnvironment,
+    progress: Callable[[int, int, StageCounts], None] | None = None,
+) -> BuiltTraversal:
+    """Build a drive's layers (writes nothing but a newly fitted PCA basis)."""
+    drive = open_drive(log_dir, options, env)
+    features = make_feature_backend(options.features, env.dinov3_weights, env.device)
+    builder = TraversalBuilder(
+        make_reconstruction(options, env), features, env.build, PcaStore(env.pca_dir), options.pca_version
+    )
+    built = builder.build(drive, progress)
+    if not built.layers:
+        raise FailedPrecondition(
+            "log_dir", f"{drive.log_id}: no point survived the filters; nothing to write"
+        )
+    return built
+
+
+class LayerWriter:
+    """Writes a built traversal through the map-tile gRPC API (the SDK), all or nothing."""
+
+    def __init__(self, target: str, token: str = "", timeout_s: float = 120.0) -> None:
+        self.target = target
+        self.token = token
+        self.timeout_s = timeout_s
+
+    def write(self, built: BuiltTraversal, cancelled: Callable[[], bool] | None = None) -> dict[str, Any]:
+        """Begin, put every layer, commit (abort on any failure or cancellation); returns the commit summary."""
+        from priormap_client.maptile import MapTileClient
+
+        with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s) as client:
+            session = client.begin_traversal(built.meta)
+            try:
+                ids: list[str] = []
+                for tile, points in sorted(built.layers.items()):
+                    if cancelled is not None and cancelled():
+                        raise FailedPrecondition("job", "cancelled before commit")
+                    ids.append(client.put_layer(session, tile, points))
+                info = client.commit_traversal(session, ids)
+            except BaseException:
+                try:
+                    client.abort_traversal(session)
+                except Exception:
+                    pass
+                raise
+        return {
+            "traversal_id": info.meta.traversal_id,
+            "version": info.version,
+            "point_count": int(info.point_count),
+            "tiles": len(info.tiles),
+        }
+
+
+def summary(built: BuiltTraversal, written: dict[str, Any] | None) -> dict[str, Any]:
+    """The job result: what was built, the stage counts, and the commit."""
+    meta = built.meta
+    return {
+        "traversal_id": meta.traversal_id,
+        "log_id": meta.log_id,
+        "city": meta.city,
+        "reconstruction_backend": meta.reconstruction_backend,
+        "feature_backend": meta.feature_backend,
+        "pca_basis_version": meta.pca_basis_version,
+        "oracle": meta.reconstruction_backend == "oracle" or meta.feature_backend == "oracle-semantic",
+        "layers": len(built.layers),
+        "points": sum(p.point_count for p in built.layers.values()),
+        "counts": built.counts.to_json(),
+        "commit": written,
+    }
+
+
+def data_roots(values: Sequence[str | Path]) -> tuple[Path, ...]:
+    """Normalise configured roots."""
+    return tuple(Path(v) for v in values)
