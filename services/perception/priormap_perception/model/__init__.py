@@ -1,0 +1,1 @@
+"""The perception model (configs, modules, losses, decoding)."""

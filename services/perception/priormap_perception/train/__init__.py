@@ -1,0 +1,1 @@
+"""Training: grid masking, temporal sampling, the loop, checkpoints, metric logs and DDP."""

@@ -1,0 +1,80 @@
+"""Checkpoints: atomic save, resume state, and loading a trained model for inference."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from priormap.errors import InvalidArgument, NotFound
+from priormap_perception.model.config import config_from_dict, config_to_dict
+from priormap_perception.model.model import PerceptionModel
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrainState:
+    """Where training stands.
+
+    Attributes:
+        step: optimizer steps done.
+        epoch: epoch in progress.
+    """
+
+    step: int
+    epoch: int
+
+
+def save_checkpoint(path: str | Path, model: PerceptionModel, optimizer: torch.optim.Optimizer | None = None,
+                    scheduler: Any = None, scaler: Any = None, state: TrainState | None = None,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write a checkpoint atomically (a temporary file renamed over `path`)."""
+    file = Path(path)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    payload: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "config": config_to_dict(model.config),
+        "model": model.state_dict(),
+        "state": None if state is None else {"step": state.step, "epoch": state.epoch},
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "scheduler": None if scheduler is None else scheduler.state_dict(),
+        "scaler": None if scaler is None else scaler.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "extra": extra or {},
+    }
+    tmp = file.with_name(file.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, file)
+    return file
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The raw checkpoint dict.
+
+    Raises:
+        NotFound: no file.
+        InvalidArgument: not a priormap perception checkpoint.
+    """
+    file = Path(path)
+    if not file.is_file():
+        raise NotFound("checkpoint", f"no checkpoint at {file}")
+    payload = torch.load(file, map_location="cpu", weights_only=False)
+    if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
+        raise InvalidArgument("checkpoint", f"{file} is not a priormap perception checkpoint")
+    return payload
+
+
+def load_model(path: str | Path, device: torch.device | str = "cpu") -> PerceptionModel:
+    """A trained model for inference (eval mode) from a checkpoint; no weights are downloaded."""
+    payload = read_checkpoint(path)
+    config = config_from_dict(payload["config"])
+    import dataclasses
+
+    config = dataclasses.replace(config, backbone=dataclasses.replace(config.backbone, checkpoint=""))
+    model = PerceptionModel(config)
+    model.load_state_dict(payload["model"])
+    return model.to(device).eval()

@@ -1,0 +1,42 @@
+"""Image-map grid masking for training (DualViewMapDet's GridMask on images and GridMaskPcl on prior points).
+
+Randomness lives here, drawn from a caller's generator before the forward pass, never inside the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from priormap.data.dataset import Batch
+from priormap_perception.model.config import GridMaskConfig
+
+
+def grid_mask_batch(batch: Batch, config: GridMaskConfig, rng: np.random.Generator) -> Batch:
+    """With probability `prob` each: black out a grid of image squares, and keep only stripes of prior points.
+
+    Image mask (mode 1, as GridMask): a period d in [H/7, H/3] px, squares of ratio x d set to 0, one random
+    offset and rotation-free layout shared by the batch. Point mask (GridMaskPcl mode 1): a period in
+    `point_period_m`, keep points whose x or y phase lies in the first `ratio` of the period.
+    """
+    images = batch.images
+    if rng.random() < config.prob:
+        h, w = images.shape[-2:]
+        d = int(rng.integers(max(2, h // 7), max(3, h // 3 + 1)))
+        side = max(1, int(d * config.ratio))
+        oy, ox = int(rng.integers(d)), int(rng.integers(d))
+        rows = ((torch.arange(h) + oy) % d) < side
+        cols = ((torch.arange(w) + ox) % d) < side
+        keep = ~(rows[:, None] & cols[None, :])  # (H, W)
+        images = images * keep.to(images.dtype)
+    prior_mask = batch.prior_mask
+    if batch.prior_points is not None and prior_mask is not None and rng.random() < config.prob:
+        lo, hi = config.point_period_m
+        period = float(rng.uniform(lo, hi))
+        start = rng.uniform(0, period, size=2)
+        xy = batch.prior_points[..., :2]
+        phase = torch.remainder(xy - torch.tensor(start, dtype=xy.dtype), period) < config.ratio * period
+        prior_mask = prior_mask & (phase[..., 0] | phase[..., 1])
+    return dataclasses.replace(batch, images=images, prior_mask=prior_mask)

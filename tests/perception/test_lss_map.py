@@ -1,0 +1,118 @@
+"""LSS geometry, pooling against a dense frustum sum and depth targets; voxels and spconv against dense."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from priormap_perception.model.config import BevGridConfig, LSSConfig, MapEncoderConfig
+from priormap_perception.model.lss import LiftSplat, depth_loss, depth_targets
+from priormap_perception.model.map_encoder import MapEncoder, Voxelizer, spconv
+
+from .fixtures import ring_cameras
+
+
+def test_geometry_and_pooling_match_dense_frustum() -> None:
+    cfg = LSSConfig(stride=8, depth_range_m=(1.0, 40.0, 3.0), channels=3, mid_channels=8, pool_chunk=97)
+    grid = BevGridConfig(size=16)
+    lss = LiftSplat(4, cfg, grid, (32, 64))
+    intrinsics, ego_T_cam = ring_cameras(2, 3, (32, 64))
+    points = lss.geometry(intrinsics, ego_T_cam)  # (B, N, D, h, w, 3)
+    assert points.shape == (2, 3, cfg.num_bins, 4, 8, 3)
+    # Pixel (u=36, v=20) of camera 0 (f=32, c=(32, 16)) at 7 m: 4 px right and down, 4 * 7 / 32 = 0.875 m.
+    p = points[0, 0, 2, 2, 4]
+    torch.testing.assert_close(p, torch.tensor([7.0, -0.875, 1.5 - 0.875]))
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(2, 3, cfg.num_bins, 4, 8, generator=g)
+    context = torch.randn(2, 3, 3, 4, 8, generator=g)
+    bev = lss.splat(lss.plan(intrinsics, ego_T_cam), depth, context)
+    # Dense reference: materialise the frustum and scatter cell by cell.
+    ref = torch.zeros(2, 3, 16, 16)
+    cell = 102.4 / 16
+    for idx in torch.cartesian_prod(*[torch.arange(s) for s in points.shape[:5]]):
+        b, n, d, v, u = idx.tolist()
+        x, y, z = points[b, n, d, v, u].tolist()
+        col, row = int((x + 51.2) // cell), int((y + 51.2) // cell)
+        if 0 <= col < 16 and 0 <= row < 16 and -5.0 <= z < 3.0:
+            ref[b, :, row, col] += depth[b, n, d, v, u] * context[b, n, :, v, u]
+    torch.testing.assert_close(bev, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_depth_targets_take_the_nearest_point_per_patch() -> None:
+    cfg = LSSConfig(depth_range_m=(1.0, 60.0, 0.5))
+    depth = torch.zeros(1, 1, 16, 16)
+    depth[0, 0, 1, 1] = 10.0
+    depth[0, 0, 5, 6] = 4.2  # same 8x8 patch, nearer
+    depth[0, 0, 12, 12] = 80.0  # beyond the bins
+    index, valid = depth_targets(depth, 8, cfg)
+    assert valid[0, 0].tolist() == [[True, False], [False, False]]
+    assert int(index[0, 0, 0, 0]) == 6  # (4.2 - 1) / 0.5 = 6.4
+    probs = torch.full((1, 1, cfg.num_bins, 2, 2), 1.0 / cfg.num_bins)
+    peaked = probs.clone()
+    peaked[0, 0, :, 0, 0] = 1e-4
+    peaked[0, 0, 6, 0, 0] = 1.0
+    assert float(depth_loss(peaked, depth, cfg)) < float(depth_loss(probs, depth, cfg))
+    assert float(depth_loss(probs, torch.zeros_like(depth), cfg)) == 0.0
+
+
+def test_voxelizer_means_points_per_voxel() -> None:
+    cfg = MapEncoderConfig(voxel_m=(0.8, 0.8, 0.8), descriptor_dim=2, stage_channels=(8, 8, 8), channels=4)
+    vox = Voxelizer(cfg, BevGridConfig(size=32))
+    pts = torch.zeros(1, 4, 9)
+    pts[0, 0, :3] = torch.tensor([0.1, 0.1, 0.1])
+    pts[0, 1, :3] = torch.tensor([0.3, 0.5, 0.15])  # same voxel
+    pts[0, 0, 3], pts[0, 1, 3] = 0.2, 0.6  # confidence
+    pts[0, 2, :3] = torch.tensor([-10.0, 5.0, 1.0])
+    pts[0, 3, :3] = torch.tensor([100.0, 0.0, 0.0])  # outside
+    voxels = vox(pts, torch.ones(1, 4, dtype=torch.bool))
+    assert voxels.coords.shape == (2, 4)
+    first = (voxels.coords[:, 3] == 64).nonzero()[0, 0]  # x cell of 0.1 m: (0.1 + 51.2) / 0.8 = 64
+    assert voxels.coords[first].tolist() == [0, 3, 64, 64]  # z (0.1 + 3) / 0.8 = 3
+    torch.testing.assert_close(voxels.features[first, 6], torch.tensor(0.4))  # mean confidence
+
+
+def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:
+    g = torch.Generator().manual_seed(0)
+    shape = (6, 7, 8)
+    coords = torch.unique(torch.stack([torch.zeros(30, dtype=torch.long), *(torch.randint(0, s, (30,), generator=g)
+                                                                           for s in shape)], 1), dim=0)
+    feats = torch.randn(coords.shape[0], 3, generator=g, requires_grad=True)
+    x = spconv.SparseConvTensor(feats, coords.int(), list(shape), 1)
+    out = conv(x)
+    dense_out = out.dense()  # (1, C, Z, Y, X)
+    dense_in = torch.zeros(1, 3, *shape)
+    feats_ref = feats.detach().clone().requires_grad_(True)
+    dense_in[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]] = feats_ref
+    weight = conv.weight.detach().clone().permute(0, 4, 1, 2, 3).requires_grad_(True)  # KRSC -> (O, I, k, k, k)
+    ref = torch.nn.functional.conv3d(dense_in, weight, padding=1, stride=conv.stride)
+    if subm:  # a submanifold conv keeps only the input sites
+        site = torch.zeros(1, 1, *shape)
+        site[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]] = 1.0
+        ref = ref * site
+    torch.testing.assert_close(dense_out, ref, atol=1e-4, rtol=1e-4)
+    upstream = torch.randn(ref.shape, generator=g)
+    (dense_out * upstream).sum().backward()
+    (ref * upstream).sum().backward()
+    torch.testing.assert_close(feats.grad, feats_ref.grad, atol=1e-4, rtol=1e-4)
+    assert conv.weight.grad is not None and weight.grad is not None
+    torch.testing.assert_close(conv.weight.grad.permute(0, 4, 1, 2, 3), weight.grad, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("subm", [True, False])
+def test_spconv_forward_and_backward_match_dense_conv(subm: bool) -> None:
+    torch.manual_seed(0)
+    conv = (spconv.SubMConv3d(3, 4, 3, padding=1, bias=False) if subm
+            else spconv.SparseConv3d(3, 4, 3, stride=2, padding=1, bias=False))
+    _dense_conv_check(conv, subm)
+
+
+def test_map_encoder_grid_and_empty_patch() -> None:
+    cfg = MapEncoderConfig(voxel_m=(0.8, 0.8, 0.8), descriptor_dim=2, stage_channels=(8, 8, 8), channels=4)
+    enc = MapEncoder(cfg, BevGridConfig(size=32))
+    pts = torch.rand(2, 50, 9) * 20
+    mask = torch.ones(2, 50, dtype=torch.bool)
+    out = enc(pts, mask, 2)
+    assert out.shape == (2, 4, 32, 32) and out.abs().sum() > 0
+    # Cells without any point in their receptive field stay exactly zero (no bias anywhere).
+    assert not out[:, :, :8, :8].any()
+    assert not enc(pts, torch.zeros_like(mask), 2).any()
+    assert not enc(None, None, 2).any()

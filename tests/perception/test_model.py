@@ -1,0 +1,143 @@
+"""Shapes of every stage, gradients to every parameter, prior / no-prior / empty-prior, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+from priormap.errors import InvalidArgument
+from priormap_perception.model.config import config_from_dict, config_to_dict, preset
+from priormap_perception.model.decode import decode_detections, decode_map
+from priormap_perception.model.losses import Targets, total_loss
+from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.train.checkpoint import load_model, save_checkpoint
+
+from .fixtures import make_batch
+
+
+@pytest.fixture(scope="module")
+def model() -> PerceptionModel:
+    torch.manual_seed(0)
+    return PerceptionModel(preset("tiny"))
+
+
+def test_presets_and_config_round_trip() -> None:
+    paper = preset("paper")
+    assert paper.num_cameras == 7 and paper.image_hw == (480, 704) and paper.backbone.arch == "vovnet"
+    assert paper.lss.num_bins == 118 and paper.grid.size == 128 and paper.detection.num_anchors == 900
+    assert paper.map_encoder is not None and paper.map_encoder.voxel_m == (0.2, 0.2, 0.2)
+    assert preset("paper-16").lss.stride == 16
+    assert preset("tiny:no-prior").map_encoder is None
+    geometry = preset("tiny:geometry").map_encoder
+    assert geometry is not None and not geometry.use_descriptor and geometry.point_channels == 4
+    for name in ("paper", "tiny:no-prior", "tiny:geometry"):
+        assert config_from_dict(config_to_dict(preset(name))) == preset(name)
+    with pytest.raises(InvalidArgument):
+        preset("huge")
+    with pytest.raises(InvalidArgument):
+        preset("tiny:lidar")
+    with pytest.raises(InvalidArgument):  # map voxels that do not land on the BEV grid
+        dataclasses.replace(preset("tiny"), grid=dataclasses.replace(preset("tiny").grid, size=64))
+
+
+def test_stage_shapes(model: PerceptionModel) -> None:
+    cfg = model.config
+    batch = make_batch(cfg)
+    inputs = ModelInputs.from_batch(batch)
+    model.eval()
+    with torch.no_grad():
+        pv = model.encode_images(inputs.images)
+        out = model(inputs)
+    h, w = cfg.image_hw
+    assert [tuple(f.shape) for f in pv] == [(2, 7, 32, h // s, w // s) for s in (4, 8, 16, 32)]
+    s = cfg.grid.size
+    assert out.camera_bev.shape == (2, cfg.lss.channels, s, s)
+    assert out.map_bev is not None and out.map_bev.shape == (2, 16, s, s)
+    assert out.fused_bev.shape == (2, 32, s, s)
+    assert out.depth_probs.shape == (2, 7, cfg.lss.num_bins, h // 8, w // 8)
+    torch.testing.assert_close(out.depth_probs.sum(2), torch.ones(2, 7, h // 8, w // 8))
+    det, mp = cfg.detection, cfg.mapping
+    assert len(out.detection.layers) == det.decoder.num_layers
+    assert out.detection.final.cls_logits.shape == (2, det.num_anchors, 26)
+    assert out.detection.final.boxes.shape == (2, det.num_anchors, 11)
+    assert out.detection.final.quality.shape == (2, det.num_anchors, 2)
+    assert out.mapping.final.points_m.shape == (2, mp.num_anchors, 20, 2)
+    assert out.mapping.final.cls_logits.shape == (2, mp.num_anchors, 3)
+    assert out.memory.features.shape == (2, det.num_temporal, 32)
+    dets = decode_detections(out.detection, det.num_output)
+    assert len(dets) == 2 and dets[0].center_m.shape == (det.num_output, 3)
+    assert bool((dets[0].score[:-1] >= dets[0].score[1:]).all()) and bool((dets[0].size_lwh_m > 0).all())
+    lines = decode_map(out.mapping, mp.num_output)
+    assert lines[1].points_m.shape == (mp.num_output, 20, 2) and int(lines[1].label.max()) < 3
+
+
+def test_gradients_reach_every_parameter() -> None:
+    """Two sequential frames (so temporal attention runs); every trainable parameter gets a gradient."""
+    torch.manual_seed(0)
+    model = PerceptionModel(preset("tiny"))
+    # Deformable weights and polyline offsets start at zero (as SparseDrive), which zeroes the gradient of the
+    # camera embedding behind them at step 0; give them small values so "non-zero gradient" is testable.
+    for module in model.modules():
+        for name in ("weights_fc", "offset_fc"):
+            if hasattr(module, name):
+                torch.nn.init.normal_(getattr(module, name).weight, std=0.01)
+    model.train()
+    cfg = model.config
+    first = make_batch(cfg, seed=1)
+    out = model(ModelInputs.from_batch(first))
+    second = dataclasses.replace(make_batch(cfg, seed=2), timestamps_ns=first.timestamps_ns + 500_000_000)
+    inputs = ModelInputs.from_batch(second, continues=torch.tensor([True, True]))
+    out = model(inputs, out.memory)
+    losses = total_loss(out, Targets.from_batch(second, cfg), cfg)
+    assert set(losses.parts) == {"det_cls", "det_box", "det_quality", "map_cls", "map_line", "depth"}
+    assert all(float(v) > 0 for v in losses.parts.values())
+    losses.total.backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert missing == []
+    encoder_grads = [p.grad for n, p in model.named_parameters() if n.startswith("map_encoder.")]
+    assert encoder_grads and all(g is not None and bool(g.abs().sum() > 0) for g in encoder_grads)
+
+
+def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: PerceptionModel) -> None:
+    cfg = model.config
+    batch = make_batch(cfg)
+    empty = dataclasses.replace(batch, prior_mask=torch.zeros_like(batch.prior_mask))
+    model.eval()
+    with torch.no_grad():
+        out_empty = model(ModelInputs.from_batch(empty))
+        out_none = model(ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None)))
+        out_full = model(ModelInputs.from_batch(batch))
+    assert out_empty.map_bev is not None and not out_empty.map_bev.any()
+    torch.testing.assert_close(out_empty.detection.final.boxes, out_none.detection.final.boxes)
+    assert out_full.map_bev is not None and out_full.map_bev.abs().sum() > 0
+    # Only one sample of the batch has points: the other's map BEV stays exactly zero.
+    half = batch.prior_mask.clone()
+    half[1] = False
+    with torch.no_grad():
+        out_half = model(ModelInputs.from_batch(dataclasses.replace(batch, prior_mask=half)))
+    assert out_half.map_bev is not None and out_half.map_bev[0].any() and not out_half.map_bev[1].any()
+
+    camera_only = PerceptionModel(preset("tiny:no-prior")).eval()
+    assert camera_only.map_encoder is None
+    with torch.no_grad():
+        out = camera_only(ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None)))
+    assert out.map_bev is None and out.detection.final.boxes.shape == (2, cfg.detection.num_anchors, 11)
+
+
+def test_checkpoint_round_trip(model: PerceptionModel, tmp_path: Path) -> None:
+    path = save_checkpoint(tmp_path / "ckpt" / "model.pt", model)
+    loaded = load_model(path)
+    assert loaded.config == model.config and not loaded.training
+    batch = make_batch(model.config, seed=3)
+    model.eval()
+    with torch.no_grad():
+        a = model(ModelInputs.from_batch(batch))
+        b = loaded(ModelInputs.from_batch(batch))
+    # Same weights; the sparse conv's float summation order may differ between runs (hence the tolerance).
+    torch.testing.assert_close(a.detection.final.boxes, b.detection.final.boxes, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(a.mapping.final.points_m, b.mapping.final.points_m, atol=5e-4, rtol=1e-4)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception, match=r"checkpoint|pickle|load"):
+        load_model(tmp_path / "junk.pt")
