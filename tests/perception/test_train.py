@@ -1,0 +1,125 @@
+"""Training: overfitting one batch, checkpoint/resume, temporal sampling, grid masking, the prior provider."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+from priormap.data.splits import SampleKey
+from priormap.geometry import SE3
+from priormap_perception.model.config import preset
+from priormap_perception.model.model import PerceptionModel
+from priormap_perception.train.gridmask import grid_mask_batch
+from priormap_perception.train.loop import TrainConfig, Trainer, lr_factor
+from priormap_perception.train.sampler import StreamBatchSampler
+
+from .fixtures import make_batch
+
+
+def test_overfits_one_batch(tmp_path: Path) -> None:
+    """The tiny model on one fixed batch: the total loss falls by more than half in 40 steps."""
+    torch.manual_seed(0)
+    model = PerceptionModel(preset("tiny"))
+    config = TrainConfig(lr=2e-3, warmup_steps=5, total_steps=40, grad_clip=10.0, grid_mask=False, log_every=1)
+    trainer = Trainer(model, config, out_dir=tmp_path)
+    batch = make_batch(model.config, seed=0)
+    trainer.fit(lambda epoch: [batch] * 40, progress=False)
+    with (tmp_path / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    losses = [float(r["loss"]) for r in rows]
+    assert len(losses) == 40
+    first, last = np.mean(losses[:3]), np.mean(losses[-3:])
+    assert last < 0.5 * first, (first, last)
+    assert float(rows[-1]["map_line"]) < float(rows[0]["map_line"])
+    assert float(rows[-1]["det_box"]) < float(rows[0]["det_box"])
+    assert (tmp_path / "last.pt").is_file()
+
+
+def test_resume_restores_step_optimizer_and_weights(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    cfg = preset("tiny:no-prior")
+    config = TrainConfig(lr=1e-3, warmup_steps=2, total_steps=3, grid_mask=True)
+    trainer = Trainer(PerceptionModel(cfg), config, out_dir=tmp_path)
+    batch = make_batch(cfg, prior=False)
+    trainer.fit(lambda epoch: [batch, batch], progress=False)
+    assert trainer.state.step == 3 and trainer.state.epoch == 2
+    resumed = Trainer(PerceptionModel(cfg), dataclasses.replace(config, total_steps=4), out_dir=tmp_path)
+    state = resumed.resume(tmp_path / "last.pt")
+    assert state.step == 3
+    for a, b in zip(trainer.core.parameters(), resumed.core.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert resumed.scheduler.last_epoch == 3
+    assert resumed.optimizer.state_dict()["state"].keys() == trainer.optimizer.state_dict()["state"].keys()
+    resumed.fit(lambda epoch: [batch], progress=False)
+    assert resumed.state.step == 4
+
+
+def test_schedule_warms_up_then_decays() -> None:
+    config = TrainConfig(warmup_steps=10, total_steps=110)
+    assert lr_factor(0, config) < lr_factor(5, config) < lr_factor(10, config) == 1.0
+    assert lr_factor(60, config) < 0.6 and abs(lr_factor(110, config) - config.min_lr_ratio) < 1e-9
+
+
+def test_stream_sampler_keeps_logs_in_time_order_per_slot() -> None:
+    keys = [SampleKey("train", f"log{log}", 1000 * t + log) for log in range(4) for t in (3, 1, 2)]
+    sampler = StreamBatchSampler(keys, batch_size=2, seed=1)
+    batches = list(sampler)
+    assert len(batches) == len(sampler) == 6
+    for slot in range(2):
+        seq = [keys[b[slot]] for b in batches]
+        for a, b in zip(seq, seq[1:], strict=False):
+            assert a.log_id != b.log_id or a.timestamp_ns < b.timestamp_ns
+    ranks = [set(i for b in StreamBatchSampler(keys, 1, rank=r, world_size=2) for i in b) for r in (0, 1)]
+    assert not ranks[0] & ranks[1]
+
+
+def test_grid_mask_removes_image_squares_and_point_stripes() -> None:
+    cfg = preset("tiny")
+    batch = make_batch(cfg)
+    masked = grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=1.0), np.random.default_rng(0))
+    zeroed = (masked.images == 0).float().mean()
+    assert 0.1 < float(zeroed) < 0.5
+    assert masked.prior_mask is not None and batch.prior_mask is not None
+    assert 0 < int(masked.prior_mask.sum()) < int(batch.prior_mask.sum())
+    same = grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), np.random.default_rng(0))
+    assert torch.equal(same.images, batch.images)
+
+
+def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
+    from priormap.mapformat import TileKey
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+    from priormap_maptile.synthetic import synthetic_traversal
+    from priormap_perception.prior import ServicePriorProvider
+
+    service = MapTileService(MapStore(str(tmp_path / "store"), descriptor_dim=8), cache_bytes=1 << 24)
+    tiles = [TileKey("PIT", tx, ty) for tx in (-1, 0) for ty in (-1, 0)]
+    metas = []
+    for i in range(2):
+        meta, layers = synthetic_traversal(i, city="PIT", tiles=tiles, points_per_tile=200, descriptor_dim=8)
+        session = service.begin_traversal(meta)
+        ids = [service.put_layer(session, tile, points).layer_id for tile, points in layers.items()]
+        service.commit_traversal(session, ids)
+        metas.append(meta)
+
+    class FakeSample:
+        log_id = metas[0].log_id
+        city_name = "PIT"
+        city_T_ego = SE3(np.eye(3), np.array([10.0, 0.0, 0.0]))
+        timestamp_ns = metas[0].start_time_ns + 10**9
+
+    provider = ServicePriorProvider(service, descriptor_dim=4)
+    points = provider(FakeSample())  # type: ignore[arg-type]
+    def xs(index: int) -> np.ndarray:
+        layers = synthetic_traversal(index, city="PIT", tiles=tiles, points_per_tile=200, descriptor_dim=8)[1]
+        return np.sort(np.concatenate([p.xyz_city[:, 0] for p in layers.values()]) - 10.0)
+
+    assert points.shape[1] == 7 + 4
+    np.testing.assert_allclose(np.sort(points[:, 0]), xs(1), atol=1e-3)  # only the other log's traversal
+    assert not np.allclose(xs(0), xs(1), atol=1e-3)
+    assert float(points[:, 0].min()) < -50 and float(points[:, 3].min()) >= 0.5  # ego frame, confidences
+    assert 0.0 <= float(points[:, 4:7].min()) and float(points[:, 4:7].max()) <= 1.0
+    service.close()
