@@ -1,0 +1,59 @@
+"""Map-builder worker process: settings → job store → service object → gRPC and Zenoh transports → worker loop."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import threading
+
+from priormap_mapbuilder.grpc_server import start_grpc_server
+from priormap_mapbuilder.jobs import JobStore
+from priormap_mapbuilder.settings import MapBuilderSettings
+from priormap_mapbuilder.worker import MapBuilderService
+from priormap_mapbuilder.zenoh_adapter import ZenohAdapter
+
+log = logging.getLogger("priormap.mapbuilder")
+
+
+async def serve(settings: MapBuilderSettings) -> None:
+    """Run the transports and the worker loop until SIGINT/SIGTERM; a running job is handed back."""
+    store = JobStore(settings.jobs_dir, settings.lease_timeout_s, settings.max_attempts)
+    service = MapBuilderService(settings, store)
+    zenoh_adapter = ZenohAdapter(service) if settings.zenoh_enabled else None
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    server = None
+    worker = threading.Thread(target=service.run_forever, name="mapbuilder-worker", daemon=True)
+    try:
+        if zenoh_adapter is not None:
+            await asyncio.to_thread(zenoh_adapter.start)
+        port = 0
+        if settings.grpc_enabled:
+            server, port = await start_grpc_server(service)
+        worker.start()
+        print(f"mapbuilder: worker={service.worker_id} jobs={settings.jobs_dir} grpc={settings.grpc_host}:{port} "
+              f"zenoh={'on' if zenoh_adapter else 'off'} maptile={settings.maptile_target}", flush=True)
+        await stop.wait()
+    finally:
+        service.stop()
+        if worker.is_alive():
+            await asyncio.to_thread(worker.join)
+        if server is not None:
+            await server.stop(settings.grace_s)
+        if zenoh_adapter is not None:
+            zenoh_adapter.close()
+
+
+def run(settings: MapBuilderSettings) -> None:
+    """Blocking entry point of `priormap serve mapbuilder`."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    asyncio.run(serve(settings))
+
+
+if __name__ == "__main__":  # `python -m priormap_mapbuilder.main`: settings from PRIORMAP_MAPBUILDER_* only
+    run(MapBuilderSettings())

@@ -1,0 +1,37 @@
+"""Plane-sweep stereo recovers the synthetic world's depth from images and poses alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from priormap_mapbuilder.drive import Drive, DriveConfig
+from priormap_mapbuilder.reconstruction.oracle import read_synthetic_depth
+from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
+
+
+def test_planesweep_depth_error_on_confident_pixels(log_dirs: list[Path]) -> None:
+    drive = Drive(log_dirs[0], DriveConfig(cameras=("ring_side_left", "ring_front_left"), frames_per_chunk=3,
+                                           max_frames=3))
+    backend = PlaneSweepBackend(PlaneSweepConfig(num_planes=96))
+    chunk = next(drive.chunks())
+    recon = backend.reconstruct(chunk)
+    errors, covered, total, random_errors = [], 0, 0, []
+    rng = np.random.default_rng(0)
+    for view, points, conf in zip(chunk.views, recon.local_points_m, recon.confidence, strict=True):
+        gt = read_synthetic_depth(view)
+        near = (gt > 0) & (gt <= 30.0)
+        kept = near & (conf >= 0.5)
+        errors.append(np.abs(points[..., 2][kept] - gt[kept]) / gt[kept])
+        guess = rng.uniform(1.0, 30.0, gt.shape)
+        random_errors.append(np.abs(guess[near] - gt[near]) / gt[near])
+        covered += int(kept.sum())
+        total += int(near.sum())
+        assert conf.min() >= 0 and conf.max() <= 1
+    err = float(np.median(np.concatenate(errors)))
+    assert covered / total > 0.1  # a useful share of the pixels is confident
+    # At 64 px (f = 53 px) one pixel of disparity is ~20 % of depth at 15 m; the issue's 10 % goal is
+    # measured at usable resolutions by `priormap bench mapbuilder`.
+    assert err <= 0.15, err
+    assert float(np.median(np.concatenate(random_errors))) > 5 * err  # far better than guessing
