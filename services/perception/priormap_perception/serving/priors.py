@@ -4,7 +4,6 @@ fetches and Zenoh `tile updated` events, with a camera-only fallback when the ma
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -149,7 +148,3 @@ class PriorSource:
             return PriorResult(patch, STATUS_NO_COVERAGE, "no prior points around the ego pose", elapsed)
         return PriorResult(patch, STATUS_OK, "", elapsed)
 
-
-def needs_range(range_m: float) -> float:
-    """Half width of the square that holds a BEV grid of half width `range_m` at any heading."""
-    return range_m * math.sqrt(2.0) + 0.1
