@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from priormap.errors import InvalidArgument
 from priormap.retrieval import Patch, PatchQuery
@@ -47,13 +47,6 @@ class Answer:
     model_s: float
     total_s: float
     batch_size: int = 1
-
-
-@dataclass
-class _BatchInfo:
-    size: int = 1
-    seconds: float = 0.0
-    history: dict[int, tuple[int, float]] = field(default_factory=dict)
 
 
 class PerceptionService:
