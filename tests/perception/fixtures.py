@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
+
 from priormap.data.dataset import Batch
 from priormap_perception.model.config import ModelConfig
 
 CAM_HEIGHT_M = 1.5
 
 
-def ring_cameras(batch: int, num_cameras: int, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+def ring_cameras(
+    batch: int, num_cameras: int, image_hw: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, N, 3, 3) intrinsics and (B, N, 4, 4) ego_T_cam of level cameras evenly spread in yaw."""
     h, w = image_hw
     f = w / 2.0
@@ -21,7 +23,9 @@ def ring_cameras(batch: int, num_cameras: int, image_hw: tuple[int, int]) -> tup
     poses = torch.eye(4).repeat(num_cameras, 1, 1)
     for n in range(num_cameras):
         a = 2 * math.pi * n / num_cameras
-        rz = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        rz = torch.tensor(
+            [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+        )
         poses[n, :3, :3] = rz @ ego_R_optical
         poses[n, 2, 3] = CAM_HEIGHT_M
     return k.expand(batch, num_cameras, 3, 3).clone(), poses.expand(batch, num_cameras, 4, 4).clone()
@@ -37,8 +41,15 @@ def ground_depth(batch: int, num_cameras: int, image_hw: tuple[int, int]) -> tor
     return depth
 
 
-def make_batch(config: ModelConfig, batch: int = 2, seed: int = 0, prior: bool = True, prior_points: int = 400,
-               log_ids: tuple[str, ...] | None = None, t0_ns: int = 10**18) -> Batch:
+def make_batch(
+    config: ModelConfig,
+    batch: int = 2,
+    seed: int = 0,
+    prior: bool = True,
+    prior_points: int = 400,
+    log_ids: tuple[str, ...] | None = None,
+    t0_ns: int = 10**18,
+) -> Batch:
     """A synthetic `Batch` for `config` (boxes around the ego, two dividers and a crossing per sample)."""
     g = torch.Generator().manual_seed(seed)
     n = config.num_cameras
@@ -70,7 +81,7 @@ def make_batch(config: ModelConfig, batch: int = 2, seed: int = 0, prior: bool =
         points[..., 1] = points[..., 1] * 80 - 40
         points[..., 2] = points[..., 2] * 2
         mask = torch.ones(batch, prior_points, dtype=torch.bool)
-        mask[:, -prior_points // 4:] = False
+        mask[:, -prior_points // 4 :] = False
     logs = log_ids or tuple(f"log-{i}" for i in range(batch))
     return Batch(
         images=torch.randint(0, 256, (batch, n, 3, h, w), generator=g, dtype=torch.uint8),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+
 from priormap_perception.model.config import BevGridConfig
 from priormap_perception.model.deform import Cameras, aggregate, project_to_bev, project_to_images
 

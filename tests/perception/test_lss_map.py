@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from priormap_perception.model.config import BevGridConfig, LSSConfig, MapEncoderConfig
 from priormap_perception.model.lss import LiftSplat, depth_loss, depth_targets
 from priormap_perception.model.map_encoder import MapEncoder, Voxelizer, spconv
@@ -73,8 +74,12 @@ def test_voxelizer_means_points_per_voxel() -> None:
 def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:
     g = torch.Generator().manual_seed(0)
     shape = (6, 7, 8)
-    coords = torch.unique(torch.stack([torch.zeros(30, dtype=torch.long), *(torch.randint(0, s, (30,), generator=g)
-                                                                           for s in shape)], 1), dim=0)
+    coords = torch.unique(
+        torch.stack(
+            [torch.zeros(30, dtype=torch.long), *(torch.randint(0, s, (30,), generator=g) for s in shape)], 1
+        ),
+        dim=0,
+    )
     feats = torch.randn(coords.shape[0], 3, generator=g, requires_grad=True)
     x = spconv.SparseConvTensor(feats, coords.int(), list(shape), 1)
     out = conv(x)
@@ -82,7 +87,9 @@ def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:
     dense_in = torch.zeros(1, 3, *shape)
     feats_ref = feats.detach().clone().requires_grad_(True)
     dense_in[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]] = feats_ref
-    weight = conv.weight.detach().clone().permute(0, 4, 1, 2, 3).requires_grad_(True)  # KRSC -> (O, I, k, k, k)
+    weight = (
+        conv.weight.detach().clone().permute(0, 4, 1, 2, 3).requires_grad_(True)
+    )  # KRSC -> (O, I, k, k, k)
     ref = torch.nn.functional.conv3d(dense_in, weight, padding=1, stride=conv.stride)
     if subm:  # a submanifold conv keeps only the input sites
         site = torch.zeros(1, 1, *shape)
@@ -100,8 +107,11 @@ def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:
 @pytest.mark.parametrize("subm", [True, False])
 def test_spconv_forward_and_backward_match_dense_conv(subm: bool) -> None:
     torch.manual_seed(0)
-    conv = (spconv.SubMConv3d(3, 4, 3, padding=1, bias=False) if subm
-            else spconv.SparseConv3d(3, 4, 3, stride=2, padding=1, bias=False))
+    conv = (
+        spconv.SubMConv3d(3, 4, 3, padding=1, bias=False)
+        if subm
+        else spconv.SparseConv3d(3, 4, 3, stride=2, padding=1, bias=False)
+    )
     _dense_conv_check(conv, subm)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from priormap.errors import InvalidArgument
 from priormap_perception.model.config import config_from_dict, config_to_dict, preset
 from priormap_perception.model.decode import decode_detections, decode_map
@@ -94,7 +95,9 @@ def test_gradients_reach_every_parameter() -> None:
     assert set(losses.parts) == {"det_cls", "det_box", "det_quality", "map_cls", "map_line", "depth"}
     assert all(float(v) > 0 for v in losses.parts.values())
     losses.total.backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    missing = [
+        n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())
+    ]
     assert missing == []
     encoder_grads = [p.grad for n, p in model.named_parameters() if n.startswith("map_encoder.")]
     assert encoder_grads and all(g is not None and bool(g.abs().sum() > 0) for g in encoder_grads)
@@ -107,7 +110,9 @@ def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: Perceptio
     model.eval()
     with torch.no_grad():
         out_empty = model(ModelInputs.from_batch(empty))
-        out_none = model(ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None)))
+        out_none = model(
+            ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None))
+        )
         out_full = model(ModelInputs.from_batch(batch))
     assert out_empty.map_bev is not None and not out_empty.map_bev.any()
     torch.testing.assert_close(out_empty.detection.final.boxes, out_none.detection.final.boxes)
@@ -122,7 +127,9 @@ def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: Perceptio
     camera_only = PerceptionModel(preset("tiny:no-prior")).eval()
     assert camera_only.map_encoder is None
     with torch.no_grad():
-        out = camera_only(ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None)))
+        out = camera_only(
+            ModelInputs.from_batch(dataclasses.replace(batch, prior_points=None, prior_mask=None))
+        )
     assert out.map_bev is None and out.detection.final.boxes.shape == (2, cfg.detection.num_anchors, 11)
 
 

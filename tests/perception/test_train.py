@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from priormap.data.splits import SampleKey
 from priormap.geometry import SE3
 from priormap_perception.model.config import preset
@@ -23,7 +24,9 @@ def test_overfits_one_batch(tmp_path: Path) -> None:
     """The tiny model on one fixed batch: the total loss falls by more than half in 40 steps."""
     torch.manual_seed(0)
     model = PerceptionModel(preset("tiny"))
-    config = TrainConfig(lr=2e-3, warmup_steps=5, total_steps=40, grad_clip=10.0, grid_mask=False, log_every=1)
+    config = TrainConfig(
+        lr=2e-3, warmup_steps=5, total_steps=40, grad_clip=10.0, grid_mask=False, log_every=1
+    )
     trainer = Trainer(model, config, out_dir=tmp_path)
     batch = make_batch(model.config, seed=0)
     trainer.fit(lambda epoch: [batch] * 40, progress=False)
@@ -113,6 +116,7 @@ def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
 
     provider = ServicePriorProvider(service, descriptor_dim=4)
     points = provider(FakeSample())  # type: ignore[arg-type]
+
     def xs(index: int) -> np.ndarray:
         layers = synthetic_traversal(index, city="PIT", tiles=tiles, points_per_tile=200, descriptor_dim=8)[1]
         return np.sort(np.concatenate([p.xyz_city[:, 0] for p in layers.values()]) - 10.0)
@@ -121,5 +125,5 @@ def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
     np.testing.assert_allclose(np.sort(points[:, 0]), xs(1), atol=1e-3)  # only the other log's traversal
     assert not np.allclose(xs(0), xs(1), atol=1e-3)
     assert float(points[:, 0].min()) < -50 and float(points[:, 3].min()) >= 0.5  # ego frame, confidences
-    assert 0.0 <= float(points[:, 4:7].min()) and float(points[:, 4:7].max()) <= 1.0
+    assert float(points[:, 4:7].min()) >= 0.0 and float(points[:, 4:7].max()) <= 1.0
     service.close()

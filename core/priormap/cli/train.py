@@ -9,26 +9,36 @@ from typing import Any
 def register(subparsers: Any) -> None:
     """Add the `train` command."""
     p = subparsers.add_parser("train", help="train the perception model (camera + prior map BEV fusion)")
-    p.add_argument("--config", default="tiny", help="preset: paper, paper-16, tiny, optionally :no-prior/:geometry/:full")
+    p.add_argument(
+        "--config", default="tiny", help="preset: paper, paper-16, tiny, optionally :no-prior/:geometry/:full"
+    )
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument("--prior", default="", help="local map store directory (omit: train without a prior)")
     p.add_argument("--out", default="runs/train", help="directory for checkpoints and metrics.csv")
-    p.add_argument("--steps", type=int, default=1000, help="optimizer steps in total (cosine schedule length)")
+    p.add_argument(
+        "--steps", type=int, default=1000, help="optimizer steps in total (cosine schedule length)"
+    )
     p.add_argument("--batch-size", type=int, default=1, help="samples per step and process")
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--warmup-steps", type=int, default=500)
     p.add_argument("--grad-clip", type=float, default=5.0)
-    p.add_argument("--amp", choices=("auto", "off", "bf16", "fp16"), default="auto", help="auto: bf16 on CUDA")
+    p.add_argument(
+        "--amp", choices=("auto", "off", "bf16", "fp16"), default="auto", help="auto: bf16 on CUDA"
+    )
     p.add_argument("--interval", type=int, default=5, help="keep every n-th LiDAR sweep (5: 2 Hz)")
     p.add_argument("--backbone-checkpoint", default="", help="local path of pretrained backbone weights")
-    p.add_argument("--resume", default="", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
+    p.add_argument(
+        "--resume", default="", help="checkpoint to resume from ('auto': <out>/last.pt if present)"
+    )
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--deterministic", action="store_true", help="deterministic kernels (slower)")
     p.add_argument("--num-workers", type=int, default=2)
-    p.add_argument("--device", default="", help="cpu or cuda (default: cuda if available; LOCAL_RANK under torchrun)")
+    p.add_argument(
+        "--device", default="", help="cpu or cuda (default: cuda if available; LOCAL_RANK under torchrun)"
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
 
@@ -55,8 +65,12 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidArgument("steps", "--steps and --batch-size must be positive")
     config = preset(args.config)
     if args.backbone_checkpoint:
-        config = dataclasses.replace(config, backbone=dataclasses.replace(
-            config.backbone, checkpoint=args.backbone_checkpoint, norm_eval=True))
+        config = dataclasses.replace(
+            config,
+            backbone=dataclasses.replace(
+                config.backbone, checkpoint=args.backbone_checkpoint, norm_eval=True
+            ),
+        )
     if not Path(args.data, args.split).is_dir():
         raise NotFound("data", f"no split directory {Path(args.data, args.split)}")
     ctx = DistributedContext.from_env(args.device)
@@ -75,20 +89,39 @@ def run(args: argparse.Namespace) -> int:
     reader = AV2Reader(Path(args.data), args.split)
     keys = build_index(reader, interval=args.interval)
     h, w = config.image_hw
-    dataset = AV2Dataset([reader], keys, DatasetConfig(image=ImageAugConfig(w, h, (1.0, 1.1), 0.5),
-                                                       bev=BevAugConfig(), train=True, seed=args.seed),
-                         prior_provider=provider)
-    sampler = StreamBatchSampler(keys, args.batch_size, seed=args.seed, rank=ctx.rank, world_size=ctx.world_size)
+    dataset = AV2Dataset(
+        [reader],
+        keys,
+        DatasetConfig(
+            image=ImageAugConfig(w, h, (1.0, 1.1), 0.5), bev=BevAugConfig(), train=True, seed=args.seed
+        ),
+        prior_provider=provider,
+    )
+    sampler = StreamBatchSampler(
+        keys, args.batch_size, seed=args.seed, rank=ctx.rank, world_size=ctx.world_size
+    )
     if len(sampler) == 0:
         raise InvalidArgument("batch-size", f"{len(keys)} samples cannot fill batches of {args.batch_size}")
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
-                                         num_workers=args.num_workers, persistent_workers=args.num_workers > 0)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=args.num_workers,
+        persistent_workers=args.num_workers > 0,
+    )
 
     model = ctx.wrap(PerceptionModel(config).to(ctx.device))
-    train_config = TrainConfig(lr=args.lr, warmup_steps=args.warmup_steps, total_steps=args.steps,
-                               grad_clip=args.grad_clip, amp=args.amp, log_every=args.log_every,
-                               checkpoint_every=args.checkpoint_every, seed=args.seed,
-                               deterministic=args.deterministic)
+    train_config = TrainConfig(
+        lr=args.lr,
+        warmup_steps=args.warmup_steps,
+        total_steps=args.steps,
+        grad_clip=args.grad_clip,
+        amp=args.amp,
+        log_every=args.log_every,
+        checkpoint_every=args.checkpoint_every,
+        seed=args.seed,
+        deterministic=args.deterministic,
+    )
     trainer = Trainer(model, train_config, ctx.device, args.out, rank=ctx.rank)
     resume = args.resume
     if resume == "auto":
@@ -106,5 +139,5 @@ def run(args: argparse.Namespace) -> int:
     finally:
         ctx.close()
     if ctx.rank == 0:
-        print(f"trained {state.step} steps; checkpoint {Path(args.out) / 'last.pt'}")  # noqa: T201  # CLI output
+        print(f"trained {state.step} steps; checkpoint {Path(args.out) / 'last.pt'}")  # CLI output
     return 0

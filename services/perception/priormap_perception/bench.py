@@ -15,7 +15,9 @@ from typing import Any
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of the benchmark."""
-    parser.add_argument("--config", default="tiny", help="preset (paper, paper-16, tiny[:no-prior|:geometry])")
+    parser.add_argument(
+        "--config", default="tiny", help="preset (paper, paper-16, tiny[:no-prior|:geometry])"
+    )
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default="fp32", help="autocast dtype")
     parser.add_argument("--batch-size", type=int, default=1)
@@ -41,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     b, n = args.batch_size, config.num_cameras
     h, w = config.image_hw
     k = torch.tensor([[w / 2, 0.0, w / 2], [0.0, w / 2, h / 2], [0.0, 0.0, 1.0]], device=device)
-    ego_T_cam = torch.eye(4, device=device).repeat(b, n, 1, 1)  # noqa: N806  # frame name
+    ego_T_cam = torch.eye(4, device=device).repeat(b, n, 1, 1)  # frame name
     optical = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], device=device)
     for i in range(n):
         a = torch.tensor(2 * torch.pi * i / n)
@@ -55,15 +57,27 @@ def run(args: argparse.Namespace) -> int:
         prior[..., :2] = prior[..., :2] * 100 - 50
         prior[..., 2] = prior[..., 2] * 4 - 1
         mask = torch.ones(b, args.prior_points, dtype=torch.bool, device=device)
-    frame = FrameContext(torch.zeros(b, dtype=torch.int64, device=device),
-                         torch.eye(4, dtype=torch.float64, device=device).repeat(b, 1, 1),
-                         torch.eye(4, device=device).repeat(b, 1, 1), torch.zeros(b, dtype=torch.bool, device=device))
-    inputs = ModelInputs(torch.randint(0, 256, (b, n, 3, h, w), dtype=torch.uint8, device=device),
-                         k.expand(b, n, 3, 3), ego_T_cam, prior, mask, frame)
+    frame = FrameContext(
+        torch.zeros(b, dtype=torch.int64, device=device),
+        torch.eye(4, dtype=torch.float64, device=device).repeat(b, 1, 1),
+        torch.eye(4, device=device).repeat(b, 1, 1),
+        torch.zeros(b, dtype=torch.bool, device=device),
+    )
+    inputs = ModelInputs(
+        torch.randint(0, 256, (b, n, 3, h, w), dtype=torch.uint8, device=device),
+        k.expand(b, n, 3, 3),
+        ego_T_cam,
+        prior,
+        mask,
+        frame,
+    )
     dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
 
     def once() -> None:
-        with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        with (
+            torch.no_grad(),
+            torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None),
+        ):
             model(inputs)
         if device.type == "cuda":
             torch.cuda.synchronize()
@@ -85,16 +99,23 @@ def run(args: argparse.Namespace) -> int:
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is in KiB on Linux
     result: dict[str, Any] = {
-        "config": config.name, "device": str(device), "dtype": args.dtype, "batch_size": b,
-        "image_hw": list(config.image_hw), "cameras": n, "prior_points": args.prior_points if prior is not None else 0,
+        "config": config.name,
+        "device": str(device),
+        "dtype": args.dtype,
+        "batch_size": b,
+        "image_hw": list(config.image_hw),
+        "cameras": n,
+        "prior_points": args.prior_points if prior is not None else 0,
         "parameters": sum(p.numel() for p in model.parameters()),
-        "latency_ms_median": round(median * 1e3, 2), "latency_ms_min": round(times[0] * 1e3, 2),
-        "frames_per_s": round(b / median, 3), "peak_memory_mb": round(peak_mb, 1),
+        "latency_ms_median": round(median * 1e3, 2),
+        "latency_ms_min": round(times[0] * 1e3, 2),
+        "frames_per_s": round(b / median, 3),
+        "peak_memory_mb": round(peak_mb, 1),
         "rss_growth_mb": round((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024, 1),
     }
-    print(json.dumps(result))  # noqa: T201  # the command's output
+    print(json.dumps(result))  # the command's output
     for key, value in result.items():
-        print(f"{key:<20} {value}")  # noqa: T201  # the command's output
+        print(f"{key:<20} {value}")  # the command's output
     return 0
 
 

@@ -1,5 +1,6 @@
-"""Prior patches for the model: packing a retrieval `Patch` into the (N, 3 + F) point array, and the
-training-time provider that queries an in-process map-tile service without leakage.
+"""Prior patches for the model: packing a `Patch` into (N, 3 + F) points, and a no-leak provider.
+
+The training-time provider that queries an in-process map-tile service without leakage.
 
 Column layout of a packed patch (what `MapEncoder` reads): xyz in the ego frame (3), confidence (1),
 RGB / 255 (3), descriptor (D). A model with a smaller descriptor width reads the first columns it needs.
@@ -39,7 +40,9 @@ def pack_patch(patch: Patch, descriptor_dim: int) -> NDArrayF32:
     if descriptor_dim and "descriptor" in patch.columns:
         desc = patch.columns["descriptor"]
         if desc.shape[1] < descriptor_dim:
-            raise InvalidArgument("descriptor", f"patch has {desc.shape[1]}-d descriptors, model needs {descriptor_dim}")
+            raise InvalidArgument(
+                "descriptor", f"patch has {desc.shape[1]}-d descriptors, model needs {descriptor_dim}"
+            )
         out[:, 7:] = desc[:, :descriptor_dim].astype(np.float32)
     return out
 
@@ -51,8 +54,9 @@ class ServicePriorProvider:
     service's exclusion rules (same log, traversals within the window) keep a log from seeing itself.
     """
 
-    def __init__(self, service: Any, descriptor_dim: int, range_m: float = PRIOR_RANGE_M,
-                 city: str | None = None) -> None:
+    def __init__(
+        self, service: Any, descriptor_dim: int, range_m: float = PRIOR_RANGE_M, city: str | None = None
+    ) -> None:
         """Wrap a service.
 
         Args:
@@ -70,13 +74,19 @@ class ServicePriorProvider:
         """(N, 7 + D) prior points of `sample` in its unaugmented ego frame."""
         columns = ("xyz_ego", "confidence", "rgb") + (("descriptor",) if self.descriptor_dim else ())
         query = self.service.make_query(
-            city=self.city or sample.city_name, city_T_ego=sample.city_T_ego, range_m=self.range_m,
-            query_time_ns=sample.timestamp_ns, current_log_id=sample.log_id, columns=columns,
+            city=self.city or sample.city_name,
+            city_T_ego=sample.city_T_ego,
+            range_m=self.range_m,
+            query_time_ns=sample.timestamp_ns,
+            current_log_id=sample.log_id,
+            columns=columns,
         )
         return pack_patch(self.service.get_patch(query), self.descriptor_dim)
 
 
-def open_store_provider(store: str | Path, descriptor_dim: int, range_m: float = PRIOR_RANGE_M) -> ServicePriorProvider:
+def open_store_provider(
+    store: str | Path, descriptor_dim: int, range_m: float = PRIOR_RANGE_M
+) -> ServicePriorProvider:
     """A provider over a local map store directory (read-only)."""
     from priormap_maptile.service import MapTileService
     from priormap_maptile.store import MapStore

@@ -58,13 +58,14 @@ def default_box_anchors(k: int, range_m: float) -> NDArrayF32:
 def _with_box_defaults(centres: NDArrayF64) -> NDArrayF32:
     out = np.zeros((len(centres), BOX_DIMS), np.float32)
     out[:, :3] = centres
-    out[:, W:H + 1] = 1.0
+    out[:, W : H + 1] = 1.0
     out[:, SIN_YAW] = 1.0
     return out
 
 
-def polyline_anchors(k: int, num_points: int, roi_m: tuple[float, float],
-                     centroids_m: NDArrayF64 | None = None, seed: int = 0) -> NDArrayF32:
+def polyline_anchors(
+    k: int, num_points: int, roi_m: tuple[float, float], centroids_m: NDArrayF64 | None = None, seed: int = 0
+) -> NDArrayF32:
     """(k, K, 2) straight 8 m polylines along ego x through k centres.
 
     The centres are the k-means of GT polyline centroids when given (SparseDrive `kmeans_map.py`, with the

@@ -23,7 +23,9 @@ CHECKPOINT_PREFIXES = ("module.", "img_backbone.", "backbone.", "model.")
 """Prefixes stripped from checkpoint keys (DDP wrappers, mmdet3d detectors)."""
 
 
-def _conv_bn_relu(name: str, cin: int, cout: int, kernel: int, stride: int = 1) -> list[tuple[str, nn.Module]]:
+def _conv_bn_relu(
+    name: str, cin: int, cout: int, kernel: int, stride: int = 1
+) -> list[tuple[str, nn.Module]]:
     """A conv (no bias), BN and ReLU named `<name>/conv`, `<name>/norm`, `<name>/relu`."""
     return [
         (f"{name}/conv", nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False)),
@@ -56,7 +58,9 @@ class OSAModule(nn.Module):
         for i in range(num_layers):
             self.layers.append(nn.Sequential(OrderedDict(_conv_bn_relu(f"{name}_{i}", width, mid, 3))))
             width = mid
-        self.concat = nn.Sequential(OrderedDict(_conv_bn_relu(f"{name}_concat", cin + num_layers * mid, cout, 1)))
+        self.concat = nn.Sequential(
+            OrderedDict(_conv_bn_relu(f"{name}_concat", cin + num_layers * mid, cout, 1))
+        )
         self.ese = EffectiveSE(cout)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -78,7 +82,8 @@ class VoVNet(nn.Module):
         s1, s2, s3 = config.stem_channels
         self.stem = nn.Sequential(
             OrderedDict(
-                _conv_bn_relu("stem_1", 3, s1, 3, 2) + _conv_bn_relu("stem_2", s1, s2, 3, 1)
+                _conv_bn_relu("stem_1", 3, s1, 3, 2)
+                + _conv_bn_relu("stem_2", s1, s2, 3, 1)
                 + _conv_bn_relu("stem_3", s2, s3, 3, 2)
             )
         )
@@ -93,8 +98,14 @@ class VoVNet(nn.Module):
                 name = f"OSA{stage_num}_{j + 1}"
                 stage.add_module(
                     name,
-                    OSAModule(width, config.stage_channels[i], config.stage_out_channels[i],
-                              config.layers_per_block, name, identity=j > 0),
+                    OSAModule(
+                        width,
+                        config.stage_channels[i],
+                        config.stage_out_channels[i],
+                        config.layers_per_block,
+                        name,
+                        identity=j > 0,
+                    ),
                 )
                 width = config.stage_out_channels[i]
             self.add_module(f"stage{stage_num}", stage)
@@ -173,7 +184,9 @@ class ResNet(nn.Module):
 
     def __init__(self, config: BackboneConfig) -> None:
         super().__init__()
-        block: type[BasicBlock] | type[Bottleneck] = BasicBlock if config.resnet_block == "basic" else Bottleneck
+        block: type[BasicBlock] | type[Bottleneck] = (
+            BasicBlock if config.resnet_block == "basic" else Bottleneck
+        )
         stem = config.stem_channels[0]
         self.conv1 = nn.Conv2d(3, stem, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(stem)
@@ -260,7 +273,7 @@ def load_backbone_checkpoint(net: nn.Module, path: str | Path) -> LoadReport:
             stripped = False
             for prefix in CHECKPOINT_PREFIXES:
                 if name.startswith(prefix):
-                    name, stripped = name[len(prefix):], True
+                    name, stripped = name[len(prefix) :], True
         if isinstance(value, Tensor):
             state[name] = value
     own = net.state_dict()

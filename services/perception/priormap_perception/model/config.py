@@ -297,17 +297,24 @@ class ModelConfig:
     grid_mask: GridMaskConfig = field(default_factory=GridMaskConfig)
 
     def __post_init__(self) -> None:
-        dims = {self.fpn.channels, self.fusion.out_channels, self.detection.decoder.embed_dims,
-                self.mapping.decoder.embed_dims}
+        dims = {
+            self.fpn.channels,
+            self.fusion.out_channels,
+            self.detection.decoder.embed_dims,
+            self.mapping.decoder.embed_dims,
+        }
         if len(dims) != 1:
-            raise InvalidArgument("config", f"FPN, fused BEV and decoder widths must agree, got {sorted(dims)}")
+            raise InvalidArgument(
+                "config", f"FPN, fused BEV and decoder widths must agree, got {sorted(dims)}"
+            )
         if self.map_encoder is not None:
             stride = 2 ** (len(self.map_encoder.stage_channels) - 1)
             span = self.grid.x_range_m[1] - self.grid.x_range_m[0]
             cells = round(span / self.map_encoder.voxel_m[0])
             if cells != self.grid.size * stride:
                 raise InvalidArgument(
-                    "map_encoder", f"{cells} voxels / stride {stride} do not give the {self.grid.size} BEV grid"
+                    "map_encoder",
+                    f"{cells} voxels / stride {stride} do not give the {self.grid.size} BEV grid",
                 )
         h, w = self.image_hw
         if h % 32 or w % 32:
@@ -323,25 +330,40 @@ def paper(stride: Literal[8, 16] = 8) -> ModelConfig:
 def tiny() -> ModelConfig:
     """CPU-sized configuration with the same code paths (small ResNet, 64x96 images, 32x32 BEV)."""
     dims = 32
-    decoder = DecoderConfig(embed_dims=dims, num_heads=4, num_groups=4, num_layers=2, ffn_ratio=2,
-                            dropout=0.0, attn_drop=0.0)
+    decoder = DecoderConfig(
+        embed_dims=dims, num_heads=4, num_groups=4, num_layers=2, ffn_ratio=2, dropout=0.0, attn_drop=0.0
+    )
     return ModelConfig(
         name="tiny",
         image_hw=(64, 96),
         grid=BevGridConfig(size=32),
         backbone=BackboneConfig(
-            arch="resnet", stage_channels=(8, 16, 32, 32), blocks_per_stage=(1, 1, 1, 1), stem_channels=(8, 8, 8)
+            arch="resnet",
+            stage_channels=(8, 16, 32, 32),
+            blocks_per_stage=(1, 1, 1, 1),
+            stem_channels=(8, 8, 8),
         ),
         fpn=FPNConfig(channels=dims),
         lss=LSSConfig(stride=8, depth_range_m=(1.0, 60.0, 2.0), channels=16, mid_channels=32),
         map_encoder=MapEncoderConfig(
-            voxel_m=(0.8, 0.8, 0.8), descriptor_dim=8, input_channels=8, stage_channels=(8, 16, 16), channels=16
+            voxel_m=(0.8, 0.8, 0.8),
+            descriptor_dim=8,
+            input_channels=8,
+            stage_channels=(8, 16, 16),
+            channels=16,
         ),
         fusion=FusionConfig(channels=32, stage_channels=(32, 32), blocks_per_stage=1, out_channels=dims),
-        detection=DetectionHeadConfig(decoder=decoder, num_anchors=32, num_temporal=8, num_output=16,
-                                      cls_threshold_to_reg=0.0),
-        mapping=MapHeadConfig(decoder=decoder, num_anchors=16, num_points=20, num_learnable_points=1,
-                              fixed_heights_m=(0.0, 1.0), num_output=16),
+        detection=DetectionHeadConfig(
+            decoder=decoder, num_anchors=32, num_temporal=8, num_output=16, cls_threshold_to_reg=0.0
+        ),
+        mapping=MapHeadConfig(
+            decoder=decoder,
+            num_anchors=16,
+            num_points=20,
+            num_learnable_points=1,
+            fixed_heights_m=(0.0, 1.0),
+            num_output=16,
+        ),
     )
 
 
@@ -395,8 +417,13 @@ def config_from_dict(data: dict[str, object]) -> ModelConfig:
         InvalidArgument: unknown or missing fields.
     """
     sections: dict[str, type] = {
-        "grid": BevGridConfig, "backbone": BackboneConfig, "fpn": FPNConfig, "lss": LSSConfig,
-        "map_encoder": MapEncoderConfig, "fusion": FusionConfig, "grid_mask": GridMaskConfig,
+        "grid": BevGridConfig,
+        "backbone": BackboneConfig,
+        "fpn": FPNConfig,
+        "lss": LSSConfig,
+        "map_encoder": MapEncoderConfig,
+        "fusion": FusionConfig,
+        "grid_mask": GridMaskConfig,
     }
     heads: dict[str, type] = {"detection": DetectionHeadConfig, "mapping": MapHeadConfig}
 

@@ -52,11 +52,13 @@ class MapElements:
 
 
 @torch.no_grad()
-def decode_detections(output: DetectionOutput, num_output: int, score_threshold: float = 0.0) -> list[Detections]:
+def decode_detections(
+    output: DetectionOutput, num_output: int, score_threshold: float = 0.0
+) -> list[Detections]:
     """Top-`num_output` (anchor, class) pairs of each sample, rescored by sigmoid(centerness)."""
     final = output.final
     scores = final.cls_logits.float().sigmoid()  # (B, A, K)
-    B, A, K = scores.shape  # noqa: N806  # notation letters
+    B, A, K = scores.shape  # notation letters
     out = []
     for b in range(B):
         top_scores, flat = scores[b].flatten().topk(min(num_output, A * K))
@@ -67,15 +69,17 @@ def decode_detections(output: DetectionOutput, num_output: int, score_threshold:
         keep = top_scores >= score_threshold
         anchor, label, top_scores = anchor[keep], label[keep], top_scores[keep]
         box = final.boxes[b, anchor].float()
-        size_wlh = box[:, W:H + 1].exp()
-        out.append(Detections(
-            center_m=box[:, X:Z + 1],
-            size_lwh_m=size_wlh[:, [1, 0, 2]],
-            yaw_rad=torch.atan2(box[:, SIN_YAW], box[:, COS_YAW]),
-            velocity_mps=box[:, VX:VZ + 1],
-            score=top_scores,
-            label=label,
-        ))
+        size_wlh = box[:, W : H + 1].exp()
+        out.append(
+            Detections(
+                center_m=box[:, X : Z + 1],
+                size_lwh_m=size_wlh[:, [1, 0, 2]],
+                yaw_rad=torch.atan2(box[:, SIN_YAW], box[:, COS_YAW]),
+                velocity_mps=box[:, VX : VZ + 1],
+                score=top_scores,
+                label=label,
+            )
+        )
     return out
 
 
@@ -84,7 +88,7 @@ def decode_map(output: MapOutput, num_output: int, score_threshold: float = 0.0)
     """Top-`num_output` (polyline, class) pairs of each sample."""
     final = output.final
     scores = final.cls_logits.float().sigmoid()  # (B, Q, C)
-    B, Q, C = scores.shape  # noqa: N806  # notation letters
+    B, Q, C = scores.shape  # notation letters
     out = []
     for b in range(B):
         top_scores, flat = scores[b].flatten().topk(min(num_output, Q * C))

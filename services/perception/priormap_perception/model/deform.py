@@ -12,7 +12,6 @@ weighted sum loops over levels and cameras and accumulates, so memory holds one 
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N803, N806
 
 from __future__ import annotations
 
@@ -79,8 +78,9 @@ def project_to_images(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor]
 def project_to_bev(points: Tensor, grid: BevGridConfig) -> tuple[Tensor, Tensor]:
     """BEV coordinates of ego-frame points: (B, A, P, >=2) -> uv (B, A, 1, P, 2), valid (B, A, 1, P)."""
     lo = torch.tensor([grid.x_range_m[0], grid.y_range_m[0]], device=points.device)
-    span = torch.tensor([grid.x_range_m[1] - grid.x_range_m[0], grid.y_range_m[1] - grid.y_range_m[0]],
-                        device=points.device)
+    span = torch.tensor(
+        [grid.x_range_m[1] - grid.x_range_m[0], grid.y_range_m[1] - grid.y_range_m[0]], device=points.device
+    )
     uv = ((points[..., :2].float() - lo) / span)[:, :, None]  # (B, A, 1, P, 2): columns x, rows y
     valid = (uv > 0).all(-1) & (uv < 1).all(-1)
     return uv, valid
@@ -106,8 +106,9 @@ def aggregate(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Te
     grid = (uv * 2.0 - 1.0).to(features[0].dtype)  # (B, A, N, P, 2)
     for level, fmap in enumerate(features):
         for cam in range(N):
-            sampled = F.grid_sample(fmap[:, cam], grid[:, :, cam], mode="bilinear", padding_mode="zeros",
-                                    align_corners=False)  # (B, E, A, P)
+            sampled = F.grid_sample(
+                fmap[:, cam], grid[:, :, cam], mode="bilinear", padding_mode="zeros", align_corners=False
+            )  # (B, E, A, P)
             sampled = sampled.view(B, G, E // G, A, P)  # (B, G, E/G, A, P)
             w = w_all[:, :, cam, level].permute(0, 3, 1, 2)[:, :, None]  # (B, G, 1, A, P)
             out = out + (sampled * w).sum(dim=-1)  # (B, G, E/G, A)
@@ -121,8 +122,16 @@ class DeformableAggregation(nn.Module):
     embedding (MLP of the 3x4 projection) is added per camera. mode "bev": one BEV map, x/y only.
     """
 
-    def __init__(self, embed_dims: int, num_groups: int, num_points: int, num_levels: int,
-                 mode: Literal["pv", "bev"], attn_drop: float = 0.0, grid: BevGridConfig | None = None) -> None:
+    def __init__(
+        self,
+        embed_dims: int,
+        num_groups: int,
+        num_points: int,
+        num_levels: int,
+        mode: Literal["pv", "bev"],
+        attn_drop: float = 0.0,
+        grid: BevGridConfig | None = None,
+    ) -> None:
         super().__init__()
         if embed_dims % num_groups:
             raise ValueError(f"embed_dims {embed_dims} is not divisible by num_groups {num_groups}")
@@ -135,8 +144,14 @@ class DeformableAggregation(nn.Module):
         self.num_levels = num_levels
         self.attn_drop = attn_drop
         self.camera_embed = (
-            nn.Sequential(nn.Linear(12, embed_dims), nn.ReLU(inplace=True), nn.Linear(embed_dims, embed_dims),
-                          nn.LayerNorm(embed_dims)) if mode == "pv" else None
+            nn.Sequential(
+                nn.Linear(12, embed_dims),
+                nn.ReLU(inplace=True),
+                nn.Linear(embed_dims, embed_dims),
+                nn.LayerNorm(embed_dims),
+            )
+            if mode == "pv"
+            else None
         )
         self.weights_fc = nn.Linear(embed_dims, num_groups * num_levels * num_points)
         nn.init.zeros_(self.weights_fc.weight)
@@ -158,8 +173,14 @@ class DeformableAggregation(nn.Module):
             weights = weights * keep
         return weights.view(B, A, N, self.num_levels, self.num_points, self.num_groups)
 
-    def forward(self, instance_feature: Tensor, anchor_embed: Tensor, key_points: Tensor,
-                features: Sequence[Tensor], cameras: Cameras | None = None) -> Tensor:
+    def forward(
+        self,
+        instance_feature: Tensor,
+        anchor_embed: Tensor,
+        key_points: Tensor,
+        features: Sequence[Tensor],
+        cameras: Cameras | None = None,
+    ) -> Tensor:
         """Aggregate.
 
         Args:

@@ -16,7 +16,9 @@ class FPN(nn.Module):
     def __init__(self, in_channels: Sequence[int], config: FPNConfig) -> None:
         super().__init__()
         self.lateral = nn.ModuleList(nn.Conv2d(c, config.channels, 1) for c in in_channels)
-        self.output = nn.ModuleList(nn.Conv2d(config.channels, config.channels, 3, padding=1) for _ in in_channels)
+        self.output = nn.ModuleList(
+            nn.Conv2d(config.channels, config.channels, 3, padding=1) for _ in in_channels
+        )
 
     def forward(self, features: Sequence[Tensor]) -> list[Tensor]:
         """Maps at strides 4..32 (fine to coarse) -> the same strides with `channels` channels."""

@@ -12,8 +12,11 @@ from priormap_perception.model.config import FusionConfig
 
 def conv_bn_relu(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
     """Conv (no bias) + BN + ReLU, 'same' padding."""
-    return nn.Sequential(nn.Conv2d(cin, cout, kernel, padding=kernel // 2, bias=False), nn.BatchNorm2d(cout),
-                         nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, kernel, padding=kernel // 2, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class BevFuser(nn.Module):
@@ -25,8 +28,10 @@ class BevFuser(nn.Module):
         self.stages = nn.ModuleList()
         width = config.channels
         for i, channels in enumerate(config.stage_channels):
-            blocks = [BasicBlock(width if j == 0 else channels, channels, 2 if (i > 0 and j == 0) else 1)
-                      for j in range(config.blocks_per_stage)]
+            blocks = [
+                BasicBlock(width if j == 0 else channels, channels, 2 if (i > 0 and j == 0) else 1)
+                for j in range(config.blocks_per_stage)
+            ]
             self.stages.append(nn.Sequential(*blocks))
             width = channels
         # FPN back to full resolution: each coarser stage is upsampled and concatenated with the next finer one.
@@ -46,7 +51,11 @@ class BevFuser(nn.Module):
             x = stage(x)
             skips.append(x)
         for up, skip in zip(self.up, reversed(skips[:-1]), strict=True):
-            x = up(torch.cat([F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False), skip],
-                             dim=1))
+            x = up(
+                torch.cat(
+                    [F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False), skip],
+                    dim=1,
+                )
+            )
         out: Tensor = self.out(x)
         return out

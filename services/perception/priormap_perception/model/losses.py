@@ -60,8 +60,16 @@ class Targets:
             keep = batch.box_mask[i] & (batch.box_center_m[i, :, :2].norm(dim=-1) < config.detection.range_m)
             size = batch.box_size_lwh_m[i, keep].clamp(min=1e-3)
             yaw = batch.box_yaw_rad[i, keep]
-            enc = torch.cat([batch.box_center_m[i, keep], size[:, [1, 0, 2]].log(), yaw.sin()[:, None],
-                             yaw.cos()[:, None], batch.box_velocity_mps[i, keep, :2]], dim=-1)  # (M, 10)
+            enc = torch.cat(
+                [
+                    batch.box_center_m[i, keep],
+                    size[:, [1, 0, 2]].log(),
+                    yaw.sin()[:, None],
+                    yaw.cos()[:, None],
+                    batch.box_velocity_mps[i, keep, :2],
+                ],
+                dim=-1,
+            )  # (M, 10)
             boxes.append(enc.to(device))
             labels.append(batch.box_labels[i, keep].to(device))
             pm = batch.polyline_mask[i]
@@ -101,7 +109,9 @@ def _mean_count(count: int, device: torch.device) -> float:
     return max(1.0, float(value))
 
 
-def detection_loss(output: DetectionOutput, targets: Targets, config: DetectionHeadConfig) -> dict[str, Tensor]:
+def detection_loss(
+    output: DetectionOutput, targets: Targets, config: DetectionHeadConfig
+) -> dict[str, Tensor]:
     """Focal classification, weighted L1 regression and quality losses over all layers."""
     cls_sum = box_sum = quality_sum = output.final.boxes.new_zeros(())
     reg_w = torch.tensor(BOX_REG_WEIGHTS, device=output.final.boxes.device)
@@ -110,8 +120,14 @@ def detection_loss(output: DetectionOutput, targets: Targets, config: DetectionH
         cls_target = torch.zeros_like(logits)
         pred_sel, gt_sel, batch_sel = [], [], []
         for b in range(logits.shape[0]):
-            rows, cols = match_boxes(logits[b].detach(), boxes[b].detach(), targets.boxes[b], targets.box_labels[b],
-                                     config.match_cls_weight, config.match_box_weight)
+            rows, cols = match_boxes(
+                logits[b].detach(),
+                boxes[b].detach(),
+                targets.boxes[b],
+                targets.box_labels[b],
+                config.match_cls_weight,
+                config.match_box_weight,
+            )
             cls_target[b, rows, targets.box_labels[b][cols]] = 1.0
             pred_sel.append(boxes[b, rows])
             gt_sel.append(targets.boxes[b][cols])
@@ -131,10 +147,14 @@ def detection_loss(output: DetectionOutput, targets: Targets, config: DetectionH
         centerness = torch.exp(-(pred[:, :3].detach() - gt[:, :3]).norm(dim=-1))
         cos_sim = F.cosine_similarity(pred[:, [SIN_YAW, COS_YAW]].detach(), gt[:, [SIN_YAW, COS_YAW]], dim=-1)
         yawness = (cos_sim > 0).float()
-        quality_sum = quality_sum + (
-            F.binary_cross_entropy_with_logits(quality[:, 0], centerness, reduction="sum")
-            + F.binary_cross_entropy_with_logits(quality[:, 1], yawness, reduction="sum")
-        ) / num_pos
+        quality_sum = (
+            quality_sum
+            + (
+                F.binary_cross_entropy_with_logits(quality[:, 0], centerness, reduction="sum")
+                + F.binary_cross_entropy_with_logits(quality[:, 1], yawness, reduction="sum")
+            )
+            / num_pos
+        )
     return {"det_cls": cls_sum, "det_box": box_sum, "det_quality": quality_sum}
 
 
@@ -153,8 +173,15 @@ def map_loss(output: MapOutput, targets: Targets, config: MapHeadConfig) -> dict
         pred_sel, gt_sel = [], []
         for b in range(logits.shape[0]):
             gt_perm, gt_mask = perms[b]
-            rows, cols, best = match_polylines(logits[b].detach(), points[b].detach(), gt_perm, gt_mask,
-                                               targets.polyline_labels[b], config.cls_weight, config.line_weight)
+            rows, cols, best = match_polylines(
+                logits[b].detach(),
+                points[b].detach(),
+                gt_perm,
+                gt_mask,
+                targets.polyline_labels[b],
+                config.cls_weight,
+                config.line_weight,
+            )
             cls_target[b, rows, targets.polyline_labels[b][cols]] = 1.0
             pred_sel.append(points[b, rows])
             gt_sel.append(gt_perm[cols, best])
@@ -171,8 +198,10 @@ def map_loss(output: MapOutput, targets: Targets, config: MapHeadConfig) -> dict
 
 def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> LossBreakdown:
     """All losses of a forward pass; the map encoder learns only through these task losses."""
-    parts = {**detection_loss(output.detection, targets, config.detection),
-             **map_loss(output.mapping, targets, config.mapping),
-             "depth": depth_loss(output.depth_probs, targets.depth_m, config.lss)}
+    parts = {
+        **detection_loss(output.detection, targets, config.detection),
+        **map_loss(output.mapping, targets, config.mapping),
+        "depth": depth_loss(output.depth_probs, targets.depth_m, config.lss),
+    }
     total = torch.stack(list(parts.values())).sum()
     return LossBreakdown(total, {k: v.detach() for k, v in parts.items()})

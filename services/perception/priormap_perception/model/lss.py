@@ -11,7 +11,6 @@ geometry, so a caller with fixed calibration can reuse a plan), and `splat` accu
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N803, N806
 
 from __future__ import annotations
 
@@ -47,11 +46,13 @@ class DepthNet(nn.Module):
     def __init__(self, in_channels: int, config: LSSConfig) -> None:
         super().__init__()
         mid = config.mid_channels
-        self.reduce = nn.Sequential(nn.Conv2d(in_channels, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid),
-                                    nn.ReLU(inplace=True))
+        self.reduce = nn.Sequential(
+            nn.Conv2d(in_channels, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True)
+        )
         self.camera_mlp = nn.Sequential(nn.Linear(16, mid), nn.ReLU(inplace=True), nn.Linear(mid, mid))
-        self.body = nn.Sequential(nn.Conv2d(mid, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid),
-                                  nn.ReLU(inplace=True))
+        self.body = nn.Sequential(
+            nn.Conv2d(mid, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True)
+        )
         self.depth = nn.Conv2d(mid, config.num_bins, 1)
         self.context = nn.Conv2d(mid, config.channels, 1)
 
@@ -66,30 +67,42 @@ class DepthNet(nn.Module):
 def camera_descriptor(intrinsics: Tensor, ego_T_cam: Tensor, image_hw: tuple[int, int]) -> Tensor:
     """(B, N, 16) per-camera input of the depth net: normalised fx, fy, cx, cy and the 3x4 pose."""
     h, w = image_hw
-    k = torch.stack([intrinsics[..., 0, 0] / w, intrinsics[..., 1, 1] / h, intrinsics[..., 0, 2] / w,
-                     intrinsics[..., 1, 2] / h], dim=-1)  # (B, N, 4)
-    pose = ego_T_cam[..., :3, :].flatten(-2) / torch.tensor([1.0] * 3 + [10.0] + [1.0] * 3 + [10.0] + [1.0] * 3
-                                                             + [10.0], device=ego_T_cam.device)  # (B, N, 12)
+    k = torch.stack(
+        [
+            intrinsics[..., 0, 0] / w,
+            intrinsics[..., 1, 1] / h,
+            intrinsics[..., 0, 2] / w,
+            intrinsics[..., 1, 2] / h,
+        ],
+        dim=-1,
+    )  # (B, N, 4)
+    pose = ego_T_cam[..., :3, :].flatten(-2) / torch.tensor(
+        [1.0] * 3 + [10.0] + [1.0] * 3 + [10.0] + [1.0] * 3 + [10.0], device=ego_T_cam.device
+    )  # (B, N, 12)
     return torch.cat([k, pose], dim=-1)
 
 
 class LiftSplat(nn.Module):
     """Camera features at one FPN level -> camera BEV (B, C, S, S) and depth probabilities."""
 
-    def __init__(self, in_channels: int, config: LSSConfig, grid: BevGridConfig, image_hw: tuple[int, int]) -> None:
+    def __init__(
+        self, in_channels: int, config: LSSConfig, grid: BevGridConfig, image_hw: tuple[int, int]
+    ) -> None:
         super().__init__()
         self.config = config
         self.grid = grid
         self.image_hw = image_hw
         self.depth_net = DepthNet(in_channels, config)
         lo, _, step = config.depth_range_m
-        self.register_buffer("depth_bins_m", lo + step * torch.arange(config.num_bins, dtype=torch.float32),
-                             persistent=False)
+        self.register_buffer(
+            "depth_bins_m", lo + step * torch.arange(config.num_bins, dtype=torch.float32), persistent=False
+        )
         h, w = image_hw[0] // config.stride, image_hw[1] // config.stride
         v = (torch.arange(h, dtype=torch.float32) + 0.5) * config.stride
         u = (torch.arange(w, dtype=torch.float32) + 0.5) * config.stride
-        self.register_buffer("pixel_uv", torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1),
-                             persistent=False)  # (h, w, 2)
+        self.register_buffer(
+            "pixel_uv", torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1), persistent=False
+        )  # (h, w, 2)
 
     depth_bins_m: Tensor
     pixel_uv: Tensor
@@ -114,8 +127,14 @@ class LiftSplat(nn.Module):
         col = torch.floor((points[..., 0] - g.x_range_m[0]) / cell_x).long()
         row = torch.floor((points[..., 1] - g.y_range_m[0]) / cell_y).long()
         z = points[..., 2]
-        keep = (col >= 0) & (col < g.size) & (row >= 0) & (row < g.size) & (z >= g.z_range_m[0]) & (
-            z < g.z_range_m[1])
+        keep = (
+            (col >= 0)
+            & (col < g.size)
+            & (row >= 0)
+            & (row < g.size)
+            & (z >= g.z_range_m[0])
+            & (z < g.z_range_m[1])
+        )
         ranks_depth = torch.nonzero(keep.flatten(), as_tuple=True)[0]  # (K,)
         b = ranks_depth // (N * D * h * w)
         n = (ranks_depth // (D * h * w)) % N
@@ -126,7 +145,7 @@ class LiftSplat(nn.Module):
 
     def splat(self, plan: PoolPlan, depth: Tensor, context: Tensor) -> Tensor:
         """Sum depth x context into BEV cells: (B, N, D, h, w), (B, N, C, h, w) -> (B, C, S, S)."""
-        B, N, C, h, w = context.shape
+        B, _, C, _, _ = context.shape
         S = self.grid.size
         depth_flat = depth.flatten()  # (B N D h w,)
         feat_flat = context.permute(0, 1, 3, 4, 2).reshape(-1, C)  # (B N h w, C)
@@ -138,8 +157,9 @@ class LiftSplat(nn.Module):
             bev.index_add_(0, plan.ranks_bev[start:end], values)  # (B S S, C)
         return bev.view(B, S, S, C).permute(0, 3, 1, 2).contiguous()  # (B, C, S, S)
 
-    def forward(self, features: Tensor, intrinsics: Tensor, ego_T_cam: Tensor,
-                plan: PoolPlan | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, features: Tensor, intrinsics: Tensor, ego_T_cam: Tensor, plan: PoolPlan | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Lift and splat.
 
         Args:
@@ -151,7 +171,7 @@ class LiftSplat(nn.Module):
         Returns:
             camera BEV (B, C, S, S) and depth probabilities (B, N, D, h, w).
         """
-        B, N, Cin, h, w = features.shape
+        B, N, _, h, w = features.shape
         camera = camera_descriptor(intrinsics, ego_T_cam, self.image_hw).flatten(0, 1)  # (BN, 16)
         depth_logits, context = self.depth_net(features.flatten(0, 1), camera.to(features.dtype))
         depth = depth_logits.float().softmax(dim=1).view(B, N, -1, h, w)  # (B, N, D, h, w)
@@ -199,5 +219,7 @@ def depth_loss(depth_probs: Tensor, depth_m: Tensor, config: LSSConfig) -> Tenso
     if probs.shape[0] == 0:
         return depth_probs.sum() * 0.0
     target = F.one_hot(index[valid], config.num_bins).float()  # (K, D)
-    loss = F.binary_cross_entropy(probs.clamp(1e-6, 1 - 1e-6), target, reduction="sum") / max(1, probs.shape[0])
+    loss = F.binary_cross_entropy(probs.clamp(1e-6, 1 - 1e-6), target, reduction="sum") / max(
+        1, probs.shape[0]
+    )
     return config.depth_loss_weight * loss

@@ -47,7 +47,9 @@ class Voxelizer(nn.Module):
         vx, vy, vz = config.voxel_m
         lower = (grid.x_range_m[0], grid.y_range_m[0], config.z_range_m[0])
         upper = (grid.x_range_m[1], grid.y_range_m[1], config.z_range_m[1])
-        self.shape_xyz = tuple(round((u - lo) / v) for lo, u, v in zip(lower, upper, (vx, vy, vz), strict=True))
+        self.shape_xyz = tuple(
+            round((u - lo) / v) for lo, u, v in zip(lower, upper, (vx, vy, vz), strict=True)
+        )
         self.register_buffer("lower_m", torch.tensor(lower), persistent=False)
         self.register_buffer("voxel_m", torch.tensor((vx, vy, vz)), persistent=False)
         self.register_buffer("extent_m", torch.tensor(upper) - torch.tensor(lower), persistent=False)
@@ -75,8 +77,9 @@ class Voxelizer(nn.Module):
         cell = cell[b, n]  # (K, 3)
         key = ((b * size[2] + cell[:, 2]) * size[1] + cell[:, 1]) * size[0] + cell[:, 0]  # (K,)
         unique, inverse = torch.unique(key, return_inverse=True)  # (V,), (K,)
-        count = torch.zeros(unique.numel(), device=points.device).index_add_(0, inverse, torch.ones_like(key,
-                                                                                  dtype=torch.float32))
+        count = torch.zeros(unique.numel(), device=points.device).index_add_(
+            0, inverse, torch.ones_like(key, dtype=torch.float32)
+        )
         feats = points[b, n]  # (K, 3 + F)
         mean = torch.zeros(unique.numel(), feats.shape[1], device=points.device).index_add_(0, inverse, feats)
         mean = mean / count[:, None]  # (V, 3 + F)
@@ -117,7 +120,9 @@ class SparseBasicBlock(nn.Module):
 class SparseEncoder(nn.Module):
     """SECOND-style sparse encoder: input SubM conv, stages (stride-2 sparse conv + basic blocks), densify."""
 
-    def __init__(self, config: MapEncoderConfig, spatial_shape: tuple[int, int, int], in_channels: int) -> None:
+    def __init__(
+        self, config: MapEncoderConfig, spatial_shape: tuple[int, int, int], in_channels: int
+    ) -> None:
         super().__init__()
         self.spatial_shape = spatial_shape
         c0 = config.stage_channels[0]
@@ -130,19 +135,25 @@ class SparseEncoder(nn.Module):
         width = c0
         for i, channels in enumerate(config.stage_channels):
             if i > 0:
-                self.downs.append(spconv.SparseConv3d(width, channels, 3, stride=2, padding=1, bias=False,
-                                                      indice_key=f"down{i}"))
+                self.downs.append(
+                    spconv.SparseConv3d(
+                        width, channels, 3, stride=2, padding=1, bias=False, indice_key=f"down{i}"
+                    )
+                )
                 self.down_norms.append(_bn_relu(channels))
                 z = (z - 1) // 2 + 1
-            self.stages.append(nn.ModuleList(SparseBasicBlock(channels, f"subm{i}")
-                                             for _ in range(config.blocks_per_stage)))
+            self.stages.append(
+                nn.ModuleList(SparseBasicBlock(channels, f"subm{i}") for _ in range(config.blocks_per_stage))
+            )
             width = channels
         self.out_z = z
         self.out_channels = width * z
 
     def forward(self, voxels: Voxels) -> Tensor:
         """Voxels -> dense (B, C * Z', Y', X')."""
-        x = spconv.SparseConvTensor(voxels.features, voxels.coords, list(self.spatial_shape), voxels.batch_size)
+        x = spconv.SparseConvTensor(
+            voxels.features, voxels.coords, list(self.spatial_shape), voxels.batch_size
+        )
         x = self.conv_input(x)
         x = x.replace_feature(self.norm_input(x.features))
         for i, blocks in enumerate(self.stages):
@@ -164,7 +175,9 @@ class MapEncoder(nn.Module):
         self.config = config
         self.grid_size = grid.size
         self.voxelizer = Voxelizer(config, grid)
-        self.encoder = SparseEncoder(config, self.voxelizer.spatial_shape, self.voxelizer.feature_channels + 3)
+        self.encoder = SparseEncoder(
+            config, self.voxelizer.spatial_shape, self.voxelizer.feature_channels + 3
+        )
         # No bias: an empty cell stays exactly zero.
         self.to_bev = nn.Conv2d(self.encoder.out_channels, config.channels, 1, bias=False)
 

@@ -5,8 +5,6 @@ Notation:
     R: permutations per GT polyline (2 for an open line, 2 (Kp - 1) for a closed one); Kp: points per line.
 """
 
-# ruff: noqa: N806
-
 from __future__ import annotations
 
 import numpy as np
@@ -33,12 +31,15 @@ def _assign(cost: Tensor) -> tuple[Tensor, Tensor]:
         empty = torch.zeros(0, dtype=torch.long, device=cost.device)
         return empty, empty
     rows, cols = linear_sum_assignment(np.nan_to_num(cost.detach().cpu().numpy(), nan=1e8, posinf=1e8))
-    return (torch.as_tensor(rows, dtype=torch.long, device=cost.device),
-            torch.as_tensor(cols, dtype=torch.long, device=cost.device))
+    return (
+        torch.as_tensor(rows, dtype=torch.long, device=cost.device),
+        torch.as_tensor(cols, dtype=torch.long, device=cost.device),
+    )
 
 
-def match_boxes(logits: Tensor, boxes: Tensor, gt_boxes: Tensor, gt_labels: Tensor, cls_weight: float,
-                box_weight: float) -> tuple[Tensor, Tensor]:
+def match_boxes(
+    logits: Tensor, boxes: Tensor, gt_boxes: Tensor, gt_labels: Tensor, cls_weight: float, box_weight: float
+) -> tuple[Tensor, Tensor]:
     """Match one sample's boxes.
 
     Args:
@@ -85,8 +86,15 @@ def polyline_permutations(points: Tensor, closed_tol: float = 1e-3) -> tuple[Ten
     return out, mask
 
 
-def match_polylines(logits: Tensor, points: Tensor, gt_perms: Tensor, gt_mask: Tensor, gt_labels: Tensor,
-                    cls_weight: float, line_weight: float) -> tuple[Tensor, Tensor, Tensor]:
+def match_polylines(
+    logits: Tensor,
+    points: Tensor,
+    gt_perms: Tensor,
+    gt_mask: Tensor,
+    gt_labels: Tensor,
+    cls_weight: float,
+    line_weight: float,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Match one sample's polylines, permutation-aware; coordinates are roi-normalised.
 
     Args:

@@ -10,7 +10,6 @@ Notation:
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N806, N815
 
 from __future__ import annotations
 
@@ -26,7 +25,12 @@ from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.deform import Cameras
 from priormap_perception.model.fpn import FPN
 from priormap_perception.model.fusion import BevFuser
-from priormap_perception.model.heads.detection import DetectionHead, DetectionOutput, FrameContext, InstanceMemory
+from priormap_perception.model.heads.detection import (
+    DetectionHead,
+    DetectionOutput,
+    FrameContext,
+    InstanceMemory,
+)
 from priormap_perception.model.heads.mapping import MapHead, MapOutput
 from priormap_perception.model.lss import LiftSplat, PoolPlan
 
@@ -55,8 +59,12 @@ class ModelInputs:
     frame: FrameContext
 
     @classmethod
-    def from_batch(cls, batch: object, device: torch.device | str = "cpu", continues: Tensor | None = None,
-                   ) -> ModelInputs:
+    def from_batch(
+        cls,
+        batch: object,
+        device: torch.device | str = "cpu",
+        continues: Tensor | None = None,
+    ) -> ModelInputs:
         """From a `priormap.data.dataset.Batch`; `continues` (B,) marks rows that follow the previous batch."""
         from priormap.data.dataset import Batch
 
@@ -64,8 +72,12 @@ class ModelInputs:
             raise TypeError(f"expected a Batch, got {type(batch).__name__}")
         b = batch.images.shape[0]
         flags = torch.zeros(b, dtype=torch.bool) if continues is None else continues
-        frame = FrameContext(batch.timestamps_ns.to(device), batch.city_T_ego.to(device),
-                             batch.aug_T_ego.to(device), flags.to(device))
+        frame = FrameContext(
+            batch.timestamps_ns.to(device),
+            batch.city_T_ego.to(device),
+            batch.aug_T_ego.to(device),
+            flags.to(device),
+        )
         return cls(
             images=batch.images.to(device),
             intrinsics=batch.intrinsics.to(device),
@@ -102,8 +114,9 @@ class ModelOutput:
 class PerceptionModel(nn.Module):
     """Camera-map BEV fusion with SparseDrive-style detection and mapping heads."""
 
-    def __init__(self, config: ModelConfig, box_anchors: Tensor | None = None,
-                 map_anchors: Tensor | None = None) -> None:
+    def __init__(
+        self, config: ModelConfig, box_anchors: Tensor | None = None, map_anchors: Tensor | None = None
+    ) -> None:
         """Build the model.
 
         Args:
@@ -118,8 +131,14 @@ class PerceptionModel(nn.Module):
         if config.backbone.checkpoint:
             self.backbone_load_report = load_backbone_checkpoint(self.backbone, config.backbone.checkpoint)
             report = self.backbone_load_report
-            LOG.info("backbone %s: %d loaded, %d missing, %d unexpected, %d mismatched", config.backbone.checkpoint,
-                     len(report.loaded), len(report.missing), len(report.unexpected), len(report.mismatched))
+            LOG.info(
+                "backbone %s: %d loaded, %d missing, %d unexpected, %d mismatched",
+                config.backbone.checkpoint,
+                len(report.loaded),
+                len(report.missing),
+                len(report.unexpected),
+                len(report.mismatched),
+            )
         self.fpn = FPN(self.backbone.out_channels, config.fpn)
         self.lss_level = LEVEL_OF_STRIDE[config.lss.stride]
         self.lift_splat = LiftSplat(config.fpn.channels, config.lss, config.grid, config.image_hw)
@@ -154,14 +173,15 @@ class PerceptionModel(nn.Module):
 
     def encode_images(self, images: Tensor) -> list[Tensor]:
         """(B, N, 3, H, W) -> 4 FPN levels, each (B, N, E, H / s, W / s)."""
-        B, N, _, H, W = images.shape
+        B, N = images.shape[:2]
         x = images.flatten(0, 1).to(self.image_mean.dtype)  # (B N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
         levels = self.fpn(self.backbone(x))
         return [f.view(B, N, *f.shape[1:]) for f in levels]  # (B, N, E, h, w) each
 
-    def forward(self, inputs: ModelInputs, memory: InstanceMemory | None = None,
-                plan: PoolPlan | None = None) -> ModelOutput:
+    def forward(
+        self, inputs: ModelInputs, memory: InstanceMemory | None = None, plan: PoolPlan | None = None
+    ) -> ModelOutput:
         """Run the model.
 
         Args:
@@ -174,7 +194,9 @@ class PerceptionModel(nn.Module):
         """
         B = inputs.images.shape[0]
         pv = self.encode_images(inputs.images)  # lift
-        camera_bev, depth = self.lift_splat(pv[self.lss_level], inputs.intrinsics, inputs.ego_T_cam, plan)  # splat
+        camera_bev, depth = self.lift_splat(
+            pv[self.lss_level], inputs.intrinsics, inputs.ego_T_cam, plan
+        )  # splat
         map_bev = None
         if self.map_encoder is not None:
             map_bev = self.map_encoder(inputs.prior_points, inputs.prior_mask, B)

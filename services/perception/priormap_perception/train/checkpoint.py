@@ -29,9 +29,15 @@ class TrainState:
     epoch: int
 
 
-def save_checkpoint(path: str | Path, model: PerceptionModel, optimizer: torch.optim.Optimizer | None = None,
-                    scheduler: Any = None, scaler: Any = None, state: TrainState | None = None,
-                    extra: dict[str, Any] | None = None) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    model: PerceptionModel,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    scaler: Any = None,
+    state: TrainState | None = None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
     """Write a checkpoint atomically (a temporary file renamed over `path`)."""
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)

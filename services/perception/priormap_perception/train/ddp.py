@@ -43,7 +43,8 @@ class DistributedContext:
 
     def wrap(self, model: nn.Module) -> nn.Module:
         """DDP-wrap under several processes. Parameters may go unused in a step (temporal attention on the
-        first frame of a stream), hence `find_unused_parameters`; BatchNorm statistics sync across ranks."""
+        first frame of a stream), hence `find_unused_parameters`; BatchNorm statistics sync across ranks.
+        """
         if self.world_size == 1:
             return model
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model) if self.device.type == "cuda" else model

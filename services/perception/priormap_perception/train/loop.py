@@ -1,5 +1,6 @@
-"""The training loop: AdamW, warm-up + cosine decay, gradient clipping, AMP on GPU, checkpoints with resume,
-temporal instance memory across sequential batches, progress and metric logs, optional DDP.
+"""The training loop.
+
+AdamW, warm-up + cosine decay, gradient clipping, AMP on GPU, checkpoints with resume, temporal instance memory across sequential batches, progress and metric logs, optional DDP.
 """
 
 from __future__ import annotations
@@ -93,8 +94,11 @@ def build_optimizer(model: PerceptionModel, config: TrainConfig) -> torch.optim.
         no_decay = param.ndim <= 1 or name.endswith(".anchors") or name.endswith("instance_feature")
         groups.setdefault((backbone, no_decay), []).append(param)
     params = [
-        {"params": p, "lr": config.lr * (config.backbone_lr_mult if bb else 1.0),
-         "weight_decay": 0.0 if nd else config.weight_decay}
+        {
+            "params": p,
+            "lr": config.lr * (config.backbone_lr_mult if bb else 1.0),
+            "weight_decay": 0.0 if nd else config.weight_decay,
+        }
         for (bb, nd), p in groups.items()
     ]
     return torch.optim.AdamW(params, lr=config.lr)
@@ -112,8 +116,14 @@ def autocast_dtype(config: TrainConfig, device: torch.device) -> torch.dtype | N
 class Trainer:
     """Runs optimisation steps over sequential batches, carrying the instance memory between them."""
 
-    def __init__(self, model: nn.Module, config: TrainConfig, device: torch.device | str = "cpu",
-                 out_dir: str | Path | None = None, rank: int = 0) -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        config: TrainConfig,
+        device: torch.device | str = "cpu",
+        out_dir: str | Path | None = None,
+        rank: int = 0,
+    ) -> None:
         """Set up the optimizer, schedule and logs.
 
         Args:
@@ -158,8 +168,9 @@ class Trainer:
         """Save to `<out_dir>/<name>` (rank 0 only)."""
         if self.out_dir is None or self.rank != 0:
             return None
-        return save_checkpoint(self.out_dir / name, self.core, self.optimizer, self.scheduler, self.scaler,
-                               self.state)
+        return save_checkpoint(
+            self.out_dir / name, self.core, self.optimizer, self.scheduler, self.scaler, self.state
+        )
 
     def _continues(self, batch: Batch) -> torch.Tensor:
         """Rows whose log matches the previous batch's row and whose time moved forward."""
@@ -179,8 +190,9 @@ class Trainer:
             batch = grid_mask_batch(batch, self.core.config.grid_mask, self.rng)
         inputs = ModelInputs.from_batch(batch, self.device, self._continues(batch))
         targets = Targets.from_batch(batch, self.core.config, self.device)
-        with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                            enabled=self.amp_dtype is not None):
+        with torch.autocast(
+            self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
+        ):
             output = self.model(inputs, self.memory)
         losses = total_loss(output, targets, self.core.config)
         self.memory = output.memory
@@ -199,7 +211,7 @@ class Trainer:
             row = {"loss": float(losses.total), "lr": self.scheduler.get_last_lr()[0], "grad_norm": grad_norm}
             row.update({k: float(v) for k, v in losses.parts.items()})
             self.metrics.log(self.state.step, row)
-        if (self.config.checkpoint_every and self.state.step % self.config.checkpoint_every == 0):
+        if self.config.checkpoint_every and self.state.step % self.config.checkpoint_every == 0:
             self.checkpoint()
         return losses
 
@@ -212,8 +224,13 @@ class Trainer:
         """
         from tqdm import tqdm
 
-        bar = tqdm(total=self.config.total_steps, initial=self.state.step, disable=not progress or self.rank != 0,
-                   desc="train", dynamic_ncols=True)
+        bar = tqdm(
+            total=self.config.total_steps,
+            initial=self.state.step,
+            disable=not progress or self.rank != 0,
+            desc="train",
+            dynamic_ncols=True,
+        )
         try:
             while self.state.step < self.config.total_steps:
                 seen = 0
@@ -225,7 +242,9 @@ class Trainer:
                     bar.update(1)
                     bar.set_postfix(loss=f"{float(losses.total):.3f}")
                 if seen == 0:
-                    raise InvalidArgument("data", "an epoch yielded no batch (fewer samples than the batch size?)")
+                    raise InvalidArgument(
+                        "data", "an epoch yielded no batch (fewer samples than the batch size?)"
+                    )
                 self.state = TrainState(self.state.step, self.state.epoch + 1)
                 self.memory, self._previous = None, None
         finally:

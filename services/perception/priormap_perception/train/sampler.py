@@ -18,8 +18,16 @@ class StreamBatchSampler(torch.utils.data.Sampler[list[int]]):
     the slots; an epoch ends when the first slot runs out, so every batch is full.
     """
 
-    def __init__(self, keys: Sequence[SampleKey], batch_size: int, *, seed: int = 0, shuffle: bool = True,
-                 rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self,
+        keys: Sequence[SampleKey],
+        batch_size: int,
+        *,
+        seed: int = 0,
+        shuffle: bool = True,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         super().__init__()
         by_log: dict[str, list[tuple[int, int]]] = defaultdict(list)
         for i, key in enumerate(keys):
@@ -39,10 +47,12 @@ class StreamBatchSampler(torch.utils.data.Sampler[list[int]]):
         if self.shuffle:
             order = np.random.default_rng([self.seed, self.epoch]).permutation(len(names))
             names = [names[i] for i in order]
-        mine = names[self.rank::self.world_size]
+        mine = names[self.rank :: self.world_size]
         streams: list[list[int]] = [[] for _ in range(self.batch_size)]
         for j, log in enumerate(mine):
-            shortest = min(range(self.batch_size), key=lambda s: (len(streams[s]), s)) if j >= self.batch_size else j
+            shortest = (
+                min(range(self.batch_size), key=lambda s: (len(streams[s]), s)) if j >= self.batch_size else j
+            )
             streams[shortest].extend(self.logs[log])
         return streams
 

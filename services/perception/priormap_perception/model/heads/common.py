@@ -56,9 +56,13 @@ class AsymmetricFFN(nn.Module):
 
     def __init__(self, in_dims: int, embed_dims: int, ratio: int, dropout: float) -> None:
         super().__init__()
-        self.layers = nn.Sequential(nn.Linear(in_dims, embed_dims * ratio), nn.ReLU(inplace=True),
-                                    nn.Dropout(dropout), nn.Linear(embed_dims * ratio, embed_dims),
-                                    nn.Dropout(dropout))
+        self.layers = nn.Sequential(
+            nn.Linear(in_dims, embed_dims * ratio),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(embed_dims * ratio, embed_dims),
+            nn.Dropout(dropout),
+        )
         self.identity = nn.Linear(in_dims, embed_dims) if in_dims != embed_dims else nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
@@ -74,22 +78,47 @@ class DecoderLayer(nn.Module):
     -> PV deformable aggregation -> asymmetric FFN -> norm.
     """
 
-    def __init__(self, config: DecoderConfig, grid: BevGridConfig, num_bev_points: int, num_pv_points: int,
-                 num_levels: int, temporal: bool, self_attention: bool, decoupled: bool) -> None:
+    def __init__(
+        self,
+        config: DecoderConfig,
+        grid: BevGridConfig,
+        num_bev_points: int,
+        num_pv_points: int,
+        num_levels: int,
+        temporal: bool,
+        self_attention: bool,
+        decoupled: bool,
+    ) -> None:
         super().__init__()
         e = config.embed_dims
-        self.temporal_attn = InstanceAttention(e, config.num_heads, config.dropout, decoupled) if temporal else None
-        self.self_attn = InstanceAttention(e, config.num_heads, config.dropout, decoupled) if self_attention else None
+        self.temporal_attn = (
+            InstanceAttention(e, config.num_heads, config.dropout, decoupled) if temporal else None
+        )
+        self.self_attn = (
+            InstanceAttention(e, config.num_heads, config.dropout, decoupled) if self_attention else None
+        )
         self.norm_attn = nn.LayerNorm(e) if self_attention else None
-        self.bev_agg = DeformableAggregation(e, config.num_groups, num_bev_points, 1, "bev", config.attn_drop,
-                                             grid=grid)
+        self.bev_agg = DeformableAggregation(
+            e, config.num_groups, num_bev_points, 1, "bev", config.attn_drop, grid=grid
+        )
         self.norm_bev = nn.LayerNorm(e)
-        self.pv_agg = DeformableAggregation(e, config.num_groups, num_pv_points, num_levels, "pv", config.attn_drop)
+        self.pv_agg = DeformableAggregation(
+            e, config.num_groups, num_pv_points, num_levels, "pv", config.attn_drop
+        )
         self.ffn = AsymmetricFFN(2 * e, e, config.ffn_ratio, config.dropout)
         self.norm_ffn = nn.LayerNorm(e)
 
-    def forward(self, x: Tensor, embed: Tensor, points_bev: Tensor, points_pv: Tensor, bev: Tensor,
-                pv: Sequence[Tensor], cameras: Cameras, memory: tuple[Tensor, Tensor, Tensor] | None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        embed: Tensor,
+        points_bev: Tensor,
+        points_pv: Tensor,
+        bev: Tensor,
+        pv: Sequence[Tensor],
+        cameras: Cameras,
+        memory: tuple[Tensor, Tensor, Tensor] | None,
+    ) -> Tensor:
         """Update instance features.
 
         Args:

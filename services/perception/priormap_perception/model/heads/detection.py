@@ -1,12 +1,12 @@
-"""3D box head (Sparse4D/SparseDrive): k-means anchors, temporal instance bank, decoupled attention,
-7 fixed + 6 learnable key points, BEV-then-PV deformable aggregation and per-layer refinement.
+"""3D box head (Sparse4D/SparseDrive) with a temporal instance bank.
+
+K-means anchors, decoupled attention, 7 fixed + 6 learnable key points, BEV-then-PV deformable aggregation and per-layer refinement.
 
 Notation:
     B: batch size; A: anchors; T: temporal instances; K: classes; E: embed dims; P: key points (13).
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N806
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, H, SIN_YAW, VX, VZ, W, X, Z
+from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z
 from priormap_perception.model.config import BevGridConfig, DetectionHeadConfig
 from priormap_perception.model.deform import Cameras
 from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
@@ -97,7 +97,12 @@ class BoxEncoder(nn.Module):
 
     def __init__(self, embed_dims: int) -> None:
         super().__init__()
-        dims = (embed_dims // 2, embed_dims // 8, embed_dims // 8, embed_dims - embed_dims // 2 - embed_dims // 4)
+        dims = (
+            embed_dims // 2,
+            embed_dims // 8,
+            embed_dims // 8,
+            embed_dims - embed_dims // 2 - embed_dims // 4,
+        )
         self.pos = linear_relu_ln(dims[0], 1, 4, in_dims=3)
         self.size = linear_relu_ln(dims[1], 1, 4, in_dims=3)
         self.yaw = linear_relu_ln(dims[2], 1, 4, in_dims=2)
@@ -105,8 +110,15 @@ class BoxEncoder(nn.Module):
 
     def forward(self, anchors: Tensor) -> Tensor:
         """(B, A, 11) -> (B, A, E)."""
-        return torch.cat([self.pos(anchors[..., X:Z + 1]), self.size(anchors[..., W:H + 1]),
-                          self.yaw(anchors[..., SIN_YAW:COS_YAW + 1]), self.vel(anchors[..., VX:VZ + 1])], dim=-1)
+        return torch.cat(
+            [
+                self.pos(anchors[..., X : Z + 1]),
+                self.size(anchors[..., W : H + 1]),
+                self.yaw(anchors[..., SIN_YAW : COS_YAW + 1]),
+                self.vel(anchors[..., VX : VZ + 1]),
+            ],
+            dim=-1,
+        )
 
 
 class BoxKeyPoints(nn.Module):
@@ -134,13 +146,13 @@ class BoxKeyPoints(nn.Module):
         if self.learnable_fc is not None:
             learned = torch.sigmoid(self.learnable_fc(feature)).view(B, A, self.num_learnable, 3) - 0.5
             local = torch.cat([local, learned], dim=2)  # (B, A, P, 3)
-        size_wlh = anchors[..., W:H + 1].exp()  # (B, A, 3): w, l, h
+        size_wlh = anchors[..., W : H + 1].exp()  # (B, A, 3): w, l, h
         size_lwh = size_wlh[..., [1, 0, 2]]
         local = local * size_lwh[:, :, None]
         s, c = anchors[..., SIN_YAW, None], anchors[..., COS_YAW, None]  # (B, A, 1)
         x = c * local[..., 0] - s * local[..., 1]
         y = s * local[..., 0] + c * local[..., 1]
-        return torch.stack([x, y, local[..., 2]], dim=-1) + anchors[:, :, None, X:Z + 1]
+        return torch.stack([x, y, local[..., 2]], dim=-1) + anchors[:, :, None, X : Z + 1]
 
 
 class BoxRefinement(nn.Module):
@@ -161,7 +173,9 @@ class BoxRefinement(nn.Module):
         return DetectionLayerOutput(self.cls(x), boxes, self.quality(x + embed))
 
 
-def project_memory(memory: InstanceMemory, frame: FrameContext, max_interval_s: float) -> tuple[Tensor, Tensor]:
+def project_memory(
+    memory: InstanceMemory, frame: FrameContext, max_interval_s: float
+) -> tuple[Tensor, Tensor]:
     """Move cached anchors into the current (augmented) ego frame, with constant velocity.
 
     Returns:
@@ -173,41 +187,68 @@ def project_memory(memory: InstanceMemory, frame: FrameContext, max_interval_s: 
     cur_T_prev = (aug_T_city @ memory.city_T_aug.double()).to(memory.anchors.dtype)  # (B, 4, 4)
     R, t = cur_T_prev[:, None, :3, :3], cur_T_prev[:, None, :3, 3]  # (B, 1, 3, 3), (B, 1, 3)
     a = memory.anchors
-    centre = a[..., X:Z + 1] + a[..., VX:VZ + 1] * dt.to(a.dtype)[:, None, None]
+    centre = a[..., X : Z + 1] + a[..., VX : VZ + 1] * dt.to(a.dtype)[:, None, None]
     centre = (R @ centre[..., None])[..., 0] + t
-    velocity = (R @ a[..., VX:VZ + 1, None])[..., 0]
+    velocity = (R @ a[..., VX : VZ + 1, None])[..., 0]
     heading = torch.stack([a[..., COS_YAW], a[..., SIN_YAW], torch.zeros_like(a[..., 0])], dim=-1)
     heading = (R @ heading[..., None])[..., 0]
     norm = heading[..., :2].norm(dim=-1).clamp(min=1e-6)
-    out = torch.cat([centre, a[..., W:H + 1], (heading[..., 1] / norm)[..., None], (heading[..., 0] / norm)[..., None],
-                     velocity], dim=-1)
+    out = torch.cat(
+        [
+            centre,
+            a[..., W : H + 1],
+            (heading[..., 1] / norm)[..., None],
+            (heading[..., 0] / norm)[..., None],
+            velocity,
+        ],
+        dim=-1,
+    )
     return out, valid
 
 
 class DetectionHead(nn.Module):
     """Sparse box decoder over the fused BEV and the multi-scale image features."""
 
-    def __init__(self, config: DetectionHeadConfig, grid: BevGridConfig, num_levels: int,
-                 anchors: Tensor) -> None:
+    def __init__(
+        self, config: DetectionHeadConfig, grid: BevGridConfig, num_levels: int, anchors: Tensor
+    ) -> None:
         super().__init__()
         self.config = config
         e = config.decoder.embed_dims
         if anchors.shape != (config.num_anchors, BOX_DIMS):
-            raise ValueError(f"expected ({config.num_anchors}, {BOX_DIMS}) anchors, got {tuple(anchors.shape)}")
+            raise ValueError(
+                f"expected ({config.num_anchors}, {BOX_DIMS}) anchors, got {tuple(anchors.shape)}"
+            )
         self.anchors = nn.Parameter(anchors.clone().float())
         self.anchor_encoder = BoxEncoder(e)
         self.key_points = BoxKeyPoints(e, config.num_learnable_points, config.fixed_point_scale)
         p = self.key_points.num_points
         temporal = config.num_temporal > 0
         self.layers = nn.ModuleList(
-            DecoderLayer(config.decoder, grid, p, p, num_levels, temporal=temporal and i > 0,
-                         self_attention=i > 0, decoupled=True)
+            DecoderLayer(
+                config.decoder,
+                grid,
+                p,
+                p,
+                num_levels,
+                temporal=temporal and i > 0,
+                self_attention=i > 0,
+                decoupled=True,
+            )
             for i in range(config.decoder.num_layers)
         )
-        self.refine = nn.ModuleList(BoxRefinement(e, config.num_classes) for _ in range(config.decoder.num_layers))
+        self.refine = nn.ModuleList(
+            BoxRefinement(e, config.num_classes) for _ in range(config.decoder.num_layers)
+        )
 
-    def forward(self, bev: Tensor, pv: Sequence[Tensor], cameras: Cameras, frame: FrameContext,
-                memory: InstanceMemory | None) -> tuple[DetectionOutput, InstanceMemory]:
+    def forward(
+        self,
+        bev: Tensor,
+        pv: Sequence[Tensor],
+        cameras: Cameras,
+        frame: FrameContext,
+        memory: InstanceMemory | None,
+    ) -> tuple[DetectionOutput, InstanceMemory]:
         """Decode boxes.
 
         Args:
@@ -242,8 +283,15 @@ class DetectionHead(nn.Module):
         final = outputs[-1]
         return DetectionOutput(tuple(outputs)), self._cache(x, final, memory, mem_valid, frame)
 
-    def _merge_memory(self, x: Tensor, anchors: Tensor, cls_logits: Tensor, memory: InstanceMemory | None,
-                      mem_anchors: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    def _merge_memory(
+        self,
+        x: Tensor,
+        anchors: Tensor,
+        cls_logits: Tensor,
+        memory: InstanceMemory | None,
+        mem_anchors: Tensor,
+        valid: Tensor,
+    ) -> tuple[Tensor, Tensor]:
         """Rows with memory: the T cached instances, then the A - T most confident current ones."""
         assert memory is not None
         A, T = self.config.num_anchors, self.config.num_temporal
@@ -257,14 +305,22 @@ class DetectionHead(nn.Module):
         v = valid[:, None, None]
         return torch.where(v, merged_x, x), torch.where(v, merged_a, anchors)
 
-    def _cache(self, x: Tensor, final: DetectionLayerOutput, memory: InstanceMemory | None,
-               valid: Tensor | None, frame: FrameContext) -> InstanceMemory:
+    def _cache(
+        self,
+        x: Tensor,
+        final: DetectionLayerOutput,
+        memory: InstanceMemory | None,
+        valid: Tensor | None,
+        frame: FrameContext,
+    ) -> InstanceMemory:
         """The T most confident final instances (cached ones keep a decayed confidence)."""
         T = max(1, self.config.num_temporal)
         confidence = final.cls_logits.detach().sigmoid().amax(dim=-1)  # (B, A)
         if memory is not None and valid is not None and self.config.num_temporal > 0:
             carried = torch.maximum(memory.confidence * self.config.confidence_decay, confidence[:, :T])
-            confidence = torch.cat([torch.where(valid[:, None], carried, confidence[:, :T]), confidence[:, T:]], 1)
+            confidence = torch.cat(
+                [torch.where(valid[:, None], carried, confidence[:, :T]), confidence[:, T:]], 1
+            )
         top = confidence.topk(T, dim=1).indices  # (B, T)
         feats = x.detach().gather(1, top[..., None].expand(-1, -1, x.shape[-1]))
         boxes = final.boxes.detach().gather(1, top[..., None].expand(-1, -1, BOX_DIMS))

@@ -4,8 +4,6 @@ Notation:
     B: batch size; Q: polyline anchors; K: points per polyline (20); E: embed dims; C: classes (3).
 """
 
-# ruff: noqa: N806
-
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -52,8 +50,14 @@ class MapOutput:
 class PolylineKeyPoints(nn.Module):
     """Learnable xy offsets around every polyline vertex; the PV points also span fixed heights."""
 
-    def __init__(self, embed_dims: int, num_points: int, num_learnable: int, heights_m: Sequence[float],
-                 ground_m: float) -> None:
+    def __init__(
+        self,
+        embed_dims: int,
+        num_points: int,
+        num_learnable: int,
+        heights_m: Sequence[float],
+        ground_m: float,
+    ) -> None:
         super().__init__()
         self.num_points, self.num_learnable = num_points, num_learnable
         self.offset_fc = nn.Linear(embed_dims, num_points * num_learnable * 2)
@@ -89,18 +93,31 @@ class MapHead(nn.Module):
         nn.init.xavier_uniform_(self.instance_feature)
         self.register_buffer("roi_m", torch.tensor(config.roi_m, dtype=torch.float32), persistent=False)
         self.anchor_encoder = linear_relu_ln(e, 1, 2, in_dims=2 * config.num_points)
-        self.key_points = PolylineKeyPoints(e, config.num_points, config.num_learnable_points,
-                                            config.fixed_heights_m, config.ground_height_m)
+        self.key_points = PolylineKeyPoints(
+            e, config.num_points, config.num_learnable_points, config.fixed_heights_m, config.ground_height_m
+        )
         kl = config.num_points * config.num_learnable_points
         self.layers = nn.ModuleList(
-            DecoderLayer(config.decoder, grid, kl, kl * len(config.fixed_heights_m), num_levels, temporal=False,
-                         self_attention=True, decoupled=False)
+            DecoderLayer(
+                config.decoder,
+                grid,
+                kl,
+                kl * len(config.fixed_heights_m),
+                num_levels,
+                temporal=False,
+                self_attention=True,
+                decoupled=False,
+            )
             for _ in range(config.decoder.num_layers)
         )
-        self.reg = nn.ModuleList(nn.Sequential(linear_relu_ln(e, 2, 2), nn.Linear(e, 2 * config.num_points))
-                                 for _ in range(config.decoder.num_layers))
-        self.cls = nn.ModuleList(nn.Sequential(linear_relu_ln(e, 1, 2), nn.Linear(e, config.num_classes))
-                                 for _ in range(config.decoder.num_layers))
+        self.reg = nn.ModuleList(
+            nn.Sequential(linear_relu_ln(e, 2, 2), nn.Linear(e, 2 * config.num_points))
+            for _ in range(config.decoder.num_layers)
+        )
+        self.cls = nn.ModuleList(
+            nn.Sequential(linear_relu_ln(e, 1, 2), nn.Linear(e, config.num_classes))
+            for _ in range(config.decoder.num_layers)
+        )
         for head in self.cls:
             bias = head[-1].bias
             assert bias is not None
