@@ -2,7 +2,8 @@
 
 Layout under `jobs_dir`: `pending/<id>.json` (queued), `running/<id>.json` plus `running/<id>.lease`
 (heartbeat and progress of the worker that holds it), `succeeded/`, `failed/`, `cancelled/` (final records)
-and `cancel/<id>` (a cancellation request). A worker claims a job by renaming it from `pending/` to
+`cancel/<id>` (a cancellation request) and `active/<hash>` (the job id of the pending or running job for
+one (drive, options), created exclusively, so concurrent submissions of the same drive make one job). A worker claims a job by renaming it from `pending/` to
 `running/`: exactly one rename succeeds, so no job runs twice at once. A running job whose lease has not
 been renewed for `lease_timeout_s` (its worker died) is renamed back to `pending/` and retried, at most
 `max_attempts` times. Every file is written to a temporary name and renamed, so a crash never leaves a
@@ -14,6 +15,7 @@ never a duplicate or a half-visible traversal.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -48,6 +50,7 @@ class JobRecord:
     error_field: str = ""
     error_message: str = ""
     result: dict[str, Any] = field(default_factory=dict)
+    dedupe_key: str = ""
 
     def to_json(self) -> dict[str, Any]:
         """Stored form."""
@@ -70,7 +73,7 @@ class JobStore:
         self.root = Path(root)
         self.lease_timeout_s = lease_timeout_s
         self.max_attempts = max_attempts
-        for name in (*STATES, "cancel"):
+        for name in (*STATES, "cancel", "active"):
             (self.root / name).mkdir(parents=True, exist_ok=True)
 
     # ----------------------------------------------------------------- files
@@ -109,13 +112,57 @@ class JobStore:
     # ------------------------------------------------------------------- API
 
     def submit(self, log_dir: str, options: dict[str, Any]) -> tuple[JobRecord, bool]:
-        """Queue a job; returns (record, created). An active job for the same drive and options is reused."""
-        for record in self.list(("pending", "running")):
-            if record.log_dir == log_dir and record.options == options:
-                return record, False
-        record = JobRecord(uuid.uuid4().hex, log_dir, options, submitted_time_ns=_now_ns())
-        self._write(self._path("pending", record.job_id), record.to_json())
-        return record, True
+        """Queue a job; returns (record, created).
+
+        While a job for the same drive and options is pending or running, it is returned instead: an
+        exclusive marker file `active/<hash>` makes this atomic across workers (several workers receive the
+        same Zenoh submission).
+        """
+        key = hashlib.sha256(json.dumps([log_dir, options], sort_keys=True).encode()).hexdigest()[:32]
+        marker = self.root / "active" / key
+        for _ in range(200):
+            try:
+                fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                existing = self._active_job(marker)
+                if existing is not None:
+                    return existing, False
+                time.sleep(0.01)  # being created, or stale and being removed
+                continue
+            record = JobRecord(uuid.uuid4().hex, log_dir, options, submitted_time_ns=_now_ns(), dedupe_key=key)
+            self._write(self._path("pending", record.job_id), record.to_json())
+            with os.fdopen(fd, "w") as f:
+                f.write(record.job_id)
+            return record, True
+        raise FailedPrecondition("jobs_dir", f"cannot create a job marker in {marker.parent}")
+
+    def _active_job(self, marker: Path) -> JobRecord | None:
+        """The pending/running job a marker names; a marker of a finished job is removed."""
+        try:
+            job_id = marker.read_text().strip()
+            age_s = (_now_ns() - marker.stat().st_mtime_ns) / 1e9
+        except FileNotFoundError:
+            return None
+        if not job_id:
+            if age_s > 10.0:  # its creator died before writing it
+                marker.unlink(missing_ok=True)
+            return None
+        try:
+            record = self.get(job_id)
+        except NotFound:
+            return None
+        if record.state in FINAL_STATES:
+            self._drop_marker(record)
+            return None
+        return record
+
+    def _drop_marker(self, record: JobRecord) -> None:
+        if not record.dedupe_key:
+            return
+        marker = self.root / "active" / record.dedupe_key
+        with contextlib.suppress(FileNotFoundError):
+            if marker.read_text().strip() == record.job_id:
+                marker.unlink()
 
     def get(self, job_id: str) -> JobRecord:
         """The current record of a job (with live progress while running)."""
@@ -175,6 +222,7 @@ class JobStore:
         self._path("running", record.job_id).unlink(missing_ok=True)
         self._path("running", record.job_id, ".lease").unlink(missing_ok=True)
         self._path("cancel", record.job_id, "").unlink(missing_ok=True)
+        self._drop_marker(final)
         return final
 
     def release(self, record: JobRecord) -> None:
@@ -196,6 +244,7 @@ class JobStore:
                 return self.cancel(job_id)  # claimed meanwhile
             final = replace(record, state="cancelled", finished_time_ns=_now_ns())
             self._write(self._path("cancelled", job_id), final.to_json())
+            self._drop_marker(final)
             return final
         self._path("cancel", job_id, "").write_text("")
         return record
