@@ -1,4 +1,4 @@
-# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
+# heavy modules are imported lazily, inside the command functions
 """`priormap world`: generate a synthetic multi-traversal world in the AV2 layout, and picture it."""
 
 from __future__ import annotations

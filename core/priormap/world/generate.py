@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, transform_points_f32
 from priormap.typing import NDArrayF64, NDArrayI64
 from priormap.world import av2io, scene
 from priormap.world.agents import Agent, EgoTrajectory, agent_boxes, make_agents, plan_route, trajectory
@@ -257,7 +257,8 @@ def render_camera(  # noqa: PLR0917  # scene-building helper; arguments read in 
     """
     city_T_cam = city_T_ego @ cam.ego_T_cam
     order = tile_order(cam.height_px, cam.width_px)
-    dirs = (cam.ray_directions() @ city_T_cam.rotation.T)[order]
+    # einsum, not `@`: BLAS threads would spin on the other core and stall the parallel workers.
+    dirs = np.einsum("nc,dc->nd", cam.ray_directions(), city_T_cam.rotation)[order]
     culler = ImageCuller(
         city_T_cam.rotation.T,
         city_T_cam.translation,
@@ -287,12 +288,12 @@ def render_lidar(
     ego_T_lidar = extrinsic(LIDAR_NAME)
     city_T_lidar = city_T_ego @ ego_T_lidar
     dirs_lidar, laser = lidar.ray_directions()
-    dirs = dirs_lidar @ city_T_lidar.rotation.T
+    dirs = np.einsum("nc,dc->nd", dirs_lidar, city_T_lidar.rotation)
     hits = raycast(city_T_lidar.translation, dirs, boxes, lidar.max_range_m, group=32)
     keep = np.isfinite(hits.t) & (hits.t >= lidar.min_range_m) & (hits.t <= lidar.max_range_m)
     sem = classify(hits, boxes, city.ground)
     pts_lidar = dirs_lidar[keep] * hits.t[keep, None]
-    xyz_ego = ego_T_lidar.transform_points(pts_lidar)
+    xyz_ego = transform_points_f32(ego_T_lidar, pts_lidar.astype(np.float32)).astype(np.float64)
     jitter = value_noise(np.arange(keep.sum()) * 0.37, hits.t[keep] * 3.0, seed + 99) - 0.5
     intensity = np.clip(_INTENSITY[sem[keep]] * (1.0 + 0.3 * jitter), 0, 255).astype(np.uint8)
     return xyz_ego, intensity, laser[keep]

@@ -78,7 +78,7 @@ def _cone_candidates(  # noqa: PLR0917  # scene-building helper; arguments read 
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     vs = v[sel] / np.maximum(dist[sel], 1e-9)[:, None]
     sin_r = np.clip(radius[sel] / np.maximum(dist[sel], 1e-9), 0.0, 1.0)
-    ang = np.arccos(np.clip(vs @ axis.T, -1.0, 1.0))  # (B', G)
+    ang = np.arccos(np.clip(np.einsum("bc,gc->bg", vs, axis), -1.0, 1.0))  # (B', G)
     inside = dist[sel] <= radius[sel]
     meet = (ang <= half[None, :] + np.arcsin(sin_r)[:, None] + 1e-6) | inside[:, None]
     bs, gi = np.nonzero(meet)
@@ -157,7 +157,7 @@ class ImageCuller:
             )
             + boxes.center_m[b][:, None, :]
         )
-        cam = (world - self.cam_origin_m) @ self.cam_R_city.T  # (B', 8, 3)
+        cam = np.einsum("bkc,dc->bkd", world - self.cam_origin_m, self.cam_R_city)  # (B', 8, 3)
         # Clip against the near plane: project the corners in front and the points where box edges
         # cross the plane, so a box beside or behind the camera keeps a tight rectangle.
         near = 0.05
@@ -479,7 +479,7 @@ def shade(  # noqa: PLR0917  # scene-building helper; arguments read in natural 
         c, s = np.cos(boxes.yaw_rad[b]), np.sin(boxes.yaw_rad[b])
         normal[on] = np.stack([c * nl[:, 0] - s * nl[:, 1], s * nl[:, 0] + c * nl[:, 1], nl[:, 2]], axis=1)
     sun = np.asarray(lighting.sun_dir)
-    light = lighting.ambient + lighting.sun * np.clip(normal @ sun, 0.0, None)
+    light = lighting.ambient + lighting.sun * np.clip(np.einsum("nc,c->n", normal, sun), 0.0, None)
     rgb *= light[:, None] * np.asarray(lighting.tint)
     sky = hits.kind == KIND_NONE
     if np.any(sky):
