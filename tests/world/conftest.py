@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from priormap.world.generate import WorldConfig, generate_world
 
 TINY = WorldConfig(seed=7, num_logs=2, num_frames=6, width_px=64, val_logs=1)

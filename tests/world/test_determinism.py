@@ -1,4 +1,3 @@
-# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """Same seed, same bytes; another seed, another world. Plus depth/semantic/world.json contract checks."""
 
 from __future__ import annotations
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+
 from priormap.cli.main import main
 from priormap.errors import InvalidArgument
 from priormap.world.generate import WorldConfig, generate_world

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap.world.city import CityConfig, build_city

@@ -1,4 +1,3 @@
-# heavy modules are imported lazily, inside the command functions
 """`priormap world`: generate a synthetic multi-traversal world in the AV2 layout, and picture it."""
 
 from __future__ import annotations

@@ -160,7 +160,7 @@ def route_polyline(city: City, nodes: list[Node], rng: np.random.Generator) -> N
     return np.concatenate(pts)
 
 
-def trajectory(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def trajectory(
     city: City, nodes: list[Node], rng: np.random.Generator, num_frames: int, dt_s: float, speed_mps: float
 ) -> EgoTrajectory:
     """Sample the route at `num_frames` frames `dt_s` apart at `speed_mps` (slower in turns)."""
@@ -313,7 +313,7 @@ def make_agents(
     return kept
 
 
-def _add_mover(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def _add_mover(
     agents: list[Agent],
     st: Street,
     direction: int,

@@ -1,4 +1,3 @@
-# ruff: noqa: N803  # transforms are named dst_T_src (DESIGN.md section 3)
 """Writers of the Argoverse 2 sensor-dataset files (feathers, vector map, raster map) for the synthetic world.
 
 Column names, order and dtypes match the AV2 files (see `tests/fixtures/av2/`), so the official `av2`
@@ -151,7 +150,7 @@ def map_file_name(log_id: str, city_code: str, city_id: int) -> str:
     return f"log_map_archive_{log_id}____{city_code}_city_{city_id}.json"
 
 
-def write_map(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def write_map(
     log_dir: Path,
     log_id: str,
     city_code: str,

@@ -1,4 +1,3 @@
-# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """Benchmark of world generation: renders a small world and reports camera images per second."""
 
 from __future__ import annotations

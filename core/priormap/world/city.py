@@ -203,7 +203,7 @@ class _Painter:
         r1 = max(0, round((max(ya, yb) - self.y0) / RASTER_RES_M))
         self.raster[r0:r1, c0:c1] = material
 
-    def street_rect(self, st: Street, a0: float, a1: float, c0: float, c1: float, material: int) -> None:  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+    def street_rect(self, st: Street, a0: float, a1: float, c0: float, c1: float, material: int) -> None:
         """Fill along [a0, a1] x across [c0, c1] of a street."""
         p0 = st.to_xy(a0, c0)
         p1 = st.to_xy(a1, c1)
@@ -441,7 +441,7 @@ def _intervals(streets: tuple[Street, ...], lo: float, hi: float) -> list[tuple[
     return out
 
 
-def _populate_blocks(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def _populate_blocks(
     p: _Painter,
     city_streets: tuple[tuple[Street, ...], tuple[Street, ...]],
     bounds: tuple[float, float, float, float],
@@ -616,7 +616,7 @@ def _populate_blocks(  # noqa: PLR0917  # scene-building helper; arguments read 
                         )
 
 
-def _add_sign(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def _add_sign(
     boxes: BoxBuilder,
     statics: list[StaticObject],
     pos: NDArrayF64,

@@ -1,4 +1,4 @@
-# ruff: noqa: N802, N803, N806  # transforms are named dst_T_src (DESIGN.md section 3)
+# ruff: noqa: N802  # transforms are named dst_T_src (DESIGN.md section 3)
 """Generation of a synthetic multi-traversal world in the Argoverse 2 sensor-dataset layout."""
 
 from __future__ import annotations
@@ -239,7 +239,7 @@ class CameraFrame:
     semantic: np.ndarray
 
 
-def render_camera(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def render_camera(
     cam: CameraModel, city_T_ego: SE3, boxes: BoxSet, city: City, lighting: Lighting, seed: int
 ) -> CameraFrame:
     """Render one camera of the rig.

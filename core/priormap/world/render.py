@@ -1,4 +1,3 @@
-# ruff: noqa: N815  # transforms are named dst_T_src (DESIGN.md section 3)
 """Vectorised numpy ray caster and procedural shader for the synthetic world (cameras and LiDAR).
 
 Rays hit the ground plane z = 0 and yaw-oriented boxes. Culling is per box: a bounding-sphere test
@@ -62,7 +61,7 @@ def tile_order(height: int, width: int, tile: int = 8) -> NDArrayI64:
     return out
 
 
-def _cone_candidates(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def _cone_candidates(
     dn: NDArrayF64, dist: NDArrayF64, radius: NDArrayF64, v: NDArrayF64, sel: NDArrayI64, group: int
 ) -> tuple[NDArrayI64, NDArrayI64]:
     """(box, ray) pairs whose group cone meets the box's bounding sphere."""
@@ -191,7 +190,7 @@ class ImageCuller:
         return _expand(b[nb], tile_start[tiles], tile_count[tiles])
 
 
-def raycast(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def raycast(
     origin_m: NDArrayF64,
     dirs: NDArrayF64,
     boxes: BoxSet,
@@ -435,7 +434,7 @@ def classify(hits: Hits, boxes: BoxSet, ground: GroundRaster) -> NDArrayU8:
     return sem
 
 
-def shade(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+def shade(
     hits: Hits,
     dirs: NDArrayF64,
     boxes: BoxSet,

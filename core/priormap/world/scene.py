@@ -162,7 +162,7 @@ class BoxBuilder:
     def __init__(self) -> None:
         self._rows: list[tuple[float, ...]] = []
 
-    def add(  # noqa: PLR0917  # scene-building helper; arguments read in natural order
+    def add(
         self,
         center_m: tuple[float, float, float],
         size_m: tuple[float, float, float],

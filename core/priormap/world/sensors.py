@@ -1,4 +1,3 @@
-# ruff: noqa: N815  # transforms are named dst_T_src (DESIGN.md section 3)
 """The Argoverse 2 sensor rig: ring-camera intrinsics and extrinsics, and the ray-cast LiDAR pattern.
 
 The numbers are the AV2 devkit's sample calibration (the same rows as

@@ -1,5 +1,3 @@
-# ruff: noqa: N806  # transforms are named dst_T_src (DESIGN.md section 3)
-# ruff: noqa: PLC0415  # heavy modules are imported lazily, inside the command functions
 """Pictures of a generated world: a bird's-eye view of map, routes and objects, and a camera mosaic."""
 
 from __future__ import annotations
