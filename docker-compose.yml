@@ -6,7 +6,7 @@
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up -d # CUDA images, GPU reservations
 #
 # Required settings have no default (`${VAR:?message}`): compose refuses to start without them.
-# Ports published on the host: map-tile gRPC 50051 / HTTP 8081, perception gRPC 50052 / HTTP 8082.
+# Ports published on the host: map-tile gRPC 50051 / HTTP 8081, perception gRPC 50061 / HTTP 8082.
 # Builder workers publish nothing (several replicas); reach them on the compose network at mapbuilder:50053.
 name: priormap
 
@@ -165,24 +165,25 @@ services:
         condition: service_healthy
     environment:
       PRIORMAP_PERCEPTION_GRPC_HOST: 0.0.0.0
-      PRIORMAP_PERCEPTION_GRPC_PORT: "50052"
+      PRIORMAP_PERCEPTION_GRPC_PORT: "50061"
       PRIORMAP_PERCEPTION_HTTP_HOST: 0.0.0.0
       PRIORMAP_PERCEPTION_HTTP_PORT: "8082"
       PRIORMAP_PERCEPTION_DEVICE: cpu
       PRIORMAP_PERCEPTION_MAPTILE_TOKEN: ${PRIORMAP_READ_TOKEN:?set PRIORMAP_READ_TOKEN (token for map reads)}
+      PRIORMAP_PERCEPTION_TOKEN: ${PRIORMAP_INFERENCE_TOKEN:?set PRIORMAP_INFERENCE_TOKEN (token for perception inference calls)}
       PRIORMAP_PERCEPTION_ZENOH_MODE: client
       PRIORMAP_PERCEPTION_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
     volumes:
       - models:/models:ro
     ports:
-      - "${PERCEPTION_GRPC_PUBLISHED_PORT:-50052}:50052"
+      - "${PERCEPTION_GRPC_PUBLISHED_PORT:-50061}:50061"
       - "${PERCEPTION_HTTP_PUBLISHED_PORT:-8082}:8082"
     healthcheck:
       test:
         - CMD
         - python
         - -c
-        - "import sys, grpc; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; r = g.HealthStub(grpc.insecure_channel('127.0.0.1:50052')).Check(h.HealthCheckRequest(service=''), timeout=3); sys.exit(0 if r.status == h.HealthCheckResponse.SERVING else 1)"
+        - "import sys, grpc; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; r = g.HealthStub(grpc.insecure_channel('127.0.0.1:50061')).Check(h.HealthCheckRequest(service=''), timeout=3); sys.exit(0 if r.status == h.HealthCheckResponse.SERVING else 1)"
       interval: 15s
       timeout: 5s
       retries: 8
@@ -207,9 +208,12 @@ services:
       zenoh:
         condition: service_healthy
     environment:
-      PRIORMAP_MAPBUILDER_MAPTILE: maptile:50051
+      PRIORMAP_MAPBUILDER_MAPTILE_TARGET: maptile:50051
       PRIORMAP_MAPBUILDER_MAPTILE_TOKEN: ${PRIORMAP_WRITE_TOKEN:?set PRIORMAP_WRITE_TOKEN (token for map writes and job submission)}
-      PRIORMAP_MAPBUILDER_WRITE_TOKEN: ${PRIORMAP_WRITE_TOKEN:?set PRIORMAP_WRITE_TOKEN (token for map writes and job submission)}
+      PRIORMAP_MAPBUILDER_SUBMIT_TOKEN: ${PRIORMAP_WRITE_TOKEN:?set PRIORMAP_WRITE_TOKEN (token for map writes and job submission)}
+      PRIORMAP_MAPBUILDER_READ_TOKEN: ${PRIORMAP_READ_TOKEN:?set PRIORMAP_READ_TOKEN (token for map reads)}
+      # the durable job queue every worker claims from (atomic renames in one shared directory)
+      PRIORMAP_MAPBUILDER_JOBS_DIR: /var/lib/priormap/jobs
       PRIORMAP_MAPBUILDER_GRPC_HOST: 0.0.0.0
       PRIORMAP_MAPBUILDER_GRPC_PORT: "50053"
       PRIORMAP_MAPBUILDER_DEVICE: cpu
@@ -218,6 +222,7 @@ services:
       PRIORMAP_MAPBUILDER_ZENOH_MODE: client
       PRIORMAP_MAPBUILDER_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
     volumes:
+      - jobs:/var/lib/priormap/jobs
       - drives:/data/drives:ro
       - models:/models:ro
     expose: ["50053"]
@@ -231,8 +236,8 @@ services:
       timeout: 5s
       retries: 8
       start_period: 60s
-    # a job in flight gets time to finish its current layer write or abort its traversal
-    stop_grace_period: 120s
+    # on SIGTERM a worker hands its running job back to pending/ (another worker resumes it)
+    stop_grace_period: 60s
     deploy:
       replicas: ${MAPBUILDER_REPLICAS:-2}
       resources:
@@ -247,3 +252,4 @@ volumes:
   s3-data:    # the object store's data (the map itself lives here, under s3://<bucket>/map.zarr)
   models:     # perception checkpoint, builder weights and PCA bases (read-only in the services)
   drives:     # camera drives (AV2 sensor layout) the builder ingests
+  jobs:       # the builders' durable job queue (pending/, running/ + leases, final records)

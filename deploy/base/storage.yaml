@@ -1,5 +1,7 @@
-# Shared read-only inputs. ReadWriteMany so that a loader can fill them while the services mount them
-# read-only (NFS, EFS, CephFS, Filestore, ...); the dev overlay uses ReadWriteOnce on one node.
+# Shared volumes, ReadWriteMany (NFS, EFS, CephFS, Filestore, ...); the dev overlay uses ReadWriteOnce
+# on one node. models and drives: filled by a loader, mounted read-only by the services. jobs: the
+# builders' job queue, read-write by every worker; it needs atomic rename within a directory (any POSIX
+# network filesystem; not an object-store FUSE mount).
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -23,3 +25,15 @@ spec:
   resources:
     requests:
       storage: 2Ti
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: priormap-jobs
+  labels:
+    app.kubernetes.io/component: jobs
+spec:
+  accessModes: ["ReadWriteMany"]
+  resources:
+    requests:
+      storage: 5Gi

@@ -45,9 +45,12 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PRIORMAP_MAPBUILDER_GRPC_HOST=0.0.0.0 \
+    PRIORMAP_MAPBUILDER_JOBS_DIR=/var/lib/priormap/jobs \
     PRIORMAP_MAPBUILDER_DEVICE=cuda
 RUN groupadd --system --gid 10001 priormap \
- && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap
+ && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap \
+ && mkdir -p /var/lib/priormap/jobs \
+ && chown -R priormap:priormap /var/lib/priormap
 COPY --from=build-cuda /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001
@@ -77,9 +80,12 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PRIORMAP_MAPBUILDER_GRPC_HOST=0.0.0.0 \
+    PRIORMAP_MAPBUILDER_JOBS_DIR=/var/lib/priormap/jobs \
     PRIORMAP_MAPBUILDER_DEVICE=cpu
 RUN groupadd --system --gid 10001 priormap \
- && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap
+ && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap \
+ && mkdir -p /var/lib/priormap/jobs \
+ && chown -R priormap:priormap /var/lib/priormap
 COPY --from=build-cpu /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001

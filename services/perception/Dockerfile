@@ -54,7 +54,7 @@ RUN groupadd --system --gid 10001 priormap \
 COPY --from=build-cuda /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001
-EXPOSE 50052 8082
+EXPOSE 50061 8082
 STOPSIGNAL SIGTERM
 CMD ["priormap", "serve", "perception", "--checkpoint", "/models/perception.pt", "--maptile", "maptile:50051"]
 
@@ -89,6 +89,6 @@ COPY --from=build-cpu /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001
 # gRPC (inference, health, reflection) and HTTP (REST inference, /healthz, /metrics)
-EXPOSE 50052 8082
+EXPOSE 50061 8082
 STOPSIGNAL SIGTERM
 CMD ["priormap", "serve", "perception", "--checkpoint", "/models/perception.pt", "--maptile", "maptile:50051"]

@@ -1,7 +1,8 @@
-# Builder workers: each takes traversal jobs (gRPC submit through the Service, or Zenoh), runs one at a
-# time on its GPU and writes layers through the map-tile service. Workers share nothing but the map-tile
-# API; a traversal becomes visible only when its manifest is committed, so a worker that dies mid-job
-# leaves only unreferenced layers, which map-tile garbage collection removes.
+# Builder workers: any worker accepts a submission (gRPC through the Service, or Zenoh) into the shared
+# job directory (PVC priormap-jobs); every worker claims pending jobs from it by an atomic rename, so a
+# job runs on exactly one worker, and renews a lease while it runs. A worker that dies loses its lease
+# and the job is retried elsewhere; layers become visible only through the map-tile commit, so a dead
+# worker leaves only unreferenced layers, which map-tile garbage collection removes.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -28,8 +29,8 @@ spec:
     spec:
       enableServiceLinks: false
       automountServiceAccountToken: false
-      # a job in flight gets time to finish (or abort its traversal) after SIGTERM
-      terminationGracePeriodSeconds: 900
+      # on SIGTERM a worker hands its running job back to pending/ (another worker resumes it)
+      terminationGracePeriodSeconds: 60
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -47,18 +48,26 @@ spec:
           imagePullPolicy: IfNotPresent
           args: ["priormap", "serve", "mapbuilder"]
           env:
-            - name: PRIORMAP_MAPBUILDER_MAPTILE
+            - name: PRIORMAP_MAPBUILDER_MAPTILE_TARGET
               value: maptile:50051
             - name: PRIORMAP_MAPBUILDER_MAPTILE_TOKEN
               valueFrom:
                 secretKeyRef:
                   name: priormap-tokens
                   key: write-token
-            - name: PRIORMAP_MAPBUILDER_WRITE_TOKEN
+            - name: PRIORMAP_MAPBUILDER_SUBMIT_TOKEN
               valueFrom:
                 secretKeyRef:
                   name: priormap-tokens
                   key: write-token
+            - name: PRIORMAP_MAPBUILDER_READ_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: priormap-tokens
+                  key: read-token
+            # the durable job queue every worker claims from (atomic renames in one shared directory)
+            - name: PRIORMAP_MAPBUILDER_JOBS_DIR
+              value: /var/lib/priormap/jobs
             - name: PRIORMAP_MAPBUILDER_GRPC_HOST
               value: 0.0.0.0
             - name: PRIORMAP_MAPBUILDER_GRPC_PORT
@@ -108,6 +117,8 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: jobs
+              mountPath: /var/lib/priormap/jobs
             - name: drives
               mountPath: /data/drives
               readOnly: true
@@ -119,6 +130,9 @@ spec:
             - name: shm
               mountPath: /dev/shm
       volumes:
+        - name: jobs
+          persistentVolumeClaim:
+            claimName: priormap-jobs
         - name: drives
           persistentVolumeClaim:
             claimName: priormap-drives

@@ -67,7 +67,7 @@ spec:
             - name: PRIORMAP_PERCEPTION_GRPC_HOST
               value: 0.0.0.0
             - name: PRIORMAP_PERCEPTION_GRPC_PORT
-              value: "50052"
+              value: "50061"
             - name: PRIORMAP_PERCEPTION_HTTP_HOST
               value: 0.0.0.0
             - name: PRIORMAP_PERCEPTION_HTTP_PORT
@@ -79,13 +79,18 @@ spec:
                 secretKeyRef:
                   name: priormap-tokens
                   key: read-token
+            - name: PRIORMAP_PERCEPTION_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: priormap-tokens
+                  key: inference-token
             - name: PRIORMAP_PERCEPTION_ZENOH_MODE
               value: client
             - name: PRIORMAP_PERCEPTION_ZENOH_CONNECT
               value: '["tcp/zenoh-router:7447"]'
           ports:
             - name: grpc
-              containerPort: 50052
+              containerPort: 50061
               protocol: TCP
             - name: http
               containerPort: 8082
@@ -93,17 +98,17 @@ spec:
           startupProbe:
             # loading the checkpoint onto the GPU
             grpc:
-              port: 50052
+              port: 50061
             periodSeconds: 5
             failureThreshold: 60
           readinessProbe:
             grpc:
-              port: 50052
+              port: 50061
             periodSeconds: 5
             failureThreshold: 2
           livenessProbe:
             grpc:
-              port: 50052
+              port: 50061
             periodSeconds: 15
             timeoutSeconds: 5
             failureThreshold: 4

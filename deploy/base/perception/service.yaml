@@ -14,7 +14,7 @@ spec:
       timeoutSeconds: 3600
   ports:
     - name: grpc
-      port: 50052
+      port: 50061
       targetPort: grpc
       appProtocol: kubernetes.io/h2c
     - name: http

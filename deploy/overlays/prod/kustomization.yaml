@@ -3,7 +3,8 @@
 #
 # The Secrets are NOT generated here. Create them before applying (or sync them from a secret manager):
 #   kubectl -n priormap create secret generic priormap-tokens \
-#       --from-literal=write-token=... --from-literal=read-token=...
+#       --from-literal=write-token=... --from-literal=read-token=... \
+#       --from-literal=inference-token=...
 #   kubectl -n priormap create secret generic priormap-s3 \
 #       --from-literal=access-key=... --from-literal=secret-key=...
 apiVersion: kustomize.config.k8s.io/v1beta1

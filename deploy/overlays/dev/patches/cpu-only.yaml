@@ -28,7 +28,6 @@ metadata:
 spec:
   template:
     spec:
-      terminationGracePeriodSeconds: 120
       containers:
         - name: mapbuilder
           env:
