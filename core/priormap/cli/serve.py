@@ -24,6 +24,61 @@ def register(subparsers: Any) -> None:
     maptile.add_argument("--cache-bytes", type=int)
     maptile.set_defaults(run=_serve_maptile)
 
+    perception = services.add_parser("perception", help="the perception service (gRPC, REST)")
+    perception.add_argument("--checkpoint", help="trained checkpoint (priormap train)")
+    perception.add_argument("--maptile", help="gRPC address of the map-tile service")
+    perception.add_argument("--device", help="auto, cpu, cuda or cuda:N")
+    perception.add_argument("--grpc-host")
+    perception.add_argument("--grpc-port", type=int)
+    perception.add_argument("--http-host")
+    perception.add_argument("--http-port", type=int)
+    perception.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint (repeatable)")
+    perception.add_argument("--no-zenoh", action="store_true")
+    perception.add_argument("--max-batch", type=int)
+    perception.add_argument("--batch-timeout-ms", type=float)
+    perception.set_defaults(run=_serve_perception)
+
+    try:  # the map-builder worker registers its own flags
+        from priormap.cli.ingest import register_serve
+    except ImportError:
+        pass
+    else:
+        register_serve(services)
+
+
+def _validated(loader: Any, **overrides: object) -> Any:
+    from pydantic import ValidationError
+
+    from priormap.errors import InvalidArgument
+
+    try:
+        return loader(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise InvalidArgument(".".join(str(p) for p in first["loc"]), first["msg"]) from exc
+
+
+def _serve_perception(args: argparse.Namespace) -> int:
+    from priormap_perception.serving.main import run
+    from priormap_perception.serving.settings import load_settings
+
+    settings = _validated(
+        load_settings,
+        checkpoint=args.checkpoint,
+        maptile=args.maptile,
+        device=args.device,
+        grpc_host=args.grpc_host,
+        grpc_port=args.grpc_port,
+        http_host=args.http_host,
+        http_port=args.http_port,
+        zenoh_connect=args.zenoh_connect,
+        zenoh_enabled=False if args.no_zenoh else None,
+        max_batch=args.max_batch,
+        batch_timeout_ms=args.batch_timeout_ms,
+    )
+    run(settings)
+    return 0
+
 
 def _serve_maptile(args: argparse.Namespace) -> int:
     from pydantic import ValidationError

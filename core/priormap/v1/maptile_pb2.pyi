@@ -822,10 +822,12 @@ class MapInfo(_message.Message):
     LAYER_COUNT_FIELD_NUMBER: _builtins.int
     FORMAT_VERSION_FIELD_NUMBER: _builtins.int
     TILE_SIZE_M_FIELD_NUMBER: _builtins.int
+    DESCRIPTOR_DIM_FIELD_NUMBER: _builtins.int
     traversal_count: _builtins.int
     layer_count: _builtins.int
     format_version: _builtins.str
     tile_size_m: _builtins.float
+    descriptor_dim: _builtins.int
     @_builtins.property
     def cities(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]: ...
     def __init__(
@@ -836,10 +838,11 @@ class MapInfo(_message.Message):
         layer_count: _builtins.int = ...,
         format_version: _builtins.str = ...,
         tile_size_m: _builtins.float = ...,
+        descriptor_dim: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cities", b"cities", "format_version", b"format_version", "layer_count", b"layer_count", "tile_size_m", b"tile_size_m", "traversal_count", b"traversal_count"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cities", b"cities", "descriptor_dim", b"descriptor_dim", "format_version", b"format_version", "layer_count", b"layer_count", "tile_size_m", b"tile_size_m", "traversal_count", b"traversal_count"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

@@ -314,6 +314,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
                 layer_count=self.service.layer_count(),
                 format_version=FORMAT_VERSION,
                 tile_size_m=TILE_SIZE_M,
+                descriptor_dim=self.service.descriptor_dim,
             )
 
         return await self._call(context, "GetMapInfo", False, run)

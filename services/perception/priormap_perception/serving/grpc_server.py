@@ -1,0 +1,182 @@
+"""gRPC transport of the perception service: unary `Perceive` and per-vehicle `PerceiveStream`."""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import AsyncIterator
+from typing import Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_health's health.aio)
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.typing import NDArrayAny
+from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
+from priormap_perception.serving.service import Answer, PerceptionService, StreamState
+
+SERVICE_NAME = perception_pb2.DESCRIPTOR.services_by_name["PerceptionService"].full_name
+
+_CODES: dict[type[PriormapError], grpc.StatusCode] = {
+    InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
+    NotFound: grpc.StatusCode.NOT_FOUND,
+    FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
+    PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
+}
+
+
+def status_of(exc: PriormapError) -> grpc.StatusCode:
+    """The gRPC status of a priormap error."""
+    return next((code for kind, code in _CODES.items() if isinstance(exc, kind)), grpc.StatusCode.INTERNAL)
+
+
+def ndarray(array: NDArrayAny) -> common_pb2.NDArray:
+    """An NDArray message (little-endian bytes)."""
+    a = np.ascontiguousarray(array)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    return common_pb2.NDArray(dtype=a.dtype.name, shape=list(a.shape), data=a.tobytes())
+
+
+def from_ndarray(message: common_pb2.NDArray) -> NDArrayAny:
+    """Inverse of `ndarray`."""
+    return np.frombuffer(message.data, dtype=np.dtype(message.dtype).newbyteorder("<")).reshape(
+        tuple(message.shape)
+    )
+
+
+def answer_to_proto(answer: Answer) -> perception_pb2.PerceiveResponse:
+    """The response message of one frame."""
+    r, p = answer.result, answer.prior
+    traversals = (
+        sorted({pl.layer.traversal_id for pl in p.patch.layers}) if p.patch is not None and p.used else []
+    )
+    return perception_pb2.PerceiveResponse(
+        vehicle_id=answer.frame.vehicle_id,
+        timestamp_ns=answer.frame.timestamp_ns,
+        detections=perception_pb2.Detections(
+            center_m=ndarray(r.center_m),
+            size_lwh_m=ndarray(r.size_lwh_m),
+            yaw_rad=ndarray(r.yaw_rad),
+            velocity_mps=ndarray(r.velocity_mps),
+            score=ndarray(r.score),
+            category=list(r.category),
+        ),
+        map=perception_pb2.MapElements(
+            points_m=ndarray(r.polylines_m), score=ndarray(r.polyline_score), label=list(r.polyline_label)
+        ),
+        prior=perception_pb2.PriorUsage(
+            used=p.used,
+            status=p.status,
+            detail=p.detail,
+            point_count=p.patch.point_count if p.patch is not None and p.used else 0,
+            traversal_ids=traversals,
+        ),
+        timing=perception_pb2.Timing(
+            prior_ms=p.fetch_s * 1e3,
+            queue_ms=answer.queue_s * 1e3,
+            model_ms=answer.model_s * 1e3,
+            total_ms=answer.total_s * 1e3,
+            batch_size=answer.batch_size,
+        ),
+    )
+
+
+class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
+    """Maps RPCs to the service object; errors to status codes naming the field."""
+
+    def __init__(self, service: PerceptionService) -> None:
+        self.service = service
+        self._token = service.settings.token.get_secret_value()
+
+    def _authorize(self, context: grpc.aio.ServicerContext[Any, Any]) -> None:
+        if not self._token:
+            return
+        given = str(dict(context.invocation_metadata() or ()).get("authorization", ""))
+        if not hmac.compare_digest(given.encode(), f"Bearer {self._token}".encode()):
+            raise PermissionDenied("authorization", "a valid token is required")
+
+    async def Perceive(  # noqa: N802  (gRPC method names)
+        self, request: perception_pb2.PerceiveRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> perception_pb2.PerceiveResponse:
+        """One frame without temporal state."""
+        try:
+            self._authorize(context)
+            answer = await self.service.perceive(self.service.decode(request))
+        except PriormapError as exc:
+            self.service.metrics.requests.labels("grpc", status_of(exc).name).inc()
+            await context.abort(status_of(exc), str(exc))
+            raise AssertionError("abort returned") from exc
+        self.service.metrics.requests.labels("grpc", "OK").inc()
+        return answer_to_proto(answer)
+
+    async def PerceiveStream(  # noqa: N802
+        self,
+        request_iterator: AsyncIterator[perception_pb2.PerceiveRequest],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> AsyncIterator[perception_pb2.PerceiveResponse]:
+        """One vehicle's frames in order; a bad frame gets an error result and the stream goes on."""
+        try:
+            self._authorize(context)
+        except PriormapError as exc:
+            await context.abort(status_of(exc), str(exc))
+        state = StreamState()
+        self.service.metrics.streams.inc()
+        try:
+            async for request in request_iterator:
+                try:
+                    if state.vehicle_id and request.vehicle_id != state.vehicle_id:
+                        raise InvalidArgument("vehicle_id", f"this stream belongs to {state.vehicle_id!r}")
+                    frame = self.service.decode(request)
+                    state.vehicle_id = state.vehicle_id or request.vehicle_id
+                    answer = await self.service.perceive(frame, state)
+                except PriormapError as exc:
+                    code = status_of(exc)
+                    self.service.metrics.requests.labels("grpc-stream", code.name).inc()
+                    yield perception_pb2.PerceiveResponse(
+                        vehicle_id=request.vehicle_id,
+                        timestamp_ns=request.timestamp_ns,
+                        error_code=code.name,
+                        error_message=str(exc),
+                    )
+                    continue
+                self.service.metrics.requests.labels("grpc-stream", "OK").inc()
+                yield answer_to_proto(answer)
+        finally:
+            self.service.metrics.streams.dec()
+
+
+def server_options(max_message_bytes: int) -> list[tuple[str, Any]]:
+    """Message limits (7 JPEGs per request) and keepalive."""
+    return [
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+    ]
+
+
+async def start_grpc_server(
+    service: PerceptionService,
+) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
+    """Build and start the server (health NOT_SERVING until the caller marks the model ready)."""
+    settings = service.settings
+    server = grpc.aio.server(options=server_options(settings.max_message_bytes))
+    perception_pb2_grpc.add_PerceptionServiceServicer_to_server(PerceptionGrpc(service), server)
+    health_servicer = health_aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
+        server,
+    )
+    port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
+    if port == 0:
+        raise OSError(f"cannot bind gRPC on {settings.grpc_host}:{settings.grpc_port}")
+    await server.start()
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    return server, port, health_servicer

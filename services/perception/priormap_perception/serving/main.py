@@ -1,0 +1,139 @@
+"""Perception service process: settings → model → prior source → batching → gRPC, REST and Zenoh."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+from typing import Any
+
+import torch
+import uvicorn
+
+from priormap import keys
+from priormap_perception.serving.grpc_server import SERVICE_NAME, start_grpc_server
+from priormap_perception.serving.metrics import Metrics
+from priormap_perception.serving.priors import PriorSource
+from priormap_perception.serving.rest import create_app
+from priormap_perception.serving.runner import ModelRunner
+from priormap_perception.serving.service import PerceptionService
+from priormap_perception.serving.settings import PerceptionSettings
+
+log = logging.getLogger("priormap.perception")
+
+
+class TileEventListener:
+    """Invalidates cached tiles on the map-tile service's `tile updated` events (one Zenoh session)."""
+
+    def __init__(self, priors: PriorSource, settings: PerceptionSettings) -> None:
+        self.priors = priors
+        self.settings = settings
+        self._session: Any = None
+        self.events = 0
+
+    def start(self) -> None:
+        """Open the session and subscribe."""
+        import zenoh
+
+        from priormap_maptile.zenoh_adapter import zenoh_config
+
+        s = self.settings
+        self._session = zenoh.open(
+            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+        )
+        self._session.declare_subscriber(keys.TILE_EVENTS_ALL, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            tile = keys.parse_tile_event_key(str(sample.key_expr))
+            json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        self.events += 1
+        self.priors.invalidate(tile)  # cheap: drops one cache entry
+
+    def close(self) -> None:
+        """Close the session."""
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+
+async def serve(settings: PerceptionSettings) -> None:
+    """Run until SIGINT/SIGTERM."""
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
+    if not settings.checkpoint:
+        from priormap.errors import InvalidArgument
+
+        raise InvalidArgument("checkpoint", "a checkpoint path is required (train one with `priormap train`)")
+    runner = await asyncio.to_thread(ModelRunner.from_checkpoint, settings.checkpoint, settings.device)
+    priors = PriorSource(
+        settings.maptile,
+        token=settings.maptile_token.get_secret_value(),
+        timeout_s=settings.maptile_timeout_s,
+        retry_s=settings.maptile_retry_s,
+        range_m=settings.prior_range_m,
+        margin_m=settings.cache_margin_m,
+    )
+    metrics = Metrics()
+    service = PerceptionService(runner, priors, settings, metrics)
+    ready: dict[str, Any] = {"model": False}
+    server, port, health = await start_grpc_server(service)
+    http = uvicorn.Server(
+        uvicorn.Config(
+            create_app(service, ready),
+            host=settings.http_host,
+            port=settings.http_port,
+            log_level="warning",
+            lifespan="off",
+        )
+    )
+    listener = TileEventListener(priors, settings) if settings.zenoh_enabled else None
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    http_task = asyncio.create_task(http.serve())
+    try:
+        service.start()
+        if listener is not None:
+            await asyncio.to_thread(listener.start)
+        warm_s = await asyncio.to_thread(runner.warm_up)
+        ready["model"] = True
+        metrics.ready.set(1)
+        from grpc_health.v1 import health_pb2
+
+        for name in ("", SERVICE_NAME):
+            await health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        while not http.started and not http_task.done():
+            await asyncio.sleep(0.01)
+        if http_task.done():
+            http_task.result()
+        print(
+            f"perception: serving model={runner.config.name} device={runner.device} "
+            f"grpc={settings.grpc_host}:{port} http={settings.http_host}:{settings.http_port} "
+            f"maptile={settings.maptile} warm-up={warm_s:.2f}s",
+            flush=True,
+        )
+        await stop.wait()
+    finally:
+        await health.enter_graceful_shutdown()
+        await server.stop(settings.grace_s)
+        http.should_exit = True
+        with contextlib.suppress(Exception):
+            await http_task
+        await service.stop()
+        if listener is not None:
+            await asyncio.to_thread(listener.close)
+        priors.close()
+        print("perception: stopped", flush=True)
+
+
+def run(settings: PerceptionSettings) -> None:
+    """Blocking entry point of `priormap serve perception`."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    asyncio.run(serve(settings))

@@ -1,0 +1,235 @@
+"""REST transport of the perception service (FastAPI): health, readiness, metrics and `POST /v1/perceive`."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import hmac
+from typing import Annotated, Any, Literal
+
+from fastapi import FastAPI, Header
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, Field
+
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.v1 import common_pb2, perception_pb2
+from priormap_perception.serving.service import PerceptionService
+
+_HTTP: dict[type[PriormapError], int] = {
+    InvalidArgument: 400,
+    PermissionDenied: 401,
+    NotFound: 404,
+    FailedPrecondition: 409,
+}
+
+
+class PoseIn(BaseModel):
+    """A rigid transform dst_T_src: rotation (row-major 3x3) and translation in metres."""
+
+    rotation: list[float] = Field(min_length=9, max_length=9)
+    translation_m: list[float] = Field(min_length=3, max_length=3)
+
+
+class IntrinsicsIn(BaseModel):
+    """Pinhole intrinsics of the image as sent."""
+
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    width_px: int
+    height_px: int
+
+
+class CameraIn(BaseModel):
+    """One ring camera's JPEG (base64) and calibration."""
+
+    name: str
+    jpeg_base64: str
+    intrinsics: IntrinsicsIn
+    ego_T_cam: PoseIn
+
+
+class PerceiveIn(BaseModel):
+    """One multi-camera frame."""
+
+    vehicle_id: str = ""
+    log_id: str = ""
+    city: str
+    timestamp_ns: int
+    city_T_ego: PoseIn
+    cameras: list[CameraIn]
+    prior: Literal["auto", "off"] = "auto"
+    score_threshold: float = 0.0
+
+
+class BoxOut(BaseModel):
+    """A 3D box in the ego frame."""
+
+    category: str
+    score: float
+    center_m: list[float]
+    size_lwh_m: list[float]
+    yaw_rad: float
+    velocity_mps: list[float]
+
+
+class PolylineOut(BaseModel):
+    """A map element in the ego frame."""
+
+    label: str
+    score: float
+    points_m: list[list[float]]
+
+
+class PriorOut(BaseModel):
+    """Which prior the frame used."""
+
+    used: bool
+    status: str
+    detail: str
+    point_count: int
+    traversal_ids: list[str]
+
+
+class PerceiveOut(BaseModel):
+    """Outputs of one frame."""
+
+    vehicle_id: str
+    timestamp_ns: int
+    boxes: list[BoxOut]
+    polylines: list[PolylineOut]
+    prior: PriorOut
+    timing_ms: dict[str, float]
+
+
+def _pose(p: PoseIn) -> common_pb2.SE3:
+    return common_pb2.SE3(rotation_row_major=p.rotation, translation_m=p.translation_m)
+
+
+def request_from_json(body: PerceiveIn) -> perception_pb2.PerceiveRequest:
+    """The same request message the gRPC transport receives."""
+    cameras = []
+    for camera in body.cameras:
+        try:
+            jpeg = base64.b64decode(camera.jpeg_base64, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise InvalidArgument(f"cameras[{camera.name}].jpeg_base64", "not valid base64") from exc
+        k = camera.intrinsics
+        cameras.append(
+            perception_pb2.CameraImage(
+                name=camera.name,
+                jpeg=jpeg,
+                ego_T_cam=_pose(camera.ego_T_cam),
+                intrinsics=perception_pb2.PinholeIntrinsics(
+                    fx_px=k.fx_px,
+                    fy_px=k.fy_px,
+                    cx_px=k.cx_px,
+                    cy_px=k.cy_px,
+                    width_px=k.width_px,
+                    height_px=k.height_px,
+                ),
+            )
+        )
+    return perception_pb2.PerceiveRequest(
+        vehicle_id=body.vehicle_id,
+        log_id=body.log_id,
+        city=body.city,
+        timestamp_ns=body.timestamp_ns,
+        city_T_ego=_pose(body.city_T_ego),
+        cameras=cameras,
+        score_threshold=body.score_threshold,
+        prior_mode=perception_pb2.PRIOR_MODE_OFF if body.prior == "off" else perception_pb2.PRIOR_MODE_AUTO,
+    )
+
+
+def create_app(service: PerceptionService, ready: dict[str, Any]) -> FastAPI:
+    """The FastAPI application; `ready["model"]` is set once the model is loaded and warmed up."""
+    app = FastAPI(
+        title="priormap perception service",
+        version="1",
+        description="Camera 3D detection and vectorized mapping with a vision-only prior map.",
+    )
+    token = service.settings.token.get_secret_value()
+
+    @app.exception_handler(PriormapError)
+    async def _error(_: Any, exc: PriormapError) -> JSONResponse:
+        status = next((code for kind, code in _HTTP.items() if isinstance(exc, kind)), 500)
+        service.metrics.requests.labels("http", str(status)).inc()
+        return JSONResponse(
+            status_code=status,
+            content={"error": type(exc).__name__, "field": exc.field, "message": exc.message},
+        )
+
+    @app.get("/healthz")
+    async def healthz() -> dict[str, str]:
+        """Liveness."""
+        return {"status": "ok"}
+
+    @app.get("/readyz")
+    async def readyz() -> JSONResponse:
+        """Ready when the model is loaded; reports whether the map-tile service answers (degraded if not)."""
+        maptile = await asyncio.to_thread(service.priors.probe) if service.priors is not None else False
+        body = {
+            "model_loaded": bool(ready.get("model")),
+            "maptile_reachable": maptile,
+            "mode": "prior" if maptile and service.runner.uses_prior else "camera-only",
+            "device": str(service.runner.device),
+            "config": service.runner.config.name,
+        }
+        return JSONResponse(status_code=200 if body["model_loaded"] else 503, content=body)
+
+    @app.get("/metrics")
+    async def metrics() -> Response:
+        """Prometheus text exposition."""
+        return Response(service.metrics.render(), media_type="text/plain; version=0.0.4")
+
+    @app.post("/v1/perceive", response_model=PerceiveOut)
+    async def perceive(
+        body: PerceiveIn, authorization: Annotated[str | None, Header()] = None
+    ) -> PerceiveOut:
+        """Boxes and polylines of one frame (no temporal state; use gRPC PerceiveStream for streams)."""
+        if token and not hmac.compare_digest((authorization or "").encode(), f"Bearer {token}".encode()):
+            raise PermissionDenied("authorization", "a valid token is required")
+        answer = await service.perceive(service.decode(request_from_json(body)))
+        r, p = answer.result, answer.prior
+        service.metrics.requests.labels("http", "200").inc()
+        return PerceiveOut(
+            vehicle_id=body.vehicle_id,
+            timestamp_ns=body.timestamp_ns,
+            boxes=[
+                BoxOut(
+                    category=c,
+                    score=float(s),
+                    center_m=ce.tolist(),
+                    size_lwh_m=sz.tolist(),
+                    yaw_rad=float(y),
+                    velocity_mps=v.tolist(),
+                )
+                for c, s, ce, sz, y, v in zip(
+                    r.category, r.score, r.center_m, r.size_lwh_m, r.yaw_rad, r.velocity_mps, strict=True
+                )
+            ],
+            polylines=[
+                PolylineOut(label=lab, score=float(s), points_m=pts.tolist())
+                for lab, s, pts in zip(r.polyline_label, r.polyline_score, r.polylines_m, strict=True)
+            ],
+            prior=PriorOut(
+                used=p.used,
+                status=p.status,
+                detail=p.detail,
+                point_count=p.patch.point_count if p.patch is not None and p.used else 0,
+                traversal_ids=sorted({pl.layer.traversal_id for pl in p.patch.layers})
+                if p.patch is not None and p.used
+                else [],
+            ),
+            timing_ms={
+                "prior": p.fetch_s * 1e3,
+                "queue": answer.queue_s * 1e3,
+                "model": answer.model_s * 1e3,
+                "total": answer.total_s * 1e3,
+            },
+        )
+
+    return app

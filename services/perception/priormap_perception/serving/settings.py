@@ -1,0 +1,52 @@
+"""Typed settings of the perception service (environment prefix PRIORMAP_PERCEPTION_)."""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# L-infinity half width that covers the +-51.2 m BEV grid at any heading.
+DEFAULT_PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
+
+
+class PerceptionSettings(BaseSettings):
+    """Every knob of the service; secrets are SecretStr and never logged."""
+
+    model_config = SettingsConfigDict(env_prefix="PRIORMAP_PERCEPTION_", extra="forbid")
+
+    checkpoint: str = Field("", description="path of a trained checkpoint (priormap train)")
+    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
+    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default)")
+
+    maptile: str = Field("127.0.0.1:50051", description="gRPC address of the map-tile service")
+    maptile_token: SecretStr = SecretStr("")
+    maptile_timeout_s: float = Field(5.0, gt=0)
+    maptile_retry_s: float = Field(2.0, ge=0, description="pause after a failure before trying again")
+    prior_range_m: float = Field(DEFAULT_PRIOR_RANGE_M, gt=0, le=500)
+    cache_margin_m: float = Field(30.0, ge=0, description="tiles kept beyond the prior range")
+
+    grpc_host: str = "127.0.0.1"
+    grpc_port: int = Field(50061, ge=0, le=65535)
+    http_host: str = "127.0.0.1"
+    http_port: int = Field(8082, ge=0, le=65535)
+    zenoh_enabled: bool = True
+    zenoh_mode: str = Field("peer", pattern="^(peer|client)$")
+    zenoh_connect: list[str] = Field(default_factory=list)
+    zenoh_listen: list[str] = Field(default_factory=list)
+    zenoh_multicast_scouting: bool = False
+
+    token: SecretStr = Field(SecretStr(""), description="required for inference calls when set")
+    max_batch: int = Field(4, ge=1, le=64)
+    batch_timeout_ms: float = Field(10.0, ge=0, description="how long a request waits for others to batch")
+    score_threshold: float = Field(0.05, ge=0, le=1)
+    max_message_bytes: int = Field(64 << 20, ge=1 << 20)
+    stream_gap_s: float = Field(2.0, gt=0, description="a longer gap restarts a stream's temporal state")
+    grace_s: float = Field(5.0, ge=0)
+
+
+def load_settings(**overrides: object) -> PerceptionSettings:
+    """Settings from the environment, with explicit overrides (e.g. from the command line)."""
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    return PerceptionSettings(**clean)  # type: ignore[arg-type]  # pydantic validates the values
