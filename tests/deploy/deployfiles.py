@@ -331,7 +331,17 @@ def manifest_environment(overlay: str) -> Iterator[tuple[str, str, dict[str, Any
                     yield name, container["name"], entry
 
 
-_QUANTITY = {"": 1, "m": 1e-3, "Ki": 2**10, "Mi": 2**20, "Gi": 2**30, "Ti": 2**40, "k": 1e3, "M": 1e6, "G": 1e9}
+_QUANTITY = {
+    "": 1,
+    "m": 1e-3,
+    "Ki": 2**10,
+    "Mi": 2**20,
+    "Gi": 2**30,
+    "Ti": 2**40,
+    "k": 1e3,
+    "M": 1e6,
+    "G": 1e9,
+}
 
 
 def quantity(value: str | int | float) -> float:

@@ -40,9 +40,9 @@ def in_stage(service: str, stage: str, keyword: str) -> list[Instruction]:
 def ignored(path: str) -> bool:
     """Whether .dockerignore keeps `path` (relative, no trailing slash) out of the build context."""
     verdict = False
-    for pattern in dockerignore_patterns():
-        negate = pattern.startswith("!")
-        pattern = pattern.lstrip("!").rstrip("/")
+    for line in dockerignore_patterns():
+        negate = line.startswith("!")
+        pattern = line.lstrip("!").rstrip("/")
         parts = path.split("/")
         prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
         hit = any(

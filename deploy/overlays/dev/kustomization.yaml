@@ -4,6 +4,10 @@
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: priormap-dev
+labels:
+  - pairs:
+      app.kubernetes.io/part-of: priormap
+    includeSelectors: false
 resources:
   - namespace.yaml
   - ../../base

@@ -1,0 +1,224 @@
+"""deploy/overlays rendered with `kubectl kustomize` (no cluster), checked object by object."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+
+from tests.deploy.deployfiles import (
+    ENV_PREFIX,
+    OVERLAYS,
+    REPO,
+    SERVICES,
+    check_serve_command,
+    containers,
+    kubectl,
+    manifest_environment,
+    objects,
+    quantity,
+    render,
+)
+
+GPU = "nvidia.com/gpu"
+WORKLOADS = (*SERVICES, "zenoh-router")
+NAMESPACE = {"dev": "priormap-dev", "prod": "priormap"}
+CLUSTER_SCOPED = {"Namespace"}
+
+
+@pytest.fixture(autouse=True)
+def _needs_kubectl() -> None:
+    kubectl()
+
+
+def container(overlay: str, name: str) -> dict[str, Any]:
+    found: dict[str, Any] = containers(objects(overlay, "Deployment")[name])[0]
+    return found
+
+
+def pod_labels(workload: dict[str, Any]) -> dict[str, str]:
+    labels: dict[str, str] = workload["spec"]["template"]["metadata"]["labels"]
+    return labels
+
+
+def selects(selector: dict[str, str], labels: dict[str, str]) -> bool:
+    return all(labels.get(k) == v for k, v in selector.items())
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_renders_every_part(overlay: str) -> None:
+    deployments = objects(overlay, "Deployment")
+    assert set(WORKLOADS) <= set(deployments)
+    assert set(WORKLOADS) <= set(objects(overlay, "Service"))
+    assert {"maptile", "mapbuilder"} <= set(objects(overlay, "HorizontalPodAutoscaler"))
+    assert set(SERVICES) <= set(objects(overlay, "PodDisruptionBudget"))
+    config_maps = objects(overlay, "ConfigMap")
+    assert any(n.startswith("zenoh-router-") for n in config_maps)
+    assert any(n.startswith("priormap-storage-") for n in config_maps)
+    for obj in render(overlay):
+        if obj["kind"] not in CLUSTER_SCOPED:
+            assert obj["metadata"].get("namespace") == NAMESPACE[overlay], obj["metadata"]["name"]
+        assert obj["metadata"].get("labels", {}).get("app.kubernetes.io/part-of") == "priormap"
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_services_are_probed_over_grpc_health(overlay: str) -> None:
+    for name in SERVICES:
+        c = container(overlay, name)
+        port = next(int(e["value"]) for e in c["env"] if e["name"] == f"{ENV_PREFIX[name]}GRPC_PORT")
+        assert {"containerPort": port, "name": "grpc", "protocol": "TCP"} in c["ports"]
+        assert c["readinessProbe"]["grpc"]["port"] == port, f"{name}: readiness through gRPC health"
+        assert "startupProbe" in c and "livenessProbe" in c
+    zenoh = container(overlay, "zenoh-router")
+    assert "readinessProbe" in zenoh and "livenessProbe" in zenoh
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_every_container_has_requests_and_limits(overlay: str) -> None:
+    for kind in ("Deployment", "Job"):
+        for name, workload in objects(overlay, kind).items():
+            for c in containers(workload):
+                resources = c.get("resources", {})
+                for key in ("cpu", "memory"):
+                    request = resources.get("requests", {}).get(key)
+                    limit = resources.get("limits", {}).get(key)
+                    assert request and limit, f"{overlay} {name}/{c['name']}: no {key} request and limit"
+                    assert quantity(request) <= quantity(limit), f"{overlay} {name}: {key} request > limit"
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_pods_run_as_non_root(overlay: str) -> None:
+    for name in WORKLOADS:
+        spec = objects(overlay, "Deployment")[name]["spec"]["template"]["spec"]
+        assert spec["securityContext"]["runAsNonRoot"] is True, name
+        assert spec["enableServiceLinks"] is False, f"{name}: service links would inject stray env vars"
+        c = container(overlay, name)
+        assert c["securityContext"]["allowPrivilegeEscalation"] is False
+        assert c["securityContext"]["readOnlyRootFilesystem"] is True
+
+
+def test_gpu_requests_in_prod_only_for_perception_and_builders() -> None:
+    for name in WORKLOADS:
+        resources = container("prod", name)["resources"]
+        if name in ("perception", "mapbuilder"):
+            assert resources["limits"][GPU] == resources["requests"][GPU] == 1, name
+            tolerations = objects("prod", "Deployment")[name]["spec"]["template"]["spec"]["tolerations"]
+            assert any(t["key"] == GPU for t in tolerations)
+        else:
+            assert GPU not in str(resources), f"{name} must not take a GPU"
+    for name in WORKLOADS:
+        assert GPU not in str(container("dev", name)["resources"]), f"dev {name} takes a GPU"
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_device_follows_the_gpu(overlay: str) -> None:
+    for name in ("perception", "mapbuilder"):
+        c = container(overlay, name)
+        device = next(e["value"] for e in c["env"] if e["name"] == f"{ENV_PREFIX[name]}DEVICE")
+        has_gpu = GPU in c["resources"].get("limits", {})
+        assert device.startswith("cuda") == has_gpu, f"{overlay} {name}: device {device}, gpu {has_gpu}"
+        assert c["image"].endswith("-cuda") == has_gpu, f"{overlay} {name}: image {c['image']}"
+
+
+def test_prod_scales_map_tile_horizontally() -> None:
+    maptile = objects("prod", "Deployment")["maptile"]
+    hpa = objects("prod", "HorizontalPodAutoscaler")["maptile"]
+    assert maptile["spec"]["replicas"] >= 3
+    assert hpa["spec"]["minReplicas"] <= maptile["spec"]["replicas"] <= hpa["spec"]["maxReplicas"]
+    assert hpa["spec"]["minReplicas"] >= 2
+    metric = hpa["spec"]["metrics"][0]["resource"]
+    assert metric["name"] == "cpu" and metric["target"]["type"] == "Utilization"
+    assert objects("prod", "Deployment")["zenoh-router"]["spec"]["replicas"] == 1
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_autoscalers_and_budgets_target_real_workloads(overlay: str) -> None:
+    deployments = objects(overlay, "Deployment")
+    for name, hpa in objects(overlay, "HorizontalPodAutoscaler").items():
+        target = hpa["spec"]["scaleTargetRef"]
+        assert target["kind"] == "Deployment" and target["name"] in deployments, name
+        assert hpa["spec"]["minReplicas"] <= hpa["spec"]["maxReplicas"]
+        replicas = deployments[target["name"]]["spec"]["replicas"]
+        assert hpa["spec"]["minReplicas"] <= replicas <= hpa["spec"]["maxReplicas"], name
+    for name, pdb in objects(overlay, "PodDisruptionBudget").items():
+        selector = pdb["spec"]["selector"]["matchLabels"]
+        assert [d for d in deployments.values() if selects(selector, pod_labels(d))], (
+            f"PDB {name} selects nothing"
+        )
+    for name, service in objects(overlay, "Service").items():
+        matched = [d for d in deployments.values() if selects(service["spec"]["selector"], pod_labels(d))]
+        assert matched, f"Service {name} selects nothing"
+        ports = {p["name"] for c in containers(matched[0]) for p in c.get("ports", [])}
+        for port in service["spec"]["ports"]:
+            assert port["targetPort"] in ports, f"Service {name}: no container port {port['targetPort']}"
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_secret_and_config_references(overlay: str) -> None:
+    secrets = objects(overlay, "Secret")
+    config_maps = objects(overlay, "ConfigMap")
+    referenced: set[tuple[str, str]] = set()
+    for workload, _, entry in manifest_environment(overlay):
+        source = entry.get("valueFrom", {})
+        if "configMapKeyRef" in source:
+            ref = source["configMapKeyRef"]
+            assert ref["key"] in config_maps[ref["name"]]["data"], f"{workload}: {ref}"
+        if "secretKeyRef" in source:
+            ref = source["secretKeyRef"]
+            referenced.add((ref["name"], ref["key"]))
+            if overlay == "dev":
+                assert ref["key"] in secrets[ref["name"]]["data"], f"{workload}: {ref} is not generated"
+        name = entry["name"]
+        if any(word in name for word in ("TOKEN", "ACCESS_KEY", "SECRET_KEY", "AWS_SECRET")):
+            assert "secretKeyRef" in source, f"{workload}: {name} must come from a Secret"
+    if overlay == "prod":
+        assert not secrets, "prod generates no Secrets; they are created out of band"
+        assert referenced == {
+            ("priormap-tokens", "write-token"),
+            ("priormap-tokens", "read-token"),
+            ("priormap-tokens", "inference-token"),
+            ("priormap-s3", "access-key"),
+            ("priormap-s3", "secret-key"),
+        }
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_zenoh_router_config_is_the_compose_one(overlay: str) -> None:
+    config = next(c for n, c in objects(overlay, "ConfigMap").items() if n.startswith("zenoh-router-"))
+    assert config["data"]["router.json5"] == (REPO / "deploy" / "zenoh" / "router.json5").read_text()
+    service = objects(overlay, "Service")["zenoh-router"]
+    (port,) = service["spec"]["ports"]
+    for name in SERVICES:
+        env = {e["name"]: e.get("value") for e in container(overlay, name)["env"]}
+        assert env[f"{ENV_PREFIX[name]}ZENOH_MODE"] == "client"
+        assert json.loads(env[f"{ENV_PREFIX[name]}ZENOH_CONNECT"]) == [f"tcp/zenoh-router:{port['port']}"]
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_container_commands_are_real_serve_sub_commands(overlay: str) -> None:
+    for name in SERVICES:
+        args = container(overlay, name).get("args")
+        if args:  # otherwise the image's CMD runs (checked in test_dockerfiles)
+            assert check_serve_command(args, f"{overlay} Deployment {name}") == name
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_builders_share_one_writable_job_directory(overlay: str) -> None:
+    builder = objects(overlay, "Deployment")["mapbuilder"]
+    c = container(overlay, "mapbuilder")
+    jobs_dir = next(e["value"] for e in c["env"] if e["name"] == "PRIORMAP_MAPBUILDER_JOBS_DIR")
+    mount = next(m for m in c["volumeMounts"] if m["mountPath"] == jobs_dir)
+    assert not mount.get("readOnly")
+    volume = next(v for v in builder["spec"]["template"]["spec"]["volumes"] if v["name"] == mount["name"])
+    claim = objects(overlay, "PersistentVolumeClaim")[volume["persistentVolumeClaim"]["claimName"]]
+    if overlay == "prod":
+        assert claim["spec"]["accessModes"] == ["ReadWriteMany"], "workers on several nodes share the queue"
+
+
+def test_maptile_store_is_object_storage() -> None:
+    for overlay in OVERLAYS:
+        storage = next(
+            c for n, c in objects(overlay, "ConfigMap").items() if n.startswith("priormap-storage-")
+        )
+        assert storage["data"]["store-url"].startswith("s3://")
