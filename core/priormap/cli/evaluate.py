@@ -1,0 +1,93 @@
+"""`priormap eval`: score a predictions directory (and optionally a baseline) on an AV2-layout split."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add the `eval` command."""
+    parser = subparsers.add_parser(
+        "eval",
+        help="evaluate detection (AV2 CDS/mAP) and map (Chamfer mAP) predictions",
+        description="Evaluate a predictions directory against the ground truth of a split; with --baseline, "
+        "both runs on the same samples side by side; with --maptile or --store, also on the overlap-k "
+        "coverage subsets of the prior map's catalog.",
+    )
+    parser.add_argument("--predictions", required=True, type=Path, help="predictions directory P/")
+    parser.add_argument("--data", required=True, type=Path, help="dataset root holding split directories")
+    parser.add_argument("--split", default="val", help="split directory under --data (default: val)")
+    catalog = parser.add_mutually_exclusive_group()
+    catalog.add_argument("--maptile", help="gRPC address of the map-tile service (for coverage subsets)")
+    catalog.add_argument("--store", type=Path, help="map store directory (for coverage subsets)")
+    parser.add_argument(
+        "--token", default=os.environ.get("PRIORMAP_TOKEN", ""), help="read token for --maptile"
+    )
+    parser.add_argument("--out", type=Path, help="report directory (default: P/eval)")
+    parser.add_argument(
+        "--baseline", type=Path, help="a second predictions directory, e.g. without the prior"
+    )
+    parser.add_argument(
+        "--samples",
+        choices=("predictions", "index"),
+        default="predictions",
+        help="evaluate the samples the runs list (default) or every 2 Hz sample of the split",
+    )
+    parser.add_argument(
+        "--no-roi", action="store_true", help="detection: do not restrict boxes to the map ROI"
+    )
+    parser.add_argument("--range", dest="range_m", type=float, default=50.0, help="detection range, m")
+    parser.add_argument("--overlap", type=int, nargs="+", default=[1, 2], help="k of the coverage subsets")
+    parser.add_argument("--bev", type=int, default=2, help="BEV images per run (0: none)")
+    parser.add_argument("--jobs", type=int, default=1, help="av2 worker processes (1: in process)")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate, write the report, print the main table; returns the exit code."""
+    from priormap.data.av2_reader import AV2Reader, ReaderConfig
+    from priormap.data.splits import build_index
+    from priormap.evaluation.coverage import catalog_from_address, catalog_from_store
+    from priormap.evaluation.detection import DetectionEvalConfig
+    from priormap.evaluation.predictions import read_predictions
+    from priormap.evaluation.report import markdown_table, write_report
+    from priormap.evaluation.runner import ALL, EvalSettings, evaluate_runs
+
+    runs = [("predictions", read_predictions(args.predictions))]
+    if args.baseline is not None:
+        runs.insert(0, ("baseline", read_predictions(args.baseline)))
+    reader = AV2Reader(
+        args.data,
+        args.split,
+        ReaderConfig(read_images=False, read_depth=False, read_map=False, read_boxes=True),
+    )
+    samples = None
+    if args.samples == "index":
+        samples = [(key.log_id, key.timestamp_ns) for key in build_index(reader)]
+    catalog = None
+    if args.maptile:
+        catalog = catalog_from_address(args.maptile, token=args.token)
+    elif args.store is not None:
+        catalog = catalog_from_store(args.store)
+    settings = EvalSettings(
+        detection=DetectionEvalConfig(max_range_m=args.range_m, roi=not args.no_roi, n_jobs=args.jobs),
+        overlap_ks=tuple(args.overlap),
+    )
+    report, truth = evaluate_runs(runs, reader, settings, catalog, samples, progress=sys.stderr.isatty())
+    out_dir = args.out if args.out is not None else args.predictions / "eval"
+    written = write_report(report, out_dir, truth, runs, bev_samples=args.bev)
+
+    names = [name for name, _ in runs]
+    print(markdown_table([(name, report.result(name, ALL)) for name in names], delta=len(names) > 1))
+    for subset in report.subsets:
+        if subset != ALL:
+            rows = [(f"{subset}: {name}", report.result(name, subset)) for name in names]
+            print(markdown_table(rows, counts=True))
+    for note in report.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"wrote {len(written)} files to {out_dir}", file=sys.stderr)
+    return 0
