@@ -118,3 +118,57 @@ def maptile_process(store: Path | str, log_dir: Path, **kwargs: object) -> Itera
         yield mp
     finally:
         stop_process(mp.proc)
+
+
+@dataclass
+class PerceptionProcess:
+    """A running `priormap serve perception`."""
+
+    proc: subprocess.Popen[bytes]
+    grpc_target: str
+    http_base: str
+    log_path: Path
+
+
+def start_perception(
+    checkpoint: Path,
+    maptile_target: str,
+    log_dir: Path,
+    *,
+    zenoh_connect: str = "",
+    extra: Sequence[str] = (),
+    env: dict[str, str] | None = None,
+) -> PerceptionProcess:
+    """Start the perception service as a process on free loopback ports and wait until healthy."""
+    grpc_port, http_port = free_port(), free_port()
+    args = [
+        sys.executable,
+        "-m",
+        "priormap.cli.main",
+        "serve",
+        "perception",
+        "--checkpoint",
+        str(checkpoint),
+        "--maptile",
+        maptile_target,
+        "--grpc-port",
+        str(grpc_port),
+        "--http-port",
+        str(http_port),
+    ]
+    args += ["--zenoh-connect", zenoh_connect] if zenoh_connect else ["--no-zenoh"]
+    args += list(extra)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log_path = log_dir / f"perception-{grpc_port}.log"
+    full_env = dict(
+        os.environ, PRIORMAP_PERCEPTION_MAPTILE_RETRY_S="0.5", PRIORMAP_PERCEPTION_THREADS="1", **(env or {})
+    )
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env)
+    target = f"127.0.0.1:{grpc_port}"
+    try:
+        wait_grpc_healthy(target, timeout_s=120, proc=proc)
+    except BaseException:
+        stop_process(proc)
+        raise RuntimeError(f"perception failed to start:\n{log_path.read_text(errors='replace')}") from None
+    return PerceptionProcess(proc, target, f"http://127.0.0.1:{http_port}", log_path)
