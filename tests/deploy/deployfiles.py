@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import json
 import os
 import re
 import shlex
@@ -204,19 +205,47 @@ def dockerignore_patterns() -> list[str]:
 # ---------------------------------------------------------------- the CLI
 
 
+# Prints, as JSON, what `python -m priormap.cli.main serve [<service>] --help` prints, building the
+# parser once: one process instead of one per command (the parser imports every command module).
+_HELP_SCRIPT = """
+import contextlib, io, json, re, sys
+from priormap.cli.main import build_parser
+
+def help_of(argv):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+        build_parser().parse_args([*argv, "--help"])
+    return out.getvalue()
+
+helps = {"serve": help_of(["serve"])}
+match = re.search(r"[{]([^}]*)[}]", helps["serve"])
+for service in (match[1].split(",") if match else []):
+    helps["serve " + service] = help_of(["serve", service])
+json.dump(helps, sys.stdout)
+"""
+
+
 @functools.cache
-def cli_help(*argv: str) -> str:
-    """`python -m priormap.cli.main <argv> --help`, run as the images run it."""
+def _cli_helps() -> dict[str, str]:
     result = subprocess.run(
-        [sys.executable, "-m", "priormap.cli.main", *argv, "--help"],
+        [sys.executable, "-c", _HELP_SCRIPT],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=120,
         cwd=REPO,
         check=False,
     )
-    assert result.returncode == 0, f"priormap {' '.join(argv)} --help failed: {result.stderr[-2000:]}"
-    return result.stdout
+    assert result.returncode == 0, f"priormap serve --help failed: {result.stderr[-2000:]}"
+    helps: dict[str, str] = json.loads(result.stdout)
+    return helps
+
+
+def cli_help(*argv: str) -> str:
+    """The output of `python -m priormap.cli.main <argv> --help` (argv: `serve` or `serve <service>`)."""
+    key = " ".join(argv)
+    helps = _cli_helps()
+    assert key in helps, f"`priormap {key}` does not exist"
+    return helps[key]
 
 
 @functools.cache
