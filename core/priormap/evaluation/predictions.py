@@ -488,7 +488,8 @@ def _points_from_arrow(column: pa.ChunkedArray, field_name: str) -> tuple[NDArra
         odd = np.flatnonzero(np.diff(offsets) % 2)
         if len(odd):
             raise InvalidArgument(field_name, f"row {int(odd[0])}: an odd number of values, expected 2K")
-        flat_points = tuple(np.split(values.reshape(-1, 2), offsets[1:-1] // 2))
+        # np.split of zero rows would still give one (empty) piece.
+        flat_points = tuple(np.split(values.reshape(-1, 2), offsets[1:-1] // 2)) if len(array) else ()
     for row, xy in enumerate(flat_points):
         if len(xy) < 2:
             raise InvalidArgument(field_name, f"row {row}: a polyline needs at least 2 points, got {len(xy)}")
