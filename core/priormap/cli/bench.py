@@ -16,22 +16,31 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 
 
 def register(subparsers: Any) -> None:
-    """Add the `bench` command group; a part whose module is absent in this install is not offered."""
+    """Add the `bench` command group.
+
+    A part's module (and with it torch or zarr) is imported only when that part runs: the part's
+    arguments are left unparsed by the top-level parser and handed to the module's own parser.
+    """
     bench = subparsers.add_parser("bench", help="run a benchmark")
     parts = bench.add_subparsers(dest="part", required=True, parser_class=type(bench))
     for name, (module_name, help_text) in BENCHMARKS.items():
+        parser = parts.add_parser(name, help=help_text, add_help=False)
+        parser.set_defaults(run=_runner(name, module_name), passes_unknown_args=True)
+
+
+def _runner(name: str, module_name: str) -> Any:
+    def run(args: argparse.Namespace) -> int:
+        from priormap.errors import InvalidArgument
+
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError:
-            continue
-        parser = parts.add_parser(name, help=help_text)
+        except ModuleNotFoundError as exc:
+            raise InvalidArgument(
+                "bench", f"{name} needs a role extra that is not installed ({exc.name})"
+            ) from exc
+        parser = argparse.ArgumentParser(prog=f"priormap bench {name}", description=BENCHMARKS[name][1])
         module.add_arguments(parser)
-        parser.set_defaults(run=_runner(module_name))
-
-
-def _runner(module_name: str) -> Any:
-    def run(args: argparse.Namespace) -> int:
-        result: int = importlib.import_module(module_name).run(args)
+        result: int = module.run(parser.parse_args(args.unknown_args))
         return result
 
     return run
