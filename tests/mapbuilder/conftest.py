@@ -7,8 +7,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from priormap.world.generate import WorldConfig, generate_world
 
+from priormap.world.generate import WorldConfig, generate_world
 from tests.support.procs import MapTileProcess, maptile_process
 
 # 2 logs x 6 frames at 64 px: seconds to generate, enough for chunks of 3 and a few tiles.

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.feather as feather
 import pytest
-from priormap.errors import InvalidArgument, NotFound, PriormapError
 
+from priormap.errors import InvalidArgument, NotFound, PriormapError
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, build_drive
 from tests.mapbuilder.conftest import CAMS
 
@@ -61,8 +61,11 @@ def test_path_outside_the_data_roots(world: Path, world_copy: Path, tmp_path: Pa
     with pytest.raises(InvalidArgument, match="outside the configured data roots"):
         build_drive(_log(world_copy), OPTIONS, _env(world, tmp_path))
     with pytest.raises(InvalidArgument, match="outside"):
-        build_drive(world / "train" / ".." / ".." / _log(world_copy).relative_to(world_copy.parent),
-                    OPTIONS, _env(world, tmp_path))
+        build_drive(
+            world / "train" / ".." / ".." / _log(world_copy).relative_to(world_copy.parent),
+            OPTIONS,
+            _env(world, tmp_path),
+        )
 
 
 def test_symlink_escaping_a_root_is_refused(world: Path, tmp_path: Path) -> None:

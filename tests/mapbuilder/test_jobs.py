@@ -7,8 +7,8 @@ import time
 from pathlib import Path
 
 import pytest
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap_mapbuilder.jobs import JobStore
 
 

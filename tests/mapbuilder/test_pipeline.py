@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from priormap.mapformat import TILE_SIZE_M
 from priormap_client.maptile import MapTileClient
-
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive
 from priormap_mapbuilder.drive import Drive, DriveConfig
 from priormap_mapbuilder.features.none import NoFeatures
@@ -61,7 +61,9 @@ def test_unscaled_oracle_without_alignment_would_be_wrong(log_dirs: list[Path]) 
 def test_dynamic_masking_removes_vehicles_and_pedestrians(log_dirs: list[Path]) -> None:
     drive = _drive(log_dirs[0])
     masked = TraversalBuilder(OracleBackend(), OracleSemantic()).build(drive)
-    unmasked = TraversalBuilder(OracleBackend(), OracleSemantic(), BuildConfig(mask_dynamic=False)).build(drive)
+    unmasked = TraversalBuilder(OracleBackend(), OracleSemantic(), BuildConfig(mask_dynamic=False)).build(
+        drive
+    )
 
     def movable_mass(layers: dict) -> float:  # type: ignore[type-arg]
         desc = np.concatenate([p.descriptor.astype(np.float64) for p in layers.values()])
@@ -95,7 +97,9 @@ def test_ingest_into_a_real_maptile_process_and_reingest_replaces(
     log_dirs: list[Path], maptile: MapTileProcess, tmp_path: Path
 ) -> None:
     env = BuilderEnvironment(data_roots=(log_dirs[0].parent.parent,), pca_dir=tmp_path / "pca")
-    options = IngestOptions(reconstruction="oracle", features="oracle-semantic", cameras=CAMS, frames_per_chunk=3)
+    options = IngestOptions(
+        reconstruction="oracle", features="oracle-semantic", cameras=CAMS, frames_per_chunk=3
+    )
     built = build_drive(log_dirs[0], options, env)
     writer = LayerWriter(maptile.grpc_target)
     first = writer.write(built)

@@ -12,8 +12,10 @@ from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, Pla
 
 
 def test_planesweep_depth_error_on_confident_pixels(log_dirs: list[Path]) -> None:
-    drive = Drive(log_dirs[0], DriveConfig(cameras=("ring_side_left", "ring_front_left"), frames_per_chunk=3,
-                                           max_frames=3))
+    drive = Drive(
+        log_dirs[0],
+        DriveConfig(cameras=("ring_side_left", "ring_front_left"), frames_per_chunk=3, max_frames=3),
+    )
     backend = PlaneSweepBackend(PlaneSweepConfig(num_planes=96))
     chunk = next(drive.chunks())
     recon = backend.reconstruct(chunk)

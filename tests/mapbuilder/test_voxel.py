@@ -9,7 +9,9 @@ import pytest
 from priormap_mapbuilder.voxel import VoxelAccumulator, cell_keys, voxel_mean
 
 
-def _reference(xyz: np.ndarray, attrs: np.ndarray, size: float, origin: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
+def _reference(
+    xyz: np.ndarray, attrs: np.ndarray, size: float, origin: np.ndarray
+) -> dict[tuple[int, ...], np.ndarray]:
     groups: dict[tuple[int, ...], list[np.ndarray]] = defaultdict(list)
     for p, a in zip(xyz, attrs, strict=True):
         key = tuple(int(v) for v in np.floor((p - origin) / size))
@@ -25,8 +27,10 @@ def test_voxel_mean_matches_a_naive_reference(backend: str) -> None:
     means_xyz, means_attr = voxel_mean(xyz, attrs, 0.5, backend=backend)
     ref = _reference(xyz, attrs, 0.5, np.zeros(3))
     assert len(means_xyz) == len(ref)
-    got = {tuple(int(v) for v in np.floor(p / 0.5)): np.concatenate([p, a]) for p, a in zip(means_xyz, means_attr,
-                                                                                           strict=True)}
+    got = {
+        tuple(int(v) for v in np.floor(p / 0.5)): np.concatenate([p, a])
+        for p, a in zip(means_xyz, means_attr, strict=True)
+    }
     assert got.keys() == ref.keys()
     for key, value in ref.items():
         np.testing.assert_allclose(got[key], value, rtol=0, atol=1e-9)

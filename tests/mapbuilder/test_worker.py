@@ -12,19 +12,24 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import grpc
 import pytest
 import zenoh
+
 from priormap import keys
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_client.maptile import MapTileClient
-
 from tests.mapbuilder.conftest import CAMS
 from tests.support.procs import free_port, maptile_process, stop_process, wait_grpc_healthy
 
 OPTIONS = mapbuilder_pb2.IngestOptions(reconstruction="oracle", cameras=list(CAMS), frames_per_chunk=3)
-FINAL = (mapbuilder_pb2.JOB_STATE_SUCCEEDED, mapbuilder_pb2.JOB_STATE_FAILED, mapbuilder_pb2.JOB_STATE_CANCELLED)
+FINAL = (
+    mapbuilder_pb2.JOB_STATE_SUCCEEDED,
+    mapbuilder_pb2.JOB_STATE_FAILED,
+    mapbuilder_pb2.JOB_STATE_CANCELLED,
+)
 
 
 @dataclass
@@ -42,6 +47,7 @@ class Cluster:
     stubs: list[mapbuilder_pb2_grpc.MapBuilderServiceStub]
     events: list[dict] = field(default_factory=list)  # type: ignore[type-arg]
     lock: threading.Lock = field(default_factory=threading.Lock)
+    session: Any = None
 
     def wait(self, job_id: str, timeout_s: float = 60.0) -> mapbuilder_pb2.Job:
         deadline = time.monotonic() + timeout_s
@@ -50,29 +56,46 @@ class Cluster:
             if job.state in FINAL:
                 return job
             time.sleep(0.2)
-        raise TimeoutError(f"job {job_id} not final; logs:\n" + "\n".join(w.log.read_text() for w in self.workers))
+        raise TimeoutError(
+            f"job {job_id} not final; logs:\n" + "\n".join(w.log.read_text() for w in self.workers)
+        )
 
     def kinds(self, job_id: str) -> list[str]:
         with self.lock:
             return [e["kind"] for e in self.events if e.get("job_id") == job_id]
 
 
-def start_worker(name: str, jobs: Path, roots: list[Path], maptile: str, tmp: Path, connect: str = "",
-                 lease_s: float = 30.0) -> Worker:
+def start_worker(
+    name: str,
+    jobs: Path,
+    roots: list[Path],
+    maptile: str,
+    tmp: Path,
+    connect: str = "",
+    lease_s: float = 30.0,
+) -> Worker:
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
-    env = dict(os.environ,
-               PRIORMAP_MAPBUILDER_JOBS_DIR=str(jobs), PRIORMAP_MAPBUILDER_DATA_ROOTS=json.dumps([str(r) for r in roots]),
-               PRIORMAP_MAPBUILDER_PCA_DIR=str(tmp / "pca"), PRIORMAP_MAPBUILDER_MAPTILE_TARGET=maptile,
-               PRIORMAP_MAPBUILDER_GRPC_PORT=str(port), PRIORMAP_MAPBUILDER_WORKER_ID=name,
-               PRIORMAP_MAPBUILDER_ZENOH_LISTEN=json.dumps([endpoint]),
-               PRIORMAP_MAPBUILDER_ZENOH_CONNECT=json.dumps([connect] if connect else []),
-               PRIORMAP_MAPBUILDER_POLL_INTERVAL_S="0.2", PRIORMAP_MAPBUILDER_HEARTBEAT_INTERVAL_S="0.5",
-               PRIORMAP_MAPBUILDER_LEASE_TIMEOUT_S=str(lease_s), PRIORMAP_MAPBUILDER_PLANESWEEP_PLANES="64")
+    env = dict(
+        os.environ,
+        PRIORMAP_MAPBUILDER_JOBS_DIR=str(jobs),
+        PRIORMAP_MAPBUILDER_DATA_ROOTS=json.dumps([str(r) for r in roots]),
+        PRIORMAP_MAPBUILDER_PCA_DIR=str(tmp / "pca"),
+        PRIORMAP_MAPBUILDER_MAPTILE_TARGET=maptile,
+        PRIORMAP_MAPBUILDER_GRPC_PORT=str(port),
+        PRIORMAP_MAPBUILDER_WORKER_ID=name,
+        PRIORMAP_MAPBUILDER_ZENOH_LISTEN=json.dumps([endpoint]),
+        PRIORMAP_MAPBUILDER_ZENOH_CONNECT=json.dumps([connect] if connect else []),
+        PRIORMAP_MAPBUILDER_POLL_INTERVAL_S="0.2",
+        PRIORMAP_MAPBUILDER_HEARTBEAT_INTERVAL_S="0.5",
+        PRIORMAP_MAPBUILDER_LEASE_TIMEOUT_S=str(lease_s),
+        PRIORMAP_MAPBUILDER_PLANESWEEP_PLANES="64",
+    )
     log = tmp / f"{name}.log"
     with open(log, "wb") as f:
-        proc = subprocess.Popen([sys.executable, "-m", "priormap_mapbuilder.main"], stdout=f, stderr=subprocess.STDOUT,
-                                env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "priormap_mapbuilder.main"], stdout=f, stderr=subprocess.STDOUT, env=env
+        )
     target = f"127.0.0.1:{port}"
     try:
         wait_grpc_healthy(target, proc=proc)
@@ -89,14 +112,19 @@ def cluster(world_copy: Path, tmp_path: Path) -> Iterator[Cluster]:
         w1 = start_worker("w1", jobs, [world_copy], mp.grpc_target, tmp_path, lease_s=3.0)
         workers = [w1]
         try:
-            workers.append(start_worker("w2", jobs, [world_copy], mp.grpc_target, tmp_path,
-                                        connect=w1.zenoh_endpoint, lease_s=3.0))
+            workers.append(
+                start_worker(
+                    "w2", jobs, [world_copy], mp.grpc_target, tmp_path, connect=w1.zenoh_endpoint, lease_s=3.0
+                )
+            )
             conf = zenoh.Config()
             conf.insert_json5("mode", '"peer"')
             conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("connect/endpoints", json.dumps([w.zenoh_endpoint for w in workers]))
             channels = [grpc.insecure_channel(w.target) for w in workers]
-            c = Cluster(mp.grpc_target, workers, [mapbuilder_pb2_grpc.MapBuilderServiceStub(ch) for ch in channels])
+            c = Cluster(
+                mp.grpc_target, workers, [mapbuilder_pb2_grpc.MapBuilderServiceStub(ch) for ch in channels]
+            )
 
             def on_event(sample: zenoh.Sample) -> None:
                 with c.lock:
@@ -104,10 +132,10 @@ def cluster(world_copy: Path, tmp_path: Path) -> Iterator[Cluster]:
 
             with zenoh.open(conf) as session:
                 sub = session.declare_subscriber(f"{keys.JOB_EVENTS}/**", on_event)
-                c.session = session  # type: ignore[attr-defined]
+                c.session = session
                 time.sleep(1.0)  # let the peers connect
                 yield c
-                sub.undeclare()
+                sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub leaves it untyped
             for ch in channels:
                 ch.close()
         finally:
@@ -121,12 +149,23 @@ def _logs(world: Path) -> list[Path]:
 
 def test_jobs_by_grpc_and_zenoh_run_once_and_reingest_replaces(cluster: Cluster, world_copy: Path) -> None:
     log0, log1 = _logs(world_copy)
-    a = cluster.stubs[0].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS))
-    again = cluster.stubs[1].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS))
+    a = cluster.stubs[0].SubmitTraversal(
+        mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS)
+    )
+    again = cluster.stubs[1].SubmitTraversal(
+        mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS)
+    )
     assert again.job_id == a.job_id  # same drive and options while active: one job
-    cluster.session.put(keys.JOB_SUBMIT, json.dumps({  # type: ignore[attr-defined]
-        "log_dir": str(log1), "request_id": "r1",
-        "options": {"reconstruction": "oracle", "cameras": list(CAMS), "frames_per_chunk": 3}}))
+    cluster.session.put(
+        keys.JOB_SUBMIT,
+        json.dumps(
+            {
+                "log_dir": str(log1),
+                "request_id": "r1",
+                "options": {"reconstruction": "oracle", "cameras": list(CAMS), "frames_per_chunk": 3},
+            }
+        ),
+    )
     deadline = time.monotonic() + 20
     b_id = ""
     while not b_id and time.monotonic() < deadline:
@@ -135,37 +174,54 @@ def test_jobs_by_grpc_and_zenoh_run_once_and_reingest_replaces(cluster: Cluster,
         time.sleep(0.1)
     assert b_id, "Zenoh submission was not accepted"
     job_a, job_b = cluster.wait(a.job_id), cluster.wait(b_id)
-    assert job_a.state == job_b.state == mapbuilder_pb2.JOB_STATE_SUCCEEDED, (job_a.error_message, job_b.error_message)
+    assert job_a.state == job_b.state == mapbuilder_pb2.JOB_STATE_SUCCEEDED, (
+        job_a.error_message,
+        job_b.error_message,
+    )
     assert job_a.traversal_id == log0.name and job_a.counts.voxels_out > 0 and job_a.chunks_done == 2
     assert job_a.counts.points_in >= job_a.counts.kept_confidence >= job_a.counts.kept_dynamic > 0
     assert json.loads(job_a.result_json)["oracle"] is True
     time.sleep(0.5)
     for job in (job_a, job_b):
         kinds = cluster.kinds(job.job_id)
-        assert kinds.count("started") == 1 and kinds.count("succeeded") == 1, [e for e in cluster.events if e.get("job_id") == job.job_id and e["kind"] != "progress"]
+        assert kinds.count("started") == 1 and kinds.count("succeeded") == 1, [
+            e for e in cluster.events if e.get("job_id") == job.job_id and e["kind"] != "progress"
+        ]
         assert "progress" in kinds
     with MapTileClient(cluster.maptile_target) as client:
         first = {t.meta.traversal_id: t.version for t in client.list_traversals()}
         assert set(first) == {log0.name, log1.name}
         # Re-ingesting a finished drive replaces its layers; the map still holds each drive once.
-        c = cluster.stubs[1].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS))
+        c = cluster.stubs[1].SubmitTraversal(
+            mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS)
+        )
         assert c.job_id != a.job_id
         assert cluster.wait(c.job_id).state == mapbuilder_pb2.JOB_STATE_SUCCEEDED
         second = {t.meta.traversal_id: t.version for t in client.list_traversals()}
         assert set(second) == set(first) and second[log0.name] != first[log0.name]
-    listed = cluster.stubs[0].ListJobs(mapbuilder_pb2.ListJobsRequest(state=mapbuilder_pb2.JOB_STATE_SUCCEEDED))
+    listed = cluster.stubs[0].ListJobs(
+        mapbuilder_pb2.ListJobsRequest(state=mapbuilder_pb2.JOB_STATE_SUCCEEDED)
+    )
     assert {j.job_id for j in listed.jobs} == {a.job_id, b_id, c.job_id}
 
 
-def test_bad_jobs_fail_with_a_reason_and_write_nothing(cluster: Cluster, world_copy: Path, tmp_path: Path) -> None:
+def test_bad_jobs_fail_with_a_reason_and_write_nothing(
+    cluster: Cluster, world_copy: Path, tmp_path: Path
+) -> None:
     outside = tmp_path / "elsewhere" / "train" / "x"
     shutil.copytree(_logs(world_copy)[0], outside)
     with pytest.raises(grpc.RpcError) as err:
-        cluster.stubs[0].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(outside), options=OPTIONS))
+        cluster.stubs[0].SubmitTraversal(
+            mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(outside), options=OPTIONS)
+        )
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "log_dir" in (err.value.details() or "")
     with pytest.raises(grpc.RpcError) as err:
-        cluster.stubs[0].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(
-            log_dir=str(_logs(world_copy)[0]), options=mapbuilder_pb2.IngestOptions(reconstruction="colmap")))
+        cluster.stubs[0].SubmitTraversal(
+            mapbuilder_pb2.SubmitTraversalRequest(
+                log_dir=str(_logs(world_copy)[0]),
+                options=mapbuilder_pb2.IngestOptions(reconstruction="colmap"),
+            )
+        )
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "backend" in (err.value.details() or "")
     with pytest.raises(grpc.RpcError) as err:
         cluster.stubs[0].GetJob(mapbuilder_pb2.GetJobRequest(job_id="f" * 32))
@@ -174,17 +230,21 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(cluster: Cluster, world_c
     log1 = _logs(world_copy)[1]
     image = sorted((log1 / "sensors" / "cameras" / CAMS[1]).iterdir())[5]  # the last chunk: found late
     image.write_bytes(b"corrupt")
-    job = cluster.stubs[0].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log1), options=OPTIONS))
+    job = cluster.stubs[0].SubmitTraversal(
+        mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log1), options=OPTIONS)
+    )
     done = cluster.wait(job.job_id)
     assert done.state == mapbuilder_pb2.JOB_STATE_FAILED and image.name in done.error_field, done
     with MapTileClient(cluster.maptile_target) as client:
         assert client.list_traversals() == []
 
-    cluster.session.put(keys.JOB_SUBMIT, json.dumps({"log_dir": str(outside), "request_id": "bad"}))  # type: ignore[attr-defined]
+    cluster.session.put(keys.JOB_SUBMIT, json.dumps({"log_dir": str(outside), "request_id": "bad"}))
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         with cluster.lock:
-            rejected = [e for e in cluster.events if e.get("kind") == "rejected" and e.get("request_id") == "bad"]
+            rejected = [
+                e for e in cluster.events if e.get("kind") == "rejected" and e.get("request_id") == "bad"
+            ]
         if rejected:
             break
         time.sleep(0.1)
@@ -194,14 +254,18 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(cluster: Cluster, world_c
 def test_a_killed_worker_s_job_is_retried_by_the_other(cluster: Cluster, world_copy: Path) -> None:
     slow = mapbuilder_pb2.IngestOptions(reconstruction="planesweep", cameras=list(CAMS), frames_per_chunk=3)
     log0 = _logs(world_copy)[0]
-    job = cluster.stubs[0].SubmitTraversal(mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=slow))
+    job = cluster.stubs[0].SubmitTraversal(
+        mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=slow)
+    )
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         current = cluster.stubs[0].GetJob(mapbuilder_pb2.GetJobRequest(job_id=job.job_id))
         if current.state == mapbuilder_pb2.JOB_STATE_RUNNING and current.worker_id:
             break
         time.sleep(0.05)
-    victim = next(w for w, name in zip(cluster.workers, ("w1", "w2"), strict=True) if name == current.worker_id)
+    victim = next(
+        w for w, name in zip(cluster.workers, ("w1", "w2"), strict=True) if name == current.worker_id
+    )
     victim.proc.kill()
     victim.proc.wait(timeout=10)
     survivor = 1 if victim is cluster.workers[0] else 0

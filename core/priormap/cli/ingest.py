@@ -1,4 +1,4 @@
-"""`priormap ingest LOG_DIR`: build one drive's prior-map layers and write them; `serve mapbuilder`: the worker."""
+"""`priormap ingest LOG_DIR` (build a drive's prior-map layers and write them) and `serve mapbuilder`."""
 
 from __future__ import annotations
 
@@ -15,13 +15,26 @@ def register(subparsers: Any) -> None:
     """Add the `ingest` command."""
     p = subparsers.add_parser("ingest", help="build a drive's prior-map layers and write them to the map")
     p.add_argument("log_dir", type=Path, help="AV2-layout log directory <root>/<split>/<log_id>")
-    p.add_argument("--backend", default="planesweep", choices=["planesweep", "pi3x", "oracle"],
-                   help="reconstruction (oracle: synthetic ground truth, an upper bound)")
-    p.add_argument("--features", default="none", choices=["none", "oracle-semantic", "dinov3"],
-                   help="per-point features (oracle-semantic: synthetic classes, an upper bound)")
-    p.add_argument("--maptile", default=DEFAULT_MAPTILE, help="map-tile gRPC address (env PRIORMAP_MAPTILE_ADDR)")
-    p.add_argument("--token", default=os.environ.get("PRIORMAP_MAPTILE_TOKEN", ""),
-                   help="map-tile write token (env PRIORMAP_MAPTILE_TOKEN)")
+    p.add_argument(
+        "--backend",
+        default="planesweep",
+        choices=["planesweep", "pi3x", "oracle"],
+        help="reconstruction (oracle: synthetic ground truth, an upper bound)",
+    )
+    p.add_argument(
+        "--features",
+        default="none",
+        choices=["none", "oracle-semantic", "dinov3"],
+        help="per-point features (oracle-semantic: synthetic classes, an upper bound)",
+    )
+    p.add_argument(
+        "--maptile", default=DEFAULT_MAPTILE, help="map-tile gRPC address (env PRIORMAP_MAPTILE_ADDR)"
+    )
+    p.add_argument(
+        "--token",
+        default=os.environ.get("PRIORMAP_MAPTILE_TOKEN", ""),
+        help="map-tile write token (env PRIORMAP_MAPTILE_TOKEN)",
+    )
     p.add_argument("--cameras", nargs="+", default=None, help="cameras to use (default: the 7 ring cameras)")
     p.add_argument("--frames-per-chunk", type=int, default=12)
     p.add_argument("--frame-stride", type=int, default=1)
@@ -29,10 +42,18 @@ def register(subparsers: Any) -> None:
     p.add_argument("--oracle-noise", type=float, default=0.0, help="relative depth noise of --backend oracle")
     p.add_argument("--pca-dir", type=Path, default=Path("data/pca"), help="versioned PCA bases")
     p.add_argument("--pca-version", default="", help="basis to use (default: the feature backend's current)")
-    p.add_argument("--data-root", action="append", default=[], help="confine LOG_DIR to these roots (repeatable)")
-    p.add_argument("--city", action="append", default=[], help="accepted city codes (repeatable; default any)")
-    p.add_argument("--pi3x-weights", type=Path, default=None, help="local Pi3X model.safetensors (or its dir)")
-    p.add_argument("--dinov3-weights", type=Path, default=None, help="local DINOv3 ViT-S/16 directory (HF layout)")
+    p.add_argument(
+        "--data-root", action="append", default=[], help="confine LOG_DIR to these roots (repeatable)"
+    )
+    p.add_argument(
+        "--city", action="append", default=[], help="accepted city codes (repeatable; default any)"
+    )
+    p.add_argument(
+        "--pi3x-weights", type=Path, default=None, help="local Pi3X model.safetensors (or its dir)"
+    )
+    p.add_argument(
+        "--dinov3-weights", type=Path, default=None, help="local DINOv3 ViT-S/16 directory (HF layout)"
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--planes", type=int, default=128, help="plane-sweep depth planes")
     p.add_argument("--dry-run", action="store_true", help="build only, write nothing")
@@ -42,25 +63,40 @@ def register(subparsers: Any) -> None:
 
 def run_ingest(args: argparse.Namespace) -> int:
     """Build and write one drive with a progress bar."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # type: ignore[import-untyped]  # no tqdm stubs in the environment
 
     from priormap.data import RING_CAMERAS
-    from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
+    from priormap_mapbuilder.builder import (
+        BuilderEnvironment,
+        IngestOptions,
+        LayerWriter,
+        build_drive,
+        summary,
+    )
     from priormap_mapbuilder.pipeline import StageCounts
     from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 
     options = IngestOptions(
-        reconstruction=args.backend, features=args.features,
-        cameras=tuple(args.cameras) if args.cameras else RING_CAMERAS, frames_per_chunk=args.frames_per_chunk,
-        frame_stride=args.frame_stride, max_frames=args.max_frames, oracle_noise_rel=args.oracle_noise,
+        reconstruction=args.backend,
+        features=args.features,
+        cameras=tuple(args.cameras) if args.cameras else RING_CAMERAS,
+        frames_per_chunk=args.frames_per_chunk,
+        frame_stride=args.frame_stride,
+        max_frames=args.max_frames,
+        oracle_noise_rel=args.oracle_noise,
         pca_version=args.pca_version,
     )
     env = BuilderEnvironment(
-        data_roots=tuple(Path(r) for r in args.data_root), cities=tuple(args.city), pca_dir=args.pca_dir,
-        pi3x_weights=args.pi3x_weights, dinov3_weights=args.dinov3_weights, device=args.device,
+        data_roots=tuple(Path(r) for r in args.data_root),
+        cities=tuple(args.city),
+        pca_dir=args.pca_dir,
+        pi3x_weights=args.pi3x_weights,
+        dinov3_weights=args.dinov3_weights,
+        device=args.device,
         planesweep=PlaneSweepConfig(num_planes=args.planes),
     )
     with tqdm(total=None, unit="chunk", desc=f"ingest {args.log_dir.name[:8]}") as bar:
+
         def progress(done: int, total: int, counts: StageCounts) -> None:
             bar.total = total
             bar.update(done - bar.n)
@@ -74,11 +110,13 @@ def run_ingest(args: argparse.Namespace) -> int:
     else:
         c = result["counts"]
         label = " (ORACLE: not vision-only)" if result["oracle"] else ""
-        print(f"{result['traversal_id']}: {result['layers']} layers, {result['points']} points{label}; "
-              f"points in {c['points_in']} -> confidence {c['kept_confidence']} -> range {c['kept_range']} -> "
-              f"dynamic mask {c['kept_dynamic']} -> voxels {c['voxels_out']}; "
-              f"LiDAR median |rel err| {c['lidar_median_abs_rel']}"
-              + ("" if written is None else f"; committed version {written['version']}"))
+        print(
+            f"{result['traversal_id']}: {result['layers']} layers, {result['points']} points{label}; "
+            f"points in {c['points_in']} -> confidence {c['kept_confidence']} -> range {c['kept_range']} -> "
+            f"dynamic mask {c['kept_dynamic']} -> voxels {c['voxels_out']}; "
+            f"LiDAR median |rel err| {c['lidar_median_abs_rel']}"
+            + ("" if written is None else f"; committed version {written['version']}")
+        )
     return 0
 
 
@@ -118,14 +156,26 @@ def run_serve(args: argparse.Namespace) -> int:
 
     try:
         settings = load_settings(
-            jobs_dir=args.jobs_dir, data_roots=args.data_root, cities=args.city, pca_dir=args.pca_dir,
-            maptile_target=args.maptile, grpc_host=args.grpc_host, grpc_port=args.grpc_port,
-            grpc_enabled=False if args.no_grpc else None, zenoh_listen=args.zenoh_listen,
-            zenoh_connect=args.zenoh_connect, zenoh_mode=args.zenoh_mode,
-            zenoh_enabled=False if args.no_zenoh else None, worker_id=args.worker_id,
-            lease_timeout_s=args.lease_timeout, poll_interval_s=args.poll_interval,
-            default_reconstruction=args.backend, default_features=args.features,
-            pi3x_weights=args.pi3x_weights, dinov3_weights=args.dinov3_weights, device=args.device,
+            jobs_dir=args.jobs_dir,
+            data_roots=args.data_root,
+            cities=args.city,
+            pca_dir=args.pca_dir,
+            maptile_target=args.maptile,
+            grpc_host=args.grpc_host,
+            grpc_port=args.grpc_port,
+            grpc_enabled=False if args.no_grpc else None,
+            zenoh_listen=args.zenoh_listen,
+            zenoh_connect=args.zenoh_connect,
+            zenoh_mode=args.zenoh_mode,
+            zenoh_enabled=False if args.no_zenoh else None,
+            worker_id=args.worker_id,
+            lease_timeout_s=args.lease_timeout,
+            poll_interval_s=args.poll_interval,
+            default_reconstruction=args.backend,
+            default_features=args.features,
+            pi3x_weights=args.pi3x_weights,
+            dinov3_weights=args.dinov3_weights,
+            device=args.device,
         )
     except ValidationError as exc:
         first = exc.errors()[0]

@@ -1,5 +1,6 @@
-"""One ingest, end to end: confine and open the drive, build its layers, write them through the map-tile
-service's gRPC API and commit the traversal. Shared by `priormap ingest` and the worker.
+"""One ingest, end to end: open the drive, build its layers, write and commit them through the map-tile gRPC.
+
+The drive's path is confined to the data roots first. Shared by `priormap ingest` and the worker.
 
 The traversal id is the log id, so re-ingesting a drive replaces its layers (one atomic commit) and a drive
 is never in the map twice. Nothing is written before every chunk has been processed; a failure while
@@ -8,6 +9,7 @@ writing aborts the session, so a failed ingest leaves the map as it was.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -157,7 +159,7 @@ class LayerWriter:
         self.timeout_s = timeout_s
 
     def write(self, built: BuiltTraversal, cancelled: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """Begin, put every layer, commit (abort on any failure or cancellation); returns the commit summary."""
+        """Begin, put every layer, commit (abort on failure or cancellation); returns the commit summary."""
         from priormap_client.maptile import MapTileClient
 
         with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s) as client:
@@ -170,10 +172,8 @@ class LayerWriter:
                     ids.append(client.put_layer(session, tile, points))
                 info = client.commit_traversal(session, ids)
             except BaseException:
-                try:
+                with contextlib.suppress(Exception):  # the service expires abandoned sessions anyway
                     client.abort_traversal(session)
-                except Exception:
-                    pass
                 raise
         return {
             "traversal_id": info.meta.traversal_id,

@@ -63,10 +63,14 @@ def job_to_proto(record: JobRecord) -> mapbuilder_pb2.Job:
         state=STATE_TO_PROTO[record.state],
         log_dir=record.log_dir,
         options=mapbuilder_pb2.IngestOptions(
-            reconstruction=opts.get("reconstruction", ""), features=opts.get("features", ""),
-            cameras=list(opts.get("cameras", [])), frames_per_chunk=int(opts.get("frames_per_chunk", 0)),
-            frame_stride=int(opts.get("frame_stride", 0)), max_frames=int(opts.get("max_frames", 0)),
-            oracle_noise_rel=float(opts.get("oracle_noise_rel", 0.0)), pca_version=opts.get("pca_version", ""),
+            reconstruction=opts.get("reconstruction", ""),
+            features=opts.get("features", ""),
+            cameras=list(opts.get("cameras", [])),
+            frames_per_chunk=int(opts.get("frames_per_chunk", 0)),
+            frame_stride=int(opts.get("frame_stride", 0)),
+            max_frames=int(opts.get("max_frames", 0)),
+            oracle_noise_rel=float(opts.get("oracle_noise_rel", 0.0)),
+            pca_version=opts.get("pca_version", ""),
         ),
         attempts=record.attempts,
         submitted_time_ns=record.submitted_time_ns,
@@ -79,10 +83,14 @@ def job_to_proto(record: JobRecord) -> mapbuilder_pb2.Job:
         error_message=record.error_message,
         traversal_id=str(record.result.get("traversal_id", "")) if record.result else "",
         counts=mapbuilder_pb2.StageCounts(
-            points_in=int(counts.get("points_in", 0)), kept_confidence=int(counts.get("kept_confidence", 0)),
-            kept_range=int(counts.get("kept_range", 0)), kept_dynamic=int(counts.get("kept_dynamic", 0)),
-            voxels_out=int(counts.get("voxels_out", 0)), layers=int(counts.get("layers", 0)),
-            chunks=int(counts.get("chunks", 0)), lidar_points=int(counts.get("lidar_points", 0)),
+            points_in=int(counts.get("points_in", 0)),
+            kept_confidence=int(counts.get("kept_confidence", 0)),
+            kept_range=int(counts.get("kept_range", 0)),
+            kept_dynamic=int(counts.get("kept_dynamic", 0)),
+            voxels_out=int(counts.get("voxels_out", 0)),
+            layers=int(counts.get("layers", 0)),
+            chunks=int(counts.get("chunks", 0)),
+            lidar_points=int(counts.get("lidar_points", 0)),
             lidar_median_abs_rel=math.nan if lidar is None else float(lidar),
         ),
         result_json=json.dumps(record.result) if record.result else "",
@@ -114,8 +122,9 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
         self, request: mapbuilder_pb2.SubmitTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> mapbuilder_pb2.Job:
         """Queue a drive."""
-        record = await self._call(context, True,
-                                  lambda: self.service.submit(request.log_dir, options_from_proto(request.options)))
+        record = await self._call(
+            context, True, lambda: self.service.submit(request.log_dir, options_from_proto(request.options))
+        )
         return job_to_proto(record)
 
     async def GetJob(  # noqa: N802
@@ -129,7 +138,7 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
     ) -> mapbuilder_pb2.ListJobsResponse:
         """Jobs, optionally of one state."""
         state = PROTO_TO_STATE.get(request.state, "")
-        records = await self._call(context, False, lambda: self.service.list(state))
+        records = await self._call(context, False, lambda: self.service.list_jobs(state))
         return mapbuilder_pb2.ListJobsResponse(jobs=[job_to_proto(r) for r in records])
 
     async def CancelJob(  # noqa: N802

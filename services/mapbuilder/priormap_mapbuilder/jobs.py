@@ -3,10 +3,10 @@
 Layout under `jobs_dir`: `pending/<id>.json` (queued), `running/<id>.json` plus `running/<id>.lease`
 (heartbeat and progress of the worker that holds it), `succeeded/`, `failed/`, `cancelled/` (final records)
 `cancel/<id>` (a cancellation request) and `active/<hash>` (the job id of the pending or running job for
-one (drive, options), created exclusively, so concurrent submissions of the same drive make one job). A worker claims a job by renaming it from `pending/` to
-`running/`: exactly one rename succeeds, so no job runs twice at once. A running job whose lease has not
-been renewed for `lease_timeout_s` (its worker died) is renamed back to `pending/` and retried, at most
-`max_attempts` times. Every file is written to a temporary name and renamed, so a crash never leaves a
+one (drive, options), created exclusively, so concurrent submissions of the same drive make one job). A
+worker claims a job by renaming it from `pending/` to `running/`: exactly one rename succeeds, so no job
+runs twice at once. A running job whose lease has not been renewed for `lease_timeout_s` (its worker
+died) is renamed back to `pending/` and retried, at most `max_attempts` times. Every file is written to a temporary name and renamed, so a crash never leaves a
 half-written record. Layers become visible only through the map-tile service's atomic traversal commit, and
 a retried job recommits the same traversal id, so a crash between commit and `succeeded/` costs a rebuild,
 never a duplicate or a half-visible traversal.
@@ -129,7 +129,9 @@ class JobStore:
                     return existing, False
                 time.sleep(0.01)  # being created, or stale and being removed
                 continue
-            record = JobRecord(uuid.uuid4().hex, log_dir, options, submitted_time_ns=_now_ns(), dedupe_key=key)
+            record = JobRecord(
+                uuid.uuid4().hex, log_dir, options, submitted_time_ns=_now_ns(), dedupe_key=key
+            )
             self._write(self._path("pending", record.job_id), record.to_json())
             with os.fdopen(fd, "w") as f:
                 f.write(record.job_id)
@@ -173,13 +175,16 @@ class JobStore:
                 record = replace(JobRecord.from_json(data), state=state)
                 if state == "running":
                     lease = self._read(self._path("running", job_id, ".lease")) or {}
-                    record = replace(record, worker_id=str(lease.get("worker_id", record.worker_id)),
-                                     chunks_done=int(lease.get("chunks_done", 0)),
-                                     chunks_total=int(lease.get("chunks_total", 0)))
+                    record = replace(
+                        record,
+                        worker_id=str(lease.get("worker_id", record.worker_id)),
+                        chunks_done=int(lease.get("chunks_done", 0)),
+                        chunks_total=int(lease.get("chunks_total", 0)),
+                    )
                 return record
         raise NotFound("job_id", f"no job {job_id}")
 
-    def list(self, states: tuple[str, ...] = STATES) -> list[JobRecord]:
+    def list_jobs(self, states: tuple[str, ...] = STATES) -> list[JobRecord]:
         """Jobs in the given states, oldest submission first."""
         out = []
         for state in states:
@@ -192,14 +197,19 @@ class JobStore:
 
     def claim(self, worker_id: str) -> JobRecord | None:
         """Take the oldest pending job (atomic rename); None when there is none."""
-        for record in self.list(("pending",)):
+        for record in self.list_jobs(("pending",)):
             src, dst = self._path("pending", record.job_id), self._path("running", record.job_id)
             try:
                 os.rename(src, dst)
             except FileNotFoundError:
                 continue  # another worker was faster
-            claimed = replace(record, state="running", attempts=record.attempts + 1, worker_id=worker_id,
-                              started_time_ns=_now_ns())
+            claimed = replace(
+                record,
+                state="running",
+                attempts=record.attempts + 1,
+                worker_id=worker_id,
+                started_time_ns=_now_ns(),
+            )
             self._write(dst, claimed.to_json())
             self.heartbeat(claimed.job_id, worker_id)
             return claimed
@@ -209,9 +219,15 @@ class JobStore:
         """Renew the lease of a running job and record its progress (no-op once the job left `running/`)."""
         if not self._path("running", job_id).exists():
             return
-        self._write(self._path("running", job_id, ".lease"),
-                    {"worker_id": worker_id, "heartbeat_ns": _now_ns(), "chunks_done": chunks_done,
-                     "chunks_total": chunks_total})
+        self._write(
+            self._path("running", job_id, ".lease"),
+            {
+                "worker_id": worker_id,
+                "heartbeat_ns": _now_ns(),
+                "chunks_done": chunks_done,
+                "chunks_total": chunks_total,
+            },
+        )
 
     def finish(self, record: JobRecord, state: str, **changes: Any) -> JobRecord:
         """Move a running job to a final state (the final record is written before the running one goes)."""
@@ -272,8 +288,12 @@ class JobStore:
                 continue
             record = replace(JobRecord.from_json(data), state="running")
             if record.attempts >= self.max_attempts:
-                self.finish(record, "failed", error_field="worker",
-                            error_message=f"worker lost {record.attempts} times (last: {record.worker_id})")
+                self.finish(
+                    record,
+                    "failed",
+                    error_field="worker",
+                    error_message=f"worker lost {record.attempts} times (last: {record.worker_id})",
+                )
             else:
                 requeue = self.root / f".requeue-{job_id}-{uuid.uuid4().hex}"
                 try:
@@ -287,4 +307,4 @@ class JobStore:
         return recovered
 
     def __iter__(self) -> Iterator[JobRecord]:
-        return iter(self.list())
+        return iter(self.list_jobs())

@@ -1,4 +1,4 @@
-"""Map-builder worker process: settings → job store → service object → gRPC and Zenoh transports → worker loop."""
+"""Map-builder worker process: settings → job store → service object → gRPC and Zenoh → worker loop."""
 
 from __future__ import annotations
 
@@ -36,8 +36,12 @@ async def serve(settings: MapBuilderSettings) -> None:
         if settings.grpc_enabled:
             server, port = await start_grpc_server(service)
         worker.start()
-        print(f"mapbuilder: worker={service.worker_id} jobs={settings.jobs_dir} grpc={settings.grpc_host}:{port} "
-              f"zenoh={'on' if zenoh_adapter else 'off'} maptile={settings.maptile_target}", flush=True)
+        print(
+            f"mapbuilder: worker={service.worker_id} jobs={settings.jobs_dir} "
+            f"grpc={settings.grpc_host}:{port} "
+            f"zenoh={'on' if zenoh_adapter else 'off'} maptile={settings.maptile_target}",
+            flush=True,
+        )
         await stop.wait()
     finally:
         service.stop()
@@ -56,4 +60,6 @@ def run(settings: MapBuilderSettings) -> None:
 
 
 if __name__ == "__main__":  # `python -m priormap_mapbuilder.main`: settings from PRIORMAP_MAPBUILDER_* only
-    run(MapBuilderSettings())
+    from priormap_mapbuilder.settings import load_settings
+
+    run(load_settings())

@@ -127,7 +127,7 @@ class PcaStore:
             raise
 
     def save(self, basis: PcaBasis, make_current: bool = True) -> Path:
-        """Store a basis (idempotent: same content, same file) and optionally make it the backend's current."""
+        """Store a basis (same content, same file) and optionally make it the backend's current one."""
         path = self.path(basis.version)
         if not path.exists():
             buf = io.BytesIO()

@@ -1,5 +1,7 @@
-"""Vision-only prior-map construction of one traversal (DESIGN.md §1): chunks → reconstruction → metric
-scale → confidence, range and dynamic-object filters → features and PCA → 0.2 m voxels → 50 m tile layers.
+"""Vision-only prior-map construction of one traversal (DESIGN.md §1), chunk by chunk.
+
+Chunks → reconstruction → metric scale → confidence, range and dynamic-object filters → features and PCA →
+0.2 m voxels → 50 m tile layers.
 
 Every stage counts its points; where the drive has LiDAR, the reconstruction's depth error against it is
 measured on the points that pass the confidence filter.
@@ -29,7 +31,7 @@ from priormap.mapformat import (
     TileKey,
     TraversalMeta,
 )
-from priormap.typing import NDArrayF32, NDArrayF64
+from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64
 from priormap_mapbuilder import BUILDER_VERSION
 from priormap_mapbuilder.drive import Chunk, Drive
 from priormap_mapbuilder.features.base import FeatureBackend
@@ -125,8 +127,10 @@ class BuiltTraversal:
 
 
 def chunk_scale(recon: Reconstruction, chunk: Chunk) -> float | None:
-    """`alpha = |t_K - t_1| / |t̂_K - t̂_1|` between the first and last view of the chunk's first camera
-    (first and last view overall when the chunk has one timestamp); None when the ego barely moved.
+    """The chunk's metric scale `alpha = |t_K - t_1| / |t̂_K - t̂_1|`; None when the ego barely moved.
+
+    t are dataset and t̂ predicted camera positions of the first and last view of the chunk's first camera
+    (the first and last view overall when the chunk has one timestamp).
     """
     t_count = len(chunk.timestamps_ns)
     first, last = (0, (t_count - 1) * len(chunk.cameras)) if t_count > 1 else (0, len(chunk.views) - 1)
@@ -158,12 +162,14 @@ class TraversalBuilder:
         pca_store: PcaStore | None = None,
         pca_version: str = "",
     ) -> None:
-        """Args:
-        reconstruction: depth backend.
-        features: feature backend.
-        config: filters and pooling.
-        pca_store: where bases live (needed when the feature width differs from D).
-        pca_version: use this stored basis; empty: the backend's current one, fitted on this drive if none.
+        """Choose the backends.
+
+        Args:
+            reconstruction: depth backend.
+            features: feature backend.
+            config: filters and pooling.
+            pca_store: where bases live (needed when the feature width differs from D).
+            pca_version: use this stored basis; empty: the backend's current one (fitted here if none).
         """
         self.reconstruction = reconstruction
         self.features = features
@@ -271,7 +277,7 @@ class TraversalBuilder:
         uv: NDArrayF32,
         depth_m: NDArrayF32,
         pred_z: NDArrayF64,
-        keep: np.ndarray,  # type: ignore[type-arg]  # bool mask
+        keep: NDArrayBool,
         counts: StageCounts,
     ) -> None:
         rows, cols = np.floor(uv[:, 1]).astype(np.int64), np.floor(uv[:, 0]).astype(np.int64)
@@ -316,8 +322,8 @@ class TraversalBuilder:
         layers: dict[TileKey, LayerPoints] = {}
         order = np.lexsort((ty, tx))
         tiles = np.stack([tx[order], ty[order]], axis=1)
-        starts = np.flatnonzero(np.r_[True, np.any(tiles[1:] != tiles[:-1], axis=1)]) if len(order) else []
-        bounds = list(starts) + [len(order)]
+        change = np.any(tiles[1:] != tiles[:-1], axis=1)
+        bounds = [*np.flatnonzero(np.r_[True, change]).tolist(), len(order)] if len(order) else [0]
         for i in range(len(bounds) - 1):
             idx = order[bounds[i] : bounds[i + 1]]
             tile = TileKey(city, int(tx[idx[0]]), int(ty[idx[0]]))

@@ -12,8 +12,11 @@ class MapBuilderSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="PRIORMAP_MAPBUILDER_", extra="forbid")
 
     jobs_dir: str = Field("./data/jobs", description="durable job directory, shared by every worker")
-    data_roots: list[str] = Field(default_factory=lambda: ["./data"], min_length=1,
-                                  description="drives in requests must lie under one of these")
+    data_roots: list[str] = Field(
+        default_factory=lambda: ["./data"],
+        min_length=1,
+        description="drives in requests must lie under one of these",
+    )
     cities: list[str] = Field(default_factory=list, description="accepted city codes (empty: any)")
     pca_dir: str = Field("./data/pca", description="versioned PCA bases (<version>.npz)")
     maptile_target: str = "127.0.0.1:50051"
@@ -34,7 +37,9 @@ class MapBuilderSettings(BaseSettings):
 
     poll_interval_s: float = Field(1.0, gt=0, description="how often an idle worker looks for jobs")
     heartbeat_interval_s: float = Field(2.0, gt=0)
-    lease_timeout_s: float = Field(30.0, gt=0, description="a running job without heartbeat this long is retried")
+    lease_timeout_s: float = Field(
+        30.0, gt=0, description="a running job without heartbeat this long is retried"
+    )
     max_attempts: int = Field(3, ge=1)
 
     default_reconstruction: str = Field("planesweep", pattern="^(planesweep|pi3x|oracle)$")

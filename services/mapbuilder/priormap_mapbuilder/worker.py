@@ -84,7 +84,10 @@ class MapBuilderService:
         if not log_dir:
             raise InvalidArgument("log_dir", "is required")
         real = resolve_log_dir(log_dir, self.env.data_roots)
-        defaults = {"reconstruction": self.settings.default_reconstruction, "features": self.settings.default_features}
+        defaults = {
+            "reconstruction": self.settings.default_reconstruction,
+            "features": self.settings.default_features,
+        }
         merged = {**defaults, **{k: v for k, v in options.items() if v not in ("", 0, None, [], ())}}
         parsed = IngestOptions.from_json(merged)
         record, created = self.store.submit(str(real), parsed.to_json())
@@ -96,9 +99,9 @@ class MapBuilderService:
         """A job's record."""
         return self.store.get(job_id)
 
-    def list(self, state: str = "") -> list[JobRecord]:
+    def list_jobs(self, state: str = "") -> list[JobRecord]:
         """Jobs, optionally of one state."""
-        return self.store.list((state,)) if state else self.store.list()
+        return self.store.list_jobs((state,)) if state else self.store.list_jobs()
 
     def cancel(self, job_id: str) -> JobRecord:
         """Cancel a job."""
@@ -148,8 +151,14 @@ class MapBuilderService:
             self._check_stop(record)
             written = self.writer.write(built, cancelled=lambda: self.store.cancel_requested(record.job_id))
             result = summary(built, written)
-            final = self.store.finish(record, "succeeded", result=result, chunks_done=progress["done"],
-                                      chunks_total=progress["total"], worker_id=self.worker_id)
+            final = self.store.finish(
+                record,
+                "succeeded",
+                result=result,
+                chunks_done=progress["done"],
+                chunks_total=progress["total"],
+                worker_id=self.worker_id,
+            )
         except _Stop as stop:
             if stop.reason == "cancelled":
                 final = self.store.finish(record, "cancelled", worker_id=self.worker_id)
@@ -161,12 +170,22 @@ class MapBuilderService:
             if exc.field == "job" and self.store.cancel_requested(record.job_id):
                 final = self.store.finish(record, "cancelled", worker_id=self.worker_id)
             else:
-                final = self.store.finish(record, "failed", error_field=exc.field, error_message=exc.message,
-                                          worker_id=self.worker_id)
+                final = self.store.finish(
+                    record,
+                    "failed",
+                    error_field=exc.field,
+                    error_message=exc.message,
+                    worker_id=self.worker_id,
+                )
         except Exception as exc:  # a bug or an unavailable map-tile service: record it, keep the worker alive
             log.error("job %s crashed:\n%s", record.job_id, traceback.format_exc())
-            final = self.store.finish(record, "failed", error_field="internal",
-                                      error_message=f"{type(exc).__name__}: {exc}", worker_id=self.worker_id)
+            final = self.store.finish(
+                record,
+                "failed",
+                error_field="internal",
+                error_message=f"{type(exc).__name__}: {exc}",
+                worker_id=self.worker_id,
+            )
         finally:
             beat_stop.set()
             beater.join(timeout=5.0)

@@ -32,7 +32,9 @@ def job_event_key(job_id: str) -> str:
     return f"{keys.JOB_EVENTS}/{job_id}"
 
 
-def zenoh_config(mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool) -> zenoh.Config:
+def zenoh_config(
+    mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool
+) -> zenoh.Config:
     """A Zenoh configuration from explicit settings (no config file)."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
@@ -47,8 +49,12 @@ def zenoh_config(mode: str, connect: Sequence[str], listen: Sequence[str], multi
 def event_payload(kind: str, record: JobRecord, extra: dict[str, Any]) -> dict[str, Any]:
     """JSON body of one job event."""
     body: dict[str, Any] = {
-        "kind": kind, "job_id": record.job_id, "state": record.state, "log_dir": record.log_dir,
-        "worker_id": record.worker_id, "attempts": record.attempts,
+        "kind": kind,
+        "job_id": record.job_id,
+        "state": record.state,
+        "log_dir": record.log_dir,
+        "worker_id": record.worker_id,
+        "attempts": record.attempts,
     }
     if record.error_field:
         body["error"] = {"field": record.error_field, "message": record.error_message}
@@ -71,8 +77,9 @@ class ZenohAdapter:
     def start(self) -> None:
         """Open the session, subscribe, and start the submission thread."""
         s = self.service.settings
-        self._session = zenoh.open(zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen,
-                                                s.zenoh_multicast_scouting))
+        self._session = zenoh.open(
+            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+        )
         self._subscriber = self._session.declare_subscriber(
             keys.JOB_SUBMIT, lambda sample: self._inbox.put(sample.payload.to_bytes())
         )
@@ -88,7 +95,7 @@ class ZenohAdapter:
         if self._subscriber is not None:
             self._subscriber.undeclare()
         if self._session is not None:
-            self._session.close()
+            self._session.close()  # type: ignore[no-untyped-call]  # zenoh's stub leaves close untyped
             self._session = None
 
     def publish(self, kind: str, record: JobRecord, extra: dict[str, Any]) -> None:
@@ -115,11 +122,23 @@ class ZenohAdapter:
                 raise PriormapError("options", "expected a JSON object")
             record = self.service.submit(str(body.get("log_dir", "")), options)
             if self._session is not None:
-                self._session.put(job_event_key(record.job_id),
-                                  json.dumps(event_payload("accepted", record, {"request_id": request_id})))
+                self._session.put(
+                    job_event_key(record.job_id),
+                    json.dumps(event_payload("accepted", record, {"request_id": request_id})),
+                )
         except (PriormapError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            field, message = (exc.field, exc.message) if isinstance(exc, PriormapError) else ("payload", str(exc))
+            field, message = (
+                (exc.field, exc.message) if isinstance(exc, PriormapError) else ("payload", str(exc))
+            )
             log.warning("rejected Zenoh submission %s: %s: %s", request_id, field, message)
             if self._session is not None:
-                self._session.put(f"{keys.JOB_EVENTS}/rejected", json.dumps(
-                    {"kind": "rejected", "request_id": request_id, "error": {"field": field, "message": message}}))
+                self._session.put(
+                    f"{keys.JOB_EVENTS}/rejected",
+                    json.dumps(
+                        {
+                            "kind": "rejected",
+                            "request_id": request_id,
+                            "error": {"field": field, "message": message},
+                        }
+                    ),
+                )

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -70,12 +71,14 @@ class Dinov3Features:
 
     name = "dinov3"
 
-    def __init__(self, model: torch.nn.Module, config: Dinov3Config | None = None, device: str = "cpu") -> None:
+    def __init__(
+        self, model: torch.nn.Module, config: Dinov3Config | None = None, device: str = "cpu"
+    ) -> None:
         """Wrap a `DINOv3ViTModel` (any size; the tests use a tiny random-weight one)."""
         self.model = model.eval().to(device)
         self.config = config or Dinov3Config()
         self.device = device
-        cfg = model.config  # type: ignore[union-attr]  # a transformers PreTrainedModel
+        cfg: Any = model.config  # a transformers PreTrainedModel config
         self.dim = int(cfg.hidden_size)
         self.patch_px = int(cfg.patch_size)
         self.prefix_tokens = 1 + int(cfg.num_register_tokens)
@@ -83,13 +86,17 @@ class Dinov3Features:
         self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
 
     @classmethod
-    def from_pretrained(cls, path: Path | str, config: Dinov3Config | None = None, device: str = "cpu") -> Dinov3Features:
+    def from_pretrained(
+        cls, path: Path | str, config: Dinov3Config | None = None, device: str = "cpu"
+    ) -> Dinov3Features:
         """Load weights from a local directory; never downloads."""
         from transformers import DINOv3ViTModel
 
         path = Path(path)
         if not (path / "config.json").is_file():
-            raise NotFound("dinov3_weights", f"{path} holds no config.json (a local Hugging Face model directory)")
+            raise NotFound(
+                "dinov3_weights", f"{path} holds no config.json (a local Hugging Face model directory)"
+            )
         try:
             model = DINOv3ViTModel.from_pretrained(str(path), local_files_only=True)
         except (OSError, ValueError) as exc:
@@ -111,5 +118,7 @@ class Dinov3Features:
                 tokens = self.model(pixel_values=x).last_hidden_state  # (1, 1 + R + h*w, C)
                 patches = tokens[:, self.prefix_tokens :]  # (1, h*w, C)
                 gh, gw = th // self.patch_px, tw // self.patch_px
-                maps.append(patches.reshape(1, gh, gw, self.dim).permute(0, 3, 1, 2).float().cpu())  # (1, C, h, w)
+                maps.append(
+                    patches.reshape(1, gh, gw, self.dim).permute(0, 3, 1, 2).float().cpu()
+                )  # (1, C, h, w)
         return _PatchMaps(tuple(maps), h, w)

@@ -1,4 +1,4 @@
-"""Reconstruction backends: a chunk of posed, calibrated views in, per-pixel local points and confidences out."""
+"""Reconstruction backends: posed, calibrated views in; per-pixel local points and confidences out."""
 
 from priormap_mapbuilder.reconstruction.base import Reconstruction, ReconstructionBackend, backproject
 

@@ -5,7 +5,6 @@ Notation:
     H, W: image size of one view (views may differ: AV2's front camera is portrait).
 """
 
-
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -54,7 +54,7 @@ def read_synthetic_depth(view: ViewFrame) -> NDArrayF32:
 
 
 class OracleBackend:
-    """Ground-truth depth (optionally noisy, optionally unscaled) and dataset poses; confidence 1 where valid."""
+    """Ground-truth depth (optionally noisy or unscaled) and dataset poses; confidence 1 where valid."""
 
     name = "oracle"
 

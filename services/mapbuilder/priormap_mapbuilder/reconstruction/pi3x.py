@@ -67,10 +67,12 @@ class Pi3XBackend:
         self.device = device
 
     @classmethod
-    def from_weights(cls, weights: Path | str, config: Pi3XConfig | None = None, device: str = "cpu") -> Pi3XBackend:
+    def from_weights(
+        cls, weights: Path | str, config: Pi3XConfig | None = None, device: str = "cpu"
+    ) -> Pi3XBackend:
         """Build `pi3.models.pi3x.Pi3X` and load local `model.safetensors` (a file or its directory)."""
         try:
-            from pi3.models.pi3x import Pi3X
+            from pi3.models.pi3x import Pi3X  # type: ignore[import-not-found]  # optional, installed by the user
         except ImportError as exc:
             raise FailedPrecondition("pi3x", f"the `pi3` package is not installed; {INSTALL_HINT}") from exc
         from safetensors.torch import load_file
@@ -79,7 +81,9 @@ class Pi3XBackend:
         if path.is_dir():
             path = path / "model.safetensors"
         if not path.is_file():
-            raise NotFound("pi3x_weights", f"{path} not found (download yyfz233/Pi3X model.safetensors yourself)")
+            raise NotFound(
+                "pi3x_weights", f"{path} not found (download yyfz233/Pi3X model.safetensors yourself)"
+            )
         cfg = config or Pi3XConfig()
         model = Pi3X(use_multimodal=cfg.condition_on_poses or cfg.condition_on_intrinsics)
         state = load_file(str(path))
@@ -87,7 +91,9 @@ class Pi3XBackend:
         if missing:
             raise InvalidArgument("pi3x_weights", f"{path} lacks {len(missing)} tensors, e.g. {missing[:3]}")
         if unexpected:
-            raise InvalidArgument("pi3x_weights", f"{path} has {len(unexpected)} unknown tensors, e.g. {unexpected[:3]}")
+            raise InvalidArgument(
+                "pi3x_weights", f"{path} has {len(unexpected)} unknown tensors, e.g. {unexpected[:3]}"
+            )
         return cls(model, cfg, device)
 
     def reconstruct(self, chunk: Chunk) -> Reconstruction:
@@ -99,11 +105,16 @@ class Pi3XBackend:
         for view in chunk.views:
             vh, vw = view.size_hw
             img = torch.from_numpy(np.array(view.image, dtype=np.float32)).permute(2, 0, 1)[None] / 255.0
-            images.append(F.interpolate(img, size=(h, w), mode="bilinear", align_corners=False, antialias=True)[0])
+            images.append(
+                F.interpolate(img, size=(h, w), mode="bilinear", align_corners=False, antialias=True)[0]
+            )
             sx, sy = w / vw, h / vh
             k = view.intrinsics
-            intrinsics.append(torch.tensor([[k.fx_px * sx, 0.0, k.cx_px * sx], [0.0, k.fy_px * sy, k.cy_px * sy],
-                                            [0.0, 0.0, 1.0]]))
+            intrinsics.append(
+                torch.tensor(
+                    [[k.fx_px * sx, 0.0, k.cx_px * sx], [0.0, k.fy_px * sy, k.cy_px * sy], [0.0, 0.0, 1.0]]
+                )
+            )
         imgs = torch.stack(images)[None].to(self.device)  # (1, V, 3, H, W)
         kwargs: dict[str, torch.Tensor] = {}
         if cfg.condition_on_intrinsics:
@@ -119,7 +130,9 @@ class Pi3XBackend:
         conf = torch.sigmoid(out["conf"][0, ..., 0].float()).cpu()  # (V, H, W)
         pred = out["camera_poses"][0].double().cpu().numpy()  # (V, 4, 4)
         if local.shape[:3] != (len(chunk.views), h, w):
-            raise InvalidArgument("pi3x", f"model returned local_points {tuple(local.shape)}, expected (V, {h}, {w}, 3)")
+            raise InvalidArgument(
+                "pi3x", f"model returned local_points {tuple(local.shape)}, expected (V, {h}, {w}, 3)"
+            )
         points, confs = [], []
         for i, view in enumerate(chunk.views):
             size = view.size_hw

@@ -13,7 +13,6 @@ Notation:
     H, W: reference image size.
 """
 
-
 from __future__ import annotations
 
 import math
@@ -21,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as F  # noqa: N812  (the PyTorch convention)
 
 from priormap.errors import InvalidArgument
-from priormap.typing import NDArrayF32
+from priormap.typing import NDArrayF32, NDArrayU8
 from priormap_mapbuilder.drive import Chunk, ViewFrame
 from priormap_mapbuilder.reconstruction.base import Reconstruction, dataset_poses, pixel_rays
 
@@ -70,7 +69,7 @@ class PlaneSweepConfig:
             raise InvalidArgument("planesweep.num_planes", "need >= 3 planes and an odd window")
 
 
-def _gray(image: np.ndarray) -> torch.Tensor:  # type: ignore[type-arg]  # any uint8 image
+def _gray(image: NDArrayU8) -> torch.Tensor:
     rgb = torch.from_numpy(np.array(image, dtype=np.float32)) / 255.0  # (H, W, 3)
     gray = rgb @ torch.tensor([0.299, 0.587, 0.114])
     return gray[None, None]  # (1, 1, H, W)

@@ -20,9 +20,16 @@ class Pi3X(nn.Module):
         self.scale = nn.Parameter(torch.tensor(1.0))
         self.calls: list[dict[str, object]] = []
 
-    def forward(self, imgs: torch.Tensor, depths: torch.Tensor | None = None, intrinsics: torch.Tensor | None = None,
-                rays: torch.Tensor | None = None, poses: torch.Tensor | None = None, with_prior: bool = True,
-                **_: object) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        imgs: torch.Tensor,
+        depths: torch.Tensor | None = None,
+        intrinsics: torch.Tensor | None = None,
+        rays: torch.Tensor | None = None,
+        poses: torch.Tensor | None = None,
+        with_prior: bool = True,
+        **_: object,
+    ) -> dict[str, torch.Tensor]:
         b, n, c, h, w = imgs.shape
         assert c == 3 and h % 14 == 0 and w % 14 == 0, imgs.shape
         assert float(imgs.min()) >= 0.0 and float(imgs.max()) <= 1.0
@@ -40,5 +47,10 @@ class Pi3X(nn.Module):
         camera_poses = poses.clone()
         camera_poses[..., :3, 3] = camera_poses[..., :3, 3] / self.scale
         conf = torch.full((b, n, h, w, 1), 3.0)  # logits: sigmoid(3) = 0.95
-        return {"local_points": local, "conf": conf, "camera_poses": camera_poses,
-                "points": local, "metric": torch.ones(b)}
+        return {
+            "local_points": local,
+            "conf": conf,
+            "camera_poses": camera_poses,
+            "points": local,
+            "metric": torch.ones(b),
+        }

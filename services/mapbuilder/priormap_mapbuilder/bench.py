@@ -1,0 +1,162 @@
+"""`priormap bench mapbuilder`: frames/s per backend, plane-sweep depth error, voxel pooling vs Open3D.
+
+The depth error is measured against the synthetic world's ground truth; the voxel pooling is compared with
+Open3D's `voxel_down_sample` on the same points (time and largest difference of the voxel means).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from priormap.data import RING_CAMERAS
+from priormap_mapbuilder.drive import Chunk, Drive, DriveConfig
+from priormap_mapbuilder.reconstruction.base import Reconstruction, ReconstructionBackend
+from priormap_mapbuilder.reconstruction.oracle import OracleBackend, read_synthetic_depth
+from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
+from priormap_mapbuilder.voxel import voxel_mean
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the benchmark."""
+    parser.add_argument(
+        "--world", type=Path, default=None, help="existing synthetic world (default: generate one)"
+    )
+    parser.add_argument("--width", type=int, default=128, help="camera width of a generated world, px")
+    parser.add_argument("--frames", type=int, default=6, help="frames (one chunk) of a generated world")
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--cameras", nargs="+", default=list(RING_CAMERAS))
+    parser.add_argument("--planes", type=int, default=128, help="plane-sweep depth planes")
+    parser.add_argument("--max-depth-eval", type=float, default=30.0, help="depth error within this range, m")
+    parser.add_argument("--voxel-points", type=int, default=2_000_000, help="points of the voxel benchmark")
+    parser.add_argument("--pi3x-weights", type=Path, default=None, help="also time pi3x (local weights)")
+    parser.add_argument("--json", type=Path, default=None, help="write the results here")
+
+
+def _timed(backend: ReconstructionBackend, chunk: Chunk) -> tuple[Reconstruction, float]:
+    start = time.perf_counter()
+    recon = backend.reconstruct(chunk)
+    return recon, time.perf_counter() - start
+
+
+def depth_error(
+    chunk: Chunk, recon: Reconstruction, max_depth_m: float, min_confidence: float = 0.5
+) -> dict[str, Any]:
+    """Median |z - z_gt| / z_gt over ground-truth pixels within `max_depth_m`: confident ones and all."""
+    kept, every, n_kept, n_all = [], [], 0, 0
+    for view, points, conf in zip(chunk.views, recon.local_points_m, recon.confidence, strict=True):
+        gt = read_synthetic_depth(view)
+        near = (gt > 0) & (gt <= max_depth_m)
+        err = np.abs(points[..., 2] - gt) / np.maximum(gt, 1e-6)
+        every.append(err[near])
+        sel = near & (conf >= min_confidence)
+        kept.append(err[sel])
+        n_kept += int(sel.sum())
+        n_all += int(near.sum())
+    k, a = np.concatenate(kept), np.concatenate(every)
+    return {
+        "median_abs_rel_confident": float(np.median(k)) if k.size else None,
+        "p90_abs_rel_confident": float(np.percentile(k, 90)) if k.size else None,
+        "confident_fraction": n_kept / max(n_all, 1),
+        "median_abs_rel_all": float(np.median(a)) if a.size else None,
+        "pixels_within_range": n_all,
+    }
+
+
+def voxel_benchmark(n: int, seed: int = 0) -> dict[str, Any]:
+    """Our torch and numpy pooling vs Open3D (if installed) on the same points: time and max difference."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(0, 100, (n, 3)) * np.array([1.0, 1.0, 0.1])
+    rgb = rng.uniform(0, 1, (n, 3))
+    origin = xyz.min(axis=0) - 0.1  # Open3D's grid: half a voxel below the minimum bound
+    out: dict[str, Any] = {"points": n, "voxel_m": 0.2}
+    for backend in ("torch", "numpy"):
+        start = time.perf_counter()
+        mx, ma = voxel_mean(xyz, rgb, 0.2, origin, backend=backend)
+        out[f"{backend}_s"] = time.perf_counter() - start
+    out["voxels"] = int(mx.shape[0])
+    try:
+        import open3d as o3d
+    except ImportError:
+        out["open3d"] = "not installed"
+        return out
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    cloud.colors = o3d.utility.Vector3dVector(rgb)
+    start = time.perf_counter()
+    down = cloud.voxel_down_sample(0.2)
+    out["open3d_s"] = time.perf_counter() - start
+    ox, oc = np.asarray(down.points), np.asarray(down.colors)
+    a, b = np.lexsort(mx.T[::-1]), np.lexsort(ox.T[::-1])
+    out["open3d_voxels"] = int(ox.shape[0])
+    if ox.shape == mx.shape:
+        out["max_abs_diff_xyz"] = float(np.abs(mx[a] - ox[b]).max())
+        out["max_abs_diff_rgb"] = float(np.abs(ma[a] - oc[b]).max())
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and print (and optionally write) the results."""
+    results: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="pm-bench-") as tmp:
+        world = args.world
+        if world is None:
+            from priormap.world.generate import WorldConfig, generate_world
+
+            world = Path(tmp) / "world"
+            generate_world(
+                WorldConfig(seed=args.seed, num_logs=1, num_frames=args.frames, width_px=args.width), world
+            )
+        log_dir = sorted((world / "train").iterdir())[0]
+        drive = Drive(
+            log_dir,
+            DriveConfig(cameras=tuple(args.cameras), frames_per_chunk=args.frames, max_frames=args.frames),
+        )
+        chunk = next(drive.chunks())
+        results["world"] = {
+            "landscape_width_px": max(chunk.views[0].size_hw),
+            "views": len(chunk.views),
+            "timestamps": len(chunk.timestamps_ns),
+        }
+        backends: list[ReconstructionBackend] = [
+            OracleBackend(),
+            PlaneSweepBackend(PlaneSweepConfig(num_planes=args.planes)),
+        ]
+        if args.pi3x_weights is not None:
+            from priormap_mapbuilder.reconstruction.pi3x import Pi3XBackend
+
+            backends.append(Pi3XBackend.from_weights(args.pi3x_weights))
+        for backend in backends:
+            recon, seconds = _timed(backend, chunk)
+            entry: dict[str, Any] = {
+                "seconds": seconds,
+                "images_per_s": len(chunk.views) / seconds,
+                "timestamps_per_s": len(chunk.timestamps_ns) / seconds,
+            }
+            if backend.name != "oracle":
+                entry["depth_error"] = depth_error(chunk, recon, args.max_depth_eval)
+            else:
+                entry["note"] = "oracle = ground-truth depth, an upper bound"
+            results[backend.name] = entry
+    results["voxel_pooling"] = voxel_benchmark(args.voxel_points)
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + "\n")
+    return 0
+
+
+def main() -> int:
+    """`python -m priormap_mapbuilder.bench` (the same as `priormap bench mapbuilder`)."""
+    parser = argparse.ArgumentParser(prog="priormap bench mapbuilder", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
