@@ -2,14 +2,14 @@
 
 Layout under `jobs_dir`: `pending/<id>.json` (queued), `running/<id>.json` plus `running/<id>.lease`
 (heartbeat and progress of the worker that holds it), `succeeded/`, `failed/`, `cancelled/` (final records)
-`cancel/<id>` (a cancellation request) and `active/<hash>` (the job id of the pending or running job for
-one (drive, options), created exclusively, so concurrent submissions of the same drive make one job). A
-worker claims a job by renaming it from `pending/` to `running/`: exactly one rename succeeds, so no job
-runs twice at once. A running job whose lease has not been renewed for `lease_timeout_s` (its worker
-died) is renamed back to `pending/` and retried, at most `max_attempts` times. Every file is written to a temporary name and renamed, so a crash never leaves a
-half-written record. Layers become visible only through the map-tile service's atomic traversal commit, and
-a retried job recommits the same traversal id, so a crash between commit and `succeeded/` costs a rebuild,
-never a duplicate or a half-visible traversal.
+`cancel/<id>` (a cancellation request) and `active/<hash>` (the job id of the pending or running job for one
+(drive, options), created exclusively, so concurrent submissions of the same drive make one job). A worker
+claims a job by renaming it from `pending/` to `running/`: exactly one rename succeeds, so no job runs twice
+at once. A running job whose lease has not been renewed for `lease_timeout_s` (its worker died) is renamed
+back to `pending/` and retried, at most `max_attempts` times. Every file is written to a temporary name and
+renamed, so a crash never leaves a half-written record. Layers become visible only through the map-tile
+service's atomic traversal commit, and a retried job recommits the same traversal id, so a crash between
+commit and `succeeded/` costs a rebuild, never a duplicate or a half-visible traversal.
 """
 
 from __future__ import annotations
