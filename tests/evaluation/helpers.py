@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, map_polylines
 from priormap.evaluation.predictions import PredictionWriter, detections_frame
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
-
 from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID, annotated_timestamps
 
 LOG = "log-a"
@@ -77,7 +77,11 @@ def write_oracle_predictions(
             )
             elements = map_polylines(reader.vector_map(log_id), reader.city_T_ego(log_id, ts), MapGTConfig())
             writer.add_map(
-                log_id, ts, elements.points_m + np.float32(map_shift_m), elements.labels, np.ones(len(elements))
+                log_id,
+                ts,
+                elements.points_m + np.float32(map_shift_m),
+                elements.labels,
+                np.ones(len(elements)),
             )
     return directory
 
@@ -96,7 +100,14 @@ def layer(tile: TileKey, n: int = 4) -> LayerPoints:
 
 def ingest(service: object, traversal_id: str, log_id: str, tiles: Sequence[TileKey]) -> None:
     """Write and commit one traversal with one small layer per tile into a `MapTileService`."""
-    meta = TraversalMeta(traversal_id=traversal_id, log_id=log_id, city=tiles[0].city, start_time_ns=0, end_time_ns=1)
+    meta = TraversalMeta(
+        traversal_id=traversal_id,
+        log_id=log_id,
+        city=tiles[0].city,
+        start_time_ns=0,
+        end_time_ns=1,
+        descriptor_dim=8,
+    )
     session = service.begin_traversal(meta)  # type: ignore[attr-defined]
     ids = [service.put_layer(session, t, layer(t)).layer_id for t in tiles]  # type: ignore[attr-defined]
     service.commit_traversal(session, ids)  # type: ignore[attr-defined]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+
 from priormap.errors import InvalidArgument
 from priormap.evaluation.detection import (
     COMPETITION_CATEGORIES,
@@ -17,7 +18,6 @@ from priormap.evaluation.detection import (
     evaluate_detections,
 )
 from priormap.evaluation.predictions import boxes_frame
-
 from tests.data.av2_fixture import FIXTURE_LOG, FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
 
 from .helpers import FIXTURE_SAMPLES, boxes, fixture_reader
@@ -90,7 +90,9 @@ def test_range_samples_and_empty_detections() -> None:
     assert m.per_class["REGULAR_VEHICLE"].num_gt == 3 and m.cds == 1.0
     # detections of a sample outside the evaluated set are ignored
     extra = boxes([[5.0, 5.0, 0.0]], timestamp_ns=7)
-    m = evaluate_detections(pd.concat([boxes(CENTERS), extra]), gt, NO_ROI, samples=[("log-a", 1_000_000_000)])
+    m = evaluate_detections(
+        pd.concat([boxes(CENTERS), extra]), gt, NO_ROI, samples=[("log-a", 1_000_000_000)]
+    )
     assert m.cds == 1.0 and m.num_samples == 1
     m = evaluate_detections(boxes([]), gt, NO_ROI)
     assert m.map == 0.0 and m.cds == 0.0 and m.per_class["REGULAR_VEHICLE"].num_dt == 0
@@ -141,7 +143,7 @@ def test_fixture_translation_by_one_metre(fixture_gt: pd.DataFrame) -> None:
         for _, sweep in rows.groupby("timestamp_ns"):
             xyz = sweep.loc[:, ["tx_m", "ty_m", "tz_m"]].to_numpy()
             d = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1) + np.eye(len(xyz)) * 1e9
-            moved = np.linalg.norm(xyz + [1.0, 0, 0], axis=1)
+            moved = np.linalg.norm(xyz + np.array([1.0, 0.0, 0.0]), axis=1)
             near_edge = np.any(np.abs(np.linalg.norm(xyz, axis=1) - 50) < 1.5) or np.any(moved >= 50)
             isolated &= bool(d.min() > 2.5 and not near_edge)
         if not isolated:
@@ -155,7 +157,9 @@ def test_fixture_translation_by_one_metre(fixture_gt: pd.DataFrame) -> None:
     assert m.map <= 0.75 + 1e-9 and m.cds < 0.75
 
 
-def test_detections_of_a_log_without_ground_truth_count_with_roi(tmp_path: Path, fixture_gt: pd.DataFrame) -> None:
+def test_detections_of_a_log_without_ground_truth_count_with_roi(
+    tmp_path: Path, fixture_gt: pd.DataFrame
+) -> None:
     # A second log (a copy of the fixture under another id): av2 would load no ROI map for it and fail.
     split_dir = tmp_path / "split"
     other = "00000000-0000-0000-0000-000000000000"

@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.feather as pa_feather
 import pyarrow.parquet as pa_parquet
 import pytest
+
 from priormap.errors import InvalidArgument, NotFound
 from priormap.evaluation.predictions import (
     DETECTION_COLUMNS,
@@ -30,7 +31,9 @@ def _write_basic(directory: Path) -> Path:
             LOG, TS, np.array([[1.0, 2.0, 0.5]]), np.array([[4.0, 2.0, 1.5]]), np.array([np.pi / 2]),
             ["BUS"], np.array([0.9]), velocity_mps=np.array([[1.0, 0.5]]),
         )  # fmt: skip
-        w.add_map(LOG, TS, np.zeros((2, 20, 2)) + np.arange(20)[None, :, None], ["divider", 2], np.array([0.7, 0.2]))
+        w.add_map(
+            LOG, TS, np.zeros((2, 20, 2)) + np.arange(20)[None, :, None], ["divider", 2], np.array([0.7, 0.2])
+        )
         w.add_sample(LOG, TS + 1)  # ran, predicted nothing
     return directory
 
@@ -129,7 +132,7 @@ def test_directory_level_errors(tmp_path: Path) -> None:
         read_predictions(tmp_path / "missing")
     directory = _write_basic(tmp_path / "P")
     (directory / "meta.json").unlink()
-    with pytest.raises(NotFound, match="meta.json"):
+    with pytest.raises(NotFound, match=r"meta\.json"):
         read_predictions(directory)
     directory = _write_basic(tmp_path / "Q")
     meta = json.loads((directory / "meta.json").read_text())
@@ -156,7 +159,9 @@ def test_writer_validates_before_writing(tmp_path: Path) -> None:
     with pytest.raises(InvalidArgument, match="prior"):
         PredictionMeta(model="m", prior="")
     empty = MapPredictions.empty()
-    out = write_predictions(tmp_path / "E", PredictionMeta(model="m", prior="none", samples=((LOG, TS),)), None, empty)
+    out = write_predictions(
+        tmp_path / "E", PredictionMeta(model="m", prior="none", samples=((LOG, TS),)), None, empty
+    )
     p = read_predictions(out)
     assert p.detections is None and p.map_elements is not None and len(p.map_elements) == 0
     assert p.sample_ids() == ((LOG, TS),)

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
+import pandas as pd
 
 from priormap.data.samples import Boxes3D
 from priormap.errors import InvalidArgument

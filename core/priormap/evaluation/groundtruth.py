@@ -11,8 +11,8 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
-from tqdm import tqdm  # type: ignore[import-untyped]  # no tqdm stubs in the environment
+import pandas as pd
+from tqdm import tqdm
 
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, extract_map_geometries

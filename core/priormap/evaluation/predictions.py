@@ -59,6 +59,7 @@ Notation:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
@@ -67,7 +68,7 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
+import pandas as pd
 import pyarrow as pa
 import pyarrow.feather as pa_feather
 import pyarrow.parquet as pa_parquet
@@ -672,14 +673,9 @@ class PredictionWriter:
         notes: str = "",
     ) -> None:
         self.directory = Path(directory)
-        self._meta_args = {
-            "model": model,
-            "prior": prior,
-            "config": dict(config or {}),
-            "split": split,
-            "notes": notes,
-        }
-        PredictionMeta(**self._meta_args)  # type: ignore[arg-type]  # validates model/prior/config early
+        self._meta = PredictionMeta(
+            model=model, prior=prior, config=dict(config or {}), split=split, notes=notes
+        )
         self._samples: dict[SampleId, None] = {}
         self._frames: list[pd.DataFrame] = []
         self._map_rows: list[tuple[str, int, int, float, NDArrayF64]] = []
@@ -715,7 +711,7 @@ class PredictionWriter:
         log_id: str,
         timestamp_ns: int,
         points_m: Iterable[NDArrayF64],
-        labels: Sequence[int | str],
+        labels: Sequence[int | str] | NDArrayI64,
         scores: NDArrayF64,
     ) -> None:
         """Add the map elements of one sample.
@@ -724,7 +720,7 @@ class PredictionWriter:
             log_id: the sample's log.
             timestamp_ns: the sample's LiDAR timestamp.
             points_m: P polylines, each (K, 2) ego-frame (x, y), e.g. one (P, K, 2) array.
-            labels: P class names or indices into `MAP_CLASSES`.
+            labels: P class names or indices into `MAP_CLASSES` (a list or an int array).
             scores: (P,) confidences.
         """
         self.add_sample(log_id, timestamp_ns)
@@ -748,7 +744,7 @@ class PredictionWriter:
 
     def close(self) -> Path:
         """Validate and write everything; returns the directory."""
-        meta = PredictionMeta(**self._meta_args, samples=tuple(self._samples))  # type: ignore[arg-type]  # checked in __init__
+        meta = dataclasses.replace(self._meta, samples=tuple(self._samples))
         detections = None
         if self._any_detections:
             detections = (

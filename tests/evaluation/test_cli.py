@@ -1,0 +1,107 @@
+"""`priormap eval` end to end on the real fixture: baseline side by side, coverage subsets, files, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.feather as pa_feather
+import pytest
+
+from priormap.cli.main import main
+from priormap.evaluation.coverage import trajectory_tiles
+from priormap.mapformat import TileKey
+from priormap_maptile.service import MapTileService
+from priormap_maptile.store import MapStore
+from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
+
+from .helpers import FIXTURE_SAMPLES, fixture_reader, ingest, write_oracle_predictions
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("eval")
+    prior = write_oracle_predictions(root / "P", FIXTURE_SAMPLES, prior="vision")
+    baseline = write_oracle_predictions(
+        root / "B", FIXTURE_SAMPLES, prior="none", box_shift_m=(1.0, 0.0, 0.0), map_shift_m=0.75
+    )
+    # The fixture log's tiles are covered by one other log everywhere, by a second only in part:
+    # it belongs to "overlap 1" and not to "overlap 2".
+    reader = fixture_reader()
+    xy = np.stack([reader.city_T_ego(*s).translation for s in FIXTURE_SAMPLES])
+    own = sorted(trajectory_tiles(reader.city_name(LOG_ID), xy))
+    # its layers reach beyond the tiles it drives through (points up to 60 m away)
+    tiles = [*own, TileKey(own[0].city, own[0].tx + 1, own[0].ty)]
+    service = MapTileService(MapStore(str(root / "map.zarr"), descriptor_dim=8), cache_bytes=1 << 20)
+    ingest(service, "self", LOG_ID, tiles)
+    ingest(service, "other-1", "other-log-1", tiles)
+    ingest(service, "other-2", "other-log-2", own)
+    service.close()
+    return prior, baseline, root / "map.zarr"
+
+
+def test_eval_with_baseline_and_coverage_subsets(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    prior, baseline, store = runs
+    out = tmp_path / "report"
+    argv = ["eval", "--predictions", str(prior), "--baseline", str(baseline), "--data", str(FIXTURE_ROOT)]
+    argv += ["--split", FIXTURE_SPLIT, "--store", str(store), "--out", str(out), "--bev", "1"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| Δ |" in printed and "overlap 1: predictions" in printed
+
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["num_samples"] == len(FIXTURE_SAMPLES)
+    assert report["subsets"] == {"all": [LOG_ID], "overlap 1": [LOG_ID], "overlap 2": []}
+    results = {(r["run"], r["subset"]): r for r in report["results"]}
+    ours, base = results[("predictions", "all")], results[("baseline", "all")]
+    assert ours["detection"]["CDS"] == 1.0 and ours["mapping"]["mAP"] == pytest.approx(1.0)
+    # the baseline's boxes are 1 m off: ATE 1 for isolated boxes, AP at 0.5/1 m lost
+    assert 0.8 < base["detection"]["mATE"] <= 1.0 + 1e-9 and base["detection"]["CDS"] < 0.75
+    # its map elements are 0.75 m off: AP at 0.5 m drops, 1.0/1.5 m stay perfect
+    for name in ("ped_crossing", "divider", "boundary"):
+        at_05, at_10, at_15 = base["mapping"]["AP_per_threshold"][name]
+        assert at_05 < 1.0 and at_10 == pytest.approx(1.0) and at_15 == pytest.approx(1.0)
+    assert results[("predictions", "overlap 1")]["detection"] == ours["detection"]  # the same samples
+    assert results[("predictions", "overlap 2")]["num_samples"] == 0
+    assert results[("predictions", "overlap 2")]["detection"] is None
+    assert (
+        report["runs"]["predictions"]["prior"] == "vision" and report["runs"]["baseline"]["prior"] == "none"
+    )
+
+    markdown = (out / "metrics.md").read_text()
+    assert "| Setting | CDS | mAP | mATE | mASE | mAOE | AP_ped | AP_div | AP_bound | mAP |" in markdown
+    assert "### Coverage subsets" in markdown
+    names = sorted(p.name for p in out.glob("*.png"))
+    assert "pr_predictions_all.png" in names and "pr_baseline_overlap_1.png" in names
+    assert sum(n.startswith("bev_") for n in names) == 2
+    assert all((out / n).stat().st_size > 10_000 for n in names)
+
+
+def test_bad_predictions_exit_2_with_one_line(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    prior, _, _ = runs
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for f in prior.iterdir():
+        if f.is_file():
+            (broken / f.name).write_bytes(f.read_bytes())
+    table = pa_feather.read_table(broken / "detections.feather").drop_columns(["score"])
+    pa_feather.write_feather(table, broken / "detections.feather")
+    argv = ["eval", "--predictions", str(broken), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "detections.feather:score" in err[0] and "missing column" in err[0]
+
+
+def test_unknown_sample_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    directory = write_oracle_predictions(tmp_path / "P", FIXTURE_SAMPLES[:1])
+    meta = json.loads((directory / "meta.json").read_text())
+    meta["samples"].append({"log_id": LOG_ID, "timestamp_ns": 12345})
+    (directory / "meta.json").write_text(json.dumps(meta))
+    argv = ["eval", "--predictions", str(directory), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
+    assert main([*argv, "--no-roi"]) == 2
+    assert "12345" in capsys.readouterr().err
