@@ -105,3 +105,16 @@ def test_unknown_sample_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
     argv = ["eval", "--predictions", str(directory), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
     assert main([*argv, "--no-roi"]) == 2
     assert "12345" in capsys.readouterr().err
+
+
+def test_index_mode_evaluates_every_2hz_sweep_of_the_split(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The fixture log has one LiDAR sweep, so the 2 Hz index is one sample, whatever the runs list.
+    prior, _, _ = runs
+    argv = ["eval", "--predictions", str(prior), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
+    assert main([*argv, "--samples", "index", "--no-roi", "--bev", "0", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "metrics.json").read_text())
+    assert report["num_samples"] == 1
+    assert report["results"][0]["detection"]["CDS"] == 1.0
+    assert not list(tmp_path.glob("bev_*.png"))
