@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from priormap.errors import InvalidArgument
 from priormap_client.perception import CameraInput, FrameRequest, Perception, PerceptionClient
 
@@ -231,22 +233,22 @@ def write_predictions(
             if result.error_code or key in seen:
                 continue
             seen.add(key)
-            velocity = result.velocity_mps if len(result.velocity_mps) else None
+            f64 = np.float64
             writer.add_detections(
                 frame.log_id,
                 frame.timestamp_ns,
-                result.center_m,
-                result.size_lwh_m,
-                result.yaw_rad,
+                result.center_m.astype(f64),
+                result.size_lwh_m.astype(f64),
+                result.yaw_rad.astype(f64),
                 list(result.category),
-                result.score,
-                velocity,
+                result.score.astype(f64),
+                result.velocity_mps.astype(f64),
             )
             writer.add_map(
                 frame.log_id,
                 frame.timestamp_ns,
-                result.polylines_m,
+                result.polylines_m.astype(f64),
                 list(result.polyline_label),
-                result.polyline_score,
+                result.polyline_score.astype(f64),
             )
     return writer.close()

@@ -88,9 +88,13 @@ def _replay(args: argparse.Namespace) -> int:
     )
     print(f"predictions in {out}")
     if args.eval:
-        from priormap.cli.evaluate import evaluate_directory
+        from priormap.cli import evaluate
 
-        evaluate_directory(out, Path(args.data), args.split)
+        parser = argparse.ArgumentParser(prog="priormap")
+        evaluate.register(parser.add_subparsers())
+        evaluate.run(
+            parser.parse_args(["eval", "--predictions", str(out), "--data", args.data, "--split", args.split])
+        )
     return 0 if report.errors == 0 else 1
 
 

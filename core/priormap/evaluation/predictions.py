@@ -349,7 +349,7 @@ def detections_frame(
         }
     )
     if velocity_mps is not None:
-        velocity = np.asarray(velocity_mps, dtype=np.float64).reshape(n, -1)
+        velocity = np.asarray(velocity_mps, dtype=np.float64).reshape(n, -1) if n else np.zeros((0, 2))
         frame["vx_mps"] = velocity[:, 0]
         frame["vy_mps"] = velocity[:, 1]
     return frame
