@@ -101,3 +101,33 @@ def test_concurrent_submissions_of_one_drive_make_one_job(tmp_path: Path) -> Non
     store.finish(record, "succeeded")
     fresh, created = store.submit("/data/log", {"a": 1})  # finished: a new job (a rebuild)
     assert created and fresh.job_id != record.job_id
+
+
+def test_unreachable_maptile_is_retried_then_failed(tmp_path: Path, log_dirs: list[Path]) -> None:
+    from priormap_mapbuilder.settings import load_settings
+    from priormap_mapbuilder.worker import MapBuilderService
+    from tests.support.procs import free_port
+
+    settings = load_settings(
+        jobs_dir=str(tmp_path / "jobs"),
+        data_roots=[str(log_dirs[0].parent.parent)],
+        pca_dir=str(tmp_path / "pca"),
+        maptile_target=f"127.0.0.1:{free_port()}",
+        default_reconstruction="oracle",
+        max_attempts=2,
+        zenoh_enabled=False,
+    )
+    service = MapBuilderService(settings)
+    service.writer.timeout_s = 2.0
+    events: list[str] = []
+    service.add_listener(lambda kind, record, extra: events.append(kind))
+    job = service.submit(
+        str(log_dirs[0]), {"cameras": ["ring_front_left"], "frames_per_chunk": 3, "max_frames": 3}
+    )
+    first = service.store.claim("w")
+    assert first is not None
+    assert service.run_job(first).state == "pending" and events[-1] == "retrying"
+    second = service.store.claim("w")
+    assert second is not None and second.attempts == 2
+    final = service.run_job(second)
+    assert final.state == "failed" and final.error_field == "UNAVAILABLE" and job.job_id == final.job_id

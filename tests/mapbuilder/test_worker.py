@@ -105,8 +105,19 @@ def start_worker(
     return Worker(proc, target, endpoint, log)
 
 
-@pytest.fixture
-def cluster(world_copy: Path, tmp_path: Path) -> Iterator[Cluster]:
+@pytest.fixture(scope="module")
+def world_copy(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One private world for this module's cluster (the tests damage it, in order)."""
+    dst = tmp_path_factory.mktemp("workerworld") / "w"
+    shutil.copytree(world, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def cluster(world_copy: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
+    # One map-tile process and two workers for the module (starting them costs ~13 s); the tests run in
+    # file order and the last one kills a worker.
+    tmp_path = tmp_path_factory.mktemp("cluster")
     with maptile_process(tmp_path / "map.zarr", tmp_path / "logs", zenoh=False) as mp:
         jobs = tmp_path / "jobs"
         w1 = start_worker("w1", jobs, [world_copy], mp.grpc_target, tmp_path, lease_s=3.0)
@@ -208,6 +219,8 @@ def test_jobs_by_grpc_and_zenoh_run_once_and_reingest_replaces(cluster: Cluster,
 def test_bad_jobs_fail_with_a_reason_and_write_nothing(
     cluster: Cluster, world_copy: Path, tmp_path: Path
 ) -> None:
+    with MapTileClient(cluster.maptile_target) as client:
+        before = {t.meta.traversal_id: t.version for t in client.list_traversals()}
     outside = tmp_path / "elsewhere" / "train" / "x"
     shutil.copytree(_logs(world_copy)[0], outside)
     with pytest.raises(grpc.RpcError) as err:
@@ -236,7 +249,7 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(
     done = cluster.wait(job.job_id)
     assert done.state == mapbuilder_pb2.JOB_STATE_FAILED and image.name in done.error_field, done
     with MapTileClient(cluster.maptile_target) as client:
-        assert client.list_traversals() == []
+        assert {t.meta.traversal_id: t.version for t in client.list_traversals()} == before
 
     cluster.session.put(keys.JOB_SUBMIT, json.dumps({"log_dir": str(outside), "request_id": "bad"}))
     deadline = time.monotonic() + 10
@@ -254,6 +267,8 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(
 def test_a_killed_worker_s_job_is_retried_by_the_other(cluster: Cluster, world_copy: Path) -> None:
     slow = mapbuilder_pb2.IngestOptions(reconstruction="planesweep", cameras=list(CAMS), frames_per_chunk=3)
     log0 = _logs(world_copy)[0]
+    with MapTileClient(cluster.maptile_target) as client:
+        before = {t.meta.traversal_id: t.version for t in client.list_traversals()}
     job = cluster.stubs[0].SubmitTraversal(
         mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=slow)
     )
@@ -274,6 +289,6 @@ def test_a_killed_worker_s_job_is_retried_by_the_other(cluster: Cluster, world_c
     assert done.state == mapbuilder_pb2.JOB_STATE_SUCCEEDED, done.error_message
     assert done.attempts == 2 and done.worker_id != current.worker_id
     with MapTileClient(cluster.maptile_target) as client:
-        traversals = client.list_traversals()
-        assert [t.meta.traversal_id for t in traversals] == [log0.name]
-        assert traversals[0].meta.reconstruction_backend == "planesweep"
+        after = {t.meta.traversal_id: t for t in client.list_traversals()}
+        assert set(after) == set(before) and after[log0.name].version != before[log0.name]
+        assert after[log0.name].meta.reconstruction_backend == "planesweep"

@@ -241,9 +241,10 @@ class JobStore:
         self._drop_marker(final)
         return final
 
-    def release(self, record: JobRecord) -> None:
-        """Give a running job back to the queue (worker shutting down); the attempt does not count."""
-        queued = replace(record, state="pending", attempts=max(0, record.attempts - 1), worker_id="")
+    def release(self, record: JobRecord, count_attempt: bool = False) -> None:
+        """Give a running job back to the queue: on shutdown (the attempt does not count) or for a retry."""
+        attempts = record.attempts if count_attempt else max(0, record.attempts - 1)
+        queued = replace(record, state="pending", attempts=attempts, worker_id="")
         self._write(self._path("running", record.job_id), queued.to_json())
         os.rename(self._path("running", record.job_id), self._path("pending", record.job_id))
         self._path("running", record.job_id, ".lease").unlink(missing_ok=True)

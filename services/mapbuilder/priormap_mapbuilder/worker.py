@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, PriormapError
+from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
 from priormap_mapbuilder.drive import resolve_log_dir
 from priormap_mapbuilder.jobs import JobRecord, JobStore
@@ -166,6 +167,15 @@ class MapBuilderService:
                 self.store.release(record)
                 self._emit("released", record)
                 return replace(record, state="pending")
+        except ServiceUnavailable as exc:  # the map-tile service is down: retry later, up to max_attempts
+            if record.attempts < self.settings.max_attempts:
+                log.warning("job %s: map-tile unavailable (%s); requeued", record.job_id, exc)
+                self.store.release(record, count_attempt=True)
+                self._emit("retrying", record, error={"field": exc.field, "message": exc.message})
+                return replace(record, state="pending")
+            final = self.store.finish(
+                record, "failed", error_field=exc.field, error_message=exc.message, worker_id=self.worker_id
+            )
         except PriormapError as exc:
             if exc.field == "job" and self.store.cancel_requested(record.job_id):
                 final = self.store.finish(record, "cancelled", worker_id=self.worker_id)
