@@ -131,3 +131,38 @@ def test_unreachable_maptile_is_retried_then_failed(tmp_path: Path, log_dirs: li
     assert second is not None and second.attempts == 2
     final = service.run_job(second)
     assert final.state == "failed" and final.error_field == "UNAVAILABLE" and job.job_id == final.job_id
+
+
+def _service(tmp_path: Path, log_dirs: list[Path]):  # type: ignore[no-untyped-def]
+    from priormap_mapbuilder.settings import load_settings
+    from priormap_mapbuilder.worker import MapBuilderService
+    from tests.support.procs import free_port
+
+    settings = load_settings(
+        jobs_dir=str(tmp_path / "jobs"),
+        data_roots=[str(log_dirs[0].parent.parent)],
+        pca_dir=str(tmp_path / "pca"),
+        maptile_target=f"127.0.0.1:{free_port()}",
+        default_reconstruction="oracle",
+        zenoh_enabled=False,
+    )
+    return MapBuilderService(settings)
+
+
+def test_shutdown_releases_the_running_job_and_cancel_stops_it(tmp_path: Path, log_dirs: list[Path]) -> None:
+    service = _service(tmp_path, log_dirs)
+    events: list[str] = []
+    service.add_listener(lambda kind, record, extra: events.append(kind))
+    options = {"cameras": ["ring_front_left"], "frames_per_chunk": 1, "max_frames": 3}
+    job = service.submit(str(log_dirs[0]), options)
+    claimed = service.store.claim("w")
+    assert claimed is not None
+    service.stop()  # the next chunk boundary hands the job back
+    assert service.run_job(claimed).state == "pending"
+    record = service.get(job.job_id)
+    assert record.state == "pending" and record.attempts == 0 and events[-1] == "released"
+    claimed = service.store.claim("w")
+    assert claimed is not None
+    service.cancel(job.job_id)  # running: stops before the commit (the map-tile address is not even up)
+    assert service.run_job(claimed).state == "cancelled"
+    assert service.get(job.job_id).state == "cancelled" and events[-1] == "cancelled"

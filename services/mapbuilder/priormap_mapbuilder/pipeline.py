@@ -17,7 +17,7 @@ Notation:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -205,15 +205,15 @@ class TraversalBuilder:
                 counts.chunks_without_scale += 1
                 alpha = 1.0
             counts.alpha_min, counts.alpha_max = min(counts.alpha_min, alpha), max(counts.alpha_max, alpha)
-            xyz, base, desc = self._chunk_points(chunk, recon, alpha, counts)
-            if self.needs_pca and self.basis is None:
-                pending.xyz.append(xyz)
-                pending.base.append(base)
-                pending.raw.append(desc)
-                if sum(len(r) for r in pending.raw) >= cfg.pca_fit_points:
-                    self._fit_and_flush(pending, acc)
-            else:
-                acc.add(xyz, np.concatenate([base, self._descriptors(desc)], axis=1))
+            for xyz, base, desc in self._view_points(chunk, recon, alpha, counts):
+                if self.needs_pca and self.basis is None:
+                    pending.xyz.append(xyz)
+                    pending.base.append(base)
+                    pending.raw.append(desc)
+                    if sum(len(r) for r in pending.raw) >= cfg.pca_fit_points:
+                        self._fit_and_flush(pending, acc)
+                else:
+                    acc.add(xyz, np.concatenate([base, self._descriptors(desc)], axis=1))
             counts.chunks += 1
             if progress is not None:
                 progress(counts.chunks, drive.num_chunks, counts)
@@ -236,12 +236,14 @@ class TraversalBuilder:
         )
         return BuiltTraversal(meta, layers, counts)
 
-    def _chunk_points(
+    def _view_points(
         self, chunk: Chunk, recon: Reconstruction, alpha: float, counts: StageCounts
-    ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF32]:
-        """Filtered city-frame points of a chunk: (N, 3) xyz, (N, 4) conf+rgb, (N, C) raw features."""
+    ) -> Iterator[tuple[NDArrayF64, NDArrayF64, NDArrayF32]]:
+        """Per view, its filtered city-frame points: (N, 3) xyz, (N, 4) conf+rgb, (N, C) raw features.
+
+        One view at a time, so memory follows a view, not a chunk, at full AV2 resolution.
+        """
         cfg = self.config
-        xyz_all, base_all, feat_all = [], [], []
         for view, local, conf in zip(chunk.views, recon.local_points_m, recon.confidence, strict=True):
             if local.shape[:2] != view.size_hw:
                 raise InvalidArgument(
@@ -263,14 +265,12 @@ class TraversalBuilder:
                 keep &= ~box_mask(view.dynamic_corners_cam_m, view.intrinsics)
             counts.kept_dynamic += int(keep.sum())
             rows, cols = np.nonzero(keep)
-            xyz_all.append(view.city_T_cam.transform_points(points[rows, cols]))
+            xyz = view.city_T_cam.transform_points(points[rows, cols])
             rgb = view.image[rows, cols].astype(np.float64)
-            base_all.append(np.concatenate([conf[rows, cols, None].astype(np.float64), rgb], axis=1))
+            base = np.concatenate([conf[rows, cols, None].astype(np.float64), rgb], axis=1)
             fmap = self.features.extract(view)
-            feat_all.append(
-                fmap.sample(rows, cols) if fmap is not None else np.zeros((rows.size, 0), np.float32)
-            )
-        return np.concatenate(xyz_all), np.concatenate(base_all), np.concatenate(feat_all)
+            feats = fmap.sample(rows, cols) if fmap is not None else np.zeros((rows.size, 0), np.float32)
+            yield xyz, base, feats
 
     @staticmethod
     def _lidar_error(
