@@ -63,7 +63,7 @@ def register(subparsers: Any) -> None:
 
 def run_ingest(args: argparse.Namespace) -> int:
     """Build and write one drive with a progress bar."""
-    from tqdm import tqdm  # type: ignore[import-untyped,unused-ignore]  # types-tqdm may be absent
+    from tqdm import tqdm
 
     from priormap.data import RING_CAMERAS
     from priormap_mapbuilder.builder import (
