@@ -1,8 +1,10 @@
 """`priormap demo`: the main job on the embedded default (local processes, local store, Zenoh on loopback).
 
-Today it runs the map-tile service end to end: start the service as a process, write procedurally
-generated traversal layers over gRPC, watch the Zenoh `tile updated` events, retrieve patches with the
-exclusion rules over gRPC, REST and Zenoh, print a summary and stop everything.
+`priormap demo` runs the whole loop (see `priormap.demo`): a synthetic world, the three services, the
+prior built by the map-builder worker from images alone, a tiny model, the held-out drive replayed with
+and without the prior, metrics, plots and an HTML report. `priormap demo --maptile-only` shows the
+map-tile service alone in seconds: procedural layers written over gRPC, Zenoh `tile updated` events,
+patches with the exclusion rules over gRPC, REST and Zenoh.
 """
 
 from __future__ import annotations
@@ -24,9 +26,25 @@ from typing import Any
 def register(subparsers: Any) -> None:
     """Add the `demo` command."""
     demo = subparsers.add_parser("demo", help="run the end-to-end demo on the embedded default")
-    demo.add_argument("--workdir", default="./data/demo", help="where the demo's store and logs go")
-    demo.add_argument("--keep", action="store_true", help="keep an existing store instead of starting fresh")
-    demo.set_defaults(run=_run)
+    demo.add_argument("--workdir", default="./data/demo", help="where the demo's files go")
+    demo.add_argument("--fresh", action="store_true", help="regenerate the world and retrain (ignore caches)")
+    demo.add_argument("--steps", type=int, help="training steps of the tiny model")
+    demo.add_argument("--maptile-only", action="store_true", help="only the map-tile service showcase")
+    demo.add_argument("--keep", action="store_true", help="--maptile-only: keep an existing store")
+    demo.set_defaults(run=_dispatch)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.maptile_only:
+        return _run(args)
+    import dataclasses
+
+    from priormap.demo import DemoConfig, run_demo
+
+    config = DemoConfig(workdir=Path(args.workdir), fresh=args.fresh)
+    if args.steps is not None:
+        config = dataclasses.replace(config, train_steps=args.steps)
+    return run_demo(config)
 
 
 def _free_port() -> int:
@@ -97,7 +115,7 @@ def _run(args: argparse.Namespace) -> int:
     from priormap_maptile.synthetic import synthetic_traversal
     from priormap_maptile.zenoh_adapter import zenoh_config
 
-    workdir = Path(args.workdir)
+    workdir = Path(args.workdir) / "maptile-only"
     store = workdir / "map.zarr"
     if store.exists() and not args.keep:
         shutil.rmtree(store)
