@@ -50,6 +50,7 @@ def world(tmp_path_factory):
         capture_output=True,
         text=True,
         timeout=300,
+        check=False,
     )
     assert done.returncode == 0, done.stderr
     train = root / "w" / "train"
@@ -217,7 +218,8 @@ def test_ingest_patch_inference_new_drive_and_restart_under_load(stack):
             time.sleep(0.2)
         recent = [r for t, r in results if t > committed]
         assert any(set(r.prior_traversals) == {original.name, revisit.name} for r in recent), (
-            f"frames after the commit never used the new drive: {len(results)} results, {len(recent)} after it, "
+            f"frames after the commit never used the new drive: {len(results)} results, "
+            f"{len(recent)} after it, "
             f"errors {errors[:1]}, last {[(r.prior_status, r.prior_traversals) for _, r in results[-2:]]}"
         )
 
