@@ -15,7 +15,8 @@ BLOCKER = textwrap.dedent(
     """
     import sys
 
-    HEAVY = {"torch", "zarr", "av2", "pandas", "pyarrow", "fastapi", "uvicorn", "spconv", "transformers", "s3fs"}
+    HEAVY = {"torch", "zarr", "av2", "pandas", "pyarrow", "fastapi", "uvicorn", "spconv", "transformers",
+             "s3fs"}
 
     class Blocker:
         def find_spec(self, name, path=None, target=None):

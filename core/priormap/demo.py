@@ -58,7 +58,7 @@ class DemoConfig:
     builder_frame_stride: int = 2
     builder_max_frames: int = 24
     planesweep_planes: int = 48
-    train_steps: int = 600
+    train_steps: int = 300
     replay_interval: int = 2
     vehicles: int = 2
     fresh: bool = False
