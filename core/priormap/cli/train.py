@@ -15,6 +15,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument("--prior", default="", help="local map store directory (omit: train without a prior)")
+    p.add_argument(
+        "--prior-largest-k",
+        type=int,
+        default=0,
+        help="query only the k largest layers per tile (0: all layers)",
+    )
     p.add_argument("--out", default="runs/train", help="directory for checkpoints and metrics.csv")
     p.add_argument(
         "--steps", type=int, default=1000, help="optimizer steps in total (cosine schedule length)"
@@ -63,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.steps <= 0 or args.batch_size <= 0:
         raise InvalidArgument("steps", "--steps and --batch-size must be positive")
+    if args.prior_largest_k < 0:
+        raise InvalidArgument("prior-largest-k", "--prior-largest-k must be >= 0")
     config = preset(args.config)
     if args.backbone_checkpoint:
         config = dataclasses.replace(
@@ -85,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         from priormap_perception.prior import open_store_provider
 
         dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
-        provider = open_store_provider(args.prior, dim)
+        provider = open_store_provider(args.prior, dim, largest_k=args.prior_largest_k)
     reader = AV2Reader(Path(args.data), args.split)
     keys = build_index(reader, interval=args.interval)
     h, w = config.image_hw

@@ -55,7 +55,12 @@ class ServicePriorProvider:
     """
 
     def __init__(
-        self, service: Any, descriptor_dim: int, range_m: float = PRIOR_RANGE_M, city: str | None = None
+        self,
+        service: Any,
+        descriptor_dim: int,
+        range_m: float = PRIOR_RANGE_M,
+        city: str | None = None,
+        largest_k: int = 0,
     ) -> None:
         """Wrap a service.
 
@@ -64,14 +69,18 @@ class ServicePriorProvider:
             descriptor_dim: descriptor columns to keep (0: geometry only).
             range_m: retrieval half width.
             city: override the samples' city code (e.g. a synthetic world's), or None.
+            largest_k: keep only the k largest layers per tile (0: all layers, the default).
         """
+        if largest_k < 0:
+            raise InvalidArgument("largest_k", f"must be >= 0, got {largest_k}")
         self.service = service
         self.descriptor_dim = descriptor_dim
         self.range_m = range_m
         self.city = city
+        self.largest_k = largest_k
 
-    def __call__(self, sample: Sample) -> NDArrayF32:
-        """(N, 7 + D) prior points of `sample` in its unaugmented ego frame."""
+    def patch(self, sample: Sample) -> Patch:
+        """The retrieved patch of `sample` (its own log and adjacent traversals excluded)."""
         columns = ("xyz_ego", "confidence", "rgb") + (("descriptor",) if self.descriptor_dim else ())
         query = self.service.make_query(
             city=self.city or sample.city_name,
@@ -80,15 +89,24 @@ class ServicePriorProvider:
             query_time_ns=sample.timestamp_ns,
             current_log_id=sample.log_id,
             columns=columns,
+            layer_policy="largest_k" if self.largest_k else "all",
+            k=self.largest_k,
         )
-        return pack_patch(self.service.get_patch(query), self.descriptor_dim)
+        patch: Patch = self.service.get_patch(query)
+        return patch
+
+    def __call__(self, sample: Sample) -> NDArrayF32:
+        """(N, 7 + D) prior points of `sample` in its unaugmented ego frame."""
+        return pack_patch(self.patch(sample), self.descriptor_dim)
 
 
 def open_store_provider(
-    store: str | Path, descriptor_dim: int, range_m: float = PRIOR_RANGE_M
+    store: str | Path, descriptor_dim: int, range_m: float = PRIOR_RANGE_M, largest_k: int = 0
 ) -> ServicePriorProvider:
-    """A provider over a local map store directory (read-only)."""
+    """A provider over a local map store directory (read-only); `largest_k` as in `ServicePriorProvider`."""
     from priormap_maptile.service import MapTileService
     from priormap_maptile.store import MapStore
 
-    return ServicePriorProvider(MapTileService(MapStore(str(store), create=False)), descriptor_dim, range_m)
+    return ServicePriorProvider(
+        MapTileService(MapStore(str(store), create=False)), descriptor_dim, range_m, largest_k=largest_k
+    )

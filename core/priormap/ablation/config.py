@@ -1,0 +1,236 @@
+"""What an ablation runs: the world, the prior stores, the rows, the training budget (typed, with presets).
+
+A row is one trained model: a preset variant (camera only, geometry-only prior, prior with descriptors)
+and, for prior rows, one prior store and a layer policy. A store is one map built from the train logs with
+one (reconstruction, features) pair; several rows may share a store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from priormap.errors import InvalidArgument
+
+Variant = Literal["no-prior", "geometry", "full"]
+Reconstruction = Literal["planesweep", "oracle"]
+Features = Literal["none", "oracle-semantic", "dinov3"]
+
+
+@dataclass(frozen=True)
+class StoreSpec:
+    """One prior store.
+
+    Attributes:
+        name: directory name under `OUT/stores/`.
+        reconstruction: `planesweep` (vision only) or `oracle` (the world's true depth; an upper bound).
+        features: per-point descriptors the builder attaches.
+    """
+
+    name: str
+    reconstruction: Reconstruction
+    features: Features
+
+
+@dataclass(frozen=True)
+class RowSpec:
+    """One row of the tables (one trained model).
+
+    Attributes:
+        name: identifier (directory name under `OUT/rows/`, `--rows` value).
+        label: the table's setting column.
+        variant: model variant of the `tiny` preset.
+        store: the prior store it reads (None: no prior).
+        largest_k: query only the k largest layers per tile (0: all layers).
+    """
+
+    name: str
+    label: str
+    variant: Variant
+    store: str | None = None
+    largest_k: int = 0
+
+    def __post_init__(self) -> None:
+        if (self.variant == "no-prior") != (self.store is None):
+            raise InvalidArgument(
+                "rows", f"{self.name}: a prior row needs a store and only a prior row has one"
+            )
+
+
+STORES: dict[str, StoreSpec] = {
+    "geometry": StoreSpec("geometry", "planesweep", "none"),
+    "semantic": StoreSpec("semantic", "planesweep", "oracle-semantic"),
+    "dinov3": StoreSpec("dinov3", "planesweep", "dinov3"),
+    "oracle": StoreSpec("oracle", "oracle", "oracle-semantic"),
+}
+"""Every store a row may read."""
+
+ROWS: dict[str, RowSpec] = {
+    r.name: r
+    for r in (
+        RowSpec("no-prior", "no prior (camera only)", "no-prior"),
+        RowSpec("geometry", "prior, geometry only (features none)", "geometry", "geometry"),
+        RowSpec("semantic", "prior + oracle-semantic descriptors", "full", "semantic"),
+        RowSpec("dinov3", "prior + DINOv3 descriptors", "full", "dinov3"),
+        RowSpec("semantic-top2", "prior + oracle-semantic, 2 largest layers per tile", "full", "semantic", 2),
+        RowSpec("oracle", "oracle reconstruction + oracle-semantic (upper bound)", "full", "oracle"),
+    )
+}
+"""Every known row, in table order."""
+
+DEFAULT_ROWS: tuple[str, ...] = ("no-prior", "geometry", "semantic", "semantic-top2", "oracle")
+"""The rows run when `--rows` is not given (`dinov3` joins them when weights are given)."""
+
+
+@dataclass(frozen=True)
+class AblationConfig:
+    """Everything that defines an ablation run; the same config and seed give the same numbers.
+
+    Attributes:
+        preset: the preset's name (recorded in the results).
+        world_seed: seed of the synthetic world.
+        num_logs: traversals in the world.
+        val_logs: the last logs, held out for evaluation (their drives are in no store).
+        num_frames: frames per traversal (10 Hz).
+        width_px: width of the landscape cameras.
+        model: perception preset every row trains (a variant suffix is added per row).
+        steps: optimiser steps of every row (the same budget for all).
+        warmup_steps: linear warm-up steps.
+        batch_size: samples per step.
+        lr: peak learning rate.
+        seed: training seed (the same for every row).
+        interval: keep every n-th sweep for training and evaluation (5: 2 Hz).
+        rows: the rows to run, in table order.
+        vision_backend: reconstruction of the vision stores (`planesweep`; `oracle` makes them upper bounds,
+            which only the miniature does, to test the plumbing in seconds).
+        planes: plane-sweep depth planes.
+        sweep_offsets: plane-sweep source views at these timestamp offsets (same camera).
+        sweep_cross_camera: also match overlapping cameras at the same timestamp (slower).
+        ingest_frame_stride: the map builder uses every n-th frame of a drive.
+        dinov3_weights: local DINOv3 ViT-S/16 directory (HF layout) for the `dinov3` row, or None.
+        overlap_ks: the k of the coverage subsets.
+        num_workers: data-loader processes of training.
+    """
+
+    preset: str
+    world_seed: int = 0
+    num_logs: int = 3
+    val_logs: int = 1
+    num_frames: int = 6
+    width_px: int = 64
+    model: str = "tiny"
+    steps: int = 2
+    warmup_steps: int = 1
+    batch_size: int = 1
+    lr: float = 2e-4
+    seed: int = 0
+    interval: int = 5
+    rows: tuple[str, ...] = DEFAULT_ROWS
+    vision_backend: Reconstruction = "oracle"
+    planes: int = 32
+    sweep_offsets: tuple[int, ...] = (-1, 1)
+    sweep_cross_camera: bool = False
+    ingest_frame_stride: int = 1
+    dinov3_weights: Path | None = None
+    overlap_ks: tuple[int, ...] = (1, 2)
+    num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [r for r in self.rows if r not in ROWS]
+        if unknown:
+            raise InvalidArgument("rows", f"unknown rows {unknown}; known: {', '.join(ROWS)}")
+        if not self.rows or len(set(self.rows)) != len(self.rows):
+            raise InvalidArgument("rows", f"need distinct rows, got {list(self.rows)}")
+        if "dinov3" in self.rows and self.dinov3_weights is None:
+            raise InvalidArgument("rows", "the dinov3 row needs --dinov3-weights (a local directory)")
+        if not 1 <= self.val_logs < self.num_logs:
+            raise InvalidArgument("val_logs", f"need 1 <= val_logs < logs={self.num_logs}")
+        if self.num_logs - self.val_logs < 2:
+            raise InvalidArgument("logs", "need at least 2 train logs (a train log's prior is the others)")
+        if self.steps <= 0 or self.batch_size <= 0 or self.warmup_steps < 0:
+            raise InvalidArgument("steps", "steps and batch size must be positive, warm-up >= 0")
+
+    @property
+    def row_specs(self) -> tuple[RowSpec, ...]:
+        """The rows' specs, in table order."""
+        return tuple(ROWS[r] for r in self.rows)
+
+    @property
+    def store_specs(self) -> tuple[StoreSpec, ...]:
+        """The stores the rows read, each once."""
+        names = dict.fromkeys(r.store for r in self.row_specs if r.store is not None)
+        specs = (STORES[n] for n in names if n is not None)
+        return tuple(
+            dataclasses.replace(s, reconstruction=self.vision_backend)
+            if s.reconstruction == "planesweep"
+            else s
+            for s in specs
+        )
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON-able dict (written into the results)."""
+        out = dataclasses.asdict(self)
+        out["dinov3_weights"] = None if self.dinov3_weights is None else "(given)"
+        out["rows"] = list(self.rows)
+        out["overlap_ks"] = list(self.overlap_ks)
+        out["sweep_offsets"] = list(self.sweep_offsets)
+        return out
+
+
+def miniature() -> AblationConfig:
+    """Seconds per stage: 3 logs x 6 frames at 64 px, oracle stores, 2 steps (for `make test`; noise only)."""
+    return AblationConfig(preset="miniature")
+
+
+def standard() -> AblationConfig:
+    """The documented budget on a 2-core CPU (see docs/results.md for the measured time)."""
+    return AblationConfig(
+        preset="standard",
+        world_seed=0,
+        num_logs=8,
+        val_logs=2,
+        num_frames=40,
+        width_px=96,
+        steps=300,
+        warmup_steps=30,
+        batch_size=2,
+        lr=5e-4,
+        interval=2,
+        vision_backend="planesweep",
+        planes=32,
+        ingest_frame_stride=2,
+        num_workers=0,
+    )
+
+
+PRESETS = {"miniature": miniature, "standard": standard}
+
+
+def preset(
+    name: str,
+    *,
+    steps: int | None = None,
+    rows: tuple[str, ...] | None = None,
+    dinov3_weights: Path | None = None,
+) -> AblationConfig:
+    """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
+
+    Raises:
+        InvalidArgument: unknown preset, row or inconsistent overrides.
+    """
+    if name not in PRESETS:
+        raise InvalidArgument("preset", f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    config = PRESETS[name]()
+    changes: dict[str, object] = {}
+    if steps is not None:
+        changes["steps"] = steps
+        changes["warmup_steps"] = min(config.warmup_steps, max(0, steps // 4))
+    if dinov3_weights is not None:
+        changes["dinov3_weights"] = dinov3_weights
+    if rows is not None:
+        changes["rows"] = tuple(rows)
+    elif dinov3_weights is not None:
+        changes["rows"] = tuple(r for r in ROWS if r in DEFAULT_ROWS or r == "dinov3")
+    return dataclasses.replace(config, **changes)  # type: ignore[arg-type]  # fields are validated in __post_init__

@@ -1,0 +1,202 @@
+"""The ablation's outputs: every row evaluated on the same samples, `results.json`, `results.md` and plots.
+
+Tables follow the paper's layout (rows = settings; detection CDS / mAP / mATE / mASE / mAOE; mapping
+AP_ped / AP_div / AP_bound / mAP). Numbers are printed as the evaluator computed them (3 decimals).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from priormap.ablation.config import AblationConfig, RowSpec
+from priormap.ablation.stores import store_dir
+from priormap.data.av2_reader import AV2Reader
+from priormap.data.samples import MAP_CLASSES
+from priormap.evaluation.coverage import catalog_from_store
+from priormap.evaluation.predictions import Predictions, read_predictions
+from priormap.evaluation.report import markdown_table, result_to_json, row_values, write_report
+from priormap.evaluation.runner import ALL, EvalSettings, EvaluationReport, evaluate_runs
+
+Say = Callable[[str], None]
+CATALOG_STORES = ("semantic", "geometry", "dinov3", "oracle")
+"""Whose catalog defines the coverage subsets (the first store the run has)."""
+
+
+def catalog_store(config: AblationConfig) -> str | None:
+    """The store whose catalog gives the overlap-k subsets, or None when no row reads a store."""
+    names = [s.name for s in config.store_specs]
+    return next((n for n in CATALOG_STORES if n in names), None)
+
+
+def evaluate_rows(
+    config: AblationConfig, world: Path, out: Path, predictions: Mapping[str, Path], say: Say
+) -> tuple[EvaluationReport, list[tuple[str, Predictions]]]:
+    """Evaluate every row on the samples all rows share, overall and on the overlap-k subsets."""
+    runs = [(name, read_predictions(path)) for name, path in predictions.items()]
+    reader = AV2Reader(world, "val")
+    store = catalog_store(config)
+    catalog = None if store is None else catalog_from_store(store_dir(out, store))
+    report, truth = evaluate_runs(runs, reader, EvalSettings(overlap_ks=config.overlap_ks), catalog)
+    write_report(report, out / "eval", truth, runs, bev_samples=1)
+    say(f"evaluate: {len(runs)} rows on {len(report.samples)} samples; subsets {', '.join(report.subsets)}")
+    return report, runs
+
+
+def _provenance(path: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((path / "provenance.json").read_text())
+    return data
+
+
+def results_markdown(
+    config: AblationConfig, report: EvaluationReport, rows: tuple[RowSpec, ...], wall_s: float
+) -> str:
+    """`results.md`: the main table, Δ against the camera-only row, the coverage subsets, notes."""
+    main = [(r.label, report.result(r.name, ALL)) for r in rows]
+    out = [
+        f"# Ablation ({config.preset})",
+        "",
+        f"{len(report.samples)} held-out samples of {len(report.subsets[ALL])} val logs; every row trains "
+        f"`{config.model}` for {config.steps} steps (batch {config.batch_size}, seed {config.seed}). "
+        "Detection: AV2 evaluator, 50 m. Mapping: x ±30 m, y ±15 m, Chamfer 0.5/1.0/1.5 m.",
+        "",
+        markdown_table(main),
+    ]
+    base = next((r for r in rows if r.store is None), None)
+    if base is not None and len(rows) > 1:
+        ref = row_values(report.result(base.name, ALL))
+        headers = ["Setting", "ΔCDS", "ΔmAP (det)", "ΔmAP (map)"]
+        lines = ["| " + " | ".join(headers) + " |", "|:---|---:|---:|---:|"]
+        for r in rows:
+            if r is base:
+                continue
+            values = row_values(report.result(r.name, ALL))
+            cells = [values[0] - ref[0], values[1] - ref[1], values[8] - ref[8]]
+            lines.append(
+                "| " + " | ".join([r.label, *("n/a" if math.isnan(c) else f"{c:+.3f}" for c in cells)]) + " |"
+            )
+        out += ["", f"Differences to the {base.label} row:", "", *lines]
+    if len(report.subsets) > 1:
+        subset_rows = [
+            (f"{subset}: {r.label}", report.result(r.name, subset)) for subset in report.subsets for r in rows
+        ]
+        out += ["", "## Coverage subsets", "", markdown_table(subset_rows, counts=True)]
+    if report.notes:
+        out += ["", "Notes:", *(f"- {n}" for n in report.notes)]
+    out += ["", f"Wall time of this invocation: {wall_s:.0f} s."]
+    return "\n".join(out) + "\n"
+
+
+def plot_bars(report: EvaluationReport, rows: tuple[RowSpec, ...], path: Path) -> Path:
+    """Grouped bars per row: detection CDS, detection mAP, map mAP (all held-out samples)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    metrics = (("CDS", 0), ("det mAP", 1), ("map mAP", 8))
+    values = np.array([[row_values(report.result(r.name, ALL))[i] for _, i in metrics] for r in rows])
+    x = np.arange(len(rows))
+    width = 0.8 / len(metrics)
+    fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 3, 4))
+    for j, (name, _) in enumerate(metrics):
+        bars = ax.bar(x + (j - 1) * width, np.nan_to_num(values[:, j]), width, label=name)
+        ax.bar_label(bars, labels=[f"{v:.3f}" for v in values[:, j]], fontsize=7, padding=1)
+    ax.set_xticks(x, [r.name for r in rows])
+    ax.set_ylabel("score")
+    ax.set_title(f"Ablation on {len(report.samples)} held-out samples")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_map_pr(
+    report: EvaluationReport, rows: tuple[RowSpec, ...], path: Path, threshold_m: float = 1.0
+) -> Path:
+    """Map PR curves at one Chamfer threshold: one panel per class, one line per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(MAP_CLASSES), figsize=(5 * len(MAP_CLASSES), 4), squeeze=False)
+    for ax, name in zip(axes[0], MAP_CLASSES, strict=True):
+        for r in rows:
+            mapping = report.result(r.name, ALL).mapping
+            curve = None if mapping is None else mapping.pr_curves.get((name, threshold_m))
+            if curve is not None and len(curve.recall):
+                assert mapping is not None
+                ax.plot(
+                    curve.recall, curve.precision, label=f"{r.name} (AP {mapping.ap.get(name, math.nan):.3f})"
+                )
+        ax.set_title(f"{name} @ {threshold_m:g} m")
+        ax.set_xlim(0, 1.02)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def write_results(
+    config: AblationConfig,
+    out: Path,
+    evaluated: tuple[EvaluationReport, list[tuple[str, Predictions]]],
+    predictions: Mapping[str, Path],
+    timings: Mapping[str, float],
+    wall_s: float,
+    say: Say,
+) -> dict[str, Any]:
+    """Write `results.json`, `results.md`, `bars.png`, `pr_map.png`; returns the results object."""
+    report, _ = evaluated
+    rows = config.row_specs
+    row_objects = []
+    for r in rows:
+        provenance = _provenance(predictions[r.name])
+        counts = [s.get("prior_points", 0) for s in provenance["samples"]]
+        row_objects.append(
+            {
+                "name": r.name,
+                "label": r.label,
+                "variant": r.variant,
+                "store": r.store,
+                "largest_k": r.largest_k,
+                "prior": report.runs[r.name].prior,
+                "map_bev_channels": provenance["map_bev_channels"],
+                "mean_prior_points": statistics.fmean(counts) if counts else 0.0,
+                "prior_sources": {
+                    f"{s['log_id']}@{s['timestamp_ns']}": s.get("traversals", [])
+                    for s in provenance["samples"]
+                },
+                "results": [result_to_json(report.result(r.name, subset)) for subset in report.subsets],
+            }
+        )
+    results: dict[str, Any] = {
+        "format": "priormap-ablation/1",
+        "config": config.to_json(),
+        "catalog_store": catalog_store(config),
+        "samples": [{"log_id": log, "timestamp_ns": ts} for log, ts in report.samples],
+        "subsets": {name: list(logs) for name, logs in report.subsets.items()},
+        "rows": row_objects,
+        "timings_s": dict(timings),
+        "wall_s": wall_s,
+        "notes": list(report.notes),
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=1, allow_nan=False))
+    (out / "results.md").write_text(results_markdown(config, report, rows, wall_s))
+    plot_bars(report, rows, out / "bars.png")
+    plot_map_pr(report, rows, out / "pr_map.png")
+    say(f"report: {out / 'results.json'}, {out / 'results.md'}, bars.png, pr_map.png, eval/")
+    return results

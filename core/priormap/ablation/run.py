@@ -1,0 +1,206 @@
+"""The ablation, stage by stage: world → prior stores → train each row → predict held-out logs → evaluate.
+
+Each stage skips what its outputs show is done (a world with `world.json`, a log already in a store, a row
+whose checkpoint reached the step budget, a predictions directory with `meta.json`), so an interrupted
+run resumes where it stopped. Every row trains the same preset from the same seed for the same number of
+steps; all rows are evaluated on the same samples of the held-out logs.
+
+Layout of OUT:
+    stores/<store>/      zarr map stores (train logs only)
+    pca/                 PCA bases of the feature backends
+    rows/<row>/train/    checkpoint and metrics.csv
+    rows/<row>/predictions/   predictions (+ provenance.json)
+    eval/                the evaluator's report, PR curves per row
+    results.json, results.md, *.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from priormap.ablation.config import AblationConfig, RowSpec
+from priormap.ablation.stores import build_stores, store_dir
+from priormap.errors import FailedPrecondition
+
+Say = Callable[[str], None]
+
+
+def say_stdout(message: str) -> None:
+    """Progress line on stdout."""
+    print(f"[ablation] {message}", flush=True)
+
+
+def ensure_world(config: AblationConfig, world: Path, say: Say) -> None:
+    """Generate the world unless `world/world.json` exists; an existing world must match the config."""
+    meta_path = world / "world.json"
+    if meta_path.is_file():
+        recorded = json.loads(meta_path.read_text()).get("config", {})
+        expected = {
+            "seed": config.world_seed,
+            "num_logs": config.num_logs,
+            "num_frames": config.num_frames,
+            "width_px": config.width_px,
+            "val_logs": config.val_logs,
+        }
+        differs = {k: (recorded.get(k), v) for k, v in expected.items() if recorded.get(k) != v}
+        if differs:
+            raise FailedPrecondition(
+                "world", f"{world} was generated with other settings (found, wanted): {differs}"
+            )
+        say(f"world: reusing {world}")
+        return
+    from priormap.world.generate import WorldConfig, generate_world
+
+    started = time.perf_counter()
+    cfg = WorldConfig(
+        seed=config.world_seed,
+        num_logs=config.num_logs,
+        num_frames=config.num_frames,
+        width_px=config.width_px,
+        val_logs=config.val_logs,
+    )
+    generate_world(cfg, world, workers=2)
+    say(
+        f"world: generated {config.num_logs} logs x {config.num_frames} frames "
+        f"in {time.perf_counter() - started:.1f} s"
+    )
+
+
+def _train_step(checkpoint: Path) -> int:
+    from priormap_perception.train.checkpoint import read_checkpoint
+
+    state = read_checkpoint(checkpoint).get("state") or {}
+    return int(state.get("step", 0))
+
+
+def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say) -> Path:
+    """Train one row with the `priormap train` command (in process); skipped when the budget is reached."""
+    from priormap.cli import train as train_cli
+
+    run_dir = out / "rows" / row.name / "train"
+    checkpoint = run_dir / "last.pt"
+    if checkpoint.is_file() and _train_step(checkpoint) >= config.steps:
+        say(f"train {row.name}: done ({config.steps} steps), skipping")
+        return checkpoint
+    argv = [
+        "train",
+        "--config",
+        f"{config.model}:{row.variant}",
+        "--data",
+        str(world),
+        "--split",
+        "train",
+        "--out",
+        str(run_dir),
+        "--steps",
+        str(config.steps),
+        "--warmup-steps",
+        str(config.warmup_steps),
+        "--batch-size",
+        str(config.batch_size),
+        "--lr",
+        str(config.lr),
+        "--interval",
+        str(config.interval),
+        "--seed",
+        str(config.seed),
+        "--num-workers",
+        str(config.num_workers),
+        "--checkpoint-every",
+        "0",
+        "--log-every",
+        "10",
+        "--device",
+        "cpu",
+        "--resume",
+        "auto",
+    ]
+    if row.store is not None:
+        argv += ["--prior", str(store_dir(out, row.store)), "--prior-largest-k", str(row.largest_k)]
+    parser = argparse.ArgumentParser(prog="priormap")
+    train_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    say(f"train {row.name}: priormap {' '.join(argv)}")
+    started = time.perf_counter()
+    code = int(args.run(args))
+    if code != 0:
+        raise FailedPrecondition("train", f"row {row.name}: training exited with {code}")
+    say(f"train {row.name}: {config.steps} steps in {time.perf_counter() - started:.1f} s")
+    return checkpoint
+
+
+def prior_description(row: RowSpec, config: AblationConfig) -> str:
+    """The `prior` field of a row's predictions."""
+    if row.store is None:
+        return "none"
+    spec = next(s for s in config.store_specs if s.name == row.store)
+    policy = f"largest {row.largest_k} per tile" if row.largest_k else "all layers"
+    return f"{spec.reconstruction} + {spec.features}, {policy} (store {row.store}, train logs only)"
+
+
+class StageClock:
+    """Wall seconds per stage (`with clock("name"): ...`)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        """Add the block's wall time to `stage`."""
+        begun = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - begun
+
+
+def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_stdout) -> dict[str, Any]:
+    """Run (or resume) every stage; returns the results object also written to `out/results.json`."""
+    from priormap.ablation.predict import predict_row
+    from priormap.ablation.report import evaluate_rows, write_results
+
+    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    clock = StageClock()
+    say(f"preset {config.preset}: rows {', '.join(config.rows)}; world {world}; out {out}")
+    with clock("world"):
+        ensure_world(config, world, say)
+    with clock("stores"):
+        build_stores(config, world, out, say)
+    predictions: dict[str, Path] = {}
+    for row in config.row_specs:
+        with clock(f"train {row.name}"):
+            checkpoint = train_row(config, row, world, out, say)
+        pred_dir = out / "rows" / row.name / "predictions"
+        if (pred_dir / "meta.json").is_file():
+            say(f"predict {row.name}: done, skipping")
+        else:
+            with clock(f"predict {row.name}"):
+                summary = predict_row(
+                    checkpoint,
+                    world,
+                    pred_dir,
+                    row=row.name,
+                    prior=prior_description(row, config),
+                    store=None if row.store is None else store_dir(out, row.store),
+                    largest_k=row.largest_k,
+                    interval=config.interval,
+                )
+            say(
+                f"predict {row.name}: {summary.samples} held-out samples, map BEV channels "
+                f"{summary.map_bev_channels}, {summary.seconds:.1f} s"
+            )
+        predictions[row.name] = pred_dir
+    with clock("evaluate"):
+        evaluated = evaluate_rows(config, world, out, predictions, say)
+    results = write_results(
+        config, out, evaluated, predictions, clock.seconds, time.perf_counter() - started, say
+    )
+    say(f"done in {time.perf_counter() - started:.1f} s: {out / 'results.md'}")
+    return results

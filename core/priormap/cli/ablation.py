@@ -1,0 +1,45 @@
+"""`priormap ablation`: train and evaluate the paper's ablation rows on a synthetic world (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add the `ablation` command."""
+    from priormap.ablation.config import PRESETS, ROWS
+
+    p = subparsers.add_parser(
+        "ablation",
+        help="train and evaluate the ablation rows (no prior, geometry, semantic, top-2 layers, oracle)",
+    )
+    p.add_argument("--world", type=Path, required=True, help="world directory (generated when absent)")
+    p.add_argument("--out", type=Path, required=True, help="stores, runs, predictions and results")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="miniature", help="budget and world size")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's training steps per row")
+    p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="rows to run (table order)")
+    p.add_argument(
+        "--dinov3-weights",
+        type=Path,
+        default=None,
+        help="local DINOv3 ViT-S/16 directory: adds the dinov3 row",
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run or resume the ablation and print the main table."""
+    from priormap.ablation.config import preset
+    from priormap.ablation.run import run_ablation
+
+    config = preset(
+        args.preset,
+        steps=args.steps,
+        rows=tuple(args.rows) if args.rows else None,
+        dinov3_weights=args.dinov3_weights,
+    )
+    run_ablation(config, args.world, args.out)
+    print((args.out / "results.md").read_text())  # CLI output
+    return 0

@@ -1,0 +1,160 @@
+"""The miniature ablation end to end: artefacts exist and agree, rows share samples, priors come from other logs."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from priormap.ablation.config import DEFAULT_ROWS, miniature, preset
+from priormap.ablation.run import run_ablation
+from priormap.cli.main import main
+from priormap.data.av2_reader import AV2Reader
+from priormap.errors import InvalidArgument
+from priormap.evaluation.predictions import read_predictions
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module")
+def ablation(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str, Any], list[str]]:
+    root = tmp_path_factory.mktemp("ablation")
+    world, out = root / "world", root / "out"
+    messages: list[str] = []
+    results = run_ablation(miniature(), world, out, say=messages.append)
+    return world, out, results, messages
+
+
+def test_artefacts_exist(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    _, out, results, _ = ablation
+    for name in ("results.json", "results.md", "bars.png", "pr_map.png", "eval/metrics.json"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "results.json").read_text()) == results
+    assert [r["name"] for r in results["rows"]] == list(DEFAULT_ROWS)
+    table = (out / "results.md").read_text()
+    for row in results["rows"]:
+        assert f"| {row['label']} |" in table
+    assert "| Setting | CDS | mAP | mATE | mASE | mAOE | AP_ped | AP_div | AP_bound | mAP |" in table
+
+
+def test_every_row_on_the_same_samples(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    world, out, results, _ = ablation
+    samples = {(s["log_id"], s["timestamp_ns"]) for s in results["samples"]}
+    val_logs = set(AV2Reader(world, "val").log_ids())
+    assert samples and {log for log, _ in samples} == val_logs
+    for row in results["rows"]:
+        predictions = read_predictions(out / "rows" / row["name"] / "predictions")
+        assert set(predictions.sample_ids()) == samples
+        overall = next(r for r in row["results"] if r["subset"] == "all")
+        assert overall["num_samples"] == len(samples)
+    subsets = [r["subset"] for r in results["rows"][0]["results"]]
+    assert subsets == ["all", "overlap 1", "overlap 2"]
+
+
+def test_numbers_finite_and_in_range(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    _, _, results, _ = ablation
+    for row in results["rows"]:
+        overall = next(r for r in row["results"] if r["subset"] == "all")
+        det, mapping = overall["detection"], overall["mapping"]
+        for key in ("CDS", "mAP"):
+            assert math.isfinite(det[key]) and 0.0 <= det[key] <= 1.0
+        assert 0.0 <= det["mATE"] <= 2.0 and 0.0 <= det["mASE"] <= 1.0 and 0.0 <= det["mAOE"] <= math.pi
+        assert 0.0 <= mapping["mAP"] <= 1.0
+        for ap in mapping["AP"].values():
+            assert 0.0 <= ap <= 1.0
+
+
+def test_no_prior_row_has_no_map_bev(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    _, _, results, _ = ablation
+    rows = {r["name"]: r for r in results["rows"]}
+    assert rows["no-prior"]["map_bev_channels"] == 0
+    assert rows["no-prior"]["mean_prior_points"] == 0
+    assert rows["no-prior"]["prior"] == "none"
+    for name in ("geometry", "semantic", "semantic-top2", "oracle"):
+        assert rows[name]["map_bev_channels"] > 0
+        assert rows[name]["mean_prior_points"] > 0
+
+
+def test_priors_come_only_from_other_logs(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    world, out, results, _ = ablation
+    train_logs = set(AV2Reader(world, "train").log_ids())
+    val_logs = set(AV2Reader(world, "val").log_ids())
+    for store in ("geometry", "semantic", "oracle"):
+        service = MapTileService(MapStore(str(out / "stores" / store), create=False))
+        try:
+            assert {m.meta.log_id for m in service.list_traversals()} == train_logs
+        finally:
+            service.close()
+    for row in results["rows"]:
+        if row["store"] is None:
+            continue
+        used_any = False
+        for key, traversals in row["prior_sources"].items():
+            log_id = key.split("@")[0]
+            assert log_id in val_logs
+            assert log_id not in traversals
+            assert set(traversals) <= train_logs
+            used_any |= bool(traversals)
+        assert used_any, row["name"]
+
+
+def test_top2_queries_keep_at_most_two_layers_per_tile(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]],
+) -> None:
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    world, out, _, _ = ablation
+    reader = AV2Reader(world, "train")
+    service = MapTileService(MapStore(str(out / "stores" / "semantic"), create=False))
+    try:
+        log_id = reader.log_ids()[0]
+        ts = reader.lidar_timestamps(log_id)[0]
+        query = service.make_query(
+            city="SYN",
+            city_T_ego=reader.city_T_ego(log_id, ts),
+            range_m=80.0,
+            query_time_ns=ts,
+            current_log_id=log_id,
+            layer_policy="largest_k",
+            k=2,
+        )
+        patch = service.get_patch(query)
+        per_tile: dict[object, int] = {}
+        for pl in patch.layers:
+            per_tile[pl.layer.tile] = per_tile.get(pl.layer.tile, 0) + 1
+            assert pl.layer.log_id != log_id
+        assert per_tile and max(per_tile.values()) <= 2
+    finally:
+        service.close()
+
+
+def test_resume_skips_finished_stages(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
+    world, out, results, _ = ablation
+    messages: list[str] = []
+    again = run_ablation(miniature(), world, out, say=messages.append)
+    assert any("world: reusing" in m for m in messages)
+    assert not any(m.startswith("store ") for m in messages)
+    assert sum("skipping" in m for m in messages) == 2 * len(DEFAULT_ROWS)
+    assert [r["results"] for r in again["rows"]] == [r["results"] for r in results["rows"]]
+
+
+def test_cli_rejects_bad_rows_and_world(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    world, _, _, _ = ablation
+    with pytest.raises(InvalidArgument):
+        preset("miniature", rows=("dinov3",))
+    with pytest.raises(SystemExit) as exc:
+        main(["ablation", "--world", str(world), "--out", str(tmp_path), "--rows", "bogus"])
+    assert exc.value.code == 2
+    # the existing world does not match the standard preset: one line, exit code 2, nothing trained
+    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--preset", "standard"]) == 2
+    assert not (tmp_path / "rows").exists()
