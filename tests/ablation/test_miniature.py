@@ -1,4 +1,4 @@
-"""The miniature ablation end to end: artefacts exist and agree, rows share samples, priors come from other logs."""
+"""The miniature ablation end to end: artefacts agree, rows share samples, priors come from other logs."""
 
 from __future__ import annotations
 

@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "priormap.cli.evaluate",
     "priormap.cli.fleet",
     "priormap.cli.demo",
+    "priormap.cli.ablation",
 )
 
 
