@@ -258,18 +258,20 @@ def run(args: argparse.Namespace) -> int:
     def query(pose: SE3) -> PatchQuery:
         return PatchQuery(city="SYN", city_T_ego=pose, range_m=args.range_m)
 
-    # In-process, cold: a fresh service (empty cache) per query.
+    # In-process, cold: the decoded-layer cache emptied before each query (the service is warm).
+    service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
+    service.get_patch(query(poses[0]))  # open the store, start the reader threads
     cold, sizes, points = [], [], []
     dropped = False
     for pose in poses:
+        service.cache.clear()
         dropped = _drop_caches(args.drop_caches) or dropped
-        service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
         start = time.perf_counter()
         patch = service.get_patch(query(pose))
         cold.append(time.perf_counter() - start)
         sizes.append(patch.nbytes)
         points.append(patch.point_count)
-        service.close()
+    service.close()
     result["page_cache_dropped"] = dropped
     result["bytes_per_patch"] = int(statistics.median(sizes))
     result["points_per_patch"] = int(statistics.median(points))
@@ -360,6 +362,27 @@ def _grpc_measurements(
                 warm.append(time.perf_counter() - start)
         out["grpc_warm"] = _stats(warm)
         _log(f"gRPC warm p50 {out['grpc_warm']['p50_ms']:.0f} ms")
+        # The vehicle-side path: tiles fetched once by differential fetch, every patch cropped locally.
+        with MapTileClient(target, timeout_s=120) as client:
+            from priormap_client import TileCache
+
+            cache = TileCache(client, "SYN", descriptor_dim=args.descriptor_dim)
+            fetch, local = [], []
+            for pose in poses:
+                start = time.perf_counter()
+                cache.update(pose, args.range_m)
+                fetch.append(time.perf_counter() - start)
+            for pose in poses:
+                cache.update(pose, args.range_m)  # differential: nothing new to send
+                start = time.perf_counter()
+                cache.patch(query(pose))
+                local.append(time.perf_counter() - start)
+        out["tile_fetch_differential"] = _stats(fetch)
+        out["tile_cache_patch_warm"] = _stats(local)
+        _log(
+            f"client tile cache: fetch p50 {out['tile_fetch_differential']['p50_ms']:.0f} ms, "
+            f"local patch p50 {out['tile_cache_patch_warm']['p50_ms']:.0f} ms"
+        )
         counts: list[int] = []
         latencies: list[float] = []
         lock = threading.Lock()
@@ -400,7 +423,12 @@ def _table(result: dict[str, Any]) -> str:
         ("in-process, warm", result["inprocess_warm"]),
         (".npy baseline (np.load + numpy)", result["npy_baseline"]),
     ]
-    for key, label in (("grpc_cold", "gRPC, cold"), ("grpc_warm", "gRPC, warm")):
+    for key, label in (
+        ("grpc_cold", "gRPC, cold"),
+        ("grpc_warm", "gRPC, warm"),
+        ("tile_fetch_differential", "tile fetch over gRPC (changed tiles)"),
+        ("tile_cache_patch_warm", "vehicle tile cache, local patch"),
+    ):
         if key in result:
             rows.append((label, result[key]))
     lines = [f"{'measurement':<34} {'p50 ms':>9} {'p99 ms':>9}", "-" * 54]

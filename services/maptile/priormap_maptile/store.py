@@ -140,6 +140,11 @@ class MapStore:
     # ------------------------------------------------------------- raw keys
 
     def _get_bytes(self, key: str) -> bytes | None:
+        if self._local_root is not None:  # a key is a path under the root; a plain read costs microseconds
+            try:
+                return (self._local_root / key).read_bytes()
+            except (FileNotFoundError, NotADirectoryError):
+                return None
         buf = sync(self._store.get(key, prototype=default_buffer_prototype()))
         return None if buf is None else buf.to_bytes()
 
