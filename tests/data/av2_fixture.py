@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 from av2.utils.io import read_feather
 from PIL import Image
+
 from priormap.data.samples import RING_CAMERAS
 
 FIXTURE_ROOT = Path(__file__).resolve().parents[1] / "fixtures" / "av2"

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
+
 from priormap.data.augment import (
     BevAug,
     ImageAug,
@@ -21,7 +23,6 @@ from priormap.data.augment import (
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.depth import project_to_camera
 from priormap.data.samples import CameraFrame, Sample
-from scipy.spatial import cKDTree
 
 from .av2_fixture import LIDAR_TS, LOG_ID, make_log_copy
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from priormap.data.augment import BevAugConfig, ImageAugConfig
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.dataset import DETECTION_CLASSES, AV2Dataset, DatasetConfig, collate

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
+from scipy.spatial import cKDTree
+
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
 from priormap.data.depth import project_to_camera
 from priormap.data.samples import PinholeIntrinsics, SparseDepth
 from priormap.geometry import SE3
-from scipy.spatial import cKDTree
 
 from .av2_fixture import LOG_ID, annotated_timestamps, make_log_copy
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.samples import RING_CAMERAS
 from priormap.errors import InvalidArgument, NotFound

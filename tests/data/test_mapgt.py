@@ -9,6 +9,9 @@ import pytest
 from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.geometry.se3 import SE3 as AV2SE3
 from av2.map.map_api import ArgoverseStaticMap
+from shapely import ops
+from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
+
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import (
     MapGTConfig,
@@ -19,8 +22,6 @@ from priormap.data.mapgt import (
     resample_polyline,
 )
 from priormap.data.samples import MapPolylines
-from shapely import ops
-from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
 
 from .av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID, annotated_timestamps
 

@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.structures.cuboid import CuboidList
+
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
 from priormap.data.samples import RING_CAMERAS
 

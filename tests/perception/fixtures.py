@@ -1,4 +1,7 @@
-"""In-memory batches for the perception tests: a 7-camera ring, a few boxes, straight map lines, prior points."""
+"""In-memory batches for the perception tests.
+
+A 7-camera ring, a few boxes, straight map lines, prior points.
+"""
 
 from __future__ import annotations
 

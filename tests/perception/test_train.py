@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +74,7 @@ def test_stream_sampler_keeps_logs_in_time_order_per_slot() -> None:
     assert len(batches) == len(sampler) == 6
     for slot in range(2):
         seq = [keys[b[slot]] for b in batches]
-        for a, b in zip(seq, seq[1:], strict=False):
+        for a, b in itertools.pairwise(seq):
             assert a.log_id != b.log_id or a.timestamp_ns < b.timestamp_ns
     ranks = [set(i for b in StreamBatchSampler(keys, 1, rank=r, world_size=2) for i in b) for r in (0, 1)]
     assert not ranks[0] & ranks[1]

@@ -15,9 +15,35 @@ from tests.support.procs import maptile_process, start_perception, stop_process
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("replay-world")
-    done = subprocess.run([sys.executable, "-m", "priormap.cli.main", "world", "generate", "--out", str(root / "w"),
-                           "--seed", "5", "--logs", "2", "--frames", "10", "--width", "96", "--height", "64",
-                           "--val-logs", "1", "--workers", "1"], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "priormap.cli.main",
+            "world",
+            "generate",
+            "--out",
+            str(root / "w"),
+            "--seed",
+            "5",
+            "--logs",
+            "2",
+            "--frames",
+            "10",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--val-logs",
+            "1",
+            "--workers",
+            "1",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     return root / "w"
 

@@ -44,7 +44,7 @@ def register(subparsers: Any) -> None:
 
 def run_generate(args: argparse.Namespace) -> int:
     """Generate the world described by the arguments."""
-    from tqdm import tqdm  # type: ignore[import-untyped]  # no tqdm stubs in the environment
+    from tqdm import tqdm
 
     from priormap.errors import InvalidArgument
     from priormap.world.city import CityConfig

@@ -6,7 +6,6 @@ name; `read_feather`; `ArgoverseStaticMap`); every failure is turned into an err
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N802, N806, N815
 
 from __future__ import annotations
 
@@ -15,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
+import pandas as pd
 from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.map.map_api import ArgoverseStaticMap
 from av2.utils.io import read_feather
@@ -92,7 +91,7 @@ class PoseTable:
         """Whether a pose is recorded at exactly `timestamp_ns`."""
         return int(timestamp_ns) in self._row
 
-    def city_T_ego(self, timestamp_ns: int) -> SE3:
+    def city_T_ego(self, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
         """The ego pose recorded at exactly `timestamp_ns` (AV2 records one per sensor timestamp).
 
         Raises:
@@ -259,7 +258,7 @@ class AV2Reader:
         """Intrinsics and `ego_T_cam` of the 7 ring cameras."""
         return self._log(log_id).calibration
 
-    def city_T_ego(self, log_id: str, timestamp_ns: int) -> SE3:
+    def city_T_ego(self, log_id: str, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
         """The ego pose at exactly `timestamp_ns` (raises `NotFound` naming the pose file)."""
         return self._log(log_id).poses.city_T_ego(timestamp_ns)
 

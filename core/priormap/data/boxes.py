@@ -6,14 +6,13 @@ Notation:
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N803, N806
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
 import numpy as np
-import pandas as pd  # type: ignore[import-untyped]  # no stubs installed; pyproject lists none for pandas
+import pandas as pd
 
 from priormap.data.samples import Boxes3D
 from priormap.errors import InvalidArgument, NotFound

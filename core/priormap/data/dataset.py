@@ -9,7 +9,6 @@ Notation:
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N806, N815
 
 from __future__ import annotations
 

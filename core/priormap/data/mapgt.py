@@ -11,7 +11,6 @@ Notation:
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N803, N806
 
 from __future__ import annotations
 

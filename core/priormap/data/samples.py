@@ -11,7 +11,6 @@ Notation:
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
-# ruff: noqa: N802, N815
 
 from __future__ import annotations
 
@@ -88,7 +87,7 @@ class PinholeIntrinsics:
         object.__setattr__(self, "height_px", int(self.height_px))
 
     @property
-    def K(self) -> NDArrayF64:
+    def K(self) -> NDArrayF64:  # noqa: N802  (camera matrix K, standard notation)
         """The (3, 3) camera matrix."""
         return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
 
@@ -370,7 +369,7 @@ class Sample:
         assert self.aug_T_ego is not None  # set in __post_init__
         return self.aug_T_ego
 
-    def aug_T_cam(self, index: int) -> NDArrayF64:
+    def aug_T_cam(self, index: int) -> NDArrayF64:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
         """(4, 4) matrix mapping camera `index`'s frame into the frame the labels live in."""
         out: NDArrayF64 = self.aug_matrix @ self.cameras[index].ego_T_cam.as_matrix()
         return out

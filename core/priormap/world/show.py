@@ -48,7 +48,7 @@ def show_world(world_dir: Path, out_png: Path, log: str | None = None, frame: in
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import pandas as pd  # type: ignore[import-untyped]  # no pandas stubs in the environment
+    import pandas as pd
     from PIL import Image
 
     from priormap.geometry import SE3

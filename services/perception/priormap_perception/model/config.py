@@ -107,7 +107,7 @@ class LSSConfig:
     def num_bins(self) -> int:
         """D."""
         lo, hi, step = self.depth_range_m
-        return int(math.floor((hi - lo) / step + 1e-6))
+        return math.floor((hi - lo) / step + 1e-6)
 
 
 @dataclass(frozen=True)

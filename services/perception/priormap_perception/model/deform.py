@@ -42,10 +42,11 @@ class Cameras:
     ego_T_cam: Tensor
     image_hw: tuple[int, int]
 
-    def img_T_ego(self) -> Tensor:
+    def img_T_ego(self) -> Tensor:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
         """(B, N, 3, 4) projection from the ego frame to pixels (homogeneous)."""
         cam_T_ego = torch.linalg.inv(self.ego_T_cam.float())  # (B, N, 4, 4)
-        return self.intrinsics.float() @ cam_T_ego[..., :3, :]
+        img_T_ego: Tensor = self.intrinsics.float() @ cam_T_ego[..., :3, :]
+        return img_T_ego
 
     def descriptor(self) -> Tensor:
         """(B, N, 12) flattened 3x4 projection, scaled to O(1) for the camera embedding."""
@@ -171,7 +172,8 @@ class DeformableAggregation(nn.Module):
         if self.training and self.attn_drop > 0:
             keep = F.dropout(weights.new_ones(B, A, N * self.num_levels * self.num_points, 1), self.attn_drop)
             weights = weights * keep
-        return weights.view(B, A, N, self.num_levels, self.num_points, self.num_groups)
+        out: Tensor = weights.view(B, A, N, self.num_levels, self.num_points, self.num_groups)
+        return out
 
     def forward(
         self,

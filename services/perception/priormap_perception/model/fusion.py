@@ -34,7 +34,8 @@ class BevFuser(nn.Module):
             ]
             self.stages.append(nn.Sequential(*blocks))
             width = channels
-        # FPN back to full resolution: each coarser stage is upsampled and concatenated with the next finer one.
+        # FPN back to full resolution: each coarser stage is upsampled and concatenated with the next
+        # finer one.
         self.up = nn.ModuleList()
         width = config.stage_channels[-1]
         for channels in reversed(config.stage_channels[:-1]):

@@ -13,7 +13,7 @@ empty patch gives an exactly zero map BEV and the same model runs without a prio
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -160,7 +160,7 @@ class SparseEncoder(nn.Module):
             if i > 0:
                 x = self.downs[i - 1](x)
                 x = x.replace_feature(self.down_norms[i - 1](x.features))
-            for block in blocks:
+            for block in cast(nn.ModuleList, blocks):
                 x = block(x)
         dense: Tensor = x.dense()  # (B, C, Z', Y', X')
         B, C, Z, Y, X = dense.shape
@@ -187,7 +187,8 @@ class MapEncoder(nn.Module):
         voxels = None if points is None or mask is None else self.voxelizer(points, mask)
         if voxels is None or voxels.features.shape[0] == 0:
             zeros = weight.new_zeros(batch_size, self.config.channels, self.grid_size, self.grid_size)
-            # Touch every parameter (with weight 0) so DDP sees the same autograd graph with and without points.
+            # Touch every parameter (with weight 0) so DDP sees the same autograd graph with and without
+            # points.
             return zeros + 0.0 * sum(p.sum() for p in self.parameters())
         dense = self.encoder(voxels)  # (B, C Z', S, S)
         return torch.relu(self.to_bev(dense.to(weight.dtype)))

@@ -1,4 +1,6 @@
-"""Hungarian matching of predictions to ground truth (SparseDrive `SparseBox3DTarget` / `HungarianLinesAssigner`).
+"""Hungarian matching of predictions to ground truth.
+
+The assignment follows SparseDrive's `SparseBox3DTarget` (boxes) and `HungarianLinesAssigner` (polylines).
 
 Notation:
     A: box predictions; M: GT boxes; K: classes; Q: polyline predictions; P: GT polylines;
@@ -43,8 +45,12 @@ def match_boxes(
     """Match one sample's boxes.
 
     Args:
-        logits: (A, K); boxes: (A, >=10) predicted encoding; gt_boxes: (M, 10) target encoding; gt_labels: (M,).
-        cls_weight, box_weight: cost weights.
+        logits: (A, K).
+        boxes: (A, >=10) predicted encoding.
+        gt_boxes: (M, 10) target encoding.
+        gt_labels: (M,).
+        cls_weight: weight of the classification (focal) cost.
+        box_weight: weight of the box (weighted L1) cost.
 
     Returns:
         prediction indices and GT indices of the matched pairs (min(A, M) each).
@@ -98,8 +104,13 @@ def match_polylines(
     """Match one sample's polylines, permutation-aware; coordinates are roi-normalised.
 
     Args:
-        logits: (Q, C); points: (Q, Kp, 2); gt_perms: (P, R, Kp, 2); gt_mask: (P, R); gt_labels: (P,).
-        cls_weight, line_weight: cost weights (focal, L1 per point).
+        logits: (Q, C).
+        points: (Q, Kp, 2).
+        gt_perms: (P, R, Kp, 2).
+        gt_mask: (P, R).
+        gt_labels: (P,).
+        cls_weight: weight of the classification (focal) cost.
+        line_weight: weight of the line (L1 per point) cost.
 
     Returns:
         prediction indices, GT indices, and the best permutation index of each matched GT.

@@ -65,7 +65,10 @@ class ModelInputs:
         device: torch.device | str = "cpu",
         continues: Tensor | None = None,
     ) -> ModelInputs:
-        """From a `priormap.data.dataset.Batch`; `continues` (B,) marks rows that follow the previous batch."""
+        """From a `priormap.data.dataset.Batch`.
+
+        `continues` (B,) marks rows that follow the previous batch.
+        """
         from priormap.data.dataset import Batch
 
         if not isinstance(batch, Batch):

@@ -31,4 +31,5 @@ def import_spconv() -> ModuleType:
     if not _PATCHED and not torch.cuda.is_available():
         spconv_ops.get_current_stream = _null_stream
         _PATCHED = True
-    return spconv_torch
+    module: ModuleType = spconv_torch  # spconv is untyped (Any)
+    return module

@@ -42,12 +42,16 @@ class DistributedContext:
         return cls(int(os.environ.get("RANK", "0")), world, dev)
 
     def wrap(self, model: nn.Module) -> nn.Module:
-        """DDP-wrap under several processes. Parameters may go unused in a step (temporal attention on the
-        first frame of a stream), hence `find_unused_parameters`; BatchNorm statistics sync across ranks.
+        """DDP-wrap under several processes.
+
+        Parameters may go unused in a step (temporal attention on the first frame of a stream), hence
+        `find_unused_parameters`; BatchNorm statistics sync across ranks.
         """
         if self.world_size == 1:
             return model
-        model = nn.SyncBatchNorm.convert_sync_batchnorm(model) if self.device.type == "cuda" else model
+        if self.device.type == "cuda":
+            # torch's SyncBatchNorm.convert_sync_batchnorm is unannotated and has no typed alternative.
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[no-untyped-call]
         ids = [self.device.index] if self.device.type == "cuda" else None
         return nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
 

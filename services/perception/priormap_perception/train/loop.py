@@ -1,6 +1,7 @@
 """The training loop.
 
-AdamW, warm-up + cosine decay, gradient clipping, AMP on GPU, checkpoints with resume, temporal instance memory across sequential batches, progress and metric logs, optional DDP.
+AdamW, warm-up + cosine decay, gradient clipping, AMP on GPU, checkpoints with resume, temporal
+instance memory across sequential batches, progress and metric logs, optional DDP.
 """
 
 from __future__ import annotations
@@ -197,7 +198,7 @@ class Trainer:
         losses = total_loss(output, targets, self.core.config)
         self.memory = output.memory
         self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(losses.total).backward()
+        torch.autograd.backward(self.scaler.scale(losses.total))
         if self.config.grad_clip > 0:
             self.scaler.unscale_(self.optimizer)
             grad_norm = float(torch.nn.utils.clip_grad_norm_(self.core.parameters(), self.config.grad_clip))
@@ -208,7 +209,8 @@ class Trainer:
         self.scheduler.step()
         self.state = TrainState(self.state.step + 1, self.state.epoch)
         if self.metrics is not None and self.state.step % max(1, self.config.log_every) == 0:
-            row = {"loss": float(losses.total), "lr": self.scheduler.get_last_lr()[0], "grad_norm": grad_norm}
+            lr = float(self.scheduler.get_last_lr()[0])  # a Python float here: AdamW takes `config.lr`
+            row = {"loss": float(losses.total), "lr": lr, "grad_norm": grad_norm}
             row.update({k: float(v) for k, v in losses.parts.items()})
             self.metrics.log(self.state.step, row)
         if self.config.checkpoint_every and self.state.step % self.config.checkpoint_every == 0:
@@ -216,8 +218,10 @@ class Trainer:
         return losses
 
     def fit(self, make_epoch: Callable[[int], Iterable[Batch]], progress: bool = True) -> TrainState:
-        """Train until `total_steps`; `make_epoch(e)` gives the batches of epoch e (e.g. a loader after
-        `sampler.set_epoch(e)`). The instance memory is reset between epochs.
+        """Train until `total_steps`.
+
+        `make_epoch(e)` gives the batches of epoch e (e.g. a loader after `sampler.set_epoch(e)`). The
+        instance memory is reset between epochs.
 
         Raises:
             InvalidArgument: an epoch yields no batch.

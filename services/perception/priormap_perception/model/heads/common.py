@@ -48,7 +48,8 @@ class InstanceAttention(nn.Module):
             q_in, k_in = query + query_embed, key + key_embed
         value = self.fc_before(key)
         out, _ = self.attn(q_in, k_in, value, need_weights=False)
-        return query + self.dropout(self.fc_after(out))
+        updated: Tensor = query + self.dropout(self.fc_after(out))
+        return updated
 
 
 class AsymmetricFFN(nn.Module):
@@ -72,7 +73,7 @@ class AsymmetricFFN(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """One sparse decoder layer up to the refinement (DualViewMapDet order):
+    """One sparse decoder layer up to the refinement, in DualViewMapDet order.
 
     [temporal cross-attention] -> [self-attention] -> norm -> BEV deformable aggregation -> norm
     -> PV deformable aggregation -> asymmetric FFN -> norm.
@@ -122,9 +123,13 @@ class DecoderLayer(nn.Module):
         """Update instance features.
 
         Args:
-            x: (B, A, E) instance features; embed: (B, A, E) anchor embeddings.
-            points_bev: (B, A, Pb, 3) and points_pv: (B, A, Pp, 3) key points in the ego frame.
-            bev: (B, E, S, S) fused BEV; pv: L maps (B, N, E, h, w); cameras: their calibration.
+            x: (B, A, E) instance features.
+            embed: (B, A, E) anchor embeddings.
+            points_bev: (B, A, Pb, 3) BEV key points in the ego frame.
+            points_pv: (B, A, Pp, 3) PV key points in the ego frame.
+            bev: (B, E, S, S) fused BEV.
+            pv: L maps (B, N, E, h, w).
+            cameras: calibration of the PV maps' cameras.
             memory: (features (B, T, E), embeddings (B, T, E), valid (B,)) of the temporal instances, or None.
 
         Returns:
@@ -138,4 +143,5 @@ class DecoderLayer(nn.Module):
             x = self.norm_attn(self.self_attn(x, embed, x, embed))
         x = self.norm_bev(x + self.bev_agg(x, embed, points_bev, [bev[:, None]]))
         sampled = self.pv_agg(x, embed, points_pv, pv, cameras)
-        return self.norm_ffn(self.ffn(torch.cat([sampled, x], dim=-1)))
+        out: Tensor = self.norm_ffn(self.ffn(torch.cat([sampled, x], dim=-1)))
+        return out

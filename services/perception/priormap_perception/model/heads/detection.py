@@ -1,6 +1,7 @@
 """3D box head (Sparse4D/SparseDrive) with a temporal instance bank.
 
-K-means anchors, decoupled attention, 7 fixed + 6 learnable key points, BEV-then-PV deformable aggregation and per-layer refinement.
+K-means anchors, decoupled attention, 7 fixed + 6 learnable key points, BEV-then-PV deformable aggregation
+and per-layer refinement.
 
 Notation:
     B: batch size; A: anchors; T: temporal instances; K: classes; E: embed dims; P: key points (13).
@@ -164,7 +165,7 @@ class BoxRefinement(nn.Module):
         self.cls = nn.Sequential(linear_relu_ln(embed_dims, 1, 2), nn.Linear(embed_dims, num_classes))
         self.quality = nn.Sequential(linear_relu_ln(embed_dims, 1, 2), nn.Linear(embed_dims, 2))
         bias = self.cls[-1].bias
-        assert bias is not None
+        assert isinstance(bias, Tensor)  # the final Linear has a bias
         nn.init.constant_(bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
 
     def forward(self, x: Tensor, embed: Tensor, anchors: Tensor) -> DetectionLayerOutput:

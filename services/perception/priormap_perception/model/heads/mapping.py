@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -119,8 +120,8 @@ class MapHead(nn.Module):
             for _ in range(config.decoder.num_layers)
         )
         for head in self.cls:
-            bias = head[-1].bias
-            assert bias is not None
+            bias = cast(nn.Sequential, head)[-1].bias
+            assert isinstance(bias, Tensor)  # the final Linear has a bias
             nn.init.constant_(bias, -float(torch.log(torch.tensor((1 - PRIOR_PROB) / PRIOR_PROB))))
 
     roi_m: Tensor
