@@ -159,3 +159,32 @@ def test_concurrent_writers_in_one_process(tmp_path):
         assert all(c.traversal_count == 6 for c in service.coverage("PIT"))
     finally:
         service.close()
+
+
+def test_refresh_never_applies_a_listing_older_than_a_local_commit(tmp_path):
+    service = MapTileService(MapStore(str(tmp_path / "m.zarr")))
+    try:
+        meta_a, layers_a = synthetic_traversal(0, city="PIT", points_per_tile=50)
+        session = service.begin_traversal(meta_a)
+        service.commit_traversal(
+            session, [service.put_layer(session, t, p).layer_id for t, p in layers_a.items()]
+        )
+        meta_b, layers_b = synthetic_traversal(1, city="PIT", points_per_tile=50)
+        session_b = service.begin_traversal(meta_b)
+        ids_b = [service.put_layer(session_b, t, p).layer_id for t, p in layers_b.items()]
+        real_list = service.store.list_manifests
+        calls = []
+
+        def listing_then_commit():
+            snapshot = real_list()  # taken before B's commit ...
+            if not calls:
+                service.commit_traversal(session_b, ids_b)  # ... which lands while the listing is in flight
+            calls.append(len(snapshot))
+            return snapshot
+
+        service.store.list_manifests = listing_then_commit  # type: ignore[method-assign]
+        service.refresh()
+        assert calls[0] == 1 and len(calls) >= 2  # the stale listing was discarded and taken again
+        assert {m.meta.traversal_id for m in service.list_traversals()} == {"trav-0000", "trav-0001"}
+    finally:
+        service.close()

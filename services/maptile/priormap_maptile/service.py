@@ -180,6 +180,7 @@ class MapTileService:
         self.session_ttl_s = session_ttl_s
         self._lock = threading.RLock()
         self._manifests: dict[str, TraversalManifest] = {}
+        self._generation = 0  # bumped by every local commit and delete (see refresh)
         self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         self._versions: dict[TileKey, str] = {}
         self._sessions: dict[str, WriteSession] = {}
@@ -208,16 +209,28 @@ class MapTileService:
     # ----------------------------------------------------------------- index
 
     def refresh(self) -> list[TileKey]:
-        """Reload the catalog from the store (commits by other replicas); returns changed tiles."""
-        manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
-        with self._lock:
-            before = dict(self._versions)
-            self._manifests = manifests
-            self._rebuild_index()
-            changed = sorted(
-                k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k)
-            )
-        return changed
+        """Reload the catalog from the store (commits by other replicas); returns changed tiles.
+
+        The store is listed without the lock (a listing on S3 takes a while); if this process commits
+        or deletes meanwhile, the listing may predate that change, so it is discarded and taken again
+        (the last attempt under the lock), never applied over a newer in-memory catalog.
+        """
+        for attempt in range(3):
+            generation = self._generation
+            if attempt == 2:
+                with self._lock:
+                    return self._apply_listing({m.meta.traversal_id: m for m in self.store.list_manifests()})
+            manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
+            with self._lock:
+                if generation == self._generation:
+                    return self._apply_listing(manifests)
+        raise AssertionError("unreachable")
+
+    def _apply_listing(self, manifests: dict[str, TraversalManifest]) -> list[TileKey]:
+        before = dict(self._versions)
+        self._manifests = manifests
+        self._rebuild_index()
+        return sorted(k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k))
 
     def _rebuild_index(self) -> None:
         by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
@@ -411,6 +424,7 @@ class MapTileService:
                 tiles=tuple(sorted({r.tile for r in layers})),
             )
             self.store.put_manifest(manifest)  # the commit point
+            self._generation += 1
             previous = self._manifests.get(session.meta.traversal_id)
             self._manifests[session.meta.traversal_id] = manifest
             del self._sessions[session_id]
@@ -444,6 +458,7 @@ class MapTileService:
             if manifest is None:
                 raise NotFound("traversal_id", f"no committed traversal {traversal_id!r}")
             self.store.delete_manifest(traversal_id)
+            self._generation += 1
             del self._manifests[traversal_id]
             self._rebuild_index()
             event = self._event("delete", manifest.meta, set(manifest.tiles))
