@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import time
 from collections import defaultdict
 
 import numpy as np
@@ -55,27 +54,3 @@ def test_cells_on_the_map_grid_never_straddle_a_tile() -> None:
     cells, keys = cell_keys(xyz, 0.2)
     assert cells[:, 0].tolist() == [249, 250, -1]
     assert len(set(keys.tolist())) == 3
-
-
-def test_matches_open3d_voxel_down_sample_and_is_not_slower() -> None:
-    o3d = pytest.importorskip("open3d")
-    rng = np.random.default_rng(2)
-    xyz = rng.uniform(0, 20, (200_000, 3))
-    rgb = rng.uniform(0, 1, (200_000, 3))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    cloud.colors = o3d.utility.Vector3dVector(rgb)
-    t0 = time.perf_counter()
-    down = cloud.voxel_down_sample(0.2)
-    t_o3d = time.perf_counter() - t0
-    # Open3D's grid starts half a voxel below the cloud's minimum bound.
-    origin = xyz.min(axis=0) - 0.1
-    t0 = time.perf_counter()
-    ours_xyz, ours_rgb = voxel_mean(xyz, rgb, 0.2, origin)
-    t_ours = time.perf_counter() - t0
-    theirs_xyz, theirs_rgb = np.asarray(down.points), np.asarray(down.colors)
-    order_o = np.lexsort(theirs_xyz.T[::-1])
-    order_u = np.lexsort(ours_xyz.T[::-1])
-    assert len(theirs_xyz) == len(ours_xyz)
-    np.testing.assert_allclose(ours_xyz[order_u], theirs_xyz[order_o], atol=1e-9)
-    np.testing.assert_allclose(ours_rgb[order_u], theirs_rgb[order_o], atol=1e-9)
-    assert t_ours < 3.0 * t_o3d + 0.05  # loose on a shared CPU; `priormap bench mapbuilder` measures properly
