@@ -35,6 +35,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--interval", type=int, default=5, help="keep every n-th LiDAR sweep (5: 2 Hz)")
     p.add_argument("--backbone-checkpoint", default="", help="local path of pretrained backbone weights")
     p.add_argument(
+        "--anchors",
+        choices=("kmeans", "default"),
+        default="kmeans",
+        help="box anchors: k-means of the training box centres, or a fixed spiral over the range",
+    )
+    p.add_argument(
         "--resume", default="", help="checkpoint to resume from ('auto': <out>/last.pt if present)"
     )
     p.add_argument("--checkpoint-every", type=int, default=500)
@@ -118,7 +124,12 @@ def run(args: argparse.Namespace) -> int:
         persistent_workers=args.num_workers > 0,
     )
 
-    model = ctx.wrap(PerceptionModel(config).to(ctx.device))
+    box_anchors = None
+    if args.anchors == "kmeans":
+        from priormap_perception.train.anchors import training_box_anchors
+
+        box_anchors = training_box_anchors(Path(args.data), args.split, keys, config.detection, args.seed)
+    model = ctx.wrap(PerceptionModel(config, box_anchors=box_anchors).to(ctx.device))
     train_config = TrainConfig(
         lr=args.lr,
         warmup_steps=args.warmup_steps,
