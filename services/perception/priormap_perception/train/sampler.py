@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from priormap.data.splits import SampleKey
+from priormap.errors import InvalidArgument
 
 
 class StreamBatchSampler(torch.utils.data.Sampler[list[int]]):
@@ -28,11 +29,22 @@ class StreamBatchSampler(torch.utils.data.Sampler[list[int]]):
         rank: int = 0,
         world_size: int = 1,
     ) -> None:
+        """Index the samples by log.
+
+        Raises:
+            InvalidArgument: fewer logs than DDP ranks (a rank without a log has no batch; every rank
+                raises this, rather than one rank failing while the others wait in an all-reduce).
+        """
         super().__init__()
         by_log: dict[str, list[tuple[int, int]]] = defaultdict(list)
         for i, key in enumerate(keys):
             by_log[key.log_id].append((key.timestamp_ns, i))
         self.logs = {log: [i for _, i in sorted(v)] for log, v in sorted(by_log.items())}
+        if keys and len(self.logs) < world_size:
+            raise InvalidArgument(
+                "world_size",
+                f"{len(self.logs)} logs cannot be split over {world_size} ranks (one log or more each)",
+            )
         self.batch_size = batch_size
         self.seed, self.shuffle = seed, shuffle
         self.rank, self.world_size = rank, world_size
