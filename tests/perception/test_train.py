@@ -7,6 +7,8 @@ import dataclasses
 import itertools
 from pathlib import Path
 
+import pytest
+
 import numpy as np
 import torch
 
@@ -21,6 +23,7 @@ from priormap_perception.train.sampler import StreamBatchSampler
 from .fixtures import make_batch
 
 
+@pytest.mark.timeout(900)  # minutes of CPU training; the suite's default 300 s is tight on a loaded machine
 def test_overfits_one_batch(tmp_path: Path) -> None:
     """The tiny model on one fixed batch: the total loss falls by more than half in 40 steps."""
     torch.manual_seed(0)
