@@ -7,9 +7,8 @@ import dataclasses
 import itertools
 from pathlib import Path
 
-import pytest
-
 import numpy as np
+import pytest
 import torch
 
 from priormap.data.splits import SampleKey
