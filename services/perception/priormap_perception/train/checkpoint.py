@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,7 +69,13 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     file = Path(path)
     if not file.is_file():
         raise NotFound("checkpoint", f"no checkpoint at {file}")
-    payload = torch.load(file, map_location="cpu", weights_only=False)
+    # weights_only: a checkpoint is tensors, numbers, strings and dicts; never unpickle arbitrary objects
+    # from a path a caller (e.g. a service's settings) hands us.
+    try:
+        payload = torch.load(file, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InvalidArgument("checkpoint", f"{file} is not a readable checkpoint ({reason})") from exc
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise InvalidArgument("checkpoint", f"{file} is not a priormap perception checkpoint")
     return payload
