@@ -15,9 +15,9 @@ import zenoh
 from priormap import keys, wire
 from priormap.geometry import SE3
 from priormap.retrieval import PatchQuery
+from priormap.transport import zenoh_config
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
-from priormap_maptile.zenoh_adapter import zenoh_config
 from tests.support.procs import maptile_process
 
 TOKEN = "rest-token"

@@ -111,9 +111,9 @@ def _run(args: argparse.Namespace) -> int:
     from priormap.geometry import SE3
     from priormap.mapformat import TileKey
     from priormap.retrieval import PatchQuery
+    from priormap.transport import zenoh_config
     from priormap_client import MapTileClient
     from priormap_maptile.synthetic import synthetic_traversal
-    from priormap_maptile.zenoh_adapter import zenoh_config
 
     workdir = Path(args.workdir) / "maptile-only"
     store = workdir / "map.zarr"

@@ -14,7 +14,8 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import FailedPrecondition, PermissionDenied, PriormapError
+from priormap.transport import grpc_status
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
@@ -22,12 +23,6 @@ from priormap_mapbuilder.worker import MapBuilderService
 SERVICE_NAME = mapbuilder_pb2.DESCRIPTOR.services_by_name["MapBuilderService"].full_name
 T = TypeVar("T")
 
-_CODES: dict[type[PriormapError], grpc.StatusCode] = {
-    InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
-    NotFound: grpc.StatusCode.NOT_FOUND,
-    FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
-    PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
-}
 STATE_TO_PROTO = {
     "pending": mapbuilder_pb2.JOB_STATE_PENDING,
     "running": mapbuilder_pb2.JOB_STATE_RUNNING,
@@ -114,7 +109,7 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
                     raise PermissionDenied("authorization", "a valid token is required")
             return await asyncio.to_thread(fn)
         except PriormapError as exc:
-            code = next((c for kind, c in _CODES.items() if isinstance(exc, kind)), grpc.StatusCode.INTERNAL)
+            code = grpc_status(exc)
             await context.abort(code, str(exc))
             raise AssertionError("abort returned") from exc
 

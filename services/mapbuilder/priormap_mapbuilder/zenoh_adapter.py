@@ -13,13 +13,13 @@ import json
 import logging
 import queue
 import threading
-from collections.abc import Sequence
 from typing import Any
 
 import zenoh
 
 from priormap import keys
 from priormap.errors import PriormapError
+from priormap.transport import zenoh_config
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
 
@@ -30,20 +30,6 @@ JOB_EVENTS_ALL = f"{keys.JOB_EVENTS}/**"
 def job_event_key(job_id: str) -> str:
     """Key of one job's events."""
     return f"{keys.JOB_EVENTS}/{job_id}"
-
-
-def zenoh_config(
-    mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool
-) -> zenoh.Config:
-    """A Zenoh configuration from explicit settings (no config file)."""
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return config
 
 
 def event_payload(kind: str, record: JobRecord, extra: dict[str, Any]) -> dict[str, Any]:

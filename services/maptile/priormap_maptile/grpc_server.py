@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import hmac
 import itertools
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -16,8 +15,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap import wire
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
 from priormap.mapformat import TileKey
+from priormap.transport import bearer_matches, grpc_server_options, grpc_status
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService
@@ -25,34 +25,7 @@ from priormap_maptile.settings import MapTileSettings
 
 SERVICE_NAME = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
 
-_CODES: dict[type[PriormapError], grpc.StatusCode] = {
-    InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
-    NotFound: grpc.StatusCode.NOT_FOUND,
-    FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
-    PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
-}
-
 T = TypeVar("T")
-
-
-def status_of(exc: PriormapError) -> grpc.StatusCode:
-    """The gRPC status of a priormap error."""
-    for kind, code in _CODES.items():
-        if isinstance(exc, kind):
-            return code
-    return grpc.StatusCode.INTERNAL
-
-
-def server_options(settings: MapTileSettings) -> list[tuple[str, Any]]:
-    """Channel arguments of the server: explicit message limits and keepalive for vehicle links."""
-    return [
-        ("grpc.max_receive_message_length", settings.max_message_bytes),
-        ("grpc.max_send_message_length", settings.max_message_bytes),
-        ("grpc.keepalive_time_ms", 30_000),
-        ("grpc.keepalive_timeout_ms", 10_000),
-        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
-        ("grpc.keepalive_permit_without_calls", 1),
-    ]
 
 
 class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
@@ -72,8 +45,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         if not wanted:
             return
         metadata = dict(context.invocation_metadata() or ())
-        given = str(metadata.get("authorization", ""))
-        if not hmac.compare_digest(given.encode(), f"Bearer {wanted}".encode()):
+        if not bearer_matches(str(metadata.get("authorization", "")), wanted):
             raise PermissionDenied(
                 "authorization", f"a valid {'write' if write else 'read'} token is required"
             )
@@ -81,7 +53,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
     async def _abort(
         self, context: grpc.aio.ServicerContext[Any, Any], method: str, exc: PriormapError
     ) -> None:
-        code = status_of(exc)
+        code = grpc_status(exc)
         self.metrics.requests.labels("grpc", method, code.name).inc()
         await context.abort(code, str(exc))
 
@@ -361,7 +333,7 @@ async def start_grpc_server(
     service: MapTileService, settings: MapTileSettings, metrics: Metrics
 ) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """Build and start the server; returns it with the bound port and its health servicer."""
-    server = grpc.aio.server(options=server_options(settings))
+    server = grpc.aio.server(options=grpc_server_options(settings.max_message_bytes))
     add_servicer(MapTileGrpc(service, settings, metrics), server)
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

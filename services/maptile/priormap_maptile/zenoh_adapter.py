@@ -11,32 +11,18 @@ import json
 import logging
 import threading
 import uuid
-from collections.abc import Sequence
 from typing import Any
 
 import zenoh
 
 from priormap import keys, wire
 from priormap.errors import PriormapError
+from priormap.transport import zenoh_config
 from priormap.v1 import maptile_pb2
 from priormap_maptile.service import MapTileService, TileEvent
 from priormap_maptile.settings import MapTileSettings
 
 log = logging.getLogger(__name__)
-
-
-def zenoh_config(
-    mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool
-) -> zenoh.Config:
-    """A Zenoh configuration from explicit settings (no config file needed)."""
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return config
 
 
 def event_payload(event: TileEvent, origin: str) -> dict[str, Any]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hmac
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -12,24 +11,15 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
+from priormap.transport import bearer_matches, grpc_server_options, grpc_status
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
 from priormap_perception.serving.service import Answer, PerceptionService, StreamState
 
 SERVICE_NAME = perception_pb2.DESCRIPTOR.services_by_name["PerceptionService"].full_name
 
-_CODES: dict[type[PriormapError], grpc.StatusCode] = {
-    InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
-    NotFound: grpc.StatusCode.NOT_FOUND,
-    FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
-    PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
-}
-
-
-def status_of(exc: PriormapError) -> grpc.StatusCode:
-    """The gRPC status of a priormap error."""
-    return next((code for kind, code in _CODES.items() if isinstance(exc, kind)), grpc.StatusCode.INTERNAL)
+status_of = grpc_status
 
 
 def ndarray(array: NDArrayAny) -> common_pb2.NDArray:
@@ -95,7 +85,7 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
         if not self._token:
             return
         given = str(dict(context.invocation_metadata() or ()).get("authorization", ""))
-        if not hmac.compare_digest(given.encode(), f"Bearer {self._token}".encode()):
+        if not bearer_matches(given, self._token):
             raise PermissionDenied("authorization", "a valid token is required")
 
     async def Perceive(  # noqa: N802  (gRPC method names)
@@ -148,24 +138,12 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
             self.service.metrics.streams.dec()
 
 
-def server_options(max_message_bytes: int) -> list[tuple[str, Any]]:
-    """Message limits (7 JPEGs per request) and keepalive."""
-    return [
-        ("grpc.max_receive_message_length", max_message_bytes),
-        ("grpc.max_send_message_length", max_message_bytes),
-        ("grpc.keepalive_time_ms", 30_000),
-        ("grpc.keepalive_timeout_ms", 10_000),
-        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
-        ("grpc.keepalive_permit_without_calls", 1),
-    ]
-
-
 async def start_grpc_server(
     service: PerceptionService,
 ) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """Build and start the server (health NOT_SERVING until the caller marks the model ready)."""
     settings = service.settings
-    server = grpc.aio.server(options=server_options(settings.max_message_bytes))
+    server = grpc.aio.server(options=grpc_server_options(settings.max_message_bytes))
     perception_pb2_grpc.add_PerceptionServiceServicer_to_server(PerceptionGrpc(service), server)
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

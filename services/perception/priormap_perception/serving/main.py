@@ -37,7 +37,7 @@ class TileEventListener:
         """Open the session and subscribe."""
         import zenoh
 
-        from priormap_maptile.zenoh_adapter import zenoh_config
+        from priormap.transport import zenoh_config
 
         s = self.settings
         self._session = zenoh.open(
