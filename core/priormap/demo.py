@@ -56,9 +56,9 @@ class DemoConfig:
     width_px: int = 96
     height_px: int = 64
     builder_frame_stride: int = 2
-    builder_max_frames: int = 24
+    builder_max_frames: int = 12
     planesweep_planes: int = 48
-    train_steps: int = 300
+    train_steps: int = 200
     replay_interval: int = 2
     vehicles: int = 2
     fresh: bool = False
