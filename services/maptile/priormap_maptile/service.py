@@ -285,21 +285,26 @@ class MapTileService:
         session.last_active_s = time.monotonic()
         return session
 
+    def _session_for_tile(self, session_id: str, tile: TileKey) -> WriteSession:
+        """The session, checked to accept one more layer for `tile` (call with the lock held)."""
+        session = self._session(session_id)
+        if tile.city != session.meta.city:
+            raise InvalidArgument(
+                "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
+            )
+        if (
+            any(layer.tile == tile for layer in session.layers.values())
+            or tile in session.open_uploads.values()
+        ):
+            raise InvalidArgument(
+                "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
+            )
+        return session
+
     def open_layer(self, session_id: str, tile: TileKey, point_count: int) -> LayerUpload:
         """Start a layer upload; the session cannot commit until it finishes."""
         with self._lock:
-            session = self._session(session_id)
-            if tile.city != session.meta.city:
-                raise InvalidArgument(
-                    "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
-                )
-            if (
-                any(layer.tile == tile for layer in session.layers.values())
-                or tile in session.open_uploads.values()
-            ):
-                raise InvalidArgument(
-                    "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
-                )
+            session = self._session_for_tile(session_id, tile)
             if point_count <= 0:
                 raise InvalidArgument("point_count", f"{point_count} must be >= 1")
             from priormap.mapformat import MAX_LAYER_POINTS
@@ -339,18 +344,7 @@ class MapTileService:
     def put_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
         """In-process layer write (the gRPC path goes through open/finish_layer)."""
         with self._lock:
-            session = self._session(session_id)
-            if tile.city != session.meta.city:
-                raise InvalidArgument(
-                    "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
-                )
-            if (
-                any(layer.tile == tile for layer in session.layers.values())
-                or tile in session.open_uploads.values()
-            ):
-                raise InvalidArgument(
-                    "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
-                )
+            session = self._session_for_tile(session_id, tile)
             token = object()
             session.open_uploads[id(token)] = tile
         try:
