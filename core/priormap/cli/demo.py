@@ -11,12 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -47,59 +42,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     return run_demo(config)
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _say(message: str) -> None:
     print(f"[demo] {message}", flush=True)
-
-
-class _Service:
-    """A service started as a local process, stopped with SIGTERM (SIGKILL after a grace period)."""
-
-    def __init__(self, name: str, args: list[str], log_path: Path, env: dict[str, str] | None = None) -> None:
-        self.name = name
-        self.log_path = log_path
-        with open(log_path, "wb") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "priormap.cli.main", *args],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=dict(os.environ, **(env or {})),
-            )
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-
-def _wait_healthy(target: str, service: _Service, timeout_s: float = 60.0) -> None:
-    import grpc
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-    deadline = time.monotonic() + timeout_s
-    with grpc.insecure_channel(target) as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
-        while time.monotonic() < deadline:
-            if service.proc.poll() is not None:
-                raise RuntimeError(f"{service.name} exited:\n{service.log_path.read_text(errors='replace')}")
-            try:
-                if (
-                    stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
-                    == health_pb2.HealthCheckResponse.SERVING
-                ):
-                    return
-            except grpc.RpcError:
-                time.sleep(0.2)
-    raise RuntimeError(f"{service.name} did not become healthy in {timeout_s:.0f} s")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -110,6 +54,7 @@ def _run(args: argparse.Namespace) -> int:
     from priormap import keys, wire
     from priormap.geometry import SE3
     from priormap.mapformat import TileKey
+    from priormap.processes import ServiceProcess, free_port
     from priormap.retrieval import PatchQuery
     from priormap.transport import zenoh_config
     from priormap_client import MapTileClient
@@ -120,14 +65,14 @@ def _run(args: argparse.Namespace) -> int:
     if store.exists() and not args.keep:
         shutil.rmtree(store)
     workdir.mkdir(parents=True, exist_ok=True)
-    grpc_port, http_port, zenoh_port = _free_port(), _free_port(), _free_port()
+    grpc_port, http_port, zenoh_port = free_port(), free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     token = "demo-write-token"
     _say(
         f"starting the map-tile service (store {store}, gRPC :{grpc_port}, REST :{http_port}, "
         f"Zenoh {endpoint})"
     )
-    maptile = _Service(
+    maptile = ServiceProcess(
         "maptile",
         [
             "serve",
@@ -147,7 +92,7 @@ def _run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     try:
         target = f"127.0.0.1:{grpc_port}"
-        _wait_healthy(target, maptile)
+        maptile.wait_healthy(target, timeout_s=60.0)
         events: list[dict[str, Any]] = []
         lock = threading.Lock()
 
