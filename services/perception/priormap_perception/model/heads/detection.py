@@ -179,6 +179,10 @@ def project_memory(
 ) -> tuple[Tensor, Tensor]:
     """Move cached anchors into the current (augmented) ego frame, with constant velocity.
 
+    In training the two frames carry different BEV augmentations, so `cur_T_prev` is a similarity (and
+    possibly a mirror), not a rigid motion: centres, velocities and headings go through its linear part,
+    and sizes are multiplied by its isotropic scale |det|^(1/3).
+
     Returns:
         anchors (B, T, 11) and valid (B,): the row continues its stream within `max_interval_s`.
     """
@@ -191,13 +195,15 @@ def project_memory(
     centre = a[..., X : Z + 1] + a[..., VX : VZ + 1] * dt.to(a.dtype)[:, None, None]
     centre = (R @ centre[..., None])[..., 0] + t
     velocity = (R @ a[..., VX : VZ + 1, None])[..., 0]
+    log_scale = torch.linalg.det(cur_T_prev[:, :3, :3].double()).abs().log() / 3.0  # (B,)
+    log_size = a[..., W : H + 1] + log_scale.to(a.dtype)[:, None, None]
     heading = torch.stack([a[..., COS_YAW], a[..., SIN_YAW], torch.zeros_like(a[..., 0])], dim=-1)
     heading = (R @ heading[..., None])[..., 0]
     norm = heading[..., :2].norm(dim=-1).clamp(min=1e-6)
     out = torch.cat(
         [
             centre,
-            a[..., W : H + 1],
+            log_size,
             (heading[..., 1] / norm)[..., None],
             (heading[..., 0] / norm)[..., None],
             velocity,
