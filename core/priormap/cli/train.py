@@ -35,6 +35,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--interval", type=int, default=5, help="keep every n-th LiDAR sweep (5: 2 Hz)")
     p.add_argument("--backbone-checkpoint", default="", help="local path of pretrained backbone weights")
     p.add_argument(
+        "--backbone-lr-mult",
+        type=float,
+        default=None,
+        help="learning-rate factor of the image backbone (default: 0.1 with --backbone-checkpoint, else 1.0)",
+    )
+    p.add_argument(
         "--anchors",
         choices=("kmeans", "default"),
         default="kmeans",
@@ -75,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.steps <= 0 or args.batch_size <= 0:
         raise InvalidArgument("steps", "--steps and --batch-size must be positive")
+    if args.backbone_lr_mult is not None and args.backbone_lr_mult < 0:
+        raise InvalidArgument("backbone-lr-mult", "--backbone-lr-mult must be >= 0")
     if args.prior_largest_k < 0:
         raise InvalidArgument("prior-largest-k", "--prior-largest-k must be >= 0")
     config = preset(args.config)
@@ -130,8 +138,13 @@ def run(args: argparse.Namespace) -> int:
 
         box_anchors = training_box_anchors(Path(args.data), args.split, keys, config.detection, args.seed)
     model = ctx.wrap(PerceptionModel(config, box_anchors=box_anchors).to(ctx.device))
+    backbone_lr_mult = args.backbone_lr_mult
+    if backbone_lr_mult is None:
+        # A pretrained backbone is fine-tuned gently; a randomly initialised one must learn at full rate.
+        backbone_lr_mult = 0.1 if args.backbone_checkpoint else 1.0
     train_config = TrainConfig(
         lr=args.lr,
+        backbone_lr_mult=backbone_lr_mult,
         warmup_steps=args.warmup_steps,
         total_steps=args.steps,
         grad_clip=args.grad_clip,

@@ -209,7 +209,7 @@ class Trainer:
         self.scheduler.step()
         self.state = TrainState(self.state.step + 1, self.state.epoch)
         if self.metrics is not None and self.state.step % max(1, self.config.log_every) == 0:
-            lr = float(self.scheduler.get_last_lr()[0])  # a Python float here: AdamW takes `config.lr`
+            lr = max(float(v) for v in self.scheduler.get_last_lr())  # the head rate, not the backbone's
             row = {"loss": float(losses.total), "lr": lr, "grad_norm": grad_norm}
             row.update({k: float(v) for k, v in losses.parts.items()})
             self.metrics.log(self.state.step, row)
