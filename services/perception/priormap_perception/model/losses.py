@@ -100,6 +100,20 @@ def sigmoid_focal(logits: Tensor, target: Tensor) -> Tensor:
     return alpha * (1 - p_t).pow(FOCAL_GAMMA) * ce
 
 
+def gaussian_focal(logits: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0) -> Tensor:
+    """Elementwise Gaussian focal loss (CornerNet's; SparseDrive's yawness loss) of sigmoid `logits`.
+
+    Positives (target 1) cost -log(p) (1 - p)^alpha; the rest cost -log(1 - p) p^alpha (1 - target)^gamma,
+    so soft targets near 1 are penalised less. Computed from log-sigmoids for stability.
+    """
+    p = logits.sigmoid()
+    log_p, log_not_p = F.logsigmoid(logits), F.logsigmoid(-logits)
+    pos = target.eq(1.0).to(logits.dtype)
+    positive = -log_p * (1 - p).pow(alpha) * pos
+    negative = -log_not_p * p.pow(alpha) * (1 - target).pow(gamma) * (1 - pos)
+    return positive + negative
+
+
 def _mean_count(count: int, device: torch.device) -> float:
     """Positives averaged over DDP ranks (so every rank normalises alike), at least 1."""
     value = torch.tensor(float(count), device=device)
@@ -112,7 +126,11 @@ def _mean_count(count: int, device: torch.device) -> float:
 def detection_loss(
     output: DetectionOutput, targets: Targets, config: DetectionHeadConfig
 ) -> dict[str, Tensor]:
-    """Focal classification, weighted L1 regression and quality losses over all layers."""
+    """Focal classification, weighted L1 regression and quality losses over all layers.
+
+    Quality as SparseDrive: centerness by sigmoid cross-entropy against exp(-|dxyz|), yawness by the
+    Gaussian focal loss against 1[cos(pred yaw, gt yaw) > 0].
+    """
     cls_sum = box_sum = quality_sum = output.final.boxes.new_zeros(())
     reg_w = torch.tensor(BOX_REG_WEIGHTS, device=output.final.boxes.device)
     for layer in output.layers:
@@ -151,7 +169,7 @@ def detection_loss(
             quality_sum
             + (
                 F.binary_cross_entropy_with_logits(quality[:, 0], centerness, reduction="sum")
-                + F.binary_cross_entropy_with_logits(quality[:, 1], yawness, reduction="sum")
+                + gaussian_focal(quality[:, 1], yawness).sum()
             )
             / num_pos
         )
