@@ -14,7 +14,7 @@ from priormap.ablation.config import DEFAULT_ROWS, miniature, preset
 from priormap.ablation.run import run_ablation
 from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
-from priormap.errors import InvalidArgument
+from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.evaluation.predictions import read_predictions
 
 torch.set_num_threads(2)
@@ -158,3 +158,19 @@ def test_cli_rejects_bad_rows_and_world(
     # the existing world does not match the standard preset: one line, exit code 2, nothing trained
     assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--preset", "standard"]) == 2
     assert not (tmp_path / "rows").exists()
+
+
+def test_resume_with_other_settings_is_refused(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]],
+) -> None:
+    world, out, _, _ = ablation
+    spec_path = out / "rows" / "no-prior" / "row.json"
+    before = spec_path.read_bytes()
+    checkpoint = (out / "rows" / "no-prior" / "train" / "last.pt").read_bytes()
+    messages: list[str] = []
+    with pytest.raises(FailedPrecondition, match="steps"):
+        run_ablation(preset("miniature", steps=3), world, out, say=messages.append)
+    # refused before any store or training work, and nothing of the finished rows changed
+    assert not any(m.startswith(("store ", "train ")) for m in messages)
+    assert spec_path.read_bytes() == before
+    assert (out / "rows" / "no-prior" / "train" / "last.pt").read_bytes() == checkpoint

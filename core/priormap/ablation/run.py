@@ -8,6 +8,7 @@ steps; all rows are evaluated on the same samples of the held-out logs.
 Layout of OUT:
     stores/<store>/      zarr map stores (train logs only)
     pca/                 PCA bases of the feature backends
+    rows/<row>/row.json  the settings the row was made with (a resume with other settings is refused)
     rows/<row>/train/    checkpoint and metrics.csv
     rows/<row>/predictions/   predictions (+ provenance.json)
     eval/                the evaluator's report, PR curves per row
@@ -79,10 +80,61 @@ def _train_step(checkpoint: Path) -> int:
     return int(state.get("step", 0))
 
 
+def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
+    """Everything that decides a row's checkpoint and predictions (written to `rows/<row>/row.json`)."""
+    from priormap_perception.model.config import config_to_dict, preset
+
+    return {
+        "row": row.name,
+        "store": row.store,
+        "largest_k": row.largest_k,
+        "steps": config.steps,
+        "warmup_steps": config.warmup_steps,
+        "batch_size": config.batch_size,
+        "lr": config.lr,
+        "seed": config.seed,
+        "interval": config.interval,
+        "model": config_to_dict(preset(f"{config.model}:{row.variant}")),
+    }
+
+
+def claim_row(config: AblationConfig, row: RowSpec, out: Path) -> None:
+    """Record the row's spec, or check that what is already under `rows/<row>/` was made with it.
+
+    Resuming a row trained with another budget or another model would mix two runs in one table, so it
+    is refused; the message names the directory to delete.
+
+    Raises:
+        FailedPrecondition: the row's directory holds results of other settings (or of unknown ones).
+    """
+    row_dir = out / "rows" / row.name
+    path = row_dir / "row.json"
+    wanted = json.loads(json.dumps(row_spec(config, row)))  # tuples as lists, as read back
+    if path.is_file():
+        found = json.loads(path.read_text())
+        if found != wanted:
+            changed = sorted(k for k in set(found) | set(wanted) if found.get(k) != wanted.get(k))
+            raise FailedPrecondition(
+                "rows",
+                f"{row_dir} was made with other settings ({', '.join(changed)} differ); "
+                "delete it to retrain the row, or use another --out",
+            )
+        return
+    if row_dir.exists() and any(row_dir.iterdir()):
+        raise FailedPrecondition(
+            "rows", f"{row_dir} holds results without a row.json (unknown settings); delete it to retrain"
+        )
+    row_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(wanted, indent=1, sort_keys=True))
+    tmp.replace(path)
+
+
 def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say) -> Path:
     """Train one row with the `priormap train` command (in process); skipped when the budget is reached."""
     from priormap.cli import train as train_cli
 
+    claim_row(config, row, out)
     run_dir = out / "rows" / row.name / "train"
     checkpoint = run_dir / "last.pt"
     if checkpoint.is_file() and _train_step(checkpoint) >= config.steps:
@@ -113,7 +165,7 @@ def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say:
         "--num-workers",
         str(config.num_workers),
         "--checkpoint-every",
-        "0",
+        "100",
         "--log-every",
         "10",
         "--device",
@@ -171,6 +223,8 @@ def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_
     say(f"preset {config.preset}: rows {', '.join(config.rows)}; world {world}; out {out}")
     with clock("world"):
         ensure_world(config, world, say)
+    for row in config.row_specs:  # before hours of stores and training, not after
+        claim_row(config, row, out)
     with clock("stores"):
         build_stores(config, world, out, say)
     predictions: dict[str, Path] = {}

@@ -328,7 +328,12 @@ def paper(stride: Literal[8, 16] = 8) -> ModelConfig:
 
 
 def tiny() -> ModelConfig:
-    """CPU-sized configuration with the same code paths (small ResNet, 64x96 images, 32x32 BEV)."""
+    """CPU-sized configuration with the same code paths (small ResNet, 64x96 images, 32x32 BEV).
+
+    The head sizes follow the synthetic world's scenes, not only the CPU: a frame there holds about 27
+    boxes within 50 m and about 12 map elements, so 96 box anchors (64 kept) and 32 polyline anchors
+    leave every object a query; with 32 and 16 the matching ran out of queries.
+    """
     dims = 32
     decoder = DecoderConfig(
         embed_dims=dims, num_heads=4, num_groups=4, num_layers=2, ffn_ratio=2, dropout=0.0, attn_drop=0.0
@@ -339,9 +344,9 @@ def tiny() -> ModelConfig:
         grid=BevGridConfig(size=32),
         backbone=BackboneConfig(
             arch="resnet",
-            stage_channels=(8, 16, 32, 32),
+            stage_channels=(16, 32, 64, 64),
             blocks_per_stage=(1, 1, 1, 1),
-            stem_channels=(8, 8, 8),
+            stem_channels=(16, 16, 16),
         ),
         fpn=FPNConfig(channels=dims),
         lss=LSSConfig(stride=8, depth_range_m=(1.0, 60.0, 2.0), channels=16, mid_channels=32),
@@ -354,15 +359,15 @@ def tiny() -> ModelConfig:
         ),
         fusion=FusionConfig(channels=32, stage_channels=(32, 32), blocks_per_stage=1, out_channels=dims),
         detection=DetectionHeadConfig(
-            decoder=decoder, num_anchors=32, num_temporal=8, num_output=16, cls_threshold_to_reg=0.0
+            decoder=decoder, num_anchors=96, num_temporal=32, num_output=64, cls_threshold_to_reg=0.0
         ),
         mapping=MapHeadConfig(
             decoder=decoder,
-            num_anchors=16,
+            num_anchors=32,
             num_points=20,
             num_learnable_points=1,
             fixed_heights_m=(0.0, 1.0),
-            num_output=16,
+            num_output=32,
         ),
     )
 
