@@ -36,3 +36,30 @@ def test_train_cli_runs_and_resumes(tmp_path: Path) -> None:
     assert main([*args, "--steps", "3", "--resume", "auto"]) == 0
     assert len((out / "metrics.csv").read_text().splitlines()) == 4
     assert main([*args, "--steps", "0"]) == 2
+
+
+def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
+    root = make_log_copy(tmp_path / "data", extra_sweeps=2)
+    (log_id,) = [p.name for p in (root / "train").iterdir() if p.is_dir()]
+    out = tmp_path / "run"
+    common = ["--data", str(root), "--split", "train", "--interval", "1"]
+    train = ["train", "--config", "tiny:no-prior", *common, "--num-workers", "0", "--warmup-steps", "1"]
+    assert main([*train, "--no-progress", "--out", str(out), "--steps", "1", "--logs", log_id]) == 0
+    # an unknown log is named, and nothing is trained
+    assert (
+        main([*train, "--no-progress", "--out", str(tmp_path / "x"), "--steps", "1", "--logs", "nope"]) == 2
+    )
+    assert not (tmp_path / "x" / "last.pt").exists()
+
+    predictions = tmp_path / "pred"
+    predict = ["predict", "--checkpoint", str(out / "last.pt"), *common, "--out", str(predictions)]
+    assert main([*predict, "--logs", log_id]) == 0
+    meta = (predictions / "meta.json").read_text()
+    assert "tiny:no-prior" in meta and '"split": "train"' in meta
+    written = sorted(p.name for p in predictions.iterdir())
+    # bad input changes nothing: an existing --out, a store for a model without a map encoder
+    assert main(predict) == 2
+    assert main([*predict, "--force", "--store", str(tmp_path)]) == 2
+    assert sorted(p.name for p in predictions.iterdir()) == written
+    assert main(["eval", "--predictions", str(predictions), *common[:4], "--out", str(tmp_path / "ev")]) == 0
+    assert (tmp_path / "ev" / "metrics.json").is_file()

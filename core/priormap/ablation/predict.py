@@ -68,6 +68,7 @@ def predict_row(
     largest_k: int,
     interval: int,
     split: str = "val",
+    log_ids: list[str] | None = None,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -81,6 +82,7 @@ def predict_row(
         largest_k: layer policy of the queries (0: all layers).
         interval: sample every n-th sweep.
         split: the held-out split.
+        log_ids: only these logs of the split (None: all).
     """
     import time
 
@@ -99,7 +101,7 @@ def predict_row(
         service = MapTileService(MapStore(str(store), create=False))
         provider = RecordingProvider(service, dim, largest_k)
     reader = AV2Reader(world, split)
-    keys = build_index(reader, interval=interval)
+    keys = build_index(reader, log_ids, interval=interval)
     h, w = config.image_hw
     dataset = AV2Dataset(
         [reader],

@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "priormap.cli.world",
     "priormap.cli.ingest",
     "priormap.cli.train",
+    "priormap.cli.predict",
     "priormap.cli.evaluate",
     "priormap.cli.fleet",
     "priormap.cli.demo",

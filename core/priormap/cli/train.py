@@ -14,6 +14,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
+    p.add_argument(
+        "--logs", nargs="+", default=None, help="train on these logs of the split only (default: all)"
+    )
     p.add_argument("--prior", default="", help="local map store directory (omit: train without a prior)")
     p.add_argument(
         "--prior-largest-k",
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
         provider = open_store_provider(args.prior, dim, largest_k=args.prior_largest_k)
     reader = AV2Reader(Path(args.data), args.split)
-    keys = build_index(reader, interval=args.interval)
+    keys = build_index(reader, args.logs, interval=args.interval)
     h, w = config.image_hw
     dataset = AV2Dataset(
         [reader],
