@@ -278,11 +278,14 @@ class Demo:
 
     def train(self) -> Path:
         """Train the tiny model with the prior, or reuse the checkpoint of an identical earlier run."""
+        from priormap_perception.model.config import config_to_dict, preset
+
         c = self.config
         key = _digest(
             {
                 "world": json.loads((self.world / "world.json").read_text()).get("seed"),
                 "config": asdict(c) | {"workdir": "", "fresh": False},
+                "model": config_to_dict(preset("tiny")),  # a changed preset must not reuse old weights
             }
         )
         cache = self.root / "cache" / f"tiny-{key}"

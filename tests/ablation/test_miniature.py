@@ -31,7 +31,7 @@ def ablation(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict
 
 def test_artefacts_exist(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
     _, out, results, _ = ablation
-    for name in ("results.json", "results.md", "bars.png", "pr_map.png", "eval/metrics.json"):
+    for name in ("results.json", "results.md", "bars.png", "pr_map.png", "training.png", "eval/metrics.json"):
         assert (out / name).is_file(), name
     assert json.loads((out / "results.json").read_text()) == results
     assert [r["name"] for r in results["rows"]] == list(DEFAULT_ROWS)
@@ -174,3 +174,21 @@ def test_resume_with_other_settings_is_refused(
     assert not any(m.startswith(("store ", "train ")) for m in messages)
     assert spec_path.read_bytes() == before
     assert (out / "rows" / "no-prior" / "train" / "last.pt").read_bytes() == checkpoint
+
+
+def test_another_seed_reads_the_first_runs_stores(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    world, out, _, _ = ablation
+    stores = out / "stores"
+    before = sorted(str(p.relative_to(stores)) for p in stores.rglob("*"))
+    messages: list[str] = []
+    config = preset("miniature", seed=1, rows=("no-prior", "semantic"))
+    results = run_ablation(config, world, tmp_path / "seed1", say=messages.append, stores=stores)
+    assert not any(m.startswith("store ") for m in messages)  # nothing rebuilt
+    assert not (tmp_path / "seed1" / "stores").exists()
+    assert sorted(str(p.relative_to(stores)) for p in stores.rglob("*")) == before
+    assert results["config"]["seed"] == 1
+    rows = {r["name"]: r for r in results["rows"]}
+    assert rows["semantic"]["mean_prior_points"] > 0
+    assert json.loads((tmp_path / "seed1" / "rows" / "semantic" / "row.json").read_text())["seed"] == 1

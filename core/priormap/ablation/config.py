@@ -214,6 +214,7 @@ def preset(
     steps: int | None = None,
     rows: tuple[str, ...] | None = None,
     dinov3_weights: Path | None = None,
+    seed: int | None = None,
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -224,6 +225,8 @@ def preset(
         raise InvalidArgument("preset", f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     config = PRESETS[name]()
     changes: dict[str, object] = {}
+    if seed is not None:
+        changes["seed"] = seed
     if steps is not None:
         changes["steps"] = steps
         changes["warmup_steps"] = min(config.warmup_steps, max(0, steps // 4))

@@ -34,13 +34,18 @@ def catalog_store(config: AblationConfig) -> str | None:
 
 
 def evaluate_rows(
-    config: AblationConfig, world: Path, out: Path, predictions: Mapping[str, Path], say: Say
+    config: AblationConfig,
+    world: Path,
+    out: Path,
+    predictions: Mapping[str, Path],
+    say: Say,
+    stores: Path | None = None,
 ) -> tuple[EvaluationReport, list[tuple[str, Predictions]]]:
     """Evaluate every row on the samples all rows share, overall and on the overlap-k subsets."""
     runs = [(name, read_predictions(path)) for name, path in predictions.items()]
     reader = AV2Reader(world, "val")
     store = catalog_store(config)
-    catalog = None if store is None else catalog_from_store(store_dir(out, store))
+    catalog = None if store is None else catalog_from_store(store_dir(stores or out / "stores", store))
     report, truth = evaluate_runs(runs, reader, EvalSettings(overlap_ks=config.overlap_ks), catalog)
     write_report(report, out / "eval", truth, runs, bev_samples=1)
     say(f"evaluate: {len(runs)} rows on {len(report.samples)} samples; subsets {', '.join(report.subsets)}")
@@ -150,6 +155,41 @@ def plot_map_pr(
     return path
 
 
+def plot_training(out: Path, rows: tuple[RowSpec, ...], path: Path) -> Path:
+    """Training curves of every row from its `metrics.csv` (trailing mean over 1/12 of the points)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("loss", "total loss"), ("det_box", "detection box L1"), ("map_line", "map polyline L1"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    for r in rows:
+        path_csv = out / "rows" / r.name / "train" / "metrics.csv"
+        if not path_csv.is_file():
+            continue
+        with path_csv.open(newline="") as f:
+            table = list(csv.DictReader(f))
+        steps = [int(row["step"]) for row in table]
+        for ax, (column, _) in zip(axes[0], panels, strict=True):
+            values = [float(row[column]) for row in table if row.get(column)]
+            window = max(1, len(values) // 12)  # trailing mean: batch-2 losses are noisy
+            smooth = [statistics.fmean(values[max(0, i - window + 1) : i + 1]) for i in range(len(values))]
+            if smooth:
+                ax.plot(steps[: len(smooth)], smooth, label=r.name, linewidth=1)
+    for ax, (_, title) in zip(axes[0], panels, strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def write_results(
     config: AblationConfig,
     out: Path,
@@ -159,7 +199,7 @@ def write_results(
     wall_s: float,
     say: Say,
 ) -> dict[str, Any]:
-    """Write `results.json`, `results.md`, `bars.png`, `pr_map.png`; returns the results object."""
+    """Write `results.json`, `results.md`, `bars.png`, `pr_map.png`, `training.png`; returns the results."""
     report, _ = evaluated
     rows = config.row_specs
     row_objects = []
@@ -198,5 +238,6 @@ def write_results(
     (out / "results.md").write_text(results_markdown(config, report, rows, wall_s))
     plot_bars(report, rows, out / "bars.png")
     plot_map_pr(report, rows, out / "pr_map.png")
-    say(f"report: {out / 'results.json'}, {out / 'results.md'}, bars.png, pr_map.png, eval/")
+    plot_training(out, rows, out / "training.png")
+    say(f"report: {out / 'results.json'}, {out / 'results.md'}, bars.png, pr_map.png, training.png, eval/")
     return results

@@ -130,7 +130,9 @@ def claim_row(config: AblationConfig, row: RowSpec, out: Path) -> None:
     tmp.replace(path)
 
 
-def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say) -> Path:
+def train_row(
+    config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path | None = None
+) -> Path:
     """Train one row with the `priormap train` command (in process); skipped when the budget is reached."""
     from priormap.cli import train as train_cli
 
@@ -167,14 +169,15 @@ def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say:
         "--checkpoint-every",
         "100",
         "--log-every",
-        "10",
+        str(max(1, min(10, config.steps // 10))),
         "--device",
         "cpu",
         "--resume",
         "auto",
     ]
     if row.store is not None:
-        argv += ["--prior", str(store_dir(out, row.store)), "--prior-largest-k", str(row.largest_k)]
+        root = stores or out / "stores"
+        argv += ["--prior", str(store_dir(root, row.store)), "--prior-largest-k", str(row.largest_k)]
     parser = argparse.ArgumentParser(prog="priormap")
     train_cli.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
@@ -212,8 +215,14 @@ class StageClock:
             self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - begun
 
 
-def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_stdout) -> dict[str, Any]:
-    """Run (or resume) every stage; returns the results object also written to `out/results.json`."""
+def run_ablation(
+    config: AblationConfig, world: Path, out: Path, say: Say = say_stdout, stores: Path | None = None
+) -> dict[str, Any]:
+    """Run (or resume) every stage; returns the results object also written to `out/results.json`.
+
+    `stores` (default `out/stores`) is where the prior stores are read and, where missing, built: another
+    run's stores of the same world serve a run with another training seed without rebuilding them.
+    """
     from priormap.ablation.predict import predict_row
     from priormap.ablation.report import evaluate_rows, write_results
 
@@ -225,12 +234,13 @@ def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_
         ensure_world(config, world, say)
     for row in config.row_specs:  # before hours of stores and training, not after
         claim_row(config, row, out)
+    stores = stores or out / "stores"
     with clock("stores"):
-        build_stores(config, world, out, say)
+        build_stores(config, world, stores, say)
     predictions: dict[str, Path] = {}
     for row in config.row_specs:
         with clock(f"train {row.name}"):
-            checkpoint = train_row(config, row, world, out, say)
+            checkpoint = train_row(config, row, world, out, say, stores)
         pred_dir = out / "rows" / row.name / "predictions"
         if (pred_dir / "meta.json").is_file():
             say(f"predict {row.name}: done, skipping")
@@ -242,7 +252,7 @@ def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_
                     pred_dir,
                     row=row.name,
                     prior=prior_description(row, config),
-                    store=None if row.store is None else store_dir(out, row.store),
+                    store=None if row.store is None else store_dir(stores, row.store),
                     largest_k=row.largest_k,
                     interval=config.interval,
                 )
@@ -252,7 +262,7 @@ def run_ablation(config: AblationConfig, world: Path, out: Path, say: Say = say_
             )
         predictions[row.name] = pred_dir
     with clock("evaluate"):
-        evaluated = evaluate_rows(config, world, out, predictions, say)
+        evaluated = evaluate_rows(config, world, out, predictions, say, stores)
     results = write_results(
         config, out, evaluated, predictions, clock.seconds, time.perf_counter() - started, say
     )

@@ -59,9 +59,9 @@ class StoreBuildRecord:
     seconds: float
 
 
-def store_dir(out: Path, name: str) -> Path:
-    """`OUT/stores/<name>`."""
-    return out / "stores" / name
+def store_dir(stores: Path, name: str) -> Path:
+    """`<stores>/<name>` (by default `stores` is `OUT/stores`)."""
+    return stores / name
 
 
 def write_traversal(service: Any, built: BuiltTraversal) -> None:
@@ -78,9 +78,11 @@ def write_traversal(service: Any, built: BuiltTraversal) -> None:
 
 
 def build_stores(
-    config: AblationConfig, world: Path, out: Path, say: Callable[[str], None] = print
+    config: AblationConfig, world: Path, stores: Path, say: Callable[[str], None] = print
 ) -> list[StoreBuildRecord]:
     """Build every store the rows read from the world's train logs (skipping logs already committed).
+
+    Stores live under `stores/`, PCA bases beside it in `stores/../pca`.
 
     Returns:
         One record per (store, log) built in this call.
@@ -93,7 +95,7 @@ def build_stores(
         return []
     train_logs = AV2Reader(world, "train").log_ids()
     env = BuilderEnvironment(
-        pca_dir=out / "pca",
+        pca_dir=stores.parent / "pca",
         dinov3_weights=config.dinov3_weights,
         planesweep=PlaneSweepConfig(
             num_planes=config.planes,
@@ -101,7 +103,7 @@ def build_stores(
             cross_camera=config.sweep_cross_camera,
         ),
     )
-    services = {s.name: MapTileService(MapStore(str(store_dir(out, s.name)), create=True)) for s in specs}
+    services = {s.name: MapTileService(MapStore(str(store_dir(stores, s.name)), create=True)) for s in specs}
     records: list[StoreBuildRecord] = []
     memos: dict[str, MemoReconstruction] = {}
     try:

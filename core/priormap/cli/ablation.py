@@ -20,6 +20,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="miniature", help="budget and world size")
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps per row")
     p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="rows to run (table order)")
+    p.add_argument("--seed", type=int, default=None, help="training seed of all rows (default: the preset's)")
+    p.add_argument(
+        "--stores",
+        type=Path,
+        default=None,
+        help="prior stores to read (and complete) instead of OUT/stores, e.g. another seed's run's",
+    )
     p.add_argument(
         "--dinov3-weights",
         type=Path,
@@ -39,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps,
         rows=tuple(args.rows) if args.rows else None,
         dinov3_weights=args.dinov3_weights,
+        seed=args.seed,
     )
-    run_ablation(config, args.world, args.out)
+    run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
     return 0

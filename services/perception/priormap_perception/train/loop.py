@@ -210,7 +210,7 @@ class Trainer:
         self.state = TrainState(self.state.step + 1, self.state.epoch)
         if self.metrics is not None and self.state.step % max(1, self.config.log_every) == 0:
             lr = max(float(v) for v in self.scheduler.get_last_lr())  # the head rate, not the backbone's
-            row = {"loss": float(losses.total), "lr": lr, "grad_norm": grad_norm}
+            row = {"loss": float(losses.total.detach()), "lr": lr, "grad_norm": grad_norm}
             row.update({k: float(v) for k, v in losses.parts.items()})
             self.metrics.log(self.state.step, row)
         if self.config.checkpoint_every and self.state.step % self.config.checkpoint_every == 0:
@@ -244,7 +244,7 @@ class Trainer:
                     losses = self.step(batch)
                     seen += 1
                     bar.update(1)
-                    bar.set_postfix(loss=f"{float(losses.total):.3f}")
+                    bar.set_postfix(loss=f"{float(losses.total.detach()):.3f}")
                 if seen == 0:
                     raise InvalidArgument(
                         "data", "an epoch yielded no batch (fewer samples than the batch size?)"
