@@ -21,6 +21,7 @@ from priormap.data.av2_reader import AV2Reader
 from priormap.data.dataset import DETECTION_CLASSES, AV2Dataset, DatasetConfig, collate
 from priormap.data.samples import Sample
 from priormap.data.splits import build_index
+from priormap.errors import InvalidArgument
 from priormap.evaluation.predictions import PredictionWriter
 from priormap.typing import NDArrayF32
 from priormap_perception.model.decode import decode_detections, decode_map
@@ -96,7 +97,7 @@ def predict_row(
     provider: RecordingProvider | None = None
     if store is not None:
         if config.map_encoder is None:
-            raise ValueError(f"row {row}: a store is given but the model has no map encoder")
+            raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
         dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
         service = MapTileService(MapStore(str(store), create=False))
         provider = RecordingProvider(service, dim, largest_k)

@@ -19,7 +19,13 @@ from priormap.data.av2_reader import AV2Reader
 from priormap.data.samples import MAP_CLASSES
 from priormap.evaluation.coverage import catalog_from_store
 from priormap.evaluation.predictions import Predictions, read_predictions
-from priormap.evaluation.report import markdown_table, result_to_json, row_values, write_report
+from priormap.evaluation.report import (
+    markdown_table,
+    result_to_json,
+    row_values,
+    style_pr_axes,
+    write_report,
+)
 from priormap.evaluation.runner import ALL, EvalSettings, EvaluationReport, evaluate_runs
 
 Say = Callable[[str], None]
@@ -39,13 +45,13 @@ def evaluate_rows(
     out: Path,
     predictions: Mapping[str, Path],
     say: Say,
-    stores: Path | None = None,
+    stores: Path,
 ) -> tuple[EvaluationReport, list[tuple[str, Predictions]]]:
     """Evaluate every row on the samples all rows share, overall and on the overlap-k subsets."""
     runs = [(name, read_predictions(path)) for name, path in predictions.items()]
     reader = AV2Reader(world, "val")
     store = catalog_store(config)
-    catalog = None if store is None else catalog_from_store(store_dir(stores or out / "stores", store))
+    catalog = None if store is None else catalog_from_store(store_dir(stores, store))
     report, truth = evaluate_runs(runs, reader, EvalSettings(overlap_ks=config.overlap_ks), catalog)
     write_report(report, out / "eval", truth, runs, bev_samples=1)
     say(f"evaluate: {len(runs)} rows on {len(report.samples)} samples; subsets {', '.join(report.subsets)}")
@@ -143,12 +149,7 @@ def plot_map_pr(
                     curve.recall, curve.precision, label=f"{r.name} (AP {mapping.ap.get(name, math.nan):.3f})"
                 )
         ax.set_title(f"{name} @ {threshold_m:g} m")
-        ax.set_xlim(0, 1.02)
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel("recall")
-        ax.set_ylabel("precision")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
+        style_pr_axes(ax, legend_loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

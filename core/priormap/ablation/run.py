@@ -130,13 +130,10 @@ def claim_row(config: AblationConfig, row: RowSpec, out: Path) -> None:
     tmp.replace(path)
 
 
-def train_row(
-    config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path | None = None
-) -> Path:
-    """Train one row with the `priormap train` command (in process); skipped when the budget is reached."""
+def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:
+    """Train one row (claimed by `claim_row`) with `priormap train` in process; skipped at the budget."""
     from priormap.cli import train as train_cli
 
-    claim_row(config, row, out)
     run_dir = out / "rows" / row.name / "train"
     checkpoint = run_dir / "last.pt"
     if checkpoint.is_file() and _train_step(checkpoint) >= config.steps:
@@ -176,8 +173,7 @@ def train_row(
         "auto",
     ]
     if row.store is not None:
-        root = stores or out / "stores"
-        argv += ["--prior", str(store_dir(root, row.store)), "--prior-largest-k", str(row.largest_k)]
+        argv += ["--prior", str(store_dir(stores, row.store)), "--prior-largest-k", str(row.largest_k)]
     parser = argparse.ArgumentParser(prog="priormap")
     train_cli.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)

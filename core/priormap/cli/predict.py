@@ -41,11 +41,7 @@ def run(args: argparse.Namespace) -> int:
         raise FailedPrecondition("out", f"{args.out} exists (pass --force to replace it)")
 
     from priormap.ablation.predict import predict_row
-    from priormap_perception.train.checkpoint import load_model
 
-    config = load_model(args.checkpoint, "cpu").config
-    if args.store is not None and config.map_encoder is None:
-        raise InvalidArgument("store", f"{config.name} has no map encoder; drop --store")
     prior = "none"
     if args.store is not None:
         policy = f"largest {args.largest_k} per tile" if args.largest_k else "all layers"

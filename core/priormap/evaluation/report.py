@@ -202,16 +202,21 @@ def plot_pr_curves(result: SettingResult, path: Path) -> Path | None:
                 )
         ax.set_title(f"Map PR, Chamfer ({result.run}, {result.subset})")
     for ax in axes[0]:
-        ax.set_xlim(0, 1.02)
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel("recall")
-        ax.set_ylabel("precision")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower left")
+        style_pr_axes(ax, legend_loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def style_pr_axes(ax: Any, legend_loc: str) -> None:
+    """The shared look of a precision-recall panel: unit square, labels, grid, legend."""
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc=legend_loc)
 
 
 def _footprints(frame: Any) -> np.ndarray[Any, Any]:
