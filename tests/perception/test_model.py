@@ -11,6 +11,7 @@ import torch
 from priormap.errors import InvalidArgument
 from priormap_perception.model.config import config_from_dict, config_to_dict, preset
 from priormap_perception.model.decode import decode_detections, decode_map
+from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.losses import Targets, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
 from priormap_perception.train.checkpoint import load_model, save_checkpoint
@@ -90,9 +91,20 @@ def test_gradients_reach_every_parameter() -> None:
     out = model(ModelInputs.from_batch(first))
     second = dataclasses.replace(make_batch(cfg, seed=2), timestamps_ns=first.timestamps_ns + 500_000_000)
     inputs = ModelInputs.from_batch(second, continues=torch.tensor([True, True]))
-    out = model(inputs, out.memory)
-    losses = total_loss(out, Targets.from_batch(second, cfg), cfg)
-    assert set(losses.parts) == {"det_cls", "det_box", "det_quality", "map_cls", "map_line", "depth"}
+    targets = Targets.from_batch(second, cfg)
+    dn = make_denoising(targets.boxes, targets.box_labels, cfg.detection, torch.Generator().manual_seed(0))
+    out = model(inputs, out.memory, dn=dn)
+    losses = total_loss(out, targets, cfg)
+    assert set(losses.parts) == {
+        "det_cls",
+        "det_box",
+        "det_quality",
+        "det_dn_cls",
+        "det_dn_box",
+        "map_cls",
+        "map_line",
+        "depth",
+    }
     assert all(float(v) > 0 for v in losses.parts.values())
     losses.total.backward()
     missing = [

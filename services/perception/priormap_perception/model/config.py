@@ -199,6 +199,10 @@ class DetectionHeadConfig:
         cls_weight, box_weight: loss weights (focal, L1).
         match_cls_weight, match_box_weight: Hungarian cost weights.
         cls_threshold_to_reg: matched predictions regress only above this max class probability.
+        num_dn_groups: query-denoising groups in training (0: none; `denoising` explains them).
+        max_dn_gt: boxes per sample and group that get denoising copies.
+        dn_noise_scale: noise scale of the 10 encoded box dims (x, y, z in metres; log sizes, sin, cos,
+            vx, vy).
     """
 
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -216,6 +220,15 @@ class DetectionHeadConfig:
     match_cls_weight: float = 2.0
     match_box_weight: float = 0.25
     cls_threshold_to_reg: float = 0.05
+    num_dn_groups: int = 5
+    max_dn_gt: int = 32
+    dn_noise_scale: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
+
+    def __post_init__(self) -> None:
+        if len(self.dn_noise_scale) != 10:
+            raise InvalidArgument("dn_noise_scale", f"needs 10 values, got {len(self.dn_noise_scale)}")
+        if self.num_dn_groups < 0 or self.max_dn_gt < 0:
+            raise InvalidArgument("num_dn_groups", "denoising groups and boxes must be >= 0")
 
 
 @dataclass(frozen=True)

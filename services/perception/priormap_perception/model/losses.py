@@ -15,6 +15,7 @@ from torch import Tensor
 
 from priormap_perception.model.anchors import COS_YAW, SIN_YAW
 from priormap_perception.model.config import DetectionHeadConfig, MapHeadConfig, ModelConfig
+from priormap_perception.model.denoising import IGNORE
 from priormap_perception.model.heads.detection import DetectionOutput
 from priormap_perception.model.heads.mapping import MapOutput
 from priormap_perception.model.lss import depth_loss
@@ -173,7 +174,34 @@ def detection_loss(
             )
             / num_pos
         )
-    return {"det_cls": cls_sum, "det_box": box_sum, "det_quality": quality_sum}
+    parts = {"det_cls": cls_sum, "det_box": box_sum, "det_quality": quality_sum}
+    return parts | denoising_loss(output, config)
+
+
+def denoising_loss(output: DetectionOutput, config: DetectionHeadConfig) -> dict[str, Tensor]:
+    """Focal classification and weighted L1 of the denoising queries over all layers (zero without them).
+
+    Each query's target is fixed by construction (`denoising.make_denoising`), so there is no matching:
+    positives score their class and regress to their box, negatives score background, ignored queries and
+    padding cost nothing. Both parts are normalised by the number of positives.
+    """
+    zero = output.final.boxes.new_zeros(())
+    dn = output.dn
+    if dn is None or not output.denoising:
+        return {"det_dn_cls": zero, "det_dn_box": zero}
+    reg_w = torch.tensor(BOX_REG_WEIGHTS, device=zero.device)
+    positive = dn.positive  # (B, Q)
+    counted = (dn.labels != IGNORE).float()[..., None]  # (B, Q, 1)
+    num_pos = _mean_count(int(positive.sum()), zero.device)
+    cls_target = torch.zeros_like(output.denoising[0].cls_logits, dtype=torch.float32)  # (B, Q, K)
+    cls_target[positive, dn.labels[positive]] = 1.0
+    cls_sum = box_sum = zero
+    for layer in output.denoising:
+        focal = sigmoid_focal(layer.cls_logits.float(), cls_target) * counted
+        cls_sum = cls_sum + config.cls_weight * focal.sum() / num_pos
+        error = (layer.boxes.float()[positive][:, :10] - dn.box_targets[positive]).abs() * reg_w
+        box_sum = box_sum + config.box_weight * error.sum() / num_pos
+    return {"det_dn_cls": cls_sum, "det_dn_box": box_sum}
 
 
 def map_loss(output: MapOutput, targets: Targets, config: MapHeadConfig) -> dict[str, Tensor]:

@@ -23,6 +23,7 @@ from priormap_perception.model.anchors import default_box_anchors, polyline_anch
 from priormap_perception.model.backbones import LoadReport, build_backbone, load_backbone_checkpoint
 from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.deform import Cameras
+from priormap_perception.model.denoising import DenoisingQueries
 from priormap_perception.model.fpn import FPN
 from priormap_perception.model.fusion import BevFuser
 from priormap_perception.model.heads.detection import (
@@ -183,7 +184,11 @@ class PerceptionModel(nn.Module):
         return [f.view(B, N, *f.shape[1:]) for f in levels]  # (B, N, E, h, w) each
 
     def forward(
-        self, inputs: ModelInputs, memory: InstanceMemory | None = None, plan: PoolPlan | None = None
+        self,
+        inputs: ModelInputs,
+        memory: InstanceMemory | None = None,
+        plan: PoolPlan | None = None,
+        dn: DenoisingQueries | None = None,
     ) -> ModelOutput:
         """Run the model.
 
@@ -191,6 +196,7 @@ class PerceptionModel(nn.Module):
             inputs: images, calibration, prior patch and frame context.
             memory: the previous frame's instances (None at the start of a stream).
             plan: a precomputed LSS pooling plan for fixed calibration, or None.
+            dn: box-denoising queries (training only; `denoising.make_denoising`).
 
         Returns:
             All outputs; decode with `priormap_perception.model.decode`.
@@ -205,6 +211,6 @@ class PerceptionModel(nn.Module):
             map_bev = self.map_encoder(inputs.prior_points, inputs.prior_mask, B)
         bev = self.fuser(camera_bev, map_bev)  # fuse
         cameras = Cameras(inputs.intrinsics, inputs.ego_T_cam, self.config.image_hw)
-        detection, new_memory = self.detection(bev, pv, cameras, inputs.frame, memory)  # decode
+        detection, new_memory = self.detection(bev, pv, cameras, inputs.frame, memory, dn)  # decode
         mapping = self.mapping(bev, pv, cameras)
         return ModelOutput(detection, mapping, depth, camera_bev, map_bev, bev, new_memory)

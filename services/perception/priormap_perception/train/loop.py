@@ -20,6 +20,7 @@ from torch import nn
 
 from priormap.data.dataset import Batch
 from priormap.errors import InvalidArgument
+from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.heads.detection import InstanceMemory
 from priormap_perception.model.losses import LossBreakdown, Targets, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
@@ -75,6 +76,11 @@ def seed_everything(seed: int, deterministic: bool) -> None:
     if deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
         torch.backends.cudnn.benchmark = False
+
+
+def _stream_seed(seed: int, rank: int, step: int) -> int:
+    """One 63-bit seed per (seed, rank, step), for the torch generator of the denoising noise."""
+    return int(np.random.SeedSequence([seed, rank, step]).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
 def lr_factor(step: int, config: TrainConfig) -> float:
@@ -146,6 +152,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(enabled=self.amp_dtype == torch.float16)
         self.state = TrainState(step=0, epoch=0)
         self.rng = np.random.default_rng([config.seed, rank])
+        self.dn_generator = torch.Generator().manual_seed(_stream_seed(config.seed, rank, 0))
         self.memory: InstanceMemory | None = None
         self._previous: tuple[tuple[str, ...], torch.Tensor] | None = None
         self.metrics = MetricLog(self.out_dir) if (self.out_dir is not None and rank == 0) else None
@@ -163,6 +170,7 @@ class Trainer:
         if payload["state"] is not None:
             self.state = TrainState(**payload["state"])
         self.rng = np.random.default_rng([self.config.seed, self.rank, self.state.step])
+        self.dn_generator.manual_seed(_stream_seed(self.config.seed, self.rank, self.state.step))
         return self.state
 
     def checkpoint(self, name: str = "last.pt") -> Path | None:
@@ -191,10 +199,11 @@ class Trainer:
             batch = grid_mask_batch(batch, self.core.config.grid_mask, self.rng)
         inputs = ModelInputs.from_batch(batch, self.device, self._continues(batch))
         targets = Targets.from_batch(batch, self.core.config, self.device)
+        dn = make_denoising(targets.boxes, targets.box_labels, self.core.config.detection, self.dn_generator)
         with torch.autocast(
             self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
         ):
-            output = self.model(inputs, self.memory)
+            output = self.model(inputs, self.memory, dn=dn)
         losses = total_loss(output, targets, self.core.config)
         self.memory = output.memory
         self.optimizer.zero_grad(set_to_none=True)

@@ -40,14 +40,27 @@ class InstanceAttention(nn.Module):
         self.fc_after = nn.Linear(width, embed_dims) if decoupled else nn.Identity()
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, query: Tensor, query_embed: Tensor, key: Tensor, key_embed: Tensor) -> Tensor:
-        """(B, A, E) queries attend to (B, T, E) keys -> (B, A, E) residual-added queries."""
+    def forward(
+        self,
+        query: Tensor,
+        query_embed: Tensor,
+        key: Tensor,
+        key_embed: Tensor,
+        attn_mask: Tensor | None = None,
+        key_padding: Tensor | None = None,
+    ) -> Tensor:
+        """(B, A, E) queries attend to (B, T, E) keys -> (B, A, E) residual-added queries.
+
+        `attn_mask` (A, T) and `key_padding` (B, T) are bool, True where attention is not allowed.
+        """
         if self.decoupled:
             q_in, k_in = torch.cat([query, query_embed], dim=-1), torch.cat([key, key_embed], dim=-1)
         else:
             q_in, k_in = query + query_embed, key + key_embed
         value = self.fc_before(key)
-        out, _ = self.attn(q_in, k_in, value, need_weights=False)
+        out, _ = self.attn(
+            q_in, k_in, value, attn_mask=attn_mask, key_padding_mask=key_padding, need_weights=False
+        )
         updated: Tensor = query + self.dropout(self.fc_after(out))
         return updated
 
@@ -119,6 +132,8 @@ class DecoderLayer(nn.Module):
         pv: Sequence[Tensor],
         cameras: Cameras,
         memory: tuple[Tensor, Tensor, Tensor] | None,
+        attn_mask: Tensor | None = None,
+        key_padding: Tensor | None = None,
     ) -> Tensor:
         """Update instance features.
 
@@ -131,6 +146,8 @@ class DecoderLayer(nn.Module):
             pv: L maps (B, N, E, h, w).
             cameras: calibration of the PV maps' cameras.
             memory: (features (B, T, E), embeddings (B, T, E), valid (B,)) of the temporal instances, or None.
+            attn_mask: (A, A) bool self-attention mask (True: blocked), e.g. to hide denoising queries.
+            key_padding: (B, A) bool, True for instances no query may attend to.
 
         Returns:
             (B, A, E).
@@ -140,7 +157,7 @@ class DecoderLayer(nn.Module):
             updated = self.temporal_attn(x, embed, mem_x, mem_embed)
             x = torch.where(valid[:, None, None], updated, x)  # rows without memory are unchanged
         if self.self_attn is not None and self.norm_attn is not None:
-            x = self.norm_attn(self.self_attn(x, embed, x, embed))
+            x = self.norm_attn(self.self_attn(x, embed, x, embed, attn_mask, key_padding))
         x = self.norm_bev(x + self.bev_agg(x, embed, points_bev, [bev[:, None]]))
         sampled = self.pv_agg(x, embed, points_pv, pv, cameras)
         out: Tensor = self.norm_ffn(self.ffn(torch.cat([sampled, x], dim=-1)))

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z
 from priormap_perception.model.config import BevGridConfig, DetectionHeadConfig
 from priormap_perception.model.deform import Cameras
+from priormap_perception.model.denoising import DenoisingQueries
 from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
 
 PRIOR_PROB = 0.01
@@ -40,16 +41,27 @@ class DetectionLayerOutput:
     boxes: Tensor
     quality: Tensor
 
+    def split(self, count: int) -> tuple[DetectionLayerOutput, DetectionLayerOutput]:
+        """The first `count` instances and the rest."""
+        parts = (self.cls_logits, self.boxes, self.quality)
+        head = DetectionLayerOutput(*(t[:, :count] for t in parts))
+        tail = DetectionLayerOutput(*(t[:, count:] for t in parts))
+        return head, tail
+
 
 @dataclass(frozen=True, eq=False)
 class DetectionOutput:
     """All decoder layers (the loss uses each; inference the last).
 
     Attributes:
-        layers: one output per decoder layer.
+        layers: one output per decoder layer, for the normal anchors.
+        denoising: one output per decoder layer for the denoising queries (training only, else empty).
+        dn: the denoising queries those outputs answer, or None.
     """
 
     layers: tuple[DetectionLayerOutput, ...]
+    denoising: tuple[DetectionLayerOutput, ...] = ()
+    dn: DenoisingQueries | None = None
 
     @property
     def final(self) -> DetectionLayerOutput:
@@ -255,6 +267,7 @@ class DetectionHead(nn.Module):
         cameras: Cameras,
         frame: FrameContext,
         memory: InstanceMemory | None,
+        dn: DenoisingQueries | None = None,
     ) -> tuple[DetectionOutput, InstanceMemory]:
         """Decode boxes.
 
@@ -264,6 +277,7 @@ class DetectionHead(nn.Module):
             cameras: calibration of the images.
             frame: this frame's time and pose.
             memory: instances of the previous frame, or None at the start of every stream.
+            dn: denoising queries (training), decoded beside the anchors but hidden from them.
 
         Returns:
             per-layer predictions and the memory for the next frame.
@@ -271,24 +285,36 @@ class DetectionHead(nn.Module):
         B = bev.shape[0]
         A, T, E = self.config.num_anchors, self.config.num_temporal, self.config.decoder.embed_dims
         anchors = self.anchors[None].expand(B, -1, -1)  # (B, A, 11)
-        x = bev.new_zeros(B, A, E)
+        attn_mask = key_padding = None
+        if dn is not None:
+            anchors = torch.cat([anchors, dn.anchors.to(anchors.dtype)], dim=1)  # (B, A + Q, 11)
+            attn_mask, key_padding = dn.attention_mask(A), dn.key_padding(A)
+        x = bev.new_zeros(B, anchors.shape[1], E)
         mem: tuple[Tensor, Tensor, Tensor] | None = None
         mem_anchors = mem_valid = None
         if memory is not None and T > 0:
             mem_anchors, mem_valid = project_memory(memory, frame, self.config.max_time_interval_s)
             mem = (memory.features, self.anchor_encoder(mem_anchors), mem_valid)
-        outputs = []
+        outputs, dn_outputs = [], []
         for i, (layer, refine) in enumerate(zip(self.layers, self.refine, strict=True)):
             embed = self.anchor_encoder(anchors)
             points = self.key_points(anchors, x)
-            x = layer(x, embed, points, points, bev, pv, cameras, mem if i > 0 else None)
-            out = refine(x, embed, anchors)
+            x = layer(
+                x, embed, points, points, bev, pv, cameras, mem if i > 0 else None, attn_mask, key_padding
+            )
+            out, noised = refine(x, embed, anchors).split(A)
             outputs.append(out)
-            anchors = out.boxes.detach()
+            dn_outputs.append(noised)
+            anchors = torch.cat([out.boxes, noised.boxes], dim=1).detach()
             if i == 0 and mem is not None and mem_anchors is not None and mem_valid is not None:
-                x, anchors = self._merge_memory(x, anchors, out.cls_logits, memory, mem_anchors, mem_valid)
+                merged_x, merged_a = self._merge_memory(
+                    x[:, :A], anchors[:, :A], out.cls_logits, memory, mem_anchors, mem_valid
+                )
+                x = torch.cat([merged_x, x[:, A:]], dim=1)
+                anchors = torch.cat([merged_a, anchors[:, A:]], dim=1)
         final = outputs[-1]
-        return DetectionOutput(tuple(outputs)), self._cache(x, final, memory, mem_valid, frame)
+        result = DetectionOutput(tuple(outputs), tuple(dn_outputs) if dn is not None else (), dn)
+        return result, self._cache(x[:, :A], final, memory, mem_valid, frame)
 
     def _merge_memory(
         self,
