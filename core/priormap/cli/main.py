@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "priormap.cli.ingest",
     "priormap.cli.train",
     "priormap.cli.predict",
+    "priormap.cli.probe",
     "priormap.cli.evaluate",
     "priormap.cli.fleet",
     "priormap.cli.demo",
