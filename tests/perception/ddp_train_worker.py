@@ -3,11 +3,13 @@
 Usage: `python -m torch.distributed.run ... ddp_train_worker.py REPORT_DIR <priormap train arguments>`.
 Training runs unchanged; the worker only wraps `Trainer.step`, `Trainer.fit` and the loop's
 `save_checkpoint` to write `REPORT_DIR/rank<r>.pt` (the logs it trained on, the process group it saw,
-its parameters after training) and `REPORT_DIR/saved-rank<r>-<n>` for each checkpoint it wrote.
+its parameters after training) and `REPORT_DIR/saved-rank<r>-<n>` for each checkpoint it wrote. With
+`NO_BOXES_RANK=r` set, rank r trains on its batches with every box masked out.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from collections.abc import Callable, Iterable
@@ -35,6 +37,9 @@ def run(report: Path, argv: list[str]) -> int:
 
     def step(self: loop.Trainer, batch: Batch) -> LossBreakdown:
         logs.extend(batch.log_ids)
+        if str(rank) == os.environ.get("NO_BOXES_RANK"):
+            # A rank whose batch has no box makes no denoising queries: the collectives must still match.
+            batch = dataclasses.replace(batch, box_mask=torch.zeros_like(batch.box_mask))
         return real_step(self, batch)
 
     def fit(

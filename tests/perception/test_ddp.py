@@ -47,6 +47,9 @@ def test_two_rank_training_keeps_ranks_in_sync_and_only_rank_0_saves(tmp_path: P
     launch = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2"]
     launch += ["--master-addr", "127.0.0.1", "--master-port", str(free_port())]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"}
+    # Rank 1 sees no boxes, so only rank 0 builds denoising queries; the loss normalisers' all-reduces
+    # must still pair up (a mismatch hangs until the timeout below).
+    env["NO_BOXES_RANK"] = "1"
     done = subprocess.run(
         [*launch, str(WORKER), str(report), *train],
         env=env,

@@ -186,13 +186,14 @@ def denoising_loss(output: DetectionOutput, config: DetectionHeadConfig) -> dict
     padding cost nothing. Both parts are normalised by the number of positives.
     """
     zero = output.final.boxes.new_zeros(())
-    dn = output.dn
-    if dn is None or not output.denoising:
+    dn = output.dn if output.denoising else None
+    # Every DDP rank joins the count's all-reduce, also one whose batch had no box to copy.
+    num_pos = _mean_count(0 if dn is None else int(dn.positive.sum()), zero.device)
+    if dn is None:
         return {"det_dn_cls": zero, "det_dn_box": zero}
     reg_w = torch.tensor(BOX_REG_WEIGHTS, device=zero.device)
     positive = dn.positive  # (B, Q)
     counted = (dn.labels != IGNORE).float()[..., None]  # (B, Q, 1)
-    num_pos = _mean_count(int(positive.sum()), zero.device)
     cls_target = torch.zeros_like(output.denoising[0].cls_logits, dtype=torch.float32)  # (B, Q, K)
     cls_target[positive, dn.labels[positive]] = 1.0
     cls_sum = box_sum = zero
