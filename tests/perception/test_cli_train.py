@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from priormap.cli.main import main
+from priormap_perception.train.checkpoint import load_model
 
 from ..data.av2_fixture import make_log_copy
 
@@ -36,6 +37,18 @@ def test_train_cli_runs_and_resumes(tmp_path: Path) -> None:
     assert main([*args, "--steps", "3", "--resume", "auto"]) == 0
     assert len((out / "metrics.csv").read_text().splitlines()) == 4
     assert main([*args, "--steps", "0"]) == 2
+
+
+def test_train_cli_image_size_override_is_checked_and_recorded(tmp_path: Path) -> None:
+    root = make_log_copy(tmp_path / "data", extra_sweeps=1)
+    out = tmp_path / "run"
+    args = ["train", "--config", "tiny:no-prior", "--data", str(root), "--interval", "1", "--steps", "1"]
+    args += ["--num-workers", "0", "--warmup-steps", "1", "--no-progress", "--out", str(out)]
+    assert main([*args, "--image-hw", "100", "96"]) == 2  # not a multiple of 32: refused before training
+    assert not (out / "last.pt").exists()
+    assert main([*args, "--image-hw", "96", "128"]) == 0
+    model = load_model(out / "last.pt", "cpu")
+    assert model.config.image_hw == (96, 128) and model.config.name == "tiny:no-prior@96x128"
 
 
 def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:

@@ -12,6 +12,14 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--config", default="tiny", help="preset: paper, paper-16, tiny, optionally :no-prior/:geometry/:full"
     )
+    p.add_argument(
+        "--image-hw",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="network input size instead of the preset's (multiples of 32; recorded in the checkpoint)",
+    )
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument(
@@ -89,6 +97,11 @@ def run(args: argparse.Namespace) -> int:
     if args.prior_largest_k < 0:
         raise InvalidArgument("prior-largest-k", "--prior-largest-k must be >= 0")
     config = preset(args.config)
+    if args.image_hw is not None:
+        height, width = args.image_hw
+        config = dataclasses.replace(
+            config, name=f"{config.name}@{height}x{width}", image_hw=(height, width)
+        )  # ModelConfig checks the size
     if args.backbone_checkpoint:
         config = dataclasses.replace(
             config,
