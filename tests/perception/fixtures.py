@@ -11,6 +11,7 @@ import torch
 
 from priormap.data.dataset import Batch
 from priormap_perception.model.config import ModelConfig
+from priormap_perception.train.probe import ring_rig
 
 CAM_HEIGHT_M = 1.5
 
@@ -19,19 +20,8 @@ def ring_cameras(
     batch: int, num_cameras: int, image_hw: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, N, 3, 3) intrinsics and (B, N, 4, 4) ego_T_cam of level cameras evenly spread in yaw."""
-    h, w = image_hw
-    f = w / 2.0
-    k = torch.tensor([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
-    ego_R_optical = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    poses = torch.eye(4).repeat(num_cameras, 1, 1)
-    for n in range(num_cameras):
-        a = 2 * math.pi * n / num_cameras
-        rz = torch.tensor(
-            [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
-        )
-        poses[n, :3, :3] = rz @ ego_R_optical
-        poses[n, 2, 3] = CAM_HEIGHT_M
-    return k.expand(batch, num_cameras, 3, 3).clone(), poses.expand(batch, num_cameras, 4, 4).clone()
+    k, poses = ring_rig(num_cameras, image_hw, CAM_HEIGHT_M)
+    return k.expand(batch, -1, -1, -1).clone(), poses.expand(batch, -1, -1, -1).clone()
 
 
 def ground_depth(batch: int, num_cameras: int, image_hw: tuple[int, int]) -> torch.Tensor:

@@ -110,7 +110,9 @@ class ProbeReport:
         return "\n".join(rows)
 
 
-def ring_rig(num_cameras: int, image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
+def ring_rig(
+    num_cameras: int, image_hw: tuple[int, int], height_m: float = CAMERA_HEIGHT_M
+) -> tuple[Tensor, Tensor]:
     """(N, 3, 3) intrinsics and (N, 4, 4) ego_T_cam of level cameras spread evenly in yaw (90 deg wide)."""
     h, w = image_hw
     f = w / 2.0
@@ -121,7 +123,7 @@ def ring_rig(num_cameras: int, image_hw: tuple[int, int]) -> tuple[Tensor, Tenso
         a = 2 * math.pi * n / num_cameras
         c, s = math.cos(a), math.sin(a)
         poses[n, :3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ ego_R_optical
-        poses[n, 2, 3] = CAMERA_HEIGHT_M
+        poses[n, 2, 3] = height_m
     return k.expand(num_cameras, 3, 3).clone(), poses
 
 
