@@ -121,7 +121,7 @@ def test_denoising_leaves_the_normal_queries_unchanged_and_trains() -> None:
     assert len(noised.detection.denoising) == cfg.detection.decoder.num_layers
     assert noised.detection.denoising[0].boxes.shape == (2, dn.num_queries, VZ + 1)
     parts = denoising_loss(noised.detection, cfg.detection)
-    assert float(parts["det_dn_cls"]) > 0 and float(parts["det_dn_box"]) > 0
+    assert float(parts["det_dn_cls"].detach()) > 0 and float(parts["det_dn_box"].detach()) > 0
     assert set(denoising_loss(plain.detection, cfg.detection)) == {"det_dn_cls", "det_dn_box"}
     (parts["det_dn_cls"] + parts["det_dn_box"]).backward()
     assert model.detection.refine[0].reg[-1].weight.grad is not None
