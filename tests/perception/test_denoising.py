@@ -102,22 +102,30 @@ def test_denoising_leaves_the_normal_queries_unchanged_and_trains() -> None:
     """With the queries added, the anchors' outputs are the same as without; the new losses are positive."""
     torch.manual_seed(0)
     model = PerceptionModel(preset("tiny"))
-    model.eval()  # no dropout, fixed BatchNorm statistics: the two passes must agree exactly
+    model.eval()  # no dropout, fixed BatchNorm statistics: the two passes must agree
     cfg = model.config
     first = make_batch(cfg, seed=1)
     second = dataclasses.replace(make_batch(cfg, seed=2), timestamps_ns=first.timestamps_ns + 500_000_000)
     targets = Targets.from_batch(second, cfg)
     dn = make_denoising(targets.boxes, targets.box_labels, cfg.detection, torch.Generator().manual_seed(0))
     assert dn is not None
-    with torch.no_grad():
-        memory = model(ModelInputs.from_batch(first)).memory
-    inputs = ModelInputs.from_batch(second, continues=torch.tensor([True, True]))
-    plain = model(inputs, memory)
-    noised = model(inputs, memory, dn=dn)
+    # A stream's first frame: every anchor keeps its slot, so the outputs compare position by position.
+    start = ModelInputs.from_batch(second)
+    plain, noised = model(start), model(start, dn=dn)
     for a, b in zip(plain.detection.layers, noised.detection.layers, strict=True):
         assert torch.allclose(a.cls_logits, b.cls_logits, atol=1e-5)
         assert torch.allclose(a.boxes, b.boxes, atol=1e-5)
-    assert torch.allclose(plain.memory.anchors, noised.memory.anchors, atol=1e-5)
+    # A continuing frame: the instance bank reorders anchors by confidence, where near ties may swap
+    # places between the two passes, so compare the sorted confidences.
+    with torch.no_grad():
+        memory = model(ModelInputs.from_batch(first)).memory
+    inputs = ModelInputs.from_batch(second, continues=torch.tensor([True, True]))
+    plain, noised = model(inputs, memory), model(inputs, memory, dn=dn)
+
+    def confidences(out: DetectionOutput) -> torch.Tensor:
+        return out.final.cls_logits.sigmoid().amax(dim=-1).sort(dim=1).values  # (B, A)
+
+    assert torch.allclose(confidences(plain.detection), confidences(noised.detection), atol=1e-5)
     assert len(noised.detection.denoising) == cfg.detection.decoder.num_layers
     assert noised.detection.denoising[0].boxes.shape == (2, dn.num_queries, VZ + 1)
     parts = denoising_loss(noised.detection, cfg.detection)
