@@ -115,6 +115,23 @@ def test_gradients_reach_every_parameter() -> None:
     assert encoder_grads and all(g is not None and bool(g.abs().sum() > 0) for g in encoder_grads)
 
 
+def test_bf16_autocast_runs_the_sparse_encoder_in_float32() -> None:
+    """spconv has no bfloat16 kernels; under a bf16 autocast the map BEV still comes out, close to fp32."""
+    torch.manual_seed(0)
+    model = PerceptionModel(preset("tiny"))
+    batch = make_batch(model.config)
+    model.eval()
+    with torch.no_grad():
+        reference = model(ModelInputs.from_batch(batch)).map_bev
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(ModelInputs.from_batch(batch))
+    assert reference is not None and out.map_bev is not None
+    assert bool(out.map_bev.isfinite().all()) and out.map_bev.abs().sum() > 0
+    # The sparse part runs in float32; only the 1x1 projection to the BEV runs in bfloat16.
+    error = (out.map_bev.float() - reference).norm() / reference.norm()
+    assert float(error) < 0.02, float(error)
+
+
 def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: PerceptionModel) -> None:
     cfg = model.config
     batch = make_batch(cfg)

@@ -12,7 +12,7 @@ empty patch gives an exactly zero map BEV and the same model runs without a prio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import torch
@@ -20,6 +20,8 @@ from torch import Tensor, nn
 
 from priormap_perception.model.config import BevGridConfig, MapEncoderConfig
 from priormap_perception.model.spconv_compat import import_spconv
+
+SPCONV_DTYPES = (torch.float32, torch.float16)  # feature dtypes spconv 2.3 has kernels for
 
 spconv: Any = import_spconv()  # spconv ships no type information
 
@@ -190,5 +192,19 @@ class MapEncoder(nn.Module):
             # Touch every parameter (with weight 0) so DDP sees the same autograd graph with and without
             # points.
             return zeros + 0.0 * sum(p.sum() for p in self.parameters())
-        dense = self.encoder(voxels)  # (B, C Z', S, S)
+        dense = self._encode(voxels)  # (B, C Z', S, S)
         return torch.relu(self.to_bev(dense.to(weight.dtype)))
+
+    def _encode(self, voxels: Voxels) -> Tensor:
+        """The sparse encoder, in float32 where autocast would hand spconv a dtype it has no kernels for.
+
+        spconv 2.3 supports float32 and float16 only: under a bfloat16 autocast its convolutions would
+        produce bfloat16 and fail, so they run in float32 with autocast off (float16 runs as is).
+        """
+        device = voxels.features.device.type
+        if not torch.is_autocast_enabled(device) or torch.get_autocast_dtype(device) in SPCONV_DTYPES:
+            dense: Tensor = self.encoder(voxels)
+            return dense
+        with torch.autocast(device, enabled=False):
+            dense = self.encoder(replace(voxels, features=voxels.features.float()))
+        return dense
