@@ -112,9 +112,10 @@ def test_denoising_leaves_the_normal_queries_unchanged_and_trains() -> None:
     # A stream's first frame: every anchor keeps its slot, so the outputs compare position by position.
     start = ModelInputs.from_batch(second)
     plain, noised = model(start), model(start, dn=dn)
+    # Tolerances cover float noise from the longer attention rows (masked keys still enter the sums).
     for a, b in zip(plain.detection.layers, noised.detection.layers, strict=True):
-        assert torch.allclose(a.cls_logits, b.cls_logits, atol=1e-5)
-        assert torch.allclose(a.boxes, b.boxes, atol=1e-5)
+        assert torch.allclose(a.cls_logits, b.cls_logits, rtol=1e-4, atol=1e-4)
+        assert torch.allclose(a.boxes, b.boxes, rtol=1e-4, atol=1e-4)
     # A continuing frame: the instance bank reorders anchors by confidence, where near ties may swap
     # places between the two passes, so compare the sorted confidences.
     with torch.no_grad():
@@ -125,7 +126,7 @@ def test_denoising_leaves_the_normal_queries_unchanged_and_trains() -> None:
     def confidences(out: DetectionOutput) -> torch.Tensor:
         return out.final.cls_logits.sigmoid().amax(dim=-1).sort(dim=1).values  # (B, A)
 
-    assert torch.allclose(confidences(plain.detection), confidences(noised.detection), atol=1e-5)
+    assert torch.allclose(confidences(plain.detection), confidences(noised.detection), atol=1e-4)
     assert len(noised.detection.denoising) == cfg.detection.decoder.num_layers
     assert noised.detection.denoising[0].boxes.shape == (2, dn.num_queries, VZ + 1)
     parts = denoising_loss(noised.detection, cfg.detection)

@@ -127,9 +127,10 @@ def test_bf16_autocast_runs_the_sparse_encoder_in_float32() -> None:
             out = model(ModelInputs.from_batch(batch))
     assert reference is not None and out.map_bev is not None
     assert bool(out.map_bev.isfinite().all()) and out.map_bev.abs().sum() > 0
-    # The sparse part runs in float32; only the 1x1 projection to the BEV runs in bfloat16.
+    # The sparse part runs in float32; only the 1x1 projection to the BEV runs in bfloat16, whose sums
+    # over 48 input channels cancel enough to give a few per cent of error (a broken path gives ~100 %).
     error = (out.map_bev.float() - reference).norm() / reference.norm()
-    assert float(error) < 0.02, float(error)
+    assert float(error) < 0.1, float(error)
 
 
 def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: PerceptionModel) -> None:
