@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, VZ, X, Y
+from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, X, Y
 from priormap_perception.model.config import DetectionHeadConfig
 
 IGNORE = -2  # label of a query without any loss (padding, or a negative that landed on another box)
@@ -140,7 +140,6 @@ def make_denoising(
         ],
         dim=-1,
     )  # (B, G, 2M, 11)
-    assert noised.shape[-1] == VZ + 1
     q = g * 2 * m
     return DenoisingQueries(
         anchors=noised.reshape(batch, q, BOX_DIMS),

@@ -250,8 +250,8 @@ def score(model: PerceptionModel, probe: ProbeConfig) -> ProbeReport:
         noise_err.append(_errors(dn.anchors[positive], target))
         for i, layer in enumerate(output.detection.denoising):
             layer_err[i].append(_errors(layer.boxes.float()[positive], target))
-        plain = model(ModelInputs.from_batch(batch), None)
-        for b, det in enumerate(decode_detections(plain.detection, config.detection.num_output)):
+        # The anchors cannot see the denoising queries, so this pass's anchor outputs are the plain ones.
+        for b, det in enumerate(decode_detections(output.detection, config.detection.num_output)):
             gt = batch.box_center_m[b, :, :2]
             for threshold, store in distances.items():
                 kept = det.center_m[det.score >= threshold, :2]
