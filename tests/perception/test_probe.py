@@ -89,3 +89,27 @@ def test_probe_arguments_are_checked_and_the_cli_writes_its_report(tmp_path: Pat
     assert (out / "probe.md").read_text().startswith("# Localisation probe")
     report = ProbeReport((1.0,) * len(COLUMNS), ((0.5,) * len(COLUMNS),))
     assert report.reduction("tangential") == pytest.approx(0.5)
+
+
+@pytest.mark.timeout(600)
+def test_several_seeds_train_their_own_models_and_are_summarised(tmp_path: Path) -> None:
+    out = tmp_path / "probe"
+    assert main(["probe", "--steps", "1", "--boxes", "2", "--seed", "0", "0", "--out", str(out)]) == 2
+    assert not out.exists()  # refused before any work
+    assert main(["probe", "--steps", "1", "--boxes", "2", "--seed", "3", "4", "--out", str(out)]) == 0
+    runs = {s: json.loads((out / f"seed-{s}" / "probe.json").read_text()) for s in (3, 4)}
+    assert [runs[s]["probe"]["seed"] for s in (3, 4)] == [3, 4]
+    assert runs[3]["noise_error"] != runs[4]["noise_error"]  # other frames and noise per seed
+    summary = (out / "summary.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in summary.splitlines() if line.startswith("| ")}
+    assert {"3", "4", "mean"} <= set(rows)
+    tangential = COLUMNS.index("tangential")
+
+    def reduction(run: dict[str, list[object]]) -> float:
+        noise, last = run["noise_error"][tangential], run["layer_errors"][-1]
+        assert isinstance(noise, float) and isinstance(last, list)
+        return 1.0 - float(last[tangential]) / noise
+
+    cells = [float(rows[k].split("|")[5]) for k in ("3", "4", "mean")]  # tangential reduction column
+    assert cells[0] == pytest.approx(reduction(runs[3]), abs=0.006)
+    assert cells[2] == pytest.approx((cells[0] + cells[1]) / 2, abs=0.011)

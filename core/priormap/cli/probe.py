@@ -18,8 +18,19 @@ def register(subparsers: Any) -> None:
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--boxes", type=int, default=6, help="cars per frame")
     p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="directory for metrics.csv, last.pt and probe.json")
+    p.add_argument(
+        "--seed",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="one or more seeds; with several, each trains its own model and a summary compares them",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory for metrics.csv, last.pt, probe.json and probe.md (one seed-S folder per seed)",
+    )
     p.set_defaults(run=run)
 
 
@@ -28,25 +39,50 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import json
 
+    import torch
+
+    from priormap.errors import InvalidArgument
     from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
-    from priormap_perception.train.probe import ProbeConfig, run_probe
+    from priormap_perception.train.probe import ProbeConfig, ProbeReport, run_probe, summary_markdown
 
-    probe = ProbeConfig(
-        steps=args.steps, batch_size=args.batch_size, boxes_per_frame=args.boxes, lr=args.lr, seed=args.seed
-    )
+    seeds: list[int] = args.seed
+    if len(set(seeds)) != len(seeds):
+        raise InvalidArgument("seed", f"seeds must differ, got {seeds}")
+    probes = [
+        ProbeConfig(
+            steps=args.steps, batch_size=args.batch_size, boxes_per_frame=args.boxes, lr=args.lr, seed=seed
+        )
+        for seed in seeds
+    ]  # every setting is checked before any training
     config = preset(args.config)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-    report = run_probe(PerceptionModel(config), probe, args.out)
-    text = (
-        f"# Localisation probe: {config.name}, {report.steps} steps, {report.seconds:.0f} s\n\n"
-        "Mean |box - target| of the denoising queries on held-out frames, per encoded dimension:\n\n"
-        f"{report.to_markdown()}\n"
-    )
-    print(text)  # CLI output
-    if args.out is not None:
-        (args.out / "probe.md").write_text(text)
-        payload = {"config": config.name, "probe": dataclasses.asdict(probe), **dataclasses.asdict(report)}
-        (args.out / "probe.json").write_text(json.dumps(payload, indent=1))
+    reports: dict[int, ProbeReport] = {}
+    for probe in probes:
+        out = args.out if args.out is None or len(seeds) == 1 else args.out / f"seed-{probe.seed}"
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(probe.seed)  # the model's initialisation belongs to the seed too
+        report = run_probe(PerceptionModel(config), probe, out)
+        reports[probe.seed] = report
+        text = (
+            f"# Localisation probe: {config.name}, seed {probe.seed}, {report.steps} steps, "
+            f"{report.seconds:.0f} s\n\n"
+            "Mean |box - target| of the denoising queries on held-out frames, per encoded dimension:\n\n"
+            f"{report.to_markdown()}\n"
+        )
+        print(text)  # CLI output
+        if out is not None:
+            (out / "probe.md").write_text(text)
+            payload = {
+                "config": config.name,
+                "probe": dataclasses.asdict(probe),
+                **dataclasses.asdict(report),
+            }
+            (out / "probe.json").write_text(json.dumps(payload, indent=1))
+    if len(seeds) > 1:
+        text = f"# Localisation probe: {config.name}, {args.steps} steps, seeds {seeds}\n\n"
+        text += f"Reduction = 1 - final error / injected noise.\n\n{summary_markdown(reports)}\n"
+        print(text)  # CLI output
+        if args.out is not None:
+            (args.out / "summary.md").write_text(text)
     return 0

@@ -110,6 +110,30 @@ class ProbeReport:
         return "\n".join(rows)
 
 
+SUMMARY_DIMS = ("x", "y", "radial", "tangential")
+
+
+def summary_markdown(reports: dict[int, ProbeReport]) -> str:
+    """One row per seed and a mean row: the reduction of the x-y errors and the recall at score >= 0.
+
+    The probe's outcome after a few hundred steps varies a lot between seeds (whether the image path has
+    started to localise yet), so a setting is compared over several seeds, not on one.
+    """
+    recall_keys = ("score>=0, within 1 m", "score>=0, within 2 m")
+    head = "| seed | " + " | ".join(f"{d} reduction" for d in SUMMARY_DIMS) + " | " + " | ".join(recall_keys)
+    rows = [head + " |", "|" + " --- |" * (1 + len(SUMMARY_DIMS) + len(recall_keys))]
+    table = {
+        seed: [r.reduction(d) for d in SUMMARY_DIMS] + [r.recall.get(k, math.nan) for k in recall_keys]
+        for seed, r in reports.items()
+    }
+    for seed, values in table.items():
+        rows.append(f"| {seed} | " + " | ".join(f"{v:.2f}" for v in values) + " |")
+    if len(table) > 1:
+        means = [sum(col) / len(col) for col in zip(*table.values(), strict=True)]
+        rows.append("| mean | " + " | ".join(f"{v:.2f}" for v in means) + " |")
+    return "\n".join(rows)
+
+
 def ring_rig(
     num_cameras: int, image_hw: tuple[int, int], height_m: float = CAMERA_HEIGHT_M
 ) -> tuple[Tensor, Tensor]:
