@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from priormap.errors import InvalidArgument
-from priormap_perception.model.config import config_from_dict, config_to_dict, preset
+from priormap_perception.model.config import config_from_dict, config_to_dict, preset, with_overrides
 from priormap_perception.model.decode import decode_detections, decode_map
 from priormap_perception.model.denoising import make_denoising
+from priormap_perception.model.fpn import unit_scale
 from priormap_perception.model.losses import Targets, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
 from priormap_perception.train.checkpoint import load_model, save_checkpoint
@@ -44,6 +45,36 @@ def test_presets_and_config_round_trip() -> None:
         dataclasses.replace(preset("tiny"), grid=dataclasses.replace(preset("tiny").grid, size=64))
 
 
+def test_settings_override_one_field_each_and_are_checked() -> None:
+    base = preset("tiny:no-prior")
+    cfg = with_overrides(
+        base, ["fpn.unit_scale=true", "detection.decoder.num_layers=3", "lss.depth_range_m=[1, 50, 2.5]"]
+    )
+    assert cfg.fpn.unit_scale and cfg.detection.decoder.num_layers == 3
+    assert cfg.lss.depth_range_m == (1.0, 50.0, 2.5) and isinstance(cfg.lss.depth_range_m[0], float)
+    assert cfg.mapping == base.mapping and cfg.grid == base.grid  # nothing else moved
+    assert cfg.name == "tiny:no-prior+fpn.unit_scale=true+detection.decoder.num_layers=3" + (
+        "+lss.depth_range_m=[1, 50, 2.5]"
+    )
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    assert with_overrides(base, []) is base
+    bad = [
+        "fpn.unit_scale=1",  # a bool field takes true / false only
+        "detection.num_anchors=1.5",
+        "lss.depth_range_m=[1, 2]",  # wrong length
+        "backbone.arch=vit",  # not one of the Literal's values
+        "fpn.nope=1",
+        "map_encoder.channels=8",  # the section is off in no-prior
+        "fpn=3",
+        "name=x",
+        "unit_scale",
+        "detection.decoder.embed_dims=64",  # the widths must agree
+    ]
+    for item in bad:
+        with pytest.raises(InvalidArgument):
+            with_overrides(base, [item])
+
+
 def test_stage_shapes(model: PerceptionModel) -> None:
     cfg = model.config
     batch = make_batch(cfg)
@@ -73,6 +104,39 @@ def test_stage_shapes(model: PerceptionModel) -> None:
     assert bool((dets[0].score[:-1] >= dets[0].score[1:]).all()) and bool((dets[0].size_lwh_m > 0).all())
     lines = decode_map(out.mapping, mp.num_output)
     assert lines[1].points_m.shape == (mp.num_output, 20, 2) and int(lines[1].label.max()) < 3
+
+
+def test_unit_scale_normalises_each_frame_on_its_own() -> None:
+    """Every frame's pyramid comes out at unit RMS, whatever its batch-mates, with levels in proportion."""
+    raw = [torch.randn(2, 3, 4, 8 // 2**i, 12 // 2**i) * (1 + i) for i in range(4)]
+    raw[0][1] *= 50.0  # frame 1 much louder than frame 0
+    out = unit_scale(raw)
+    for b in range(2):
+        mean_square = torch.stack([f[b].pow(2).mean() for f in out]).mean()
+        torch.testing.assert_close(mean_square, torch.tensor(1.0))
+        ratios = [float(o[b].std() / r[b].std()) for o, r in zip(out, raw, strict=True)]
+        assert max(ratios) == pytest.approx(min(ratios))  # one scalar per frame for all levels
+    alone = unit_scale([f[:1] for f in raw])
+    for a, o in zip(alone, out, strict=True):
+        torch.testing.assert_close(a[0], o[0])  # frame 0 does not see frame 1
+    # The model applies it: a trained-drift-sized pyramid reaches the heads at unit scale.
+    torch.manual_seed(0)
+    cfg = with_overrides(preset("tiny"), ["fpn.unit_scale=true"])
+    inputs = ModelInputs.from_batch(make_batch(cfg))
+    drifted = PerceptionModel(cfg).eval()
+    with torch.no_grad():
+        for conv in drifted.fpn.output:
+            conv.weight.mul_(40.0)
+            conv.bias.mul_(40.0)
+        pv = drifted.encode_images(inputs.images)
+    mean_square = torch.stack([f.pow(2).flatten(1).mean(1) for f in pv]).mean(0)  # (B,)
+    torch.testing.assert_close(mean_square, torch.ones(2))
+    off = PerceptionModel(dataclasses.replace(cfg, fpn=dataclasses.replace(cfg.fpn, unit_scale=False)))
+    off.load_state_dict(drifted.state_dict())
+    off.eval()
+    with torch.no_grad():
+        pv_off = off.encode_images(inputs.images)
+    assert not torch.allclose(torch.stack([f.pow(2).mean() for f in pv_off]).mean(), torch.tensor(1.0))
 
 
 def test_gradients_reach_every_parameter() -> None:

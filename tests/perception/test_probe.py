@@ -14,6 +14,7 @@ from priormap.errors import InvalidArgument
 from priormap_perception.model.config import preset
 from priormap_perception.model.deform import Cameras, project_to_images
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.train.checkpoint import load_model
 from priormap_perception.train.probe import (
     COLUMNS,
     VEHICLE,
@@ -82,9 +83,15 @@ def test_probe_arguments_are_checked_and_the_cli_writes_its_report(tmp_path: Pat
     with pytest.raises(InvalidArgument):
         ProbeConfig(radius_m=(5.0, 2.0))
     out = tmp_path / "probe"
-    assert main(["probe", "--steps", "1", "--boxes", "2", "--out", str(out)]) == 0
+    assert main(["probe", "--steps", "1", "--set", "fpn.unit_scale=maybe", "--out", str(out)]) == 2
+    assert not out.exists()  # refused before any work
+    assert (
+        main(["probe", "--steps", "1", "--boxes", "2", "--set", "fpn.unit_scale=true", "--out", str(out)])
+        == 0
+    )
     payload = json.loads((out / "probe.json").read_text())
-    assert payload["config"] == "tiny:no-prior" and payload["steps"] == 1
+    assert payload["config"] == "tiny:no-prior+fpn.unit_scale=true" and payload["steps"] == 1
+    assert load_model(out / "last.pt").config.fpn.unit_scale
     assert len(payload["noise_error"]) == len(COLUMNS)
     assert (out / "probe.md").read_text().startswith("# Localisation probe")
     report = ProbeReport((1.0,) * len(COLUMNS), ((0.5,) * len(COLUMNS),))

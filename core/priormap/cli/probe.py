@@ -14,6 +14,14 @@ def register(subparsers: Any) -> None:
         help="train a fresh model on never-repeating frames of painted cars and report how well it localises",
     )
     p.add_argument("--config", default="tiny:no-prior", help="model preset (its cameras and image size)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="replace one setting of the preset, e.g. fpn.unit_scale=false (repeatable; JSON values)",
+    )
     p.add_argument("--steps", type=int, default=400, help="training steps, one fresh batch each")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--boxes", type=int, default=6, help="cars per frame")
@@ -42,10 +50,11 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from priormap.errors import InvalidArgument
-    from priormap_perception.model.config import preset
+    from priormap_perception.model.config import preset, with_overrides
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.probe import ProbeConfig, ProbeReport, run_probe, summary_markdown
 
+    config = with_overrides(preset(args.config), args.overrides)
     seeds: list[int] = args.seed
     if len(set(seeds)) != len(seeds):
         raise InvalidArgument("seed", f"seeds must differ, got {seeds}")
@@ -55,7 +64,6 @@ def run(args: argparse.Namespace) -> int:
         )
         for seed in seeds
     ]  # every setting is checked before any training
-    config = preset(args.config)
     reports: dict[int, ProbeReport] = {}
     for probe in probes:
         out = args.out if args.out is None or len(seeds) == 1 else args.out / f"seed-{probe.seed}"

@@ -20,6 +20,14 @@ def register(subparsers: Any) -> None:
         metavar=("H", "W"),
         help="network input size instead of the preset's (multiples of 32; recorded in the checkpoint)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="replace one setting of the preset, e.g. fpn.unit_scale=false (repeatable; JSON values)",
+    )
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument(
@@ -84,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from priormap.data.dataset import AV2Dataset, DatasetConfig, collate
     from priormap.data.splits import build_index
     from priormap.errors import InvalidArgument, NotFound
-    from priormap_perception.model.config import preset
+    from priormap_perception.model.config import preset, with_overrides
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.ddp import DistributedContext
     from priormap_perception.train.loop import TrainConfig, Trainer, seed_everything
@@ -102,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         config = dataclasses.replace(
             config, name=f"{config.name}@{height}x{width}", image_hw=(height, width)
         )  # ModelConfig checks the size
+    config = with_overrides(config, args.overrides)
     if args.backbone_checkpoint:
         config = dataclasses.replace(
             config,

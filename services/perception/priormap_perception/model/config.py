@@ -11,7 +11,10 @@ Presets (`PRESETS`, `preset(name)`):
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -78,9 +81,13 @@ class FPNConfig:
 
     Attributes:
         channels: output width of every level.
+        unit_scale: divide the whole pyramid of each frame by its root-mean-square (over levels, cameras,
+            channels and pixels; not differentiated), so the image features the heads sample start and
+            stay at the scale of their layer-normed instance features (see `fpn.unit_scale`).
     """
 
     channels: int = 256
+    unit_scale: bool = False
 
 
 @dataclass(frozen=True)
@@ -421,6 +428,79 @@ def preset(name: str) -> ModelConfig:
     if variant and variant not in ("full", "geometry", "no-prior"):
         raise InvalidArgument("config", f"unknown variant {variant!r}; known: full, geometry, no-prior")
     return with_variant(PRESETS[base], variant or "full")  # type: ignore[arg-type]  # checked just above
+
+
+def _parse_value(key: str, text: str, current: object) -> object:
+    """`text` as a value of `current`'s type (JSON syntax: true, 0.5, [1, 2]; bare words are strings)."""
+    try:
+        value: object = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    if isinstance(current, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(current, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(current, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value  # type: ignore[arg-type]  # a number, checked just above
+    elif isinstance(current, tuple):
+        ok = isinstance(value, list) and len(value) == len(current)
+        if ok:
+            assert isinstance(value, list)
+            value = tuple(_parse_value(key, json.dumps(v), c) for v, c in zip(value, current, strict=True))
+    elif isinstance(current, str):
+        ok = isinstance(value, str)
+    else:
+        ok = False
+    if not ok:
+        raise InvalidArgument("set", f"{key}={text}: expected a value like {json.dumps(current)}")
+    return value
+
+
+def with_overrides(config: ModelConfig, overrides: Sequence[str]) -> ModelConfig:
+    """`config` with `section.field=value` settings replaced (e.g. `fpn.unit_scale=false`).
+
+    The value must have the type of the field it replaces; the name gets `+key=value` per setting, so a
+    checkpoint records what it was trained with, and the result is validated like any config.
+
+    Raises:
+        InvalidArgument: malformed setting, unknown field, wrong type or an inconsistent result.
+    """
+
+    def replace(node: object, path: list[str], key: str, text: str) -> object:
+        if not dataclasses.is_dataclass(node) or isinstance(node, type):
+            raise InvalidArgument("set", f"{key}: {'.'.join(path)} is not a settings section")
+        names = [f.name for f in dataclasses.fields(node)]
+        if path[0] not in names:
+            raise InvalidArgument("set", f"{key}: unknown field {path[0]!r}; known: {', '.join(names)}")
+        current = getattr(node, path[0])
+        if len(path) == 1:
+            if current is None or dataclasses.is_dataclass(current):
+                raise InvalidArgument("set", f"{key}: a section, not a field; set one of its fields")
+            value = _parse_value(key, text, current)
+            hint = typing.get_type_hints(type(node))[path[0]]
+            if typing.get_origin(hint) is Literal and value not in typing.get_args(hint):
+                choices = ", ".join(map(str, typing.get_args(hint)))
+                raise InvalidArgument("set", f"{key}={text}: expected one of {choices}")
+        elif current is None:
+            raise InvalidArgument("set", f"{key}: {path[0]} is off in {config.name}")
+        else:
+            value = replace(current, path[1:], key, text)
+        return dataclasses.replace(node, **{path[0]: value})
+
+    out = config
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise InvalidArgument("set", f"{item!r}: expected section.field=value")
+        if key == "name":
+            raise InvalidArgument("set", "the name is derived from the preset and the settings")
+        result = replace(out, key.split("."), key, text)
+        assert isinstance(result, ModelConfig)
+        out = result
+    if overrides:
+        out = dataclasses.replace(out, name=config.name + "".join(f"+{item}" for item in overrides))
+    return out
 
 
 def config_to_dict(config: ModelConfig) -> dict[str, object]:

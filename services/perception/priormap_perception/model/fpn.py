@@ -1,9 +1,14 @@
-"""Feature pyramid network over the backbone's strides 4-32 (lateral 1x1, top-down sum, 3x3 output)."""
+"""Feature pyramid network over the backbone's strides 4-32 (lateral 1x1, top-down sum, 3x3 output).
+
+Notation:
+    B: frames; N: cameras; E: channels; h, w: size of one level.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 import torch.nn.functional as F  # noqa: N812  # the usual alias
 from torch import Tensor, nn
 
@@ -26,3 +31,25 @@ class FPN(nn.Module):
         for i in range(len(laterals) - 1, 0, -1):
             laterals[i - 1] = laterals[i - 1] + F.interpolate(laterals[i], size=laterals[i - 1].shape[-2:])
         return [conv(x) for conv, x in zip(self.output, laterals, strict=True)]
+
+
+def unit_scale(levels: Sequence[Tensor]) -> list[Tensor]:
+    """Divide each frame's pyramid by its root-mean-square, one scalar per frame for all levels.
+
+    Nothing bounds the pyramid's scale: the top-down sums add up, and training lets it drift far above the
+    unit scale of the layer-normed instance features that the sampled image features join in the decoder.
+    One scalar per frame keeps the levels' relative scale and every contrast inside a frame, and a frame's
+    result does not depend on the other frames of its batch. Norms per pixel or per image (LayerNorm,
+    GroupNorm) instead blow up the near-constant features of empty views. The scale is not
+    differentiated: it normalises, and the loss cannot push it.
+
+    Args:
+        levels: L maps, each (B, N, E, h, w).
+
+    Returns:
+        The same maps, divided by the frame's RMS over all of them.
+    """
+    with torch.no_grad():
+        mean_square = torch.stack([f.float().pow(2).flatten(1).mean(dim=1) for f in levels])  # (L, B)
+        rms = mean_square.mean(dim=0).sqrt().clamp(min=1e-6)  # (B,)
+    return [f / rms.to(f.dtype).view(-1, 1, 1, 1, 1) for f in levels]

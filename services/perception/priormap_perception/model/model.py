@@ -24,7 +24,7 @@ from priormap_perception.model.backbones import LoadReport, build_backbone, load
 from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.deform import Cameras
 from priormap_perception.model.denoising import DenoisingQueries
-from priormap_perception.model.fpn import FPN
+from priormap_perception.model.fpn import FPN, unit_scale
 from priormap_perception.model.fusion import BevFuser
 from priormap_perception.model.heads.detection import (
     DetectionHead,
@@ -180,8 +180,8 @@ class PerceptionModel(nn.Module):
         B, N = images.shape[:2]
         x = images.flatten(0, 1).to(self.image_mean.dtype)  # (B N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
-        levels = self.fpn(self.backbone(x))
-        return [f.view(B, N, *f.shape[1:]) for f in levels]  # (B, N, E, h, w) each
+        levels = [f.view(B, N, *f.shape[1:]) for f in self.fpn(self.backbone(x))]  # (B, N, E, h, w) each
+        return unit_scale(levels) if self.config.fpn.unit_scale else levels
 
     def forward(
         self,
