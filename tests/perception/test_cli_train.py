@@ -39,16 +39,19 @@ def test_train_cli_runs_and_resumes(tmp_path: Path) -> None:
     assert main([*args, "--steps", "0"]) == 2
 
 
-def test_train_cli_image_size_override_is_checked_and_recorded(tmp_path: Path) -> None:
+def test_train_cli_image_size_and_settings_are_checked_and_recorded(tmp_path: Path) -> None:
     root = make_log_copy(tmp_path / "data", extra_sweeps=1)
     out = tmp_path / "run"
     args = ["train", "--config", "tiny:no-prior", "--data", str(root), "--interval", "1", "--steps", "1"]
     args += ["--num-workers", "0", "--warmup-steps", "1", "--no-progress", "--out", str(out)]
     assert main([*args, "--image-hw", "100", "96"]) == 2  # not a multiple of 32: refused before training
     assert not (out / "last.pt").exists()
-    assert main([*args, "--image-hw", "96", "128"]) == 0
+    assert main([*args, "--image-hw", "96", "128", "--set", "fpn.unit_scale=yes"]) == 2  # not a bool
+    assert not (out / "last.pt").exists()
+    assert main([*args, "--image-hw", "96", "128", "--set", "fpn.unit_scale=true"]) == 0
     model = load_model(out / "last.pt", "cpu")
-    assert model.config.image_hw == (96, 128) and model.config.name == "tiny:no-prior@96x128"
+    assert model.config.image_hw == (96, 128) and model.config.fpn.unit_scale
+    assert model.config.name == "tiny:no-prior@96x128+fpn.unit_scale=true"
 
 
 def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:

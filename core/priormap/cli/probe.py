@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from priormap.cli.train import add_settings_argument
+
 
 def register(subparsers: Any) -> None:
     """Add the `probe` command."""
@@ -14,14 +16,7 @@ def register(subparsers: Any) -> None:
         help="train a fresh model on never-repeating frames of painted cars and report how well it localises",
     )
     p.add_argument("--config", default="tiny:no-prior", help="model preset (its cameras and image size)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="replace one setting of the preset, e.g. fpn.unit_scale=false (repeatable; JSON values)",
-    )
+    add_settings_argument(p)
     p.add_argument("--steps", type=int, default=400, help="training steps, one fresh batch each")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--boxes", type=int, default=6, help="cars per frame")

@@ -6,6 +6,18 @@ import argparse
 from typing import Any
 
 
+def add_settings_argument(p: argparse.ArgumentParser) -> None:
+    """`--set KEY=VALUE` (repeatable) into `args.overrides`, for `model.config.with_overrides`."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="replace one setting of the preset, e.g. fpn.unit_scale=true (repeatable; JSON values)",
+    )
+
+
 def register(subparsers: Any) -> None:
     """Add the `train` command."""
     p = subparsers.add_parser("train", help="train the perception model (camera + prior map BEV fusion)")
@@ -20,14 +32,7 @@ def register(subparsers: Any) -> None:
         metavar=("H", "W"),
         help="network input size instead of the preset's (multiples of 32; recorded in the checkpoint)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="replace one setting of the preset, e.g. fpn.unit_scale=false (repeatable; JSON values)",
-    )
+    add_settings_argument(p)
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument(
