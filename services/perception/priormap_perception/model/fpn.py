@@ -39,9 +39,9 @@ def unit_scale(levels: Sequence[Tensor]) -> list[Tensor]:
     Nothing bounds the pyramid's scale: the top-down sums add up, and training lets it drift far above the
     unit scale of the layer-normed instance features that the sampled image features join in the decoder.
     One scalar per frame keeps the levels' relative scale and every contrast inside a frame, and a frame's
-    result does not depend on the other frames of its batch. Norms per pixel or per image (LayerNorm,
-    GroupNorm) instead blow up the near-constant features of empty views. The scale is not
-    differentiated: it normalises, and the loss cannot push it.
+    result does not depend on the other frames of its batch (a norm per pixel or per image would also
+    blow up the near-constant features of empty views). The scale is not differentiated: it normalises,
+    and the loss cannot push it. `docs/results.md` has what it changed in the fit check.
 
     Args:
         levels: L maps, each (B, N, E, h, w).
