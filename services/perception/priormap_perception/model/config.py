@@ -270,6 +270,31 @@ class MapHeadConfig:
 
 
 @dataclass(frozen=True)
+class PerspectiveConfig:
+    """Auxiliary perspective supervision: per-camera class heatmaps of the projected box centres.
+
+    A training-only dense signal for the image path (as 2D auxiliary heads in camera 3D detectors):
+    every labelled box puts a Gaussian peak, the size of its projected extent, at the pixel of its
+    projected centre in each camera that sees that centre. The head is not built while `weight` is 0.
+
+    Attributes:
+        weight: loss weight (0: off, no head).
+        stride: FPN level the head reads.
+        min_sigma_cells: smallest Gaussian sigma, in cells of that level.
+        min_depth_m: centres nearer to a camera than this give no peak.
+    """
+
+    weight: float = 0.0
+    stride: Literal[4, 8, 16, 32] = 8
+    min_sigma_cells: float = 0.5
+    min_depth_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.weight < 0 or self.min_sigma_cells <= 0 or self.min_depth_m <= 0:
+            raise InvalidArgument("perspective", "weight must be >= 0, min sigma and min depth > 0")
+
+
+@dataclass(frozen=True)
 class GridMaskConfig:
     """Image and prior-point grid masking in training (DualViewMapDet's GridMask / GridMaskPcl).
 
@@ -299,6 +324,7 @@ class ModelConfig:
         fusion: BEV fusion.
         detection, mapping: heads.
         grid_mask: training-time masking.
+        perspective: auxiliary perspective heatmap supervision (off while its weight is 0).
     """
 
     name: str = "paper"
@@ -315,6 +341,7 @@ class ModelConfig:
     detection: DetectionHeadConfig = field(default_factory=DetectionHeadConfig)
     mapping: MapHeadConfig = field(default_factory=MapHeadConfig)
     grid_mask: GridMaskConfig = field(default_factory=GridMaskConfig)
+    perspective: PerspectiveConfig = field(default_factory=PerspectiveConfig)
 
     def __post_init__(self) -> None:
         dims = {
@@ -522,6 +549,7 @@ def config_from_dict(data: dict[str, object]) -> ModelConfig:
         "map_encoder": MapEncoderConfig,
         "fusion": FusionConfig,
         "grid_mask": GridMaskConfig,
+        "perspective": PerspectiveConfig,
     }
     heads: dict[str, type] = {"detection": DetectionHeadConfig, "mapping": MapHeadConfig}
 

@@ -27,6 +27,7 @@ from priormap_perception.model.matching import (
     polyline_permutations,
 )
 from priormap_perception.model.model import ModelOutput
+from priormap_perception.model.perspective import heatmap_targets
 
 BOX_REG_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
@@ -41,6 +42,7 @@ class Targets:
         polylines: B tensors (P_i, Kp, 2) in metres.
         polyline_labels: B tensors (P_i,) int64.
         depth_m: (B, N, H, W) sparse LiDAR depth.
+        heatmap: (B, N, K, h, w) perspective heatmap targets, or None where the config has no such head.
     """
 
     boxes: tuple[Tensor, ...]
@@ -48,6 +50,7 @@ class Targets:
     polylines: tuple[Tensor, ...]
     polyline_labels: tuple[Tensor, ...]
     depth_m: Tensor
+    heatmap: Tensor | None = None
 
     @classmethod
     def from_batch(cls, batch: object, config: ModelConfig, device: torch.device | str = "cpu") -> Targets:
@@ -76,7 +79,20 @@ class Targets:
             pm = batch.polyline_mask[i]
             lines.append(batch.polylines_m[i, pm].to(device))
             line_labels.append(batch.polyline_labels[i, pm].to(device))
-        return cls(tuple(boxes), tuple(labels), tuple(lines), tuple(line_labels), batch.depth.to(device))
+        heatmap = None
+        if config.perspective.weight > 0:
+            heatmap = heatmap_targets(
+                boxes,
+                labels,
+                batch.intrinsics.to(device),
+                batch.ego_T_cam.to(device),
+                config.image_hw,
+                config.detection.num_classes,
+                config.perspective,
+            )
+        return cls(
+            tuple(boxes), tuple(labels), tuple(lines), tuple(line_labels), batch.depth.to(device), heatmap
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -243,12 +259,28 @@ def map_loss(output: MapOutput, targets: Targets, config: MapHeadConfig) -> dict
     return {"map_cls": cls_sum, "map_line": line_sum}
 
 
+def perspective_loss(logits: Tensor, targets: Tensor, weight: float) -> Tensor:
+    """Weighted Gaussian focal loss of perspective heatmap logits, normalised by the number of peaks."""
+    num_peaks = _mean_count(int(targets.eq(1.0).sum()), logits.device)
+    return weight * gaussian_focal(logits.float(), targets).sum() / num_peaks
+
+
 def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> LossBreakdown:
-    """All losses of a forward pass; the map encoder learns only through these task losses."""
+    """All losses of a forward pass; the map encoder learns only through these task losses.
+
+    Raises:
+        ValueError: the config has a perspective head but the output or the targets lack its heatmap.
+    """
     parts = {
         **detection_loss(output.detection, targets, config.detection),
         **map_loss(output.mapping, targets, config.mapping),
         "depth": depth_loss(output.depth_probs, targets.depth_m, config.lss),
     }
+    if config.perspective.weight > 0:
+        if output.heatmap_logits is None or targets.heatmap is None:
+            raise ValueError("the config has a perspective head; the output and targets need its heatmap")
+        parts["perspective"] = perspective_loss(
+            output.heatmap_logits, targets.heatmap, config.perspective.weight
+        )
     total = torch.stack(list(parts.values())).sum()
     return LossBreakdown(total, {k: v.detach() for k, v in parts.items()})

@@ -34,6 +34,7 @@ from priormap_perception.model.heads.detection import (
 )
 from priormap_perception.model.heads.mapping import MapHead, MapOutput
 from priormap_perception.model.lss import LiftSplat, PoolPlan
+from priormap_perception.model.perspective import PerspectiveHead
 
 LOG = logging.getLogger(__name__)
 LEVEL_OF_STRIDE = {4: 0, 8: 1, 16: 2, 32: 3}
@@ -104,6 +105,7 @@ class ModelOutput:
         map_bev: (B, Cm, S, S), or None for the camera-only model.
         fused_bev: (B, E, S, S).
         memory: instances to pass to the next frame of the same streams.
+        heatmap_logits: (B, N, K, h, w) perspective heatmap logits, or None without that head.
     """
 
     detection: DetectionOutput
@@ -113,6 +115,7 @@ class ModelOutput:
     map_bev: Tensor | None
     fused_bev: Tensor
     memory: InstanceMemory
+    heatmap_logits: Tensor | None = None
 
 
 class PerceptionModel(nn.Module):
@@ -160,6 +163,9 @@ class PerceptionModel(nn.Module):
             map_anchors = torch.from_numpy(polyline_anchors(mp.num_anchors, mp.num_points, mp.roi_m))
         self.detection = DetectionHead(det, config.grid, 4, box_anchors)
         self.mapping = MapHead(mp, config.grid, 4, map_anchors)
+        self.perspective = None
+        if config.perspective.weight > 0:
+            self.perspective = PerspectiveHead(config.fpn.channels, det.num_classes)
         self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
 
@@ -213,4 +219,7 @@ class PerceptionModel(nn.Module):
         cameras = Cameras(inputs.intrinsics, inputs.ego_T_cam, self.config.image_hw)
         detection, new_memory = self.detection(bev, pv, cameras, inputs.frame, memory, dn)  # decode
         mapping = self.mapping(bev, pv, cameras)
-        return ModelOutput(detection, mapping, depth, camera_bev, map_bev, bev, new_memory)
+        heatmap = None
+        if self.perspective is not None:
+            heatmap = self.perspective(pv[LEVEL_OF_STRIDE[self.config.perspective.stride]])
+        return ModelOutput(detection, mapping, depth, camera_bev, map_bev, bev, new_memory, heatmap)
