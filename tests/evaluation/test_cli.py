@@ -64,6 +64,12 @@ def test_eval_with_baseline_and_coverage_subsets(
     for name in ("ped_crossing", "divider", "boundary"):
         at_05, at_10, at_15 = base["mapping"]["AP_per_threshold"][name]
         assert at_05 < 1.0 and at_10 == pytest.approx(1.0) and at_15 == pytest.approx(1.0)
+    # pooled over classes: the oracle hits everything at every threshold; the boxes shifted by 1 m hit
+    # only where one lands near a neighbour of its class below 2 m
+    assert ours["detection"]["pooled"]["recall"] == [1.0] * 4 == ours["detection"]["pooled"]["precision"]
+    assert ours["detection"]["pooled"]["separation"] == [None] * 4  # no false positive to rank against
+    shifted = base["detection"]["pooled"]
+    assert shifted["recall"][1] < 0.1 < 0.9 < shifted["recall"][2] <= shifted["recall"][3]
     assert results[("predictions", "overlap 1")]["detection"] == ours["detection"]  # the same samples
     assert results[("predictions", "overlap 2")]["num_samples"] == 0
     assert results[("predictions", "overlap 2")]["detection"] is None
@@ -74,6 +80,7 @@ def test_eval_with_baseline_and_coverage_subsets(
     markdown = (out / "metrics.md").read_text()
     assert "| Setting | CDS | mAP | mATE | mASE | mAOE | AP_ped | AP_div | AP_bound | mAP |" in markdown
     assert "### Coverage subsets" in markdown
+    assert "### Detection, all classes pooled" in markdown and "| baseline | 4 m |" in markdown
     names = sorted(p.name for p in out.glob("*.png"))
     assert "pr_predictions_all.png" in names and "pr_baseline_overlap_1.png" in names
     assert sum(n.startswith("bev_") for n in names) == 2

@@ -16,6 +16,7 @@ from priormap.evaluation.detection import (
     DetectionEvalConfig,
     boxes_to_gt_frame,
     evaluate_detections,
+    score_separation,
 )
 from priormap.evaluation.predictions import boxes_frame
 from tests.data.av2_fixture import FIXTURE_LOG, FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
@@ -71,6 +72,33 @@ def test_hand_computed_ap_with_a_false_positive_between_true_positives() -> None
     curve = m.pr_curves["REGULAR_VEHICLE"]
     assert curve.precision.tolist() == pytest.approx([1.0, 0.5, 2 / 3])
     assert curve.recall.tolist() == pytest.approx([0.5, 0.5, 1.0])
+
+
+def test_pooled_matches_count_hits_and_rank_them_against_misses() -> None:
+    gt = boxes(CENTERS[:2], gt=True)
+    dts = boxes([CENTERS[0], [10.3, 0.0, 0.0], CENTERS[1]], scores=[0.9, 0.8, 0.7])  # TP, duplicate, TP
+    pooled = evaluate_detections(dts, gt, NO_ROI).pooled
+    assert pooled is not None and (pooled.num_gt, pooled.num_dt) == (2, 3)
+    assert pooled.true_positives == (2,) * 4 and pooled.recall == (1.0,) * 4
+    assert pooled.precision == pytest.approx((2 / 3,) * 4)
+    assert pooled.median_score_tp == pytest.approx((0.8,) * 4) and pooled.median_score_fp == pytest.approx(
+        (0.8,) * 4
+    )
+    assert pooled.separation == (0.5,) * 4  # one TP above the duplicate, one below
+    # shifted by exactly 1 m: no hit at 0.5 or 1 m (av2: d < t), every box a hit from 2 m
+    shifted = evaluate_detections(
+        boxes([[x + 1.0, y, z] for x, y, z in CENTERS]), boxes(CENTERS, gt=True), NO_ROI
+    )
+    assert shifted.pooled is not None and shifted.pooled.true_positives == (0, 0, 3, 3)
+    assert math.isnan(shifted.pooled.median_score_tp[0]) and math.isnan(shifted.pooled.separation[0])
+    assert math.isnan(shifted.pooled.median_score_fp[3])
+
+
+def test_score_separation_is_the_rank_probability() -> None:
+    hi, lo = np.array([0.9, 0.8]), np.array([0.1, 0.2, 0.3])
+    assert score_separation(hi, lo) == 1.0 and score_separation(lo, hi) == 0.0
+    assert score_separation(np.array([0.5]), np.array([0.5, 0.4])) == 0.75  # a tie counts half
+    assert math.isnan(score_separation(np.array([]), lo))
 
 
 def test_a_higher_ranked_far_false_positive_blocks_its_nearest_ground_truth() -> None:

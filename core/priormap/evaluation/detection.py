@@ -156,6 +156,87 @@ class ClassDetectionMetrics:
 
 
 @dataclass(frozen=True)
+class PooledMatches:
+    """All categories pooled: what the evaluated detections hit, per affinity threshold.
+
+    Built from av2's own class-aware greedy assignment (the TP flags behind its AP), so it separates two
+    reasons for a low AP: boxes that are not near any object (recall) and scores that do not rank the
+    boxes that are near one above those that are not (`separation`).
+
+    Attributes:
+        thresholds_m: (T,) affinity thresholds.
+        num_gt: evaluated ground-truth boxes.
+        num_dt: evaluated detections.
+        true_positives: (T,) detections assigned to a ground-truth box of their class.
+        recall: (T,) true positives / num_gt.
+        precision: (T,) true positives / num_dt.
+        median_score_tp, median_score_fp: (T,) median score of the true and false positives (NaN: none).
+        separation: (T,) probability that a true positive outscores a false positive (ties count half;
+            0.5: the score says nothing about a hit; NaN without both kinds).
+    """
+
+    thresholds_m: tuple[float, ...]
+    num_gt: int
+    num_dt: int
+    true_positives: tuple[int, ...]
+    recall: tuple[float, ...]
+    precision: tuple[float, ...]
+    median_score_tp: tuple[float, ...]
+    median_score_fp: tuple[float, ...]
+    separation: tuple[float, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON object (NaN as null)."""
+        return {
+            "thresholds_m": list(self.thresholds_m),
+            "num_gt": self.num_gt,
+            "num_dt": self.num_dt,
+            "true_positives": list(self.true_positives),
+            "recall": [_num(v) for v in self.recall],
+            "precision": [_num(v) for v in self.precision],
+            "median_score_tp": [_num(v) for v in self.median_score_tp],
+            "median_score_fp": [_num(v) for v in self.median_score_fp],
+            "separation": [_num(v) for v in self.separation],
+        }
+
+
+def score_separation(positive: np.ndarray[Any, Any], negative: np.ndarray[Any, Any]) -> float:
+    """P(a positive's score > a negative's), ties half (the Mann-Whitney AUC); NaN if either is empty."""
+    if len(positive) == 0 or len(negative) == 0:
+        return float("nan")
+    ranks = pd.Series(np.concatenate([positive, negative])).rank(method="average").to_numpy()
+    rank_sum = float(ranks[: len(positive)].sum())
+    return (rank_sum - len(positive) * (len(positive) + 1) / 2) / (len(positive) * len(negative))
+
+
+def pooled_matches(dts: pd.DataFrame, thresholds: Sequence[float], num_gt: int) -> PooledMatches:
+    """`PooledMatches` of av2's output table (`is_evaluated` rows, one boolean column per threshold)."""
+    evaluated = dts.loc[dts["is_evaluated"].astype(bool)]
+    scores = evaluated["score"].to_numpy(dtype=np.float64)
+    tps, recall, precision, med_tp, med_fp, separation = [], [], [], [], [], []
+    for threshold in thresholds:
+        hit = evaluated[threshold].astype(bool).to_numpy()
+        count = int(hit.sum())
+        tps.append(count)
+        recall.append(count / num_gt if num_gt else float("nan"))
+        precision.append(count / len(hit) if len(hit) else float("nan"))
+        med_tp.append(float(np.median(scores[hit])) if count else float("nan"))
+        med_fp.append(float(np.median(scores[~hit])) if count < len(hit) else float("nan"))
+        separation.append(score_separation(scores[hit], scores[~hit]))
+    return PooledMatches(
+        tuple(float(t) for t in thresholds),
+        num_gt,
+        len(evaluated),
+        tuple(tps),
+        tuple(recall),
+        tuple(precision),
+        tuple(med_tp),
+        tuple(med_fp),
+        tuple(separation),
+    )
+
+
+@dataclass(frozen=True)
 class DetectionMetrics:
     """Detection results of one evaluation.
 
@@ -167,6 +248,7 @@ class DetectionMetrics:
         num_samples: evaluated samples.
         pr_curves: per averaged category, the PR curve at `tp_threshold_m`.
         config: the configuration used.
+        pooled: all categories pooled, per threshold (None when nothing was evaluated).
     """
 
     cds: float
@@ -180,6 +262,7 @@ class DetectionMetrics:
     num_samples: int
     pr_curves: Mapping[str, PRCurve] = field(default_factory=dict)
     config: DetectionEvalConfig = field(default_factory=DetectionEvalConfig)
+    pooled: PooledMatches | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON object of the summary and per-class metrics (NaN as null, no PR curves)."""
@@ -201,6 +284,7 @@ class DetectionMetrics:
                 "max_num_dts_per_category": self.config.max_num_dts_per_category,
                 "categories": list(self.config.categories),
             },
+            "pooled": None if self.pooled is None else self.pooled.to_json(),
         }
 
 
@@ -460,4 +544,7 @@ def evaluate_detections(
         num_samples=num_samples,
         pr_curves=curves,
         config=config,
+        pooled=pooled_matches(
+            dts_out, config.affinity_thresholds_m, sum(c.num_gt for c in per_class.values())
+        ),
     )

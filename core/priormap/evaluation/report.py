@@ -150,6 +150,28 @@ def report_markdown(report: EvaluationReport) -> str:
                 num_gt = max(num_gt, per.num_gt if per else 0)
             lines.append("| " + " | ".join([*cells, str(num_gt)]) + " |")
         out += ["", "### Detection per class", "", *lines]
+    pooled = [(r, det.pooled) for r in runs if (det := report.result(r, ALL).detection) and det.pooled]
+    if pooled:
+        lines = [
+            "| Run | threshold | TP | recall | precision | median score TP | median score FP | P(TP > FP) |",
+            "|:---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r, p in pooled:
+            for i, t in enumerate(p.thresholds_m):
+                cells = [r, f"{t:g} m", str(p.true_positives[i])]
+                cells += [_cell(v[i]) for v in (p.recall, p.precision, p.median_score_tp, p.median_score_fp)]
+                cells.append(_cell(p.separation[i]))
+                lines.append("| " + " | ".join(cells) + " |")
+        out += [
+            "",
+            "### Detection, all classes pooled",
+            "",
+            "av2's class-aware assignment of the evaluated detections, per threshold. Recall says how many "
+            "objects have a box close enough; P(TP > FP) says whether the scores rank those boxes above the "
+            "rest (0.5: not at all).",
+            "",
+            *lines,
+        ]
     if report.notes:
         out += ["", "Notes:", *(f"- {n}" for n in report.notes)]
     return "\n".join(out) + "\n"
