@@ -125,6 +125,8 @@ def test_the_model_builds_the_head_only_when_weighted() -> None:
     losses.total.backward()
     head = [p.grad for p in model.perspective.parameters()] if model.perspective else []
     assert head and all(g is not None and bool(g.abs().sum() > 0) for g in head)
+    model.eval()
+    assert model(ModelInputs.from_batch(batch)).heatmap_logits is None  # inference skips the head
     plain_out = PerceptionModel(plain)(ModelInputs.from_batch(batch))
     assert plain_out.heatmap_logits is None
     assert "perspective" not in total_loss(plain_out, Targets.from_batch(batch, plain), plain).parts

@@ -105,7 +105,7 @@ class ModelOutput:
         map_bev: (B, Cm, S, S), or None for the camera-only model.
         fused_bev: (B, E, S, S).
         memory: instances to pass to the next frame of the same streams.
-        heatmap_logits: (B, N, K, h, w) perspective heatmap logits, or None without that head.
+        heatmap_logits: (B, N, K, h, w) perspective heatmap logits in training, else None.
     """
 
     detection: DetectionOutput
@@ -220,6 +220,6 @@ class PerceptionModel(nn.Module):
         detection, new_memory = self.detection(bev, pv, cameras, inputs.frame, memory, dn)  # decode
         mapping = self.mapping(bev, pv, cameras)
         heatmap = None
-        if self.perspective is not None:
+        if self.perspective is not None and self.training:  # a training signal only
             heatmap = self.perspective(pv[LEVEL_OF_STRIDE[self.config.perspective.stride]])
         return ModelOutput(detection, mapping, depth, camera_bev, map_bev, bev, new_memory, heatmap)
