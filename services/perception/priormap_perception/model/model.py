@@ -4,6 +4,7 @@
     splat:  frustum -> camera BEV (B, C, S, S); prior patch -> voxels -> sparse 3D net -> map BEV
     fuse:   concat -> 3x3 Conv-BN-ReLU -> light ResNet + FPN -> fused BEV
     decode: SparseDrive heads, each layer aggregating from the fused BEV, then from the image features
+    (training only, when weighted: per-camera heatmaps of the projected box centres from one FPN level)
 
 Notation:
     B: batch size; N: cameras; H, W: input size; S: BEV cells per side; E: embed dims.
