@@ -168,6 +168,7 @@ def test_gradients_reach_every_parameter() -> None:
         "map_cls",
         "map_line",
         "depth",
+        "perspective",
     }
     assert all(float(v) > 0 for v in losses.parts.values())
     losses.total.backward()

@@ -109,9 +109,10 @@ def test_the_loss_is_low_for_the_right_logits_and_normalised_by_peaks() -> None:
 
 
 def test_the_model_builds_the_head_only_when_weighted() -> None:
-    plain = preset("tiny:no-prior")
+    assert preset("tiny").perspective.weight == 1.0 and preset("paper").perspective.weight == 0.0
+    plain = with_overrides(preset("tiny:no-prior"), ["perspective.weight=0"])
     assert PerceptionModel(plain).perspective is None
-    cfg = with_overrides(plain, ["perspective.weight=1.0", "perspective.stride=16"])
+    cfg = with_overrides(preset("tiny:no-prior"), ["perspective.stride=16"])
     torch.manual_seed(0)
     model = PerceptionModel(cfg)
     batch = make_batch(cfg, prior=False)

@@ -3,7 +3,8 @@
 Presets (`PRESETS`, `preset(name)`):
     paper: 7 cameras at 480x704, VoVNet-99, LSS at stride 8, 0.2 m prior voxels, 900 box / 100 map anchors.
     paper-16: the same with LSS at stride 16 (the lighter setting).
-    tiny: the same code paths at CPU size (small ResNet, 64x96 images, a 32x32 BEV, few anchors).
+    tiny: the same code paths at CPU size (small ResNet, 64x96 images, a 32x32 BEV, few anchors), plus
+        the perspective heatmap supervision in training.
     Each has the variants `<name>:no-prior` (camera only), `<name>:geometry` (prior without descriptors) and
     `<name>:full` (= `<name>`, prior with descriptors).
 """
@@ -379,7 +380,9 @@ def tiny() -> ModelConfig:
 
     The head sizes follow the synthetic world's scenes, not only the CPU: a frame there holds about 27
     boxes within 50 m and about 12 map elements, so 96 box anchors (64 kept) and 32 polyline anchors
-    leave every object a query; with 32 and 16 the matching ran out of queries.
+    leave every object a query; with 32 and 16 the matching ran out of queries. It trains with the
+    perspective heatmap supervision, which gave the randomly initialised image path a better fit
+    (docs/results.md); `--set perspective.weight=0` trains without.
     """
     dims = 32
     decoder = DecoderConfig(
@@ -416,6 +419,7 @@ def tiny() -> ModelConfig:
             fixed_heights_m=(0.0, 1.0),
             num_output=32,
         ),
+        perspective=PerspectiveConfig(weight=1.0),
     )
 
 
