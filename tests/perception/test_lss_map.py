@@ -126,3 +126,44 @@ def test_map_encoder_grid_and_empty_patch() -> None:
     assert not out[:, :, :8, :8].any()
     assert not enc(pts, torch.zeros_like(mask), 2).any()
     assert not enc(None, None, 2).any()
+
+
+def test_map_encoder_is_exact_with_several_threads() -> None:
+    """spconv's CPU kernels race with several threads; the encoder must give the one-thread result anyway.
+
+    With a few hundred voxels and two threads, unguarded calls differ from each other by 0.3 % to several
+    per cent in the output and the gradients (`spconv_compat`).
+    """
+    from priormap_perception.model.config import preset
+
+    from .fixtures import make_batch
+
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    assert cfg.map_encoder is not None
+    enc = MapEncoder(cfg.map_encoder, cfg.grid)
+    batch = make_batch(cfg)
+    assert batch.prior_points is not None and batch.prior_mask is not None
+    weights = torch.linspace(0, 1, 2 * cfg.map_encoder.channels * cfg.grid.size**2).view(2, -1, 32, 32)
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        enc.zero_grad()
+        out = enc(batch.prior_points, batch.prior_mask, 2)
+        (out * weights).sum().backward()
+        grads = torch.cat([p.grad.flatten() for p in enc.parameters() if p.grad is not None])
+        return out.detach(), grads
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        reference = run()
+        torch.set_num_threads(2)
+        for _ in range(3):
+            out, grads = run()
+            # torch's own threaded reductions may reorder float sums (about 1e-6 of the norm); the race
+            # costs 1e-3 and more
+            assert float((out - reference[0]).norm() / reference[0].norm()) < 1e-5
+            assert float((grads - reference[1]).norm() / reference[1].norm()) < 1e-4
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.get_num_threads() == threads

@@ -184,18 +184,25 @@ def test_bf16_autocast_runs_the_sparse_encoder_in_float32() -> None:
     """spconv has no bfloat16 kernels; under a bf16 autocast the map BEV still comes out, close to fp32."""
     torch.manual_seed(0)
     model = PerceptionModel(preset("tiny"))
-    batch = make_batch(model.config)
+    inputs = ModelInputs.from_batch(make_batch(model.config))
     model.eval()
+    encoder = model.map_encoder
+    assert encoder is not None and inputs.prior_points is not None and inputs.prior_mask is not None
+    voxels = encoder.voxelizer(inputs.prior_points, inputs.prior_mask)
     with torch.no_grad():
-        reference = model(ModelInputs.from_batch(batch)).map_bev
+        reference, dense = encoder(inputs.prior_points, inputs.prior_mask, 2), encoder._encode(voxels)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            out = model(ModelInputs.from_batch(batch))
-    assert reference is not None and out.map_bev is not None
-    assert bool(out.map_bev.isfinite().all()) and out.map_bev.abs().sum() > 0
-    # The sparse part runs in float32; only the 1x1 projection to the BEV runs in bfloat16, whose sums
-    # over 48 input channels cancel enough to give a few per cent of error (a broken path gives ~100 %).
-    error = (out.map_bev.float() - reference).norm() / reference.norm()
-    assert float(error) < 0.1, float(error)
+            out = model(inputs).map_bev
+            sparse = encoder._encode(voxels)
+    # The sparse part runs in float32 under the autocast and gives the float32 result.
+    assert sparse.dtype == torch.float32 and float((sparse - dense).norm() / dense.norm()) < 1e-3
+    # Only the 1x1 projection to the BEV runs in bfloat16: its error is bounded by the rounding of its
+    # inputs (2^-8 each) times the sum of the absolute products. The BEV itself is a ReLU of sums that
+    # nearly cancel, so an error relative to its own norm would be meaningless.
+    assert out is not None and bool(out.isfinite().all()) and out.abs().sum() > 0
+    bound = torch.nn.functional.conv2d(dense.abs(), encoder.to_bev.weight.abs()) * 2.0**-7
+    assert bool(((out.float() - reference).abs() <= bound + 1e-6).all())
+    assert float((out.float() - reference).abs().max()) > 0  # the projection did run in bfloat16
 
 
 def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: PerceptionModel) -> None:

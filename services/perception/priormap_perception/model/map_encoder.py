@@ -12,6 +12,7 @@ empty patch gives an exactly zero map BEV and the same model runs without a prio
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, replace
 from typing import Any, cast
 
@@ -19,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from priormap_perception.model.config import BevGridConfig, MapEncoderConfig
-from priormap_perception.model.spconv_compat import import_spconv
+from priormap_perception.model.spconv_compat import import_spconv, single_threaded
 
 SPCONV_DTYPES = (torch.float32, torch.float16)  # feature dtypes spconv 2.3 has kernels for
 
@@ -202,9 +203,12 @@ class MapEncoder(nn.Module):
         produce bfloat16 and fail, so they run in float32 with autocast off (float16 runs as is).
         """
         device = voxels.features.device.type
-        if not torch.is_autocast_enabled(device) or torch.get_autocast_dtype(device) in SPCONV_DTYPES:
-            dense: Tensor = self.encoder(voxels)
+        # spconv's CPU kernels race with more than one thread (`spconv_compat`).
+        threads = single_threaded() if device == "cpu" else contextlib.nullcontext()
+        with threads:
+            if not torch.is_autocast_enabled(device) or torch.get_autocast_dtype(device) in SPCONV_DTYPES:
+                dense: Tensor = self.encoder(voxels)
+                return dense
+            with torch.autocast(device, enabled=False):
+                dense = self.encoder(replace(voxels, features=voxels.features.float()))
             return dense
-        with torch.autocast(device, enabled=False):
-            dense = self.encoder(replace(voxels, features=voxels.features.float()))
-        return dense
