@@ -94,7 +94,8 @@ def test_peaks_land_where_the_heads_project_the_centres() -> None:
 
 
 def test_box_corners_follow_size_and_heading() -> None:
-    corners = box_corners(encode([(1.0, 2.0, 0.8)], yaw=math.pi / 2))[0]
+    lwh = torch.tensor([[CAR_WLH[1], CAR_WLH[0], CAR_WLH[2]]])
+    corners = box_corners(torch.tensor([[1.0, 2.0, 0.8]]), lwh, torch.tensor([math.pi / 2]))[0]
     assert torch.allclose(corners.amin(0), torch.tensor([1.0 - 0.95, 2.0 - 2.25, 0.0]), atol=1e-5)
     assert torch.allclose(corners.amax(0), torch.tensor([1.0 + 0.95, 2.0 + 2.25, 1.6]), atol=1e-5)
 

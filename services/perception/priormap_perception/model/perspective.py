@@ -24,11 +24,9 @@ from torch import Tensor, nn
 
 from priormap_perception.model.anchors import COS_YAW, SIN_YAW, H, W, X, Z
 from priormap_perception.model.config import PerspectiveConfig
+from priormap_perception.model.deform import Cameras
 
 PRIOR_PROB = 0.01
-_CORNER_SIGNS = torch.tensor(
-    [[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)], dtype=torch.float32
-)  # (8, 3), box units
 
 
 class PerspectiveHead(nn.Module):
@@ -52,15 +50,18 @@ class PerspectiveHead(nn.Module):
         return out.view(B, N, *out.shape[1:])
 
 
-def box_corners(boxes: Tensor) -> Tensor:
-    """(M, >=8) encoded boxes (x, y, z, log w, log l, log h, sin, cos, ...) -> (M, 8, 3) ego-frame corners."""
-    wlh = boxes[:, W : H + 1].exp()
-    lwh = wlh[:, [1, 0, 2]]
-    local = _CORNER_SIGNS.to(boxes)[None] * lwh[:, None]  # (M, 8, 3)
-    s, c = boxes[:, SIN_YAW, None], boxes[:, COS_YAW, None]
+def box_corners(centre: Tensor, size_lwh: Tensor, yaw: Tensor) -> Tensor:
+    """(M, 3) centres, (M, 3) length-width-height, (M,) headings -> (M, 8, 3) corners in the same frame."""
+    signs = torch.tensor(
+        [[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)],
+        dtype=centre.dtype,
+        device=centre.device,
+    )  # (8, 3), box units
+    local = signs[None] * size_lwh[:, None]  # (M, 8, 3)
+    c, s = yaw.cos()[:, None], yaw.sin()[:, None]
     x = c * local[..., 0] - s * local[..., 1]
     y = s * local[..., 0] + c * local[..., 1]
-    return torch.stack([x, y, local[..., 2]], dim=-1) + boxes[:, None, X : Z + 1]
+    return torch.stack([x, y, local[..., 2]], dim=-1) + centre[:, None]
 
 
 def heatmap_targets(
@@ -95,8 +96,7 @@ def heatmap_targets(
     s = config.stride
     h, w = Hi // s, Wi // s
     B, N = intrinsics.shape[:2]
-    cam_T_ego = torch.linalg.inv(ego_T_cam.double()).float()
-    img_T_ego = intrinsics.float() @ cam_T_ego[..., :3, :]  # (B, N, 3, 4)
+    img_T_ego = Cameras(intrinsics, ego_T_cam, image_hw).img_T_ego()  # (B, N, 3, 4)
     gy = torch.arange(h, dtype=torch.float32, device=intrinsics.device) + 0.5  # cell centres, cell units
     gx = torch.arange(w, dtype=torch.float32, device=intrinsics.device) + 0.5
     out = torch.zeros(B, N, num_classes, h * w, device=intrinsics.device)
@@ -105,7 +105,10 @@ def heatmap_targets(
         if m == 0:
             continue
         box = boxes[b].float()
-        points = torch.cat([box[:, None, X : Z + 1], box_corners(box)], dim=1)  # (M, 9, 3): centre, corners
+        centre_m = box[:, X : Z + 1]
+        yaw = torch.atan2(box[:, SIN_YAW], box[:, COS_YAW])
+        corners = box_corners(centre_m, box[:, W : H + 1].exp()[:, [1, 0, 2]], yaw)  # wlh -> lwh
+        points = torch.cat([centre_m[:, None], corners], dim=1)  # (M, 9, 3): centre, corners
         homo = F.pad(points, (0, 1), value=1.0)
         pix = torch.einsum("nij,mpj->nmpi", img_T_ego[b], homo)  # (N, M, 9, 3)
         depth = pix[..., 2]

@@ -36,6 +36,7 @@ from priormap_perception.model.decode import decode_detections
 from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.losses import Targets
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.model.perspective import box_corners
 from priormap_perception.train.loop import TrainConfig, Trainer
 
 BOX_DIM_NAMES = ("x", "y", "z", "log_w", "log_l", "log_h", "sin", "cos", "vx", "vy")
@@ -149,18 +150,6 @@ def ring_rig(
         poses[n, :3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ ego_R_optical
         poses[n, 2, 3] = height_m
     return k.expand(num_cameras, 3, 3).clone(), poses
-
-
-def box_corners(centre: Tensor, size_lwh: Tensor, yaw: Tensor) -> Tensor:
-    """(M, 3), (M, 3), (M,) -> (M, 8, 3) corners in the ego frame."""
-    signs = torch.tensor(
-        [[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)]
-    )  # (8, 3)
-    local = signs[None] * size_lwh[:, None] / 2  # (M, 8, 3)
-    c, s = yaw.cos()[:, None], yaw.sin()[:, None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
-    return torch.stack([x, y, local[..., 2]], dim=-1) + centre[:, None]
 
 
 def paint(
