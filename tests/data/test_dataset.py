@@ -10,7 +10,14 @@ import torch
 
 from priormap.data.augment import BevAugConfig, ImageAugConfig
 from priormap.data.av2_reader import AV2Reader
-from priormap.data.dataset import DETECTION_CLASSES, AV2Dataset, DatasetConfig, collate
+from priormap.data.dataset import (
+    DETECTION_CLASSES,
+    UNTRACKED,
+    AV2Dataset,
+    DatasetConfig,
+    collate,
+    track_key,
+)
 from priormap.data.samples import Sample
 from priormap.data.splits import SampleKey, build_index, read_log_list, subsample
 from priormap.errors import InvalidArgument, NotFound
@@ -79,6 +86,8 @@ def test_dataset_and_collate_shapes_and_masks(root: Path) -> None:
         np.testing.assert_allclose(
             batch.box_velocity_mps[i, :n].numpy(), sample.boxes.velocity_mps, atol=1e-5
         )
+        assert batch.box_track_ids[i, :n].tolist() == [track_key(t) for t in sample.boxes.track_id]
+        assert batch.box_track_ids[i, n:].eq(UNTRACKED).all()
         p = len(sample.map_polylines)
         assert batch.polyline_mask[i].sum().item() == p
         np.testing.assert_array_equal(batch.polylines_m[i, :p].numpy(), sample.map_polylines.points_m)
@@ -89,6 +98,17 @@ def test_dataset_and_collate_shapes_and_masks(root: Path) -> None:
         np.testing.assert_allclose(batch.depth[i, 3].numpy(), sample.cameras[3].depth.to_dense())
     assert batch.polylines_m.shape[2:] == (20, 2)
     assert batch.box_mask.shape[1] == max(len(s.boxes) for s in samples if s.boxes is not None)
+    # A track keeps its key from sample to sample, and distinct tracks get distinct keys.
+    a, b = (s.boxes for s in samples)
+    assert a is not None and b is not None
+    shared = set(a.track_id) & set(b.track_id)
+    assert shared
+    keys_a = dict(zip(a.track_id, batch.box_track_ids[0].tolist(), strict=False))
+    keys_b = dict(zip(b.track_id, batch.box_track_ids[1].tolist(), strict=False))
+    assert all(keys_a[t] == keys_b[t] for t in shared)
+    assert len(set(keys_a.values())) == len(set(a.track_id))
+    assert all(0 <= k < 2**63 for k in keys_a.values())
+    assert track_key("a") == track_key("a") != track_key("b")
 
 
 def test_training_augmentation_is_seeded_and_consistent(root: Path) -> None:

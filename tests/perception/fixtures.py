@@ -90,6 +90,7 @@ def make_batch(
         box_yaw_rad=yaw,
         box_velocity_mps=torch.zeros(batch, m, 3),
         box_labels=labels,
+        box_track_ids=torch.arange(m).expand(batch, m).clone(),
         box_mask=torch.ones(batch, m, dtype=torch.bool),
         polylines_m=lines,
         polyline_labels=torch.tensor([1, 1, 0]).expand(batch, 3).clone(),

@@ -13,7 +13,8 @@ import torch
 
 from priormap.data.splits import SampleKey
 from priormap.geometry import SE3
-from priormap_perception.model.config import preset
+from priormap_perception.model.config import preset, with_overrides
+from priormap_perception.model.heads.detection import DetectionOutput, InstanceMemory
 from priormap_perception.model.model import PerceptionModel
 from priormap_perception.train.gridmask import grid_mask_batch
 from priormap_perception.train.loop import TrainConfig, Trainer, lr_factor
@@ -61,6 +62,26 @@ def test_resume_restores_step_optimizer_and_weights(tmp_path: Path) -> None:
     assert resumed.optimizer.state_dict()["state"].keys() == trainer.optimizer.state_dict()["state"].keys()
     resumed.fit(lambda epoch: [batch], progress=False)
     assert resumed.state.step == 4
+
+
+def test_sequential_steps_carry_denoising_groups_within_a_stream() -> None:
+    """With temporal denoising on, each step after a stream's first takes in the previous step's groups."""
+    torch.manual_seed(0)
+    cfg = with_overrides(preset("tiny:no-prior"), ["detection.num_temp_dn_groups=2"])
+    model = PerceptionModel(cfg)
+    trainer = Trainer(model, TrainConfig(lr=1e-3, warmup_steps=1, total_steps=5, grid_mask=False))
+    carried: list[bool] = []
+    kept: list[int] = []
+
+    def record(_module: object, _inputs: object, out: tuple[DetectionOutput, InstanceMemory]) -> None:
+        carried.append(out[0].dn_carried is not None)
+        kept.append(0 if out[1].dn is None else out[1].dn.num_groups)
+
+    model.detection.register_forward_hook(record)
+    stream = [make_batch(cfg, prior=False, t0_ns=10**18 + k * 500_000_000) for k in range(3)]
+    trainer.fit(lambda epoch: stream, progress=False)  # 3 steps, then a new epoch restarts the streams
+    assert carried == [False, True, True, False, True]
+    assert kept == [2] * 5
 
 
 def test_schedule_warms_up_then_decays() -> None:

@@ -13,6 +13,7 @@ Notation:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -35,6 +36,19 @@ from priormap.typing import NDArrayF32
 
 DETECTION_CLASSES: tuple[str, ...] = tuple(str(c.value) for c in SensorCompetitionCategories)
 """The 26 AV2 evaluation categories; a box label indexes this tuple."""
+
+UNTRACKED = -1
+"""`Batch.box_track_ids` of padding (no track)."""
+
+
+def track_key(track_uuid: str) -> int:
+    """A stable non-negative int64 key of a track uuid (the first 63 bits of its BLAKE2b digest).
+
+    Tensors cannot hold strings; training matches boxes of consecutive frames by this key.
+    """
+    digest = hashlib.blake2b(track_uuid.encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & 0x7FFF_FFFF_FFFF_FFFF
+
 
 PriorProvider = Callable[[Sample], NDArrayF32]
 """Returns the (N, 3+F) prior points of a sample, xyz in its (unaugmented) ego frame."""
@@ -131,6 +145,7 @@ class Batch:
         box_velocity_mps: (B, M, 3) float32.
         box_labels: (B, M) int64 index into `DETECTION_CLASSES`, -1 on padding.
         box_mask: (B, M) bool; False on padding and on categories outside the 26 evaluated ones.
+        box_track_ids: (B, M) int64 `track_key` of each box's track, `UNTRACKED` on padding.
         polylines_m: (B, P, K, 2) float32.
         polyline_labels: (B, P) int64 index into `MAP_CLASSES`, -1 on padding.
         polyline_mask: (B, P) bool.
@@ -152,6 +167,7 @@ class Batch:
     box_velocity_mps: torch.Tensor
     box_labels: torch.Tensor
     box_mask: torch.Tensor
+    box_track_ids: torch.Tensor
     polylines_m: torch.Tensor
     polyline_labels: torch.Tensor
     polyline_mask: torch.Tensor
@@ -191,6 +207,7 @@ def collate(samples: Sequence[Sample]) -> Batch:
     box_yaw = np.zeros((b, m), np.float32)
     box_velocity = np.zeros((b, m, 3), np.float32)
     box_labels = np.full((b, m), -1, np.int64)
+    box_tracks = np.full((b, m), UNTRACKED, np.int64)
     for i, sample in enumerate(samples):
         if sample.boxes is None:
             continue
@@ -202,6 +219,7 @@ def collate(samples: Sequence[Sample]) -> Batch:
         box_labels[i, :n] = [
             DETECTION_CLASSES.index(k) if k in DETECTION_CLASSES else -1 for k in sample.boxes.category
         ]
+        box_tracks[i, :n] = [track_key(t) for t in sample.boxes.track_id]
 
     k = next((s.map_polylines.points_m.shape[1] for s in samples if s.map_polylines is not None), 0)
     p = max((len(s.map_polylines) for s in samples if s.map_polylines is not None), default=0)
@@ -247,6 +265,7 @@ def collate(samples: Sequence[Sample]) -> Batch:
         box_velocity_mps=torch.from_numpy(box_velocity),
         box_labels=torch.from_numpy(box_labels),
         box_mask=torch.from_numpy(box_labels >= 0),
+        box_track_ids=torch.from_numpy(box_tracks),
         polylines_m=torch.from_numpy(polylines),
         polyline_labels=torch.from_numpy(polyline_labels),
         polyline_mask=torch.from_numpy(polyline_labels >= 0),

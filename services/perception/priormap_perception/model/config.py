@@ -209,6 +209,8 @@ class DetectionHeadConfig:
         cls_threshold_to_reg: matched predictions regress only above this max class probability.
         num_dn_groups: query-denoising groups in training (0: none; `denoising` explains them).
         max_dn_gt: boxes per sample and group that get denoising copies.
+        num_temp_dn_groups: denoising groups carried to the next frame in sequential training (Sparse4Dv3's
+            temporal denoising; at most `num_dn_groups` are).
         dn_noise_scale: noise scale of the 10 encoded box dims (x, y, z in metres; log sizes, sin, cos,
             vx, vy).
     """
@@ -230,6 +232,7 @@ class DetectionHeadConfig:
     cls_threshold_to_reg: float = 0.05
     num_dn_groups: int = 5
     max_dn_gt: int = 32
+    num_temp_dn_groups: int = 3
     dn_noise_scale: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
 
     def __post_init__(self) -> None:
@@ -237,6 +240,8 @@ class DetectionHeadConfig:
             raise InvalidArgument("dn_noise_scale", f"needs 10 values, got {len(self.dn_noise_scale)}")
         if self.num_dn_groups < 0 or self.max_dn_gt < 0:
             raise InvalidArgument("num_dn_groups", "denoising groups and boxes must be >= 0")
+        if self.num_temp_dn_groups < 0:
+            raise InvalidArgument("num_temp_dn_groups", f"must be >= 0, got {self.num_temp_dn_groups}")
 
 
 @dataclass(frozen=True)
@@ -409,7 +414,12 @@ def tiny() -> ModelConfig:
         ),
         fusion=FusionConfig(channels=32, stage_channels=(32, 32), blocks_per_stage=1, out_channels=dims),
         detection=DetectionHeadConfig(
-            decoder=decoder, num_anchors=96, num_temporal=32, num_output=64, cls_threshold_to_reg=0.0
+            decoder=decoder,
+            num_anchors=96,
+            num_temporal=32,
+            num_output=64,
+            cls_threshold_to_reg=0.0,
+            num_temp_dn_groups=0,
         ),
         mapping=MapHeadConfig(
             decoder=decoder,

@@ -39,6 +39,7 @@ class Targets:
     Attributes:
         boxes: B tensors (M_i, 10): x, y, z, log w, log l, log h, sin, cos, vx, vy.
         box_labels: B tensors (M_i,) int64.
+        box_track_ids: B tensors (M_i,) int64 track keys (`priormap.data.dataset.track_key`).
         polylines: B tensors (P_i, Kp, 2) in metres.
         polyline_labels: B tensors (P_i,) int64.
         depth_m: (B, N, H, W) sparse LiDAR depth.
@@ -47,6 +48,7 @@ class Targets:
 
     boxes: tuple[Tensor, ...]
     box_labels: tuple[Tensor, ...]
+    box_track_ids: tuple[Tensor, ...]
     polylines: tuple[Tensor, ...]
     polyline_labels: tuple[Tensor, ...]
     depth_m: Tensor
@@ -59,7 +61,7 @@ class Targets:
 
         if not isinstance(batch, Batch):
             raise TypeError(f"expected a Batch, got {type(batch).__name__}")
-        boxes, labels, lines, line_labels = [], [], [], []
+        boxes, labels, tracks, lines, line_labels = [], [], [], [], []
         for i in range(batch.images.shape[0]):
             keep = batch.box_mask[i] & (batch.box_center_m[i, :, :2].norm(dim=-1) < config.detection.range_m)
             size = batch.box_size_lwh_m[i, keep].clamp(min=1e-3)
@@ -76,6 +78,7 @@ class Targets:
             )  # (M, 10)
             boxes.append(enc.to(device))
             labels.append(batch.box_labels[i, keep].to(device))
+            tracks.append(batch.box_track_ids[i, keep].to(device))
             pm = batch.polyline_mask[i]
             lines.append(batch.polylines_m[i, pm].to(device))
             line_labels.append(batch.polyline_labels[i, pm].to(device))
@@ -91,7 +94,13 @@ class Targets:
                 config.perspective,
             )
         return cls(
-            tuple(boxes), tuple(labels), tuple(lines), tuple(line_labels), batch.depth.to(device), heatmap
+            tuple(boxes),
+            tuple(labels),
+            tuple(tracks),
+            tuple(lines),
+            tuple(line_labels),
+            batch.depth.to(device),
+            heatmap,
         )
 
 
@@ -197,23 +206,29 @@ def detection_loss(
 def denoising_loss(output: DetectionOutput, config: DetectionHeadConfig) -> dict[str, Tensor]:
     """Focal classification and weighted L1 of the denoising queries over all layers (zero without them).
 
-    Each query's target is fixed by construction (`denoising.make_denoising`), so there is no matching:
-    positives score their class and regress to their box, negatives score background, ignored queries and
-    padding cost nothing. Both parts are normalised by the number of positives.
+    Each query's target is fixed by construction (`denoising.make_denoising`, and `carry_denoising` for
+    the layers after carried groups came in), so there is no matching: positives score their class and
+    regress to their box, negatives score background, ignored queries and padding cost nothing. Both parts
+    are normalised by the number of positives of the layer's targets.
     """
     zero = output.final.boxes.new_zeros(())
-    dn = output.dn if output.denoising else None
-    # Every DDP rank joins the count's all-reduce, also one whose batch had no box to copy.
-    num_pos = _mean_count(0 if dn is None else int(dn.positive.sum()), zero.device)
-    if dn is None:
+    first = output.dn if output.denoising else None
+    later = output.dn_of_layer(1) if output.denoising else None
+    # Every DDP rank joins both counts' all-reduces, also one whose batch had no box to copy.
+    first_pos = _mean_count(0 if first is None else int(first.positive.sum()), zero.device)
+    later_pos = _mean_count(0 if later is None else int(later.positive.sum()), zero.device)
+    if first is None:
         return {"det_dn_cls": zero, "det_dn_box": zero}
     reg_w = torch.tensor(BOX_REG_WEIGHTS, device=zero.device)
-    positive = dn.positive  # (B, Q)
-    counted = (dn.labels != IGNORE).float()[..., None]  # (B, Q, 1)
-    cls_target = torch.zeros_like(output.denoising[0].cls_logits, dtype=torch.float32)  # (B, Q, K)
-    cls_target[positive, dn.labels[positive]] = 1.0
     cls_sum = box_sum = zero
-    for layer in output.denoising:
+    for i, layer in enumerate(output.denoising):
+        dn = output.dn_of_layer(i)
+        assert dn is not None
+        num_pos = first_pos if i == 0 else later_pos
+        positive = dn.positive  # (B, Q)
+        counted = (dn.labels != IGNORE).float()[..., None]  # (B, Q, 1)
+        cls_target = torch.zeros_like(layer.cls_logits, dtype=torch.float32)  # (B, Q, K)
+        cls_target[positive, dn.labels[positive]] = 1.0
         focal = sigmoid_focal(layer.cls_logits.float(), cls_target) * counted
         cls_sum = cls_sum + config.cls_weight * focal.sum() / num_pos
         error = (layer.boxes.float()[positive][:, :10] - dn.box_targets[positive]).abs() * reg_w

@@ -78,11 +78,12 @@ def _stack(memories: list[InstanceMemory | None]) -> InstanceMemory | None:
         )
         for m in memories
     ]
+
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(r, name) for r in rows])
+
     return InstanceMemory(
-        *(
-            torch.cat([getattr(r, f) for r in rows])
-            for f in ("features", "anchors", "confidence", "timestamps_ns", "city_T_aug")
-        )
+        cat("features"), cat("anchors"), cat("confidence"), cat("timestamps_ns"), cat("city_T_aug")
     )
 
 

@@ -199,7 +199,13 @@ class Trainer:
             batch = grid_mask_batch(batch, self.core.config.grid_mask, self.rng)
         inputs = ModelInputs.from_batch(batch, self.device, self._continues(batch))
         targets = Targets.from_batch(batch, self.core.config, self.device)
-        dn = make_denoising(targets.boxes, targets.box_labels, self.core.config.detection, self.dn_generator)
+        dn = make_denoising(
+            targets.boxes,
+            targets.box_labels,
+            self.core.config.detection,
+            self.dn_generator,
+            track_ids=targets.box_track_ids,
+        )
         with torch.autocast(
             self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
         ):

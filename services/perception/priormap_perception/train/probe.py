@@ -222,6 +222,7 @@ def probe_batch(config: ModelConfig, probe: ProbeConfig, generator: torch.Genera
         box_yaw_rad=yaw,
         box_velocity_mps=torch.zeros(b, m, 3),
         box_labels=torch.full((b, m), VEHICLE, dtype=torch.long),
+        box_track_ids=torch.arange(m).expand(b, m).clone(),
         box_mask=torch.ones(b, m, dtype=torch.bool),
         polylines_m=torch.zeros(b, 1, k, 2),
         polyline_labels=torch.full((b, 1), -1, dtype=torch.long),

@@ -11,6 +11,7 @@ Notation:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,7 +22,12 @@ from torch import Tensor, nn
 from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z
 from priormap_perception.model.config import BevGridConfig, DetectionHeadConfig
 from priormap_perception.model.deform import Cameras
-from priormap_perception.model.denoising import DenoisingQueries
+from priormap_perception.model.denoising import (
+    DenoisingMemory,
+    DenoisingQueries,
+    carry_denoising,
+    remember_denoising,
+)
 from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
 
 PRIOR_PROB = 0.01
@@ -56,12 +62,21 @@ class DetectionOutput:
     Attributes:
         layers: one output per decoder layer, for the normal anchors.
         denoising: one output per decoder layer for the denoising queries (training only, else empty).
-        dn: the denoising queries those outputs answer, or None.
+        dn: the denoising queries the first layer's output answers, or None.
+        dn_carried: the queries the later layers answer where carried groups came in after the first
+            layer (temporal denoising), else None (then `dn` holds for every layer).
     """
 
     layers: tuple[DetectionLayerOutput, ...]
     denoising: tuple[DetectionLayerOutput, ...] = ()
     dn: DenoisingQueries | None = None
+    dn_carried: DenoisingQueries | None = None
+
+    def dn_of_layer(self, index: int) -> DenoisingQueries | None:
+        """The denoising queries (with targets) that layer `index` answers."""
+        if index > 0 and self.dn_carried is not None:
+            return self.dn_carried
+        return self.dn
 
     @property
     def final(self) -> DetectionLayerOutput:
@@ -96,6 +111,7 @@ class InstanceMemory:
         confidence: (B, T) temporally decayed max class probability.
         timestamps_ns: (B,) int64 frame times.
         city_T_aug: (B, 4, 4) float64 maps the frame's augmented ego frame to the city.
+        dn: denoising groups carried to the next training frame, or None.
     """
 
     features: Tensor
@@ -103,6 +119,7 @@ class InstanceMemory:
     confidence: Tensor
     timestamps_ns: Tensor
     city_T_aug: Tensor
+    dn: DenoisingMemory | None = None
 
 
 class BoxEncoder(nn.Module):
@@ -187,13 +204,21 @@ class BoxRefinement(nn.Module):
 
 
 def project_memory(
-    memory: InstanceMemory, frame: FrameContext, max_interval_s: float
+    memory: InstanceMemory, frame: FrameContext, max_interval_s: float, anchors: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
-    """Move cached anchors into the current (augmented) ego frame, with constant velocity.
+    """Move cached anchors (or other boxes of the memory's frame) into the current ego frame.
+
+    Boxes move with constant velocity.
 
     In training the two frames carry different BEV augmentations, so `cur_T_prev` is a similarity (and
     possibly a mirror), not a rigid motion: centres, velocities and headings go through its linear part,
     and sizes are multiplied by its isotropic scale |det|^(1/3).
+
+    Args:
+        memory: the previous frame's instances.
+        frame: this frame.
+        max_interval_s: older memory is not valid.
+        anchors: (B, T', 11) boxes in the memory's frame to move instead of `memory.anchors`.
 
     Returns:
         anchors (B, T, 11) and valid (B,): the row continues its stream within `max_interval_s`.
@@ -203,7 +228,7 @@ def project_memory(
     aug_T_city = frame.aug_T_ego.double() @ torch.linalg.inv(frame.city_T_ego.double())
     cur_T_prev = (aug_T_city @ memory.city_T_aug.double()).to(memory.anchors.dtype)  # (B, 4, 4)
     R, t = cur_T_prev[:, None, :3, :3], cur_T_prev[:, None, :3, 3]  # (B, 1, 3, 3), (B, 1, 3)
-    a = memory.anchors
+    a = memory.anchors if anchors is None else anchors
     centre = a[..., X : Z + 1] + a[..., VX : VZ + 1] * dt.to(a.dtype)[:, None, None]
     centre = (R @ centre[..., None])[..., 0] + t
     velocity = (R @ a[..., VX : VZ + 1, None])[..., 0]
@@ -296,6 +321,7 @@ class DetectionHead(nn.Module):
             mem_anchors, mem_valid = project_memory(memory, frame, self.config.max_time_interval_s)
             mem = (memory.features, self.anchor_encoder(mem_anchors), mem_valid)
         outputs, dn_outputs = [], []
+        dn_carried: DenoisingQueries | None = None
         for i, (layer, refine) in enumerate(zip(self.layers, self.refine, strict=True)):
             embed = self.anchor_encoder(anchors)
             points = self.key_points(anchors, x)
@@ -312,9 +338,38 @@ class DetectionHead(nn.Module):
                 )
                 x = torch.cat([merged_x, x[:, A:]], dim=1)
                 anchors = torch.cat([merged_a, anchors[:, A:]], dim=1)
+            if i == 0 and dn is not None and memory is not None and memory.dn is not None:
+                dn_carried, dn_x, dn_a = self._carry_denoising(dn, memory, frame, x[:, A:], anchors[:, A:])
+                x = torch.cat([x[:, :A], dn_x], dim=1)
+                anchors = torch.cat([anchors[:, :A], dn_a], dim=1)
+                key_padding = dn_carried.key_padding(A)
         final = outputs[-1]
-        result = DetectionOutput(tuple(outputs), tuple(dn_outputs) if dn is not None else (), dn)
-        return result, self._cache(x[:, :A], final, memory, mem_valid, frame)
+        result = DetectionOutput(tuple(outputs), tuple(dn_outputs) if dn is not None else (), dn, dn_carried)
+        cache = self._cache(x[:, :A], final, memory, mem_valid, frame)
+        if dn is not None:
+            last = dn_carried if dn_carried is not None else dn
+            cache = dataclasses.replace(cache, dn=remember_denoising(last, x[:, A:], dn_outputs[-1].boxes))
+        return result, cache
+
+    def _carry_denoising(
+        self, dn: DenoisingQueries, memory: InstanceMemory, frame: FrameContext, x: Tensor, anchors: Tensor
+    ) -> tuple[DenoisingQueries, Tensor, Tensor]:
+        """The previous frame's carried denoising groups in place of the first fresh ones."""
+        assert memory.dn is not None
+        carried = memory.dn
+        b, gt, slots, _ = carried.anchors.shape
+        moved, valid = project_memory(
+            memory, frame, self.config.max_time_interval_s, carried.anchors.reshape(b, gt * slots, -1)
+        )
+        return carry_denoising(
+            dn,
+            carried,
+            moved.reshape(b, gt, slots, -1),
+            valid,
+            x,
+            anchors,
+            self.config.dn_noise_scale,
+        )
 
     def _merge_memory(
         self,
