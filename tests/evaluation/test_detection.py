@@ -94,6 +94,31 @@ def test_pooled_matches_count_hits_and_rank_them_against_misses() -> None:
     assert math.isnan(shifted.pooled.median_score_fp[3])
 
 
+def test_near_bounds_split_misses_into_duplicates_and_wrong_classes() -> None:
+    # GT: cars A (10, 0) and B (11.5, 0), car C (20, 8), pedestrian P (-15, -6). Detections: one car box
+    # between A and B (0.5 m from A, 1 m from B: the assignment gives it to A), a pedestrian box on C, a
+    # car box 3 m from P. Centres are exact binary values, so the distances are exact (av2: hit at d < t).
+    gt = boxes([[10.0, 0.0, 0.0], [11.5, 0.0, 0.0], [20.0, 8.0, 0.0], [-15.0, -6.0, 0.0]], gt=True)
+    gt.loc[3, "category"] = "PEDESTRIAN"
+    dts = boxes(
+        [[10.5, 0.0, 0.0], [20.0, 8.0, 0.0], [-12.0, -6.0, 0.0]],
+        category=["REGULAR_VEHICLE", "PEDESTRIAN", "REGULAR_VEHICLE"],
+        scores=[0.9, 0.7, 0.6],
+    )
+    pooled = evaluate_detections(dts, gt, NO_ROI).pooled
+    assert pooled is not None and pooled.thresholds_m == (0.5, 1.0, 2.0, 4.0)
+    assert pooled.recall == pytest.approx((0.0, 0.25, 0.25, 0.25))  # only A is ever a hit
+    # B has a box of its class within 2 m, but it is A's; the near bound counts it.
+    assert pooled.near_same_class == pytest.approx((0.0, 0.25, 0.5, 0.5))
+    # C has a box of the wrong class on it; P one within 4 m.
+    assert pooled.near_any_class == pytest.approx((0.25, 0.5, 0.75, 1.0))
+    assert pooled.to_json()["near_any_class"] == pytest.approx([0.25, 0.5, 0.75, 1.0])
+    # Another sweep's detections never count.
+    elsewhere = dts.assign(timestamp_ns=dts["timestamp_ns"] + 1)
+    moved = evaluate_detections(elsewhere, gt, NO_ROI).pooled
+    assert moved is not None and moved.near_any_class == (0.0,) * 4
+
+
 def test_score_separation_is_the_rank_probability() -> None:
     hi, lo = np.array([0.9, 0.8]), np.array([0.1, 0.2, 0.3])
     assert score_separation(hi, lo) == 1.0 and score_separation(lo, hi) == 0.0

@@ -161,7 +161,10 @@ class PooledMatches:
 
     Built from av2's own class-aware greedy assignment (the TP flags behind its AP), so it separates two
     reasons for a low AP: boxes that are not near any object (recall) and scores that do not rank the
-    boxes that are near one above those that are not (`separation`).
+    boxes that are near one above those that are not (`separation`). Two bounds split the misses further:
+    `near_same_class` counts the objects with any detection of their class within the threshold, assigned
+    or not (above `recall` by the duplicates and assignment conflicts), `near_any_class` those with any
+    detection at all (above that by boxes of the wrong class).
 
     Attributes:
         thresholds_m: (T,) affinity thresholds.
@@ -173,6 +176,9 @@ class PooledMatches:
         median_score_tp, median_score_fp: (T,) median score of the true and false positives (NaN: none).
         separation: (T,) probability that a true positive outscores a false positive (ties count half;
             0.5: the score says nothing about a hit; NaN without both kinds).
+        near_same_class: (T,) share of ground-truth boxes with an evaluated detection of their class whose
+            centre is closer than the threshold (av2's 3D centre distance), whatever its score.
+        near_any_class: (T,) the same for a detection of any class.
     """
 
     thresholds_m: tuple[float, ...]
@@ -184,6 +190,8 @@ class PooledMatches:
     median_score_tp: tuple[float, ...]
     median_score_fp: tuple[float, ...]
     separation: tuple[float, ...]
+    near_same_class: tuple[float, ...] = ()
+    near_any_class: tuple[float, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """A JSON object (NaN as null)."""
@@ -197,6 +205,8 @@ class PooledMatches:
             "median_score_tp": [_num(v) for v in self.median_score_tp],
             "median_score_fp": [_num(v) for v in self.median_score_fp],
             "separation": [_num(v) for v in self.separation],
+            "near_same_class": [_num(v) for v in self.near_same_class],
+            "near_any_class": [_num(v) for v in self.near_any_class],
         }
 
 
@@ -209,8 +219,45 @@ def score_separation(positive: np.ndarray[Any, Any], negative: np.ndarray[Any, A
     return (rank_sum - len(positive) * (len(positive) + 1) / 2) / (len(positive) * len(negative))
 
 
-def pooled_matches(dts: pd.DataFrame, thresholds: Sequence[float], num_gt: int) -> PooledMatches:
-    """`PooledMatches` of av2's output table (`is_evaluated` rows, one boolean column per threshold)."""
+def nearest_detections(dts: pd.DataFrame, gts: pd.DataFrame) -> tuple[np.ndarray[Any, Any], ...]:
+    """Per ground-truth row, the distance to the nearest detection of its class and of any class.
+
+    Distances are between 3D centres (av2's centre affinity) within the same sweep; inf where the sweep
+    has no such detection.
+
+    Args:
+        dts: detections with `log_id`, `timestamp_ns`, `tx_m`, `ty_m`, `tz_m`, `category`.
+        gts: ground truth with the same columns.
+
+    Returns:
+        (G,) same-class and (G,) any-class distances, in the row order of `gts`.
+    """
+    same = np.full(len(gts), np.inf)
+    any_class = np.full(len(gts), np.inf)
+    centre = ["tx_m", "ty_m", "tz_m"]
+    by_sweep = {key: frame for key, frame in dts.groupby(["log_id", "timestamp_ns"], sort=False)}
+    positions = pd.Series(np.arange(len(gts)), index=gts.index)
+    for key, frame in gts.groupby(["log_id", "timestamp_ns"], sort=False):
+        found = by_sweep.get(key)
+        if found is None or len(found) == 0:
+            continue
+        rows = positions[frame.index].to_numpy()
+        d = np.linalg.norm(
+            frame[centre].to_numpy(np.float64)[:, None] - found[centre].to_numpy(np.float64)[None], axis=-1
+        )  # (g, d)
+        any_class[rows] = d.min(axis=1)
+        match = frame["category"].to_numpy()[:, None] == found["category"].to_numpy()[None]
+        same[rows] = np.where(match, d, np.inf).min(axis=1)
+    return same, any_class
+
+
+def pooled_matches(
+    dts: pd.DataFrame, thresholds: Sequence[float], num_gt: int, gts: pd.DataFrame | None = None
+) -> PooledMatches:
+    """`PooledMatches` of av2's output tables (`is_evaluated` rows, one boolean column per threshold).
+
+    `gts`, the evaluated ground truth of the pooled categories, gives the near-box bounds (else empty).
+    """
     evaluated = dts.loc[dts["is_evaluated"].astype(bool)]
     scores = evaluated["score"].to_numpy(dtype=np.float64)
     tps, recall, precision, med_tp, med_fp, separation = [], [], [], [], [], []
@@ -223,6 +270,16 @@ def pooled_matches(dts: pd.DataFrame, thresholds: Sequence[float], num_gt: int) 
         med_tp.append(float(np.median(scores[hit])) if count else float("nan"))
         med_fp.append(float(np.median(scores[~hit])) if count < len(hit) else float("nan"))
         separation.append(score_separation(scores[hit], scores[~hit]))
+    near_same: tuple[float, ...] = ()
+    near_any: tuple[float, ...] = ()
+    if gts is not None:
+        same, any_class = nearest_detections(evaluated, gts)
+
+        def share(distance: np.ndarray[Any, Any], threshold: float) -> float:
+            return float((distance < threshold).mean()) if len(distance) else float("nan")  # av2: d < t
+
+        near_same = tuple(share(same, t) for t in thresholds)
+        near_any = tuple(share(any_class, t) for t in thresholds)
     return PooledMatches(
         tuple(float(t) for t in thresholds),
         num_gt,
@@ -233,6 +290,8 @@ def pooled_matches(dts: pd.DataFrame, thresholds: Sequence[float], num_gt: int) 
         tuple(med_tp),
         tuple(med_fp),
         tuple(separation),
+        near_same,
+        near_any,
     )
 
 
@@ -545,6 +604,9 @@ def evaluate_detections(
         pr_curves=curves,
         config=config,
         pooled=pooled_matches(
-            dts_out, config.affinity_thresholds_m, sum(c.num_gt for c in per_class.values())
+            dts_out,
+            config.affinity_thresholds_m,
+            sum(c.num_gt for c in per_class.values()),
+            evaluated_gts.loc[evaluated_gts["category"].isin(config.categories)],
         ),
     )

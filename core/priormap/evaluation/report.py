@@ -153,13 +153,15 @@ def report_markdown(report: EvaluationReport) -> str:
     pooled = [(r, det.pooled) for r in runs if (det := report.result(r, ALL).detection) and det.pooled]
     if pooled:
         lines = [
-            "| Run | threshold | TP | recall | precision | median score TP | median score FP | P(TP > FP) |",
-            "|:---|---:|---:|---:|---:|---:|---:|---:|",
+            "| Run | threshold | TP | recall | near, same class | near, any class | precision "
+            "| median score TP | median score FP | P(TP > FP) |",
+            "|:---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r, p in pooled:
             for i, t in enumerate(p.thresholds_m):
-                cells = [r, f"{t:g} m", str(p.true_positives[i])]
-                cells += [_cell(v[i]) for v in (p.recall, p.precision, p.median_score_tp, p.median_score_fp)]
+                cells = [r, f"{t:g} m", str(p.true_positives[i]), _cell(p.recall[i])]
+                cells += [_cell(v[i]) if v else MISSING for v in (p.near_same_class, p.near_any_class)]
+                cells += [_cell(v[i]) for v in (p.precision, p.median_score_tp, p.median_score_fp)]
                 cells.append(_cell(p.separation[i]))
                 lines.append("| " + " | ".join(cells) + " |")
         out += [
@@ -168,7 +170,8 @@ def report_markdown(report: EvaluationReport) -> str:
             "",
             "av2's class-aware assignment of the evaluated detections, per threshold. Recall says how many "
             "objects have a box close enough; P(TP > FP) says whether the scores rank those boxes above the "
-            "rest (0.5: not at all).",
+            "rest (0.5: not at all). The near columns bound recall from above: objects with any box of "
+            "their class within the threshold, assigned or not, and with any box at all.",
             "",
             *lines,
         ]
