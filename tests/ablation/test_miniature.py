@@ -16,6 +16,7 @@ from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.evaluation.predictions import read_predictions
+from priormap_perception.train.checkpoint import read_checkpoint
 
 torch.set_num_threads(2)
 
@@ -174,6 +175,28 @@ def test_resume_with_other_settings_is_refused(
     assert not any(m.startswith(("store ", "train ")) for m in messages)
     assert spec_path.read_bytes() == before
     assert (out / "rows" / "no-prior" / "train" / "last.pt").read_bytes() == checkpoint
+    # another model setting is another run too
+    with pytest.raises(FailedPrecondition, match="model"):
+        run_ablation(preset("miniature", model_settings=("perspective.weight=0",)), world, out)
+    assert spec_path.read_bytes() == before
+    with pytest.raises(InvalidArgument, match="bogus"):
+        preset("miniature", model_settings=("bogus.field=1",))
+
+
+def test_model_settings_reach_every_row(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    world, out, _, _ = ablation
+    config = preset("miniature", rows=("no-prior", "geometry"), model_settings=("perspective.weight=0",))
+    results = run_ablation(config, world, tmp_path / "p0", stores=out / "stores")
+    assert results["config"]["model_settings"] == ["perspective.weight=0"]
+    for row in ("no-prior", "geometry"):
+        spec = json.loads((tmp_path / "p0" / "rows" / row / "row.json").read_text())
+        assert spec["model"]["perspective"]["weight"] == 0
+        trained = read_checkpoint(tmp_path / "p0" / "rows" / row / "train" / "last.pt")
+        assert trained["config"]["perspective"]["weight"] == 0
+        assert not any(k.startswith("perspective.") for k in trained["model"])
+    assert "with `perspective.weight=0`" in (tmp_path / "p0" / "results.md").read_text()
 
 
 def test_another_seed_reads_the_first_runs_stores(

@@ -96,6 +96,8 @@ class AblationConfig:
         num_frames: frames per traversal (10 Hz).
         width_px: width of the landscape cameras.
         model: perception preset every row trains (a variant suffix is added per row).
+        model_settings: `section.field=value` settings applied to every row's model (`priormap train
+            --set`), e.g. to rerun the table with one component switched off.
         steps: optimiser steps of every row (the same budget for all).
         warmup_steps: linear warm-up steps.
         batch_size: samples per step.
@@ -121,6 +123,7 @@ class AblationConfig:
     num_frames: int = 6
     width_px: int = 64
     model: str = "tiny"
+    model_settings: tuple[str, ...] = ()
     steps: int = 2
     warmup_steps: int = 1
     batch_size: int = 1
@@ -151,6 +154,11 @@ class AblationConfig:
             raise InvalidArgument("logs", "need at least 2 train logs (a train log's prior is the others)")
         if self.steps <= 0 or self.batch_size <= 0 or self.warmup_steps < 0:
             raise InvalidArgument("steps", "steps and batch size must be positive, warm-up >= 0")
+        if self.model_settings:
+            from priormap_perception.model.config import preset as model_preset
+            from priormap_perception.model.config import with_overrides
+
+            with_overrides(model_preset(self.model), self.model_settings)  # refuses bad settings now
 
     @property
     def row_specs(self) -> tuple[RowSpec, ...]:
@@ -176,6 +184,7 @@ class AblationConfig:
         out["rows"] = list(self.rows)
         out["overlap_ks"] = list(self.overlap_ks)
         out["sweep_offsets"] = list(self.sweep_offsets)
+        out["model_settings"] = list(self.model_settings)
         return out
 
 
@@ -215,6 +224,7 @@ def preset(
     rows: tuple[str, ...] | None = None,
     dinov3_weights: Path | None = None,
     seed: int | None = None,
+    model_settings: tuple[str, ...] = (),
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -227,6 +237,8 @@ def preset(
     changes: dict[str, object] = {}
     if seed is not None:
         changes["seed"] = seed
+    if model_settings:
+        changes["model_settings"] = tuple(model_settings)
     if steps is not None:
         changes["steps"] = steps
         changes["warmup_steps"] = min(config.warmup_steps, max(0, steps // 4))

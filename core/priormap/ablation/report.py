@@ -63,6 +63,13 @@ def _provenance(path: Path) -> dict[str, Any]:
     return data
 
 
+def _settings(config: AblationConfig) -> str:
+    """` with a=1, b=2` for the model settings of every row, or nothing."""
+    if not config.model_settings:
+        return ""
+    return " with " + ", ".join(f"`{s}`" for s in config.model_settings)
+
+
 def results_markdown(
     config: AblationConfig, report: EvaluationReport, rows: tuple[RowSpec, ...], wall_s: float
 ) -> str:
@@ -72,7 +79,8 @@ def results_markdown(
         f"# Ablation ({config.preset})",
         "",
         f"{len(report.samples)} held-out samples of {len(report.subsets[ALL])} val logs; every row trains "
-        f"`{config.model}` for {config.steps} steps (batch {config.batch_size}, seed {config.seed}). "
+        f"`{config.model}`{_settings(config)} for {config.steps} steps (batch {config.batch_size}, "
+        f"seed {config.seed}). "
         "Detection: AV2 evaluator, 50 m. Mapping: x ±30 m, y ±15 m, Chamfer 0.5/1.0/1.5 m.",
         "",
         markdown_table(main),

@@ -82,8 +82,9 @@ def _train_step(checkpoint: Path) -> int:
 
 def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     """Everything that decides a row's checkpoint and predictions (written to `rows/<row>/row.json`)."""
-    from priormap_perception.model.config import config_to_dict, preset
+    from priormap_perception.model.config import config_to_dict, preset, with_overrides
 
+    model = with_overrides(preset(f"{config.model}:{row.variant}"), config.model_settings)
     return {
         "row": row.name,
         "store": row.store,
@@ -94,7 +95,7 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
         "lr": config.lr,
         "seed": config.seed,
         "interval": config.interval,
-        "model": config_to_dict(preset(f"{config.model}:{row.variant}")),
+        "model": config_to_dict(model),
     }
 
 
@@ -174,6 +175,8 @@ def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say:
     ]
     if row.store is not None:
         argv += ["--prior", str(store_dir(stores, row.store)), "--prior-largest-k", str(row.largest_k)]
+    for setting in config.model_settings:
+        argv += ["--set", setting]
     parser = argparse.ArgumentParser(prog="priormap")
     train_cli.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)

@@ -10,6 +10,7 @@ from typing import Any
 def register(subparsers: Any) -> None:
     """Add the `ablation` command."""
     from priormap.ablation.config import PRESETS, ROWS
+    from priormap.cli.train import add_settings_argument
 
     p = subparsers.add_parser(
         "ablation",
@@ -33,6 +34,7 @@ def register(subparsers: Any) -> None:
         default=None,
         help="local DINOv3 ViT-S/16 directory: adds the dinov3 row",
     )
+    add_settings_argument(p)
     p.set_defaults(run=run)
 
 
@@ -47,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         rows=tuple(args.rows) if args.rows else None,
         dinov3_weights=args.dinov3_weights,
         seed=args.seed,
+        model_settings=tuple(args.overrides),
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
