@@ -175,7 +175,9 @@ def make_denoising(
         frame_labels[i, : counts[i]] = lab
         frame_ids[i, : counts[i]] = tid
     carried = min(config.num_temp_dn_groups, g) if track_ids is not None else 0
-    carry = torch.randperm(g, generator=generator, device="cpu")[:carried].sort().values.to(device)
+    carry = torch.zeros(0, dtype=torch.long)
+    if carried:  # drawn only then, so runs without carried groups keep their random stream
+        carry = torch.randperm(g, generator=generator, device="cpu")[:carried].sort().values
     return DenoisingQueries(
         anchors=noised.reshape(batch, q, BOX_DIMS),
         labels=torch.cat([gt_labels, neg_labels], dim=2).reshape(batch, q),
@@ -186,7 +188,7 @@ def make_denoising(
         frame_boxes=frame_boxes,
         frame_labels=frame_labels,
         frame_track_ids=frame_ids,
-        carry_groups=carry,
+        carry_groups=carry.to(device),
     )
 
 
