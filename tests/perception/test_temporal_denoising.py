@@ -172,6 +172,18 @@ def test_the_head_carries_groups_between_frames_and_hides_them_from_the_anchors(
     assert not torch.allclose(layer[0, :2], other[0, :2])
     assert torch.allclose(layer[0, 2:], other[0, 2:], atol=1e-5)
     assert torch.allclose(layer[1], other[1], atol=1e-5)
+    # A carried slot that was padding is hidden from its group: what it holds changes no other query.
+    pad = memory.dn.padding.clone()
+    pad[0, 0, -1] = True
+    padded = dataclasses.replace(memory.dn, padding=pad)
+    noisy = memory.dn.features.clone()
+    noisy[0, 0, -1] += 5.0
+    outs = [
+        model(inputs, dataclasses.replace(memory, dn=dataclasses.replace(padded, features=f)), dn=dn2)
+        for f in (memory.dn.features, noisy)
+    ]
+    group = [o.detection.denoising[-1].boxes.view(2, dn2.num_groups, slots, -1)[0, 0, :-1] for o in outs]
+    assert torch.allclose(group[0], group[1], atol=1e-5)
     parts = denoising_loss(out2.detection, cfg.detection)
     total = parts["det_dn_cls"] + parts["det_dn_box"]
     assert torch.isfinite(total)
