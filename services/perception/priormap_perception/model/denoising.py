@@ -92,6 +92,24 @@ class DenoisingQueries:
         return torch.cat([pad, self.padding], dim=1)
 
 
+def near_a_box(boxes: Tensor, frame_boxes: Tensor, frame_labels: Tensor, scale: Tensor) -> Tensor:
+    """(B, ...) True where a box's centre is within one noise scale of a frame box in x and y.
+
+    Such a query would teach "background" on top of an object, so it is ignored instead.
+
+    Args:
+        boxes: (B, ..., >= 2) query boxes (x, y first).
+        frame_boxes: (B, Mf, >= 2) the frame's boxes.
+        frame_labels: (B, Mf) their classes, `IGNORE` on padding.
+        scale: (>= 2,) the noise scales (x, y first).
+    """
+    b = boxes.shape[0]
+    centres = boxes[..., X : Y + 1].reshape(b, -1, 1, 2)  # (B, N, 1, 2)
+    gap = (centres - frame_boxes[:, None, :, X : Y + 1].to(centres.dtype)).abs()  # (B, N, Mf, 2)
+    close = (gap <= scale[X : Y + 1].to(centres.dtype)).all(dim=-1) & (frame_labels != IGNORE)[:, None]
+    return close.any(dim=-1).reshape(boxes.shape[:-1])
+
+
 def make_denoising(
     boxes: tuple[Tensor, ...],
     labels: tuple[Tensor, ...],
@@ -126,6 +144,14 @@ def make_denoising(
     scale = torch.tensor(config.dn_noise_scale, dtype=torch.float32, device=device)  # (10,)
     g, batch = config.num_dn_groups, len(boxes)
     ids = track_ids if track_ids is not None else tuple(torch.full_like(lab, UNTRACKED) for lab in labels)
+    mf = max(counts)
+    frame_boxes = torch.zeros(batch, mf, 10, device=device)
+    frame_labels = torch.full((batch, mf), IGNORE, dtype=torch.long, device=device)
+    frame_ids = torch.full((batch, mf), UNTRACKED, dtype=torch.long, device=device)
+    for i, (b, lab, tid) in enumerate(zip(boxes, labels, ids, strict=True)):
+        frame_boxes[i, : counts[i]] = b.float()
+        frame_labels[i, : counts[i]] = lab
+        frame_ids[i, : counts[i]] = tid
     gt = torch.zeros(batch, g, m, 10, device=device)
     gt_labels = torch.full((batch, g, m), IGNORE, dtype=torch.long, device=device)
     gt_ids = torch.full((batch, g, m), UNTRACKED, dtype=torch.long, device=device)
@@ -145,13 +171,7 @@ def make_denoising(
     sign = torch.where(uniform(batch, g, m, 10) > 0.5, 1.0, -1.0)
     negative = gt + sign * (uniform(batch, g, m, 10) + 1) * scale
     neg_labels = torch.full_like(gt_labels, BACKGROUND)
-    for i, b in enumerate(boxes):
-        if counts[i] == 0:
-            continue
-        gap = negative[i, :, :, None, X : Y + 1] - b[None, None, :, X : Y + 1].float()  # (G, M, Mi, 2)
-        gap = gap.abs()
-        near = (gap <= scale[X : Y + 1]).all(dim=-1).any(dim=-1)  # (G, M)
-        neg_labels[i][near] = IGNORE
+    neg_labels[near_a_box(negative, frame_boxes, frame_labels, scale)] = IGNORE
     neg_labels[padded] = IGNORE
 
     noised = torch.cat([positive, negative], dim=2)  # (B, G, 2M, 10)
@@ -166,14 +186,6 @@ def make_denoising(
         dim=-1,
     )  # (B, G, 2M, 11)
     q = g * 2 * m
-    mf = max(counts)
-    frame_boxes = torch.zeros(batch, mf, 10, device=device)
-    frame_labels = torch.full((batch, mf), IGNORE, dtype=torch.long, device=device)
-    frame_ids = torch.full((batch, mf), UNTRACKED, dtype=torch.long, device=device)
-    for i, (b, lab, tid) in enumerate(zip(boxes, labels, ids, strict=True)):
-        frame_boxes[i, : counts[i]] = b.float()
-        frame_labels[i, : counts[i]] = lab
-        frame_ids[i, : counts[i]] = tid
     carried = min(config.num_temp_dn_groups, g) if track_ids is not None else 0
     carry = torch.zeros(0, dtype=torch.long)
     if carried:  # drawn only then, so runs without carried groups keep their random stream
@@ -283,10 +295,8 @@ def carry_denoising(
     targets = dn.frame_boxes.gather(1, flat[..., None].expand(-1, -1, 10)).reshape(b, gt, n, 10)
     targets = torch.where(found[..., None], targets, torch.zeros_like(targets))
     labels = torch.where(found, dn.frame_labels.gather(1, flat).reshape(b, gt, n), BACKGROUND)
-    scale = torch.tensor(noise_scale[X : Y + 1], dtype=moved.dtype, device=moved.device)
-    gap = (moved[..., None, X : Y + 1] - dn.frame_boxes[:, None, None, :, X : Y + 1].to(moved.dtype)).abs()
-    real = dn.frame_labels != IGNORE  # (B, Mf)
-    near = ((gap <= scale).all(dim=-1) & real[:, None, None, :]).any(dim=-1)
+    scale = torch.tensor(noise_scale, dtype=moved.dtype, device=moved.device)
+    near = near_a_box(moved, dn.frame_boxes, dn.frame_labels, scale)  # (B, Gt, n)
     labels = torch.where((labels == BACKGROUND) & near, IGNORE, labels)
     labels = torch.where(pad, IGNORE, labels)
     ids = torch.where(found, ids, UNTRACKED)
@@ -296,13 +306,12 @@ def carry_denoising(
     def merge(fresh: Tensor, carried_part: Tensor, fill: float | bool | None) -> Tensor:
         """(B, Q, ...) fresh and (B, Gt, n, ...) carried -> (B, Q, ...)."""
         grouped = _groups(fresh, g)
-        first = grouped[:, :gt].clone()
-        incoming = first.clone()
+        incoming = grouped[:, :gt].clone()
         incoming[:, :, :n] = carried_part.to(fresh.dtype)
         if fill is not None:
             incoming[:, :, n:] = fill
         mask = use.reshape(b, 1, 1, *([1] * (fresh.dim() - 2)))
-        first = torch.where(mask, incoming, first)
+        first = torch.where(mask, incoming, grouped[:, :gt])
         return torch.cat([first, grouped[:, gt:]], dim=1).reshape(fresh.shape)
 
     queries = DenoisingQueries(
