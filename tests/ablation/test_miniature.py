@@ -7,10 +7,11 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
-from priormap.ablation.config import DEFAULT_ROWS, miniature, preset
+from priormap.ablation.config import DEFAULT_ROWS, REMOVED, WITHOUT_PRIOR, miniature, preset
 from priormap.ablation.run import run_ablation
 from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
@@ -40,6 +41,10 @@ def test_artefacts_exist(ablation: tuple[Path, Path, dict[str, Any], list[str]])
     for row in results["rows"]:
         assert f"| {row['label']} |" in table
     assert "| Setting | CDS | mAP | mATE | mASE | mAOE | AP_ped | AP_div | AP_bound | mAP |" in table
+    removed = table.split("The prior removed at inference")[1].split("\n\n")[1]
+    assert [line.split(" | ")[0] for line in removed.splitlines()[2:]] == [
+        f"| {row['label']}" for row in results["rows"] if row["store"] is not None
+    ]
 
 
 def test_every_row_on_the_same_samples(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
@@ -78,6 +83,31 @@ def test_no_prior_row_has_no_map_bev(ablation: tuple[Path, Path, dict[str, Any],
     for name in ("geometry", "semantic", "semantic-top2", "oracle"):
         assert rows[name]["map_bev_channels"] > 0
         assert rows[name]["mean_prior_points"] > 0
+
+
+def test_prior_rows_also_run_with_the_prior_removed(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]],
+) -> None:
+    _, out, results, _ = ablation
+    for row in results["rows"]:
+        without = row["results_without_prior"]
+        if row["store"] is None:
+            assert without is None
+            continue
+        assert [r["subset"] for r in without] == [r["subset"] for r in row["results"]]
+        row_dir = out / "rows" / row["name"]
+        directory = row_dir / ("predictions" + WITHOUT_PRIOR)
+        removed, kept = read_predictions(directory), read_predictions(row_dir / "predictions")
+        assert removed.meta.prior == REMOVED
+        assert removed.sample_ids() == kept.sample_ids()
+        provenance = json.loads((directory / "provenance.json").read_text())
+        assert provenance["map_bev_channels"] == row["map_bev_channels"]
+        assert all("prior_points" not in s for s in provenance["samples"])
+        # The same checkpoint reads an empty patch: the boxes move (the prior reached the network before).
+        assert removed.detections is not None and kept.detections is not None
+        assert len(removed.detections) == len(kept.detections)
+        columns = ["tx_m", "ty_m", "score"]
+        assert not np.allclose(removed.detections[columns].to_numpy(), kept.detections[columns].to_numpy())
 
 
 def test_priors_come_only_from_other_logs(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
@@ -143,7 +173,8 @@ def test_resume_skips_finished_stages(ablation: tuple[Path, Path, dict[str, Any]
     again = run_ablation(miniature(), world, out, say=messages.append)
     assert any("world: reusing" in m for m in messages)
     assert not any(m.startswith("store ") for m in messages)
-    assert sum("skipping" in m for m in messages) == 2 * len(DEFAULT_ROWS)
+    prior_rows = sum(r["store"] is not None for r in results["rows"])
+    assert sum("skipping" in m for m in messages) == 2 * len(DEFAULT_ROWS) + prior_rows
     assert [r["results"] for r in again["rows"]] == [r["results"] for r in results["rows"]]
 
 

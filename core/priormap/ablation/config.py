@@ -80,6 +80,10 @@ ROWS: dict[str, RowSpec] = {
 }
 """Every known row, in table order."""
 
+WITHOUT_PRIOR = "-without-prior"
+"""Suffix of a prior row's run with the prior removed at inference (how much the row relies on it)."""
+REMOVED = "none (removed at inference)"
+
 DEFAULT_ROWS: tuple[str, ...] = ("no-prior", "geometry", "semantic", "semantic-top2", "oracle")
 """The rows run when `--rows` is not given (`dinov3` joins them when weights are given)."""
 

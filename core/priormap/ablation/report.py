@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from priormap.ablation.config import AblationConfig, RowSpec
+from priormap.ablation.config import WITHOUT_PRIOR, AblationConfig, RowSpec
 from priormap.ablation.stores import store_dir
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.samples import MAP_CLASSES
@@ -70,6 +70,13 @@ def _settings(config: AblationConfig) -> str:
     return " with " + ", ".join(f"`{s}`" for s in config.model_settings)
 
 
+def _cells(values: list[float], signed: tuple[int, ...] = ()) -> list[str]:
+    """3-decimal cells, `n/a` for NaN, with a sign at the `signed` positions."""
+    return [
+        "n/a" if math.isnan(v) else (f"{v:+.3f}" if i in signed else f"{v:.3f}") for i, v in enumerate(values)
+    ]
+
+
 def results_markdown(
     config: AblationConfig, report: EvaluationReport, rows: tuple[RowSpec, ...], wall_s: float
 ) -> str:
@@ -99,6 +106,24 @@ def results_markdown(
                 "| " + " | ".join([r.label, *("n/a" if math.isnan(c) else f"{c:+.3f}" for c in cells)]) + " |"
             )
         out += ["", f"Differences to the {base.label} row:", "", *lines]
+    removed = [r for r in rows if r.name + WITHOUT_PRIOR in report.runs]
+    if removed:
+        headers = ["Setting", "map mAP", "without", "Δ", "det mAP", "without", "Δ"]
+        lines = ["| " + " | ".join(headers) + " |", "|:---|" + "---:|" * 6]
+        for r in removed:
+            with_prior = row_values(report.result(r.name, ALL))
+            without = row_values(report.result(r.name + WITHOUT_PRIOR, ALL))
+            cells = []
+            for i in (8, 1):  # map mAP, det mAP
+                cells += [with_prior[i], without[i], without[i] - with_prior[i]]
+            lines.append("| " + " | ".join([r.label, *_cells(cells, signed=(2, 5))]) + " |")
+        out += [
+            "",
+            "The prior removed at inference (the same checkpoints, an empty patch): what each row takes "
+            "from its prior.",
+            "",
+            *lines,
+        ]
     if len(report.subsets) > 1:
         subset_rows = [
             (f"{subset}: {r.label}", report.result(r.name, subset)) for subset in report.subsets for r in rows
@@ -230,6 +255,11 @@ def write_results(
                     for s in provenance["samples"]
                 },
                 "results": [result_to_json(report.result(r.name, subset)) for subset in report.subsets],
+                "results_without_prior": (
+                    [result_to_json(report.result(r.name + WITHOUT_PRIOR, s)) for s in report.subsets]
+                    if r.name + WITHOUT_PRIOR in report.runs
+                    else None
+                ),
             }
         )
     results: dict[str, Any] = {

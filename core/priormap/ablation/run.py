@@ -11,6 +11,7 @@ Layout of OUT:
     rows/<row>/row.json  the settings the row was made with (a resume with other settings is refused)
     rows/<row>/train/    checkpoint and metrics.csv
     rows/<row>/predictions/   predictions (+ provenance.json)
+    rows/<row>/predictions-without-prior/   a prior row's checkpoint run with its prior removed
     eval/                the evaluator's report, PR curves per row
     results.json, results.md, *.png
 """
@@ -25,7 +26,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from priormap.ablation.config import AblationConfig, RowSpec
+from priormap.ablation.config import REMOVED, WITHOUT_PRIOR, AblationConfig, RowSpec
 from priormap.ablation.stores import build_stores, store_dir
 from priormap.errors import FailedPrecondition
 
@@ -240,26 +241,30 @@ def run_ablation(
     for row in config.row_specs:
         with clock(f"train {row.name}"):
             checkpoint = train_row(config, row, world, out, say, stores)
-        pred_dir = out / "rows" / row.name / "predictions"
-        if (pred_dir / "meta.json").is_file():
-            say(f"predict {row.name}: done, skipping")
-        else:
-            with clock(f"predict {row.name}"):
-                summary = predict_row(
-                    checkpoint,
-                    world,
-                    pred_dir,
-                    row=row.name,
-                    prior=prior_description(row, config),
-                    store=None if row.store is None else store_dir(stores, row.store),
-                    largest_k=row.largest_k,
-                    interval=config.interval,
+        runs = [(row.name, "predictions", row.store, prior_description(row, config))]
+        if row.store is not None:  # the same checkpoint without its prior: does the row use it?
+            runs.append((row.name + WITHOUT_PRIOR, "predictions" + WITHOUT_PRIOR, None, REMOVED))
+        for name, directory, store, prior in runs:
+            pred_dir = out / "rows" / row.name / directory
+            if (pred_dir / "meta.json").is_file():
+                say(f"predict {name}: done, skipping")
+            else:
+                with clock(f"predict {name}"):
+                    summary = predict_row(
+                        checkpoint,
+                        world,
+                        pred_dir,
+                        row=name,
+                        prior=prior,
+                        store=None if store is None else store_dir(stores, store),
+                        largest_k=row.largest_k,
+                        interval=config.interval,
+                    )
+                say(
+                    f"predict {name}: {summary.samples} held-out samples, map BEV channels "
+                    f"{summary.map_bev_channels}, {summary.seconds:.1f} s"
                 )
-            say(
-                f"predict {row.name}: {summary.samples} held-out samples, map BEV channels "
-                f"{summary.map_bev_channels}, {summary.seconds:.1f} s"
-            )
-        predictions[row.name] = pred_dir
+            predictions[name] = pred_dir
     with clock("evaluate"):
         evaluated = evaluate_rows(config, world, out, predictions, say, stores)
     results = write_results(
