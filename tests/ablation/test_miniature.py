@@ -246,3 +246,17 @@ def test_another_seed_reads_the_first_runs_stores(
     rows = {r["name"]: r for r in results["rows"]}
     assert rows["semantic"]["mean_prior_points"] > 0
     assert json.loads((tmp_path / "seed1" / "rows" / "semantic" / "row.json").read_text())["seed"] == 1
+
+
+def test_stores_of_another_builder_version_are_not_completed(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from priormap.ablation import stores as stores_module
+    from priormap.ablation.stores import build_stores
+
+    world, out, _, _ = ablation
+    before = sorted(str(p.relative_to(out / "stores")) for p in (out / "stores").rglob("*"))
+    monkeypatch.setattr(stores_module, "BUILDER_VERSION", "priormap-mapbuilder/0")
+    with pytest.raises(FailedPrecondition, match="priormap-mapbuilder/0"):
+        build_stores(miniature(), world, out / "stores", say=lambda _: None)
+    assert sorted(str(p.relative_to(out / "stores")) for p in (out / "stores").rglob("*")) == before

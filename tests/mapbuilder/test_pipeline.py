@@ -33,7 +33,7 @@ def test_oracle_with_unknown_scale_is_aligned_to_metres(log_dirs: list[Path]) ->
     assert c.alpha_min == pytest.approx(4.0, rel=1e-9) and c.alpha_max == pytest.approx(4.0, rel=1e-9)
     # Metric points agree with the LiDAR (pixel quantisation of slanted surfaces costs ~1 %).
     assert c.lidar_points > 1000 and c.lidar_median_abs_rel < 0.03
-    assert c.points_in >= c.kept_confidence >= c.kept_range >= c.kept_dynamic > 0
+    assert c.points_in >= c.kept_confidence >= c.kept_consistent >= c.kept_range >= c.kept_dynamic > 0
     assert 0 < c.voxels_out <= c.kept_dynamic
     assert sum(p.point_count for p in built.layers.values()) == c.voxels_out
     for tile, points in built.layers.items():

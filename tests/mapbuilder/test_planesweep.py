@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -37,3 +38,24 @@ def test_planesweep_depth_error_on_confident_pixels(log_dirs: list[Path]) -> Non
     # measured at usable resolutions by `priormap bench mapbuilder`.
     assert err <= 0.15, err
     assert float(np.median(np.concatenate(random_errors))) > 5 * err  # far better than guessing
+
+
+def test_bench_reports_the_depth_error_of_each_filter_stage(tmp_path: Path) -> None:
+    import argparse
+
+    from priormap_mapbuilder import bench
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "bench.json"
+    small = ["--frames", "3", "--width", "64", "--planes", "32", "--voxel-points", "1000"]
+    cameras = ["--cameras", "ring_front_left", "ring_side_left", "ring_front_center"]
+    args = parser.parse_args([*small, *cameras, "--json", str(out)])
+    assert bench.run(args) == 0
+    error = json.loads(out.read_text())["planesweep"]["depth_error"]
+    stages = [error[name] for name in ("all", "confident", "consistent")]
+    assert stages[0]["fraction"] == 1.0
+    assert 1.0 >= stages[1]["fraction"] >= stages[2]["fraction"] > 0.0
+    # the stored points (confident and consistent) are the most accurate ones
+    assert stages[2]["within_10pct"] > stages[1]["within_10pct"] > stages[0]["within_10pct"]
+    assert stages[2]["median_abs_rel"] < stages[0]["median_abs_rel"]

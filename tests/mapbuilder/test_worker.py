@@ -190,7 +190,8 @@ def test_jobs_by_grpc_and_zenoh_run_once_and_reingest_replaces(cluster: Cluster,
         job_b.error_message,
     )
     assert job_a.traversal_id == log0.name and job_a.counts.voxels_out > 0 and job_a.chunks_done == 2
-    assert job_a.counts.points_in >= job_a.counts.kept_confidence >= job_a.counts.kept_dynamic > 0
+    counts = job_a.counts
+    assert counts.points_in >= counts.kept_confidence >= counts.kept_consistent >= counts.kept_dynamic > 0
     assert json.loads(job_a.result_json)["oracle"] is True
     time.sleep(0.5)
     for job in (job_a, job_b):

@@ -6,7 +6,8 @@ traversals within 120 s). Stores that share a reconstruction backend reuse each 
 the geometry-only and the semantic store hold the same points and differ only in their descriptors.
 
 Layers are written through the service object's write API (begin, put, commit), the same calls the gRPC
-servicer makes; a log already committed to a store is skipped, so an interrupted build resumes.
+servicer makes; a log already committed to a store is skipped, so an interrupted build resumes. A store
+that holds traversals of another builder version is refused rather than completed with different points.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from typing import Any
 
 from priormap.ablation.config import AblationConfig, StoreSpec
 from priormap.data.av2_reader import AV2Reader
+from priormap.errors import FailedPrecondition
+from priormap_mapbuilder import BUILDER_VERSION
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, make_reconstruction, open_drive
 from priormap_mapbuilder.drive import Chunk
 from priormap_mapbuilder.features.base import make_feature_backend
@@ -107,6 +110,14 @@ def build_stores(
     records: list[StoreBuildRecord] = []
     memos: dict[str, MemoReconstruction] = {}
     try:
+        for name, service in services.items():  # a store is completed only by the builder that began it
+            versions = {m.meta.builder_version for m in service.list_traversals()} - {BUILDER_VERSION}
+            if versions:
+                raise FailedPrecondition(
+                    "stores",
+                    f"{store_dir(stores, name)} holds traversals of {', '.join(sorted(versions))}, this "
+                    f"builder is {BUILDER_VERSION}; use another --stores directory",
+                )
         for i, log_id in enumerate(train_logs):
             for spec in specs:
                 service = services[spec.name]

@@ -112,7 +112,8 @@ def run_ingest(args: argparse.Namespace) -> int:
         label = " (ORACLE: not vision-only)" if result["oracle"] else ""
         print(
             f"{result['traversal_id']}: {result['layers']} layers, {result['points']} points{label}; "
-            f"points in {c['points_in']} -> confidence {c['kept_confidence']} -> range {c['kept_range']} -> "
+            f"points in {c['points_in']} -> confidence {c['kept_confidence']} -> "
+            f"consistency {c.get('kept_consistent', c['kept_confidence'])} -> range {c['kept_range']} -> "
             f"dynamic mask {c['kept_dynamic']} -> voxels {c['voxels_out']}; "
             f"LiDAR median |rel err| {c['lidar_median_abs_rel']}"
             + ("" if written is None else f"; committed version {written['version']}")

@@ -24,31 +24,31 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cpriormap/v1/mapbuilder.proto\x12\x0bpriormap.v1\"\xbd\x01\n\rIngestOptions\x12\x16\n\x0ereconstruction\x18\x01 \x01(\t\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x03 \x03(\t\x12\x18\n\x10\x66rames_per_chunk\x18\x04 \x01(\x05\x12\x14\n\x0c\x66rame_stride\x18\x05 \x01(\x05\x12\x12\n\nmax_frames\x18\x06 \x01(\x05\x12\x18\n\x10oracle_noise_rel\x18\x07 \x01(\x01\x12\x13\n\x0bpca_version\x18\x08 \x01(\t\"V\n\x16SubmitTraversalRequest\x12\x0f\n\x07log_dir\x18\x01 \x01(\t\x12+\n\x07options\x18\x02 \x01(\x0b\x32\x1a.priormap.v1.IngestOptions\"\xcb\x01\n\x0bStageCounts\x12\x11\n\tpoints_in\x18\x01 \x01(\x03\x12\x17\n\x0fkept_confidence\x18\x02 \x01(\x03\x12\x12\n\nkept_range\x18\x03 \x01(\x03\x12\x14\n\x0ckept_dynamic\x18\x04 \x01(\x03\x12\x12\n\nvoxels_out\x18\x05 \x01(\x03\x12\x0e\n\x06layers\x18\x06 \x01(\x05\x12\x0e\n\x06\x63hunks\x18\x07 \x01(\x05\x12\x14\n\x0clidar_points\x18\x08 \x01(\x03\x12\x1c\n\x14lidar_median_abs_rel\x18\t \x01(\x01\"\x98\x03\n\x03Job\x12\x0e\n\x06job_id\x18\x01 \x01(\t\x12$\n\x05state\x18\x02 \x01(\x0e\x32\x15.priormap.v1.JobState\x12\x0f\n\x07log_dir\x18\x03 \x01(\t\x12+\n\x07options\x18\x04 \x01(\x0b\x32\x1a.priormap.v1.IngestOptions\x12\x10\n\x08\x61ttempts\x18\x05 \x01(\x05\x12\x19\n\x11submitted_time_ns\x18\x06 \x01(\x03\x12\x17\n\x0fstarted_time_ns\x18\x07 \x01(\x03\x12\x18\n\x10\x66inished_time_ns\x18\x08 \x01(\x03\x12\x11\n\tworker_id\x18\t \x01(\t\x12\x13\n\x0b\x63hunks_done\x18\n \x01(\x05\x12\x14\n\x0c\x63hunks_total\x18\x0b \x01(\x05\x12\x13\n\x0b\x65rror_field\x18\x0c \x01(\t\x12\x15\n\rerror_message\x18\r \x01(\t\x12\x14\n\x0ctraversal_id\x18\x0e \x01(\t\x12(\n\x06\x63ounts\x18\x0f \x01(\x0b\x32\x18.priormap.v1.StageCounts\x12\x13\n\x0bresult_json\x18\x10 \x01(\t\"\x1f\n\rGetJobRequest\x12\x0e\n\x06job_id\x18\x01 \x01(\t\"7\n\x0fListJobsRequest\x12$\n\x05state\x18\x01 \x01(\x0e\x32\x15.priormap.v1.JobState\"2\n\x10ListJobsResponse\x12\x1e\n\x04jobs\x18\x01 \x03(\x0b\x32\x10.priormap.v1.Job\"\"\n\x10\x43\x61ncelJobRequest\x12\x0e\n\x06job_id\x18\x01 \x01(\t*\x9b\x01\n\x08JobState\x12\x19\n\x15JOB_STATE_UNSPECIFIED\x10\x00\x12\x15\n\x11JOB_STATE_PENDING\x10\x01\x12\x15\n\x11JOB_STATE_RUNNING\x10\x02\x12\x17\n\x13JOB_STATE_SUCCEEDED\x10\x03\x12\x14\n\x10JOB_STATE_FAILED\x10\x04\x12\x17\n\x13JOB_STATE_CANCELLED\x10\x05\x32\x9c\x02\n\x11MapBuilderService\x12H\n\x0fSubmitTraversal\x12#.priormap.v1.SubmitTraversalRequest\x1a\x10.priormap.v1.Job\x12\x36\n\x06GetJob\x12\x1a.priormap.v1.GetJobRequest\x1a\x10.priormap.v1.Job\x12G\n\x08ListJobs\x12\x1c.priormap.v1.ListJobsRequest\x1a\x1d.priormap.v1.ListJobsResponse\x12<\n\tCancelJob\x12\x1d.priormap.v1.CancelJobRequest\x1a\x10.priormap.v1.Jobb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cpriormap/v1/mapbuilder.proto\x12\x0bpriormap.v1\"\xbd\x01\n\rIngestOptions\x12\x16\n\x0ereconstruction\x18\x01 \x01(\t\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x03 \x03(\t\x12\x18\n\x10\x66rames_per_chunk\x18\x04 \x01(\x05\x12\x14\n\x0c\x66rame_stride\x18\x05 \x01(\x05\x12\x12\n\nmax_frames\x18\x06 \x01(\x05\x12\x18\n\x10oracle_noise_rel\x18\x07 \x01(\x01\x12\x13\n\x0bpca_version\x18\x08 \x01(\t\"V\n\x16SubmitTraversalRequest\x12\x0f\n\x07log_dir\x18\x01 \x01(\t\x12+\n\x07options\x18\x02 \x01(\x0b\x32\x1a.priormap.v1.IngestOptions\"\xe4\x01\n\x0bStageCounts\x12\x11\n\tpoints_in\x18\x01 \x01(\x03\x12\x17\n\x0fkept_confidence\x18\x02 \x01(\x03\x12\x12\n\nkept_range\x18\x03 \x01(\x03\x12\x14\n\x0ckept_dynamic\x18\x04 \x01(\x03\x12\x12\n\nvoxels_out\x18\x05 \x01(\x03\x12\x0e\n\x06layers\x18\x06 \x01(\x05\x12\x0e\n\x06\x63hunks\x18\x07 \x01(\x05\x12\x14\n\x0clidar_points\x18\x08 \x01(\x03\x12\x1c\n\x14lidar_median_abs_rel\x18\t \x01(\x01\x12\x17\n\x0fkept_consistent\x18\n \x01(\x03\"\x98\x03\n\x03Job\x12\x0e\n\x06job_id\x18\x01 \x01(\t\x12$\n\x05state\x18\x02 \x01(\x0e\x32\x15.priormap.v1.JobState\x12\x0f\n\x07log_dir\x18\x03 \x01(\t\x12+\n\x07options\x18\x04 \x01(\x0b\x32\x1a.priormap.v1.IngestOptions\x12\x10\n\x08\x61ttempts\x18\x05 \x01(\x05\x12\x19\n\x11submitted_time_ns\x18\x06 \x01(\x03\x12\x17\n\x0fstarted_time_ns\x18\x07 \x01(\x03\x12\x18\n\x10\x66inished_time_ns\x18\x08 \x01(\x03\x12\x11\n\tworker_id\x18\t \x01(\t\x12\x13\n\x0b\x63hunks_done\x18\n \x01(\x05\x12\x14\n\x0c\x63hunks_total\x18\x0b \x01(\x05\x12\x13\n\x0b\x65rror_field\x18\x0c \x01(\t\x12\x15\n\rerror_message\x18\r \x01(\t\x12\x14\n\x0ctraversal_id\x18\x0e \x01(\t\x12(\n\x06\x63ounts\x18\x0f \x01(\x0b\x32\x18.priormap.v1.StageCounts\x12\x13\n\x0bresult_json\x18\x10 \x01(\t\"\x1f\n\rGetJobRequest\x12\x0e\n\x06job_id\x18\x01 \x01(\t\"7\n\x0fListJobsRequest\x12$\n\x05state\x18\x01 \x01(\x0e\x32\x15.priormap.v1.JobState\"2\n\x10ListJobsResponse\x12\x1e\n\x04jobs\x18\x01 \x03(\x0b\x32\x10.priormap.v1.Job\"\"\n\x10\x43\x61ncelJobRequest\x12\x0e\n\x06job_id\x18\x01 \x01(\t*\x9b\x01\n\x08JobState\x12\x19\n\x15JOB_STATE_UNSPECIFIED\x10\x00\x12\x15\n\x11JOB_STATE_PENDING\x10\x01\x12\x15\n\x11JOB_STATE_RUNNING\x10\x02\x12\x17\n\x13JOB_STATE_SUCCEEDED\x10\x03\x12\x14\n\x10JOB_STATE_FAILED\x10\x04\x12\x17\n\x13JOB_STATE_CANCELLED\x10\x05\x32\x9c\x02\n\x11MapBuilderService\x12H\n\x0fSubmitTraversal\x12#.priormap.v1.SubmitTraversalRequest\x1a\x10.priormap.v1.Job\x12\x36\n\x06GetJob\x12\x1a.priormap.v1.GetJobRequest\x1a\x10.priormap.v1.Job\x12G\n\x08ListJobs\x12\x1c.priormap.v1.ListJobsRequest\x1a\x1d.priormap.v1.ListJobsResponse\x12<\n\tCancelJob\x12\x1d.priormap.v1.CancelJobRequest\x1a\x10.priormap.v1.Jobb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'priormap.v1.mapbuilder_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_JOBSTATE']._serialized_start=1121
-  _globals['_JOBSTATE']._serialized_end=1276
+  _globals['_JOBSTATE']._serialized_start=1146
+  _globals['_JOBSTATE']._serialized_end=1301
   _globals['_INGESTOPTIONS']._serialized_start=46
   _globals['_INGESTOPTIONS']._serialized_end=235
   _globals['_SUBMITTRAVERSALREQUEST']._serialized_start=237
   _globals['_SUBMITTRAVERSALREQUEST']._serialized_end=323
   _globals['_STAGECOUNTS']._serialized_start=326
-  _globals['_STAGECOUNTS']._serialized_end=529
-  _globals['_JOB']._serialized_start=532
-  _globals['_JOB']._serialized_end=940
-  _globals['_GETJOBREQUEST']._serialized_start=942
-  _globals['_GETJOBREQUEST']._serialized_end=973
-  _globals['_LISTJOBSREQUEST']._serialized_start=975
-  _globals['_LISTJOBSREQUEST']._serialized_end=1030
-  _globals['_LISTJOBSRESPONSE']._serialized_start=1032
-  _globals['_LISTJOBSRESPONSE']._serialized_end=1082
-  _globals['_CANCELJOBREQUEST']._serialized_start=1084
-  _globals['_CANCELJOBREQUEST']._serialized_end=1118
-  _globals['_MAPBUILDERSERVICE']._serialized_start=1279
-  _globals['_MAPBUILDERSERVICE']._serialized_end=1563
+  _globals['_STAGECOUNTS']._serialized_end=554
+  _globals['_JOB']._serialized_start=557
+  _globals['_JOB']._serialized_end=965
+  _globals['_GETJOBREQUEST']._serialized_start=967
+  _globals['_GETJOBREQUEST']._serialized_end=998
+  _globals['_LISTJOBSREQUEST']._serialized_start=1000
+  _globals['_LISTJOBSREQUEST']._serialized_end=1055
+  _globals['_LISTJOBSRESPONSE']._serialized_start=1057
+  _globals['_LISTJOBSRESPONSE']._serialized_end=1107
+  _globals['_CANCELJOBREQUEST']._serialized_start=1109
+  _globals['_CANCELJOBREQUEST']._serialized_end=1143
+  _globals['_MAPBUILDERSERVICE']._serialized_start=1304
+  _globals['_MAPBUILDERSERVICE']._serialized_end=1588
 # @@protoc_insertion_point(module_scope)

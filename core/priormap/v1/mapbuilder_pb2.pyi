@@ -130,6 +130,7 @@ class StageCounts(_message.Message):
     CHUNKS_FIELD_NUMBER: _builtins.int
     LIDAR_POINTS_FIELD_NUMBER: _builtins.int
     LIDAR_MEDIAN_ABS_REL_FIELD_NUMBER: _builtins.int
+    KEPT_CONSISTENT_FIELD_NUMBER: _builtins.int
     points_in: _builtins.int
     kept_confidence: _builtins.int
     kept_range: _builtins.int
@@ -140,6 +141,8 @@ class StageCounts(_message.Message):
     lidar_points: _builtins.int
     lidar_median_abs_rel: _builtins.float
     """NaN when the drive has no LiDAR"""
+    kept_consistent: _builtins.int
+    """after the multi-view consistency check (between confidence and range)"""
     def __init__(
         self,
         *,
@@ -152,10 +155,11 @@ class StageCounts(_message.Message):
         chunks: _builtins.int = ...,
         lidar_points: _builtins.int = ...,
         lidar_median_abs_rel: _builtins.float = ...,
+        kept_consistent: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "kept_confidence", b"kept_confidence", "kept_dynamic", b"kept_dynamic", "kept_range", b"kept_range", "layers", b"layers", "lidar_median_abs_rel", b"lidar_median_abs_rel", "lidar_points", b"lidar_points", "points_in", b"points_in", "voxels_out", b"voxels_out"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "kept_confidence", b"kept_confidence", "kept_consistent", b"kept_consistent", "kept_dynamic", b"kept_dynamic", "kept_range", b"kept_range", "layers", b"layers", "lidar_median_abs_rel", b"lidar_median_abs_rel", "lidar_points", b"lidar_points", "points_in", b"points_in", "voxels_out", b"voxels_out"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

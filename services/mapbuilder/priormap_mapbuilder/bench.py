@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from priormap.data import RING_CAMERAS
+from priormap.typing import NDArrayF64
+from priormap_mapbuilder.consistency import ConsistencyConfig, confirming_views
 from priormap_mapbuilder.drive import Chunk, Drive, DriveConfig
 from priormap_mapbuilder.reconstruction.base import Reconstruction, ReconstructionBackend
 from priormap_mapbuilder.reconstruction.oracle import OracleBackend, read_synthetic_depth
@@ -48,25 +50,34 @@ def _timed(backend: ReconstructionBackend, chunk: Chunk) -> tuple[Reconstruction
 def depth_error(
     chunk: Chunk, recon: Reconstruction, max_depth_m: float, min_confidence: float = 0.5
 ) -> dict[str, Any]:
-    """Median |z - z_gt| / z_gt over ground-truth pixels within `max_depth_m`: confident ones and all."""
-    kept, every, n_kept, n_all = [], [], 0, 0
-    for view, points, conf in zip(chunk.views, recon.local_points_m, recon.confidence, strict=True):
+    """|z - z_gt| / z_gt over ground-truth pixels within `max_depth_m`: all, confident, and consistent.
+
+    "Consistent" pixels are the confident ones that also pass the map builder's default multi-view check
+    (`consistency.ConsistencyConfig`), i.e. the points a map would store.
+    """
+    confirmed = confirming_views(chunk, recon, 1.0, ConsistencyConfig(min_confidence=min_confidence))
+    errors: dict[str, list[NDArrayF64]] = {"all": [], "confident": [], "consistent": []}
+    for view, points, conf, count in zip(
+        chunk.views, recon.local_points_m, recon.confidence, confirmed, strict=True
+    ):
         gt = read_synthetic_depth(view)
         near = (gt > 0) & (gt <= max_depth_m)
-        err = np.abs(points[..., 2] - gt) / np.maximum(gt, 1e-6)
-        every.append(err[near])
-        sel = near & (conf >= min_confidence)
-        kept.append(err[sel])
-        n_kept += int(sel.sum())
-        n_all += int(near.sum())
-    k, a = np.concatenate(kept), np.concatenate(every)
-    return {
-        "median_abs_rel_confident": float(np.median(k)) if k.size else None,
-        "p90_abs_rel_confident": float(np.percentile(k, 90)) if k.size else None,
-        "confident_fraction": n_kept / max(n_all, 1),
-        "median_abs_rel_all": float(np.median(a)) if a.size else None,
-        "pixels_within_range": n_all,
-    }
+        err = np.abs(points[..., 2].astype(np.float64) - gt) / np.maximum(gt, 1e-6)
+        confident = near & (conf >= min_confidence)
+        errors["all"].append(err[near])
+        errors["confident"].append(err[confident])
+        errors["consistent"].append(err[confident & (count >= 1)])
+    joined = {name: np.concatenate(parts) for name, parts in errors.items()}
+    n_all = max(joined["all"].size, 1)
+    out: dict[str, Any] = {"pixels_within_range": int(joined["all"].size)}
+    for name, err in joined.items():
+        out[name] = {
+            "fraction": err.size / n_all,
+            "median_abs_rel": float(np.median(err)) if err.size else None,
+            "p90_abs_rel": float(np.percentile(err, 90)) if err.size else None,
+            "within_10pct": float(np.mean(err <= 0.1)) if err.size else None,
+        }
+    return out
 
 
 def voxel_benchmark(n: int, seed: int = 0) -> dict[str, Any]:

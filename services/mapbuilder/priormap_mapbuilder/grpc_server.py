@@ -80,6 +80,7 @@ def job_to_proto(record: JobRecord) -> mapbuilder_pb2.Job:
         counts=mapbuilder_pb2.StageCounts(
             points_in=int(counts.get("points_in", 0)),
             kept_confidence=int(counts.get("kept_confidence", 0)),
+            kept_consistent=int(counts.get("kept_consistent", 0)),
             kept_range=int(counts.get("kept_range", 0)),
             kept_dynamic=int(counts.get("kept_dynamic", 0)),
             voxels_out=int(counts.get("voxels_out", 0)),

@@ -1,7 +1,7 @@
 """Vision-only prior-map construction of one traversal (DESIGN.md §1), chunk by chunk.
 
-Chunks → reconstruction → metric scale → confidence, range and dynamic-object filters → features and PCA →
-0.2 m voxels → 50 m tile layers.
+Chunks → reconstruction → metric scale → confidence, multi-view consistency, range and dynamic-object
+filters → features and PCA → 0.2 m voxels → 50 m tile layers.
 
 Every stage counts its points; where the drive has LiDAR, the reconstruction's depth error against it is
 measured on the points that pass the confidence filter.
@@ -33,6 +33,7 @@ from priormap.mapformat import (
 )
 from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64
 from priormap_mapbuilder import BUILDER_VERSION
+from priormap_mapbuilder.consistency import ConsistencyConfig, confirming_views
 from priormap_mapbuilder.drive import Chunk, Drive
 from priormap_mapbuilder.features.base import FeatureBackend
 from priormap_mapbuilder.masking import box_mask
@@ -49,6 +50,8 @@ class BuildConfig:
 
     Attributes:
         min_confidence: keep points with confidence >= this.
+        consistency: keep points that neighbouring views of the chunk confirm (`consistency`; its
+            `min_views=0` turns the check off).
         min_range_m: keep points at least this far from their camera.
         max_range_m: and at most this far.
         mask_dynamic: drop pixels inside the projected boxes of dynamic objects.
@@ -59,6 +62,7 @@ class BuildConfig:
     """
 
     min_confidence: float = 0.5
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     min_range_m: float = 0.6
     max_range_m: float = 60.0
     mask_dynamic: bool = True
@@ -82,6 +86,7 @@ class StageCounts:
     views: int = 0
     points_in: int = 0
     kept_confidence: int = 0
+    kept_consistent: int = 0
     kept_range: int = 0
     kept_dynamic: int = 0
     voxels_out: int = 0
@@ -244,20 +249,29 @@ class TraversalBuilder:
         One view at a time, so memory follows a view, not a chunk, at full AV2 resolution.
         """
         cfg = self.config
-        for view, local, conf in zip(chunk.views, recon.local_points_m, recon.confidence, strict=True):
+        for view, local in zip(chunk.views, recon.local_points_m, strict=True):
             if local.shape[:2] != view.size_hw:
                 raise InvalidArgument(
                     "reconstruction", f"{view.camera}: points {local.shape[:2]}, image {view.size_hw}"
                 )
+        confirmed = (
+            confirming_views(chunk, recon, alpha, cfg.consistency) if cfg.consistency.min_views else None
+        )
+        for i, (view, local, conf) in enumerate(
+            zip(chunk.views, recon.local_points_m, recon.confidence, strict=True)
+        ):
             counts.views += 1
             counts.points_in += int(conf.size)
             points = local.astype(np.float64) * alpha  # (H, W, 3), metres
             keep = np.isfinite(conf) & (conf >= cfg.min_confidence) & np.all(np.isfinite(points), axis=-1)
             counts.kept_confidence += int(keep.sum())
-            if view.lidar_depth is not None:
+            if view.lidar_depth is not None:  # the backend's depth, before the consistency check
                 self._lidar_error(
                     view.lidar_depth.uv_px, view.lidar_depth.depth_m, points[..., 2], keep, counts
                 )
+            if confirmed is not None:
+                keep &= confirmed[i] >= cfg.consistency.min_views
+            counts.kept_consistent += int(keep.sum())
             dist = np.linalg.norm(points, axis=-1)
             keep &= (dist >= cfg.min_range_m) & (dist <= cfg.max_range_m) & (points[..., 2] > 0)
             counts.kept_range += int(keep.sum())

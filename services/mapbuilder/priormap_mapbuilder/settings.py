@@ -49,6 +49,9 @@ class MapBuilderSettings(BaseSettings):
     device: str = "cpu"
     descriptor_dim: int = Field(64, ge=0, le=1024)
     planesweep_planes: int = Field(128, ge=3)
+    min_consistent_views: int = Field(
+        1, ge=0, description="keep points that this many neighbouring views confirm (0: no check)"
+    )
     grace_s: float = Field(5.0, ge=0)
 
 

@@ -22,6 +22,7 @@ from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
 from priormap_mapbuilder.drive import resolve_log_dir
 from priormap_mapbuilder.jobs import JobRecord, JobStore
+from priormap_mapbuilder.consistency import ConsistencyConfig
 from priormap_mapbuilder.pipeline import BuildConfig, StageCounts
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 from priormap_mapbuilder.settings import MapBuilderSettings
@@ -48,7 +49,10 @@ def environment(settings: MapBuilderSettings) -> BuilderEnvironment:
         pi3x_weights=Path(settings.pi3x_weights) if settings.pi3x_weights else None,
         dinov3_weights=Path(settings.dinov3_weights) if settings.dinov3_weights else None,
         device=settings.device,
-        build=BuildConfig(descriptor_dim=settings.descriptor_dim),
+        build=BuildConfig(
+            descriptor_dim=settings.descriptor_dim,
+            consistency=ConsistencyConfig(min_views=settings.min_consistent_views),
+        ),
         planesweep=PlaneSweepConfig(num_planes=settings.planesweep_planes),
     )
 
