@@ -35,6 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--cameras", nargs="+", default=list(RING_CAMERAS))
     parser.add_argument("--planes", type=int, default=128, help="plane-sweep depth planes")
+    parser.add_argument(
+        "--sweep-offsets", type=int, nargs="+", default=[-2, -1, 1, 2], help="same-camera source offsets"
+    )
+    parser.add_argument(
+        "--no-cross-camera", action="store_true", help="plane sweep without the overlapping cameras"
+    )
+    parser.add_argument("--frame-stride", type=int, default=1, help="every n-th timestamp of the drive")
     parser.add_argument("--max-depth-eval", type=float, default=30.0, help="depth error within this range, m")
     parser.add_argument("--voxel-points", type=int, default=2_000_000, help="points of the voxel benchmark")
     parser.add_argument("--pi3x-weights", type=Path, default=None, help="also time pi3x (local weights)")
@@ -126,7 +133,12 @@ def run(args: argparse.Namespace) -> int:
         log_dir = sorted((world / "train").iterdir())[0]
         drive = Drive(
             log_dir,
-            DriveConfig(cameras=tuple(args.cameras), frames_per_chunk=args.frames, max_frames=args.frames),
+            DriveConfig(
+                cameras=tuple(args.cameras),
+                frames_per_chunk=args.frames,
+                frame_stride=args.frame_stride,
+                max_frames=args.frames,
+            ),
         )
         chunk = next(drive.chunks())
         results["world"] = {
@@ -136,7 +148,13 @@ def run(args: argparse.Namespace) -> int:
         }
         backends: list[ReconstructionBackend] = [
             OracleBackend(),
-            PlaneSweepBackend(PlaneSweepConfig(num_planes=args.planes)),
+            PlaneSweepBackend(
+                PlaneSweepConfig(
+                    num_planes=args.planes,
+                    temporal_offsets=tuple(args.sweep_offsets),
+                    cross_camera=not args.no_cross_camera,
+                )
+            ),
         ]
         if args.pi3x_weights is not None:
             from priormap_mapbuilder.reconstruction.pi3x import Pi3XBackend

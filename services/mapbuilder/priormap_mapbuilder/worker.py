@@ -20,9 +20,9 @@ from typing import Any
 from priormap.errors import FailedPrecondition, InvalidArgument, PriormapError
 from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
+from priormap_mapbuilder.consistency import ConsistencyConfig
 from priormap_mapbuilder.drive import resolve_log_dir
 from priormap_mapbuilder.jobs import JobRecord, JobStore
-from priormap_mapbuilder.consistency import ConsistencyConfig
 from priormap_mapbuilder.pipeline import BuildConfig, StageCounts
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 from priormap_mapbuilder.settings import MapBuilderSettings
