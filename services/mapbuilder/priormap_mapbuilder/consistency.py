@@ -18,10 +18,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+from torch import Tensor
 
 from priormap.errors import InvalidArgument
-from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI64
-from priormap_mapbuilder.drive import Chunk
+from priormap.typing import NDArrayI64
+from priormap_mapbuilder.drive import Chunk, ViewFrame
 from priormap_mapbuilder.reconstruction.base import Reconstruction
 
 
@@ -35,6 +37,7 @@ class ConsistencyConfig:
         max_dt: neighbours lie at most this many timestamps of the chunk away.
         max_axis_angle_deg: and have optical axes within this angle of the reference's.
         min_confidence: a neighbour's depth counts only where its confidence reaches this.
+        device: torch device of the check.
     """
 
     min_views: int = 1
@@ -42,6 +45,7 @@ class ConsistencyConfig:
     max_dt: int = 2
     max_axis_angle_deg: float = 65.0
     min_confidence: float = 0.5
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.min_views < 0 or self.max_dt < 0:
@@ -78,43 +82,54 @@ def confirming_views(
         alpha: the chunk's metric scale (points are in the backend's scale until multiplied by it).
         config: the check.
     """
-    depth = [p[..., 2].astype(np.float64) * alpha for p in recon.local_points_m]
-    city: list[NDArrayF64] = [
-        view.city_T_cam.transform_points(points.reshape(-1, 3).astype(np.float64) * alpha)
-        for view, points in zip(chunk.views, recon.local_points_m, strict=True)
+    device = torch.device(config.device)
+    points = [
+        torch.from_numpy(np.ascontiguousarray(p, np.float32)).to(device).reshape(-1, 3) * alpha
+        for p in recon.local_points_m
+    ]  # V x (N, 3), each in its camera's frame, metres
+    confidence = [
+        torch.from_numpy(np.ascontiguousarray(c, np.float32)).to(device).reshape(-1) for c in recon.confidence
     ]
+    poses = [view.city_T_cam.as_matrix() for view in chunk.views]
     counts: list[NDArrayI64] = []
-    for i, view in enumerate(chunk.views):
-        count = np.zeros(city[i].shape[0], np.int64)
-        valid = np.isfinite(city[i]).all(axis=1) & (depth[i].reshape(-1) > 0)
-        for j in neighbours(chunk, i, config):
-            count += _agrees(city[i], valid, chunk, j, depth[j], recon.confidence[j], config)
-        counts.append(count.reshape(view.size_hw))
+    with torch.no_grad():
+        for i, view in enumerate(chunk.views):
+            valid = torch.isfinite(points[i]).all(dim=1) & (points[i][:, 2] > 0)
+            ref = torch.where(valid[:, None], points[i], torch.zeros_like(points[i]))
+            count = torch.zeros(ref.shape[0], dtype=torch.int64, device=device)
+            for j in neighbours(chunk, i, config):
+                j_T_i = torch.from_numpy(np.linalg.inv(poses[j]) @ poses[i]).to(device, torch.float32)
+                count += _agrees(
+                    ref @ j_T_i[:3, :3].T + j_T_i[:3, 3],
+                    valid,
+                    chunk.views[j],
+                    points[j][:, 2],
+                    confidence[j],
+                    config,
+                )
+            counts.append(count.reshape(view.size_hw).cpu().numpy())
     return counts
 
 
 def _agrees(
-    points_city: NDArrayF64,
-    valid: NDArrayBool,
-    chunk: Chunk,
-    j: int,
-    depth_j: NDArrayF64,
-    confidence_j: NDArrayF32,
+    local: Tensor,
+    valid: Tensor,
+    other: ViewFrame,
+    depth: Tensor,
+    confidence: Tensor,
     config: ConsistencyConfig,
-) -> NDArrayBool:
-    """(N,) whether view j's depth map confirms each of the (N, 3) city points."""
-    other = chunk.views[j]
-    local = other.city_T_cam.inverse().transform_points(np.where(valid[:, None], points_city, 0.0))
-    z = local[:, 2]
+) -> Tensor:
+    """(N,) bool: whether view `other` confirms each of the (N, 3) points given in its camera frame.
+
+    `depth` and `confidence` are the other view's maps, flattened to (H W,).
+    """
     k = other.intrinsics
+    z = local[:, 2]
     front = valid & (z > 1e-3)
-    safe = np.where(front, z, 1.0)
-    col = np.floor(k.fx_px * local[:, 0] / safe + k.cx_px)
-    row = np.floor(k.fy_px * local[:, 1] / safe + k.cy_px)
+    safe = torch.where(front, z, torch.ones_like(z))
+    col = torch.floor(k.fx_px * local[:, 0] / safe + k.cx_px)
+    row = torch.floor(k.fy_px * local[:, 1] / safe + k.cy_px)
     inside = front & (col >= 0) & (col < k.width_px) & (row >= 0) & (row < k.height_px)
-    r, c = row[inside].astype(np.int64), col[inside].astype(np.int64)
-    zi = z[inside]
-    ok = (confidence_j[r, c] >= config.min_confidence) & (np.abs(depth_j[r, c] - zi) <= config.rel_depth * zi)
-    out = np.zeros(points_city.shape[0], bool)
-    out[np.flatnonzero(inside)[ok]] = True
-    return out
+    index = torch.where(inside, row * k.width_px + col, torch.zeros_like(col)).long()
+    seen, sure = depth[index], confidence[index]
+    return inside & (sure >= config.min_confidence) & ((seen - z).abs() <= config.rel_depth * z)

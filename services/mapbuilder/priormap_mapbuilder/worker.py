@@ -51,7 +51,7 @@ def environment(settings: MapBuilderSettings) -> BuilderEnvironment:
         device=settings.device,
         build=BuildConfig(
             descriptor_dim=settings.descriptor_dim,
-            consistency=ConsistencyConfig(min_views=settings.min_consistent_views),
+            consistency=ConsistencyConfig(min_views=settings.min_consistent_views, device=settings.device),
         ),
         planesweep=PlaneSweepConfig(num_planes=settings.planesweep_planes),
     )
