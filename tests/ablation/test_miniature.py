@@ -260,3 +260,22 @@ def test_stores_of_another_builder_version_are_not_completed(
     with pytest.raises(FailedPrecondition, match="priormap-mapbuilder/0"):
         build_stores(miniature(), world, out / "stores", say=lambda _: None)
     assert sorted(str(p.relative_to(out / "stores")) for p in (out / "stores").rglob("*")) == before
+
+
+def test_eval_prior_compares_stores_as_the_model_receives_them(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    world, out, _, _ = ablation
+    stores = out / "stores"
+    # The miniature's vision stores use the oracle reconstruction: the same points as the oracle store.
+    argv = ["eval-prior", "--store", str(stores / "geometry"), "--reference", str(stores / "oracle")]
+    argv += ["--data", str(world), "--interval", "2", "--threshold", "0.05", "0.5", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    assert "| " + str(stores / "geometry") + " |" in capsys.readouterr().out
+    payload = json.loads((tmp_path / "prior_accuracy.json").read_text())
+    result = payload["stores"][str(stores / "geometry")]
+    assert result["samples"] == len(payload["samples"]) > 0 and result["points"] > 0
+    assert result["accuracy"] == [1.0, 1.0] and result["completeness"] == [1.0, 1.0]
+    assert (tmp_path / "prior_accuracy.png").is_file()
+    with pytest.raises(SystemExit):
+        main(["eval-prior", "--store", str(stores / "geometry"), "--data", str(world)])  # no --reference

@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "priormap.cli.predict",
     "priormap.cli.probe",
     "priormap.cli.evaluate",
+    "priormap.cli.evalprior",
     "priormap.cli.fleet",
     "priormap.cli.demo",
     "priormap.cli.ablation",
