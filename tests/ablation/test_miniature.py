@@ -248,18 +248,30 @@ def test_another_seed_reads_the_first_runs_stores(
     assert json.loads((tmp_path / "seed1" / "rows" / "semantic" / "row.json").read_text())["seed"] == 1
 
 
-def test_stores_of_another_builder_version_are_not_completed(
-    ablation: tuple[Path, Path, dict[str, Any], list[str]], monkeypatch: pytest.MonkeyPatch
+def test_stores_of_other_build_settings_are_not_completed(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
+    import dataclasses
+
     from priormap.ablation import stores as stores_module
     from priormap.ablation.stores import build_stores
 
     world, out, _, _ = ablation
-    before = sorted(str(p.relative_to(out / "stores")) for p in (out / "stores").rglob("*"))
-    monkeypatch.setattr(stores_module, "BUILDER_VERSION", "priormap-mapbuilder/0")
-    with pytest.raises(FailedPrecondition, match="priormap-mapbuilder/0"):
-        build_stores(miniature(), world, out / "stores", say=lambda _: None)
-    assert sorted(str(p.relative_to(out / "stores")) for p in (out / "stores").rglob("*")) == before
+    stores = out / "stores"
+    before = sorted(str(p.relative_to(stores)) for p in stores.rglob("*"))
+    recorded = json.loads((stores / "stores.json").read_text())
+    assert recorded["planes"] == miniature().planes and recorded["builder_version"].startswith("priormap-")
+    with pytest.raises(FailedPrecondition, match="planes"):
+        build_stores(dataclasses.replace(miniature(), planes=8), world, stores, say=lambda _: None)
+    with monkeypatch.context() as patch:
+        patch.setattr(stores_module, "BUILDER_VERSION", "priormap-mapbuilder/0")
+        with pytest.raises(FailedPrecondition, match="builder_version"):
+            build_stores(miniature(), world, stores, say=lambda _: None)
+    assert sorted(str(p.relative_to(stores)) for p in stores.rglob("*")) == before
+    # stores without a record of their settings are not completed either
+    (tmp_path / "unknown" / "geometry").mkdir(parents=True)
+    with pytest.raises(FailedPrecondition, match=r"stores\.json"):
+        build_stores(miniature(), world, tmp_path / "unknown", say=lambda _: None)
 
 
 def test_eval_prior_compares_stores_as_the_model_receives_them(
@@ -279,3 +291,11 @@ def test_eval_prior_compares_stores_as_the_model_receives_them(
     assert (tmp_path / "prior_accuracy.png").is_file()
     with pytest.raises(SystemExit):
         main(["eval-prior", "--store", str(stores / "geometry"), "--data", str(world)])  # no --reference
+
+
+def test_sweep_settings_reach_the_store_record() -> None:
+    config = preset("standard", planes=96, sweep_offsets=(-2, -1, 1, 2), sweep_cross_camera=True)
+    settings = config.store_settings()
+    assert settings["planes"] == 96 and settings["sweep_offsets"] == [-2, -1, 1, 2]
+    assert settings["sweep_cross_camera"] is True
+    assert preset("standard").store_settings()["planes"] == 32

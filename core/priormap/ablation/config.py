@@ -181,6 +181,17 @@ class AblationConfig:
             for s in specs
         )
 
+    def store_settings(self) -> dict[str, object]:
+        """What decides the stores' points besides the world (recorded in `stores/stores.json`)."""
+        return {
+            "world_seed": self.world_seed,
+            "vision_backend": self.vision_backend,
+            "planes": self.planes,
+            "sweep_offsets": list(self.sweep_offsets),
+            "sweep_cross_camera": self.sweep_cross_camera,
+            "ingest_frame_stride": self.ingest_frame_stride,
+        }
+
     def to_json(self) -> dict[str, object]:
         """A JSON-able dict (written into the results)."""
         out = dataclasses.asdict(self)
@@ -229,6 +240,9 @@ def preset(
     dinov3_weights: Path | None = None,
     seed: int | None = None,
     model_settings: tuple[str, ...] = (),
+    planes: int | None = None,
+    sweep_offsets: tuple[int, ...] | None = None,
+    sweep_cross_camera: bool | None = None,
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -243,6 +257,13 @@ def preset(
         changes["seed"] = seed
     if model_settings:
         changes["model_settings"] = tuple(model_settings)
+    for key, value in (
+        ("planes", planes),
+        ("sweep_offsets", None if sweep_offsets is None else tuple(sweep_offsets)),
+        ("sweep_cross_camera", sweep_cross_camera),
+    ):
+        if value is not None:
+            changes[key] = value
     if steps is not None:
         changes["steps"] = steps
         changes["warmup_steps"] = min(config.warmup_steps, max(0, steps // 4))

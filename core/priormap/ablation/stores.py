@@ -12,6 +12,7 @@ that holds traversals of another builder version is refused rather than complete
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,6 +81,31 @@ def write_traversal(service: Any, built: BuiltTraversal) -> None:
         raise
 
 
+def claim_stores(config: AblationConfig, stores: Path) -> None:
+    """Record the build settings in `stores/stores.json`, or check that existing stores were built with them.
+
+    Completing a store with other plane-sweep settings (or another builder) would mix two maps in one.
+
+    Raises:
+        FailedPrecondition: the stores were built with other settings, or hold stores without a record.
+    """
+    path = stores / "stores.json"
+    wanted = {"builder_version": BUILDER_VERSION, **config.store_settings()}
+    if path.is_file():
+        found = json.loads(path.read_text())
+        if found != wanted:
+            changed = sorted(k for k in set(found) | set(wanted) if found.get(k) != wanted.get(k))
+            raise FailedPrecondition(
+                "stores",
+                f"{stores} was built with other settings ({', '.join(changed)}); use another --stores",
+            )
+        return
+    if stores.is_dir() and any(stores.iterdir()):
+        raise FailedPrecondition("stores", f"{stores} holds stores without a stores.json (unknown settings)")
+    stores.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(wanted, indent=1, sort_keys=True))
+
+
 def build_stores(
     config: AblationConfig, world: Path, stores: Path, say: Callable[[str], None] = print
 ) -> list[StoreBuildRecord]:
@@ -106,6 +132,7 @@ def build_stores(
             cross_camera=config.sweep_cross_camera,
         ),
     )
+    claim_stores(config, stores)
     services = {s.name: MapTileService(MapStore(str(store_dir(stores, s.name)), create=True)) for s in specs}
     records: list[StoreBuildRecord] = []
     memos: dict[str, MemoReconstruction] = {}

@@ -34,6 +34,13 @@ def register(subparsers: Any) -> None:
         default=None,
         help="local DINOv3 ViT-S/16 directory: adds the dinov3 row",
     )
+    p.add_argument("--sweep-planes", type=int, default=None, help="plane-sweep depth planes of the stores")
+    p.add_argument(
+        "--sweep-offsets", type=int, nargs="+", default=None, help="plane-sweep same-camera source offsets"
+    )
+    p.add_argument(
+        "--sweep-cross-camera", action="store_true", default=None, help="also match overlapping cameras"
+    )
     add_settings_argument(p)
     p.set_defaults(run=run)
 
@@ -50,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
         dinov3_weights=args.dinov3_weights,
         seed=args.seed,
         model_settings=tuple(args.overrides),
+        planes=args.sweep_planes,
+        sweep_offsets=None if args.sweep_offsets is None else tuple(args.sweep_offsets),
+        sweep_cross_camera=args.sweep_cross_camera,
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
