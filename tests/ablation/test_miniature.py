@@ -289,8 +289,12 @@ def test_eval_prior_compares_stores_as_the_model_receives_them(
     assert result["samples"] == len(payload["samples"]) > 0 and result["points"] > 0
     assert result["accuracy"] == [1.0, 1.0] and result["completeness"] == [1.0, 1.0]
     assert (tmp_path / "prior_accuracy.png").is_file()
+    assert result["store"] == str(stores / "geometry")
     with pytest.raises(SystemExit):
         main(["eval-prior", "--store", str(stores / "geometry"), "--data", str(world)])  # no --reference
+    capsys.readouterr()
+    assert main([*argv, "--labels", "a", "b"]) == 2
+    assert "labels" in capsys.readouterr().err
 
 
 def test_sweep_settings_reach_the_store_record() -> None:

@@ -20,6 +20,7 @@ def register(subparsers: Any) -> None:
         "same drives (e.g. the ablation's oracle store), this measures the reconstruction.",
     )
     parser.add_argument("--store", required=True, type=Path, nargs="+", help="local map store(s) to evaluate")
+    parser.add_argument("--labels", nargs="+", default=None, help="names of the stores in the table and plot")
     parser.add_argument("--reference", required=True, type=Path, help="local map store taken as the truth")
     parser.add_argument("--data", required=True, type=Path, help="dataset root holding split directories")
     parser.add_argument("--split", default="val", help="split directory under --data (default: val)")
@@ -48,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     if args.interval < 1:
         raise InvalidArgument("interval", f"must be >= 1, got {args.interval}")
     thresholds = tuple(args.threshold) if args.threshold else DEFAULT_THRESHOLDS_M
+    labels = args.labels or [str(store) for store in args.store]
+    if len(labels) != len(args.store):
+        raise InvalidArgument("labels", f"{len(labels)} labels for {len(args.store)} stores")
     reader = AV2Reader(
         args.data,
         args.split,
@@ -58,11 +62,11 @@ def run(args: argparse.Namespace) -> int:
     reference = open_store_provider(args.reference, 0)
     results = []
     try:
-        for store in args.store:
+        for label, store in zip(labels, args.store, strict=True):
             provider = open_store_provider(store, 0)
             try:
                 results.append(
-                    (str(store), evaluate_prior(samples, provider, reference, thresholds, args.half_width))
+                    (label, evaluate_prior(samples, provider, reference, thresholds, args.half_width))
                 )
             finally:
                 provider.service.close()
@@ -82,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
             "split": args.split,
             "reference": str(args.reference),
             "samples": [{"log_id": k.log_id, "timestamp_ns": k.timestamp_ns} for k in keys],
-            "stores": {name: r.to_json() for name, r in results},
+            "stores": {
+                name: {"store": str(store), **r.to_json()}
+                for (name, r), store in zip(results, args.store, strict=True)
+            },
         }
         (args.out / "prior_accuracy.json").write_text(json.dumps(payload, indent=1))
         plot_prior_accuracy(results, args.out / "prior_accuracy.png")

@@ -155,10 +155,13 @@ def plot_prior_accuracy(results: Sequence[tuple[str, PriorAccuracy]], path: Any)
     for name, result in results:
         for ax, values in zip(axes, (result.accuracy, result.completeness), strict=True):
             ax.plot(result.thresholds_m, values, marker="o", label=name)
+    ticks = sorted({t for _, result in results for t in result.thresholds_m})
     for ax, title in zip(axes, ("accuracy (map points near a true surface)", "completeness"), strict=True):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("distance threshold, m")
         ax.set_xscale("log")
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
