@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from priormap.data.splits import SampleKey
+from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap_perception.model.config import preset, with_overrides
 from priormap_perception.model.heads.detection import DetectionOutput, InstanceMemory
@@ -113,6 +114,33 @@ def test_grid_mask_removes_image_squares_and_point_stripes() -> None:
     assert 0 < int(masked.prior_mask.sum()) < int(batch.prior_mask.sum())
     same = grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), np.random.default_rng(0))
     assert torch.equal(same.images, batch.images)
+
+
+def test_prior_dropout_removes_whole_patches_and_draws_nothing_when_off() -> None:
+    cfg = preset("tiny")
+    batch = make_batch(cfg)
+    assert batch.prior_mask is not None and bool(batch.prior_mask.any(dim=1).all())
+    everything = dataclasses.replace(cfg.grid_mask, prob=0.0, prior_drop_prob=1.0)
+    dropped = grid_mask_batch(batch, everything, np.random.default_rng(0))
+    assert dropped.prior_mask is not None and not bool(dropped.prior_mask.any())
+    assert torch.equal(dropped.images, batch.images)
+    half = dataclasses.replace(cfg.grid_mask, prob=0.0, prior_drop_prob=0.5)
+    rows = set()
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        mask = grid_mask_batch(batch, half, rng).prior_mask
+        assert mask is not None
+        for b in range(mask.shape[0]):  # a row is kept whole or dropped whole
+            assert torch.equal(mask[b], batch.prior_mask[b]) or not bool(mask[b].any())
+            rows.add(bool(mask[b].any()))
+    assert rows == {True, False}
+    # Off (the default), nothing more is drawn than the image and the point coin: earlier runs replay.
+    off, fresh = np.random.default_rng(2), np.random.default_rng(2)
+    grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), off)
+    fresh.random(2)
+    assert off.random() == fresh.random()
+    with pytest.raises(InvalidArgument):
+        dataclasses.replace(cfg.grid_mask, prior_drop_prob=1.5)
 
 
 def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:

@@ -308,11 +308,20 @@ class GridMaskConfig:
         prob: probability of masking a batch.
         ratio: fraction of each image period that is masked.
         point_period_m: (min, max) period of the point stripes.
+        prior_drop_prob: probability that a sample's whole prior is removed (our addition: a vehicle also
+            drives where the map has no tile, and a model that always had a prior may lean on it).
     """
 
     prob: float = 0.7
     ratio: float = 0.5
     point_period_m: tuple[float, float] = (1.0, 20.0)
+    prior_drop_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("prob", "ratio", "prior_drop_prob"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise InvalidArgument(f"grid_mask.{name}", f"must be in [0, 1], got {value}")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ def grid_mask_batch(batch: Batch, config: GridMaskConfig, rng: np.random.Generat
 
     Image mask (mode 1, as GridMask): a period d in [H/7, H/3] px, squares of ratio x d set to 0, one random
     offset and rotation-free layout shared by the batch. Point mask (GridMaskPcl mode 1): a period in
-    `point_period_m`, keep points whose x or y phase lies in the first `ratio` of the period.
+    `point_period_m`, keep points whose x or y phase lies in the first `ratio` of the period. Then each
+    sample loses its whole prior with probability `prior_drop_prob` (nothing is drawn when it is 0).
     """
     images = batch.images
     if rng.random() < config.prob:
@@ -39,4 +40,7 @@ def grid_mask_batch(batch: Batch, config: GridMaskConfig, rng: np.random.Generat
         xy = batch.prior_points[..., :2]
         phase = torch.remainder(xy - torch.tensor(start, dtype=xy.dtype), period) < config.ratio * period
         prior_mask = prior_mask & (phase[..., 0] | phase[..., 1])
+    if batch.prior_points is not None and prior_mask is not None and config.prior_drop_prob > 0:
+        dropped = torch.from_numpy(rng.random(prior_mask.shape[0]) < config.prior_drop_prob)  # (B,)
+        prior_mask = prior_mask & ~dropped[:, None]
     return dataclasses.replace(batch, images=images, prior_mask=prior_mask)
