@@ -250,3 +250,23 @@ def test_checkpoint_round_trip(model: PerceptionModel, tmp_path: Path) -> None:
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception, match=r"checkpoint|pickle|load"):
         load_model(tmp_path / "junk.pt")
+
+
+def test_rows_with_and_without_a_prior_start_from_the_same_weights() -> None:
+    # An ablation's rows share a seed; they must then differ by the prior alone, not by the heads' draw.
+    models = {}
+    for variant in ("no-prior", "geometry"):
+        torch.manual_seed(7)
+        models[variant] = PerceptionModel(preset(f"tiny:{variant}")).state_dict()
+    camera, prior = models["no-prior"], models["geometry"]
+    shared = [k for k in camera if k in prior and camera[k].shape == prior[k].shape]
+    differ = sorted(k for k in shared if not torch.equal(camera[k], prior[k]))
+    assert differ == []
+    only_prior = {k.split(".")[0] for k in prior if k not in camera}
+    assert only_prior == {"map_encoder"}
+    assert {k for k in camera if camera[k].shape != prior[k].shape} == {"fuser.fuse.0.weight"}
+    # and the seed still decides the weights
+    torch.manual_seed(8)
+    other = PerceptionModel(preset("tiny:no-prior")).state_dict()
+    key = "detection.anchor_encoder.pos.0.weight"
+    assert not torch.equal(other[key], camera[key])

@@ -24,7 +24,6 @@ class BevFuser(nn.Module):
 
     def __init__(self, camera_channels: int, map_channels: int, config: FusionConfig) -> None:
         super().__init__()
-        self.fuse = conv_bn_relu(camera_channels + map_channels, config.channels)
         self.stages = nn.ModuleList()
         width = config.channels
         for i, channels in enumerate(config.stage_channels):
@@ -42,6 +41,9 @@ class BevFuser(nn.Module):
             self.up.append(conv_bn_relu(width + channels, channels))
             width = channels
         self.out = nn.Conv2d(width, config.out_channels, 1)
+        # Built last: its width depends on the map channels, so with and without a prior every other
+        # layer draws the same initial weights.
+        self.fuse = conv_bn_relu(camera_channels + map_channels, config.channels)
 
     def forward(self, camera_bev: Tensor, map_bev: Tensor | None) -> Tensor:
         """(B, Cc, S, S) and (B, Cm, S, S) -> (B, out, S, S)."""

@@ -14,7 +14,9 @@ Notation:
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +41,17 @@ from priormap_perception.model.perspective import PerspectiveHead
 
 LOG = logging.getLogger(__name__)
 LEVEL_OF_STRIDE = {4: 0, 8: 1, 16: 2, 32: 3}
+
+
+@contextlib.contextmanager
+def _own_stream(offset: int) -> Iterator[None]:
+    """Run the block on a CPU random stream of its own (seeded from torch's seed and `offset`).
+
+    The global stream is left where it was, whatever the block draws.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed((torch.initial_seed() + offset) % (1 << 63))
+        yield
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,13 +163,19 @@ class PerceptionModel(nn.Module):
         self.fpn = FPN(self.backbone.out_channels, config.fpn)
         self.lss_level = LEVEL_OF_STRIDE[config.lss.stride]
         self.lift_splat = LiftSplat(config.fpn.channels, config.lss, config.grid, config.image_hw)
+        # The map encoder exists only with a prior, and the fuser's input width depends on it. Both draw
+        # their initial weights from streams of their own, so that the modules built after them (the
+        # heads) start from the same weights with and without a prior: rows of an ablation that share a
+        # seed then differ by the prior alone, not by another draw of the heads.
         self.map_encoder = None
         if config.map_encoder is not None:
             from priormap_perception.model.map_encoder import MapEncoder  # spconv only where a prior is used
 
-            self.map_encoder = MapEncoder(config.map_encoder, config.grid)
+            with _own_stream(1):
+                self.map_encoder = MapEncoder(config.map_encoder, config.grid)
         map_channels = 0 if config.map_encoder is None else config.map_encoder.channels
-        self.fuser = BevFuser(config.lss.channels, map_channels, config.fusion)
+        with _own_stream(2):
+            self.fuser = BevFuser(config.lss.channels, map_channels, config.fusion)
         det, mp = config.detection, config.mapping
         if box_anchors is None:
             box_anchors = torch.from_numpy(default_box_anchors(det.num_anchors, det.range_m))
