@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.ablation.config import REMOVED, WITHOUT_PRIOR, AblationConfig, RowSpec
+from priormap.ablation.records import claim_directory
 from priormap.ablation.stores import build_stores, store_dir
 from priormap.errors import FailedPrecondition
 
@@ -109,27 +110,13 @@ def claim_row(config: AblationConfig, row: RowSpec, out: Path) -> None:
     Raises:
         FailedPrecondition: the row's directory holds results of other settings (or of unknown ones).
     """
-    row_dir = out / "rows" / row.name
-    path = row_dir / "row.json"
-    wanted = json.loads(json.dumps(row_spec(config, row)))  # tuples as lists, as read back
-    if path.is_file():
-        found = json.loads(path.read_text())
-        if found != wanted:
-            changed = sorted(k for k in set(found) | set(wanted) if found.get(k) != wanted.get(k))
-            raise FailedPrecondition(
-                "rows",
-                f"{row_dir} was made with other settings ({', '.join(changed)} differ); "
-                "delete it to retrain the row, or use another --out",
-            )
-        return
-    if row_dir.exists() and any(row_dir.iterdir()):
-        raise FailedPrecondition(
-            "rows", f"{row_dir} holds results without a row.json (unknown settings); delete it to retrain"
-        )
-    row_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(wanted, indent=1, sort_keys=True))
-    tmp.replace(path)
+    claim_directory(
+        out / "rows" / row.name,
+        "row.json",
+        row_spec(config, row),
+        "rows",
+        "delete it to retrain the row, or use another --out",
+    )
 
 
 def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:

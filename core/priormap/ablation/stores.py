@@ -6,13 +6,13 @@ traversals within 120 s). Stores that share a reconstruction backend reuse each 
 the geometry-only and the semantic store hold the same points and differ only in their descriptors.
 
 Layers are written through the service object's write API (begin, put, commit), the same calls the gRPC
-servicer makes; a log already committed to a store is skipped, so an interrupted build resumes. A store
-that holds traversals of another builder version is refused rather than completed with different points.
+servicer makes; a log already committed to a store is skipped, so an interrupted build resumes. Stores
+built with other settings (another builder version, another sweep; `stores/stores.json`) are refused
+rather than completed with different points.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from priormap.ablation.config import AblationConfig, StoreSpec
+from priormap.ablation.records import claim_directory
 from priormap.data.av2_reader import AV2Reader
-from priormap.errors import FailedPrecondition
 from priormap_mapbuilder import BUILDER_VERSION
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, make_reconstruction, open_drive
 from priormap_mapbuilder.drive import Chunk
@@ -89,21 +89,8 @@ def claim_stores(config: AblationConfig, stores: Path) -> None:
     Raises:
         FailedPrecondition: the stores were built with other settings, or hold stores without a record.
     """
-    path = stores / "stores.json"
     wanted = {"builder_version": BUILDER_VERSION, **config.store_settings()}
-    if path.is_file():
-        found = json.loads(path.read_text())
-        if found != wanted:
-            changed = sorted(k for k in set(found) | set(wanted) if found.get(k) != wanted.get(k))
-            raise FailedPrecondition(
-                "stores",
-                f"{stores} was built with other settings ({', '.join(changed)}); use another --stores",
-            )
-        return
-    if stores.is_dir() and any(stores.iterdir()):
-        raise FailedPrecondition("stores", f"{stores} holds stores without a stores.json (unknown settings)")
-    stores.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(wanted, indent=1, sort_keys=True))
+    claim_directory(stores, "stores.json", wanted, "stores", "use another --stores")
 
 
 def build_stores(
@@ -137,14 +124,6 @@ def build_stores(
     records: list[StoreBuildRecord] = []
     memos: dict[str, MemoReconstruction] = {}
     try:
-        for name, service in services.items():  # a store is completed only by the builder that began it
-            versions = {m.meta.builder_version for m in service.list_traversals()} - {BUILDER_VERSION}
-            if versions:
-                raise FailedPrecondition(
-                    "stores",
-                    f"{store_dir(stores, name)} holds traversals of {', '.join(sorted(versions))}, this "
-                    f"builder is {BUILDER_VERSION}; use another --stores directory",
-                )
         for i, log_id in enumerate(train_logs):
             for spec in specs:
                 service = services[spec.name]
