@@ -189,6 +189,10 @@ def test_cli_rejects_bad_rows_and_world(
     assert exc.value.code == 2
     # the existing world does not match the standard preset: one line, exit code 2, nothing trained
     assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--preset", "standard"]) == 2
+    # so does a world size other than the one it was generated with
+    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--logs", "4"]) == 2
+    # and a split that leaves one train log
+    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--val-logs", "2"]) == 2
     assert not (tmp_path / "rows").exists()
 
 
@@ -263,6 +267,9 @@ def test_stores_of_other_build_settings_are_not_completed(
     assert recorded["planes"] == miniature().planes and recorded["builder_version"].startswith("priormap-")
     with pytest.raises(FailedPrecondition, match="planes"):
         build_stores(dataclasses.replace(miniature(), planes=8), world, stores, say=lambda _: None)
+    # nor stores of another world: a store holds the train logs of the world it was built from
+    with pytest.raises(FailedPrecondition, match="num_logs"):
+        build_stores(dataclasses.replace(miniature(), num_logs=4), world, stores, say=lambda _: None)
     with monkeypatch.context() as patch:
         patch.setattr(stores_module, "BUILDER_VERSION", "priormap-mapbuilder/0")
         with pytest.raises(FailedPrecondition, match="builder_version"):
@@ -303,3 +310,8 @@ def test_sweep_settings_reach_the_store_record() -> None:
     assert settings["planes"] == 96 and settings["sweep_offsets"] == [-2, -1, 1, 2]
     assert settings["sweep_cross_camera"] is True
     assert preset("standard").store_settings()["planes"] == 32
+    larger = preset("standard", num_logs=16, val_logs=4)
+    assert (larger.num_logs, larger.val_logs) == (16, 4)
+    assert larger.store_settings()["num_logs"] == 16 and larger.store_settings()["val_logs"] == 4
+    with pytest.raises(InvalidArgument, match="val_logs"):
+        preset("standard", num_logs=4, val_logs=4)

@@ -182,9 +182,13 @@ class AblationConfig:
         )
 
     def store_settings(self) -> dict[str, object]:
-        """What decides the stores' points besides the world (recorded in `stores/stores.json`)."""
+        """What decides the stores' points (recorded in `stores/stores.json`): the world and the build."""
         return {
             "world_seed": self.world_seed,
+            "num_logs": self.num_logs,
+            "val_logs": self.val_logs,
+            "num_frames": self.num_frames,
+            "width_px": self.width_px,
             "vision_backend": self.vision_backend,
             "planes": self.planes,
             "sweep_offsets": list(self.sweep_offsets),
@@ -243,6 +247,8 @@ def preset(
     planes: int | None = None,
     sweep_offsets: tuple[int, ...] | None = None,
     sweep_cross_camera: bool | None = None,
+    num_logs: int | None = None,
+    val_logs: int | None = None,
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -261,6 +267,8 @@ def preset(
         ("planes", planes),
         ("sweep_offsets", None if sweep_offsets is None else tuple(sweep_offsets)),
         ("sweep_cross_camera", sweep_cross_camera),
+        ("num_logs", num_logs),
+        ("val_logs", val_logs),
     ):
         if value is not None:
             changes[key] = value

@@ -41,6 +41,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--sweep-cross-camera", action="store_true", default=None, help="also match overlapping cameras"
     )
+    p.add_argument("--logs", type=int, default=None, help="traversals in the world (default: the preset's)")
+    p.add_argument("--val-logs", type=int, default=None, help="the last logs, held out")
     add_settings_argument(p)
     p.set_defaults(run=run)
 
@@ -60,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
         planes=args.sweep_planes,
         sweep_offsets=None if args.sweep_offsets is None else tuple(args.sweep_offsets),
         sweep_cross_camera=args.sweep_cross_camera,
+        num_logs=args.logs,
+        val_logs=args.val_logs,
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
