@@ -13,6 +13,7 @@ import torch
 
 from priormap.ablation.config import DEFAULT_ROWS, REMOVED, WITHOUT_PRIOR, miniature, preset
 from priormap.ablation.run import run_ablation
+from priormap.ablation.seeds import write_summary
 from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import FailedPrecondition, InvalidArgument
@@ -250,6 +251,35 @@ def test_another_seed_reads_the_first_runs_stores(
     rows = {r["name"]: r for r in results["rows"]}
     assert rows["semantic"]["mean_prior_points"] > 0
     assert json.loads((tmp_path / "seed1" / "rows" / "semantic" / "row.json").read_text())["seed"] == 1
+
+    # The two runs side by side: the rows both have, each seed's scores and the paired differences.
+    assert main(["ablation-seeds", str(tmp_path / "seed1"), str(out), "--out", str(tmp_path / "seeds")]) == 0
+    summary = json.loads((tmp_path / "seeds" / "seeds.json").read_text())
+    assert summary["seeds"] == [0, 1] and list(summary["rows"]) == ["no-prior", "semantic"]
+    first = {r["name"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
+
+    def mapping_map(row: dict[str, Any], key: str = "results") -> float:
+        value: float = next(r for r in row[key] if r["subset"] == "all")["mapping"]["mAP"]
+        return value
+
+    semantic = summary["rows"]["semantic"]
+    assert semantic["map_map"] == [mapping_map(first["semantic"]), mapping_map(rows["semantic"])]
+    assert semantic["map_without"][1] == mapping_map(rows["semantic"], "results_without_prior")
+    assert summary["rows"]["no-prior"]["map_without"] == [None, None]  # nothing to remove
+    text = (tmp_path / "seeds" / "seeds.md").read_text()
+    paired = mapping_map(rows["semantic"]) - mapping_map(rows["no-prior"])
+    assert f"{mapping_map(first['semantic']) - mapping_map(first['no-prior']):+.3f} / {paired:+.3f}" in text
+    assert (tmp_path / "seeds" / "seeds.png").stat().st_size > 0
+    # one seed twice, or runs that differ in more than the seed, are refused
+    assert main(["ablation-seeds", str(out), str(out), "--out", str(tmp_path / "bad")]) == 2
+    other = tmp_path / "other"
+    other.mkdir()
+    changed = json.loads((out / "results.json").read_text())
+    changed["config"].update(seed=5, steps=3)
+    (other / "results.json").write_text(json.dumps(changed))
+    with pytest.raises(FailedPrecondition, match="steps"):
+        write_summary([out, other], tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
 
 
 def test_stores_of_other_build_settings_are_not_completed(

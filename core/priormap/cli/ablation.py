@@ -45,6 +45,17 @@ def register(subparsers: Any) -> None:
     p.add_argument("--val-logs", type=int, default=None, help="the last logs, held out")
     add_settings_argument(p)
     p.set_defaults(run=run)
+    seeds = subparsers.add_parser(
+        "ablation-seeds",
+        help="read finished ablation runs that differ only in their seed: per-seed and paired differences",
+        description="Line up the results.json of several `priormap ablation` runs that share every setting "
+        "but the training seed (and may run different rows). Writes seeds.md, seeds.json and seeds.png: "
+        "each row's scores per seed, with and without its prior, and its differences to the camera-only row "
+        "of the same seed.",
+    )
+    seeds.add_argument("runs", type=Path, nargs="+", help="ablation --out directories, one per seed")
+    seeds.add_argument("--out", type=Path, required=True, help="where seeds.md, .json, .png go")
+    seeds.set_defaults(run=run_seeds)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,4 +78,13 @@ def run(args: argparse.Namespace) -> int:
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
+    return 0
+
+
+def run_seeds(args: argparse.Namespace) -> int:
+    """Summarise the runs over their seeds and print the tables."""
+    from priormap.ablation.seeds import write_summary
+
+    write_summary(args.runs, args.out)
+    print((args.out / "seeds.md").read_text())  # CLI output
     return 0

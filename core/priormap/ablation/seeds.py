@@ -1,0 +1,262 @@
+"""Several ablation runs that differ only in their training seed, read side by side: paired differences.
+
+With one seed, the rows of a run start from the same weights (the map encoder draws from a stream of its
+own), so a row's difference to the camera-only row of the same seed is the effect of the prior and of
+nothing else that the seed decides. Across seeds, those paired differences show whether an effect holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+
+VARYING = ("seed", "rows")
+"""Config keys the runs may differ in; every other key must be equal."""
+BASELINE = "no-prior"
+FIELDS = ("map_map", "det_map", "cds", "map_without", "det_without")
+
+
+@dataclass(frozen=True)
+class Scores:
+    """One row of one run, on all held-out samples (NaN where the run has no such number).
+
+    Attributes:
+        map_map: mapping mAP.
+        det_map: detection mAP.
+        cds: detection composite score.
+        map_without: mapping mAP of the same checkpoint with the prior removed at inference.
+        det_without: detection mAP likewise.
+    """
+
+    map_map: float
+    det_map: float
+    cds: float
+    map_without: float = math.nan
+    det_without: float = math.nan
+
+
+@dataclass(frozen=True)
+class SeedRun:
+    """One ablation run directory: its seed, settings and rows."""
+
+    path: Path
+    seed: int
+    config: dict[str, Any]
+    labels: dict[str, str]
+    scores: dict[str, Scores]
+
+
+@dataclass(frozen=True)
+class SeedSummary:
+    """The rows every run has, in the first run's order, and the runs sorted by seed."""
+
+    rows: tuple[str, ...]
+    labels: dict[str, str]
+    runs: tuple[SeedRun, ...]
+
+    def values(self, row: str, field: str) -> list[float]:
+        """`field` of `row` per run, in seed order."""
+        return [float(getattr(run.scores[row], field)) for run in self.runs]
+
+    def paired(self, row: str, field: str, baseline: str = BASELINE) -> list[float]:
+        """`field` of `row` minus the baseline row's map mAP (`map_*`) or det mAP (`det_*`), per seed."""
+        base_field = "map_map" if field.startswith("map") else "det_map"
+        base = self.values(baseline, base_field)
+        return [a - b for a, b in zip(self.values(row, field), base, strict=True)]
+
+
+def _all_subset(results: list[dict[str, Any]]) -> dict[str, Any]:
+    entry = next((r for r in results if r["subset"] == "all"), None)
+    if entry is None:
+        raise FailedPrecondition("results", "a row has no result on the `all` subset")
+    return entry
+
+
+def read_run(path: Path) -> SeedRun:
+    """Read `path/results.json` of a finished ablation run.
+
+    Raises:
+        NotFound: no results.json there.
+        FailedPrecondition: the file is not an ablation's results.
+    """
+    file = path / "results.json"
+    if not file.is_file():
+        raise NotFound("run", f"{file} does not exist (not a finished ablation run)")
+    data = json.loads(file.read_text())
+    if data.get("format") != "priormap-ablation/1":
+        found = data.get("format")
+        raise FailedPrecondition("run", f"{file} is not an ablation's results (format {found!r})")
+    scores, labels = {}, {}
+    for row in data["rows"]:
+        with_prior = _all_subset(row["results"])
+        removed = row.get("results_without_prior")
+        without = None if removed is None else _all_subset(removed)
+        scores[row["name"]] = Scores(
+            map_map=with_prior["mapping"]["mAP"],
+            det_map=with_prior["detection"]["mAP"],
+            cds=with_prior["detection"]["CDS"],
+            map_without=math.nan if without is None else without["mapping"]["mAP"],
+            det_without=math.nan if without is None else without["detection"]["mAP"],
+        )
+        labels[row["name"]] = row["label"]
+    return SeedRun(path, int(data["config"]["seed"]), data["config"], labels, scores)
+
+
+def summarise(runs: Sequence[SeedRun]) -> SeedSummary:
+    """Check that the runs are one ablation over several seeds, and line them up.
+
+    Raises:
+        InvalidArgument: fewer than two runs, a seed twice, or no row that every run has.
+        FailedPrecondition: the runs differ in a setting other than the seed and the rows.
+    """
+    if len(runs) < 2:
+        raise InvalidArgument("runs", f"need at least two runs, got {len(runs)}")
+    seeds = [r.seed for r in runs]
+    if len(set(seeds)) != len(seeds):
+        raise InvalidArgument("runs", f"every run needs its own seed, got seeds {seeds}")
+    first = runs[0]
+    for run in runs[1:]:
+        keys = set(first.config) | set(run.config)
+        differ = sorted(k for k in keys - set(VARYING) if first.config.get(k) != run.config.get(k))
+        if differ:
+            raise FailedPrecondition(
+                "runs", f"{run.path} and {first.path} differ in more than the seed: {', '.join(differ)}"
+            )
+    rows = tuple(r for r in first.scores if all(r in run.scores for run in runs))
+    if not rows:
+        raise InvalidArgument("runs", "the runs have no row in common")
+    return SeedSummary(rows, first.labels, tuple(sorted(runs, key=lambda r: r.seed)))
+
+
+def _json(value: float) -> float | None:
+    return None if math.isnan(value) else value
+
+
+def _mean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return statistics.fmean(finite) if len(finite) == len(values) and finite else math.nan
+
+
+def _fmt(value: float, signed: bool = False) -> str:
+    if math.isnan(value):
+        return "—"
+    return f"{value:+.3f}" if signed else f"{value:.3f}"
+
+
+def _per_seed(values: list[float], signed: bool = False) -> str:
+    return " / ".join(_fmt(v, signed) for v in values)
+
+
+def summary_markdown(summary: SeedSummary, baseline: str = BASELINE) -> str:
+    """Per row: map and detection mAP per seed and their mean; with a baseline row, the paired differences."""
+    seeds = ", ".join(str(r.seed) for r in summary.runs)
+    out = [
+        f"# The ablation over seeds {seeds}",
+        "",
+        "All held-out samples. Per-seed values in seed order, then their mean (sample standard "
+        "deviation in brackets). *Without* is the same checkpoint with its prior removed at inference.",
+        "",
+        "| Setting | map mAP | mean | without | mean | det mAP | mean |",
+        "|:---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in summary.rows:
+        maps, dets = summary.values(row, "map_map"), summary.values(row, "det_map")
+        without = summary.values(row, "map_without")
+        spread = f" ({statistics.stdev(maps):.3f})" if len(maps) > 1 else ""
+        cells = [
+            summary.labels[row],
+            _per_seed(maps),
+            _fmt(_mean(maps)) + spread,
+            _per_seed(without),
+            _fmt(_mean(without)),
+            _per_seed(dets),
+            _fmt(_mean(dets)),
+        ]
+        out.append("| " + " | ".join(cells) + " |")
+    others = [r for r in summary.rows if r != baseline]
+    if baseline in summary.rows and others:
+        out += [
+            "",
+            f"Paired differences to the {summary.labels[baseline]} row of the same seed (positive: better "
+            "than the camera-only row); *seeds ahead* counts the seeds with a positive difference.",
+            "",
+            "| Setting | Δ map mAP | mean | seeds ahead | Δ without the prior | mean | Δ det mAP | mean |",
+            "|:---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for row in others:
+            dmap = summary.paired(row, "map_map", baseline)
+            dwithout = summary.paired(row, "map_without", baseline)
+            ddet = summary.paired(row, "det_map", baseline)
+            ahead = f"{sum(d > 0 for d in dmap)} of {len(dmap)}"
+            cells = [
+                summary.labels[row],
+                _per_seed(dmap, True),
+                _fmt(_mean(dmap), True),
+                ahead,
+                _per_seed(dwithout, True),
+                _fmt(_mean(dwithout), True),
+                _per_seed(ddet, True),
+                _fmt(_mean(ddet), True),
+            ]
+            out.append("| " + " | ".join(cells) + " |")
+    out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
+    return "\n".join(out) + "\n"
+
+
+def plot_seeds(summary: SeedSummary, path: Path) -> Path:
+    """Map and detection mAP per row: one line per seed through its rows, hollow markers without the prior."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(4.0 + 1.6 * len(summary.rows), 3.6))
+    x = list(range(len(summary.rows)))
+    colours = plt.get_cmap("tab10")
+    panels = (("map_map", "map_without", "map mAP"), ("det_map", "det_without", "detection mAP"))
+    for ax, (field, without, title) in zip(axes, panels, strict=True):
+        for i, run in enumerate(summary.runs):
+            colour = colours(i % 10)
+            ys = [getattr(run.scores[r], field) for r in summary.rows]
+            ax.plot(x, ys, "-o", color=colour, lw=1, ms=5, label=f"seed {run.seed}")
+            hollow = [getattr(run.scores[r], without) for r in summary.rows]
+            ax.plot([v + 0.12 for v in x], hollow, "o", mfc="none", color=colour, ms=5)
+        means = [_mean(summary.values(r, field)) for r in summary.rows]
+        ax.plot(x, means, "_", color="black", ms=22, mew=2, label="mean")
+        ax.set_xticks(x, [summary.labels[r] for r in summary.rows], rotation=20, ha="right", fontsize=7)
+        ax.set_title(f"{title} (hollow: prior removed)", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def write_summary(run_dirs: Sequence[Path], out: Path, baseline: str = BASELINE) -> SeedSummary:
+    """Read the runs, write `out/seeds.md`, `out/seeds.json` and `out/seeds.png`; returns the summary."""
+    summary = summarise([read_run(p) for p in run_dirs])
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": "priormap-ablation-seeds/1",
+        "seeds": [r.seed for r in summary.runs],
+        "runs": [str(r.path) for r in summary.runs],
+        "rows": {
+            row: {
+                "label": summary.labels[row],
+                **{f: [_json(v) for v in summary.values(row, f)] for f in FIELDS},
+            }
+            for row in summary.rows
+        },
+    }
+    (out / "seeds.json").write_text(json.dumps(payload, indent=1, allow_nan=False))
+    (out / "seeds.md").write_text(summary_markdown(summary, baseline))
+    plot_seeds(summary, out / "seeds.png")
+    return summary
