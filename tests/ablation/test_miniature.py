@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+import priormap_perception
 from priormap.ablation.config import DEFAULT_ROWS, REMOVED, WITHOUT_PRIOR, miniature, preset
 from priormap.ablation.run import run_ablation
 from priormap.ablation.seeds import write_summary
@@ -198,7 +199,7 @@ def test_cli_rejects_bad_rows_and_world(
 
 
 def test_resume_with_other_settings_is_refused(
-    ablation: tuple[Path, Path, dict[str, Any], list[str]],
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     world, out, _, _ = ablation
     spec_path = out / "rows" / "no-prior" / "row.json"
@@ -217,6 +218,13 @@ def test_resume_with_other_settings_is_refused(
     assert spec_path.read_bytes() == before
     with pytest.raises(InvalidArgument, match="bogus"):
         preset("miniature", model_settings=("bogus.field=1",))
+    # and so is a row trained by a model version that trains differently from one seed
+    assert json.loads(before)["model_version"] == priormap_perception.MODEL_VERSION
+    with monkeypatch.context() as patch:
+        patch.setattr(priormap_perception, "MODEL_VERSION", "priormap-perception/0")
+        with pytest.raises(FailedPrecondition, match="model_version"):
+            run_ablation(miniature(), world, out, say=messages.append)
+    assert spec_path.read_bytes() == before
 
 
 def test_model_settings_reach_every_row(
@@ -278,6 +286,12 @@ def test_another_seed_reads_the_first_runs_stores(
     changed["config"].update(seed=5, steps=3)
     (other / "results.json").write_text(json.dumps(changed))
     with pytest.raises(FailedPrecondition, match="steps"):
+        write_summary([out, other], tmp_path / "bad")
+    changed = json.loads((out / "results.json").read_text())
+    assert changed["model_version"] == priormap_perception.MODEL_VERSION
+    changed["config"]["seed"], changed["model_version"] = 5, "priormap-perception/1"
+    (other / "results.json").write_text(json.dumps(changed))
+    with pytest.raises(FailedPrecondition, match="model_version"):
         write_summary([out, other], tmp_path / "bad")
     assert not (tmp_path / "bad").exists()
 

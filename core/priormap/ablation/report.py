@@ -27,6 +27,8 @@ from priormap.evaluation.report import (
     write_report,
 )
 from priormap.evaluation.runner import ALL, EvalSettings, EvaluationReport, evaluate_runs
+from priormap_mapbuilder import BUILDER_VERSION
+from priormap_perception import MODEL_VERSION
 
 Say = Callable[[str], None]
 CATALOG_STORES = ("semantic", "geometry", "dinov3", "oracle")
@@ -265,6 +267,8 @@ def write_results(
     results: dict[str, Any] = {
         "format": "priormap-ablation/1",
         "config": config.to_json(),
+        "model_version": MODEL_VERSION,
+        "builder_version": BUILDER_VERSION if config.store_specs else None,
         "catalog_store": catalog_store(config),
         "samples": [{"log_id": log, "timestamp_ns": ts} for log, ts in report.samples],
         "subsets": {name: list(logs) for name, logs in report.subsets.items()},

@@ -84,10 +84,12 @@ def _train_step(checkpoint: Path) -> int:
 
 def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     """Everything that decides a row's checkpoint and predictions (written to `rows/<row>/row.json`)."""
+    from priormap_perception import MODEL_VERSION
     from priormap_perception.model.config import config_to_dict, preset, with_overrides
 
     model = with_overrides(preset(f"{config.model}:{row.variant}"), config.model_settings)
     return {
+        "model_version": MODEL_VERSION,
         "row": row.name,
         "store": row.store,
         "largest_k": row.largest_k,

@@ -49,6 +49,7 @@ class SeedRun:
     path: Path
     seed: int
     config: dict[str, Any]
+    """The run's settings and the versions of the code that made it."""
     labels: dict[str, str]
     scores: dict[str, Scores]
 
@@ -106,7 +107,9 @@ def read_run(path: Path) -> SeedRun:
             det_without=math.nan if without is None else without["detection"]["mAP"],
         )
         labels[row["name"]] = row["label"]
-    return SeedRun(path, int(data["config"]["seed"]), data["config"], labels, scores)
+    # the code versions are compared like settings (absent in runs older than the records)
+    settings = {**data["config"], **{k: data.get(k) for k in ("model_version", "builder_version")}}
+    return SeedRun(path, int(data["config"]["seed"]), settings, labels, scores)
 
 
 def summarise(runs: Sequence[SeedRun]) -> SeedSummary:
