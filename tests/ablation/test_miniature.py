@@ -278,6 +278,8 @@ def test_another_seed_reads_the_first_runs_stores(
     paired = mapping_map(rows["semantic"]) - mapping_map(rows["no-prior"])
     assert f"{mapping_map(first['semantic']) - mapping_map(first['no-prior']):+.3f} / {paired:+.3f}" in text
     assert (tmp_path / "seeds" / "seeds.png").stat().st_size > 0
+    ap = next(r for r in rows["semantic"]["results"] if r["subset"] == "all")["mapping"]["AP"]
+    assert semantic["map_ap"][1] == ap and summary["rows"]["no-prior"]["map_ap_without"] == [None, None]
     # one seed twice, or runs that differ in more than the seed, are refused
     assert main(["ablation-seeds", str(out), str(out), "--out", str(tmp_path / "bad")]) == 2
     other = tmp_path / "other"

@@ -11,7 +11,7 @@ import json
 import math
 import statistics
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,8 @@ class Scores:
         cds: detection composite score.
         map_without: mapping mAP of the same checkpoint with the prior removed at inference.
         det_without: detection mAP likewise.
+        map_ap: mapping AP per map class.
+        map_ap_without: the same with the prior removed (empty when the row has no such run).
     """
 
     map_map: float
@@ -40,6 +42,8 @@ class Scores:
     cds: float
     map_without: float = math.nan
     det_without: float = math.nan
+    map_ap: dict[str, float] = field(default_factory=dict)
+    map_ap_without: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -62,15 +66,14 @@ class SeedSummary:
     labels: dict[str, str]
     runs: tuple[SeedRun, ...]
 
-    def values(self, row: str, field: str) -> list[float]:
-        """`field` of `row` per run, in seed order."""
-        return [float(getattr(run.scores[row], field)) for run in self.runs]
+    def values(self, row: str, name: str) -> list[float]:
+        """Score `name` of `row` per run, in seed order."""
+        return [float(getattr(run.scores[row], name)) for run in self.runs]
 
-    def paired(self, row: str, field: str, baseline: str = BASELINE) -> list[float]:
-        """`field` of `row` minus the baseline row's map mAP (`map_*`) or det mAP (`det_*`), per seed."""
-        base_field = "map_map" if field.startswith("map") else "det_map"
-        base = self.values(baseline, base_field)
-        return [a - b for a, b in zip(self.values(row, field), base, strict=True)]
+    def paired(self, row: str, name: str, baseline: str = BASELINE) -> list[float]:
+        """Score `name` of `row` minus the baseline row's map mAP (`map_*`) or det mAP (`det_*`), per seed."""
+        base = self.values(baseline, "map_map" if name.startswith("map") else "det_map")
+        return [a - b for a, b in zip(self.values(row, name), base, strict=True)]
 
 
 def _all_subset(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -105,6 +108,8 @@ def read_run(path: Path) -> SeedRun:
             cds=with_prior["detection"]["CDS"],
             map_without=math.nan if without is None else without["mapping"]["mAP"],
             det_without=math.nan if without is None else without["detection"]["mAP"],
+            map_ap=dict(with_prior["mapping"]["AP"]),
+            map_ap_without={} if without is None else dict(without["mapping"]["AP"]),
         )
         labels[row["name"]] = row["label"]
     # the code versions are compared like settings (absent in runs older than the records)
@@ -209,6 +214,26 @@ def summary_markdown(summary: SeedSummary, baseline: str = BASELINE) -> str:
                 _fmt(_mean(ddet), True),
             ]
             out.append("| " + " | ".join(cells) + " |")
+    classes = list(
+        dict.fromkeys(c for run in summary.runs for r in summary.rows for c in run.scores[r].map_ap)
+    )
+    if classes:
+        out += [
+            "",
+            "Map AP per class, mean over the seeds (with the prior removed after the slash):",
+            "",
+            "| Setting | " + " | ".join(f"AP {c}" for c in classes) + " |",
+            "|:---|" + "---:|" * len(classes),
+        ]
+        for row in summary.rows:
+            cells = []
+            for c in classes:
+                cell = _fmt(_mean([run.scores[row].map_ap.get(c, math.nan) for run in summary.runs]))
+                removed = [run.scores[row].map_ap_without.get(c, math.nan) for run in summary.runs]
+                if not math.isnan(_mean(removed)):
+                    cell += " / " + _fmt(_mean(removed))
+                cells.append(cell)
+            out.append("| " + " | ".join([summary.labels[row], *cells]) + " |")
     out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
     return "\n".join(out) + "\n"
 
@@ -224,14 +249,14 @@ def plot_seeds(summary: SeedSummary, path: Path) -> Path:
     x = list(range(len(summary.rows)))
     colours = plt.get_cmap("tab10")
     panels = (("map_map", "map_without", "map mAP"), ("det_map", "det_without", "detection mAP"))
-    for ax, (field, without, title) in zip(axes, panels, strict=True):
+    for ax, (name, without, title) in zip(axes, panels, strict=True):
         for i, run in enumerate(summary.runs):
             colour = colours(i % 10)
-            ys = [getattr(run.scores[r], field) for r in summary.rows]
+            ys = [getattr(run.scores[r], name) for r in summary.rows]
             ax.plot(x, ys, "-o", color=colour, lw=1, ms=5, label=f"seed {run.seed}")
             hollow = [getattr(run.scores[r], without) for r in summary.rows]
             ax.plot([v + 0.12 for v in x], hollow, "o", mfc="none", color=colour, ms=5)
-        means = [_mean(summary.values(r, field)) for r in summary.rows]
+        means = [_mean(summary.values(r, name)) for r in summary.rows]
         ax.plot(x, means, "_", color="black", ms=22, mew=2, label="mean")
         ax.set_xticks(x, [summary.labels[r] for r in summary.rows], rotation=20, ha="right", fontsize=7)
         ax.set_title(f"{title} (hollow: prior removed)", fontsize=9)
@@ -255,6 +280,8 @@ def write_summary(run_dirs: Sequence[Path], out: Path, baseline: str = BASELINE)
             row: {
                 "label": summary.labels[row],
                 **{f: [_json(v) for v in summary.values(row, f)] for f in FIELDS},
+                "map_ap": [run.scores[row].map_ap for run in summary.runs],
+                "map_ap_without": [run.scores[row].map_ap_without or None for run in summary.runs],
             }
             for row in summary.rows
         },
