@@ -140,6 +140,56 @@ def test_training_augmentation_is_seeded_and_consistent(root: Path) -> None:
     np.testing.assert_allclose(batch.city_T_ego[0].numpy(), a.city_T_ego.as_matrix())
 
 
+class ThreeDrives:
+    """A prior of three earlier drives, 10, 20 and 30 points, each point's x its drive's number."""
+
+    def __call__(self, sample: Sample) -> np.ndarray:
+        return self.by_drive(sample)[0]
+
+    def by_drive(self, sample: Sample) -> tuple[np.ndarray, np.ndarray]:
+        drive = np.repeat(np.arange(3), [10, 20, 30])
+        points = np.zeros((60, 7), np.float32)
+        points[:, 0] = drive
+        return points, drive
+
+
+def test_training_drops_whole_prior_drives_anew_each_epoch(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    image = ImageAugConfig(64, 48)
+    config = DatasetConfig(image=image, train=True, seed=3, prior_drive_drop_prob=0.5)
+    dataset = AV2Dataset([reader], keys, config, prior_provider=ThreeDrives())
+    seen = set()
+    for epoch in range(8):
+        dataset.set_epoch(epoch)
+        for index in range(len(keys)):
+            sample = dataset[index]
+            assert sample.prior_points is not None
+            drives, counts = np.unique(sample.prior_points[:, 0].astype(int), return_counts=True)
+            assert len(drives) >= 1  # one drive is always kept
+            assert counts.tolist() == [10 * (d + 1) for d in drives]  # a drive is kept whole or not at all
+            seen.add(tuple(drives))
+            again = dataset[index]  # the same epoch and item draw the same drives
+            assert again.prior_points is not None
+            np.testing.assert_array_equal(again.prior_points, sample.prior_points)
+    assert len(seen) > 3 and (0, 1, 2) in seen
+    # Off (0) or in evaluation nothing is dropped; the other draws are those of a run without it.
+    plain = DatasetConfig(image=image, train=True, seed=3)
+    for other in (plain, DatasetConfig(image=image, train=False, prior_drive_drop_prob=0.5)):
+        sample = AV2Dataset([reader], keys, other, prior_provider=ThreeDrives())[0]
+        assert sample.prior_points is not None and len(sample.prior_points) == 60
+    np.testing.assert_array_equal(
+        AV2Dataset([reader], keys, plain, prior_provider=ThreeDrives())[1].aug_matrix, dataset[1].aug_matrix
+    )
+    always = DatasetConfig(image=image, train=True, prior_drive_drop_prob=1.0)
+    sample = AV2Dataset([reader], keys, always, prior_provider=ThreeDrives())[0]
+    assert sample.prior_points is not None and len(np.unique(sample.prior_points[:, 0])) == 1
+    with pytest.raises(InvalidArgument, match="by_drive"):
+        AV2Dataset([reader], keys, config, prior_provider=prior_of)
+    with pytest.raises(InvalidArgument, match="prior_drive_drop_prob"):
+        DatasetConfig(prior_drive_drop_prob=1.5)
+
+
 def test_collate_rejects_mixed_input(root: Path) -> None:
     reader = AV2Reader(root, "train")
     keys = build_index(reader)

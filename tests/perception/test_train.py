@@ -141,6 +141,8 @@ def test_prior_dropout_removes_whole_patches_and_draws_nothing_when_off() -> Non
     assert off.random() == fresh.random()
     with pytest.raises(InvalidArgument):
         dataclasses.replace(cfg.grid_mask, prior_drop_prob=1.5)
+    with pytest.raises(InvalidArgument, match="prior_drive_drop_prob"):
+        dataclasses.replace(cfg.grid_mask, prior_drive_drop_prob=-0.1)
 
 
 def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
@@ -178,4 +180,41 @@ def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
     assert not np.allclose(xs(0), xs(1), atol=1e-3)
     assert float(points[:, 0].min()) < -50 and float(points[:, 3].min()) >= 0.5  # ego frame, confidences
     assert float(points[:, 4:7].min()) >= 0.0 and float(points[:, 4:7].max()) <= 1.0
+    same, drive = provider.by_drive(FakeSample())  # type: ignore[arg-type]
+    np.testing.assert_array_equal(same, points)
+    assert drive.tolist() == [0] * len(points)  # one other drive
+    service.close()
+
+
+def test_service_prior_provider_numbers_the_drives_of_a_patch(tmp_path: Path) -> None:
+    from priormap.mapformat import TileKey
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+    from priormap_maptile.synthetic import synthetic_traversal
+    from priormap_perception.prior import ServicePriorProvider
+
+    service = MapTileService(MapStore(str(tmp_path / "store"), descriptor_dim=8), cache_bytes=1 << 24)
+    tiles = [TileKey("PIT", tx, ty) for tx in (-1, 0) for ty in (-1, 0)]
+    xs = {}
+    for i in range(3):
+        meta, layers = synthetic_traversal(
+            i, city="PIT", tiles=tiles, points_per_tile=100 + 50 * i, descriptor_dim=8
+        )
+        session = service.begin_traversal(meta)
+        ids = [service.put_layer(session, tile, points).layer_id for tile, points in layers.items()]
+        service.commit_traversal(session, ids)
+        xs[meta.log_id] = np.sort(np.concatenate([p.xyz_city[:, 0] for p in layers.values()]))
+
+    class FakeSample:
+        log_id = "a-log-in-no-store"
+        city_name = "PIT"
+        city_T_ego = SE3(np.eye(3), np.array([0.0, 0.0, 0.0]))
+        timestamp_ns = 0
+
+    points, drive = ServicePriorProvider(service, descriptor_dim=0).by_drive(FakeSample())  # type: ignore[arg-type]
+    assert sorted(set(drive.tolist())) == [0, 1, 2] and drive.shape == (len(points),)
+    # each number is one whole drive: its points are exactly one traversal's
+    by_number = [np.sort(points[drive == d, 0]) for d in range(3)]
+    for x in xs.values():
+        assert sum(len(b) == len(x) and np.allclose(b, x, atol=1e-3) for b in by_number) == 1
     service.close()

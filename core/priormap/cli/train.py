@@ -145,7 +145,11 @@ def run(args: argparse.Namespace) -> int:
         [reader],
         keys,
         DatasetConfig(
-            image=ImageAugConfig(w, h, (1.0, 1.1), 0.5), bev=BevAugConfig(), train=True, seed=args.seed
+            image=ImageAugConfig(w, h, (1.0, 1.1), 0.5),
+            bev=BevAugConfig(),
+            train=True,
+            seed=args.seed,
+            prior_drive_drop_prob=config.grid_mask.prior_drive_drop_prob if provider is not None else 0.0,
         ),
         prior_provider=provider,
     )

@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -32,7 +33,7 @@ from priormap.data.av2_reader import AV2Reader
 from priormap.data.samples import Sample
 from priormap.data.splits import SampleKey
 from priormap.errors import InvalidArgument, NotFound
-from priormap.typing import NDArrayF32
+from priormap.typing import NDArrayF32, NDArrayI64
 
 DETECTION_CLASSES: tuple[str, ...] = tuple(str(c.value) for c in SensorCompetitionCategories)
 """The 26 AV2 evaluation categories; a box label indexes this tuple."""
@@ -54,6 +55,19 @@ PriorProvider = Callable[[Sample], NDArrayF32]
 """Returns the (N, 3+F) prior points of a sample, xyz in its (unaugmented) ego frame."""
 
 
+@runtime_checkable
+class DrivePriorProvider(Protocol):
+    """A `PriorProvider` that also says which earlier drive each point came from."""
+
+    def __call__(self, sample: Sample) -> NDArrayF32:
+        """The (N, 3+F) prior points of the sample, as a `PriorProvider`."""
+        ...
+
+    def by_drive(self, sample: Sample) -> tuple[NDArrayF32, NDArrayI64]:
+        """The (N, 3+F) points and (N,) drive numbers 0.. of the sample's prior."""
+        ...
+
+
 @dataclass(frozen=True)
 class DatasetConfig:
     """How samples are augmented.
@@ -63,12 +77,21 @@ class DatasetConfig:
         bev: random BEV augmentation, or None for none (applied only when `train`).
         train: draw random augmentations.
         seed: base of the per-item random streams (item i in epoch e uses seed (seed, e, i)).
+        prior_drive_drop_prob: in training, each earlier drive of a sample's prior is left out with this
+            probability (one is always kept), drawn anew every epoch; needs a `DrivePriorProvider`.
     """
 
     image: ImageAugConfig = field(default_factory=ImageAugConfig)
     bev: BevAugConfig | None = None
     train: bool = False
     seed: int = 0
+    prior_drive_drop_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.prior_drive_drop_prob <= 1.0:
+            raise InvalidArgument(
+                "prior_drive_drop_prob", f"must be in [0, 1], got {self.prior_drive_drop_prob}"
+            )
 
 
 class AV2Dataset(torch.utils.data.Dataset[Sample]):
@@ -91,13 +114,18 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
 
         Raises:
             NotFound: a key names a split without a reader.
+            InvalidArgument: drives are to be dropped from a prior that does not say which is which.
         """
+        self.config = config or DatasetConfig()
+        if self.config.prior_drive_drop_prob > 0 and not isinstance(prior_provider, DrivePriorProvider):
+            raise InvalidArgument(
+                "prior_provider", "dropping prior drives needs a provider with by_drive (and a prior)"
+            )
         self._readers = {r.split: r for r in readers}
         for key in keys:
             if key.split not in self._readers:
                 raise NotFound("keys", f"no reader for split {key.split!r}")
         self.keys = list(keys)
-        self.config = config or DatasetConfig()
         self.prior_provider = prior_provider
         self.epoch = 0
 
@@ -112,13 +140,31 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
         key = self.keys[index]
         sample = self._readers[key.split].read_sample(key.log_id, key.timestamp_ns)
         if self.prior_provider is not None:
-            sample = _with_prior(sample, self.prior_provider(sample))
+            sample = _with_prior(sample, self._prior(sample, index))
         rng = np.random.default_rng([self.config.seed, self.epoch, index]) if self.config.train else None
         augs = tuple(draw_image_aug(c.intrinsics, self.config.image, rng) for c in sample.cameras)
         sample = augment_sample_images(sample, augs)
         if rng is not None and self.config.bev is not None:
             sample = augment_sample_bev(sample, self.config.bev.draw(rng))
         return sample
+
+    def _prior(self, sample: Sample, index: int) -> NDArrayF32:
+        """The sample's prior points; in training, without the drives that this epoch leaves out."""
+        assert self.prior_provider is not None
+        drop = self.config.prior_drive_drop_prob
+        if not (self.config.train and drop > 0 and isinstance(self.prior_provider, DrivePriorProvider)):
+            return self.prior_provider(sample)
+        points, drive = self.prior_provider.by_drive(sample)
+        if points.shape[0] == 0:
+            return points
+        num_drives = int(drive.max()) + 1
+        # a stream of its own, so the image and BEV draws stay those of a run without drive dropout
+        rng = np.random.default_rng([self.config.seed, self.epoch, index, 1])
+        keep = rng.random(num_drives) >= drop  # (num_drives,)
+        if not keep.any():
+            keep[rng.integers(num_drives)] = True
+        kept: NDArrayF32 = points[keep[drive]]
+        return kept
 
 
 def _with_prior(sample: Sample, points: NDArrayF32) -> Sample:

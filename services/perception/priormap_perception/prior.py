@@ -17,7 +17,7 @@ import numpy as np
 from priormap.data.samples import Sample
 from priormap.errors import InvalidArgument
 from priormap.retrieval import Patch
-from priormap.typing import NDArrayF32
+from priormap.typing import NDArrayF32, NDArrayI64
 
 PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
 """L-infinity retrieval half width that covers the +-51.2 m BEV grid at any BEV-augmentation rotation."""
@@ -98,6 +98,21 @@ class ServicePriorProvider:
     def __call__(self, sample: Sample) -> NDArrayF32:
         """(N, 7 + D) prior points of `sample` in its unaugmented ego frame."""
         return pack_patch(self.patch(sample), self.descriptor_dim)
+
+    def by_drive(self, sample: Sample) -> tuple[NDArrayF32, NDArrayI64]:
+        """The points of `__call__` and, per point, the index of the drive (traversal) it came from.
+
+        Drives are numbered 0.. in the order they first appear in the patch; a merged patch (no layer
+        records) counts as one drive.
+        """
+        patch = self.patch(sample)
+        points = pack_patch(patch, self.descriptor_dim)
+        drive = np.zeros(points.shape[0], np.int64)
+        numbers: dict[str, int] = {}
+        for part in patch.layers:
+            number = numbers.setdefault(part.layer.traversal_id, len(numbers))
+            drive[part.row_offset : part.row_offset + part.point_count] = number
+        return points, drive
 
 
 def open_store_provider(

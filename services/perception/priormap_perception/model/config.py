@@ -310,15 +310,20 @@ class GridMaskConfig:
         point_period_m: (min, max) period of the point stripes.
         prior_drop_prob: probability that a sample's whole prior is removed (our addition: a vehicle also
             drives where the map has no tile, and a model that always had a prior may lean on it).
+        prior_drive_drop_prob: probability that each earlier drive of a sample's prior is left out, drawn
+            anew every epoch, one drive always kept (our addition: a training sample's patch is otherwise
+            the same every epoch, and its drives' reconstruction errors can be learnt by heart). The
+            dataset applies it, since only it knows which drive a point came from.
     """
 
     prob: float = 0.7
     ratio: float = 0.5
     point_period_m: tuple[float, float] = (1.0, 20.0)
     prior_drop_prob: float = 0.0
+    prior_drive_drop_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("prob", "ratio", "prior_drop_prob"):
+        for name in ("prob", "ratio", "prior_drop_prob", "prior_drive_drop_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InvalidArgument(f"grid_mask.{name}", f"must be in [0, 1], got {value}")
