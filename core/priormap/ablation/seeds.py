@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+from priormap.evaluation.runner import ALL
 
 VARYING = ("seed", "rows")
 """Config keys the runs may differ in; every other key must be equal."""
@@ -77,7 +78,7 @@ class SeedSummary:
 
 
 def _all_subset(results: list[dict[str, Any]]) -> dict[str, Any]:
-    entry = next((r for r in results if r["subset"] == "all"), None)
+    entry = next((r for r in results if r["subset"] == ALL), None)
     if entry is None:
         raise FailedPrecondition("results", "a row has no result on the `all` subset")
     return entry
@@ -148,8 +149,8 @@ def _json(value: float) -> float | None:
 
 
 def _mean(values: list[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return statistics.fmean(finite) if len(finite) == len(values) and finite else math.nan
+    """The mean, or NaN when a value is missing (NaN) or there is none."""
+    return math.nan if not values or any(math.isnan(v) for v in values) else statistics.fmean(values)
 
 
 def _fmt(value: float, signed: bool = False) -> str:
