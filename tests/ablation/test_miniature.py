@@ -195,6 +195,9 @@ def test_cli_rejects_bad_rows_and_world(
     assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--logs", "4"]) == 2
     # and a split that leaves one train log
     assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--val-logs", "2"]) == 2
+    # an unknown model preset, or one with a variant (each row adds its own)
+    for model in ("huge", "tiny:geometry"):
+        assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--model", model]) == 2
     assert not (tmp_path / "rows").exists()
 
 
@@ -241,6 +244,26 @@ def test_model_settings_reach_every_row(
         assert trained["config"]["perspective"]["weight"] == 0
         assert not any(k.startswith("perspective.") for k in trained["model"])
     assert "with `perspective.weight=0`" in (tmp_path / "p0" / "results.md").read_text()
+
+
+def test_another_model_preset_trains_every_row_and_is_another_run(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    world, out, _, _ = ablation
+    fine = tmp_path / "fine"
+    argv = ["ablation", "--world", str(world), "--out", str(fine), "--stores", str(out / "stores")]
+    assert main([*argv, "--model", "tiny-fine", "--rows", "no-prior", "geometry"]) == 0
+    results = json.loads((fine / "results.json").read_text())
+    assert results["config"]["model"] == "tiny-fine"
+    for row, variant in (("no-prior", "no-prior"), ("geometry", "geometry")):
+        trained = read_checkpoint(fine / "rows" / row / "train" / "last.pt")
+        assert trained["config"]["name"] == f"tiny-fine:{variant}" and trained["config"]["grid"]["size"] == 64
+    assert "`tiny-fine`" in (fine / "results.md").read_text()
+    # the default preset's rows in that directory would be another run: refused, nothing changed
+    spec = (fine / "rows" / "no-prior" / "row.json").read_bytes()
+    with pytest.raises(FailedPrecondition, match="model"):
+        run_ablation(preset("miniature", rows=("no-prior",)), world, fine, stores=out / "stores")
+    assert (fine / "rows" / "no-prior" / "row.json").read_bytes() == spec
 
 
 def test_another_seed_reads_the_first_runs_stores(

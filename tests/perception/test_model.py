@@ -106,6 +106,25 @@ def test_stage_shapes(model: PerceptionModel) -> None:
     assert lines[1].points_m.shape == (mp.num_output, 20, 2) and int(lines[1].label.max()) < 3
 
 
+def test_tiny_fine_runs_the_same_model_on_a_finer_grid() -> None:
+    """`tiny-fine` halves the BEV cell and keeps the prior voxel; every stage runs at 64 x 64 and trains."""
+    tiny, fine = preset("tiny"), preset("tiny-fine")
+    assert fine.grid.size == 2 * tiny.grid.size and fine.grid.cell_m == (1.6, 1.6)
+    assert fine.map_encoder is not None and tiny.map_encoder is not None
+    assert fine.map_encoder.voxel_m == tiny.map_encoder.voxel_m
+    assert dataclasses.replace(fine, name="tiny", grid=tiny.grid, map_encoder=tiny.map_encoder) == tiny
+    assert preset("tiny-fine:no-prior").map_encoder is None
+    torch.manual_seed(0)
+    model = PerceptionModel(fine).train()
+    batch = make_batch(fine, prior_points=2000)
+    out = model(ModelInputs.from_batch(batch))
+    assert out.camera_bev.shape[-2:] == out.fused_bev.shape[-2:] == (64, 64)
+    assert out.map_bev is not None and out.map_bev.shape[-2:] == (64, 64) and bool(out.map_bev.any())
+    total_loss(out, Targets.from_batch(batch, fine), fine).total.backward()
+    encoder_grads = [p.grad for n, p in model.named_parameters() if n.startswith("map_encoder.")]
+    assert encoder_grads and all(g is not None and bool(g.abs().sum() > 0) for g in encoder_grads)
+
+
 def test_unit_scale_normalises_each_frame_on_its_own() -> None:
     """Every frame's pyramid comes out at unit RMS, whatever its batch-mates, with levels in proportion."""
     raw = [torch.randn(2, 3, 4, 8 // 2**i, 12 // 2**i) * (1 + i) for i in range(4)]

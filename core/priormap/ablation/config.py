@@ -158,11 +158,12 @@ class AblationConfig:
             raise InvalidArgument("logs", "need at least 2 train logs (a train log's prior is the others)")
         if self.steps <= 0 or self.batch_size <= 0 or self.warmup_steps < 0:
             raise InvalidArgument("steps", "steps and batch size must be positive, warm-up >= 0")
-        if self.model_settings:
-            from priormap_perception.model.config import preset as model_preset
-            from priormap_perception.model.config import with_overrides
+        if ":" in self.model:
+            raise InvalidArgument("model", f"{self.model!r}: name the preset alone; rows add variants")
+        from priormap_perception.model.config import preset as model_preset
+        from priormap_perception.model.config import with_overrides
 
-            with_overrides(model_preset(self.model), self.model_settings)  # refuses bad settings now
+        with_overrides(model_preset(self.model), self.model_settings)  # refuses bad presets and settings now
 
     @property
     def row_specs(self) -> tuple[RowSpec, ...]:
@@ -243,6 +244,7 @@ def preset(
     rows: tuple[str, ...] | None = None,
     dinov3_weights: Path | None = None,
     seed: int | None = None,
+    model: str | None = None,
     model_settings: tuple[str, ...] = (),
     planes: int | None = None,
     sweep_offsets: tuple[int, ...] | None = None,
@@ -261,6 +263,8 @@ def preset(
     changes: dict[str, object] = {}
     if seed is not None:
         changes["seed"] = seed
+    if model is not None:
+        changes["model"] = model
     if model_settings:
         changes["model_settings"] = tuple(model_settings)
     for key, value in (

@@ -19,6 +19,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--world", type=Path, required=True, help="world directory (generated when absent)")
     p.add_argument("--out", type=Path, required=True, help="stores, runs, predictions and results")
     p.add_argument("--preset", choices=sorted(PRESETS), default="miniature", help="budget and world size")
+    p.add_argument(
+        "--model",
+        default=None,
+        help="perception preset of every row, without a variant (default tiny; tiny-fine: a 64x64 BEV)",
+    )
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps per row")
     p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="rows to run (table order)")
     p.add_argument("--seed", type=int, default=None, help="training seed of all rows (default: the preset's)")
@@ -69,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         rows=tuple(args.rows) if args.rows else None,
         dinov3_weights=args.dinov3_weights,
         seed=args.seed,
+        model=args.model,
         model_settings=tuple(args.overrides),
         planes=args.sweep_planes,
         sweep_offsets=None if args.sweep_offsets is None else tuple(args.sweep_offsets),

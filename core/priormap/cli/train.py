@@ -22,7 +22,9 @@ def register(subparsers: Any) -> None:
     """Add the `train` command."""
     p = subparsers.add_parser("train", help="train the perception model (camera + prior map BEV fusion)")
     p.add_argument(
-        "--config", default="tiny", help="preset: paper, paper-16, tiny, optionally :no-prior/:geometry/:full"
+        "--config",
+        default="tiny",
+        help="preset: paper, paper-16, tiny, tiny-fine, optionally :no-prior/:geometry/:full",
     )
     p.add_argument(
         "--image-hw",

@@ -5,6 +5,8 @@ Presets (`PRESETS`, `preset(name)`):
     paper-16: the same with LSS at stride 16 (the lighter setting).
     tiny: the same code paths at CPU size (small ResNet, 64x96 images, a 32x32 BEV, few anchors), plus
         the perspective heatmap supervision in training.
+    tiny-fine: `tiny` on a 64x64 BEV (1.6 m cells instead of 3.2 m) with the same 0.8 m prior voxels and
+        one sparse stage fewer, so that a prior can say where a lane line is within a lane.
     Each has the variants `<name>:no-prior` (camera only), `<name>:geometry` (prior without descriptors) and
     `<name>:full` (= `<name>`, prior with descriptors).
 """
@@ -464,10 +466,27 @@ def with_variant(config: ModelConfig, variant: Variant) -> ModelConfig:
     raise InvalidArgument("variant", f"unknown variant {variant!r}")
 
 
+def tiny_fine() -> ModelConfig:
+    """`tiny` on a 64x64 BEV grid: 1.6 m cells, the prior's 0.8 m voxels reduced by 2 instead of 4.
+
+    `tiny`'s 3.2 m cells are nearly a lane wide, so the map BEV can place a divider or a curb only to
+    within a cell, while the mapping metric counts a polyline at 0.5-1.5 m Chamfer distance. Halving the
+    cell keeps the voxel size (and so the sparse encoder's cost) and drops the last stride-2 stage. The
+    paper's grid is finer still (0.8 m cells over 0.2 m voxels).
+    """
+    base = tiny()
+    assert base.map_encoder is not None
+    encoder = dataclasses.replace(base.map_encoder, stage_channels=base.map_encoder.stage_channels[:2])
+    return dataclasses.replace(
+        base, name="tiny-fine", grid=dataclasses.replace(base.grid, size=64), map_encoder=encoder
+    )
+
+
 PRESETS: dict[str, ModelConfig] = {
     "paper": paper(8),
     "paper-16": paper(16),
     "tiny": tiny(),
+    "tiny-fine": tiny_fine(),
 }
 
 
