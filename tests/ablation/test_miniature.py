@@ -253,6 +253,9 @@ def test_another_model_preset_trains_every_row_and_is_another_run(
     fine = tmp_path / "fine"
     argv = ["ablation", "--world", str(world), "--out", str(fine), "--stores", str(out / "stores")]
     assert main([*argv, "--model", "tiny-fine", "--rows", "no-prior", "geometry"]) == 0
+    # rows train with deterministic kernels, and torch's process-wide setting is put back afterwards
+    assert json.loads((fine / "rows" / "geometry" / "row.json").read_text())["deterministic"] is True
+    assert not torch.are_deterministic_algorithms_enabled()
     results = json.loads((fine / "results.json").read_text())
     assert results["config"]["model"] == "tiny-fine"
     for row, variant in (("no-prior", "no-prior"), ("geometry", "geometry")):

@@ -98,6 +98,7 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
         "batch_size": config.batch_size,
         "lr": config.lr,
         "seed": config.seed,
+        "deterministic": True,
         "interval": config.interval,
         "model": config_to_dict(model),
     }
@@ -160,6 +161,7 @@ def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say:
         str(max(1, min(10, config.steps // 10))),
         "--device",
         "cpu",
+        "--deterministic",  # paired rows then differ by their prior alone, and a rerun repeats a row
         "--resume",
         "auto",
     ]

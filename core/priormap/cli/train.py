@@ -88,6 +88,18 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train; torch's deterministic-algorithms setting is put back afterwards (callers run in process)."""
+    import torch
+
+    enabled = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    try:
+        return _train(args)
+    finally:
+        torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
+
+
+def _train(args: argparse.Namespace) -> int:
     """Build data, model and trainer, then train (torch is imported here, not at CLI start-up)."""
     import dataclasses
     from pathlib import Path
