@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
 from priormap_perception.model.config import BevGridConfig, LSSConfig, MapEncoderConfig
 from priormap_perception.model.lss import LiftSplat, depth_loss, depth_targets
-from priormap_perception.model.map_encoder import MapEncoder, Voxelizer, spconv
+from priormap_perception.model.map_encoder import MapEncoder, Voxelizer, densify, spconv
 
 from .fixtures import ring_cameras
 
@@ -83,7 +85,7 @@ def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:
     feats = torch.randn(coords.shape[0], 3, generator=g, requires_grad=True)
     x = spconv.SparseConvTensor(feats, coords.int(), list(shape), 1)
     out = conv(x)
-    dense_out = out.dense()  # (1, C, Z, Y, X)
+    dense_out = densify(out)  # (1, C, Z, Y, X)
     dense_in = torch.zeros(1, 3, *shape)
     feats_ref = feats.detach().clone().requires_grad_(True)
     dense_in[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]] = feats_ref
@@ -113,6 +115,29 @@ def test_spconv_forward_and_backward_match_dense_conv(subm: bool) -> None:
         else spconv.SparseConv3d(3, 4, 3, stride=2, padding=1, bias=False)
     )
     _dense_conv_check(conv, subm)
+
+
+def test_densify_matches_spconv_dense_without_its_warning() -> None:
+    g = torch.Generator().manual_seed(3)
+    shape = (3, 5, 6)
+    flat = torch.randperm(2 * 3 * 5 * 6, generator=g)[:40]  # distinct (batch, z, y, x) sites
+    coords = torch.stack([flat // 90, flat // 30 % 3, flat // 6 % 5, flat % 6], dim=1).int()
+    feats = torch.randn(40, 4, generator=g, requires_grad=True)
+    x = spconv.SparseConvTensor(feats, coords, list(shape), 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # spconv's own `dense()` warns here
+        ours = densify(x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        theirs = x.dense()
+    assert ours.shape == (2, 4, *shape)
+    torch.testing.assert_close(ours, theirs, atol=0.0, rtol=0.0)
+    assert int((ours != 0).any(dim=1).sum()) == 40  # only the occupied sites are non-zero
+    upstream = torch.randn(ours.shape, generator=g)
+    (ours * upstream).sum().backward()
+    b, z, y, xx = coords.long().unbind(1)
+    assert feats.grad is not None
+    torch.testing.assert_close(feats.grad, upstream.permute(0, 2, 3, 4, 1)[b, z, y, xx])
 
 
 def test_map_encoder_grid_and_empty_patch() -> None:

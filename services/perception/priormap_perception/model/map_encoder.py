@@ -120,6 +120,19 @@ class SparseBasicBlock(nn.Module):
         return y.replace_feature(torch.relu(self.norm2(y.features) + x.features))
 
 
+def densify(x: Any) -> Tensor:
+    """A `spconv.SparseConvTensor` as a dense (B, C, Z, Y, X) tensor, zero where no voxel is.
+
+    spconv's own `dense()` indexes with a list of index tensors, which torch has deprecated (it warns at
+    every call, and the meaning is to change to a tensor index); this indexes with a tuple.
+    """
+    features: Tensor = x.features  # (V, C)
+    b, z, y, xx = x.indices.long().unbind(1)  # (V,) each
+    out = features.new_zeros(x.batch_size, *x.spatial_shape, features.shape[1])  # (B, Z, Y, X, C)
+    out = out.index_put((b, z, y, xx), features)
+    return out.permute(0, 4, 1, 2, 3).contiguous()
+
+
 class SparseEncoder(nn.Module):
     """SECOND-style sparse encoder: input SubM conv, stages (stride-2 sparse conv + basic blocks), densify."""
 
@@ -165,7 +178,7 @@ class SparseEncoder(nn.Module):
                 x = x.replace_feature(self.down_norms[i - 1](x.features))
             for block in cast(nn.ModuleList, blocks):
                 x = block(x)
-        dense: Tensor = x.dense()  # (B, C, Z', Y', X')
+        dense = densify(x)  # (B, C, Z', Y', X')
         B, C, Z, Y, X = dense.shape
         return dense.reshape(B, C * Z, Y, X)  # (B, C Z', Y', X')
 
