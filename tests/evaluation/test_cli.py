@@ -125,3 +125,38 @@ def test_index_mode_evaluates_every_2hz_sweep_of_the_split(
     assert report["num_samples"] == 1
     assert report["results"][0]["detection"]["CDS"] == 1.0
     assert not list(tmp_path.glob("bev_*.png"))
+
+
+def test_bootstrap_of_the_map_difference(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    prior, baseline, _ = runs
+    out = tmp_path / "report"
+    argv = ["eval", "--predictions", str(prior), "--baseline", str(baseline), "--data", str(FIXTURE_ROOT)]
+    argv += ["--split", FIXTURE_SPLIT, "--out", str(out), "--bev", "0", "--no-roi"]
+    assert main([*argv, "--bootstrap", "100", "--block", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "map mAP, predictions - baseline: +" in printed and "3 blocks of up to 2 samples" in printed
+    result = json.loads((out / "bootstrap.json").read_text())
+    metrics = {r["run"]: r for r in json.loads((out / "metrics.json").read_text())["results"]}
+    difference = metrics["predictions"]["mapping"]["mAP"] - metrics["baseline"]["mapping"]["mAP"]
+    assert result["delta"]["value"] == pytest.approx(difference) and difference > 0.1
+    assert result["num_samples"] == len(FIXTURE_SAMPLES) and result["resamples"] == 100
+    # the baseline's elements are 0.75 m off in every sample: it loses in every resample
+    assert result["share_above_zero"] == 1.0 and 0 < result["delta"]["low"] <= result["delta"]["high"]
+
+
+def test_bootstrap_without_a_baseline_exits_2_and_writes_nothing(
+    runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    prior, baseline, _ = runs
+    out = tmp_path / "report"
+    argv = ["eval", "--predictions", str(prior), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
+    assert main([*argv, "--out", str(out), "--bootstrap", "10"]) == 2
+    assert "needs --baseline" in capsys.readouterr().err
+    assert (
+        main([*argv, "--baseline", str(baseline), "--out", str(out), "--bootstrap", "10", "--block", "0"])
+        == 2
+    )
+    assert "block" in capsys.readouterr().err
+    assert not out.exists()

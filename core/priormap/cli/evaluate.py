@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -44,6 +45,17 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--overlap", type=int, nargs="+", default=[1, 2], help="k of the coverage subsets")
     parser.add_argument("--bev", type=int, default=2, help="BEV images per run (0: none)")
     parser.add_argument("--jobs", type=int, default=1, help="av2 worker processes (1: in process)")
+    parser.add_argument(
+        "--bootstrap",
+        type=int,
+        default=0,
+        metavar="B",
+        help="with --baseline: B paired block-bootstrap resamples of the map-mAP difference (0: none)",
+    )
+    parser.add_argument(
+        "--block", type=int, default=5, help="bootstrap: consecutive samples of one log per block (default 5)"
+    )
+    parser.add_argument("--bootstrap-seed", type=int, default=0, help="bootstrap: seed of the resampling")
     parser.set_defaults(run=run)
 
 
@@ -51,15 +63,24 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate, write the report, print the main table; returns the exit code."""
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
     from priormap.data.splits import build_index
+    from priormap.errors import InvalidArgument
+    from priormap.evaluation.bootstrap import BootstrapSettings
     from priormap.evaluation.coverage import catalog_from_address, catalog_from_store
     from priormap.evaluation.detection import DetectionEvalConfig
     from priormap.evaluation.predictions import read_predictions
     from priormap.evaluation.report import markdown_table, write_report
     from priormap.evaluation.runner import ALL, EvalSettings, evaluate_runs
 
+    bootstrap = None
+    if args.bootstrap:
+        if args.baseline is None:
+            raise InvalidArgument("bootstrap", "needs --baseline: it resamples a difference of two runs")
+        bootstrap = BootstrapSettings(resamples=args.bootstrap, block=args.block, seed=args.bootstrap_seed)
     runs = [("predictions", read_predictions(args.predictions))]
     if args.baseline is not None:
         runs.insert(0, ("baseline", read_predictions(args.baseline)))
+    if bootstrap is not None and any(p.map_elements is None for _, p in runs):
+        raise InvalidArgument("bootstrap", "both runs need map predictions")
     reader = AV2Reader(
         args.data,
         args.split,
@@ -80,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     report, truth = evaluate_runs(runs, reader, settings, catalog, samples, progress=sys.stderr.isatty())
     out_dir = args.out if args.out is not None else args.predictions / "eval"
     written = write_report(report, out_dir, truth, runs, bev_samples=args.bev)
+    if bootstrap is not None:
+        written.append(_write_bootstrap(runs, truth, report.samples, settings, bootstrap, out_dir))
 
     names = [name for name, _ in runs]
     print(markdown_table([(name, report.result(name, ALL)) for name in names], delta=len(names) > 1))
@@ -91,3 +114,32 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {note}", file=sys.stderr)
     print(f"wrote {len(written)} files to {out_dir}", file=sys.stderr)
     return 0
+
+
+def _write_bootstrap(
+    runs: list[tuple[str, Any]], truth: Any, samples: Any, settings: Any, bootstrap: Any, out_dir: Path
+) -> Path:
+    """Resample the map-mAP difference of predictions against baseline; print it, write bootstrap.json."""
+    from priormap.evaluation.bootstrap import paired_map_bootstrap
+
+    (_, baseline), (_, predictions) = runs
+    result = paired_map_bootstrap(
+        baseline.map_elements,
+        predictions.map_elements,
+        truth.map_elements,
+        samples,
+        settings.mapping,
+        bootstrap,
+    )
+    level = f"{100 * bootstrap.level:g} %"
+    delta, share = result.delta, 100 * result.share_above_zero
+    print(
+        f"\nmap mAP, predictions - baseline: {delta.value:+.3f}, {level} interval "
+        f"[{delta.low:+.3f}, {delta.high:+.3f}]; above zero in {share:.0f} % of {bootstrap.resamples} "
+        f"resamples ({result.num_blocks} blocks of up to {bootstrap.block} samples)"
+    )
+    for name, spread in result.ap_delta.items():
+        print(f"  AP {name}: {spread.value:+.3f} [{spread.low:+.3f}, {spread.high:+.3f}]")
+    path = out_dir / "bootstrap.json"
+    path.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    return path

@@ -321,6 +321,74 @@ class MapMetrics:
         }
 
 
+@dataclass(frozen=True)
+class SampleMatches:
+    """Protocol steps 2 to 4 for one sample and class: what step 5 ranks across samples.
+
+    Attributes:
+        scores: (N,) scores of the sample's predictions of the class.
+        flags: (T, N) TP flags per threshold, in the order of `scores`.
+        num_gt: ground-truth elements of the class in the sample.
+    """
+
+    scores: NDArrayF64
+    flags: NDArrayBool
+    num_gt: int
+
+
+def match_samples(
+    predictions: MapPredictions,
+    ground_truth: Mapping[SampleId, MapGroundTruth],
+    evaluated: Sequence[SampleId],
+    config: MapEvalConfig,
+) -> dict[str, list[SampleMatches]]:
+    """Class name -> the matches of each evaluated sample, in the order of `evaluated`."""
+    thresholds = tuple(config.thresholds_m)
+    class_index = {name: MAP_CLASSES.index(name) for name in config.classes}
+    groups = predictions.group_by_sample()
+    no_flags = np.zeros((len(thresholds), 0), dtype=bool)
+    matches: dict[str, list[SampleMatches]] = {c: [] for c in config.classes}
+    for sample in evaluated:
+        gt = ground_truth[sample]
+        rows = groups.get(sample, np.zeros(0, dtype=np.int64))
+        pred_labels = predictions.label[rows]
+        for name, label in class_index.items():
+            gt_points = gt.points_m[gt.labels == label]
+            mine = rows[pred_labels == label]
+            if len(mine) == 0:
+                matches[name].append(SampleMatches(np.zeros(0), no_flags, len(gt_points)))
+                continue
+            pred_points = resample_polylines([predictions.points_m[i] for i in mine], config.num_resample)
+            distance = chamfer_matrix(pred_points, gt_points, max(thresholds))
+            sample_scores = predictions.score[mine]
+            flags = match_sample(distance, sample_scores, thresholds)
+            matches[name].append(SampleMatches(sample_scores, flags, len(gt_points)))
+    return matches
+
+
+def rank_and_score(
+    matches: Sequence[SampleMatches], thresholds_m: Sequence[float]
+) -> tuple[tuple[float, ...], int, int, list[PRCurve]]:
+    """Protocol step 5 for one class: (AP per threshold, ground-truth count, prediction count, curves).
+
+    A sample listed twice counts twice (as in a bootstrap resample).
+    """
+    num_gt = sum(m.num_gt for m in matches)
+    scores = np.concatenate([m.scores for m in matches]) if matches else np.zeros(0)
+    flags = (
+        np.concatenate([m.flags for m in matches], axis=1)
+        if matches
+        else np.zeros((len(thresholds_m), 0), dtype=bool)
+    )
+    order = np.argsort(-scores, kind="stable")
+    values, curves = [], []
+    for k, threshold in enumerate(thresholds_m):
+        value, recall, precision = average_precision(flags[k, order], num_gt)
+        values.append(value)
+        curves.append(PRCurve(recall, precision, float(threshold)))
+    return tuple(values), num_gt, len(scores), curves
+
+
 def evaluate_map(
     predictions: MapPredictions,
     ground_truth: Mapping[SampleId, MapGroundTruth],
@@ -348,45 +416,18 @@ def evaluate_map(
     if missing:
         raise InvalidArgument("ground_truth", f"no ground truth for sample {missing[0]}")
     thresholds = tuple(config.thresholds_m)
-    class_index = {name: MAP_CLASSES.index(name) for name in config.classes}
-    groups = predictions.group_by_sample()
-
-    scores: dict[str, list[NDArrayF64]] = {c: [] for c in config.classes}
-    flags: dict[str, list[NDArrayBool]] = {c: [] for c in config.classes}
-    num_gt = dict.fromkeys(config.classes, 0)
-    for sample in evaluated:
-        gt = ground_truth[sample]
-        rows = groups.get(sample, np.zeros(0, dtype=np.int64))
-        pred_labels = predictions.label[rows]
-        for name, label in class_index.items():
-            gt_points = gt.points_m[gt.labels == label]
-            num_gt[name] += len(gt_points)
-            mine = rows[pred_labels == label]
-            if len(mine) == 0:
-                continue
-            pred_points = resample_polylines([predictions.points_m[i] for i in mine], config.num_resample)
-            distance = chamfer_matrix(pred_points, gt_points, max(thresholds))
-            sample_scores = predictions.score[mine]
-            scores[name].append(sample_scores)
-            flags[name].append(match_sample(distance, sample_scores, thresholds))
+    matches = match_samples(predictions, ground_truth, evaluated, config)
 
     ap: dict[str, float] = {}
     ap_per_threshold: dict[str, tuple[float, ...]] = {}
+    num_gt: dict[str, int] = {}
     num_pred: dict[str, int] = {}
     curves: dict[tuple[str, float], PRCurve] = {}
     for name in config.classes:
-        all_scores = np.concatenate(scores[name]) if scores[name] else np.zeros(0)
-        all_flags = (
-            np.concatenate(flags[name], axis=1) if flags[name] else np.zeros((len(thresholds), 0), bool)
-        )
-        order = np.argsort(-all_scores, kind="stable")
-        num_pred[name] = len(all_scores)
-        values = []
-        for k, threshold in enumerate(thresholds):
-            value, recall, precision = average_precision(all_flags[k, order], num_gt[name])
-            values.append(value)
-            curves[(name, threshold)] = PRCurve(recall, precision, float(threshold))
-        ap_per_threshold[name] = tuple(values)
+        values, num_gt[name], num_pred[name], class_curves = rank_and_score(matches[name], thresholds)
+        for threshold, curve in zip(thresholds, class_curves, strict=True):
+            curves[(name, threshold)] = curve
+        ap_per_threshold[name] = values
         ap[name] = float(np.mean(values))
     averaged = tuple(c for c in config.classes if num_gt[c] > 0)
     return MapMetrics(
