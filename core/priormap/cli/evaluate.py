@@ -101,8 +101,10 @@ def run(args: argparse.Namespace) -> int:
     report, truth = evaluate_runs(runs, reader, settings, catalog, samples, progress=sys.stderr.isatty())
     out_dir = args.out if args.out is not None else args.predictions / "eval"
     written = write_report(report, out_dir, truth, runs, bev_samples=args.bev)
+    resampled: list[str] = []
     if bootstrap is not None:
-        written.append(_write_bootstrap(runs, truth, report.samples, settings, bootstrap, out_dir))
+        path, resampled = _write_bootstrap(runs, truth, report.samples, settings, bootstrap, out_dir)
+        written.append(path)
 
     names = [name for name, _ in runs]
     print(markdown_table([(name, report.result(name, ALL)) for name in names], delta=len(names) > 1))
@@ -110,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         if subset != ALL:
             rows = [(f"{subset}: {name}", report.result(name, subset)) for name in names]
             print(markdown_table(rows, counts=True))
+    for line in resampled:
+        print(line)
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"wrote {len(written)} files to {out_dir}", file=sys.stderr)
@@ -118,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _write_bootstrap(
     runs: list[tuple[str, Any]], truth: Any, samples: Any, settings: Any, bootstrap: Any, out_dir: Path
-) -> Path:
-    """Resample the map-mAP difference of predictions against baseline; print it, write bootstrap.json."""
+) -> tuple[Path, list[str]]:
+    """Resample the map-mAP difference of predictions against baseline: bootstrap.json, and lines to print."""
     from priormap.evaluation.bootstrap import paired_map_bootstrap
 
     (_, baseline), (_, predictions) = runs
@@ -133,13 +137,13 @@ def _write_bootstrap(
     )
     level = f"{100 * bootstrap.level:g} %"
     delta, share = result.delta, 100 * result.share_above_zero
-    print(
+    lines = [
         f"\nmap mAP, predictions - baseline: {delta.value:+.3f}, {level} interval "
         f"[{delta.low:+.3f}, {delta.high:+.3f}]; above zero in {share:.0f} % of {bootstrap.resamples} "
         f"resamples ({result.num_blocks} blocks of up to {bootstrap.block} samples)"
-    )
+    ]
     for name, spread in result.ap_delta.items():
-        print(f"  AP {name}: {spread.value:+.3f} [{spread.low:+.3f}, {spread.high:+.3f}]")
+        lines.append(f"  AP {name}: {spread.value:+.3f} [{spread.low:+.3f}, {spread.high:+.3f}]")
     path = out_dir / "bootstrap.json"
     path.write_text(json.dumps(result.to_json(), indent=2) + "\n")
-    return path
+    return path, lines
