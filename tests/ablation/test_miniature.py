@@ -306,6 +306,21 @@ def test_another_seed_reads_the_first_runs_stores(
     assert (tmp_path / "seeds" / "seeds.png").stat().st_size > 0
     ap = next(r for r in rows["semantic"]["results"] if r["subset"] == "all")["mapping"]["AP"]
     assert semantic["map_ap"][1] == ap and summary["rows"]["no-prior"]["map_ap_without"] == [None, None]
+    # each seed's paired difference again, re-scored from the rows' predictions, with its sampling interval
+    boot_out = tmp_path / "seeds-boot"
+    argv = ["ablation-seeds", str(tmp_path / "seed1"), str(out), "--out", str(boot_out)]
+    assert main([*argv, "--bootstrap", "40"]) == 2  # no --world: nothing to re-score against
+    assert not boot_out.exists()
+    assert main([*argv, "--bootstrap", "40", "--block", "2", "--world", str(world)]) == 0
+    boot = json.loads((boot_out / "seeds.json").read_text())["rows"]
+    assert "bootstrap" not in boot["no-prior"]
+    for seed_index, row in enumerate((first, rows)):
+        entry = boot["semantic"]["bootstrap"][seed_index]
+        difference = mapping_map(row["semantic"]) - mapping_map(row["no-prior"])
+        assert entry["delta"]["value"] == pytest.approx(difference, abs=1e-12)
+        assert entry["delta"]["low"] <= entry["delta"]["high"] and entry["resamples"] == 40
+    assert "Sampling intervals" in (boot_out / "seeds.md").read_text()
+    assert (boot_out / "paired.png").stat().st_size > 0
     # one seed twice, or runs that differ in more than the seed, are refused
     assert main(["ablation-seeds", str(out), str(out), "--out", str(tmp_path / "bad")]) == 2
     other = tmp_path / "other"

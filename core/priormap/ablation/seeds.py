@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+from priormap.evaluation.bootstrap import BootstrapSettings, MapBootstrap
+from priormap.evaluation.predictions import SampleId
 from priormap.evaluation.runner import ALL
 
 VARYING = ("seed", "rows")
@@ -57,6 +59,8 @@ class SeedRun:
     """The run's settings and the versions of the code that made it."""
     labels: dict[str, str]
     scores: dict[str, Scores]
+    samples: tuple[SampleId, ...] = ()
+    """The held-out samples the rows were scored on."""
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,8 @@ def read_run(path: Path) -> SeedRun:
         labels[row["name"]] = row["label"]
     # the code versions are compared like settings (absent in runs older than the records)
     settings = {**data["config"], **{k: data.get(k) for k in ("model_version", "builder_version")}}
-    return SeedRun(path, int(data["config"]["seed"]), settings, labels, scores)
+    samples = tuple((str(s["log_id"]), int(s["timestamp_ns"])) for s in data.get("samples", ()))
+    return SeedRun(path, int(data["config"]["seed"]), settings, labels, scores, samples)
 
 
 def summarise(runs: Sequence[SeedRun]) -> SeedSummary:
@@ -163,8 +168,13 @@ def _per_seed(values: list[float], signed: bool = False) -> str:
     return " / ".join(_fmt(v, signed) for v in values)
 
 
-def summary_markdown(summary: SeedSummary, baseline: str = BASELINE) -> str:
-    """Per row: map and detection mAP per seed and their mean; with a baseline row, the paired differences."""
+def summary_markdown(
+    summary: SeedSummary, baseline: str = BASELINE, boot: dict[str, list[MapBootstrap]] | None = None
+) -> str:
+    """Per row: map and detection mAP per seed and their mean; with a baseline row, the paired differences.
+
+    With `boot`, the paired differences' sampling intervals follow (`bootstrap_markdown`).
+    """
     seeds = ", ".join(str(r.seed) for r in summary.runs)
     out = [
         f"# The ablation over seeds {seeds}",
@@ -235,8 +245,107 @@ def summary_markdown(summary: SeedSummary, baseline: str = BASELINE) -> str:
                     cell += " / " + _fmt(_mean(removed))
                 cells.append(cell)
             out.append("| " + " | ".join([summary.labels[row], *cells]) + " |")
+    if boot:
+        out.append(bootstrap_markdown(summary, boot).rstrip("\n"))
     out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
     return "\n".join(out) + "\n"
+
+
+def bootstrap_paired(
+    summary: SeedSummary, world: Path, settings: BootstrapSettings, baseline: str = BASELINE
+) -> dict[str, list[MapBootstrap]]:
+    """Row -> per seed, the paired block bootstrap of its map mAP against the baseline row of that seed.
+
+    Each run's rows are re-scored from their `rows/<row>/predictions` on the run's held-out samples,
+    with the map ground truth of `world`'s `val` split.
+
+    Raises:
+        InvalidArgument: no baseline row in every run, or a run without its list of samples.
+        NotFound: a row's predictions are missing, or a sample is not in the world.
+    """
+    from priormap.data.av2_reader import AV2Reader, ReaderConfig
+    from priormap.evaluation.bootstrap import paired_map_bootstrap
+    from priormap.evaluation.groundtruth import read_ground_truth
+    from priormap.evaluation.predictions import read_predictions
+
+    if baseline not in summary.rows:
+        raise InvalidArgument("runs", f"the bootstrap needs the {baseline} row in every run")
+    if any(not run.samples for run in summary.runs):
+        raise InvalidArgument("runs", "a run lists no held-out samples (results.json older than the list)")
+    reader = AV2Reader(
+        world, "val", ReaderConfig(read_images=False, read_depth=False, read_map=False, read_boxes=False)
+    )
+    every = sorted({s for run in summary.runs for s in run.samples})
+    truth = read_ground_truth(reader, every, boxes=False, map_elements=True).map_elements or {}
+    result: dict[str, list[MapBootstrap]] = {}
+    for row in summary.rows:
+        if row == baseline:
+            continue
+        result[row] = []
+        for run in summary.runs:
+            a, b = (
+                read_predictions(run.path / "rows" / r / "predictions").map_elements for r in (baseline, row)
+            )
+            if a is None or b is None:
+                raise NotFound(str(run.path / "rows"), f"the {baseline} or {row} row has no map predictions")
+            result[row].append(paired_map_bootstrap(a, b, truth, run.samples, settings=settings))
+    return result
+
+
+def bootstrap_markdown(summary: SeedSummary, boot: dict[str, list[MapBootstrap]]) -> str:
+    """The paired differences per seed with their sampling intervals."""
+    if not boot:
+        return ""
+    first = next(iter(boot.values()))[0]
+    settings = first.settings
+    seeds = [f"seed {run.seed}" for run in summary.runs]
+    out = [
+        "",
+        f"Sampling intervals: each seed's paired Δ map mAP with its {100 * settings.level:g} % interval "
+        f"over the held-out samples (paired block bootstrap, {settings.resamples} resamples of "
+        f"{first.num_blocks} blocks of up to {settings.block} consecutive samples of one log). An interval "
+        "is what the samples alone could change; the spread between seeds is what another training changes.",
+        "",
+        "| Setting | " + " | ".join(seeds) + " | intervals above zero |",
+        "|:---|" + "---:|" * (len(seeds) + 1),
+    ]
+    for row, per_seed in boot.items():
+        cells = [f"{b.delta.value:+.3f} [{b.delta.low:+.3f}, {b.delta.high:+.3f}]" for b in per_seed]
+        above = sum(b.delta.low > 0 for b in per_seed)
+        out.append("| " + " | ".join([summary.labels[row], *cells, f"{above} of {len(per_seed)}"]) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_paired(summary: SeedSummary, boot: dict[str, list[MapBootstrap]], path: Path) -> Path:
+    """Paired Δ map mAP per seed with its sampling interval, one colour per row, the mean as a bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2.4 + 0.9 * len(summary.runs) * max(1, len(boot)), 3.4))
+    colours = plt.get_cmap("tab10")
+    width = 0.8 / max(1, len(boot))
+    for k, (row, per_seed) in enumerate(boot.items()):
+        xs = [i + (k - (len(boot) - 1) / 2) * width for i in range(len(per_seed))]
+        ys = [b.delta.value for b in per_seed]
+        errors = [
+            [b.delta.value - b.delta.low for b in per_seed],
+            [b.delta.high - b.delta.value for b in per_seed],
+        ]
+        ax.errorbar(xs, ys, yerr=errors, fmt="o", color=colours(k % 10), capsize=3, label=summary.labels[row])
+        mean = statistics.fmean(ys)
+        ax.hlines(mean, xs[0] - width / 2, xs[-1] + width / 2, color=colours(k % 10), lw=1, ls="--")
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xticks(range(len(summary.runs)), [f"seed {run.seed}" for run in summary.runs])
+    ax.set_ylabel("Δ map mAP (row - camera-only)")
+    ax.set_title("paired Δ per seed, sampling interval; dashed: mean over seeds", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
 
 
 def plot_seeds(summary: SeedSummary, path: Path) -> Path:
@@ -269,9 +378,24 @@ def plot_seeds(summary: SeedSummary, path: Path) -> Path:
     return path
 
 
-def write_summary(run_dirs: Sequence[Path], out: Path, baseline: str = BASELINE) -> SeedSummary:
-    """Read the runs, write `out/seeds.md`, `out/seeds.json` and `out/seeds.png`; returns the summary."""
+def write_summary(
+    run_dirs: Sequence[Path],
+    out: Path,
+    baseline: str = BASELINE,
+    world: Path | None = None,
+    bootstrap: BootstrapSettings | None = None,
+) -> SeedSummary:
+    """Read the runs, write `out/seeds.md`, `out/seeds.json` and `out/seeds.png`; returns the summary.
+
+    With `bootstrap` (and the runs' `world`), each seed's paired map-mAP differences also get their
+    sampling intervals (`bootstrap_paired`), in the table and in `out/paired.png`.
+    """
     summary = summarise([read_run(p) for p in run_dirs])
+    boot: dict[str, list[MapBootstrap]] = {}
+    if bootstrap is not None:
+        if world is None:
+            raise InvalidArgument("world", "the bootstrap re-scores the rows: it needs the runs' world")
+        boot = bootstrap_paired(summary, world, bootstrap, baseline)
     out.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": "priormap-ablation-seeds/1",
@@ -283,11 +407,14 @@ def write_summary(run_dirs: Sequence[Path], out: Path, baseline: str = BASELINE)
                 **{f: [_json(v) for v in summary.values(row, f)] for f in FIELDS},
                 "map_ap": [run.scores[row].map_ap for run in summary.runs],
                 "map_ap_without": [run.scores[row].map_ap_without or None for run in summary.runs],
+                **({"bootstrap": [b.to_json() for b in boot[row]]} if row in boot else {}),
             }
             for row in summary.rows
         },
     }
     (out / "seeds.json").write_text(json.dumps(payload, indent=1, allow_nan=False))
-    (out / "seeds.md").write_text(summary_markdown(summary, baseline))
+    (out / "seeds.md").write_text(summary_markdown(summary, baseline, boot))
     plot_seeds(summary, out / "seeds.png")
+    if boot:
+        plot_paired(summary, boot, out / "paired.png")
     return summary

@@ -60,6 +60,17 @@ def register(subparsers: Any) -> None:
     )
     seeds.add_argument("runs", type=Path, nargs="+", help="ablation --out directories, one per seed")
     seeds.add_argument("--out", type=Path, required=True, help="where seeds.md, .json, .png go")
+    seeds.add_argument(
+        "--bootstrap",
+        type=int,
+        default=0,
+        metavar="B",
+        help="B paired block-bootstrap resamples of each seed's held-out samples (0: none); needs --world",
+    )
+    seeds.add_argument("--world", type=Path, help="the runs' world (ground truth for --bootstrap)")
+    seeds.add_argument(
+        "--block", type=int, default=5, help="bootstrap: consecutive samples of one log per block"
+    )
     seeds.set_defaults(run=run_seeds)
 
 
@@ -90,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
 def run_seeds(args: argparse.Namespace) -> int:
     """Summarise the runs over their seeds and print the tables."""
     from priormap.ablation.seeds import write_summary
+    from priormap.evaluation.bootstrap import BootstrapSettings
 
-    write_summary(args.runs, args.out)
+    bootstrap = BootstrapSettings(resamples=args.bootstrap, block=args.block) if args.bootstrap else None
+    write_summary(args.runs, args.out, world=args.world, bootstrap=bootstrap)
     print((args.out / "seeds.md").read_text())  # CLI output
     return 0

@@ -235,13 +235,16 @@ def plot_pr_curves(result: SettingResult, path: Path) -> Path | None:
 
 
 def style_pr_axes(ax: Any, legend_loc: str) -> None:
-    """The shared look of a precision-recall panel: unit square, labels, grid, legend."""
+    """The shared look of a precision-recall panel: unit square, labels, grid, legend (when it has curves)."""
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc=legend_loc)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc=legend_loc)
+    else:
+        ax.text(0.5, 0.5, "no curve to show", ha="center", va="center", transform=ax.transAxes, alpha=0.6)
 
 
 def _footprints(frame: Any) -> np.ndarray[Any, Any]:
