@@ -15,7 +15,7 @@ from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.fpn import unit_scale
 from priormap_perception.model.losses import Targets, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
-from priormap_perception.train.checkpoint import load_model, save_checkpoint
+from priormap_perception.train.checkpoint import load_model, read_checkpoint, save_checkpoint
 
 from .fixtures import make_batch
 
@@ -256,6 +256,10 @@ def test_empty_prior_gives_zero_map_bev_and_no_prior_model_runs(model: Perceptio
 
 def test_checkpoint_round_trip(model: PerceptionModel, tmp_path: Path) -> None:
     path = save_checkpoint(tmp_path / "ckpt" / "model.pt", model)
+    # the kernels the weights were made with: a deterministic rerun repeats only on the same ones
+    environment = read_checkpoint(path)["environment"]
+    assert environment["torch"] == torch.__version__
+    assert environment["cpu_capability"] == torch.backends.cpu.get_cpu_capability() != ""
     loaded = load_model(path)
     assert loaded.config == model.config and not loaded.training
     batch = make_batch(model.config, seed=3)

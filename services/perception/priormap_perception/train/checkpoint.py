@@ -30,6 +30,20 @@ class TrainState:
     epoch: int
 
 
+def kernel_environment() -> dict[str, str]:
+    """What fixes a training's arithmetic besides its seed and settings: the torch build and the kernels.
+
+    A run with deterministic kernels repeats bit for bit only where these are the same: torch picks its CPU
+    kernels by the instruction set it finds (AVX-512 and AVX2 kernels part in the sixth digit of the first
+    step's loss, and a training amplifies that), and a GPU has kernels of its own.
+    """
+    return {
+        "torch": str(torch.__version__),
+        "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        "cuda_device": torch.cuda.get_device_name() if torch.cuda.is_available() else "",
+    }
+
+
 def save_checkpoint(
     path: str | Path,
     model: PerceptionModel,
@@ -39,7 +53,10 @@ def save_checkpoint(
     state: TrainState | None = None,
     extra: dict[str, Any] | None = None,
 ) -> Path:
-    """Write a checkpoint atomically (a temporary file renamed over `path`)."""
+    """Write a checkpoint atomically (a temporary file renamed over `path`).
+
+    It records `kernel_environment()` of the process that writes it under "environment".
+    """
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)
     payload: dict[str, Any] = {
@@ -51,6 +68,7 @@ def save_checkpoint(
         "scheduler": None if scheduler is None else scheduler.state_dict(),
         "scaler": None if scaler is None else scaler.state_dict(),
         "torch_rng": torch.get_rng_state(),
+        "environment": kernel_environment(),
         "extra": extra or {},
     }
     tmp = file.with_name(file.name + ".tmp")
