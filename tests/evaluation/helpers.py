@@ -10,13 +10,24 @@ import pandas as pd
 
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, map_polylines
-from priormap.evaluation.predictions import PredictionWriter, detections_frame
+from priormap.evaluation.predictions import MapPredictions, PredictionWriter, SampleId, detections_frame
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
 from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID, annotated_timestamps
 
 LOG = "log-a"
 TS = 1_000_000_000
 FIXTURE_SAMPLES = [(LOG_ID, t) for t in annotated_timestamps()[::25][:6]]
+
+
+def map_predictions(rows: Sequence[tuple[SampleId, int, float, np.ndarray]]) -> MapPredictions:
+    """Map predictions from (sample, class index, score, (K, 2) polyline) rows."""
+    return MapPredictions(
+        log_id=tuple(r[0][0] for r in rows),
+        timestamp_ns=np.array([r[0][1] for r in rows], dtype=np.int64),
+        label=np.array([r[1] for r in rows], dtype=np.int64),
+        score=np.array([r[2] for r in rows], dtype=np.float64),
+        points_m=tuple(r[3] for r in rows),
+    )
 
 
 def boxes(

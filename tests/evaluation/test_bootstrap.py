@@ -11,6 +11,8 @@ from priormap.evaluation.bootstrap import BootstrapSettings, paired_map_bootstra
 from priormap.evaluation.mapping import MapGroundTruth, evaluate_map
 from priormap.evaluation.predictions import MapPredictions, SampleId
 
+from .helpers import map_predictions
+
 DIVIDER = MAP_CLASSES.index("divider")
 BOUNDARY = MAP_CLASSES.index("boundary")
 SAMPLES: list[SampleId] = [("log-a", 10 * k) for k in range(12)] + [("log-b", 10 * k) for k in range(8)]
@@ -33,13 +35,7 @@ def _run(shift_m: dict[SampleId, float]) -> MapPredictions:
         shift = shift_m.get(sample, 0.0)
         for y, label in ((-3.0, DIVIDER), (3.0, DIVIDER), (8.0, BOUNDARY)):
             rows.append((sample, label, 0.5 if shift else 0.9, _line(y + shift)))
-    return MapPredictions(
-        log_id=tuple(r[0][0] for r in rows),
-        timestamp_ns=np.array([r[0][1] for r in rows], dtype=np.int64),
-        label=np.array([r[1] for r in rows], dtype=np.int64),
-        score=np.array([r[2] for r in rows], dtype=np.float64),
-        points_m=tuple(r[3] for r in rows),
-    )
+    return map_predictions(rows)
 
 
 def test_blocks_follow_time_within_one_log() -> None:

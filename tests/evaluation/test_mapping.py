@@ -22,23 +22,13 @@ from priormap.evaluation.mapping import (
 )
 from priormap.evaluation.predictions import MapPredictions, SampleId
 
-from .helpers import FIXTURE_SAMPLES, LOG, TS, fixture_reader
+from .helpers import FIXTURE_SAMPLES, LOG, TS, fixture_reader, map_predictions
 
 DIVIDER = MAP_CLASSES.index("divider")
 
 
 def _segment(y: float, x0: float = 0.0, x1: float = 10.0) -> np.ndarray:
     return np.array([[x0, y], [x1, y]], dtype=np.float64)
-
-
-def _predictions(rows: list[tuple[SampleId, int, float, np.ndarray]]) -> MapPredictions:
-    return MapPredictions(
-        log_id=tuple(r[0][0] for r in rows),
-        timestamp_ns=np.array([r[0][1] for r in rows], dtype=np.int64),
-        label=np.array([r[1] for r in rows], dtype=np.int64),
-        score=np.array([r[2] for r in rows], dtype=np.float64),
-        points_m=tuple(r[3] for r in rows),
-    )
 
 
 def test_resampling_matches_shapely_interpolate() -> None:
@@ -72,13 +62,13 @@ def test_chamfer_matches_brute_force_and_skips_only_far_pairs() -> None:
     )
 
 
-def test_hand_computed_ap_two_gt_three_predictions() -> None:
+def test_hand_computed_ap_two_gt_threemap_predictions() -> None:
     # GT A: y = 0, GT B: y = 5 (x in [0, 10]). Predictions by score: 0.9 at y = 0.3 (Chamfer 0.3 to A),
     # 0.8 at y = 0.2 (nearest A, already taken), 0.7 at y = 6.2 (Chamfer 1.2 to B).
     # t = 0.5, 1.0: TP FP FP -> recall 1/2 with precision 1 -> AP 0.5.
     # t = 1.5: TP FP TP -> precision 1, 1/2, 2/3 at recall 1/2, 1/2, 1 -> AP = 0.5 * 1 + 0.5 * 2/3 = 5/6.
     gt = {(LOG, TS): MapGroundTruth.from_polylines([_segment(0.0), _segment(5.0)], [DIVIDER, DIVIDER])}
-    preds = _predictions(
+    preds = map_predictions(
         [((LOG, TS), DIVIDER, 0.9, _segment(0.3)), ((LOG, TS), DIVIDER, 0.8, _segment(0.2)),
          ((LOG, TS), DIVIDER, 0.7, _segment(6.2))]
     )  # fmt: skip
@@ -119,17 +109,17 @@ def fixture_truth() -> dict[SampleId, MapGroundTruth]:
     }
 
 
-def _truth_as_predictions(truth: dict[SampleId, MapGroundTruth], keep_every: int = 1) -> MapPredictions:
+def _truth_asmap_predictions(truth: dict[SampleId, MapGroundTruth], keep_every: int = 1) -> MapPredictions:
     rows = []
     for sample, gt in truth.items():
         for label in range(len(MAP_CLASSES)):
             for points in gt.points_m[gt.labels == label][::keep_every]:
                 rows.append((sample, label, 1.0, points))
-    return _predictions(rows)
+    return map_predictions(rows)
 
 
 def test_fixture_ground_truth_against_itself(fixture_truth: dict[SampleId, MapGroundTruth]) -> None:
-    m = evaluate_map(_truth_as_predictions(fixture_truth), fixture_truth)
+    m = evaluate_map(_truth_asmap_predictions(fixture_truth), fixture_truth)
     assert m.averaged_classes == MAP_CLASSES  # the fixture's region has all three classes
     assert m.map == pytest.approx(1.0)
     assert all(v == pytest.approx(1.0) for v in m.ap.values())
@@ -145,12 +135,12 @@ def test_fixture_model_format_ground_truth_scores_one(fixture_truth: dict[Sample
             (sample, int(lab), 1.0, p.astype(np.float64))
             for p, lab in zip(elements.points_m, elements.labels, strict=True)
         ]
-    m = evaluate_map(_predictions(rows), fixture_truth)
+    m = evaluate_map(map_predictions(rows), fixture_truth)
     assert m.map == pytest.approx(1.0)
 
 
 def test_fixture_dropping_half_bounds_ap_by_recall(fixture_truth: dict[SampleId, MapGroundTruth]) -> None:
-    preds = _truth_as_predictions(fixture_truth, keep_every=2)
+    preds = _truth_asmap_predictions(fixture_truth, keep_every=2)
     m = evaluate_map(preds, fixture_truth)
     for name in MAP_CLASSES:
         kept = int(np.sum(preds.label == MAP_CLASSES.index(name)))
@@ -159,7 +149,7 @@ def test_fixture_dropping_half_bounds_ap_by_recall(fixture_truth: dict[SampleId,
 
 
 def test_fixture_shift_drops_only_the_tight_threshold(fixture_truth: dict[SampleId, MapGroundTruth]) -> None:
-    base = _truth_as_predictions(fixture_truth)
+    base = _truth_asmap_predictions(fixture_truth)
     shifted = MapPredictions(
         base.log_id,
         base.timestamp_ns,
@@ -179,7 +169,7 @@ def test_samples_without_predictions_are_false_negatives(
     fixture_truth: dict[SampleId, MapGroundTruth],
 ) -> None:
     first = FIXTURE_SAMPLES[0]
-    only_first = _truth_as_predictions({first: fixture_truth[first]})
+    only_first = _truth_asmap_predictions({first: fixture_truth[first]})
     m = evaluate_map(only_first, fixture_truth)
     total = sum(len(g.labels) for g in fixture_truth.values())
     assert sum(m.num_gt.values()) == total
