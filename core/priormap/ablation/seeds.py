@@ -17,7 +17,7 @@ from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap.evaluation.bootstrap import BootstrapSettings, MapBootstrap
-from priormap.evaluation.predictions import SampleId
+from priormap.evaluation.predictions import MapPredictions, SampleId
 from priormap.evaluation.runner import ALL
 
 VARYING = ("seed", "rows")
@@ -277,18 +277,19 @@ def bootstrap_paired(
     )
     every = sorted({s for run in summary.runs for s in run.samples})
     truth = read_ground_truth(reader, every, boxes=False, map_elements=True).map_elements or {}
-    result: dict[str, list[MapBootstrap]] = {}
-    for row in summary.rows:
-        if row == baseline:
-            continue
-        result[row] = []
-        for run in summary.runs:
-            a, b = (
-                read_predictions(run.path / "rows" / r / "predictions").map_elements for r in (baseline, row)
-            )
-            if a is None or b is None:
-                raise NotFound(str(run.path / "rows"), f"the {baseline} or {row} row has no map predictions")
-            result[row].append(paired_map_bootstrap(a, b, truth, run.samples, settings=settings))
+
+    def map_predictions(run: SeedRun, row: str) -> MapPredictions:
+        found = read_predictions(run.path / "rows" / row / "predictions").map_elements
+        if found is None:
+            raise NotFound(str(run.path / "rows" / row), "the row has no map predictions")
+        return found
+
+    result: dict[str, list[MapBootstrap]] = {row: [] for row in summary.rows if row != baseline}
+    for run in summary.runs:
+        reference = map_predictions(run, baseline)  # read once per run, for every row
+        for row, per_seed in result.items():
+            b = map_predictions(run, row)
+            per_seed.append(paired_map_bootstrap(reference, b, truth, run.samples, settings=settings))
     return result
 
 

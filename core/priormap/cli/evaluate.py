@@ -6,8 +6,15 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from priormap.evaluation.bootstrap import BootstrapSettings
+    from priormap.evaluation.groundtruth import GroundTruth
+    from priormap.evaluation.predictions import Predictions, SampleId
+    from priormap.evaluation.runner import EvalSettings
 
 
 def register(subparsers: Any) -> None:
@@ -121,12 +128,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_bootstrap(
-    runs: list[tuple[str, Any]], truth: Any, samples: Any, settings: Any, bootstrap: Any, out_dir: Path
+    runs: Sequence[tuple[str, Predictions]],
+    truth: GroundTruth,
+    samples: Sequence[SampleId],
+    settings: EvalSettings,
+    bootstrap: BootstrapSettings,
+    out_dir: Path,
 ) -> tuple[Path, list[str]]:
-    """Resample the map-mAP difference of predictions against baseline: bootstrap.json, and lines to print."""
+    """Resample the map-mAP difference of predictions against baseline: bootstrap.json, and lines to print.
+
+    `run` has checked that both runs have map predictions, so the ground truth has map elements too.
+    """
     from priormap.evaluation.bootstrap import paired_map_bootstrap
 
     (_, baseline), (_, predictions) = runs
+    if baseline.map_elements is None or predictions.map_elements is None or truth.map_elements is None:
+        raise AssertionError("checked in run: both runs have map predictions")
     result = paired_map_bootstrap(
         baseline.map_elements,
         predictions.map_elements,

@@ -145,14 +145,15 @@ def sample_blocks(samples: Sequence[SampleId], block: int) -> list[NDArrayI64]:
 
 def _scores(
     matches: Mapping[str, list[SampleMatches]], chosen: NDArrayI64, thresholds: Sequence[float]
-) -> tuple[float, dict[str, float], dict[str, int]]:
-    """(mAP, AP per class, ground truth per class) on the samples `chosen` (repeats count)."""
-    ap, num_gt = {}, {}
+) -> tuple[float, dict[str, float]]:
+    """(mAP, AP per class) on the samples `chosen` (repeats count); mAP over the classes with ground truth."""
+    ap, averaged = {}, []
     for name, per_sample in matches.items():
-        values, num_gt[name], _, _ = rank_and_score([per_sample[i] for i in chosen], thresholds)
+        values, num_gt, _, _ = rank_and_score([per_sample[i] for i in chosen], thresholds)
         ap[name] = float(np.mean(values))
-    averaged = [name for name in matches if num_gt[name] > 0]
-    return (float(np.mean([ap[c] for c in averaged])) if averaged else math.nan), ap, num_gt
+        if num_gt > 0:
+            averaged.append(ap[name])
+    return (float(np.mean(averaged)) if averaged else math.nan), ap
 
 
 def _spread(value: float, draws: NDArrayF64, level: float) -> Spread:
@@ -201,8 +202,8 @@ def paired_map_bootstrap(
     matches_b = match_samples(b, ground_truth, evaluated, config)
     blocks = sample_blocks(evaluated, settings.block)
     every = np.arange(len(evaluated))
-    map_a, ap_a, _ = _scores(matches_a, every, thresholds)
-    map_b, ap_b, _ = _scores(matches_b, every, thresholds)
+    map_a, ap_a = _scores(matches_a, every, thresholds)
+    map_b, ap_b = _scores(matches_b, every, thresholds)
 
     rng = np.random.default_rng(settings.seed)
     draws_a = np.empty(settings.resamples)
@@ -210,11 +211,12 @@ def paired_map_bootstrap(
     draws_ap = {name: np.empty(settings.resamples) for name in config.classes}
     for k in range(settings.resamples):
         chosen = np.concatenate([blocks[i] for i in rng.integers(0, len(blocks), size=len(blocks))])
-        draws_a[k], class_a, _ = _scores(matches_a, chosen, thresholds)
-        draws_b[k], class_b, _ = _scores(matches_b, chosen, thresholds)
+        draws_a[k], class_a = _scores(matches_a, chosen, thresholds)
+        draws_b[k], class_b = _scores(matches_b, chosen, thresholds)
         for name in config.classes:
             draws_ap[name][k] = class_b[name] - class_a[name]
     delta = draws_b - draws_a
+    finite = delta[np.isfinite(delta)]
     return MapBootstrap(
         settings=settings,
         num_samples=len(evaluated),
@@ -222,7 +224,7 @@ def paired_map_bootstrap(
         map_a=_spread(map_a, draws_a, settings.level),
         map_b=_spread(map_b, draws_b, settings.level),
         delta=_spread(map_b - map_a, delta, settings.level),
-        share_above_zero=float(np.mean(delta[np.isfinite(delta)] > 0)) if np.isfinite(delta).any() else 0.0,
+        share_above_zero=float(np.mean(finite > 0)) if len(finite) else 0.0,
         ap_delta={
             name: _spread(ap_b[name] - ap_a[name], draws_ap[name], settings.level) for name in config.classes
         },
