@@ -107,13 +107,35 @@ def test_stream_sampler_keeps_logs_in_time_order_per_slot() -> None:
 def test_grid_mask_removes_image_squares_and_point_stripes() -> None:
     cfg = preset("tiny")
     batch = make_batch(cfg)
-    masked = grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=1.0), np.random.default_rng(0))
+    always = dataclasses.replace(cfg.grid_mask, prob=1.0)
+    masked = grid_mask_batch(batch, always, np.random.default_rng(0), np.random.default_rng(1))
     zeroed = (masked.images == 0).float().mean()
     assert 0.1 < float(zeroed) < 0.5
     assert masked.prior_mask is not None and batch.prior_mask is not None
     assert 0 < int(masked.prior_mask.sum()) < int(batch.prior_mask.sum())
-    same = grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), np.random.default_rng(0))
+    never = dataclasses.replace(cfg.grid_mask, prob=0.0)
+    same = grid_mask_batch(batch, never, np.random.default_rng(0), np.random.default_rng(1))
     assert torch.equal(same.images, batch.images)
+
+
+def test_grid_mask_blacks_out_the_same_images_with_and_without_a_prior() -> None:
+    """Paired rows of an ablation: the prior's masks draw from their own stream, not the images'."""
+    cfg = preset("tiny")
+    batch = make_batch(cfg)
+    bare = dataclasses.replace(batch, prior_points=None, prior_mask=None)
+    settings = dataclasses.replace(cfg.grid_mask, prior_drop_prob=0.3)
+    with_prior = np.random.default_rng(0), np.random.default_rng(1)
+    without = np.random.default_rng(0), np.random.default_rng(1)
+    masked_steps = 0
+    for _ in range(8):
+        a = grid_mask_batch(batch, settings, *with_prior)
+        b = grid_mask_batch(bare, settings, *without)
+        assert torch.equal(a.images, b.images)
+        masked_steps += int(not torch.equal(a.images, batch.images))
+    assert 0 < masked_steps < 8  # prob 0.7: both masked and unmasked steps were compared
+    # Without a prior its stream is left alone; with one it was drawn from.
+    assert without[1].random() == np.random.default_rng(1).random()
+    assert with_prior[1].random() != np.random.default_rng(1).random()
 
 
 def test_prior_dropout_removes_whole_patches_and_draws_nothing_when_off() -> None:
@@ -121,23 +143,23 @@ def test_prior_dropout_removes_whole_patches_and_draws_nothing_when_off() -> Non
     batch = make_batch(cfg)
     assert batch.prior_mask is not None and bool(batch.prior_mask.any(dim=1).all())
     everything = dataclasses.replace(cfg.grid_mask, prob=0.0, prior_drop_prob=1.0)
-    dropped = grid_mask_batch(batch, everything, np.random.default_rng(0))
+    dropped = grid_mask_batch(batch, everything, np.random.default_rng(0), np.random.default_rng(1))
     assert dropped.prior_mask is not None and not bool(dropped.prior_mask.any())
     assert torch.equal(dropped.images, batch.images)
     half = dataclasses.replace(cfg.grid_mask, prob=0.0, prior_drop_prob=0.5)
     rows = set()
     rng = np.random.default_rng(1)
     for _ in range(20):
-        mask = grid_mask_batch(batch, half, rng).prior_mask
+        mask = grid_mask_batch(batch, half, np.random.default_rng(0), rng).prior_mask
         assert mask is not None
         for b in range(mask.shape[0]):  # a row is kept whole or dropped whole
             assert torch.equal(mask[b], batch.prior_mask[b]) or not bool(mask[b].any())
             rows.add(bool(mask[b].any()))
     assert rows == {True, False}
-    # Off (the default), nothing more is drawn than the image and the point coin: earlier runs replay.
+    # Off (the default), nothing more is drawn than the point coin: earlier runs replay.
     off, fresh = np.random.default_rng(2), np.random.default_rng(2)
-    grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), off)
-    fresh.random(2)
+    grid_mask_batch(batch, dataclasses.replace(cfg.grid_mask, prob=0.0), np.random.default_rng(0), off)
+    fresh.random()
     assert off.random() == fresh.random()
     with pytest.raises(InvalidArgument):
         dataclasses.replace(cfg.grid_mask, prior_drop_prob=1.5)

@@ -83,6 +83,11 @@ def _stream_seed(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step]).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
+def _prior_stream(seed: int, rank: int, step: int) -> list[int]:
+    """The entropy of the prior-mask stream: apart from the image stream's `[seed, rank(, step)]`."""
+    return [seed, rank, step, 1]
+
+
 def lr_factor(step: int, config: TrainConfig) -> float:
     """Linear warm-up, then cosine decay to `min_lr_ratio` at `total_steps`."""
     if step < config.warmup_steps:
@@ -151,7 +156,10 @@ class Trainer:
         self.amp_dtype = autocast_dtype(config, self.device)
         self.scaler = torch.amp.GradScaler(enabled=self.amp_dtype == torch.float16)
         self.state = TrainState(step=0, epoch=0)
-        self.rng = np.random.default_rng([config.seed, rank])
+        # The image stream keeps the seeding of runs made before the prior had a stream of its own, so
+        # camera-only runs replay them exactly.
+        self.image_rng = np.random.default_rng([config.seed, rank])
+        self.prior_rng = np.random.default_rng(_prior_stream(config.seed, rank, 0))
         self.dn_generator = torch.Generator().manual_seed(_stream_seed(config.seed, rank, 0))
         self.memory: InstanceMemory | None = None
         self._previous: tuple[tuple[str, ...], torch.Tensor] | None = None
@@ -169,7 +177,8 @@ class Trainer:
             self.scaler.load_state_dict(payload["scaler"])
         if payload["state"] is not None:
             self.state = TrainState(**payload["state"])
-        self.rng = np.random.default_rng([self.config.seed, self.rank, self.state.step])
+        self.image_rng = np.random.default_rng([self.config.seed, self.rank, self.state.step])
+        self.prior_rng = np.random.default_rng(_prior_stream(self.config.seed, self.rank, self.state.step))
         self.dn_generator.manual_seed(_stream_seed(self.config.seed, self.rank, self.state.step))
         return self.state
 
@@ -196,7 +205,7 @@ class Trainer:
         """One optimisation step on a batch (the next frame of each stream)."""
         self.model.train()
         if self.config.grid_mask:
-            batch = grid_mask_batch(batch, self.core.config.grid_mask, self.rng)
+            batch = grid_mask_batch(batch, self.core.config.grid_mask, self.image_rng, self.prior_rng)
         inputs = ModelInputs.from_batch(batch, self.device, self._continues(batch))
         targets = Targets.from_batch(batch, self.core.config, self.device)
         dn = make_denoising(
