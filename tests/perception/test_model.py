@@ -168,6 +168,11 @@ def test_gradients_reach_every_parameter() -> None:
         for name in ("weights_fc", "offset_fc"):
             if hasattr(module, name):
                 torch.nn.init.normal_(getattr(module, name).weight, std=0.01)
+    # Likewise the fuser's weights of the map channels, which start at zero, do for the map encoder.
+    fuse = model.fuser.fuse[0]
+    assert isinstance(fuse, torch.nn.Conv2d)
+    camera_channels = model.config.lss.channels
+    torch.nn.init.normal_(fuse.weight[:, camera_channels:], std=0.01)
     model.train()
     cfg = model.config
     first = make_batch(cfg, seed=1)
@@ -197,6 +202,40 @@ def test_gradients_reach_every_parameter() -> None:
     assert missing == []
     encoder_grads = [p.grad for n, p in model.named_parameters() if n.startswith("map_encoder.")]
     assert encoder_grads and all(g is not None and bool(g.abs().sum() > 0) for g in encoder_grads)
+
+
+def test_a_model_with_a_prior_starts_as_its_camera_only_twin() -> None:
+    """Same seed, same batch with a prior: the same outputs and loss at initialisation, with and without.
+
+    The fuser's map weights start at zero (and get gradients), every other shared weight is drawn alike.
+    """
+    cfg = preset("tiny")
+    batch = make_batch(cfg, seed=3)
+    torch.manual_seed(7)
+    with_prior = PerceptionModel(cfg).train()
+    torch.manual_seed(7)
+    camera_only = PerceptionModel(preset("tiny:no-prior")).train()
+    shared = dict(camera_only.named_parameters())
+    for name, param in with_prior.named_parameters():
+        if name in shared and param.shape == shared[name].shape:
+            assert torch.equal(param, shared[name]), name
+    fuse, twin_fuse = with_prior.fuser.fuse[0], camera_only.fuser.fuse[0]
+    assert isinstance(fuse, torch.nn.Conv2d) and isinstance(twin_fuse, torch.nn.Conv2d)
+    assert torch.equal(fuse.weight[:, : twin_fuse.in_channels], twin_fuse.weight)
+    assert not fuse.weight[:, twin_fuse.in_channels :].any()
+
+    targets = Targets.from_batch(batch, cfg)
+    inputs = ModelInputs.from_batch(batch)
+    out = with_prior(inputs)
+    assert out.map_bev is not None and out.map_bev.abs().sum() > 0  # the prior is read, and weighs nothing
+    twin = camera_only(dataclasses.replace(inputs, prior_points=None, prior_mask=None))
+    torch.testing.assert_close(out.fused_bev, twin.fused_bev)
+    torch.testing.assert_close(out.detection.final.boxes, twin.detection.final.boxes)
+    torch.testing.assert_close(out.mapping.final.points_m, twin.mapping.final.points_m)
+    loss, twin_loss = total_loss(out, targets, cfg).total, total_loss(twin, targets, cfg).total
+    torch.testing.assert_close(loss, twin_loss)
+    loss.backward()
+    assert fuse.weight.grad is not None and fuse.weight.grad[:, twin_fuse.in_channels :].abs().sum() > 0
 
 
 def test_bf16_autocast_runs_the_sparse_encoder_in_float32() -> None:

@@ -41,9 +41,20 @@ class BevFuser(nn.Module):
             self.up.append(conv_bn_relu(width + channels, channels))
             width = channels
         self.out = nn.Conv2d(width, config.out_channels, 1)
-        # Built last: its width depends on the map channels, so with and without a prior every other
-        # layer draws the same initial weights.
-        self.fuse = conv_bn_relu(camera_channels + map_channels, config.channels)
+        # Built last, and first as the camera-only fuser builds it: its width depends on the map channels,
+        # so every other layer draws the same initial weights with and without a prior. Then the map
+        # channels are appended with zero weights (as a zero-initialised side branch): a model with a prior
+        # starts as the same function as its camera-only twin of the same seed, and the two differ only by
+        # what training makes of the prior. The map weights still get gradients from the first step.
+        self.fuse = conv_bn_relu(camera_channels, config.channels)
+        if map_channels:
+            camera_conv = self.fuse[0]
+            assert isinstance(camera_conv, nn.Conv2d)
+            conv = nn.Conv2d(camera_channels + map_channels, config.channels, 3, padding=1, bias=False)
+            with torch.no_grad():
+                conv.weight.zero_()
+                conv.weight[:, :camera_channels] = camera_conv.weight
+            self.fuse[0] = conv
 
     def forward(self, camera_bev: Tensor, map_bev: Tensor | None) -> Tensor:
         """(B, Cc, S, S) and (B, Cm, S, S) -> (B, out, S, S)."""

@@ -165,8 +165,10 @@ class PerceptionModel(nn.Module):
         self.lift_splat = LiftSplat(config.fpn.channels, config.lss, config.grid, config.image_hw)
         # The map encoder exists only with a prior, and the fuser's input width depends on it. Both draw
         # their initial weights from streams of their own, so that the modules built after them (the
-        # heads) start from the same weights with and without a prior: rows of an ablation that share a
-        # seed then differ by the prior alone, not by another draw of the heads.
+        # heads) start from the same weights with and without a prior, and the fuser gives the map
+        # channels zero weights (`BevFuser`): the model with a prior starts as the same function as the
+        # camera-only model of its seed. Rows of an ablation that share a seed then differ by the prior
+        # alone, not by another draw of the heads.
         self.map_encoder = None
         if config.map_encoder is not None:
             from priormap_perception.model.map_encoder import MapEncoder  # spconv only where a prior is used
