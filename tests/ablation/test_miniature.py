@@ -304,6 +304,13 @@ def test_another_seed_reads_the_first_runs_stores(
     paired = mapping_map(rows["semantic"]) - mapping_map(rows["no-prior"])
     assert f"{mapping_map(first['semantic']) - mapping_map(first['no-prior']):+.3f} / {paired:+.3f}" in text
     assert (tmp_path / "seeds" / "seeds.png").stat().st_size > 0
+    # Paired exactly: each seed's prior row starts with its camera-only twin's loss (same weights as a
+    # function, same batches, same image masks), and its training log is read beside the twin's.
+    for twin in semantic["twins"]:
+        assert twin["steps"][0] == 1 and twin["relative"][0] < 1e-5
+    assert "twins" not in summary["rows"]["no-prior"]
+    assert "Paired rows in training" in (tmp_path / "seeds" / "seeds.md").read_text()
+    assert (tmp_path / "seeds" / "twins.png").stat().st_size > 0
     ap = next(r for r in rows["semantic"]["results"] if r["subset"] == "all")["mapping"]["AP"]
     assert semantic["map_ap"][1] == ap and summary["rows"]["no-prior"]["map_ap_without"] == [None, None]
     # each seed's paired difference again, re-scored from the rows' predictions, with its sampling interval

@@ -1,12 +1,16 @@
 """Several ablation runs that differ only in their training seed, read side by side: paired differences.
 
-With one seed, the rows of a run start from the same weights (the map encoder draws from a stream of its
-own), so a row's difference to the camera-only row of the same seed is the effect of the prior and of
-nothing else that the seed decides. Across seeds, those paired differences show whether an effect holds.
+With one seed, the rows of a run start as the same function (the map encoder draws from a stream of its
+own, and the fuser's map weights start at zero) and see the same augmentations (the prior's masks draw
+from a stream of their own), so a row's difference to the camera-only row of the same seed is the effect
+of the prior and of nothing else that the seed decides. Training amplifies any difference, though: paired
+rows part within a few steps, so one pair is still one draw. Across seeds, those paired differences show
+whether an effect holds.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import statistics
@@ -81,6 +85,28 @@ class SeedSummary:
         return [a - b for a, b in zip(self.values(row, name), base, strict=True)]
 
 
+@dataclass(frozen=True)
+class Twins:
+    """A row's training loss against its camera-only twin's: same seed, same batches, same augmentations.
+
+    Attributes:
+        steps: the logged steps both rows have, ascending.
+        relative: |loss - twin's loss| / twin's loss at each of them.
+    """
+
+    steps: tuple[int, ...]
+    relative: tuple[float, ...]
+
+    @property
+    def median(self) -> float:
+        """The median relative difference over training."""
+        return statistics.median(self.relative)
+
+    def to_json(self) -> dict[str, Any]:
+        """The steps and differences, for `seeds.json`."""
+        return {"steps": list(self.steps), "relative": list(self.relative)}
+
+
 def _all_subset(results: list[dict[str, Any]]) -> dict[str, Any]:
     entry = next((r for r in results if r["subset"] == ALL), None)
     if entry is None:
@@ -149,6 +175,86 @@ def summarise(runs: Sequence[SeedRun]) -> SeedSummary:
     return SeedSummary(rows, first.labels, tuple(sorted(runs, key=lambda r: r.seed)))
 
 
+def _losses(path: Path) -> dict[int, float]:
+    """Step -> total training loss from a `metrics.csv` (empty when there is none)."""
+    if not path.is_file():
+        return {}
+    with path.open(newline="") as f:
+        return {int(r["step"]): float(r["loss"]) for r in csv.DictReader(f) if r.get("loss")}
+
+
+def read_twins(summary: SeedSummary, baseline: str = BASELINE) -> dict[str, list[Twins | None]]:
+    """Row -> per seed, its training loss against the baseline row's (None where a log is missing).
+
+    Empty when no run has both logs (or there is no baseline row).
+    """
+    if baseline not in summary.rows:
+        return {}
+    result: dict[str, list[Twins | None]] = {}
+    for row in summary.rows:
+        if row == baseline:
+            continue
+        per_seed: list[Twins | None] = []
+        for run in summary.runs:
+            a = _losses(run.path / "rows" / row / "train" / "metrics.csv")
+            b = _losses(run.path / "rows" / baseline / "train" / "metrics.csv")
+            steps = tuple(sorted(step for step in set(a) & set(b) if b[step] != 0))
+            relative = tuple(abs(a[step] - b[step]) / abs(b[step]) for step in steps)
+            per_seed.append(Twins(steps, relative) if steps else None)
+        result[row] = per_seed
+    return result if any(t is not None for per in result.values() for t in per) else {}
+
+
+def twins_markdown(summary: SeedSummary, twins: dict[str, list[Twins | None]]) -> str:
+    """Per row and seed: the relative loss difference to the twin at the first logged step, and its median."""
+    if not twins:
+        return ""
+    out = [
+        "",
+        "Paired rows in training: each row's total training loss against its camera-only twin's (same seed, "
+        "same batches), as |L - L0| / L0. Rows paired exactly start equal (0 at step 1); training then "
+        "amplifies the prior's first effect.",
+        "",
+        "| Setting | seed | first logged step | difference there | median over training |",
+        "|:---|---:|---:|---:|---:|",
+    ]
+    for row, per_seed in twins.items():
+        for run, twin in zip(summary.runs, per_seed, strict=True):
+            if twin is None:
+                continue
+            cells = [summary.labels[row], str(run.seed), str(twin.steps[0])]
+            cells += [f"{twin.relative[0]:.2e}", f"{twin.median:.2e}"]
+            out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_twins(summary: SeedSummary, twins: dict[str, list[Twins | None]], path: Path) -> Path:
+    """Relative loss difference to the camera-only twin over training: a panel per row, a line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    floor = 1e-7  # a log axis has no zero: exact agreement is drawn on this line
+    fig, axes = plt.subplots(1, len(twins), figsize=(4.6 * len(twins), 3.4), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, (row, per_seed) in zip(axes[0], twins.items(), strict=True):
+        for i, (run, twin) in enumerate(zip(summary.runs, per_seed, strict=True)):
+            if twin is not None:
+                ys = [max(v, floor) for v in twin.relative]
+                ax.plot(twin.steps, ys, color=colours(i % 10), lw=1, label=f"seed {run.seed}")
+        ax.set_yscale("log")
+        ax.set_title(f"{summary.labels[row]} against camera-only", fontsize=8)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel(f"|L - L0| / L0 (floor {floor:g})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def _json(value: float) -> float | None:
     return None if math.isnan(value) else value
 
@@ -169,11 +275,15 @@ def _per_seed(values: list[float], signed: bool = False) -> str:
 
 
 def summary_markdown(
-    summary: SeedSummary, baseline: str = BASELINE, boot: dict[str, list[MapBootstrap]] | None = None
+    summary: SeedSummary,
+    baseline: str = BASELINE,
+    boot: dict[str, list[MapBootstrap]] | None = None,
+    twins: dict[str, list[Twins | None]] | None = None,
 ) -> str:
     """Per row: map and detection mAP per seed and their mean; with a baseline row, the paired differences.
 
-    With `boot`, the paired differences' sampling intervals follow (`bootstrap_markdown`).
+    With `boot`, the paired differences' sampling intervals follow (`bootstrap_markdown`); with `twins`,
+    how far the paired rows trained apart (`twins_markdown`).
     """
     seeds = ", ".join(str(r.seed) for r in summary.runs)
     out = [
@@ -247,6 +357,8 @@ def summary_markdown(
             out.append("| " + " | ".join([summary.labels[row], *cells]) + " |")
     if boot:
         out.append(bootstrap_markdown(summary, boot).rstrip("\n"))
+    if twins:
+        out.append(twins_markdown(summary, twins).rstrip("\n"))
     out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
     return "\n".join(out) + "\n"
 
@@ -389,7 +501,8 @@ def write_summary(
     """Read the runs, write `out/seeds.md`, `out/seeds.json` and `out/seeds.png`; returns the summary.
 
     With `bootstrap` (and the runs' `world`), each seed's paired map-mAP differences also get their
-    sampling intervals (`bootstrap_paired`), in the table and in `out/paired.png`.
+    sampling intervals (`bootstrap_paired`), in the table and in `out/paired.png`. Where the runs keep
+    their training logs, how far each row trained from its camera-only twin goes to `out/twins.png`.
     """
     summary = summarise([read_run(p) for p in run_dirs])
     boot: dict[str, list[MapBootstrap]] = {}
@@ -397,6 +510,7 @@ def write_summary(
         if world is None:
             raise InvalidArgument("world", "the bootstrap re-scores the rows: it needs the runs' world")
         boot = bootstrap_paired(summary, world, bootstrap, baseline)
+    twins = read_twins(summary, baseline)
     out.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": "priormap-ablation-seeds/1",
@@ -409,13 +523,20 @@ def write_summary(
                 "map_ap": [run.scores[row].map_ap for run in summary.runs],
                 "map_ap_without": [run.scores[row].map_ap_without or None for run in summary.runs],
                 **({"bootstrap": [b.to_json() for b in boot[row]]} if row in boot else {}),
+                **(
+                    {"twins": [None if t is None else t.to_json() for t in twins[row]]}
+                    if row in twins
+                    else {}
+                ),
             }
             for row in summary.rows
         },
     }
     (out / "seeds.json").write_text(json.dumps(payload, indent=1, allow_nan=False))
-    (out / "seeds.md").write_text(summary_markdown(summary, baseline, boot))
+    (out / "seeds.md").write_text(summary_markdown(summary, baseline, boot, twins))
     plot_seeds(summary, out / "seeds.png")
     if boot:
         plot_paired(summary, boot, out / "paired.png")
+    if twins:
+        plot_twins(summary, twins, out / "twins.png")
     return summary
