@@ -326,8 +326,20 @@ def test_another_seed_reads_the_first_runs_stores(
         difference = mapping_map(row["semantic"]) - mapping_map(row["no-prior"])
         assert entry["delta"]["value"] == pytest.approx(difference, abs=1e-12)
         assert entry["delta"]["low"] <= entry["delta"]["high"] and entry["resamples"] == 40
-    assert "Sampling intervals" in (boot_out / "seeds.md").read_text()
-    assert (boot_out / "paired.png").stat().st_size > 0
+    # the prior's own effect per seed (with against without it), and both means over the seeds
+    for seed_index, row in enumerate((first, rows)):
+        entry = boot["semantic"]["own_bootstrap"][seed_index]
+        own = mapping_map(row["semantic"]) - mapping_map(row["semantic"], "results_without_prior")
+        assert entry["delta"]["value"] == pytest.approx(own, abs=1e-12)
+    for key in ("bootstrap", "own_bootstrap"):
+        pooled = boot["semantic"][f"{key}_mean"]
+        values = [entry["delta"]["value"] for entry in boot["semantic"][key]]
+        assert pooled["num_trainings"] == 2 and pooled["mean"] == pytest.approx(sum(values) / 2, abs=1e-12)
+        assert pooled["total"]["low"] <= pooled["total"]["high"]
+    assert "own_bootstrap" not in boot["no-prior"]
+    text = (boot_out / "seeds.md").read_text()
+    assert "Sampling intervals" in text and "The prior's own effect" in text
+    assert (boot_out / "paired.png").stat().st_size > 0 and (boot_out / "own.png").stat().st_size > 0
     # one seed twice, or runs that differ in more than the seed, are refused
     assert main(["ablation-seeds", str(out), str(out), "--out", str(tmp_path / "bad")]) == 2
     other = tmp_path / "other"

@@ -7,7 +7,12 @@ import pytest
 
 from priormap.data.samples import MAP_CLASSES
 from priormap.errors import InvalidArgument
-from priormap.evaluation.bootstrap import BootstrapSettings, paired_map_bootstrap, sample_blocks
+from priormap.evaluation.bootstrap import (
+    BootstrapSettings,
+    paired_map_bootstrap,
+    pool_trainings,
+    sample_blocks,
+)
 from priormap.evaluation.mapping import MapGroundTruth, evaluate_map
 from priormap.evaluation.predictions import MapPredictions, SampleId
 
@@ -111,6 +116,39 @@ def test_a_difference_made_by_one_drive_straddles_zero() -> None:
         other = BootstrapSettings(resamples=500, block=4, seed=seed)
         shares.add(paired_map_bootstrap(a, b, truth, SAMPLES, settings=other).share_above_zero)
     assert len(shares) > 1
+
+
+def test_pooling_identical_trainings_keeps_their_interval() -> None:
+    truth = _truth()
+    a = _run({s: 1.2 for s in SAMPLES[::3]})
+    b = _run({s: 0.7 for s in SAMPLES[1::2]})
+    one = paired_map_bootstrap(a, b, truth, SAMPLES, settings=BootstrapSettings(resamples=300))
+    pooled = pool_trainings([one, one, one])
+    assert pooled.num_trainings == 3 and pooled.mean == pytest.approx(one.delta.value)
+    for spread in (pooled.sampling, pooled.total):
+        assert (spread.low, spread.high) == pytest.approx((one.delta.low, one.delta.high))
+
+
+def test_pooling_redraws_the_trainings_as_well_as_the_samples() -> None:
+    """One training gains everywhere, the other not at all: the samples alone cannot reach zero, they can."""
+    truth = _truth()
+    worse, exact = _run({s: 1.2 for s in SAMPLES}), _run({})
+    settings = BootstrapSettings(resamples=400)
+    gains = paired_map_bootstrap(worse, exact, truth, SAMPLES, settings=settings)
+    same = paired_map_bootstrap(worse, worse, truth, SAMPLES, settings=settings)
+    pooled = pool_trainings([gains, same])
+    assert pooled.mean == pytest.approx(gains.delta.value / 2)
+    assert pooled.sampling.low > 0  # every resample averages a gain with nothing
+    assert pooled.total.low == 0.0 < pooled.sampling.low  # a quarter of the draws pick `same` twice
+    assert 0.68 < pooled.share_above_zero < 0.82
+    with pytest.raises(InvalidArgument, match="no bootstrap"):
+        pool_trainings([])
+    other = paired_map_bootstrap(worse, exact, truth, SAMPLES, settings=BootstrapSettings(resamples=50))
+    with pytest.raises(InvalidArgument, match="settings or samples"):
+        pool_trainings([gains, other])
+    fewer = paired_map_bootstrap(worse, exact, truth, SAMPLES[:12], settings=settings)
+    with pytest.raises(InvalidArgument, match="settings or samples"):
+        pool_trainings([gains, fewer])
 
 
 def test_bad_settings_and_samples_are_refused() -> None:

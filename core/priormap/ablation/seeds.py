@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
-from priormap.evaluation.bootstrap import BootstrapSettings, MapBootstrap
+from priormap.evaluation.bootstrap import BootstrapSettings, MapBootstrap, PooledBootstrap, pool_trainings
 from priormap.evaluation.predictions import MapPredictions, SampleId
 from priormap.evaluation.runner import ALL
 
@@ -277,7 +277,7 @@ def _per_seed(values: list[float], signed: bool = False) -> str:
 def summary_markdown(
     summary: SeedSummary,
     baseline: str = BASELINE,
-    boot: dict[str, list[MapBootstrap]] | None = None,
+    boot: SeedBootstraps | None = None,
     twins: dict[str, list[Twins | None]] | None = None,
 ) -> str:
     """Per row: map and detection mAP per seed and their mean; with a baseline row, the paired differences.
@@ -363,16 +363,36 @@ def summary_markdown(
     return "\n".join(out) + "\n"
 
 
-def bootstrap_paired(
-    summary: SeedSummary, world: Path, settings: BootstrapSettings, baseline: str = BASELINE
-) -> dict[str, list[MapBootstrap]]:
-    """Row -> per seed, the paired block bootstrap of its map mAP against the baseline row of that seed.
+@dataclass(frozen=True)
+class SeedBootstraps:
+    """Each seed's paired bootstraps, and their pooled means.
 
-    Each run's rows are re-scored from their `rows/<row>/predictions` on the run's held-out samples,
-    with the map ground truth of `world`'s `val` split.
+    Attributes:
+        paired: row -> per seed, the row against the baseline row of that seed.
+        own: row -> per seed, the row with its prior against the same checkpoint without it (the
+            prior's own effect); only rows that were scored without their prior in every run.
+    """
+
+    paired: dict[str, list[MapBootstrap]]
+    own: dict[str, list[MapBootstrap]]
+
+    def pooled(self, which: str) -> dict[str, PooledBootstrap]:
+        """Row -> the mean over seeds of `paired` or `own`, with its intervals (`pool_trainings`)."""
+        found = self.paired if which == "paired" else self.own
+        return {row: pool_trainings(per_seed) for row, per_seed in found.items()}
+
+
+def bootstrap_seeds(
+    summary: SeedSummary, world: Path, settings: BootstrapSettings, baseline: str = BASELINE
+) -> SeedBootstraps:
+    """The paired block bootstraps of every row: against the baseline row, and against itself unprimed.
+
+    Each run's rows are re-scored from their `rows/<row>/predictions` (and `predictions-without-prior`)
+    on the run's held-out samples, with the map ground truth of `world`'s `val` split.
 
     Raises:
-        InvalidArgument: no baseline row in every run, or a run without its list of samples.
+        InvalidArgument: no baseline row in every run, a run without its list of samples, or runs
+            scored on other samples (their bootstraps could not be pooled).
         NotFound: a row's predictions are missing, or a sample is not in the world.
     """
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
@@ -384,52 +404,95 @@ def bootstrap_paired(
         raise InvalidArgument("runs", f"the bootstrap needs the {baseline} row in every run")
     if any(not run.samples for run in summary.runs):
         raise InvalidArgument("runs", "a run lists no held-out samples (results.json older than the list)")
+    if len({frozenset(run.samples) for run in summary.runs}) > 1:
+        raise InvalidArgument("runs", "the runs were scored on other held-out samples")
     reader = AV2Reader(
         world, "val", ReaderConfig(read_images=False, read_depth=False, read_map=False, read_boxes=False)
     )
     every = sorted({s for run in summary.runs for s in run.samples})
     truth = read_ground_truth(reader, every, boxes=False, map_elements=True).map_elements or {}
 
-    def map_predictions(run: SeedRun, row: str) -> MapPredictions:
-        found = read_predictions(run.path / "rows" / row / "predictions").map_elements
+    def map_predictions(run: SeedRun, row: str, name: str = "predictions") -> MapPredictions:
+        found = read_predictions(run.path / "rows" / row / name).map_elements
         if found is None:
-            raise NotFound(str(run.path / "rows" / row), "the row has no map predictions")
+            raise NotFound(str(run.path / "rows" / row / name), "the row has no map predictions")
         return found
 
-    result: dict[str, list[MapBootstrap]] = {row: [] for row in summary.rows if row != baseline}
+    others = [row for row in summary.rows if row != baseline]
+    unprimed = [r for r in others if all(not math.isnan(run.scores[r].map_without) for run in summary.runs)]
+    paired: dict[str, list[MapBootstrap]] = {row: [] for row in others}
+    own: dict[str, list[MapBootstrap]] = {row: [] for row in unprimed}
     for run in summary.runs:
         reference = map_predictions(run, baseline)  # read once per run, for every row
-        for row, per_seed in result.items():
+        for row in others:
             b = map_predictions(run, row)
-            per_seed.append(paired_map_bootstrap(reference, b, truth, run.samples, settings=settings))
-    return result
+            paired[row].append(paired_map_bootstrap(reference, b, truth, run.samples, settings=settings))
+            if row in own:
+                a = map_predictions(run, row, "predictions-without-prior")
+                own[row].append(paired_map_bootstrap(a, b, truth, run.samples, settings=settings))
+    return SeedBootstraps(paired, own)
 
 
-def bootstrap_markdown(summary: SeedSummary, boot: dict[str, list[MapBootstrap]]) -> str:
-    """The paired differences per seed with their sampling intervals."""
-    if not boot:
+def _pooled_cell(pooled: PooledBootstrap) -> str:
+    s, t = pooled.sampling, pooled.total
+    return f"{pooled.mean:+.3f} [{s.low:+.3f}, {s.high:+.3f}] [{t.low:+.3f}, {t.high:+.3f}]"
+
+
+def bootstrap_markdown(summary: SeedSummary, boot: SeedBootstraps) -> str:
+    """The paired differences per seed with their sampling intervals, and their means over the seeds."""
+    if not boot.paired:
         return ""
-    first = next(iter(boot.values()))[0]
+    first = next(iter(boot.paired.values()))[0]
     settings = first.settings
     seeds = [f"seed {run.seed}" for run in summary.runs]
+    header = (
+        "| Setting | "
+        + " | ".join(seeds)
+        + " | intervals above zero | mean [samples] [samples and trainings] |"
+    )
+    rule = "|:---|" + "---:|" * (len(seeds) + 2)
     out = [
         "",
         f"Sampling intervals: each seed's paired Δ map mAP with its {100 * settings.level:g} % interval "
         f"over the held-out samples (paired block bootstrap, {settings.resamples} resamples of "
         f"{first.num_blocks} blocks of up to {settings.block} consecutive samples of one log). An interval "
-        "is what the samples alone could change; the spread between seeds is what another training changes.",
+        "is what the samples alone could change; the spread between seeds is what another training changes. "
+        "The mean over the seeds has two intervals: the samples redrawn (the same resample for every seed), "
+        "and the samples and the seeds redrawn (seeds with replacement), which holds both sources of noise "
+        "and with few seeds errs narrow.",
         "",
-        "| Setting | " + " | ".join(seeds) + " | intervals above zero |",
-        "|:---|" + "---:|" * (len(seeds) + 1),
+        header,
+        rule,
     ]
-    for row, per_seed in boot.items():
-        cells = [f"{b.delta.value:+.3f} [{b.delta.low:+.3f}, {b.delta.high:+.3f}]" for b in per_seed]
-        above = sum(b.delta.low > 0 for b in per_seed)
-        out.append("| " + " | ".join([summary.labels[row], *cells, f"{above} of {len(per_seed)}"]) + " |")
+    tables = [("paired", boot.paired)]
+    if boot.own:
+        tables.append(("own", boot.own))
+    for which, found in tables:
+        if which == "own":
+            out += [
+                "",
+                "The prior's own effect: each row with its prior against the same checkpoint with the prior "
+                "removed at inference (Δ = with - without), same intervals.",
+                "",
+                header,
+                rule,
+            ]
+        pooled = boot.pooled(which)
+        for row, per_seed in found.items():
+            cells = [f"{b.delta.value:+.3f} [{b.delta.low:+.3f}, {b.delta.high:+.3f}]" for b in per_seed]
+            above = f"{sum(b.delta.low > 0 for b in per_seed)} of {len(per_seed)}"
+            out.append(
+                "| " + " | ".join([summary.labels[row], *cells, above, _pooled_cell(pooled[row])]) + " |"
+            )
     return "\n".join(out) + "\n"
 
 
-def plot_paired(summary: SeedSummary, boot: dict[str, list[MapBootstrap]], path: Path) -> Path:
+def plot_paired(
+    summary: SeedSummary,
+    boot: dict[str, list[MapBootstrap]],
+    path: Path,
+    ylabel: str = "Δ map mAP (row - camera-only)",
+) -> Path:
     """Paired Δ map mAP per seed with its sampling interval, one colour per row, the mean as a bar."""
     import matplotlib
 
@@ -451,7 +514,7 @@ def plot_paired(summary: SeedSummary, boot: dict[str, list[MapBootstrap]], path:
         ax.hlines(mean, xs[0] - width / 2, xs[-1] + width / 2, color=colours(k % 10), lw=1, ls="--")
     ax.axhline(0.0, color="black", lw=0.8)
     ax.set_xticks(range(len(summary.runs)), [f"seed {run.seed}" for run in summary.runs])
-    ax.set_ylabel("Δ map mAP (row - camera-only)")
+    ax.set_ylabel(ylabel)
     ax.set_title("paired Δ per seed, sampling interval; dashed: mean over seeds", fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7)
@@ -491,6 +554,17 @@ def plot_seeds(summary: SeedSummary, path: Path) -> Path:
     return path
 
 
+def _bootstrap_json(boot: SeedBootstraps, row: str) -> dict[str, Any]:
+    """A row's bootstraps for `seeds.json` (nothing for the baseline row)."""
+    out: dict[str, Any] = {}
+    for which, key in (("paired", "bootstrap"), ("own", "own_bootstrap")):
+        found = boot.paired if which == "paired" else boot.own
+        if row in found:
+            out[key] = [b.to_json() for b in found[row]]
+            out[f"{key}_mean"] = boot.pooled(which)[row].to_json()
+    return out
+
+
 def write_summary(
     run_dirs: Sequence[Path],
     out: Path,
@@ -500,16 +574,17 @@ def write_summary(
 ) -> SeedSummary:
     """Read the runs, write `out/seeds.md`, `out/seeds.json` and `out/seeds.png`; returns the summary.
 
-    With `bootstrap` (and the runs' `world`), each seed's paired map-mAP differences also get their
-    sampling intervals (`bootstrap_paired`), in the table and in `out/paired.png`. Where the runs keep
+    With `bootstrap` (and the runs' `world`), each seed's paired map-mAP differences, and each prior
+    row's own effect, also get their sampling intervals, and their means over the seeds two intervals
+    (`bootstrap_seeds`), in the tables and in `out/paired.png` and `out/own.png`. Where the runs keep
     their training logs, how far each row trained from its camera-only twin goes to `out/twins.png`.
     """
     summary = summarise([read_run(p) for p in run_dirs])
-    boot: dict[str, list[MapBootstrap]] = {}
+    boot = None
     if bootstrap is not None:
         if world is None:
             raise InvalidArgument("world", "the bootstrap re-scores the rows: it needs the runs' world")
-        boot = bootstrap_paired(summary, world, bootstrap, baseline)
+        boot = bootstrap_seeds(summary, world, bootstrap, baseline)
     twins = read_twins(summary, baseline)
     out.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -522,7 +597,7 @@ def write_summary(
                 **{f: [_json(v) for v in summary.values(row, f)] for f in FIELDS},
                 "map_ap": [run.scores[row].map_ap for run in summary.runs],
                 "map_ap_without": [run.scores[row].map_ap_without or None for run in summary.runs],
-                **({"bootstrap": [b.to_json() for b in boot[row]]} if row in boot else {}),
+                **(_bootstrap_json(boot, row) if boot is not None else {}),
                 **(
                     {"twins": [None if t is None else t.to_json() for t in twins[row]]}
                     if row in twins
@@ -535,8 +610,10 @@ def write_summary(
     (out / "seeds.json").write_text(json.dumps(payload, indent=1, allow_nan=False))
     (out / "seeds.md").write_text(summary_markdown(summary, baseline, boot, twins))
     plot_seeds(summary, out / "seeds.png")
-    if boot:
-        plot_paired(summary, boot, out / "paired.png")
+    if boot is not None and boot.paired:
+        plot_paired(summary, boot.paired, out / "paired.png")
+    if boot is not None and boot.own:
+        plot_paired(summary, boot.own, out / "own.png", "Δ map mAP (with prior - without)")
     if twins:
         plot_twins(summary, twins, out / "twins.png")
     return summary

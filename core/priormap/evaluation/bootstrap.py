@@ -10,7 +10,8 @@ resampled Δ.
 
 This measures the evaluation set's noise only. A second training of the same model (another seed)
 varies in ways no resample of the samples can show; the spread over seeds is measured by
-`priormap ablation-seeds`.
+`priormap ablation-seeds`. `pool_trainings` puts the two together for the mean of a difference over
+several trainings scored on the same samples: the trainings are redrawn as well as the samples.
 
 Matching (protocol steps 2 to 4 of `mapping`) is per sample, so it is computed once; a resample only
 re-ranks the matches of its samples (step 5), a sample drawn twice counting twice.
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -98,6 +99,8 @@ class MapBootstrap:
         delta: map mAP of b minus that of a.
         share_above_zero: share of the resamples in which b scores above a.
         ap_delta: class name -> AP of b minus that of a.
+        delta_draws: (B,) Δ of each resample, in the order the settings' seed draws them (not written
+            to JSON; `pool_trainings` reads them).
     """
 
     settings: BootstrapSettings
@@ -108,6 +111,7 @@ class MapBootstrap:
     delta: Spread
     share_above_zero: float
     ap_delta: Mapping[str, Spread]
+    delta_draws: NDArrayF64 = field(default_factory=lambda: np.empty(0), repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON object."""
@@ -228,4 +232,71 @@ def paired_map_bootstrap(
         ap_delta={
             name: _spread(ap_b[name] - ap_a[name], draws_ap[name], settings.level) for name in config.classes
         },
+        delta_draws=delta,
+    )
+
+
+@dataclass(frozen=True)
+class PooledBootstrap:
+    """The mean of one paired difference over n trainings scored on the same samples, with two intervals.
+
+    Attributes:
+        num_trainings: n.
+        mean: the mean over the trainings of their Δ on all samples.
+        sampling: interval of that mean when only the samples are redrawn (the same block resample for
+            every training, so it is the mean's own sampling noise).
+        total: interval when the trainings are redrawn too (n of them with replacement, beside each
+            block resample): both sources of noise. With few trainings it errs narrow, not wide.
+        share_above_zero: share of the two-level resamples with a positive mean.
+    """
+
+    num_trainings: int
+    mean: float
+    sampling: Spread
+    total: Spread
+    share_above_zero: float
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON object (NaN as null)."""
+        return {
+            "num_trainings": self.num_trainings,
+            "mean": None if math.isnan(self.mean) else self.mean,
+            "sampling": self.sampling.to_json(),
+            "total": self.total.to_json(),
+            "share_above_zero": self.share_above_zero,
+        }
+
+
+def pool_trainings(per_training: Sequence[MapBootstrap]) -> PooledBootstrap:
+    """Pool the paired bootstraps of one comparison made in n trainings (e.g. seeds) into their mean.
+
+    Every bootstrap must come from the same samples and settings, so that its k-th resample is the
+    same samples in each (`paired_map_bootstrap` draws them from the settings' seed). The two-level
+    resample k then draws n trainings with replacement and averages their Δ on resample k.
+
+    Raises:
+        InvalidArgument: nothing to pool, or bootstraps of other settings, samples or without draws.
+    """
+    if not per_training:
+        raise InvalidArgument("per_training", "no bootstrap to pool")
+    first = per_training[0]
+    for b in per_training:
+        if (b.settings, b.num_samples, b.num_blocks) != (first.settings, first.num_samples, first.num_blocks):
+            raise InvalidArgument("per_training", "the bootstraps differ in their settings or samples")
+        if len(b.delta_draws) != first.settings.resamples:
+            raise InvalidArgument("per_training", "a bootstrap has no resampled differences to pool")
+    n, level = len(per_training), first.settings.level
+    draws = np.stack([b.delta_draws for b in per_training])  # (n, B)
+    mean = float(np.mean([b.delta.value for b in per_training]))
+    sampling = draws.mean(axis=0)  # (B,)
+    rng = np.random.default_rng([first.settings.seed, 1])  # apart from the block draws' stream
+    picks = rng.integers(0, n, size=(first.settings.resamples, n))  # (B, n)
+    total = draws[picks, np.arange(first.settings.resamples)[:, None]].mean(axis=1)  # (B,)
+    finite = total[np.isfinite(total)]
+    return PooledBootstrap(
+        num_trainings=n,
+        mean=mean,
+        sampling=_spread(mean, sampling, level),
+        total=_spread(mean, total, level),
+        share_above_zero=float(np.mean(finite > 0)) if len(finite) else 0.0,
     )
