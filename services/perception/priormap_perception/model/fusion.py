@@ -41,11 +41,10 @@ class BevFuser(nn.Module):
             self.up.append(conv_bn_relu(width + channels, channels))
             width = channels
         self.out = nn.Conv2d(width, config.out_channels, 1)
-        # Built last, and first as the camera-only fuser builds it: its width depends on the map channels,
-        # so every other layer draws the same initial weights with and without a prior. Then the map
-        # channels are appended with zero weights (as a zero-initialised side branch): a model with a prior
-        # starts as the same function as its camera-only twin of the same seed, and the two differ only by
-        # what training makes of the prior. The map weights still get gradients from the first step.
+        # Built last, since its width depends on the map channels: every other layer draws the same
+        # initial weights with and without a prior. Its camera weights are drawn as the camera-only
+        # fuser draws them and its map weights start at zero, so a model with a prior starts as the same
+        # function as its camera-only twin of the seed. The map weights get gradients from the first step.
         self.fuse = conv_bn_relu(camera_channels, config.channels)
         if map_channels:
             camera_conv = self.fuse[0]
