@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -304,10 +305,21 @@ def test_another_seed_reads_the_first_runs_stores(
     paired = mapping_map(rows["semantic"]) - mapping_map(rows["no-prior"])
     assert f"{mapping_map(first['semantic']) - mapping_map(first['no-prior']):+.3f} / {paired:+.3f}" in text
     assert (tmp_path / "seeds" / "seeds.png").stat().st_size > 0
-    # Paired exactly: each seed's prior row starts with its camera-only twin's loss (same weights as a
-    # function, same batches, same image masks), and its training log is read beside the twin's.
+    # Paired exactly: each seed's prior row starts with its camera-only twin's losses (same weights as a
+    # function, same batches, same image masks), up to rounding: the two fusers sum over other channel
+    # counts. The yawness target of the quality loss is a threshold (cos > 0) that a rounding can flip,
+    # so that part and the total that holds it are left out; the old pairing differed in every part.
+    for run in (out, tmp_path / "seed1"):
+        first_rows = []
+        for name in ("no-prior", "semantic"):
+            with (run / "rows" / name / "train" / "metrics.csv").open(newline="") as f:
+                first_rows.append(next(csv.DictReader(f)))
+        twin_row, prior_row = first_rows
+        assert twin_row["step"] == prior_row["step"] == "1"
+        for part in set(twin_row) - {"step", "lr", "grad_norm", "loss", "det_quality"}:
+            assert float(prior_row[part]) == pytest.approx(float(twin_row[part]), rel=1e-5), part
     for twin in semantic["twins"]:
-        assert twin["steps"][0] == 1 and twin["relative"][0] < 1e-5
+        assert twin["steps"][0] == 1 and twin["relative"][0] < 1e-3
     assert "twins" not in summary["rows"]["no-prior"]
     assert "Paired rows in training" in (tmp_path / "seeds" / "seeds.md").read_text()
     assert (tmp_path / "seeds" / "twins.png").stat().st_size > 0

@@ -106,6 +106,14 @@ def test_stage_shapes(model: PerceptionModel) -> None:
     assert lines[1].points_m.shape == (mp.num_output, 20, 2) and int(lines[1].label.max()) < 3
 
 
+def _open_map_weights(model: PerceptionModel) -> None:
+    """Give the fuser's map weights small values: at zero they zero the map encoder's gradients at step 0."""
+    fuse = model.fuser.fuse[0]
+    assert isinstance(fuse, torch.nn.Conv2d)
+    with torch.no_grad():
+        torch.nn.init.normal_(fuse.weight[:, model.config.lss.channels :], std=0.01)
+
+
 def test_tiny_fine_runs_the_same_model_on_a_finer_grid() -> None:
     """`tiny-fine` halves the BEV cell and keeps the prior voxel; every stage runs at 64 x 64 and trains."""
     tiny, fine = preset("tiny"), preset("tiny-fine")
@@ -116,6 +124,7 @@ def test_tiny_fine_runs_the_same_model_on_a_finer_grid() -> None:
     assert preset("tiny-fine:no-prior").map_encoder is None
     torch.manual_seed(0)
     model = PerceptionModel(fine).train()
+    _open_map_weights(model)
     batch = make_batch(fine, prior_points=2000)
     out = model(ModelInputs.from_batch(batch))
     assert out.camera_bev.shape[-2:] == out.fused_bev.shape[-2:] == (64, 64)
@@ -168,11 +177,7 @@ def test_gradients_reach_every_parameter() -> None:
         for name in ("weights_fc", "offset_fc"):
             if hasattr(module, name):
                 torch.nn.init.normal_(getattr(module, name).weight, std=0.01)
-    # Likewise the fuser's weights of the map channels, which start at zero, do for the map encoder.
-    fuse = model.fuser.fuse[0]
-    assert isinstance(fuse, torch.nn.Conv2d)
-    camera_channels = model.config.lss.channels
-    torch.nn.init.normal_(fuse.weight[:, camera_channels:], std=0.01)
+    _open_map_weights(model)  # likewise the fuser's map weights, which start at zero, for the map encoder
     model.train()
     cfg = model.config
     first = make_batch(cfg, seed=1)
