@@ -371,15 +371,19 @@ class SeedBootstraps:
         paired: row -> per seed, the row against the baseline row of that seed.
         own: row -> per seed, the row with its prior against the same checkpoint without it (the
             prior's own effect); only rows that were scored without their prior in every run.
+        paired_mean: row -> the mean of `paired` over the seeds, with its intervals (`pool_trainings`).
+        own_mean: likewise for `own`.
     """
 
     paired: dict[str, list[MapBootstrap]]
     own: dict[str, list[MapBootstrap]]
+    paired_mean: dict[str, PooledBootstrap] = field(init=False)
+    own_mean: dict[str, PooledBootstrap] = field(init=False)
 
-    def pooled(self, which: str) -> dict[str, PooledBootstrap]:
-        """Row -> the mean over seeds of `paired` or `own`, with its intervals (`pool_trainings`)."""
-        found = self.paired if which == "paired" else self.own
-        return {row: pool_trainings(per_seed) for row, per_seed in found.items()}
+    def __post_init__(self) -> None:
+        # frozen: the means are set once here, from the per-seed bootstraps
+        object.__setattr__(self, "paired_mean", {r: pool_trainings(b) for r, b in self.paired.items()})
+        object.__setattr__(self, "own_mean", {r: pool_trainings(b) for r, b in self.own.items()})
 
 
 def bootstrap_seeds(
@@ -464,10 +468,10 @@ def bootstrap_markdown(summary: SeedSummary, boot: SeedBootstraps) -> str:
         header,
         rule,
     ]
-    tables = [("paired", boot.paired)]
+    tables = [("paired", boot.paired, boot.paired_mean)]
     if boot.own:
-        tables.append(("own", boot.own))
-    for which, found in tables:
+        tables.append(("own", boot.own, boot.own_mean))
+    for which, found, pooled in tables:
         if which == "own":
             out += [
                 "",
@@ -477,7 +481,6 @@ def bootstrap_markdown(summary: SeedSummary, boot: SeedBootstraps) -> str:
                 header,
                 rule,
             ]
-        pooled = boot.pooled(which)
         for row, per_seed in found.items():
             cells = [f"{b.delta.value:+.3f} [{b.delta.low:+.3f}, {b.delta.high:+.3f}]" for b in per_seed]
             above = f"{sum(b.delta.low > 0 for b in per_seed)} of {len(per_seed)}"
@@ -557,11 +560,13 @@ def plot_seeds(summary: SeedSummary, path: Path) -> Path:
 def _bootstrap_json(boot: SeedBootstraps, row: str) -> dict[str, Any]:
     """A row's bootstraps for `seeds.json` (nothing for the baseline row)."""
     out: dict[str, Any] = {}
-    for which, key in (("paired", "bootstrap"), ("own", "own_bootstrap")):
-        found = boot.paired if which == "paired" else boot.own
+    for key, found, pooled in (
+        ("bootstrap", boot.paired, boot.paired_mean),
+        ("own_bootstrap", boot.own, boot.own_mean),
+    ):
         if row in found:
             out[key] = [b.to_json() for b in found[row]]
-            out[f"{key}_mean"] = boot.pooled(which)[row].to_json()
+            out[f"{key}_mean"] = pooled[row].to_json()
     return out
 
 
