@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -13,8 +14,8 @@ import pytest
 import torch
 
 import priormap_perception
-from priormap.ablation.config import DEFAULT_ROWS, REMOVED, WITHOUT_PRIOR, miniature, preset
-from priormap.ablation.run import run_ablation
+from priormap.ablation.config import DEFAULT_ROWS, REMOVED, ROWS, WITHOUT_PRIOR, miniature, preset
+from priormap.ablation.run import claim_row, run_ablation
 from priormap.ablation.seeds import write_summary
 from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
@@ -245,6 +246,34 @@ def test_model_settings_reach_every_row(
         assert trained["config"]["perspective"]["weight"] == 0
         assert not any(k.startswith("perspective.") for k in trained["model"])
     assert "with `perspective.weight=0`" in (tmp_path / "p0" / "results.md").read_text()
+
+
+def test_a_call_with_some_rows_keeps_the_finished_others(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    world, out, results, _ = ablation
+    # every default row is finished here: a call that names one reports them all and retrains nothing
+    messages: list[str] = []
+    again = run_ablation(preset("miniature", rows=("semantic",)), world, out, say=messages.append)
+    assert [r["name"] for r in again["rows"]] == again["config"]["rows"] == list(DEFAULT_ROWS)
+    assert [r["results"] for r in again["rows"]] == [r["results"] for r in results["rows"]]
+    assert not any(m.startswith(("train ", "predict ")) and "skipping" not in m for m in messages)
+    # rows of other settings, and unfinished ones, stay out of the table, and are left as they are
+    mixed = tmp_path / "mixed"
+    run_ablation(preset("miniature", rows=("no-prior",), steps=3), world, mixed, stores=out / "stores")
+    shutil.copytree(out / "rows" / "semantic", mixed / "rows" / "semantic")
+    claim_row(miniature(), ROWS["oracle"], mixed)
+    other = (mixed / "rows" / "no-prior" / "train" / "last.pt").read_bytes()
+    messages = []
+    config = preset("miniature", rows=("geometry",))
+    got = run_ablation(config, world, mixed, say=messages.append, stores=out / "stores")
+    assert [r["name"] for r in got["rows"]] == ["geometry", "semantic"]
+    assert "rows/no-prior: made with other settings, not in this table" in messages
+    assert "rows/oracle: not finished, not in this table (`--rows oracle` finishes it)" in messages
+    assert not (mixed / "rows" / "oracle" / "train").exists()
+    assert (mixed / "rows" / "no-prior" / "train" / "last.pt").read_bytes() == other
+    semantic = next(r for r in results["rows"] if r["name"] == "semantic")
+    assert next(r for r in got["rows"] if r["name"] == "semantic")["results"][0] == semantic["results"][0]
 
 
 def test_another_model_preset_trains_every_row_and_is_another_run(

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from priormap.ablation.config import REMOVED, WITHOUT_PRIOR, AblationConfig, RowSpec
+from priormap.ablation.config import REMOVED, ROWS, WITHOUT_PRIOR, AblationConfig, RowSpec
 from priormap.ablation.records import claim_directory
 from priormap.ablation.stores import build_stores, store_dir
 from priormap.errors import FailedPrecondition
@@ -120,6 +121,42 @@ def claim_row(config: AblationConfig, row: RowSpec, out: Path) -> None:
         "rows",
         "delete it to retrain the row, or use another --out",
     )
+
+
+def _prediction_dirs(row: RowSpec) -> tuple[str, ...]:
+    """The predictions directories a finished row has under `rows/<row>/`."""
+    return ("predictions",) + (("predictions" + WITHOUT_PRIOR,) if row.store is not None else ())
+
+
+def with_finished_rows(config: AblationConfig, out: Path, say: Say) -> AblationConfig:
+    """`config` with the rows it does not name that `out` already holds finished with its settings.
+
+    A call that names some rows (`--rows geometry`) into a directory where others were run before then
+    reports the whole table instead of replacing it with its own rows: a row joins when its `row.json`
+    equals what this config would record for it and all its predictions are written. Nothing of those
+    rows is retrained or predicted again (the stages skip them). Rows made with other settings, or not
+    finished, stay out, and a line says so.
+    """
+    joined: list[str] = []
+    for name, row in ROWS.items():
+        directory = out / "rows" / name
+        if name in config.rows or not (directory / "row.json").is_file():
+            continue
+        if name == "dinov3" and config.dinov3_weights is None:
+            say(f"rows/{name}: not in this table (its store needs --dinov3-weights)")
+            continue
+        wanted = json.loads(json.dumps(row_spec(config, row)))
+        if json.loads((directory / "row.json").read_text()) != wanted:
+            say(f"rows/{name}: made with other settings, not in this table")
+        elif not all((directory / d / "meta.json").is_file() for d in _prediction_dirs(row)):
+            say(f"rows/{name}: not finished, not in this table (`--rows {name}` finishes it)")
+        else:
+            joined.append(name)
+    if not joined:
+        return config
+    say(f"rows {', '.join(joined)}: finished here with these settings, kept in the table")
+    rows = tuple(r for r in ROWS if r in config.rows or r in joined)
+    return dataclasses.replace(config, rows=rows)
 
 
 def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:
@@ -225,6 +262,7 @@ def run_ablation(
         ensure_world(config, world, say)
     for row in config.row_specs:  # before hours of stores and training, not after
         claim_row(config, row, out)
+    config = with_finished_rows(config, out, say)
     stores = stores or out / "stores"
     with clock("stores"):
         build_stores(config, world, stores, say)
