@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from priormap.cli.main import main
+from priormap.evaluation.predictions import read_predictions
 from priormap_perception.train.checkpoint import load_model
 
 from ..data.av2_fixture import make_log_copy
@@ -76,6 +78,19 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     # bad input changes nothing: an existing --out, a store for a model without a map encoder
     assert main(predict) == 2
     assert main([*predict, "--force", "--store", str(tmp_path)]) == 2
+    assert main([*predict, "--force", "--nms-radius", "-1"]) == 2
+    assert main([*predict, "--force", "--quality-power", "nan"]) == 2
     assert sorted(p.name for p in predictions.iterdir()) == written
+    # the decoding settings are recorded with the predictions, and suppression only removes boxes
+    thinned = tmp_path / "pred-nms"
+    argv = ["predict", "--checkpoint", str(out / "last.pt"), *common, "--out", str(thinned), "--logs", log_id]
+    assert main([*argv, "--nms-radius", "2", "--quality-power", "2"]) == 0
+    config = json.loads((thinned / "meta.json").read_text())["config"]
+    assert config["nms_radius_m"] == 2.0 and config["quality_power"] == 2.0
+    assert json.loads(meta)["config"]["nms_radius_m"] == 0.0
+    full, fewer = read_predictions(predictions), read_predictions(thinned)
+    assert fewer.sample_ids() == full.sample_ids()
+    assert full.detections is not None and fewer.detections is not None
+    assert 0 < len(fewer.detections) < len(full.detections)
     assert main(["eval", "--predictions", str(predictions), *common[:4], "--out", str(tmp_path / "ev")]) == 0
     assert (tmp_path / "ev" / "metrics.json").is_file()

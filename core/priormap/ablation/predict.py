@@ -70,6 +70,8 @@ def predict_row(
     interval: int,
     split: str = "val",
     log_ids: list[str] | None = None,
+    quality_power: float = 1.0,
+    nms_radius_m: float = 0.0,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -84,6 +86,8 @@ def predict_row(
         interval: sample every n-th sweep.
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
+        quality_power: the box score's power on the centerness (`decode_detections`; 1 as SparseDrive).
+        nms_radius_m: per-class circle suppression radius (`decode_detections`; 0: off, as SparseDrive).
     """
     import time
 
@@ -114,7 +118,13 @@ def predict_row(
         out.parent / (out.name + ".partial"),
         model=f"{config.name} ({row})",
         prior=prior,
-        config={"row": row, "largest_k": largest_k, "checkpoint": checkpoint.name},
+        config={
+            "row": row,
+            "largest_k": largest_k,
+            "checkpoint": checkpoint.name,
+            "quality_power": quality_power,
+            "nms_radius_m": nms_radius_m,
+        },
         split=split,
     )
     memory: InstanceMemory | None = None
@@ -130,7 +140,12 @@ def predict_row(
                 output = model(inputs, memory if continues else None)
                 memory, previous = output.memory, (log_id, timestamp_ns)
                 map_bev_channels = 0 if output.map_bev is None else int(output.map_bev.shape[1])
-                det = decode_detections(output.detection, config.detection.num_output)[0]
+                det = decode_detections(
+                    output.detection,
+                    config.detection.num_output,
+                    quality_power=quality_power,
+                    nms_radius_m=nms_radius_m,
+                )[0]
                 elements = decode_map(output.mapping, config.mapping.num_output)[0]
                 f64 = np.float64
                 writer.add_detections(

@@ -22,6 +22,18 @@ def register(subparsers: Any) -> None:
     p.add_argument("--interval", type=int, default=5, help="every n-th LiDAR sweep (5: 2 Hz)")
     p.add_argument("--out", type=Path, required=True, help="predictions directory to create")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument(
+        "--quality-power",
+        type=float,
+        default=1.0,
+        help="box score = class probability x centerness ** power (1: SparseDrive, 0: class only)",
+    )
+    p.add_argument(
+        "--nms-radius",
+        type=float,
+        default=0.0,
+        help="drop a box within this BEV distance (m) of a better box of its class (0: off, as SparseDrive)",
+    )
     p.set_defaults(run=run)
 
 
@@ -37,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         raise NotFound("store", f"no map store at {args.store}")
     if args.largest_k < 0 or args.interval <= 0:
         raise InvalidArgument("interval", "--largest-k must be >= 0 and --interval > 0")
+    if not (args.quality_power >= 0 and args.nms_radius >= 0):  # also refuses NaN
+        raise InvalidArgument("quality_power", "--quality-power and --nms-radius must be >= 0")
     if args.out.exists() and not args.force:
         raise FailedPrecondition("out", f"{args.out} exists (pass --force to replace it)")
 
@@ -57,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
         interval=args.interval,
         split=args.split,
         log_ids=args.logs,
+        quality_power=args.quality_power,
+        nms_radius_m=args.nms_radius,
     )
     print(f"{summary.samples} samples in {summary.seconds:.1f} s -> {args.out}")  # CLI output
     return 0

@@ -1,4 +1,11 @@
-"""Top-k decoding of the heads' last layer into boxes and polylines (SparseDrive decoders, no NMS).
+"""Top-k decoding of the heads' last layer into boxes and polylines (SparseDrive decoders).
+
+SparseDrive's box decoder keeps the top-k (anchor, class) pairs by class probability and rescores each by
+its centerness, without NMS: one-to-one matching teaches a trained head one box per object. Two
+inference-time options, both off by default, serve a head that has not got there: a power on the
+centerness (how far the score trusts the predicted localisation over the class) and a greedy per-class
+suppression by BEV centre distance (CenterPoint's circle NMS), since the AV2 evaluator counts every
+further box near an object as a false positive.
 
 Outputs live in the model's ego frame (the physical ego frame at inference, where no augmentation is applied).
 """
@@ -24,7 +31,7 @@ class Detections:
         size_lwh_m: (M, 3) length (along the heading), width, height.
         yaw_rad: (M,).
         velocity_mps: (M, 3).
-        score: (M,) class probability x centerness.
+        score: (M,) class probability x centerness (to the decoder's power).
         label: (M,) index into `priormap.data.dataset.DETECTION_CLASSES`.
     """
 
@@ -51,11 +58,54 @@ class MapElements:
     label: Tensor
 
 
+def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float) -> Tensor:
+    """Greedy circle NMS: the boxes to keep, dropping a box within `radius_m` of a kept box of its class.
+
+    Boxes are taken best first, so a box is only ever dropped for a better one.
+
+    Args:
+        center_xy: (M, 2) centres, sorted best first.
+        label: (M,) classes.
+        radius_m: suppression radius (> 0).
+
+    Returns:
+        (M,) bool mask of the kept boxes.
+    """
+    m = center_xy.shape[0]
+    xy = center_xy.double()
+    close = (torch.cdist(xy, xy) < radius_m) & (label[:, None] == label[None, :])
+    close = close.triu(diagonal=1).cpu()  # row i: the worse boxes that box i suppresses
+    keep = torch.ones(m, dtype=torch.bool)
+    for i in range(m):
+        if keep[i]:
+            keep &= ~close[i]
+    return keep.to(center_xy.device)
+
+
 @torch.no_grad()
 def decode_detections(
-    output: DetectionOutput, num_output: int, score_threshold: float = 0.0
+    output: DetectionOutput,
+    num_output: int,
+    score_threshold: float = 0.0,
+    *,
+    quality_power: float = 1.0,
+    nms_radius_m: float = 0.0,
 ) -> list[Detections]:
-    """Top-`num_output` (anchor, class) pairs of each sample, rescored by sigmoid(centerness)."""
+    """Top-`num_output` (anchor, class) pairs of each sample, rescored by sigmoid(centerness).
+
+    Args:
+        output: the detection head's output.
+        num_output: pairs kept by the class-probability top-k (before any suppression).
+        score_threshold: boxes scoring below it are dropped.
+        quality_power: score = class probability x sigmoid(centerness) ** power (1: SparseDrive; 0: the
+            class alone).
+        nms_radius_m: > 0 drops, best first, a box within this BEV distance of a better box of its class.
+
+    Raises:
+        ValueError: a negative power or radius.
+    """
+    if quality_power < 0 or nms_radius_m < 0:
+        raise ValueError(f"quality_power and nms_radius_m must be >= 0, got {quality_power}, {nms_radius_m}")
     final = output.final
     scores = final.cls_logits.float().sigmoid()  # (B, A, K)
     B, A, K = scores.shape  # notation letters
@@ -63,12 +113,16 @@ def decode_detections(
     for b in range(B):
         top_scores, flat = scores[b].flatten().topk(min(num_output, A * K))
         anchor, label = flat // K, flat % K
-        top_scores = top_scores * final.quality[b, anchor, 0].float().sigmoid()
+        quality = final.quality[b, anchor, 0].float().sigmoid()
+        top_scores = top_scores * (quality if quality_power == 1.0 else quality**quality_power)
         order = top_scores.argsort(descending=True)
         anchor, label, top_scores = anchor[order], label[order], top_scores[order]
         keep = top_scores >= score_threshold
         anchor, label, top_scores = anchor[keep], label[keep], top_scores[keep]
         box = final.boxes[b, anchor].float()
+        if nms_radius_m > 0:
+            kept = suppress_near(box[:, X : X + 2], label, nms_radius_m)
+            anchor, label, top_scores, box = anchor[kept], label[kept], top_scores[kept], box[kept]
         size_wlh = box[:, W : H + 1].exp()
         out.append(
             Detections(
