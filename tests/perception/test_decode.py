@@ -7,17 +7,23 @@ import math
 import pytest
 import torch
 
-from priormap_perception.model.decode import decode_detections, suppress_near
+from priormap.errors import InvalidArgument
+from priormap_perception.model.decode import BoxDecoding, decode_detections, suppress_near
 from priormap_perception.model.heads.detection import DetectionLayerOutput, DetectionOutput
 
 
 def _output(
-    centres: list[tuple[float, float]], cls: list[list[float]], centerness: list[float]
+    centres: list[tuple[float, float]],
+    cls: list[list[float]],
+    centerness: list[float],
+    length_m: list[float] | None = None,
 ) -> DetectionOutput:
-    """One sample: anchors at `centres` with class probabilities `cls` and centerness probabilities."""
+    """One sample: anchors at `centres` with class probabilities `cls`, centerness probabilities and
+    lengths (width 1 m)."""
     a = len(centres)
     boxes = torch.zeros(1, a, 11)
     boxes[0, :, :2] = torch.tensor(centres)
+    boxes[0, :, 4] = torch.tensor(length_m or [1.0] * a).log()
     boxes[0, :, 7] = 1.0  # cos(yaw)
     quality = torch.zeros(1, a, 2)
     quality[0, :, 0] = torch.logit(torch.tensor(centerness))
@@ -49,12 +55,13 @@ def test_power_one_is_sparsedrive_and_other_powers_reorder() -> None:
     (plain,) = decode_detections(output, 2)
     torch.testing.assert_close(plain.score, torch.tensor([0.6 * 0.9, 0.9 * 0.2]))
     assert plain.center_m[0, 0].item() == 10.0
-    (class_only,) = decode_detections(output, 2, quality_power=0.0)
+    (class_only,) = decode_detections(output, 2, decoding=BoxDecoding(quality_power=0))
     torch.testing.assert_close(class_only.score, torch.tensor([0.9, 0.6]))
-    (sharper,) = decode_detections(output, 2, quality_power=2.0)
+    (sharper,) = decode_detections(output, 2, decoding=BoxDecoding(quality_power=2))
     torch.testing.assert_close(sharper.score, torch.tensor([0.6 * 0.81, 0.9 * 0.04]))
-    with pytest.raises(ValueError, match="quality_power"):
-        decode_detections(output, 2, quality_power=-1.0)
+    for bad in ({"quality_power": -1.0}, {"nms_radius_m": math.nan}, {"nms_size_scale": math.inf}):
+        with pytest.raises(InvalidArgument, match=next(iter(bad))):
+            BoxDecoding(**bad)
 
 
 def test_suppression_keeps_the_best_box_per_class_and_radius() -> None:
@@ -62,10 +69,62 @@ def test_suppression_keeps_the_best_box_per_class_and_radius() -> None:
     cls = [[0.9, 0.0], [0.8, 0.0], [0.0, 0.7], [0.6, 0.0]]  # anchor 2 is the other class
     output = _output(centres, cls, [0.5, 0.5, 0.5, 0.5])
     (none,) = decode_detections(output, 4)
-    (near,) = decode_detections(output, 4, nms_radius_m=1.0)
-    (tight,) = decode_detections(output, 4, nms_radius_m=0.4)
+    (near,) = decode_detections(output, 4, decoding=BoxDecoding(nms_radius_m=1))
+    (tight,) = decode_detections(output, 4, decoding=BoxDecoding(nms_radius_m=0.4))
     assert none.center_m[:, 0].tolist() == [0.0, 0.5, 0.25, 5.0]
     assert near.center_m[:, 0].tolist() == [0.0, 0.25, 5.0]  # the 0.5 m duplicate of class 0 goes
     assert near.label.tolist() == [0, 1, 0]
     assert tight.center_m[:, 0].tolist() == [0.0, 0.5, 0.25, 5.0]
     torch.testing.assert_close(near.score, none.score[[0, 2, 3]])
+
+
+def test_a_size_scaled_radius_follows_the_better_box() -> None:
+    # a 10 m bus at 0 m with a duplicate 3 m ahead; a 1 m object at 20 m with a neighbour 0.75 m off
+    centres = [(0.0, 0.0), (20.0, 0.0), (3.0, 0.0), (20.75, 0.0)]
+    output = _output(centres, [[0.9], [0.8], [0.7], [0.6]], [0.5] * 4, [10.0, 1.0, 10.0, 1.0])
+    (scaled,) = decode_detections(output, 4, decoding=BoxDecoding(nms_size_scale=1))
+    assert scaled.center_m[:, 0].tolist() == [0.0, 20.0, 20.75]  # within 5 m of the bus, not 0.5 m of it
+    (floor,) = decode_detections(output, 4, decoding=BoxDecoding(nms_size_scale=1, nms_radius_m=1))
+    assert floor.center_m[:, 0].tolist() == [0.0, 20.0]
+    torch.testing.assert_close(scaled.size_lwh_m[:, 0], torch.tensor([10.0, 1.0, 1.0]))
+
+
+def test_the_service_runs_the_decoding_of_its_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    import numpy as np
+    from pydantic import ValidationError
+
+    from priormap.geometry import SE3
+    from priormap_perception.model.config import preset
+    from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.serving.frames import FrameInput
+    from priormap_perception.serving.runner import ModelRunner
+    from priormap_perception.serving.settings import load_settings
+
+    monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_NMS_RADIUS_M", "4")
+    settings = load_settings()
+    assert (settings.box_nms_radius_m, settings.box_quality_power, settings.box_nms_size_scale) == (4, 1, 0)
+    monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_NMS_RADIUS_M", "-1")
+    with pytest.raises(ValidationError, match="box_nms_radius_m"):
+        load_settings()
+
+    torch.manual_seed(0)
+    model = PerceptionModel(preset("tiny:no-prior"))
+    h, w = model.config.image_hw
+    n = model.config.num_cameras
+    rng = np.random.default_rng(0)
+    k = np.tile(np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32), (n, 1, 1))
+    frame = FrameInput(
+        "veh", "log", "SYN", 1, SE3.identity(), rng.integers(0, 255, (n, 3, h, w), dtype=np.uint8), k,
+        np.tile(np.eye(4, dtype=np.float32), (n, 1, 1)), False, 0.0,
+    )  # fmt: skip
+    cpu = torch.device("cpu")
+    (plain,) = ModelRunner(model, cpu).run([frame], [None], [None], 0.0)
+    (thinned,) = ModelRunner(model, cpu, BoxDecoding(nms_radius_m=30)).run([frame], [None], [None], 0.0)
+    assert 0 < len(thinned.score) < len(plain.score) == model.config.detection.num_output
+    # what remains is the plain decoding's boxes, none two of one class within 30 m
+    assert set(map(tuple, thinned.center_m.round(4).tolist())) <= set(
+        map(tuple, plain.center_m.round(4).tolist())
+    )
+    for c in set(thinned.category):
+        xy = torch.from_numpy(thinned.center_m[[i for i, x in enumerate(thinned.category) if x == c], :2])
+        assert bool((torch.cdist(xy, xy) + 1e9 * torch.eye(len(xy)) >= 30 - 1e-4).all())

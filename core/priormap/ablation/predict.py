@@ -24,7 +24,7 @@ from priormap.data.splits import build_index
 from priormap.errors import InvalidArgument
 from priormap.evaluation.predictions import PredictionWriter
 from priormap.typing import NDArrayF32
-from priormap_perception.model.decode import decode_detections, decode_map
+from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
 from priormap_perception.model.heads.detection import InstanceMemory
 from priormap_perception.model.model import ModelInputs
 from priormap_perception.prior import ServicePriorProvider, pack_patch
@@ -70,8 +70,7 @@ def predict_row(
     interval: int,
     split: str = "val",
     log_ids: list[str] | None = None,
-    quality_power: float = 1.0,
-    nms_radius_m: float = 0.0,
+    decoding: BoxDecoding = SPARSEDRIVE,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -86,8 +85,7 @@ def predict_row(
         interval: sample every n-th sweep.
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
-        quality_power: the box score's power on the centerness (`decode_detections`; 1 as SparseDrive).
-        nms_radius_m: per-class circle suppression radius (`decode_detections`; 0: off, as SparseDrive).
+        decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
     """
     import time
 
@@ -122,8 +120,7 @@ def predict_row(
             "row": row,
             "largest_k": largest_k,
             "checkpoint": checkpoint.name,
-            "quality_power": quality_power,
-            "nms_radius_m": nms_radius_m,
+            "box_decoding": decoding.to_json(),
         },
         split=split,
     )
@@ -140,12 +137,7 @@ def predict_row(
                 output = model(inputs, memory if continues else None)
                 memory, previous = output.memory, (log_id, timestamp_ns)
                 map_bev_channels = 0 if output.map_bev is None else int(output.map_bev.shape[1])
-                det = decode_detections(
-                    output.detection,
-                    config.detection.num_output,
-                    quality_power=quality_power,
-                    nms_radius_m=nms_radius_m,
-                )[0]
+                det = decode_detections(output.detection, config.detection.num_output, decoding=decoding)[0]
                 elements = decode_map(output.mapping, config.mapping.num_output)[0]
                 f64 = np.float64
                 writer.add_detections(

@@ -34,12 +34,19 @@ def register(subparsers: Any) -> None:
         default=0.0,
         help="drop a box within this BEV distance (m) of a better box of its class (0: off, as SparseDrive)",
     )
+    p.add_argument(
+        "--nms-size-scale",
+        type=float,
+        default=0.0,
+        help="widen a box's suppression radius to this x half its larger BEV extent (0: off)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Check the arguments before loading anything, then predict."""
     from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+    from priormap_perception.model.decode import BoxDecoding
 
     if not args.checkpoint.is_file():
         raise NotFound("checkpoint", f"no checkpoint at {args.checkpoint}")
@@ -49,8 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise NotFound("store", f"no map store at {args.store}")
     if args.largest_k < 0 or args.interval <= 0:
         raise InvalidArgument("interval", "--largest-k must be >= 0 and --interval > 0")
-    if not (args.quality_power >= 0 and args.nms_radius >= 0):  # also refuses NaN
-        raise InvalidArgument("quality_power", "--quality-power and --nms-radius must be >= 0")
+    decoding = BoxDecoding(args.quality_power, args.nms_radius, args.nms_size_scale)  # checked here
     if args.out.exists() and not args.force:
         raise FailedPrecondition("out", f"{args.out} exists (pass --force to replace it)")
 
@@ -71,8 +77,7 @@ def run(args: argparse.Namespace) -> int:
         interval=args.interval,
         split=args.split,
         log_ids=args.logs,
-        quality_power=args.quality_power,
-        nms_radius_m=args.nms_radius,
+        decoding=decoding,
     )
     print(f"{summary.samples} samples in {summary.seconds:.1f} s -> {args.out}")  # CLI output
     return 0

@@ -12,12 +12,15 @@ Outputs live in the model's ego frame (the physical ego frame at inference, wher
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from priormap_perception.model.anchors import COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z
+from priormap.errors import InvalidArgument
+from priormap_perception.model.anchors import COS_YAW, SIN_YAW, VX, VZ, H, L, W, X, Z
 from priormap_perception.model.heads.detection import DetectionOutput
 from priormap_perception.model.heads.mapping import MapOutput
 
@@ -58,7 +61,7 @@ class MapElements:
     label: Tensor
 
 
-def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float) -> Tensor:
+def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float | Tensor) -> Tensor:
     """Greedy circle NMS: the boxes to keep, dropping a box within `radius_m` of a kept box of its class.
 
     Boxes are taken best first, so a box is only ever dropped for a better one.
@@ -66,14 +69,16 @@ def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float) -> Tensor:
     Args:
         center_xy: (M, 2) centres, sorted best first.
         label: (M,) classes.
-        radius_m: suppression radius (> 0).
+        radius_m: suppression radius, one for all or (M,) one per box (the radius of a box is the one it
+            suppresses within).
 
     Returns:
         (M,) bool mask of the kept boxes.
     """
     m = center_xy.shape[0]
     xy = center_xy.double()
-    close = (torch.cdist(xy, xy) < radius_m) & (label[:, None] == label[None, :])
+    radius = torch.as_tensor(radius_m, dtype=torch.float64, device=xy.device).reshape(-1, 1)
+    close = (torch.cdist(xy, xy) < radius) & (label[:, None] == label[None, :])
     close = close.triu(diagonal=1).cpu()  # row i: the worse boxes that box i suppresses
     keep = torch.ones(m, dtype=torch.bool)
     for i in range(m):
@@ -82,14 +87,46 @@ def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float) -> Tensor:
     return keep.to(center_xy.device)
 
 
+@dataclass(frozen=True)
+class BoxDecoding:
+    """How boxes are ranked and thinned at inference (training is unaffected); the defaults are SparseDrive's.
+
+    Attributes:
+        quality_power: score = class probability x sigmoid(centerness) ** power (0: the class alone).
+        nms_radius_m: > 0 drops, best first, a box within this BEV distance of a better box of its class.
+        nms_size_scale: > 0 widens each box's radius to this times half its larger BEV extent (length or
+            width), so that it scales with the object: about 2 m for a car at 1, 0.4 m for a person.
+    """
+
+    quality_power: float = 1.0
+    nms_radius_m: float = 0.0
+    nms_size_scale: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("quality_power", "nms_radius_m", "nms_size_scale"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0 <= value < math.inf):  # also refuses NaN
+                raise InvalidArgument(name, f"must be a finite number >= 0, got {value!r}")
+
+    @property
+    def suppresses(self) -> bool:
+        """Whether any box can be dropped for a better one."""
+        return self.nms_radius_m > 0 or self.nms_size_scale > 0
+
+    def to_json(self) -> dict[str, float]:
+        """The settings as recorded with predictions."""
+        return dataclasses.asdict(self)
+
+
+SPARSEDRIVE = BoxDecoding()
+
+
 @torch.no_grad()
 def decode_detections(
     output: DetectionOutput,
     num_output: int,
     score_threshold: float = 0.0,
-    *,
-    quality_power: float = 1.0,
-    nms_radius_m: float = 0.0,
+    decoding: BoxDecoding = SPARSEDRIVE,
 ) -> list[Detections]:
     """Top-`num_output` (anchor, class) pairs of each sample, rescored by sigmoid(centerness).
 
@@ -97,15 +134,8 @@ def decode_detections(
         output: the detection head's output.
         num_output: pairs kept by the class-probability top-k (before any suppression).
         score_threshold: boxes scoring below it are dropped.
-        quality_power: score = class probability x sigmoid(centerness) ** power (1: SparseDrive; 0: the
-            class alone).
-        nms_radius_m: > 0 drops, best first, a box within this BEV distance of a better box of its class.
-
-    Raises:
-        ValueError: a negative power or radius.
+        decoding: the score's power on the centerness and the optional suppression.
     """
-    if quality_power < 0 or nms_radius_m < 0:
-        raise ValueError(f"quality_power and nms_radius_m must be >= 0, got {quality_power}, {nms_radius_m}")
     final = output.final
     scores = final.cls_logits.float().sigmoid()  # (B, A, K)
     B, A, K = scores.shape  # notation letters
@@ -114,14 +144,17 @@ def decode_detections(
         top_scores, flat = scores[b].flatten().topk(min(num_output, A * K))
         anchor, label = flat // K, flat % K
         quality = final.quality[b, anchor, 0].float().sigmoid()
-        top_scores = top_scores * (quality if quality_power == 1.0 else quality**quality_power)
+        power = decoding.quality_power
+        top_scores = top_scores * (quality if power == 1.0 else quality**power)
         order = top_scores.argsort(descending=True)
         anchor, label, top_scores = anchor[order], label[order], top_scores[order]
         keep = top_scores >= score_threshold
         anchor, label, top_scores = anchor[keep], label[keep], top_scores[keep]
         box = final.boxes[b, anchor].float()
-        if nms_radius_m > 0:
-            kept = suppress_near(box[:, X : X + 2], label, nms_radius_m)
+        if decoding.suppresses:
+            half_extent = box[:, W : L + 1].exp().amax(-1) / 2
+            radius = (decoding.nms_size_scale * half_extent).clamp(min=decoding.nms_radius_m)
+            kept = suppress_near(box[:, X : X + 2], label, radius)
             anchor, label, top_scores, box = anchor[kept], label[kept], top_scores[kept], box[kept]
         size_wlh = box[:, W : H + 1].exp()
         out.append(

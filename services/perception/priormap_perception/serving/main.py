@@ -13,6 +13,7 @@ import torch
 import uvicorn
 
 from priormap import keys
+from priormap_perception.model.decode import BoxDecoding
 from priormap_perception.serving.grpc_server import SERVICE_NAME, start_grpc_server
 from priormap_perception.serving.metrics import Metrics
 from priormap_perception.serving.priors import PriorSource
@@ -69,7 +70,10 @@ async def serve(settings: PerceptionSettings) -> None:
         from priormap.errors import InvalidArgument
 
         raise InvalidArgument("checkpoint", "a checkpoint path is required (train one with `priormap train`)")
-    runner = await asyncio.to_thread(ModelRunner.from_checkpoint, settings.checkpoint, settings.device)
+    decoding = BoxDecoding(settings.box_quality_power, settings.box_nms_radius_m, settings.box_nms_size_scale)
+    runner = await asyncio.to_thread(
+        ModelRunner.from_checkpoint, settings.checkpoint, settings.device, decoding
+    )
     priors = PriorSource(
         settings.maptile,
         token=settings.maptile_token.get_secret_value(),

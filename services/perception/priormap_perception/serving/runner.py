@@ -16,7 +16,7 @@ from priormap.errors import FailedPrecondition
 from priormap.geometry import SE3
 from priormap.retrieval import Patch
 from priormap.typing import NDArrayF32
-from priormap_perception.model.decode import decode_detections, decode_map
+from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
 from priormap_perception.model.heads.detection import FrameContext, InstanceMemory
 from priormap_perception.model.model import ModelInputs, PerceptionModel
 from priormap_perception.prior import pack_patch
@@ -90,9 +90,12 @@ def _stack(memories: list[InstanceMemory | None]) -> InstanceMemory | None:
 class ModelRunner:
     """Owns the model; `run` is called from one worker thread at a time (a lock enforces it)."""
 
-    def __init__(self, model: PerceptionModel, device: torch.device) -> None:
+    def __init__(
+        self, model: PerceptionModel, device: torch.device, decoding: BoxDecoding = SPARSEDRIVE
+    ) -> None:
         self.model = model.to(device).eval()
         self.device = device
+        self.decoding = decoding
         self.config = model.config
         self.uses_prior = model.map_encoder is not None
         self.descriptor_dim = (
@@ -103,12 +106,14 @@ class ModelRunner:
         self._lock = threading.Lock()
 
     @classmethod
-    def from_checkpoint(cls, path: str, device_name: str = "auto") -> ModelRunner:
+    def from_checkpoint(
+        cls, path: str, device_name: str = "auto", decoding: BoxDecoding = SPARSEDRIVE
+    ) -> ModelRunner:
         """Load a trained checkpoint (local path; nothing is downloaded)."""
         from priormap_perception.train.checkpoint import load_model
 
         device = select_device(device_name)
-        return cls(load_model(path, device), device)
+        return cls(load_model(path, device), device, decoding)
 
     def warm_up(self) -> float:
         """One forward pass on blank inputs (allocations, kernels); returns its seconds."""
@@ -169,7 +174,7 @@ class ModelRunner:
         inputs = ModelInputs(images, intrinsics, ego_T_cam, prior_points, prior_mask, frame)
         with self._lock:
             output = self.model(inputs, _stack(memories))
-        det = decode_detections(output.detection, self.config.detection.num_output)
+        det = decode_detections(output.detection, self.config.detection.num_output, decoding=self.decoding)
         maps = decode_map(output.mapping, self.config.mapping.num_output)
         results = []
         for i, frame_input in enumerate(frames):

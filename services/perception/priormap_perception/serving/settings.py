@@ -41,6 +41,18 @@ class PerceptionSettings(BaseSettings):
     max_batch: int = Field(4, ge=1, le=64)
     batch_timeout_ms: float = Field(10.0, ge=0, description="how long a request waits for others to batch")
     score_threshold: float = Field(0.05, ge=0, le=1)
+    box_quality_power: float = Field(
+        1.0, ge=0, le=10, description="box score = class probability x centerness ** power (SparseDrive: 1)"
+    )
+    box_nms_radius_m: float = Field(
+        0.0,
+        ge=0,
+        le=50,
+        description="drop a box this near a better box of its class (0: off, as SparseDrive)",
+    )
+    box_nms_size_scale: float = Field(
+        0.0, ge=0, le=10, description="widen that radius to this x half of the better box's larger extent"
+    )
     max_message_bytes: int = Field(64 << 20, ge=1 << 20)
     stream_gap_s: float = Field(2.0, gt=0, description="a longer gap restarts a stream's temporal state")
     grace_s: float = Field(5.0, ge=0)
