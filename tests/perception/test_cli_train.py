@@ -92,5 +92,32 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     assert fewer.sample_ids() == full.sample_ids()
     assert full.detections is not None and fewer.detections is not None
     assert 0 < len(fewer.detections) < len(full.detections)
+
     assert main(["eval", "--predictions", str(predictions), *common[:4], "--out", str(tmp_path / "ev")]) == 0
     assert (tmp_path / "ev" / "metrics.json").is_file()
+
+    # the sweep: one prediction per decoding, scored side by side, SparseDrive's decoding first
+    sweep = tmp_path / "sweep"
+    argv = [
+        "decode-sweep",
+        "--checkpoint",
+        str(out / "last.pt"),
+        *common,
+        "--logs",
+        log_id,
+        "--out",
+        str(sweep),
+    ]
+    assert main([*argv, "--nms-radius", "2", "2"]) == 2  # a repeated value: refused, nothing written
+    assert not sweep.exists()
+    assert main([*argv, "--nms-radius", "30", "0", "--quality-power", "1", "0"]) == 0
+    rows = json.loads((sweep / "decoding.json").read_text())["rows"]
+    assert rows[0]["name"] == "power1-radius0-scale0" and len(rows) == 4
+    plain = next(r for r in rows if r["name"] == "power1-radius0-scale0")
+    thinned = next(r for r in rows if r["name"] == "power1-radius30-scale0")
+    assert 0 < thinned["boxes"] < plain["boxes"]
+    # the plain row is `predict`'s own scoring of the same checkpoint
+    eval_plain = json.loads((tmp_path / "ev" / "metrics.json").read_text())["results"][0]["detection"]
+    assert plain["mAP"] == eval_plain["mAP"] and plain["CDS"] == eval_plain["CDS"]
+    assert (sweep / "decoding.png").stat().st_size > 0 and (sweep / "eval" / "metrics.md").is_file()
+    assert "| 1 | 30 | 0 |" in (sweep / "decoding.md").read_text()
