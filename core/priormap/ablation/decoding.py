@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import InvalidArgument
+from priormap.evaluation.detection import PooledMatches
 from priormap_perception.model.decode import BoxDecoding
 
 Say = Callable[[str], None]
@@ -56,18 +57,14 @@ def decoding_grid(
 
 @dataclass(frozen=True)
 class DecodingRow:
-    """One decoding's detection metrics (the pooled ones at the evaluator's TP threshold)."""
+    """One decoding's detection metrics: av2's summary, and its assignment pooled over the classes."""
 
     name: str
     decoding: BoxDecoding
     cds: float
     map: float
     mate: float
-    boxes: int
-    thresholds_m: tuple[float, ...]
-    recall: tuple[float, ...]
-    precision: tuple[float, ...]
-    separation: tuple[float, ...]
+    pooled: PooledMatches
 
     def to_json(self) -> dict[str, Any]:
         """A JSON object (NaN as null)."""
@@ -81,11 +78,8 @@ class DecodingRow:
             "CDS": num(self.cds),
             "mAP": num(self.map),
             "mATE": num(self.mate),
-            "boxes": self.boxes,
-            "thresholds_m": list(self.thresholds_m),
-            "recall": [num(v) for v in self.recall],
-            "precision": [num(v) for v in self.precision],
-            "separation": [num(v) for v in self.separation],
+            "boxes": self.pooled.num_dt,
+            "pooled": self.pooled.to_json(),
         }
 
 
@@ -145,20 +139,8 @@ def sweep_decodings(
         detection = report.result(name, ALL).detection
         if detection is None or detection.pooled is None:
             raise InvalidArgument("split", f"{split} has no evaluated boxes to score the decodings on")
-        pooled = detection.pooled
         rows.append(
-            DecodingRow(
-                name,
-                decoding,
-                detection.cds,
-                detection.map,
-                detection.mate,
-                pooled.num_dt,
-                pooled.thresholds_m,
-                pooled.recall,
-                pooled.precision,
-                pooled.separation,
-            )
+            DecodingRow(name, decoding, detection.cds, detection.map, detection.mate, detection.pooled)
         )
     payload = {
         "format": "priormap-decoding/1",
@@ -182,15 +164,16 @@ def _cell(value: float, fmt: str = ".3f") -> str:
 def decoding_markdown(rows: Sequence[DecodingRow], samples: int, split: str) -> str:
     """The table: one line per decoding, with its change in mAP against the first (SparseDrive's)."""
     base = rows[0]
-    thresholds = " / ".join(f"{t:g}" for t in base.thresholds_m)
-    tp = 2 if len(base.thresholds_m) > 2 else len(base.thresholds_m) - 1
+    thresholds_m = base.pooled.thresholds_m
+    thresholds = " / ".join(f"{t:g}" for t in thresholds_m)
+    tp = 2 if len(thresholds_m) > 2 else len(thresholds_m) - 1
     lines = [
         "# One checkpoint, several box decodings",
         "",
         f"{samples} samples of `{split}`; the same weights in every row. Power: the score's power on the "
         "centerness; radius and scale: circle suppression within the radius, widened to scale x half the "
         f"better box's larger extent. Recall per threshold ({thresholds} m); precision and P(TP > FP) "
-        f"at {base.thresholds_m[tp]:g} m.",
+        f"at {thresholds_m[tp]:g} m.",
         "",
         "| power | radius m | scale | det mAP | ΔmAP | CDS | mATE | boxes | recall | precision "
         "| P(TP > FP) |",
@@ -199,9 +182,10 @@ def decoding_markdown(rows: Sequence[DecodingRow], samples: int, split: str) -> 
     for r in rows:
         d = r.decoding
         cells = [f"{d.quality_power:g}", f"{d.nms_radius_m:g}", f"{d.nms_size_scale:g}", _cell(r.map)]
-        cells += [_cell(r.map - base.map, "+.3f"), _cell(r.cds), _cell(r.mate, ".2f"), str(r.boxes)]
-        cells += [" / ".join(_cell(v, ".2f") for v in r.recall), _cell(r.precision[tp])]
-        cells.append(_cell(r.separation[tp], ".2f"))
+        p = r.pooled
+        cells += [_cell(r.map - base.map, "+.3f"), _cell(r.cds), _cell(r.mate, ".2f"), str(p.num_dt)]
+        cells += [" / ".join(_cell(v, ".2f") for v in p.recall), _cell(p.precision[tp])]
+        cells.append(_cell(p.separation[tp], ".2f"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -226,7 +210,7 @@ def plot_decodings(rows: Sequence[DecodingRow], path: Path) -> Path:
     top.set_ylabel("score")
     top.legend(loc="upper left")
     top.set_title("One checkpoint, several box decodings (p: centerness power, r: radius m, s: size scale)")
-    bottom.bar(list(x), [r.boxes for r in rows], color="tab:grey")
+    bottom.bar(list(x), [r.pooled.num_dt for r in rows], color="tab:grey")
     bottom.set_ylabel("boxes kept")
     bottom.set_xticks(list(x), labels, rotation=45, ha="right")
     fig.tight_layout()
