@@ -101,37 +101,36 @@ def sweep_decodings(
     Predictions already in `out/predictions/<name>/` with the same decoding are reused, so an
     interrupted sweep resumes.
     """
-    from priormap.ablation.predict import predict_row
+    from priormap.ablation.predict import predict_decodings
     from priormap.data.av2_reader import AV2Reader
     from priormap.evaluation.predictions import read_predictions
     from priormap.evaluation.report import write_report
     from priormap.evaluation.runner import ALL, evaluate_runs
 
-    runs = []
-    for decoding in grid:
-        name = decoding_name(decoding)
-        directory = out / "predictions" / name
-        meta = directory / "meta.json"
-        done = (
+    directories = {decoding_name(d): out / "predictions" / decoding_name(d) for d in grid}
+
+    def done(decoding: BoxDecoding) -> bool:
+        meta = directories[decoding_name(decoding)] / "meta.json"
+        return (
             meta.is_file()
             and json.loads(meta.read_text())["config"].get("box_decoding") == decoding.to_json()
         )
-        if not done:
-            summary = predict_row(
-                checkpoint,
-                world,
-                directory,
-                row=name,
-                prior="none" if store is None else f"store {store.name}",
-                store=store,
-                largest_k=largest_k,
-                interval=interval,
-                split=split,
-                log_ids=log_ids,
-                decoding=decoding,
-            )
-            say(f"predict {name}: {summary.samples} samples in {summary.seconds:.1f} s")
-        runs.append((name, read_predictions(directory)))
+
+    todo = {directories[decoding_name(d)]: (decoding_name(d), d) for d in grid if not done(d)}
+    if todo:  # one pass of the model, decoded once per missing decoding
+        summary = predict_decodings(
+            checkpoint,
+            world,
+            todo,
+            prior="none" if store is None else f"store {store.name}",
+            store=store,
+            largest_k=largest_k,
+            interval=interval,
+            split=split,
+            log_ids=log_ids,
+        )
+        say(f"predict {len(todo)} decodings: {summary.samples} samples in {summary.seconds:.1f} s")
+    runs = [(name, read_predictions(directory)) for name, directory in directories.items()]
     report, truth = evaluate_runs(runs, AV2Reader(world, split))
     write_report(report, out / "eval", truth, runs, bev_samples=0)
     rows = []

@@ -9,6 +9,7 @@ can check that no held-out log saw its own drive.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,36 @@ def predict_row(
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
     """
+    return predict_decodings(
+        checkpoint,
+        world,
+        {out: (row, decoding)},
+        prior=prior,
+        store=store,
+        largest_k=largest_k,
+        interval=interval,
+        split=split,
+        log_ids=log_ids,
+    )
+
+
+def predict_decodings(
+    checkpoint: Path,
+    world: Path,
+    outputs: Mapping[Path, tuple[str, BoxDecoding]],
+    *,
+    prior: str,
+    store: Path | None,
+    largest_k: int,
+    interval: int,
+    split: str = "val",
+    log_ids: list[str] | None = None,
+) -> PredictSummary:
+    """`predict_row` for several box decodings in one pass of the model.
+
+    The model runs once per sample and its boxes are decoded once per output directory (`outputs`:
+    directory -> (row name, decoding)). The polylines and the provenance are the same in every output.
+    """
     import time
 
     from priormap_maptile.service import MapTileService
@@ -112,18 +143,21 @@ def predict_row(
         DatasetConfig(image=ImageAugConfig(w, h), bev=None, train=False),
         prior_provider=provider,
     )
-    writer = PredictionWriter(
-        out.parent / (out.name + ".partial"),
-        model=f"{config.name} ({row})",
-        prior=prior,
-        config={
-            "row": row,
-            "largest_k": largest_k,
-            "checkpoint": checkpoint.name,
-            "box_decoding": decoding.to_json(),
-        },
-        split=split,
-    )
+    writers = {
+        out: PredictionWriter(
+            out.parent / (out.name + ".partial"),
+            model=f"{config.name} ({row})",
+            prior=prior,
+            config={
+                "row": row,
+                "largest_k": largest_k,
+                "checkpoint": checkpoint.name,
+                "box_decoding": decoding.to_json(),
+            },
+            split=split,
+        )
+        for out, (row, decoding) in outputs.items()
+    }
     memory: InstanceMemory | None = None
     previous: tuple[str, int] | None = None
     map_bev_channels = 0
@@ -137,42 +171,44 @@ def predict_row(
                 output = model(inputs, memory if continues else None)
                 memory, previous = output.memory, (log_id, timestamp_ns)
                 map_bev_channels = 0 if output.map_bev is None else int(output.map_bev.shape[1])
-                det = decode_detections(output.detection, config.detection.num_output, decoding=decoding)[0]
                 elements = decode_map(output.mapping, config.mapping.num_output)[0]
                 f64 = np.float64
-                writer.add_detections(
-                    log_id,
-                    timestamp_ns,
-                    det.center_m.numpy().astype(f64),
-                    det.size_lwh_m.numpy().astype(f64),
-                    det.yaw_rad.numpy().astype(f64),
-                    [DETECTION_CLASSES[int(c)] for c in det.label],
-                    det.score.numpy().astype(f64),
-                    det.velocity_mps.numpy().astype(f64),
-                )
-                writer.add_map(
-                    log_id,
-                    timestamp_ns,
-                    elements.points_m.numpy().astype(f64),
-                    elements.label.numpy().astype(np.int64),
-                    elements.score.numpy().astype(f64),
-                )
+                for out, (_, decoding) in outputs.items():
+                    det = decode_detections(output.detection, config.detection.num_output, decoding=decoding)[
+                        0
+                    ]
+                    writer = writers[out]
+                    writer.add_detections(
+                        log_id,
+                        timestamp_ns,
+                        det.center_m.numpy().astype(f64),
+                        det.size_lwh_m.numpy().astype(f64),
+                        det.yaw_rad.numpy().astype(f64),
+                        [DETECTION_CLASSES[int(c)] for c in det.label],
+                        det.score.numpy().astype(f64),
+                        det.velocity_mps.numpy().astype(f64),
+                    )
+                    writer.add_map(
+                        log_id,
+                        timestamp_ns,
+                        elements.points_m.numpy().astype(f64),
+                        elements.label.numpy().astype(np.int64),
+                        elements.score.numpy().astype(f64),
+                    )
     finally:
         if service is not None:
             service.close()
-    partial = writer.close()
-    provenance = {
-        "row": row,
-        "map_bev_channels": map_bev_channels,
-        "samples": [
-            {"log_id": log, "timestamp_ns": ts, **(provider.sources[(log, ts)] if provider else {})}
-            for log, ts in ((k.log_id, k.timestamp_ns) for k in keys)
-        ],
-    }
-    (partial / "provenance.json").write_text(json.dumps(provenance, indent=1))
-    if out.exists():
-        import shutil
+    samples = [
+        {"log_id": log, "timestamp_ns": ts, **(provider.sources[(log, ts)] if provider else {})}
+        for log, ts in ((k.log_id, k.timestamp_ns) for k in keys)
+    ]
+    for out, (row, _) in outputs.items():
+        partial = writers[out].close()
+        provenance = {"row": row, "map_bev_channels": map_bev_channels, "samples": samples}
+        (partial / "provenance.json").write_text(json.dumps(provenance, indent=1))
+        if out.exists():
+            import shutil
 
-        shutil.rmtree(out)
-    partial.rename(out)
+            shutil.rmtree(out)
+        partial.rename(out)
     return PredictSummary(len(keys), map_bev_channels, time.perf_counter() - started)
