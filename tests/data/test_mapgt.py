@@ -10,13 +10,14 @@ from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.geometry.se3 import SE3 as AV2SE3
 from av2.map.map_api import ArgoverseStaticMap
 from shapely import ops
-from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
+from shapely.geometry import LinearRing, LineString, MultiLineString, Point, Polygon, box
 
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import (
     MapGTConfig,
     connect_lines,
     extract_map_geometries,
+    get_ped_crossing_contour,
     map_polylines,
     remove_repeated_lines,
     resample_polyline,
@@ -65,12 +66,46 @@ def test_all_classes_present_inside_region_with_20_points(reader: AV2Reader, tim
     assert np.all(np.abs(boundary[:, 0]) <= 29.8 + 1e-4) and np.all(np.abs(boundary[:, 1]) <= 14.8 + 1e-4)
 
 
-def test_ped_crossings_present_and_closed(reader: AV2Reader) -> None:
-    counts = [len(polylines_at(reader, t).of_class("ped_crossing")) for t in TIMESTAMPS]
-    assert max(counts) > 0
-    for t in TIMESTAMPS:
-        for crossing in polylines_at(reader, t).of_class("ped_crossing"):
-            np.testing.assert_allclose(crossing[0], crossing[-1], atol=1e-3)
+def test_ped_crossing_cut_once_closed_only_when_its_clip_has_parts() -> None:
+    # A 6 x 4 m crossing cut by the region edge x = 30. GEOS clips the ring starting at (32, 0) in
+    # one piece, which StreamMapNet's AV2 code leaves open; the ring starting at (26, 0) comes back in
+    # two parts, which are merged and then closed.
+    patch = box(-30, -15, 30, 15)
+    one_piece = get_ped_crossing_contour(Polygon([(32, 0), (32, 4), (26, 4), (26, 0)]), patch)
+    two_parts = get_ped_crossing_contour(Polygon([(26, 0), (32, 0), (32, 4), (26, 4)]), patch)
+    assert one_piece is not None and two_parts is not None
+    assert list(one_piece.coords) == [(30, 4), (26, 4), (26, 0), (30, 0)]
+    assert list(two_parts.coords) == [(30, 4), (26, 4), (26, 0), (30, 0), (30, 4)]
+    inside = get_ped_crossing_contour(Polygon([(0, 0), (6, 0), (6, 4), (0, 4)]), patch)
+    assert inside is not None and inside.is_closed
+    assert get_ped_crossing_contour(Polygon([(40, 0), (46, 0), (46, 4), (40, 4)]), patch) is None
+
+
+def test_ped_crossings_closed_as_streammapnet_closes_them(
+    reader: AV2Reader, loader: AV2SensorDataLoader, avm: ArgoverseStaticMap
+) -> None:
+    # Independently of `mapgt`: each crossing's counter-clockwise ring clipped with av2's transform; a
+    # contour is closed exactly when the crossing lies inside or its clip has several parts.
+    region = box(-30, -15, 30, 15)
+    closed_as_expected, cut_open = [], 0
+    for timestamp_ns in STAMPS[::10]:
+        transform = ego_SE3_city(loader, timestamp_ns)
+        clips = []
+        for pc in avm.get_scenario_ped_crossings():
+            e1 = transform.transform_point_cloud(pc.edge1.xyz)[:, :2]
+            e2 = transform.transform_point_cloud(pc.edge2.xyz)[:, :2]
+            ring = Polygon(np.concatenate([e1, e2[::-1]])).exterior
+            ring = ring if ring.is_ccw else LinearRing(list(ring.coords)[::-1])
+            if not (clip := ring.intersection(region)).is_empty:
+                clips.append(clip)
+        ours = polylines_at(reader, timestamp_ns).of_class("ped_crossing")
+        assert len(ours) == len(clips)
+        for crossing, clip in zip(ours, clips, strict=True):
+            expect_closed = clip.geom_type != "LineString" or clip.is_closed
+            cut_open += not expect_closed
+            closed_as_expected.append(np.allclose(crossing[0], crossing[-1], atol=1e-3) == expect_closed)
+    assert cut_open > 10  # the rule matters on this log
+    assert all(closed_as_expected)
 
 
 @pytest.mark.parametrize("timestamp_ns", TIMESTAMPS)

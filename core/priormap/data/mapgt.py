@@ -193,14 +193,37 @@ def connect_lines(lines: list[LineString]) -> list[LineString]:
     return done
 
 
-def get_ped_crossing_contour(polygon: Polygon, patch: Polygon) -> LineString | None:
-    """§3.4 Ped crossings, `get_ped_crossing_contour`: a closed polyline of the clipped crossing.
+def _merge_clip_parts(clip: BaseGeometry) -> LineString | None:
+    """The line parts of a multi-part clip as one line: line-merged, concatenated if still disconnected."""
+    pieces = [g for g in split_collections(clip) if g.geom_type in ("LineString", "MultiLineString")]
+    if not pieces:
+        return None
+    merged = ops.linemerge(pieces)
+    if merged.geom_type != "LineString":
+        merged = LineString(np.concatenate([np.asarray(g.coords) for g in merged.geoms], axis=0))
+    return merged if not merged.is_empty else None
 
-    The exterior is made counter-clockwise and intersected with the patch; point pieces are dropped, the
-    line pieces line-merged (concatenated when they stay disconnected) and the result closed
-    (first point = last point) unless it already is. Deviation: the polyline is closed also when the clip
-    is a single piece (perception.md §3.4 says "closes the polyline"; StreamMapNet's code does so only
-    for multi-piece clips).
+
+def _closed(line: LineString) -> LineString:
+    """`line` with its first point appended, unless it already ends there (within 1 mm)."""
+    coords = np.asarray(line.coords)
+    if np.allclose(coords[0], coords[-1], atol=1e-3):
+        return line
+    return LineString(np.concatenate([coords, coords[:1]], axis=0))
+
+
+def get_ped_crossing_contour(polygon: Polygon, patch: Polygon) -> LineString | None:
+    """§3.4 Ped crossings, `get_ped_crossing_contour`: the crossing's contour clipped to the patch.
+
+    The exterior is made counter-clockwise and intersected with the patch. As in StreamMapNet's AV2 code:
+
+    - a clip that is a single line is kept as it is: closed when the crossing lies inside the patch,
+      open when the patch edge cuts it once and leaves one piece;
+    - a clip of several parts has its point parts dropped and its line parts line-merged (concatenated
+      when they stay disconnected), and is then closed (first point appended) unless it already is.
+
+    Which case a crossing cut once falls into depends on GEOS: the clip of a ring whose start vertex lies
+    inside the patch comes back in two parts, which merge into one line that is then closed.
 
     Returns:
         The contour, or None when the crossing lies outside the patch.
@@ -208,22 +231,13 @@ def get_ped_crossing_contour(polygon: Polygon, patch: Polygon) -> LineString | N
     ring = polygon.exterior
     if not ring.is_ccw:
         ring = LinearRing(list(ring.coords)[::-1])
-    lines = ring.intersection(patch)
-    if lines.is_empty:
+    clip = ring.intersection(patch)
+    if clip.is_empty:
         return None
-    if lines.geom_type != "LineString":
-        pieces = [g for g in split_collections(lines) if g.geom_type in ("LineString", "MultiLineString")]
-        if not pieces:
-            return None
-        lines = ops.linemerge(pieces)
-        if lines.geom_type != "LineString":
-            lines = LineString(np.concatenate([np.asarray(g.coords) for g in lines.geoms], axis=0))
-    # Closed in every case, as §3.4 states; StreamMapNet's code closes only multi-piece clips, so a
-    # crossing cut once by the region edge would stay open there.
-    coords = np.asarray(lines.coords)
-    if not np.allclose(coords[0], coords[-1], atol=1e-3):
-        lines = LineString(np.concatenate([coords, coords[:1]], axis=0))
-    return lines if not lines.is_empty else None
+    if clip.geom_type == "LineString":
+        return clip
+    merged = _merge_clip_parts(clip)
+    return _closed(merged) if merged is not None else None
 
 
 def extract_ped_crossings(avm: ArgoverseStaticMap, ego_T_city: SE3, patch: Polygon) -> list[LineString]:

@@ -286,7 +286,8 @@ class MapPolylines:
 
     Attributes:
         points_m: (P, K, 2) float32 polyline vertices, evenly spaced by arc length; a ped crossing is
-            closed (first point equals last point).
+            closed (first point equals last point) unless the region edge cut it into a single open
+            piece (`mapgt.get_ped_crossing_contour`).
         labels: (P,) int64 index into `MAP_CLASSES`.
     """
 
