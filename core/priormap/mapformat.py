@@ -37,20 +37,21 @@ MAX_LAYER_POINTS = 4_000_000  # a 50 m tile at 0.2 m holds 62,500 cells per heig
 # City-frame coordinates beyond this are not a street map (AV2 city frames span a few tens of km).
 MAX_ABS_COORD_M = 1.0e6
 
-_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-_CITY_PATTERN = re.compile(r"^[A-Z][A-Z0-9_]{1,15}$")
+# Matched with `fullmatch`: `$` in `re.match` also accepts a trailing newline.
+_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_CITY_PATTERN = re.compile(r"[A-Z][A-Z0-9_]{1,15}")
 
 
 def validate_id(value: str, field_name: str) -> str:
     """Identifiers become store keys: letters, digits, '.', '_' and '-', at most 128 characters."""
-    if not isinstance(value, str) or not _ID_PATTERN.match(value):
+    if not isinstance(value, str) or not _ID_PATTERN.fullmatch(value):
         raise InvalidArgument(field_name, f"{value!r} is not a valid id (letters, digits, . _ -; <= 128)")
     return value
 
 
 def validate_city(value: str, field_name: str = "city") -> str:
     """City codes are upper-case, as in AV2 (PIT, MIA, ...)."""
-    if not isinstance(value, str) or not _CITY_PATTERN.match(value):
+    if not isinstance(value, str) or not _CITY_PATTERN.fullmatch(value):
         raise InvalidArgument(field_name, f"{value!r} is not a city code (upper case, e.g. PIT)")
     return value
 
