@@ -21,9 +21,10 @@ def test_geometry_and_pooling_match_dense_frustum() -> None:
     intrinsics, ego_T_cam = ring_cameras(2, 3, (32, 64))
     points = lss.geometry(intrinsics, ego_T_cam)  # (B, N, D, h, w, 3)
     assert points.shape == (2, 3, cfg.num_bins, 4, 8, 3)
-    # Pixel (u=36, v=20) of camera 0 (f=32, c=(32, 16)) at 7 m: 4 px right and down, 4 * 7 / 32 = 0.875 m.
+    # Pixel (u=36, v=20) of camera 0 (f=32, c=(32, 16)) in bin 2, [7, 10) m, placed at its centre 8.5 m:
+    # 4 px right and down, 4 * 8.5 / 32 = 1.0625 m.
     p = points[0, 0, 2, 2, 4]
-    torch.testing.assert_close(p, torch.tensor([7.0, -0.875, 1.5 - 0.875]))
+    torch.testing.assert_close(p, torch.tensor([8.5, -1.0625, 1.5 - 1.0625]))
     g = torch.Generator().manual_seed(0)
     depth = torch.rand(2, 3, cfg.num_bins, 4, 8, generator=g)
     context = torch.randn(2, 3, 3, 4, 8, generator=g)

@@ -1,6 +1,6 @@
 """priormap_perception package: the camera-map fusion model, its training and its serving."""
 
-MODEL_VERSION = "priormap-perception/3"
+MODEL_VERSION = "priormap-perception/4"
 """What one seed trains; bumped when a change alters it (initialisation, architecture, losses).
 
 Recorded by the ablation in every row, so that a row trained by older code is not resumed beside new ones.

@@ -94,9 +94,10 @@ class LiftSplat(nn.Module):
         self.image_hw = image_hw
         self.depth_net = DepthNet(in_channels, config)
         lo, _, step = config.depth_range_m
-        self.register_buffer(
-            "depth_bins_m", lo + step * torch.arange(config.num_bins, dtype=torch.float32), persistent=False
-        )
+        # Bin i is labelled for depths in [lo + i step, lo + (i + 1) step) (`depth_targets`), so its
+        # frustum points sit at the bin's centre.
+        centres = lo + step * (torch.arange(config.num_bins, dtype=torch.float32) + 0.5)
+        self.register_buffer("depth_bins_m", centres, persistent=False)
         h, w = image_hw[0] // config.stride, image_hw[1] // config.stride
         v = (torch.arange(h, dtype=torch.float32) + 0.5) * config.stride
         u = (torch.arange(w, dtype=torch.float32) + 0.5) * config.stride

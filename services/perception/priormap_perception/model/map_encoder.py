@@ -151,9 +151,19 @@ class SparseEncoder(nn.Module):
         width = c0
         for i, channels in enumerate(config.stage_channels):
             if i > 0:
+                # x and y: a 2x2 kernel at stride 2 partitions the voxels, so BEV cell o holds exactly
+                # the voxels 2o and 2o + 1 and its centre is where LSS and the heads' sampler put it
+                # (a 3-wide kernel centres cell o on voxel 2o, half a cell off per stage). z is folded
+                # into channels, so its kernel may overlap.
                 self.downs.append(
                     spconv.SparseConv3d(
-                        width, channels, 3, stride=2, padding=1, bias=False, indice_key=f"down{i}"
+                        width,
+                        channels,
+                        (3, 2, 2),
+                        stride=2,
+                        padding=(1, 0, 0),
+                        bias=False,
+                        indice_key=f"down{i}",
                     )
                 )
                 self.down_norms.append(_bn_relu(channels))

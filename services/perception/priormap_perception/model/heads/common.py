@@ -66,10 +66,15 @@ class InstanceAttention(nn.Module):
 
 
 class AsymmetricFFN(nn.Module):
-    """FFN from the concat(aggregated, instance) 2E features back to E, with a linear identity path."""
+    """FFN from the concat(aggregated, instance) 2E features back to E, with a linear identity path.
+
+    The input is layer-normed first (SparseDrive's `pre_norm`): the sampled half of the concat is not
+    normalised anywhere else, and may be of quite another scale than the instance half.
+    """
 
     def __init__(self, in_dims: int, embed_dims: int, ratio: int, dropout: float) -> None:
         super().__init__()
+        self.pre_norm = nn.LayerNorm(in_dims)
         self.layers = nn.Sequential(
             nn.Linear(in_dims, embed_dims * ratio),
             nn.ReLU(inplace=True),
@@ -81,6 +86,7 @@ class AsymmetricFFN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """(B, A, in) -> (B, A, E)."""
+        x = self.pre_norm(x)
         out: Tensor = self.identity(x) + self.layers(x)
         return out
 

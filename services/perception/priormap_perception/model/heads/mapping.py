@@ -136,7 +136,7 @@ class MapHead(nn.Module):
             embed = self.anchor_encoder((points / self.roi_m).flatten(2))  # (B, Q, E)
             points_bev, points_pv = self.key_points(points, x)
             x = layer(x, embed, points_bev, points_pv, bev, pv, cameras, None)
-            delta = reg(x + embed).view(B, -1, self.config.num_points, 2) * self.roi_m  # metres
+            delta = reg(x + embed).view(B, -1, self.config.num_points, 2)  # metres, as SparseDrive's
             refined = points + delta
             outputs.append(MapLayerOutput(cls(x), refined))
             points = refined.detach()
