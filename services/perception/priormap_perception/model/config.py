@@ -7,6 +7,7 @@ Presets (`PRESETS`, `preset(name)`):
         the perspective heatmap supervision in training.
     tiny-fine: `tiny` on a 64x64 BEV (1.6 m cells instead of 3.2 m) with the same 0.8 m prior voxels and
         one sparse stage fewer, so that a prior can say where a lane line is within a lane.
+    small: the CPU preset (128x192 images, 1.6 m cells, wider heads), sized from measured step costs.
     Each has the variants `<name>:no-prior` (camera only), `<name>:geometry` (prior without descriptors) and
     `<name>:full` (= `<name>`, prior with descriptors).
 """
@@ -482,11 +483,65 @@ def tiny_fine() -> ModelConfig:
     )
 
 
+def small() -> ModelConfig:
+    """The CPU preset: 128x192 images, a 64x64 BEV (1.6 m cells), 0.8 m prior voxels, wider heads.
+
+    Chosen from measured step costs on a 2-core CPU (one thread per process): at `tiny`'s 64x96 px a side
+    camera has fx of about 79 px, so one pixel of ground contact is several metres of depth at 20 m and
+    the 0.5-1 m detection thresholds are out of reach beyond 10-15 m; 128x192 doubles that. The heads get
+    more queries than the world's frames hold elements (about 27 boxes within 50 m, up to 24 map
+    elements), 64-d instances and three decoder layers.
+    """
+    dims = 64
+    decoder = DecoderConfig(
+        embed_dims=dims, num_heads=4, num_groups=4, num_layers=3, ffn_ratio=2, dropout=0.0, attn_drop=0.0
+    )
+    return ModelConfig(
+        name="small",
+        image_hw=(128, 192),
+        grid=BevGridConfig(size=64),
+        backbone=BackboneConfig(
+            arch="resnet",
+            stage_channels=(16, 32, 64, 64),
+            blocks_per_stage=(1, 1, 1, 1),
+            stem_channels=(16, 16, 16),
+        ),
+        fpn=FPNConfig(channels=dims),
+        lss=LSSConfig(stride=8, depth_range_m=(1.0, 60.0, 1.0), channels=32, mid_channels=64),
+        map_encoder=MapEncoderConfig(
+            voxel_m=(0.8, 0.8, 0.8),
+            descriptor_dim=8,
+            input_channels=16,
+            stage_channels=(16, 32),
+            channels=32,
+        ),
+        fusion=FusionConfig(channels=64, stage_channels=(64, 64), blocks_per_stage=1, out_channels=dims),
+        detection=DetectionHeadConfig(
+            decoder=decoder,
+            num_anchors=128,
+            num_temporal=48,
+            num_output=100,
+            cls_threshold_to_reg=0.0,
+            num_temp_dn_groups=0,
+        ),
+        mapping=MapHeadConfig(
+            decoder=decoder,
+            num_anchors=64,
+            num_points=20,
+            num_learnable_points=1,
+            fixed_heights_m=(0.0, 1.0),
+            num_output=64,
+        ),
+        perspective=PerspectiveConfig(weight=1.0),
+    )
+
+
 PRESETS: dict[str, ModelConfig] = {
     "paper": paper(8),
     "paper-16": paper(16),
     "tiny": tiny(),
     "tiny-fine": tiny_fine(),
+    "small": small(),
 }
 
 
