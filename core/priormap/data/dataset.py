@@ -77,6 +77,9 @@ class DatasetConfig:
         bev: random BEV augmentation, or None for none (applied only when `train`).
         train: draw random augmentations.
         seed: base of the per-item random streams (item i in epoch e uses seed (seed, e, i)).
+        bev_per_log: draw the BEV augmentation once per log and epoch, so that every frame of a sequence
+            shares it (as SparseDrive keeps one augmentation per sequence: the instance bank carries
+            features from frame to frame), instead of once per item.
         prior_drive_drop_prob: in training, each earlier drive of a sample's prior is left out with this
             probability (one is always kept), drawn anew every epoch; needs a `DrivePriorProvider`.
     """
@@ -85,6 +88,7 @@ class DatasetConfig:
     bev: BevAugConfig | None = None
     train: bool = False
     seed: int = 0
+    bev_per_log: bool = True
     prior_drive_drop_prob: float = 0.0
 
     def __post_init__(self) -> None:
@@ -145,8 +149,15 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
         augs = tuple(draw_image_aug(c.intrinsics, self.config.image, rng) for c in sample.cameras)
         sample = augment_sample_images(sample, augs)
         if rng is not None and self.config.bev is not None:
-            sample = augment_sample_bev(sample, self.config.bev.draw(rng))
+            sample = augment_sample_bev(sample, self.config.bev.draw(self._bev_rng(key, index)))
         return sample
+
+    def _bev_rng(self, key: SampleKey, index: int) -> np.random.Generator:
+        """The stream of an item's BEV augmentation: the log's (per epoch) or the item's own."""
+        if not self.config.bev_per_log:
+            return np.random.default_rng([self.config.seed, self.epoch, index, 2])
+        log = int.from_bytes(hashlib.blake2b(key.log_id.encode(), digest_size=8).digest(), "little")
+        return np.random.default_rng([self.config.seed, self.epoch, log, 2])
 
     def _prior(self, sample: Sample, index: int) -> NDArrayF32:
         """The sample's prior points; in training, without the drives that this epoch leaves out."""
