@@ -79,6 +79,19 @@ def register(subparsers: Any) -> None:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--deterministic", action="store_true", help="deterministic kernels (slower)")
+    p.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="no random image resize/crop and no BEV augmentation (e.g. to check that the model memorises)",
+    )
+    p.add_argument("--no-grid-mask", action="store_true", help="no image and prior-point grid masking")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads per process (on a small CPU more threads than cores per process "
+        "oversubscribe it beside the data workers and slow every step)",
+    )
     p.add_argument("--num-workers", type=int, default=2)
     p.add_argument(
         "--device", default="", help="cpu or cuda (default: cuda if available; LOCAL_RANK under torchrun)"
@@ -88,15 +101,17 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Train; torch's deterministic-algorithms setting is put back afterwards (callers run in process)."""
+    """Train; torch's deterministic and thread settings are put back afterwards (callers run in process)."""
     import torch
 
     enabled = torch.are_deterministic_algorithms_enabled()
     warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    threads = torch.get_num_threads()
     try:
         return _train(args)
     finally:
         torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
+        torch.set_num_threads(threads)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -123,6 +138,9 @@ def _train(args: argparse.Namespace) -> int:
         raise InvalidArgument("backbone-lr-mult", "--backbone-lr-mult must be >= 0")
     if args.prior_largest_k < 0:
         raise InvalidArgument("prior-largest-k", "--prior-largest-k must be >= 0")
+    if args.threads <= 0:
+        raise InvalidArgument("threads", "--threads must be positive")
+    torch.set_num_threads(args.threads)
     config = preset(args.config)
     if args.image_hw is not None:
         height, width = args.image_hw
@@ -159,8 +177,8 @@ def _train(args: argparse.Namespace) -> int:
         [reader],
         keys,
         DatasetConfig(
-            image=ImageAugConfig(w, h, (1.0, 1.1), 0.5),
-            bev=BevAugConfig(),
+            image=ImageAugConfig(w, h) if args.no_augment else ImageAugConfig(w, h, (1.0, 1.1), 0.5),
+            bev=None if args.no_augment else BevAugConfig(),
             train=True,
             seed=args.seed,
             prior_drive_drop_prob=config.grid_mask.prior_drive_drop_prob if provider is not None else 0.0,
@@ -197,6 +215,7 @@ def _train(args: argparse.Namespace) -> int:
         total_steps=args.steps,
         grad_clip=args.grad_clip,
         amp=args.amp,
+        grid_mask=not args.no_grid_mask,
         log_every=args.log_every,
         checkpoint_every=args.checkpoint_every,
         seed=args.seed,
