@@ -89,6 +89,59 @@ def test_match_compares_with_the_nearest_gt_only() -> None:
     assert match_sample(distance, np.array([0.9, 0.8]), (0.1,)).tolist() == [[True, False]]  # d <= t
 
 
+def _mixed_tied_scores(n: int) -> np.ndarray:
+    """Scores of three levels, so that numpy's default sort leaves the ties out of input order."""
+    scores = np.array([0.5, 0.5, 0.9, 0.2] * n)[:n]
+    default, stable = np.argsort(-scores), np.argsort(-scores, kind="stable")
+    assert not np.array_equal(default, stable)  # else the tests below could not tell the two apart
+    return scores
+
+
+def test_match_breaks_score_ties_as_numpy_default_argsort() -> None:
+    # 10 ground truths, each the nearest of 5 predictions; the first of them in score order takes it.
+    scores = _mixed_tied_scores(50)
+    owner = np.arange(50) % 10
+    distance = np.where(owner[:, None] == np.arange(10)[None, :], 0.1, 5.0)  # (50, 10)
+    tp = match_sample(distance, scores, (0.5,))[0]
+
+    def first_in(order: np.ndarray) -> set[int]:
+        firsts: dict[int, int] = {}
+        for i in order:
+            firsts.setdefault(int(owner[i]), int(i))
+        return set(firsts.values())
+
+    assert set(np.flatnonzero(tp)) == first_in(np.argsort(-scores))
+    assert first_in(np.argsort(-scores)) != first_in(np.argsort(-scores, kind="stable"))
+
+
+def _voc_ap(tp_ranked: np.ndarray, num_gt: int) -> float:
+    """VOC all-points AP, written out point by point."""
+    tp = np.cumsum(tp_ranked)
+    recall = [0.0, *(tp / num_gt), 1.0]
+    precision = [0.0, *(tp / np.arange(1, len(tp) + 1)), 0.0]
+    for i in range(len(precision) - 2, -1, -1):
+        precision[i] = max(precision[i], precision[i + 1])
+    return sum((recall[i + 1] - recall[i]) * precision[i + 1] for i in range(len(recall) - 1))
+
+
+def test_ranking_breaks_score_ties_as_numpy_default_argsort() -> None:
+    # 20 samples, each with one divider and two predictions: one on it (a TP at every threshold) and one
+    # 8 m away (an FP). The scores tie across samples; the ranked array lists the samples in sorted
+    # order, each sample's predictions in table order.
+    samples = [(f"log-{i:02d}", TS) for i in range(20)]
+    scores = _mixed_tied_scores(40)
+    rows = []
+    for k, sample in enumerate(samples):
+        rows.append((sample, DIVIDER, float(scores[2 * k]), _segment(0.0)))
+        rows.append((sample, DIVIDER, float(scores[2 * k + 1]), _segment(8.0)))
+    gt = {s: MapGroundTruth.from_polylines([_segment(0.0)], [DIVIDER]) for s in samples}
+    m = evaluate_map(map_predictions(rows), gt)
+    is_tp = np.arange(40) % 2 == 0
+    expected = _voc_ap(is_tp[np.argsort(-scores)], len(samples))
+    assert m.ap_per_threshold["divider"] == pytest.approx((expected,) * 3, abs=1e-12)
+    assert expected != pytest.approx(_voc_ap(is_tp[np.argsort(-scores, kind="stable")], len(samples)))
+
+
 def test_average_precision_area_under_envelope() -> None:
     ap, recall, precision = average_precision(np.array([True, False, True, False]), num_gt=4)
     # recall 1/4, 1/4, 1/2, 1/2; precision 1, 1/2, 2/3, 1/2; envelope 1, 2/3, 2/3, 1/2; area 1/4 + 1/4 * 2/3

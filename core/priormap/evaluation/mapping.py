@@ -16,9 +16,20 @@ Protocol (`reference/perception.md` §3.2), step by step:
    AP = area under the monotone precision envelope (VOC all-points, `average_precision`).
 6. Class AP = mean over the thresholds; mAP = mean over the classes.
 
-Deviations: ranking ties are broken by sample order then score order (stable sort; StreamMapNet's
-`np.argsort` leaves ties unspecified). A class without ground truth in the evaluated samples is left out
-of the mean and listed in `MapMetrics.classes_without_gt` (StreamMapNet would count it as AP 0).
+Where the protocol text leaves a choice open, this module follows StreamMapNet's evaluation code
+(`vector_eval.py`, `AP.py`), which computes the published numbers:
+
+- Score order, in matching (step 4) and ranking (step 5), is numpy's default `argsort` of the negated
+  scores (an unstable sort), so tied scores come out in the order that sort leaves them, not in input
+  order. The array it sorts holds the samples in evaluation order (sorted by log id, then timestamp;
+  StreamMapNet's is its annotation file's order), each sample's predictions of the class in table
+  order.
+
+Deviation: a class without ground truth in the evaluated samples is left out of the mean and listed in
+`MapMetrics.classes_without_gt` (StreamMapNet would count it as AP 0).
+
+The ground truth follows StreamMapNet's AV2 code as well (`mapgt.get_ped_crossing_contour`: a crossing
+the region edge cuts into a single piece stays open).
 
 Notation:
     N: number of predicted elements (of one sample and class).
@@ -178,7 +189,7 @@ def match_sample(distance: NDArrayF64, scores: NDArrayF64, thresholds_m: Sequenc
         return tp
     nearest = distance.argmin(axis=1)  # (N,): the first nearest on ties, as numpy's argmax there
     nearest_d = distance[np.arange(n), nearest]  # (N,)
-    order = np.argsort(-scores, kind="stable")
+    order = np.argsort(-scores)  # numpy's default sort: ties as StreamMapNet's `instance_match` leaves them
     for k, threshold in enumerate(thresholds_m):
         covered = np.zeros(g, dtype=bool)
         for i in order:
@@ -380,7 +391,7 @@ def rank_and_score(
         if matches
         else np.zeros((len(thresholds_m), 0), dtype=bool)
     )
-    order = np.argsort(-scores, kind="stable")
+    order = np.argsort(-scores)  # numpy's default sort: ties as StreamMapNet's ranking leaves them
     values, curves = [], []
     for k, threshold in enumerate(thresholds_m):
         value, recall, precision = average_precision(flags[k, order], num_gt)
