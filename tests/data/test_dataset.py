@@ -140,6 +140,20 @@ def test_training_augmentation_is_seeded_and_consistent(root: Path) -> None:
     np.testing.assert_allclose(batch.city_T_ego[0].numpy(), a.city_T_ego.as_matrix())
 
 
+def test_every_frame_of_a_log_shares_the_bev_augmentation_of_its_epoch(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    assert len(keys) >= 2 and len({k.log_id for k in keys}) == 1
+    config = DatasetConfig(image=ImageAugConfig(64, 48), bev=BevAugConfig(), train=True, seed=3)
+    dataset = AV2Dataset([reader], keys, config)
+    first = [dataset[i].aug_matrix for i in range(len(keys))]
+    assert all(np.array_equal(first[0], m) for m in first[1:])
+    dataset.set_epoch(1)
+    assert not np.allclose(dataset[0].aug_matrix, first[0])
+    per_item = AV2Dataset([reader], keys, DatasetConfig(**{**config.__dict__, "bev_per_log": False}))
+    assert not np.allclose(per_item[0].aug_matrix, per_item[1].aug_matrix)
+
+
 class ThreeDrives:
     """A prior of three earlier drives, 10, 20 and 30 points, each point's x its drive's number."""
 
