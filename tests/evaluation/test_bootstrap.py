@@ -87,8 +87,9 @@ def test_a_run_better_everywhere_has_an_interval_above_zero() -> None:
     worse = _run({s: 1.2 for s in SAMPLES})
     exact = _run({})
     result = paired_map_bootstrap(worse, exact, truth, SAMPLES, settings=BootstrapSettings(resamples=200))
-    assert result.map_b.value == pytest.approx(1.0)
-    assert result.map_a.value == pytest.approx(1.0 / 3.0)  # hits at 1.5 m only
+    # the ped-crossing class has no ground truth: AP 0, counted in the mean of the three classes
+    assert result.map_b.value == pytest.approx(2.0 / 3.0)
+    assert result.map_a.value == pytest.approx(2.0 / 9.0)  # hits at 1.5 m only
     assert 0.0 < result.delta.low <= result.delta.value <= result.delta.high
     assert result.share_above_zero == 1.0
     assert result.ap_delta["ped_crossing"].value == 0.0  # no ground truth, no predictions
@@ -101,8 +102,9 @@ def test_a_difference_made_by_one_drive_straddles_zero() -> None:
     b = _run({s: 1.2 for s in SAMPLES if s[0] == "log-b"})
     settings = BootstrapSettings(resamples=500, block=4)
     result = paired_map_bootstrap(a, b, truth, SAMPLES, settings=settings)
-    # at 0.5 and 1.0 m a run's AP is its share of exact samples: Δ = 2/3 (12 - 8) / 20
-    assert result.delta.value == pytest.approx(2 / 15)
+    # at 0.5 and 1.0 m a run's AP is its share of exact samples: Δ = 2/3 (12 - 8) / 20 = 2/15 for a
+    # class with ground truth, and 2/3 of that over the three classes (ped crossings: AP 0 in both)
+    assert result.delta.value == pytest.approx(4 / 45)
     assert result.delta.low < 0 < result.delta.high
     # b is ahead when the 5 drawn blocks hold more of log-a's 3 than of log-b's 2: P = 0.68
     assert 0.6 < result.share_above_zero < 0.76

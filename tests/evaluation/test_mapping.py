@@ -75,8 +75,10 @@ def test_hand_computed_ap_two_gt_threemap_predictions() -> None:
     m = evaluate_map(preds, gt)
     assert m.ap_per_threshold["divider"] == pytest.approx((0.5, 0.5, 5 / 6))
     assert m.ap["divider"] == pytest.approx((0.5 + 0.5 + 5 / 6) / 3)
-    assert m.averaged_classes == ("divider",) and m.classes_without_gt == ("ped_crossing", "boundary")
-    assert m.map == pytest.approx(m.ap["divider"])
+    # StreamMapNet's mean: the two classes without ground truth count as AP 0.
+    assert m.classes_without_gt == ("ped_crossing", "boundary") and m.averaged_classes == MAP_CLASSES
+    assert m.ap["ped_crossing"] == m.ap["boundary"] == 0.0
+    assert m.map == pytest.approx(m.ap["divider"] / 3)
     assert m.num_gt["divider"] == 2 and m.num_pred["divider"] == 3
 
 
@@ -176,6 +178,21 @@ def test_fixture_ground_truth_against_itself(fixture_truth: dict[SampleId, MapGr
     assert m.averaged_classes == MAP_CLASSES  # the fixture's region has all three classes
     assert m.map == pytest.approx(1.0)
     assert all(v == pytest.approx(1.0) for v in m.ap.values())
+
+
+def test_fixture_class_without_ground_truth_counts_as_zero(
+    fixture_truth: dict[SampleId, MapGroundTruth],
+) -> None:
+    # Ground truth without its ped crossings; the predictions keep them, as false positives.
+    ped = MAP_CLASSES.index("ped_crossing")
+    no_ped = {
+        s: MapGroundTruth(g.points_m[g.labels != ped], g.labels[g.labels != ped])
+        for s, g in fixture_truth.items()
+    }
+    m = evaluate_map(_truth_asmap_predictions(fixture_truth), no_ped)
+    assert m.num_gt["ped_crossing"] == 0 and m.num_pred["ped_crossing"] > 0
+    assert m.ap == pytest.approx({"ped_crossing": 0.0, "divider": 1.0, "boundary": 1.0})
+    assert m.map == pytest.approx(2 / 3)
 
 
 def test_fixture_model_format_ground_truth_scores_one(fixture_truth: dict[SampleId, MapGroundTruth]) -> None:

@@ -36,6 +36,7 @@ from priormap.evaluation.mapping import (
     MapGroundTruth,
     SampleMatches,
     match_samples,
+    mean_ap,
     rank_and_score,
 )
 from priormap.evaluation.predictions import MapPredictions, SampleId
@@ -150,14 +151,12 @@ def sample_blocks(samples: Sequence[SampleId], block: int) -> list[NDArrayI64]:
 def _scores(
     matches: Mapping[str, list[SampleMatches]], chosen: NDArrayI64, thresholds: Sequence[float]
 ) -> tuple[float, dict[str, float]]:
-    """(mAP, AP per class) on the samples `chosen` (repeats count); mAP over the classes with ground truth."""
-    ap, averaged = {}, []
+    """(mAP, AP per class) on the samples `chosen` (repeats count), as `evaluate_map` computes them."""
+    ap = {}
     for name, per_sample in matches.items():
-        values, num_gt, _, _ = rank_and_score([per_sample[i] for i in chosen], thresholds)
+        values, _, _, _ = rank_and_score([per_sample[i] for i in chosen], thresholds)
         ap[name] = float(np.mean(values))
-        if num_gt > 0:
-            averaged.append(ap[name])
-    return (float(np.mean(averaged)) if averaged else math.nan), ap
+    return mean_ap(ap), ap
 
 
 def _spread(value: float, draws: NDArrayF64, level: float) -> Spread:

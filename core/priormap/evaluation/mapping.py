@@ -14,7 +14,7 @@ Protocol (`reference/perception.md` §3.2), step by step:
    <= t and the ground truth is not yet taken, else an FP (`match_sample`).
 5. Per class and threshold, all samples' predictions ranked by score: precision and recall after each,
    AP = area under the monotone precision envelope (VOC all-points, `average_precision`).
-6. Class AP = mean over the thresholds; mAP = mean over the classes.
+6. Class AP = mean over the thresholds; mAP = mean over all configured classes.
 
 Where the protocol text leaves a choice open, this module follows StreamMapNet's evaluation code
 (`vector_eval.py`, `AP.py`), which computes the published numbers:
@@ -24,9 +24,8 @@ Where the protocol text leaves a choice open, this module follows StreamMapNet's
   order. The array it sorts holds the samples in evaluation order (sorted by log id, then timestamp;
   StreamMapNet's is its annotation file's order), each sample's predictions of the class in table
   order.
-
-Deviation: a class without ground truth in the evaluated samples is left out of the mean and listed in
-`MapMetrics.classes_without_gt` (StreamMapNet would count it as AP 0).
+- A class without ground truth in the evaluated samples has AP 0 (its recall is 0 throughout) and counts
+  in the mAP like any other class; `MapMetrics.classes_without_gt` names such classes.
 
 The ground truth follows StreamMapNet's AV2 code as well (`mapgt.get_ped_crossing_contour`: a crossing
 the region edge cuts into a single piece stays open).
@@ -288,13 +287,13 @@ class MapMetrics:
     """Map-evaluation results.
 
     Attributes:
-        map: mean of the class APs over `averaged_classes` (NaN when empty).
+        map: mean of the class APs over `averaged_classes`.
         ap: class name -> AP (mean over thresholds).
         ap_per_threshold: class name -> (T,) AP at each threshold.
         num_gt: class name -> ground-truth elements.
         num_pred: class name -> predicted elements.
-        averaged_classes: the classes with ground truth.
-        classes_without_gt: configured classes left out of the mean.
+        averaged_classes: the classes the mean runs over: every configured class.
+        classes_without_gt: configured classes without ground truth (AP 0, counted in the mean).
         num_samples: evaluated samples.
         pr_curves: (class name, threshold) -> PR curve.
         config: the protocol used.
@@ -400,6 +399,11 @@ def rank_and_score(
     return tuple(values), num_gt, len(scores), curves
 
 
+def mean_ap(ap: Mapping[str, float]) -> float:
+    """Protocol step 6: the mAP, the mean of the class APs, a class without ground truth counting as 0."""
+    return float(np.mean(list(ap.values())))
+
+
 def evaluate_map(
     predictions: MapPredictions,
     ground_truth: Mapping[SampleId, MapGroundTruth],
@@ -440,14 +444,13 @@ def evaluate_map(
             curves[(name, threshold)] = curve
         ap_per_threshold[name] = values
         ap[name] = float(np.mean(values))
-    averaged = tuple(c for c in config.classes if num_gt[c] > 0)
     return MapMetrics(
-        map=float(np.mean([ap[c] for c in averaged])) if averaged else float("nan"),
+        map=mean_ap(ap),
         ap=ap,
         ap_per_threshold=ap_per_threshold,
         num_gt=num_gt,
         num_pred=num_pred,
-        averaged_classes=averaged,
+        averaged_classes=tuple(config.classes),
         classes_without_gt=tuple(c for c in config.classes if num_gt[c] == 0),
         num_samples=len(evaluated),
         pr_curves=curves,
