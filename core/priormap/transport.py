@@ -1,14 +1,19 @@
-"""What every service's transports share: gRPC status mapping and channel options, tokens, Zenoh config."""
+"""What every service's transports share: gRPC status mapping and channel options, tokens, Zenoh config.
+
+Also the refusal of undecodable request bytes with `INVALID_ARGUMENT` (`RefuseUndecodable`).
+"""
 
 from __future__ import annotations
 
 import hmac
+import inspect
 import json
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Any
 
 import grpc
 import zenoh
+from google.protobuf.message import DecodeError
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
 
@@ -56,3 +61,130 @@ def zenoh_config(
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return config
+
+
+# ------------------------------------------------------------ undecodable requests
+
+
+class UndecodableRequest:
+    """What the request deserializer yields for bytes that do not parse as the method's message."""
+
+    __slots__ = ("detail",)
+
+    def __init__(self, detail: str) -> None:
+        self.detail = detail
+
+
+def _tolerant(deserialize: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    """A deserializer that returns `UndecodableRequest` instead of raising on corrupt bytes."""
+
+    def run(data: bytes) -> Any:
+        try:
+            return deserialize(data)
+        except DecodeError as exc:
+            return UndecodableRequest(str(exc))
+
+    return run
+
+
+async def _refuse(context: grpc.aio.ServicerContext[Any, Any], request: UndecodableRequest) -> None:
+    await context.abort(
+        grpc.StatusCode.INVALID_ARGUMENT, f"request: not a valid protobuf message ({request.detail})"
+    )
+
+
+async def _checked_stream(
+    requests: AsyncIterator[Any], context: grpc.aio.ServicerContext[Any, Any]
+) -> AsyncIterator[Any]:
+    async for request in requests:
+        if isinstance(request, UndecodableRequest):
+            await _refuse(context, request)
+        yield request
+
+
+async def _responses(result: Any) -> AsyncIterator[Any]:
+    """The responses of a streaming handler: an async or plain iterator, or a coroutine that writes them."""
+    if hasattr(result, "__aiter__"):
+        async for response in result:
+            yield response
+    elif inspect.isawaitable(result):
+        await result
+    else:
+        for response in result:
+            yield response
+
+
+def _wrap_unary_in(behavior: Callable[..., Any], streams_out: bool) -> Callable[..., Any]:
+    if streams_out:
+
+        async def unary_stream(request: Any, context: grpc.aio.ServicerContext[Any, Any]) -> Any:
+            if isinstance(request, UndecodableRequest):
+                await _refuse(context, request)
+            async for response in _responses(behavior(request, context)):
+                yield response
+
+        return unary_stream
+
+    async def unary_unary(request: Any, context: grpc.aio.ServicerContext[Any, Any]) -> Any:
+        if isinstance(request, UndecodableRequest):
+            await _refuse(context, request)
+        result = behavior(request, context)
+        return await result if inspect.isawaitable(result) else result
+
+    return unary_unary
+
+
+def _wrap_stream_in(behavior: Callable[..., Any], streams_out: bool) -> Callable[..., Any]:
+    if streams_out:
+
+        async def stream_stream(
+            requests: AsyncIterator[Any], context: grpc.aio.ServicerContext[Any, Any]
+        ) -> Any:
+            async for response in _responses(behavior(_checked_stream(requests, context), context)):
+                yield response
+
+        return stream_stream
+
+    async def stream_unary(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext[Any, Any]) -> Any:
+        result = behavior(_checked_stream(requests, context), context)
+        return await result if inspect.isawaitable(result) else result
+
+    return stream_unary
+
+
+class RefuseUndecodable(grpc.aio.ServerInterceptor):  # type: ignore[type-arg]  # any request type
+    """Answers `INVALID_ARGUMENT` to request bytes that are not the method's message.
+
+    Without it, grpc reports a deserialization failure as `UNKNOWN` and logs a traceback. The method's
+    deserializer is replaced by one that hands an `UndecodableRequest` to a wrapper of the handler, which
+    refuses it before the service's code runs (in a request stream: when that message is read).
+    """
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],  # type: ignore[type-arg]
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:  # type: ignore[type-arg]
+        """The method's handler with a tolerant deserializer and a refusing wrapper."""
+        handler = await continuation(handler_call_details)
+        if handler is None or handler.request_deserializer is None:
+            return handler
+        deserializer = _tolerant(handler.request_deserializer)
+        serializer = handler.response_serializer
+        if handler.unary_unary is not None:
+            return grpc.unary_unary_rpc_method_handler(
+                _wrap_unary_in(handler.unary_unary, False), deserializer, serializer
+            )
+        if handler.unary_stream is not None:
+            return grpc.unary_stream_rpc_method_handler(
+                _wrap_unary_in(handler.unary_stream, True), deserializer, serializer
+            )
+        if handler.stream_unary is not None:
+            return grpc.stream_unary_rpc_method_handler(
+                _wrap_stream_in(handler.stream_unary, False), deserializer, serializer
+            )
+        if handler.stream_stream is not None:
+            return grpc.stream_stream_rpc_method_handler(
+                _wrap_stream_in(handler.stream_stream, True), deserializer, serializer
+            )
+        return handler

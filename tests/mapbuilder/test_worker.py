@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -22,7 +19,8 @@ from priormap import keys
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_client.maptile import MapTileClient
 from tests.mapbuilder.conftest import CAMS
-from tests.support.procs import free_port, maptile_process, stop_process, wait_grpc_healthy
+from tests.mapbuilder.workers import Worker, start_worker
+from tests.support.procs import maptile_process, stop_process
 
 OPTIONS = mapbuilder_pb2.IngestOptions(reconstruction="oracle", cameras=list(CAMS), frames_per_chunk=3)
 FINAL = (
@@ -30,14 +28,6 @@ FINAL = (
     mapbuilder_pb2.JOB_STATE_FAILED,
     mapbuilder_pb2.JOB_STATE_CANCELLED,
 )
-
-
-@dataclass
-class Worker:
-    proc: subprocess.Popen[bytes]
-    target: str
-    zenoh_endpoint: str
-    log: Path
 
 
 @dataclass
@@ -63,46 +53,6 @@ class Cluster:
     def kinds(self, job_id: str) -> list[str]:
         with self.lock:
             return [e["kind"] for e in self.events if e.get("job_id") == job_id]
-
-
-def start_worker(
-    name: str,
-    jobs: Path,
-    roots: list[Path],
-    maptile: str,
-    tmp: Path,
-    connect: str = "",
-    lease_s: float = 30.0,
-) -> Worker:
-    port, zport = free_port(), free_port()
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    env = dict(
-        os.environ,
-        PRIORMAP_MAPBUILDER_JOBS_DIR=str(jobs),
-        PRIORMAP_MAPBUILDER_DATA_ROOTS=json.dumps([str(r) for r in roots]),
-        PRIORMAP_MAPBUILDER_PCA_DIR=str(tmp / "pca"),
-        PRIORMAP_MAPBUILDER_MAPTILE_TARGET=maptile,
-        PRIORMAP_MAPBUILDER_GRPC_PORT=str(port),
-        PRIORMAP_MAPBUILDER_WORKER_ID=name,
-        PRIORMAP_MAPBUILDER_ZENOH_LISTEN=json.dumps([endpoint]),
-        PRIORMAP_MAPBUILDER_ZENOH_CONNECT=json.dumps([connect] if connect else []),
-        PRIORMAP_MAPBUILDER_POLL_INTERVAL_S="0.2",
-        PRIORMAP_MAPBUILDER_HEARTBEAT_INTERVAL_S="0.5",
-        PRIORMAP_MAPBUILDER_LEASE_TIMEOUT_S=str(lease_s),
-        PRIORMAP_MAPBUILDER_PLANESWEEP_PLANES="64",
-    )
-    log = tmp / f"{name}.log"
-    with open(log, "wb") as f:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "priormap_mapbuilder.main"], stdout=f, stderr=subprocess.STDOUT, env=env
-        )
-    target = f"127.0.0.1:{port}"
-    try:
-        wait_grpc_healthy(target, proc=proc)
-    except BaseException:
-        stop_process(proc)
-        raise RuntimeError(log.read_text()) from None
-    return Worker(proc, target, endpoint, log)
 
 
 @pytest.fixture(scope="module")

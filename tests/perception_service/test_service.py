@@ -4,7 +4,6 @@ unary and streaming inference, prior usage, bad input per frame, and degraded mo
 from __future__ import annotations
 
 import base64
-import io
 import os
 import subprocess
 import sys
@@ -14,58 +13,15 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
-from priormap.data.samples import RING_CAMERAS
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey
 from priormap_client import MapTileClient
 from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
+from tests.perception_service.frames import T0, _frame
 from tests.support.procs import free_port, start_maptile, stop_process, wait_grpc_healthy
-
-T0 = 1_700_000_000 * 10**9 + 10 * 86_400 * 10**9  # ten days after the map drives
-
-
-def _jpeg(rng: np.random.Generator, w: int = 96, h: int = 64) -> bytes:
-    buffer = io.BytesIO()
-    Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(buffer, format="JPEG")
-    return buffer.getvalue()
-
-
-def _frame(i: int, *, vehicle: str = "veh-1", cameras=None, ts=None, use_prior=True, log_id="log-live"):
-    rng = np.random.default_rng(i)
-    yaw = [0.0, 0.9, -0.9, 1.57, -1.57, 2.4, -2.4]
-    cams = (
-        cameras
-        if cameras is not None
-        else tuple(
-            CameraInput(
-                name,
-                _jpeg(rng),
-                80.0,
-                80.0,
-                48.0,
-                32.0,
-                96,
-                64,
-                SE3.from_yaw(yaw[k], np.array([1.0, 0.0, 1.6])).compose(
-                    SE3(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), np.zeros(3))
-                ),
-            )
-            for k, name in enumerate(RING_CAMERAS)
-        )
-    )
-    return FrameRequest(
-        vehicle,
-        log_id,
-        "SYN",
-        ts if ts is not None else T0 + i * 100_000_000,
-        SE3.from_yaw(0.1 * i, np.array([2.0 * i, 1.0, 0.0])),
-        cams,
-        use_prior,
-    )
 
 
 @pytest.fixture(scope="module")

@@ -126,19 +126,45 @@ class DriveConfig:
             raise InvalidArgument("frames_per_chunk", "chunk size and stride must be >= 1, max_frames >= 0")
 
 
+MAX_PATH_BYTES = 4096  # PATH_MAX of Linux
+
+
+def check_path_text(path: Path | str, field: str) -> None:
+    """Refuse a path the OS cannot take: a NUL byte, text that is not UTF-8, or more than PATH_MAX bytes.
+
+    Raises:
+        InvalidArgument: naming `field`.
+    """
+    text = os.fspath(path)
+    if "\x00" in text:
+        raise InvalidArgument(field, "contains a NUL byte")
+    try:
+        size = len(text.encode("utf-8"))
+    except UnicodeEncodeError as exc:
+        raise InvalidArgument(field, f"is not valid UTF-8 ({exc.reason})") from exc
+    if size > MAX_PATH_BYTES:
+        raise InvalidArgument(field, f"is {size} bytes long, more than {MAX_PATH_BYTES}")
+
+
 def resolve_log_dir(log_dir: Path | str, data_roots: Sequence[Path | str]) -> Path:
     """The real path of a log directory, which must lie under one of `data_roots` (empty: any).
 
     Raises:
-        InvalidArgument: the path escapes every configured root (symlinks resolved).
+        InvalidArgument: the path is not one the OS can take, or escapes every configured root (symlinks
+            resolved).
         NotFound: the directory does not exist.
     """
+    check_path_text(log_dir, "log_dir")
     real = Path(os.path.realpath(log_dir))
     if data_roots:
         roots = [Path(os.path.realpath(r)) for r in data_roots]
         if not any(real == r or real.is_relative_to(r) for r in roots):
             raise InvalidArgument("log_dir", f"{log_dir} is outside the configured data roots")
-    if not real.is_dir():
+    try:
+        is_dir = real.is_dir()
+    except OSError as exc:  # e.g. a component longer than NAME_MAX, or no permission to look
+        raise InvalidArgument("log_dir", f"{log_dir} cannot be opened ({exc.strerror})") from exc
+    if not is_dir:
         raise NotFound("log_dir", f"{log_dir} is not a directory")
     return real
 

@@ -15,7 +15,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap.errors import FailedPrecondition, PermissionDenied, PriormapError
-from priormap.transport import grpc_status
+from priormap.transport import RefuseUndecodable, grpc_status
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
@@ -147,7 +147,7 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
 async def start_grpc_server(service: MapBuilderService) -> tuple[grpc.aio.Server, int]:
     """Start the server with health and reflection; returns it and the bound port."""
     settings = service.settings
-    server = grpc.aio.server()
+    server = grpc.aio.server(interceptors=[RefuseUndecodable()])
     mapbuilder_pb2_grpc.add_MapBuilderServiceServicer_to_server(MapBuilderGrpc(service), server)
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

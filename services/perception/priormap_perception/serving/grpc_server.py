@@ -12,7 +12,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
-from priormap.transport import bearer_matches, grpc_server_options, grpc_status
+from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
 from priormap_perception.serving.service import Answer, PerceptionService, StreamState
@@ -143,7 +143,9 @@ async def start_grpc_server(
 ) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """Build and start the server (health NOT_SERVING until the caller marks the model ready)."""
     settings = service.settings
-    server = grpc.aio.server(options=grpc_server_options(settings.max_message_bytes))
+    server = grpc.aio.server(
+        options=grpc_server_options(settings.max_message_bytes), interceptors=[RefuseUndecodable()]
+    )
     perception_pb2_grpc.add_PerceptionServiceServicer_to_server(PerceptionGrpc(service), server)
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

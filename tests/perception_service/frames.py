@@ -1,0 +1,54 @@
+"""Frames of the perception-service tests: random JPEGs from seven ring cameras around a moving ego."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from PIL import Image
+
+from priormap.data.samples import RING_CAMERAS
+from priormap.geometry import SE3
+from priormap_client.perception import CameraInput, FrameRequest
+
+T0 = 1_700_000_000 * 10**9 + 10 * 86_400 * 10**9  # ten days after the map drives
+
+
+def _jpeg(rng: np.random.Generator, w: int = 96, h: int = 64) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(buffer, format="JPEG")
+    return buffer.getvalue()
+
+
+def _frame(i: int, *, vehicle: str = "veh-1", cameras=None, ts=None, use_prior=True, log_id="log-live"):
+    rng = np.random.default_rng(i)
+    yaw = [0.0, 0.9, -0.9, 1.57, -1.57, 2.4, -2.4]
+    cams = (
+        cameras
+        if cameras is not None
+        else tuple(
+            CameraInput(
+                name,
+                _jpeg(rng),
+                80.0,
+                80.0,
+                48.0,
+                32.0,
+                96,
+                64,
+                SE3.from_yaw(yaw[k], np.array([1.0, 0.0, 1.6])).compose(
+                    SE3(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), np.zeros(3))
+                ),
+            )
+            for k, name in enumerate(RING_CAMERAS)
+        )
+    )
+    return FrameRequest(
+        vehicle,
+        log_id,
+        "SYN",
+        ts if ts is not None else T0 + i * 100_000_000,
+        SE3.from_yaw(0.1 * i, np.array([2.0 * i, 1.0, 0.0])),
+        cams,
+        use_prior,
+    )
