@@ -79,14 +79,57 @@ class TileKey:
         return f"{self.city}/{self.tx}/{self.ty}"
 
 
+@dataclass(frozen=True)
+class TileSpan:
+    """The tiles tx0..tx1 x ty0..ty1 (inclusive) of one city."""
+
+    city: str
+    tx0: int
+    tx1: int
+    ty0: int
+    ty1: int
+
+    @property
+    def count(self) -> int:
+        """Tiles in the span."""
+        return (self.tx1 - self.tx0 + 1) * (self.ty1 - self.ty0 + 1)
+
+    def __contains__(self, key: object) -> bool:
+        return (
+            isinstance(key, TileKey)
+            and key.city == self.city
+            and self.tx0 <= key.tx <= self.tx1
+            and self.ty0 <= key.ty <= self.ty1
+        )
+
+    def tiles(self) -> list[TileKey]:
+        """Every tile of the span in TileKey order (costs `count`: bound the span first)."""
+        return [
+            TileKey(self.city, tx, ty)
+            for tx in range(self.tx0, self.tx1 + 1)
+            for ty in range(self.ty0, self.ty1 + 1)
+        ]
+
+
+def tile_span(city: str, cx_m: float, cy_m: float, range_m: float) -> TileSpan:
+    """The tiles that can hold a point with max(|x - cx|, |y - cy|) <= range_m.
+
+    The margin covers float64 rounding of the bounds (a few ulps), so the span grows with the
+    range only, never with the size of the coordinates.
+    """
+    margin = 1e-9 * max(1.0, abs(cx_m), abs(cy_m), range_m)
+    return TileSpan(
+        city,
+        math.floor((cx_m - range_m - margin) / TILE_SIZE_M),
+        math.floor((cx_m + range_m + margin) / TILE_SIZE_M),
+        math.floor((cy_m - range_m - margin) / TILE_SIZE_M),
+        math.floor((cy_m + range_m + margin) / TILE_SIZE_M),
+    )
+
+
 def tiles_in_square(city: str, cx_m: float, cy_m: float, range_m: float) -> list[TileKey]:
-    """Every tile that can hold a point with max(|x - cx|, |y - cy|) <= range_m (a small margin added)."""
-    margin = 1e-6 * max(1.0, abs(cx_m), abs(cy_m))
-    tx0 = math.floor((cx_m - range_m - margin) / TILE_SIZE_M)
-    tx1 = math.floor((cx_m + range_m + margin) / TILE_SIZE_M)
-    ty0 = math.floor((cy_m - range_m - margin) / TILE_SIZE_M)
-    ty1 = math.floor((cy_m + range_m + margin) / TILE_SIZE_M)
-    return [TileKey(city, tx, ty) for tx in range(tx0, tx1 + 1) for ty in range(ty0, ty1 + 1)]
+    """Every tile that can hold a point with max(|x - cx|, |y - cy|) <= range_m."""
+    return tile_span(city, cx_m, cy_m, range_m).tiles()
 
 
 def column_specs(descriptor_dim: int) -> dict[str, tuple[np.dtype[np.generic], int]]:

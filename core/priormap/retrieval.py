@@ -28,7 +28,7 @@ import numpy as np
 
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, transform_points_f32
-from priormap.mapformat import LayerRecord, TileKey, validate_city
+from priormap.mapformat import MAX_ABS_COORD_M, LayerRecord, TileKey, tile_span, validate_city
 from priormap.typing import NDArrayAny, NDArrayBool, NDArrayF32
 
 PATCH_COLUMNS = ("xyz_ego", "confidence", "rgb", "descriptor")
@@ -73,6 +73,12 @@ class PatchQuery:
         validate_city(self.city)
         if not isinstance(self.city_T_ego, SE3):
             raise InvalidArgument("city_T_ego", "expected an SE3 pose")
+        if float(np.max(np.abs(self.city_T_ego.translation))) > MAX_ABS_COORD_M:
+            raise InvalidArgument(
+                "city_T_ego.translation",
+                f"{self.city_T_ego.translation.tolist()} is outside the world a map holds "
+                f"(+-{MAX_ABS_COORD_M:g} m)",
+            )
         if not math.isfinite(self.range_m) or self.range_m <= 0 or self.range_m > self.max_range_m:
             raise InvalidArgument("range_m", f"{self.range_m} is outside (0, {self.max_range_m:g}] m")
         if self.query_time_ns < 0:
@@ -134,14 +140,12 @@ def select_layers(
     Returns:
         (selected layers in output order, sorted ids of excluded traversals, tiles considered).
     """
-    from priormap.mapformat import tiles_in_square
-
     cx, cy = query.center_xy
     selected: list[LayerRecord] = []
     excluded: set[str] = set()
     considered = 0
-    for tile in tiles_in_square(query.city, cx, cy, query.range_m):
-        candidates = layers_by_tile.get(tile)
+    for tile in tiles_in_range(layers_by_tile, query.city, cx, cy, query.range_m):
+        candidates = layers_by_tile[tile]
         if not candidates:
             continue
         considered += 1
@@ -157,6 +161,20 @@ def select_layers(
         kept.sort(key=lambda rec: (rec.traversal_id, rec.layer_id))
         selected.extend(kept)
     return selected, sorted(excluded), considered
+
+
+def tiles_in_range(
+    layers_by_tile: Mapping[TileKey, object], city: str, cx: float, cy: float, r: float
+) -> list[TileKey]:
+    """The tiles of `layers_by_tile` that can hold a point of the L-infinity square, in TileKey order.
+
+    Costs the smaller of the square's tile count and the map's, never more: a wide square over a
+    small map walks the map's tiles instead of enumerating the square.
+    """
+    span = tile_span(city, cx, cy, r)
+    if span.count <= len(layers_by_tile):
+        return [key for key in span.tiles() if key in layers_by_tile]
+    return sorted(key for key in layers_by_tile if key in span)
 
 
 def _bbox_reaches(bbox: tuple[float, float, float, float], cx: float, cy: float, r: float) -> bool:

@@ -27,11 +27,18 @@ from priormap.mapformat import (
     TraversalManifest,
     TraversalMeta,
     column_specs,
-    tiles_in_square,
     validate_city,
     validate_id,
 )
-from priormap.retrieval import Patch, PatchPlan, PatchQuery, assemble_patch, plan_patch, select_layers
+from priormap.retrieval import (
+    Patch,
+    PatchPlan,
+    PatchQuery,
+    assemble_patch,
+    plan_patch,
+    select_layers,
+    tiles_in_range,
+)
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.store import MapStore, StoreCorrupt
@@ -184,6 +191,8 @@ class MapTileService:
         self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         self._versions: dict[TileKey, str] = {}
         self._sessions: dict[str, WriteSession] = {}
+        self._committing: dict[str, WriteSession] = {}  # claimed by a commit that is being written
+        self._commit_lock = threading.Lock()  # orders commits and deletes; reads never take it
         self._listeners: list[Callable[[TileEvent], None]] = []
         self._reader = ThreadPoolExecutor(max_workers=read_threads, thread_name_prefix="maptile-read")
         self.refresh()
@@ -244,6 +253,16 @@ class MapTileService:
             for key, layers in tiles.items()
         }
 
+    def _city_index(self, city: str) -> tuple[Mapping[TileKey, Sequence[LayerRecord]], Mapping[TileKey, str]]:
+        """A consistent snapshot of a readable city's layers by tile and of the tile versions.
+
+        The index is replaced as a whole on every change, never mutated, so the references taken
+        under the lock stay consistent while the caller works on them without it.
+        """
+        with self._lock:
+            self._check_city_readable(city)
+            return self._by_tile.get(city, {}), self._versions
+
     def _check_city_readable(self, city: str) -> None:
         validate_city(city)
         if self.cities is not None:
@@ -266,15 +285,19 @@ class MapTileService:
             )
         session = WriteSession(uuid.uuid4().hex, meta)
         with self._lock:
-            self._expire_sessions()
+            expired = self._take_expired_sessions()
             self._sessions[session.session_id] = session
+        for old in expired:
+            self._delete_session_layers(old)
         return session.session_id
 
-    def _expire_sessions(self) -> None:
+    def _take_expired_sessions(self) -> list[WriteSession]:
+        """Remove idle sessions (call with the lock held; delete their layers after releasing it)."""
         now = time.monotonic()
-        for sid, session in list(self._sessions.items()):
-            if now - session.last_active_s > self.session_ttl_s:
-                self._discard_session(sid)
+        expired = [s for s in self._sessions.values() if now - s.last_active_s > self.session_ttl_s]
+        for session in expired:
+            del self._sessions[session.session_id]
+        return expired
 
     def _session(self, session_id: str) -> WriteSession:
         session = self._sessions.get(session_id)
@@ -377,14 +400,18 @@ class MapTileService:
         )
         with self._lock:
             session = self._sessions.get(session_id)
-            if session is None:  # aborted while writing
-                self.store.delete_layer(layer_id)
-                raise NotFound("session_id", f"session {session_id!r} ended while the layer was written")
-            session.layers[layer_id] = record
+            if session is not None:
+                session.layers[layer_id] = record
+        if session is None:  # aborted while writing
+            self.store.delete_layer(layer_id)
+            raise NotFound("session_id", f"session {session_id!r} ended while the layer was written")
         return record
 
     def commit_traversal(self, session_id: str, layer_ids: Sequence[str]) -> TraversalManifest:
         """Make every layer of the session visible at once, replacing an earlier ingest of the traversal.
+
+        The manifest is written without the service lock (reads go on meanwhile); commits and
+        deletes are serialised among themselves so that the store and the catalog agree.
 
         Args:
             session_id: from `begin_traversal`.
@@ -393,51 +420,80 @@ class MapTileService:
         Returns:
             The committed manifest.
         """
-        with self._lock:
-            session = self._session(session_id)
-            if session.open_uploads:
-                tiles = ", ".join(f"({t.tx}, {t.ty})" for t in session.open_uploads.values())
-                raise FailedPrecondition("layer_ids", f"layers still being written for tiles {tiles}")
-            wanted, have = set(layer_ids), set(session.layers)
-            if wanted - have:
-                raise FailedPrecondition(
-                    "layer_ids", f"unknown or incomplete layers: {', '.join(sorted(wanted - have))}"
-                )
-            if have - wanted:
-                raise FailedPrecondition(
-                    "layer_ids", f"the session also holds layers {', '.join(sorted(have - wanted))}"
-                )
-            if not have:
-                raise FailedPrecondition("layer_ids", "a traversal needs at least one layer")
-            layers = tuple(sorted(session.layers.values(), key=lambda r: (r.tile, r.layer_id)))
-            manifest = TraversalManifest(
-                meta=session.meta,
-                layers=layers,
-                committed_time_ns=time.time_ns(),
-                version=uuid.uuid4().hex,
-                tiles=tuple(sorted({r.tile for r in layers})),
-            )
-            self.store.put_manifest(manifest)  # the commit point
-            self._generation += 1
-            previous = self._manifests.get(session.meta.traversal_id)
-            self._manifests[session.meta.traversal_id] = manifest
-            del self._sessions[session_id]
-            self._rebuild_index()
-            touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
-            event = self._event("commit", manifest.meta, touched)
+        with self._commit_lock:
+            with self._lock:
+                session = self._claim_for_commit(session_id, layer_ids)
+            manifest = self._manifest_of(session)
+            try:
+                self.store.put_manifest(manifest)  # the commit point
+            except BaseException:
+                with self._lock:  # not committed: the writer may retry
+                    self._sessions[session_id] = self._committing.pop(session_id)
+                raise
+            with self._lock:
+                del self._committing[session_id]
+                previous = self._manifests.get(session.meta.traversal_id)
+                self._apply_change(session.meta.traversal_id, manifest)
+                touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
+                event = self._event("commit", manifest.meta, touched)
         if previous is not None:
             self._drop_layer_data(layer.layer_id for layer in previous.layers)
         self._emit(event)
         return manifest
 
+    def _claim_for_commit(self, session_id: str, layer_ids: Sequence[str]) -> WriteSession:
+        """Check that the session can commit exactly `layer_ids` and take it out of the open sessions.
+
+        Call with the lock held. The session stays referenced (for garbage collection) until the
+        commit is decided.
+        """
+        session = self._session(session_id)
+        if session.open_uploads:
+            tiles = ", ".join(f"({t.tx}, {t.ty})" for t in session.open_uploads.values())
+            raise FailedPrecondition("layer_ids", f"layers still being written for tiles {tiles}")
+        wanted, have = set(layer_ids), set(session.layers)
+        if wanted - have:
+            raise FailedPrecondition(
+                "layer_ids", f"unknown or incomplete layers: {', '.join(sorted(wanted - have))}"
+            )
+        if have - wanted:
+            raise FailedPrecondition(
+                "layer_ids", f"the session also holds layers {', '.join(sorted(have - wanted))}"
+            )
+        if not have:
+            raise FailedPrecondition("layer_ids", "a traversal needs at least one layer")
+        del self._sessions[session_id]
+        self._committing[session_id] = session
+        return session
+
+    @staticmethod
+    def _manifest_of(session: WriteSession) -> TraversalManifest:
+        layers = tuple(sorted(session.layers.values(), key=lambda r: (r.tile, r.layer_id)))
+        return TraversalManifest(
+            meta=session.meta,
+            layers=layers,
+            committed_time_ns=time.time_ns(),
+            version=uuid.uuid4().hex,
+            tiles=tuple(sorted({r.tile for r in layers})),
+        )
+
+    def _apply_change(self, traversal_id: str, manifest: TraversalManifest | None) -> None:
+        """Record a local commit (a manifest) or delete (None) in the catalog; call with the lock held."""
+        self._generation += 1
+        if manifest is None:
+            del self._manifests[traversal_id]
+        else:
+            self._manifests[traversal_id] = manifest
+        self._rebuild_index()
+
     def abort_traversal(self, session_id: str) -> None:
         """Drop an open session and the layers it wrote."""
         with self._lock:
-            self._session(session_id)
-            self._discard_session(session_id)
+            session = self._session(session_id)
+            del self._sessions[session_id]
+        self._delete_session_layers(session)
 
-    def _discard_session(self, session_id: str) -> None:
-        session = self._sessions.pop(session_id)
+    def _delete_session_layers(self, session: WriteSession) -> None:
         for layer_id in session.layers:
             try:
                 self.store.delete_layer(layer_id)
@@ -447,15 +503,15 @@ class MapTileService:
     def delete_traversal(self, traversal_id: str) -> tuple[TileKey, ...]:
         """Remove a committed traversal from retrieval at once; returns the tiles it covered."""
         validate_id(traversal_id, "traversal_id")
-        with self._lock:
-            manifest = self._manifests.get(traversal_id)
+        with self._commit_lock:
+            with self._lock:
+                manifest = self._manifests.get(traversal_id)
             if manifest is None:
                 raise NotFound("traversal_id", f"no committed traversal {traversal_id!r}")
             self.store.delete_manifest(traversal_id)
-            self._generation += 1
-            del self._manifests[traversal_id]
-            self._rebuild_index()
-            event = self._event("delete", manifest.meta, set(manifest.tiles))
+            with self._lock:
+                self._apply_change(traversal_id, None)
+                event = self._event("delete", manifest.meta, set(manifest.tiles))
         self._drop_layer_data(layer.layer_id for layer in manifest.layers)
         self._emit(event)
         return manifest.tiles
@@ -487,7 +543,8 @@ class MapTileService:
         """
         with self._lock:
             referenced = {layer.layer_id for m in self._manifests.values() for layer in m.layers}
-            referenced |= {lid for s in self._sessions.values() for lid in s.layers}
+            sessions = [*self._sessions.values(), *self._committing.values()]
+            referenced |= {lid for s in sessions for lid in s.layers}
         now_ns = time.time_ns()
         removed = []
         for layer_id in self.store.list_layer_ids():
@@ -523,18 +580,16 @@ class MapTileService:
 
     def coverage(self, city: str) -> list[TileCoverage]:
         """Per tile of a city: traversals covering it, points and version."""
-        with self._lock:
-            self._check_city_readable(city)
-            tiles = self._by_tile.get(city, {})
-            return [
-                TileCoverage(
-                    key,
-                    len({r.traversal_id for r in layers}),
-                    sum(r.point_count for r in layers),
-                    self._versions[key],
-                )
-                for key, layers in sorted(tiles.items())
-            ]
+        tiles, versions = self._city_index(city)
+        return [
+            TileCoverage(
+                key,
+                len({r.traversal_id for r in layers}),
+                sum(r.point_count for r in layers),
+                versions[key],
+            )
+            for key, layers in sorted(tiles.items())
+        ]
 
     def cities_served(self) -> list[str]:
         """Cities with traversals (or configured)."""
@@ -568,9 +623,8 @@ class MapTileService:
         self, query: PatchQuery
     ) -> tuple[list[tuple[LayerRecord, dict[str, NDArrayAny]]], list[str], int]:
         for attempt in range(2):
-            with self._lock:
-                self._check_city_readable(query.city)
-                selected, excluded, considered = select_layers(self._by_tile.get(query.city, {}), query)
+            tiles, _ = self._city_index(query.city)
+            selected, excluded, considered = select_layers(tiles, query)
             try:
                 columns = self._read_columns(selected, query.stored_columns())
             except StoreCorrupt:
@@ -646,11 +700,9 @@ class MapTileService:
             if key.city != city:
                 raise InvalidArgument("cached", f"tile {key} is not in city {city}")
         cx, cy = probe.center_xy
-        with self._lock:
-            self._check_city_readable(city)
-            tiles = self._by_tile.get(city, {})
-            in_range = {k: list(tiles[k]) for k in tiles_in_square(city, cx, cy, range_m) if k in tiles}
-            versions = {k: self._versions[k] for k in in_range}
+        tiles, all_versions = self._city_index(city)
+        in_range = {k: list(tiles[k]) for k in tiles_in_range(tiles, city, cx, cy, range_m)}
+        versions = {k: all_versions[k] for k in in_range}
         send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
         unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
         remove = tuple(sorted(k for k in cached if k not in versions))

@@ -5,6 +5,8 @@ from __future__ import annotations
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from priormap.mapformat import MAX_ABS_COORD_M
+
 
 class MapTileSettings(BaseSettings):
     """Every knob of the service; secrets are SecretStr and never logged."""
@@ -37,7 +39,9 @@ class MapTileSettings(BaseSettings):
     max_message_bytes: int = Field(64 << 20, ge=1 << 20, description="gRPC send/receive limit per message")
     chunk_bytes: int = Field(4 << 20, ge=64 << 10, description="column chunk size in streams")
     exclude_window_s: float = Field(120.0, ge=0)
-    max_range_m: float = Field(500.0, gt=0)
+    max_range_m: float = Field(
+        500.0, gt=0, le=MAX_ABS_COORD_M, description="largest L-infinity half width a patch query may ask"
+    )
     cities: list[str] = Field(default_factory=list, description="cities accepted for writes (empty: any)")
     refresh_interval_s: float = Field(
         10.0, ge=0, description="catalog reload period (other replicas' commits)"
