@@ -10,6 +10,7 @@ from av2.structures.cuboid import CuboidList
 
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
 from priormap.data.samples import RING_CAMERAS
+from priormap.errors import NotFound
 
 from .av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LIDAR_TS, LOG_ID, annotated_timestamps, make_log_copy
 
@@ -150,3 +151,32 @@ def test_reader_config_skips_parts(tmp_path) -> None:
     sample = AV2Reader(root, "train", config).read_sample(LOG_ID, LIDAR_TS)
     assert all(c.image is None and c.depth is None for c in sample.cameras)
     assert sample.boxes is None and sample.map_polylines is None
+
+
+def test_sample_of_a_log_without_images_reads_without_them() -> None:
+    # The real fixture log has LiDAR, calibration and annotations but no camera images.
+    reader = AV2Reader(FIXTURE_ROOT, FIXTURE_SPLIT, ReaderConfig(read_images=False))
+    sample = reader.read_sample(LOG_ID, LIDAR_TS)
+    assert tuple(c.name for c in sample.cameras) == RING_CAMERAS
+    for cam in sample.cameras:
+        assert cam.image is None and cam.image_path == "" and cam.timestamp_ns == LIDAR_TS
+        assert cam.intrinsics == reader.calibration(LOG_ID)[cam.name].intrinsics
+        assert cam.depth is not None
+    assert sum(cam.depth.depth_m.size for cam in sample.cameras if cam.depth is not None) > 1000
+    assert sample.boxes is not None and len(sample.boxes) == 47
+    assert sample.map_polylines is not None and len(sample.map_polylines) > 0
+    assert not reader.has_ring_images(LOG_ID, LIDAR_TS)
+    with pytest.raises(NotFound, match="ring_front_center"):
+        AV2Reader(FIXTURE_ROOT, FIXTURE_SPLIT).read_sample(LOG_ID, LIDAR_TS)  # images asked for
+
+
+def test_reader_without_images_keeps_the_images_that_exist(tmp_path) -> None:
+    root = make_log_copy(tmp_path, cameras=RING_CAMERAS[:3])  # images of three cameras only
+    reader = AV2Reader(root, "train", ReaderConfig(read_images=False, read_depth=False))
+    cameras = reader.read_sample(LOG_ID, LIDAR_TS).cameras
+    loader = AV2SensorDataLoader(root / "train", root / "train")
+    for cam in cameras[:3]:
+        assert cam.image_path == str(loader.get_closest_img_fpath(LOG_ID, cam.name, LIDAR_TS))
+        assert cam.timestamp_ns != LIDAR_TS
+    assert all(cam.image_path == "" and cam.timestamp_ns == LIDAR_TS for cam in cameras[3:])
+    assert not reader.has_ring_images(LOG_ID, LIDAR_TS)

@@ -10,6 +10,8 @@ name; `read_feather`; `ArgoverseStaticMap`); every failure is turned into an err
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +31,8 @@ from priormap.geometry import SE3
 from priormap.typing import NDArrayF64, NDArrayI64, NDArrayU8
 
 logger = logging.getLogger(__name__)
+SYNC_LOGGER = "av2.utils.synchronization_database"
+"""av2's logger that warns of every sweep without a ring image within its tolerance."""
 
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 INTRINSICS_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
@@ -54,6 +58,18 @@ def read_feather_checked(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFr
     return table
 
 
+@contextmanager
+def _quiet_sync_warnings() -> Iterator[None]:
+    """Silence av2's per-sweep synchronisation warnings while a whole log is checked."""
+    sync_logger = logging.getLogger(SYNC_LOGGER)
+    level = sync_logger.level
+    sync_logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        sync_logger.setLevel(level)
+
+
 def read_image(path: Path) -> NDArrayU8:
     """Decode a JPEG (or any image PIL reads) into an (H, W, 3) uint8 RGB array.
 
@@ -70,6 +86,16 @@ def read_image(path: Path) -> NDArrayU8:
     except (OSError, SyntaxError, ValueError) as exc:
         raise InvalidArgument(str(path), f"cannot decode image: {exc}") from exc
     return rgb
+
+
+def _check_image_size(path: Path, image: NDArrayU8, intrinsics: PinholeIntrinsics) -> None:
+    """Raise `InvalidArgument` naming `path` when the image size differs from its calibration."""
+    if image.shape[:2] != (intrinsics.height_px, intrinsics.width_px):
+        raise InvalidArgument(
+            str(path),
+            f"image is {image.shape[1]}x{image.shape[0]} px, calibration says "
+            f"{intrinsics.width_px}x{intrinsics.height_px}",
+        )
 
 
 class PoseTable:
@@ -291,6 +317,22 @@ class AV2Reader:
             cache.vector_map = load_vector_map(find_map_file(self.log_dir(log_id)))
         return cache.vector_map
 
+    def has_ring_images(self, log_id: str, lidar_timestamp_ns: int) -> bool:
+        """Whether every ring camera has an image within av2's tolerance of a sweep.
+
+        `read_sample` with `read_images` needs one per camera; StreamMapNet's AV2 converter drops the
+        sweeps without one as badly synchronised.
+        """
+        return all(
+            self._loader.get_closest_img_fpath(log_id, camera, lidar_timestamp_ns) is not None
+            for camera in RING_CAMERAS
+        )
+
+    def synchronized_timestamps(self, log_id: str) -> list[int]:
+        """The log's LiDAR sweeps that have an image of every ring camera (`has_ring_images`), in order."""
+        with _quiet_sync_warnings():
+            return [t for t in self.lidar_timestamps(log_id) if self.has_ring_images(log_id, t)]
+
     def image_path(self, log_id: str, camera: str, lidar_timestamp_ns: int) -> Path:
         """The image of `camera` nearest to a sweep, as av2's synchronisation database matches them.
 
@@ -310,8 +352,49 @@ class AV2Reader:
         points: NDArrayF64 = table.loc[:, ["x", "y", "z"]].to_numpy(dtype=np.float64)
         return points
 
+    def _paired_image(self, log_id: str, camera: str, timestamp_ns: int) -> Path | None:
+        """The image `read_sample` pairs with a sweep; None when images are not read and none is near."""
+        if self.config.read_images:
+            return self.image_path(log_id, camera, timestamp_ns)
+        path = self._loader.get_closest_img_fpath(log_id, camera, timestamp_ns)
+        return None if path is None else Path(path)
+
+    def _camera_frame(
+        self, log_id: str, camera: str, timestamp_ns: int, city_T_ego: SE3, points: NDArrayF64 | None
+    ) -> CameraFrame:
+        """One camera of a sample: its image (when read), calibration and sparse depth (when read).
+
+        Without an image file (a log without images, read with `read_images=False`) the frame takes the
+        sweep's timestamp and an empty `image_path`, and the depth is not motion-compensated.
+        """
+        cache = self._log(log_id)
+        calib = cache.calibration[camera]
+        path = self._paired_image(log_id, camera, timestamp_ns)
+        image = read_image(path) if self.config.read_images and path is not None else None
+        if image is not None and path is not None:
+            _check_image_size(path, image, calib.intrinsics)
+        cam_timestamp_ns = int(path.stem) if path is not None else timestamp_ns
+        depth: SparseDepth | None = None
+        if points is not None:
+            city_T_ego_cam = (
+                cache.poses.city_T_ego(cam_timestamp_ns) if cache.poses.has(cam_timestamp_ns) else None
+            )
+            depth = project_to_camera(points, calib.intrinsics, calib.ego_T_cam, city_T_ego, city_T_ego_cam)
+        return CameraFrame(
+            name=camera,
+            timestamp_ns=cam_timestamp_ns,
+            image=image,
+            intrinsics=calib.intrinsics,
+            ego_T_cam=calib.ego_T_cam,
+            image_path="" if path is None else str(path),
+            depth=depth,
+        )
+
     def read_sample(self, log_id: str, timestamp_ns: int) -> Sample:
         """Read one sample: the 7 ring images, calibration, pose, boxes, sparse depth and map GT.
+
+        With `read_images=False` a log needs no images: a camera without one near the sweep gets a frame
+        without image (see `_camera_frame`).
 
         Args:
             log_id: log id in this split.
@@ -321,7 +404,8 @@ class AV2Reader:
             The sample, with everything in the ego frame at `timestamp_ns`.
 
         Raises:
-            NotFound: a file, camera image, pose or annotation the sample needs is missing.
+            NotFound: a file, pose or annotation the sample needs is missing, or (when images are read)
+                a ring camera has no image within av2's tolerance of the sweep (`has_ring_images`).
             InvalidArgument: a file is corrupt or holds invalid values; the field or message names it.
         """
         timestamp_ns = int(timestamp_ns)
@@ -331,42 +415,9 @@ class AV2Reader:
             raise NotFound(str(lidar_path), "no LiDAR sweep at this timestamp")
         city_T_ego = cache.poses.city_T_ego(timestamp_ns)
         points = self.lidar_points(log_id, timestamp_ns) if self.config.read_depth else None
-
-        cameras = []
-        for cam in RING_CAMERAS:
-            path = self.image_path(log_id, cam, timestamp_ns)
-            calib = cache.calibration[cam]
-            image = read_image(path) if self.config.read_images else None
-            if image is not None and image.shape[:2] != (
-                calib.intrinsics.height_px,
-                calib.intrinsics.width_px,
-            ):
-                raise InvalidArgument(
-                    str(path),
-                    f"image is {image.shape[1]}x{image.shape[0]} px, calibration says "
-                    f"{calib.intrinsics.width_px}x{calib.intrinsics.height_px}",
-                )
-            cam_timestamp_ns = int(path.stem)
-            depth: SparseDepth | None = None
-            if points is not None:
-                city_T_ego_cam = (
-                    cache.poses.city_T_ego(cam_timestamp_ns) if cache.poses.has(cam_timestamp_ns) else None
-                )
-                depth = project_to_camera(
-                    points, calib.intrinsics, calib.ego_T_cam, city_T_ego, city_T_ego_cam
-                )
-            cameras.append(
-                CameraFrame(
-                    name=cam,
-                    timestamp_ns=cam_timestamp_ns,
-                    image=image,
-                    intrinsics=calib.intrinsics,
-                    ego_T_cam=calib.ego_T_cam,
-                    image_path=str(path),
-                    depth=depth,
-                )
-            )
-
+        cameras = tuple(
+            self._camera_frame(log_id, cam, timestamp_ns, city_T_ego, points) for cam in RING_CAMERAS
+        )
         boxes = self.boxes(log_id, timestamp_ns) if self.config.read_boxes else None
         polylines = (
             map_polylines(self.vector_map(log_id), city_T_ego, self.config.map_gt)
@@ -380,7 +431,7 @@ class AV2Reader:
                 city_name=cache.city_name,
                 timestamp_ns=timestamp_ns,
                 city_T_ego=city_T_ego,
-                cameras=tuple(cameras),
+                cameras=cameras,
                 boxes=boxes,
                 map_polylines=polylines,
             )

@@ -155,11 +155,12 @@ class CameraFrame:
 
     Attributes:
         name: ring camera name (one of `RING_CAMERAS`).
-        timestamp_ns: capture time of the image.
+        timestamp_ns: capture time of the image (the sample's LiDAR time when read without images
+            from a log with no image of this camera near the sweep).
         image: (H, W, 3) uint8 RGB image, or None when the sample was read without images.
         intrinsics: pinhole intrinsics for this image (after any resize/crop).
         ego_T_cam: pose of the camera in the ego frame at the sample's (LiDAR) timestamp (rigid).
-        image_path: the file the image came from ("" for synthetic tensors).
+        image_path: the file the image came from ("" for synthetic tensors and when there is none).
         depth: LiDAR sparse depth for this camera, or None when not read.
     """
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,6 +10,8 @@ from typing import Final
 
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import InvalidArgument, NotFound
+
+logger = logging.getLogger(__name__)
 
 SPLITS: Final[tuple[str, ...]] = ("train", "val", "test")
 DEFAULT_INTERVAL: Final[int] = 5
@@ -52,21 +55,69 @@ def subsample(timestamps_ns: Sequence[int], interval: int = DEFAULT_INTERVAL) ->
     return ordered[::interval]
 
 
-def build_index(
-    reader: AV2Reader, log_ids: Sequence[str] | None = None, interval: int = DEFAULT_INTERVAL
-) -> list[SampleKey]:
-    """The samples of a split: every `interval`-th LiDAR sweep of each listed log (all logs if None).
-
-    Raises:
-        NotFound: a listed log is not in the split.
-    """
+def _chosen_logs(reader: AV2Reader, log_ids: Sequence[str] | None) -> list[str]:
+    """`log_ids` (all logs of the split, sorted, if None), each checked to be in the split."""
     available = set(reader.log_ids())
     chosen = list(log_ids) if log_ids is not None else sorted(available)
     missing = [log for log in chosen if log not in available]
     if missing:
         raise NotFound(str(reader.split_dir), f"logs not in split {reader.split}: {missing[:5]}")
-    return [
-        SampleKey(reader.split, log_id, ts)
-        for log_id in chosen
-        for ts in subsample(reader.lidar_timestamps(log_id), interval)
-    ]
+    return chosen
+
+
+def _sweeps_with_images(reader: AV2Reader, log_id: str, listed: bool) -> list[int]:
+    """The sweeps `read_sample` can give with images; a listed log without any raises `NotFound`."""
+    sweeps = reader.synchronized_timestamps(log_id)
+    if sweeps or not reader.lidar_timestamps(log_id):
+        return sweeps
+    reason = f"log {log_id}: no LiDAR sweep has an image of every ring camera within av2's tolerance"
+    if listed:
+        raise NotFound(str(reader.log_dir(log_id) / "sensors" / "cameras"), reason)
+    logger.warning("%s; the log is left out", reason)
+    return sweeps
+
+
+def _warn_of_sweeps_without_images(reader: AV2Reader, log_id: str) -> None:
+    """Name the sweeps of `log_id` whose images an image-reading `reader` cannot give."""
+    sweeps = reader.lidar_timestamps(log_id)
+    missing = len(sweeps) - len(reader.synchronized_timestamps(log_id))
+    if missing:
+        logger.warning(
+            "log %s: %d of %d sweeps lack an image of some ring camera, so read_sample with images "
+            "fails there; build the index with with_images=True to leave them out",
+            log_id,
+            missing,
+            len(sweeps),
+        )
+
+
+def build_index(
+    reader: AV2Reader,
+    log_ids: Sequence[str] | None = None,
+    interval: int = DEFAULT_INTERVAL,
+    with_images: bool = False,
+) -> list[SampleKey]:
+    """The samples of a split: every `interval`-th LiDAR sweep of each listed log (all logs if None).
+
+    Args:
+        reader: the split.
+        log_ids: the logs, in order (None: all logs of the split, sorted).
+        interval: keep every `interval`-th sweep of each log, starting with its first.
+        with_images: index only the sweeps `read_sample` can give with images (each ring camera has an
+            image within av2's tolerance) before subsampling; a log without any is left out with a
+            warning when `log_ids` is None, and refused when it is listed. Without it every sweep is
+            indexed, and a reader that reads images warns of each log whose images fall short.
+
+    Raises:
+        NotFound: a listed log is not in the split, or (`with_images`) gives no sample with images.
+    """
+    keys = []
+    for log_id in _chosen_logs(reader, log_ids):
+        if with_images:
+            sweeps = _sweeps_with_images(reader, log_id, listed=log_ids is not None)
+        else:
+            sweeps = reader.lidar_timestamps(log_id)
+            if reader.config.read_images:
+                _warn_of_sweeps_without_images(reader, log_id)
+        keys += [SampleKey(reader.split, log_id, ts) for ts in subsample(sweeps, interval)]
+    return keys
