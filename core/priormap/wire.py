@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from typing import Any, cast
+from typing import Any, TypeVar, cast
 
 import numpy as np
+from google.protobuf.message import DecodeError, Message
 
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3
@@ -21,12 +22,23 @@ from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, maptile_pb2
 
 CHUNK_BYTES = 4 << 20
+M = TypeVar("M", bound=Message)
 
 _POLICY_TO_PROTO = {"all": maptile_pb2.LAYER_POLICY_ALL, "largest_k": maptile_pb2.LAYER_POLICY_LARGEST_K}
 _POLICY_FROM_PROTO = {v: k for k, v in _POLICY_TO_PROTO.items()}
 
 
 # ------------------------------------------------------------------ small types
+
+
+def parse_message(message_type: type[M], data: bytes, field: str = "request") -> M:
+    """Decode protobuf bytes that arrived outside gRPC (Zenoh); undecodable bytes are InvalidArgument."""
+    message = message_type()
+    try:
+        message.ParseFromString(data)
+    except DecodeError as exc:
+        raise InvalidArgument(field, f"not a valid {message_type.__name__} message ({exc})") from exc
+    return message
 
 
 def se3_to_proto(pose: SE3) -> common_pb2.SE3:

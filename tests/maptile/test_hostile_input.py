@@ -164,3 +164,46 @@ def test_tile_selection_runs_outside_the_service_lock(service, monkeypatch):
     service.get_patch(service.make_query(city="PIT", city_T_ego=SE3.identity(), range_m=60.0))
     service.get_tiles("PIT", SE3.identity(), 60.0, {})
     assert held == [("select_layers", False), ("tiles_in_range", False)]
+
+
+# ---------------------------------------------------------------- undecodable messages
+
+GARBAGE = b"\x0a\xff\xff\xff\xff\x0f"  # field 1, length-delimited, a length far beyond the bytes
+
+
+@pytest.mark.parametrize(
+    ("method", "streams_in", "streams_out"),
+    [
+        ("ListTraversals", False, False),
+        ("BeginTraversal", False, False),
+        ("GetPatch", False, True),
+        ("GetTiles", False, True),
+        ("PutLayer", True, False),
+    ],
+)
+def test_undecodable_grpc_requests_are_invalid_arguments(server, method, streams_in, streams_out):
+    path = f"/priormap.v1.MapTileService/{method}"
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        factory = {
+            (False, False): channel.unary_unary,
+            (False, True): channel.unary_stream,
+            (True, False): channel.stream_unary,
+        }[(streams_in, streams_out)]
+        call = factory(path, request_serializer=None, response_deserializer=None)
+        request = iter([GARBAGE]) if streams_in else GARBAGE
+        with pytest.raises(grpc.RpcError) as err:
+            result = call(request, timeout=5, metadata=AUTH)
+            if streams_out:
+                list(result)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, err.value.details()
+    assert "Traceback" not in server.log()
+
+
+def test_undecodable_zenoh_queries_are_invalid_arguments(server):
+    with zenoh.open(zenoh_config("peer", [server.zenoh_endpoint], [], False)) as session:
+        time.sleep(0.3)
+        replies = list(session.get(keys.PATCH_QUERYABLE, payload=GARBAGE, timeout=5.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    body = json.loads(replies[0].err.payload.to_bytes())
+    assert body["error"] == "InvalidArgument" and body["field"] == "request"
+    assert "Traceback" not in server.log()

@@ -17,7 +17,7 @@ from grpc_reflection.v1alpha import reflection
 from priormap import wire
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
 from priormap.mapformat import TileKey
-from priormap.transport import bearer_matches, grpc_server_options, grpc_status
+from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService
@@ -333,7 +333,9 @@ async def start_grpc_server(
     service: MapTileService, settings: MapTileSettings, metrics: Metrics
 ) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """Build and start the server; returns it with the bound port and its health servicer."""
-    server = grpc.aio.server(options=grpc_server_options(settings.max_message_bytes))
+    server = grpc.aio.server(
+        options=grpc_server_options(settings.max_message_bytes), interceptors=[RefuseUndecodable()]
+    )
     add_servicer(MapTileGrpc(service, settings, metrics), server)
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

@@ -97,9 +97,8 @@ class ZenohAdapter:
 
     def _answer(self, query: Any) -> None:
         try:
-            request = maptile_pb2.PatchRequest()
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            request.ParseFromString(payload)
+            request = wire.parse_message(maptile_pb2.PatchRequest, payload)
             patch_query = wire.query_from_proto(
                 request,
                 default_window_s=self.settings.exclude_window_s,
