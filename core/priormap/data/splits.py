@@ -1,4 +1,8 @@
-"""Splits, log lists and the 2 Hz sample index over AV2-layout split directories."""
+"""Splits, log lists and the 2 Hz sample indices over AV2-layout split directories.
+
+Two indices: `build_index`, the project's own (every 5th sweep of each log, for training and
+prediction), and `protocol_index`, the samples StreamMapNet's AV2 map benchmark evaluates.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +19,20 @@ logger = logging.getLogger(__name__)
 
 SPLITS: Final[tuple[str, ...]] = ("train", "val", "test")
 DEFAULT_INTERVAL: Final[int] = 5
-"""Keep every 5th sweep: AV2's 10 Hz LiDAR sweeps become 2 Hz samples (StreamMapNet `samples[::5]`)."""
+"""Keep every 5th sweep of each log: AV2's 10 Hz LiDAR sweeps become 2 Hz samples."""
+PROTOCOL_INTERVAL: Final[int] = 5
+"""StreamMapNet's AV2 dataset `interval` (training and evaluation configs)."""
+PROTOCOL_SKIPPED_LOGS: Final[frozenset[str]] = frozenset(
+    {
+        "01bb304d-7bd8-35f8-bbef-7086b688e35e",
+        "453e5558-6363-38e3-bf9b-42b5ba0a6f1d",
+        "54bc6dbc-ebfb-3fba-b5b3-57f88b4b79ca",
+        "6e106cf8-f6dd-38f6-89c8-9be7a71e7275",
+        "75e8adad-50a6-3245-8726-5e612db3d165",
+        "af170aac-8465-3d7b-82c5-64147e94af7d",
+    }
+)
+"""The AV2 logs StreamMapNet's annotation builder leaves out by id (its list of failing logs)."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +116,8 @@ def build_index(
 ) -> list[SampleKey]:
     """The samples of a split: every `interval`-th LiDAR sweep of each listed log (all logs if None).
 
+    Each log starts afresh with its first sweep; the benchmark's samples are `protocol_index`'s.
+
     Args:
         reader: the split.
         log_ids: the logs, in order (None: all logs of the split, sorted).
@@ -121,3 +140,35 @@ def build_index(
                 _warn_of_sweeps_without_images(reader, log_id)
         keys += [SampleKey(reader.split, log_id, ts) for ts in subsample(sweeps, interval)]
     return keys
+
+
+def protocol_index(
+    reader: AV2Reader, log_ids: Sequence[str] | None = None, interval: int = PROTOCOL_INTERVAL
+) -> list[SampleKey]:
+    """The samples StreamMapNet's AV2 map benchmark evaluates (its annotation builder and dataset).
+
+    The rule, step by step:
+
+    1. The logs in the order given (StreamMapNet: the order of its split's log list; None here: all logs
+       of the split, sorted by id), less `PROTOCOL_SKIPPED_LOGS`.
+    2. Each log's LiDAR sweeps in time order, less the badly synchronised ones: a sweep is kept only when
+       each of the 7 ring cameras has an image within av2's tolerance (half a ring-camera frame, 25 ms;
+       `AV2Reader.has_ring_images`). A log without images keeps no sweep.
+    3. The kept sweeps of all logs concatenated, then every `interval`-th of them, starting with the
+       first. The count runs across logs, so where a log's samples start depends on the logs before it.
+
+    The images themselves are not read; only the synchronisation database is consulted.
+
+    Raises:
+        NotFound: a listed log is not in the split.
+        InvalidArgument: `interval` < 1.
+    """
+    if interval < 1:
+        raise InvalidArgument("interval", f"must be >= 1, got {interval}")
+    kept = [
+        SampleKey(reader.split, log_id, ts)
+        for log_id in _chosen_logs(reader, log_ids)
+        if log_id not in PROTOCOL_SKIPPED_LOGS
+        for ts in reader.synchronized_timestamps(log_id)
+    ]
+    return kept[::interval]
