@@ -84,6 +84,58 @@ def _replace(directory: Path, name: str, table: pa.Table) -> None:
     pa_feather.write_feather(table, directory / name)
 
 
+def _map_table_directory(directory: Path, points_m: list[list[float]], coords_dim: bytes | None) -> Path:
+    """A predictions directory whose map.feather holds flat `points_m` rows, as another producer may."""
+    directory.mkdir()
+    (directory / "meta.json").write_text(json.dumps(PredictionMeta(model="m", prior="none").to_json()))
+    metadata = None if coords_dim is None else {b"coords_dim": coords_dim}
+    points = pa.field("points_m", pa.list_(pa.float64()), metadata=metadata)
+    table = pa.table(
+        {
+            "log_id": [LOG] * len(points_m),
+            "timestamp_ns": pa.array([TS] * len(points_m), pa.int64()),
+            "label": ["divider"] * len(points_m),
+            "score": [0.5] * len(points_m),
+            "points_m": pa.array(points_m, points.type),
+        }
+    )
+    _replace(directory, "map.feather", table.set_column(4, points, table.column("points_m")))
+    return directory
+
+
+def test_a_flattened_3d_polyline_is_refused_not_read_as_2d(tmp_path: Path) -> None:
+    xyz = np.stack([np.arange(20.0), np.zeros(20), np.full(20, 0.3)], axis=1)  # K = 20 (x, y, z) points
+    directory = _map_table_directory(tmp_path / "P", [xyz.reshape(-1).tolist()], None)
+    with pytest.raises(InvalidArgument, match=r"60 values are 30 \(x, y\) or 20 \(x, y, z\) points"):
+        read_predictions(directory)
+    odd = _map_table_directory(tmp_path / "Q", [xyz[:5].reshape(-1).tolist()], None)  # 15 values
+    with pytest.raises(InvalidArgument, match=r"odd number of values \(15\)"):
+        read_predictions(odd)
+    declared = _map_table_directory(tmp_path / "R", [xyz.reshape(-1).tolist()], b"3")
+    with pytest.raises(InvalidArgument, match="coords_dim='3'") as info:
+        read_predictions(declared)
+    assert info.value.field.endswith("map.feather:points_m")
+
+
+def test_declared_2d_rows_of_6n_values_are_read(tmp_path: Path) -> None:
+    # K = 3 (x, y) points are 6 values, as many as 2 (x, y, z) points: read only when declared 2-D.
+    rows = [[0.0, 0.0, 1.0, 0.0, 2.0, 1.0], [5.0, 5.0, 6.0, 6.0]]
+    with pytest.raises(InvalidArgument, match="row 0: 6 values are 3"):
+        read_predictions(_map_table_directory(tmp_path / "P", rows, None))
+    m = read_predictions(_map_table_directory(tmp_path / "Q", rows, b"2")).map_elements
+    assert m is not None and [p.shape for p in m.points_m] == [(3, 2), (2, 2)]
+    # The writer declares its tables 2-D, and the declaration survives a copy to parquet.
+    written = tmp_path / "W"
+    with PredictionWriter(written, model="m", prior="none") as writer:
+        writer.add_map(LOG, TS, [np.reshape(rows[0], (3, 2))], ["divider"], np.array([0.5]))
+    table = pa_feather.read_table(written / "map.feather")
+    assert table.schema.field("points_m").metadata == {b"coords_dim": b"2"}
+    pa_parquet.write_table(table, written / "map.parquet")
+    (written / "map.feather").unlink()
+    m = read_predictions(written).map_elements
+    assert m is not None and m.points_m[0].tolist() == [[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]]
+
+
 @pytest.mark.parametrize(
     ("mutate", "field", "words"),
     [

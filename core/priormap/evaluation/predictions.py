@@ -41,6 +41,11 @@ metres and radians.
                                   list<list<float>> of K [x, y] pairs; K may vary by row
     =============  =============  ===========================================================
 
+    A flat `points_m` row does not say how many coordinates a point has, so the field carries it as
+    metadata `coords_dim` = "2" (`write_predictions` writes it). Without that metadata a row of 6n
+    values, which could as well be 2n (x, y, z) points, is refused as ambiguous; a flattened (x, y, z)
+    polyline always has an odd or an ambiguous length, so it is never read as (x, y) points.
+
 `meta.json`: ``{"format": "priormap-predictions/1", "model": str, "prior": str, "config": {...},
 "split": str, "samples": [{"log_id": str, "timestamp_ns": int}, ...] | null, "notes": str}``.
 `model` names the checkpoint or method; `prior` names the prior used ("none" for a run without one,
@@ -87,6 +92,8 @@ CUBOID_COLUMNS: Final = ("tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_
 DETECTION_COLUMNS: Final = (*KEY_COLUMNS, "category", "score", *CUBOID_COLUMNS)
 OPTIONAL_DETECTION_COLUMNS: Final = ("vx_mps", "vy_mps", "track_uuid")
 MAP_COLUMNS: Final = (*KEY_COLUMNS, "label", "score", "points_m")
+COORDS_DIM_KEY: Final = b"coords_dim"
+"""Field metadata of a flat `points_m` column: coordinates per point (always b"2" here)."""
 
 ANNOTATION_CATEGORIES: Final = frozenset(
     {
@@ -243,17 +250,26 @@ class MapPredictions:
         return {key: np.asarray(rows, dtype=np.int64) for key, rows in groups.items()}
 
     def to_table(self) -> pa.Table:
-        """The arrow table as stored: `points_m` flattened to 2K float64 values per row."""
+        """The arrow table as stored: `points_m` flattened to 2K float64 values per row, marked 2-D."""
         flat = [np.asarray(p, dtype=np.float64).reshape(-1) for p in self.points_m]
-        return pa.table(
-            {
-                "log_id": pa.array(list(self.log_id), pa.string()),
-                "timestamp_ns": pa.array(self.timestamp_ns, pa.int64()),
-                "label": pa.array([MAP_CLASSES[int(i)] for i in self.label], pa.string()),
-                "score": pa.array(self.score, pa.float64()),
-                "points_m": pa.array([f.tolist() for f in flat], pa.list_(pa.float64())),
-            }
+        points_field = pa.field("points_m", pa.list_(pa.float64()), metadata={COORDS_DIM_KEY: b"2"})
+        schema = pa.schema(
+            [
+                pa.field("log_id", pa.string()),
+                pa.field("timestamp_ns", pa.int64()),
+                pa.field("label", pa.string()),
+                pa.field("score", pa.float64()),
+                points_field,
+            ]
         )
+        columns = {
+            "log_id": list(self.log_id),
+            "timestamp_ns": self.timestamp_ns,
+            "label": [MAP_CLASSES[int(i)] for i in self.label],
+            "score": self.score,
+            "points_m": [f.tolist() for f in flat],
+        }
+        return pa.table(columns, schema=schema)
 
 
 @dataclass(frozen=True)
@@ -457,46 +473,102 @@ def validate_detections(frame: pd.DataFrame, source: str) -> pd.DataFrame:
     return out
 
 
-def _points_from_arrow(column: pa.ChunkedArray, field_name: str) -> tuple[NDArrayF64, ...]:
-    """Decode the `points_m` list column (flat 2K floats or K [x, y] pairs) into (K, 2) arrays."""
-    array = column.combine_chunks()
+def _is_list_type(kind: pa.DataType) -> bool:
+    return bool(pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind))
+
+
+def _declared_coords_dim(points_field: pa.Field, field_name: str) -> int | None:
+    """The `coords_dim` metadata of the `points_m` field (None when absent); only 2 is accepted."""
+    declared = (points_field.metadata or {}).get(COORDS_DIM_KEY)
+    if declared is None:
+        return None
+    if declared != b"2":
+        raise InvalidArgument(
+            field_name,
+            f"field metadata coords_dim={declared.decode(errors='replace')!r}: the map table takes "
+            "ego-frame (x, y) points only",
+        )
+    return 2
+
+
+def _nested_points(array: pa.Array, field_name: str) -> tuple[NDArrayF64, ...]:
+    """Rows of K [x, y] pairs as (K, 2) arrays."""
+    points = []
+    for row, value in enumerate(array.to_pylist()):
+        try:
+            xy = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgument(field_name, f"row {row}: {exc}") from exc
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise InvalidArgument(
+                field_name, f"row {row}: expected K [x, y] pairs (2-D points), got shape {xy.shape}"
+            )
+        points.append(xy)
+    return tuple(points)
+
+
+def _check_flat_lengths(lengths: NDArrayI64, declared_dim: int | None, field_name: str) -> None:
+    """Refuse a flat row that is not 2K values, or (without `declared_dim`) could be (x, y, z) points."""
+    odd = np.flatnonzero(lengths % 2)
+    if len(odd):
+        row = int(odd[0])
+        raise InvalidArgument(
+            field_name,
+            f"row {row}: an odd number of values ({int(lengths[row])}), expected 2K (x, y) values; "
+            "(x, y, z) points are not accepted",
+        )
+    ambiguous = np.flatnonzero((lengths % 6 == 0) & (lengths > 0))
+    if declared_dim is None and len(ambiguous):
+        row, n = int(ambiguous[0]), int(lengths[ambiguous[0]])
+        raise InvalidArgument(
+            field_name,
+            f"row {row}: {n} values are {n // 2} (x, y) or {n // 3} (x, y, z) points; store K [x, y] "
+            f"pairs (list<list<float>>) or give the field the metadata {COORDS_DIM_KEY.decode()}=2",
+        )
+
+
+def _flat_points(array: pa.Array, declared_dim: int | None, field_name: str) -> tuple[NDArrayF64, ...]:
+    """Rows of 2K flat values as (K, 2) arrays."""
     kind = array.type
-    if not (pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind)):
-        raise InvalidArgument(field_name, f"must be a list column, got {kind}")
+    if not (pa.types.is_floating(kind.value_type) or pa.types.is_integer(kind.value_type)):
+        raise InvalidArgument(field_name, f"must hold numbers, got {kind.value_type}")
+    values = np.asarray(array.flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
+    if pa.types.is_fixed_size_list(kind):
+        offsets = np.arange(len(array) + 1, dtype=np.int64) * kind.list_size
+    else:
+        offsets = np.asarray(array.offsets.to_numpy(), dtype=np.int64)
+        offsets = offsets - offsets[0]
+    _check_flat_lengths(np.diff(offsets), declared_dim, field_name)
+    # np.split of zero rows would still give one (empty) piece.
+    return tuple(np.split(values.reshape(-1, 2), offsets[1:-1] // 2)) if len(array) else ()
+
+
+def _points_from_arrow(
+    column: pa.ChunkedArray, points_field: pa.Field, field_name: str
+) -> tuple[NDArrayF64, ...]:
+    """Decode the `points_m` list column (flat 2K floats or K [x, y] pairs) into (K, 2) arrays.
+
+    Raises:
+        InvalidArgument: not a list column of numbers; a row that is not 2-D points (odd length, a
+            declared `coords_dim` other than 2, pairs of another size) or whose flat length cannot tell
+            (x, y) from (x, y, z) points; fewer than 2 points; a NaN or infinite value.
+    """
+    array = column.combine_chunks()
+    if not _is_list_type(array.type):
+        raise InvalidArgument(field_name, f"must be a list column, got {array.type}")
     if array.null_count:
         raise InvalidArgument(field_name, "contains null rows")
-    inner = kind.value_type
-    if pa.types.is_list(inner) or pa.types.is_large_list(inner) or pa.types.is_fixed_size_list(inner):
-        points = []
-        for row, value in enumerate(array.to_pylist()):
-            try:
-                xy = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise InvalidArgument(field_name, f"row {row}: {exc}") from exc
-            if xy.ndim != 2 or xy.shape[1] != 2:
-                raise InvalidArgument(field_name, f"row {row}: expected K [x, y] pairs, got shape {xy.shape}")
-            points.append(xy)
-        flat_points = tuple(points)
+    declared_dim = _declared_coords_dim(points_field, field_name)
+    if _is_list_type(array.type.value_type):
+        points = _nested_points(array, field_name)
     else:
-        if not (pa.types.is_floating(inner) or pa.types.is_integer(inner)):
-            raise InvalidArgument(field_name, f"must hold numbers, got {inner}")
-        values = np.asarray(array.flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
-        if pa.types.is_fixed_size_list(kind):
-            offsets = np.arange(len(array) + 1, dtype=np.int64) * kind.list_size
-        else:
-            offsets = np.asarray(array.offsets.to_numpy(), dtype=np.int64)
-            offsets = offsets - offsets[0]
-        odd = np.flatnonzero(np.diff(offsets) % 2)
-        if len(odd):
-            raise InvalidArgument(field_name, f"row {int(odd[0])}: an odd number of values, expected 2K")
-        # np.split of zero rows would still give one (empty) piece.
-        flat_points = tuple(np.split(values.reshape(-1, 2), offsets[1:-1] // 2)) if len(array) else ()
-    for row, xy in enumerate(flat_points):
+        points = _flat_points(array, declared_dim, field_name)
+    for row, xy in enumerate(points):
         if len(xy) < 2:
             raise InvalidArgument(field_name, f"row {row}: a polyline needs at least 2 points, got {len(xy)}")
         if not np.all(np.isfinite(xy)):
             raise InvalidArgument(field_name, f"row {row}: contains NaN or infinite values")
-    return flat_points
+    return points
 
 
 def validate_map(table: pa.Table, source: str) -> MapPredictions:
@@ -524,7 +596,9 @@ def validate_map(table: pa.Table, source: str) -> MapPredictions:
         )
     label_index = {name: i for i, name in enumerate(MAP_CLASSES)}
     score = _float_column(scalars["score"], f"{source}:score")
-    points = _points_from_arrow(table.column("points_m"), f"{source}:points_m")
+    points = _points_from_arrow(
+        table.column("points_m"), table.schema.field("points_m"), f"{source}:points_m"
+    )
     return MapPredictions(
         log_id=tuple(str(v) for v in log_id),
         timestamp_ns=timestamp_ns,
