@@ -1,0 +1,76 @@
+"""The map probe's samples: an exact prior that lies where the map ground truth says, and its report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import torch
+from shapely.geometry import LineString, Polygon
+
+from priormap.cli.main import main
+from priormap.errors import InvalidArgument
+from priormap.world import scene
+from priormap_perception.model.config import preset
+from priormap_perception.model.model import PerceptionModel
+from priormap_perception.train.map_probe import MapProbeConfig, ProbeScenes, run_map_probe
+
+# The prior class that marks each map class on the ground (MAP_CLASSES order).
+MARKS = (scene.CLASS_ID["crosswalk"], scene.CLASS_ID["lane_marking"], scene.CLASS_ID["curb"])
+
+
+@pytest.fixture(scope="module")
+def scenes() -> ProbeScenes:
+    return ProbeScenes(preset("tiny"), MapProbeConfig(), [0], seed=0)
+
+
+def test_the_marks_in_the_prior_lie_on_their_map_elements(scenes: ProbeScenes) -> None:
+    """Lane paint on dividers, curbs on boundaries, crosswalk paint inside crossings (frames agree)."""
+    for _ in range(3):
+        sample = scenes.sample()
+        batch = scenes.batch([sample])
+        points = sample.prior
+        classes = points[:, 7:].argmax(axis=1)
+        inner = (np.abs(points[:, 0]) < 29.0) & (np.abs(points[:, 1]) < 14.0)
+        for label, (mark, tolerance_m) in enumerate(zip(MARKS, (0.3, 0.3, 0.4), strict=True)):
+            lines = batch.polylines_m[0][batch.polyline_labels[0] == label].numpy()
+            marks = points[(classes == mark) & inner, :2]
+            if len(lines) == 0 or len(marks) == 0:
+                continue
+            shapes = [Polygon(line) if label == 0 else LineString(line) for line in lines]
+            distance = shapely.distance(shapely.points(marks), shapely.union_all(shapes))
+            assert np.mean(distance < tolerance_m) > 0.8, (label, np.quantile(distance, 0.8))
+
+
+def test_samples_are_fresh_and_the_camera_is_blind(scenes: ProbeScenes) -> None:
+    a, b = scenes.sample(), scenes.sample()
+    assert not np.allclose(a.city_T_ego.translation, b.city_T_ego.translation)
+    batch = scenes.batch([a, b])
+    assert not batch.images.any() and not batch.box_mask.any() and not batch.depth.any()
+    assert batch.prior_mask is not None and bool(batch.prior_mask.any())
+    assert int(batch.polyline_mask.sum()) > 0
+
+
+def test_a_camera_only_model_is_refused() -> None:
+    with pytest.raises(InvalidArgument):
+        ProbeScenes(preset("tiny:no-prior"), MapProbeConfig(), [0], seed=0)
+    with pytest.raises(InvalidArgument):
+        MapProbeConfig(steps=0)
+
+
+def test_the_probe_trains_and_scores_with_and_without_the_prior(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    probe = MapProbeConfig(steps=2, eval_samples=2, cities=1)
+    report = run_map_probe(PerceptionModel(preset("tiny")), probe, tmp_path)
+    assert report.steps == 2 and (tmp_path / "last.pt").is_file()
+    assert report.with_prior.num_samples == report.without_prior.num_samples == 2
+    assert set(report.to_json()) == {"steps", "seconds", "with_prior", "without_prior"}
+    args = ["probe", "--task", "map", "--steps", "1", "--eval-samples", "1", "--cities", "1"]
+    code = main([*args, "--out", str(tmp_path / "cli")])
+    assert code == 0
+    written = json.loads((tmp_path / "cli" / "probe.json").read_text())
+    assert written["config"] == "tiny" and "map" in written["with_prior"]
+    assert main(["probe", "--task", "map", "--config", "tiny:no-prior", "--steps", "1"]) == 2
