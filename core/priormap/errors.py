@@ -32,3 +32,7 @@ class FailedPrecondition(PriormapError):
 
 class PermissionDenied(PriormapError):
     """The request lacks the token that the operation requires."""
+
+
+class ResourceExhausted(PriormapError):
+    """The request is well formed but over a limit of the moment (concurrent uploads, streams, a queue)."""

@@ -15,13 +15,21 @@ import grpc
 import zenoh
 from google.protobuf.message import DecodeError
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    PriormapError,
+    ResourceExhausted,
+)
 
 GRPC_STATUS: dict[type[PriormapError], grpc.StatusCode] = {
     InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
     NotFound: grpc.StatusCode.NOT_FOUND,
     FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
     PermissionDenied: grpc.StatusCode.UNAUTHENTICATED,
+    ResourceExhausted: grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 
 

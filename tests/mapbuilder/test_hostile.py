@@ -6,6 +6,7 @@ token: UNAUTHENTICATED or a `rejected` event naming `authorization`), and nothin
 
 from __future__ import annotations
 
+import asyncio
 import json
 import threading
 import time
@@ -139,3 +140,111 @@ def test_log_dir_the_os_cannot_take_is_invalid_argument(
     assert code == grpc.StatusCode.INVALID_ARGUMENT and details.startswith("log_dir: "), (code, details)
     assert needle in details
     assert not node.stub.ListJobs(mapbuilder_pb2.ListJobsRequest(), timeout=10, metadata=READ_AUTH).jobs
+
+
+# ---------------------------------------------------------------- finding 10
+
+
+def _submission(log_dir: Path, request_id: str, **extra: Any) -> bytes:
+    options = {"reconstruction": "oracle", "cameras": list(CAMS), "frames_per_chunk": 3}
+    body = {"log_dir": str(log_dir), "request_id": request_id, "options": options, **extra}
+    return json.dumps(body).encode()
+
+
+def _rejected(node: Node, request_id: str) -> dict[str, Any]:
+    return node.event(lambda e: e.get("kind") == "rejected" and e.get("request_id") == request_id)
+
+
+def _accepted(node: Node, request_id: str) -> dict[str, Any]:
+    return node.event(lambda e: e.get("kind") == "accepted" and e.get("request_id") == request_id)
+
+
+def _jobs(node: Node) -> list[mapbuilder_pb2.Job]:
+    return list(node.stub.ListJobs(mapbuilder_pb2.ListJobsRequest(), timeout=10, metadata=READ_AUTH).jobs)
+
+
+@pytest.mark.parametrize(
+    ("request_id", "payload", "field_name"),
+    [
+        ("unknown-option", {"options": {"colour": "red"}}, "colour"),
+        ("string-number", {"options": {"frames_per_chunk": "3"}}, "frames_per_chunk"),
+        ("bool-number", {"options": {"max_frames": True}}, "max_frames"),
+        ("cameras-number", {"options": {"cameras": 5}}, "cameras"),
+        ("nan-noise", {"options": {"oracle_noise_rel": float("nan")}}, "oracle_noise_rel"),
+        ("options-list", {"options": [1, 2]}, "options"),
+        ("log-dir-number", {"log_dir": 7}, "log_dir"),
+        ("unknown-key", {"token": "x"}, "token"),
+        ("nul-log-dir", {"log_dir": "/data/a\x00b"}, "log_dir"),
+        ("surrogate-log-dir", {"log_dir": "/data/\ud800"}, "log_dir"),
+    ],
+)
+def test_a_malformed_zenoh_submission_is_rejected_by_field(
+    node: Node, log_dirs: list[Path], request_id: str, payload: dict[str, Any], field_name: str
+) -> None:
+    body = {"log_dir": str(log_dirs[1]), "request_id": request_id, **payload}
+    node.session.put(keys.JOB_SUBMIT, json.dumps(body), attachment=f"Bearer {SUBMIT_TOKEN}".encode())
+    event = _rejected(node, request_id)
+    assert event["code"] == "INVALID_ARGUMENT" and event["error"]["field"] == field_name, event
+
+
+def test_the_submission_loop_outlives_any_message(node: Node, log_dirs: list[Path]) -> None:
+    auth = f"Bearer {SUBMIT_TOKEN}".encode()
+    oversized = b'{"request_id": "big", "x": "' + b"a" * 70_000 + b'"}'
+    for payload in (b"\xff\xfe", b"[1, 2]", b"null", b"{", oversized):
+        node.session.put(keys.JOB_SUBMIT, payload, attachment=auth)
+    broken = _submission(log_dirs[1], "still-alive", options={"colour": 1})
+    node.session.put(keys.JOB_SUBMIT, broken, attachment=auth)
+    assert _rejected(node, "still-alive")["error"]["field"] == "colour"
+    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[1], "after"), attachment=auth)
+    job_id = _accepted(node, "after")["job_id"]
+    assert job_id in {j.job_id for j in _jobs(node)}
+    big = node.event(lambda e: e.get("kind") == "rejected" and "bytes" in e["error"]["message"])
+    assert big["code"] == "INVALID_ARGUMENT" and big["error"]["field"] == "payload"
+    assert node.serving()
+    assert "Traceback" not in node.worker.log.read_text(errors="replace")
+
+
+def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Path) -> None:
+    from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
+    from priormap_mapbuilder.settings import MapBuilderSettings
+    from priormap_mapbuilder.worker import MapBuilderService
+    from priormap_mapbuilder.zenoh_adapter import ZenohAdapter
+    from tests.support.procs import free_port
+
+    settings = MapBuilderSettings(
+        jobs_dir=str(tmp_path / "jobs"),
+        data_roots=[str(tmp_path)],
+        grpc_port=0,
+        zenoh_listen=[f"tcp/127.0.0.1:{free_port()}"],
+    )
+
+    async def status(target: str) -> int:
+        async with grpc.aio.insecure_channel(target) as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            reply = await stub.Check(health_pb2.HealthCheckRequest(), timeout=10)
+            return int(reply.status)
+
+    async def scenario() -> list[int]:
+        service = MapBuilderService(settings)
+        adapter = ZenohAdapter(service)
+        await asyncio.to_thread(adapter.start)
+        server, port, health = await start_grpc_server(service)
+        stop = asyncio.Event()
+        watch = asyncio.create_task(follow_health(health, lambda: adapter.alive, stop, 0.1))
+        seen = [await status(f"127.0.0.1:{port}")]
+        try:
+            adapter._inbox.put(None)  # the submission thread ends, as it would on a crash
+            deadline = time.monotonic() + 15
+            while seen[-1] == health_pb2.HealthCheckResponse.SERVING and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+                seen.append(await status(f"127.0.0.1:{port}"))
+        finally:
+            stop.set()
+            await watch
+            await server.stop(0)
+            await asyncio.to_thread(adapter.close)
+        return seen
+
+    seen = asyncio.run(scenario())
+    assert seen[0] == health_pb2.HealthCheckResponse.SERVING
+    assert seen[-1] == health_pb2.HealthCheckResponse.NOT_SERVING

@@ -13,7 +13,7 @@ import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from priormap.data import RING_CAMERAS
 from priormap.errors import FailedPrecondition, InvalidArgument
@@ -79,8 +79,40 @@ class IngestOptions:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> IngestOptions:
-        """Inverse of `to_json`."""
+        """Inverse of `to_json`; also parses options that arrive as JSON (a Zenoh submission).
+
+        Raises:
+            InvalidArgument: an unknown option, or a value of the wrong type, naming the option.
+        """
+        for name, value in data.items():
+            _check_option(name, value)
         return cls(**{**data, "cameras": tuple(data.get("cameras", RING_CAMERAS))})
+
+
+# The JSON type of each option (bool is refused where a number is expected).
+_OPTION_TYPES: dict[str, tuple[type, ...]] = {
+    "reconstruction": (str,),
+    "features": (str,),
+    "cameras": (list, tuple),
+    "frames_per_chunk": (int,),
+    "frame_stride": (int,),
+    "max_frames": (int,),
+    "oracle_noise_rel": (int, float),
+    "pca_version": (str,),
+}
+
+
+def _check_option(name: str, value: Any) -> None:
+    """Refuse an option that `IngestOptions` does not have, or a value of the wrong JSON type."""
+    kinds = _OPTION_TYPES.get(name)
+    if kinds is None:
+        raise InvalidArgument(name, f"unknown option (known: {', '.join(_OPTION_TYPES)})")
+    if isinstance(value, bool) or not isinstance(value, kinds):
+        raise InvalidArgument(name, f"expected {' or '.join(k.__name__ for k in kinds)}, got {value!r}")
+    if name == "cameras" and not all(isinstance(c, str) for c in cast(Sequence[Any], value)):
+        raise InvalidArgument(name, "expected a list of camera names")
+    if name == "oracle_noise_rel" and not 0 <= float(cast(float, value)) <= 1:
+        raise InvalidArgument(name, f"{value} is outside [0, 1]")
 
 
 @dataclass(frozen=True)

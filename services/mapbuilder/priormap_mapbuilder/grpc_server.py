@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import json
+import logging
 import math
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -20,6 +22,7 @@ from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
 
+log = logging.getLogger("priormap.mapbuilder")
 SERVICE_NAME = mapbuilder_pb2.DESCRIPTOR.services_by_name["MapBuilderService"].full_name
 T = TypeVar("T")
 
@@ -144,8 +147,10 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
         return job_to_proto(await self._call(context, True, lambda: self.service.cancel(request.job_id)))
 
 
-async def start_grpc_server(service: MapBuilderService) -> tuple[grpc.aio.Server, int]:
-    """Start the server with health and reflection; returns it and the bound port."""
+async def start_grpc_server(
+    service: MapBuilderService,
+) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
+    """Start the server with health (SERVING) and reflection; returns it, the bound port and health."""
     settings = service.settings
     server = grpc.aio.server(interceptors=[RefuseUndecodable()])
     mapbuilder_pb2_grpc.add_MapBuilderServiceServicer_to_server(MapBuilderGrpc(service), server)
@@ -156,6 +161,31 @@ async def start_grpc_server(service: MapBuilderService) -> tuple[grpc.aio.Server
     if port == 0:
         raise FailedPrecondition("grpc_port", f"cannot bind {settings.grpc_host}:{settings.grpc_port}")
     await server.start()
+    await set_health(health_servicer, serving=True)
+    return server, port, health_servicer
+
+
+async def set_health(health_servicer: health_aio.HealthServicer, serving: bool) -> None:
+    """SERVING or NOT_SERVING, for the server as a whole and for the map-builder service."""
+    status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
     for name in ("", SERVICE_NAME):
-        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    return server, port
+        await health_servicer.set(name, status)
+
+
+async def follow_health(
+    health_servicer: health_aio.HealthServicer,
+    alive: Callable[[], bool],
+    stop: asyncio.Event,
+    interval_s: float,
+) -> None:
+    """Until `stop`: NOT_SERVING while `alive()` is false (a thread that must run has died)."""
+    serving = True
+    while not stop.is_set():
+        now = alive()
+        if now != serving:
+            if not now:
+                log.error("a worker or submission thread has stopped: health is NOT_SERVING")
+            await set_health(health_servicer, serving=now)
+            serving = now
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), interval_s)

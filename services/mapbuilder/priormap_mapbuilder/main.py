@@ -8,7 +8,7 @@ import logging
 import signal
 import threading
 
-from priormap_mapbuilder.grpc_server import start_grpc_server
+from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
 from priormap_mapbuilder.jobs import JobStore
 from priormap_mapbuilder.settings import MapBuilderSettings
 from priormap_mapbuilder.worker import MapBuilderService
@@ -28,14 +28,20 @@ async def serve(settings: MapBuilderSettings) -> None:
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, stop.set)
     server = None
+    watch: asyncio.Task[None] | None = None
     worker = threading.Thread(target=service.run_forever, name="mapbuilder-worker", daemon=True)
+
+    def alive() -> bool:
+        return worker.is_alive() and (zenoh_adapter is None or zenoh_adapter.alive)
+
     try:
         if zenoh_adapter is not None:
             await asyncio.to_thread(zenoh_adapter.start)
         port = 0
-        if settings.grpc_enabled:
-            server, port = await start_grpc_server(service)
         worker.start()
+        if settings.grpc_enabled:
+            server, port, health = await start_grpc_server(service)
+            watch = asyncio.create_task(follow_health(health, alive, stop, settings.health_check_interval_s))
         print(
             f"mapbuilder: worker={service.worker_id} jobs={settings.jobs_dir} "
             f"grpc={settings.grpc_host}:{port} "
@@ -44,6 +50,9 @@ async def serve(settings: MapBuilderSettings) -> None:
         )
         await stop.wait()
     finally:
+        stop.set()
+        if watch is not None:
+            await watch
         service.stop()
         if worker.is_alive():
             await asyncio.to_thread(worker.join)

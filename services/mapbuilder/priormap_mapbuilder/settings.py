@@ -34,6 +34,15 @@ class MapBuilderSettings(BaseSettings):
     zenoh_connect: list[str] = Field(default_factory=list)
     zenoh_listen: list[str] = Field(default_factory=list)
     zenoh_multicast_scouting: bool = False
+    zenoh_max_submission_bytes: int = Field(
+        64 << 10, ge=1 << 10, description="a larger Zenoh submission is rejected unread"
+    )
+    zenoh_inbox_size: int = Field(
+        256, ge=1, description="Zenoh submissions waiting for the submission thread; more are rejected"
+    )
+    health_check_interval_s: float = Field(
+        1.0, gt=0, description="how often health checks that the worker and submission threads run"
+    )
 
     poll_interval_s: float = Field(1.0, gt=0, description="how often an idle worker looks for jobs")
     heartbeat_interval_s: float = Field(2.0, gt=0)

@@ -1,30 +1,36 @@
 """Zenoh transport of the map builder: job submissions in, job events out, over one session.
 
 Submissions: a JSON `put` on `priormap/v1/mapbuilder/jobs/submit` with `log_dir`, optional `options` and
-`request_id`. Events: JSON on `priormap/v1/mapbuilder/jobs/events/<job_id>` with `kind` (submitted,
-started, progress, succeeded, failed, cancelled, released, rejected), the job's state and progress, the
-worker id and, for `rejected` (a bad submission), the `request_id` and the error. Callbacks only decode
-and hand the work to a queue that a worker thread drains (Zenoh callbacks must not block).
+`request_id`. Events:
+JSON on `priormap/v1/mapbuilder/jobs/events/<job_id>` with `kind` (submitted, started, progress,
+succeeded, failed, cancelled, released, rejected), the job's state and progress, the worker id and, for
+`rejected` (a refused submission), the `request_id`, the gRPC code name and the error. Callbacks only
+check the size and hand the work to a bounded queue that a worker thread drains (Zenoh
+callbacks must not block).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
 from priormap import keys
-from priormap.errors import PriormapError
-from priormap.transport import zenoh_config
+from priormap.errors import InvalidArgument, PriormapError, ResourceExhausted
+from priormap.transport import grpc_status, zenoh_config
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
 
 log = logging.getLogger(__name__)
 JOB_EVENTS_ALL = f"{keys.JOB_EVENTS}/**"
+SUBMISSION_KEYS = frozenset({"log_dir", "options", "request_id"})
+MAX_REQUEST_ID_CHARS = 128
 
 
 def job_event_key(job_id: str) -> str:
@@ -51,14 +57,25 @@ def event_payload(kind: str, record: JobRecord, extra: dict[str, Any]) -> dict[s
 
 
 class ZenohAdapter:
-    """Subscribes to submissions and publishes job events."""
+    """Subscribes to submissions and publishes job events.
+
+    Every refused submission gets a `rejected` event with the gRPC code name and the field; the submission
+    thread outlives any one message (`alive` says whether it runs, and health follows it).
+    """
 
     def __init__(self, service: MapBuilderService) -> None:
         self.service = service
         self._session: zenoh.Session | None = None
         self._subscriber: Any = None
-        self._inbox: queue.Queue[bytes | None] = queue.Queue()
+        settings = service.settings
+        self._max_bytes = settings.zenoh_max_submission_bytes
+        self._inbox: queue.Queue[_Submission | None] = queue.Queue(maxsize=settings.zenoh_inbox_size)
         self._thread: threading.Thread | None = None
+
+    @property
+    def alive(self) -> bool:
+        """Whether the submission thread is running."""
+        return self._thread is not None and self._thread.is_alive()
 
     def start(self) -> None:
         """Open the session, subscribe, and start the submission thread."""
@@ -66,16 +83,15 @@ class ZenohAdapter:
         self._session = zenoh.open(
             zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
         )
-        self._subscriber = self._session.declare_subscriber(
-            keys.JOB_SUBMIT, lambda sample: self._inbox.put(sample.payload.to_bytes())
-        )
+        self._subscriber = self._session.declare_subscriber(keys.JOB_SUBMIT, self._on_sample)
         self.service.add_listener(self.publish)
         self._thread = threading.Thread(target=self._drain, name="zenoh-submit", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
         """Stop the thread, undeclare and close the session."""
-        self._inbox.put(None)
+        with contextlib.suppress(queue.Full):
+            self._inbox.put(None, timeout=5.0)
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         if self._subscriber is not None:
@@ -89,42 +105,90 @@ class ZenohAdapter:
         if self._session is not None:
             self._session.put(job_event_key(record.job_id), json.dumps(event_payload(kind, record, extra)))
 
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: check the size, queue the rest (never blocks)."""
+        if len(sample.payload) > self._max_bytes:
+            self._reject("", InvalidArgument("payload", f"more than {self._max_bytes} bytes"))
+            return
+        payload = sample.payload.to_bytes()
+        try:
+            self._inbox.put_nowait(_Submission(payload))
+        except queue.Full:
+            full = ResourceExhausted("queue", "too many submissions waiting; retry later")
+            self._reject(_request_id(payload), full)
+
     def _drain(self) -> None:
         while True:
-            payload = self._inbox.get()
-            if payload is None:
+            submission = self._inbox.get()
+            if submission is None:
                 return
-            self._submit(payload)
+            try:
+                self._submit(submission.payload)
+            except Exception as exc:  # a bug must not end the loop: report it, keep taking submissions
+                log.exception("Zenoh submission failed")
+                self._reject("", PriormapError("internal", f"{type(exc).__name__}: {exc}"))
 
     def _submit(self, payload: bytes) -> None:
         request_id = ""
         try:
             body = json.loads(payload)
             if not isinstance(body, dict):
-                raise PriormapError("payload", "expected a JSON object")
-            request_id = str(body.get("request_id", ""))
-            options = body.get("options", {})
-            if not isinstance(options, dict):
-                raise PriormapError("options", "expected a JSON object")
-            record = self.service.submit(str(body.get("log_dir", "")), options)
+                raise InvalidArgument("payload", "expected a JSON object")
+            request_id = str(body.get("request_id", ""))[:MAX_REQUEST_ID_CHARS]
+            log_dir, options = _parse_submission(body)
+            record = self.service.submit(log_dir, options)
             if self._session is not None:
                 self._session.put(
                     job_event_key(record.job_id),
                     json.dumps(event_payload("accepted", record, {"request_id": request_id})),
                 )
-        except (PriormapError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            field, message = (
-                (exc.field, exc.message) if isinstance(exc, PriormapError) else ("payload", str(exc))
-            )
-            log.warning("rejected Zenoh submission %s: %s: %s", request_id, field, message)
-            if self._session is not None:
-                self._session.put(
-                    f"{keys.JOB_EVENTS}/rejected",
-                    json.dumps(
-                        {
-                            "kind": "rejected",
-                            "request_id": request_id,
-                            "error": {"field": field, "message": message},
-                        }
-                    ),
-                )
+        except PriormapError as exc:
+            self._reject(request_id, exc)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            self._reject(request_id, InvalidArgument("payload", str(exc)))
+
+    def _reject(self, request_id: str, exc: PriormapError) -> None:
+        """Publish a `rejected` event (the code is the gRPC status name the same error gets over gRPC)."""
+        log.warning("rejected Zenoh submission %r: %s", request_id, exc)
+        if self._session is None:
+            return
+        code = grpc_status(exc).name
+        self._session.put(
+            f"{keys.JOB_EVENTS}/rejected",
+            json.dumps(
+                {
+                    "kind": "rejected",
+                    "request_id": request_id,
+                    "code": code,
+                    "error": {"field": exc.field, "message": exc.message},
+                }
+            ),
+        )
+
+
+@dataclass(frozen=True)
+class _Submission:
+    payload: bytes
+
+
+def _request_id(payload: bytes) -> str:
+    """The `request_id` of a submission, for its events ("" when there is none to read)."""
+    try:
+        body = json.loads(payload)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return ""
+    return str(body.get("request_id", ""))[:MAX_REQUEST_ID_CHARS] if isinstance(body, dict) else ""
+
+
+def _parse_submission(body: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """`log_dir` and `options` of a submission; unknown keys and wrong types are refused by name."""
+    unknown = sorted(set(body) - SUBMISSION_KEYS)
+    if unknown:
+        raise InvalidArgument(unknown[0], f"unknown key (known: {', '.join(sorted(SUBMISSION_KEYS))})")
+    log_dir = body.get("log_dir", "")
+    if not isinstance(log_dir, str):
+        raise InvalidArgument("log_dir", "expected a string")
+    options = body.get("options", {})
+    if not isinstance(options, dict):
+        raise InvalidArgument("options", "expected a JSON object")
+    return log_dir, options
