@@ -196,3 +196,19 @@ class RefuseUndecodable(grpc.aio.ServerInterceptor):  # type: ignore[type-arg]  
                 _wrap_stream_in(handler.stream_stream, True), deserializer, serializer
             )
         return handler
+
+
+# ------------------------------------------------------------------- Zenoh tokens
+
+
+def zenoh_token_attachment(token: str) -> bytes | None:
+    """The attachment a Zenoh put or query carries to prove `token` (None when no token is set)."""
+    return f"Bearer {token}".encode() if token else None
+
+
+def zenoh_authorized(attachment: zenoh.ZBytes | None, token: str) -> bool:
+    """Whether a sample's or query's attachment is `Bearer <token>` (always true when no token is set)."""
+    if not token:
+        return True
+    given = attachment.to_bytes() if attachment is not None else b""
+    return hmac.compare_digest(given, f"Bearer {token}".encode())

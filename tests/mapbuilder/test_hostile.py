@@ -142,7 +142,7 @@ def test_log_dir_the_os_cannot_take_is_invalid_argument(
     assert not node.stub.ListJobs(mapbuilder_pb2.ListJobsRequest(), timeout=10, metadata=READ_AUTH).jobs
 
 
-# ---------------------------------------------------------------- finding 10
+# ---------------------------------------------------------------- findings 7 and 10
 
 
 def _submission(log_dir: Path, request_id: str, **extra: Any) -> bytes:
@@ -161,6 +161,32 @@ def _accepted(node: Node, request_id: str) -> dict[str, Any]:
 
 def _jobs(node: Node) -> list[mapbuilder_pb2.Job]:
     return list(node.stub.ListJobs(mapbuilder_pb2.ListJobsRequest(), timeout=10, metadata=READ_AUTH).jobs)
+
+
+def test_every_submission_path_needs_the_submit_token(node: Node, log_dirs: list[Path]) -> None:
+    before = node.traversals()
+    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[0], "no-token"))
+    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[0], "wrong"), attachment=b"Bearer guess")
+    node.session.put(
+        keys.JOB_SUBMIT, _submission(log_dirs[0], "read-token"), attachment=f"Bearer {READ_TOKEN}".encode()
+    )
+    for request_id in ("no-token", "wrong", "read-token"):
+        event = _rejected(node, request_id)
+        assert event["code"] == "UNAUTHENTICATED" and event["error"]["field"] == "authorization", event
+    request = mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log_dirs[0]), options=OPTIONS)
+    code, _ = _code(node.stub.SubmitTraversal, request, timeout=10, metadata=READ_AUTH)
+    assert code == grpc.StatusCode.UNAUTHENTICATED
+    assert not _jobs(node)
+    node.session.put(
+        keys.JOB_SUBMIT, _submission(log_dirs[0], "signed"), attachment=f"Bearer {SUBMIT_TOKEN}".encode()
+    )
+    job_id = _accepted(node, "signed")["job_id"]
+    assert [j.job_id for j in _jobs(node)] == [job_id]
+    code, _ = _code(node.stub.CancelJob, mapbuilder_pb2.CancelJobRequest(job_id=job_id), timeout=10)
+    assert code == grpc.StatusCode.UNAUTHENTICATED
+    done = node.event(lambda e: e.get("job_id") == job_id and e.get("kind") in ("succeeded", "failed"), 90)
+    assert done["kind"] == "succeeded", done
+    assert node.traversals() == before | {log_dirs[0].name}
 
 
 @pytest.mark.parametrize(

@@ -1,11 +1,11 @@
 """Zenoh transport of the map builder: job submissions in, job events out, over one session.
 
 Submissions: a JSON `put` on `priormap/v1/mapbuilder/jobs/submit` with `log_dir`, optional `options` and
-`request_id`. Events:
+`request_id`, carrying the attachment `Bearer <submit token>` when the worker has a submit token. Events:
 JSON on `priormap/v1/mapbuilder/jobs/events/<job_id>` with `kind` (submitted, started, progress,
 succeeded, failed, cancelled, released, rejected), the job's state and progress, the worker id and, for
 `rejected` (a refused submission), the `request_id`, the gRPC code name and the error. Callbacks only
-check the size and hand the work to a bounded queue that a worker thread drains (Zenoh
+check the token and the size and hand the work to a bounded queue that a worker thread drains (Zenoh
 callbacks must not block).
 """
 
@@ -22,8 +22,8 @@ from typing import Any
 import zenoh
 
 from priormap import keys
-from priormap.errors import InvalidArgument, PriormapError, ResourceExhausted
-from priormap.transport import grpc_status, zenoh_config
+from priormap.errors import InvalidArgument, PermissionDenied, PriormapError, ResourceExhausted
+from priormap.transport import grpc_status, zenoh_authorized, zenoh_config
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
 
@@ -59,7 +59,8 @@ def event_payload(kind: str, record: JobRecord, extra: dict[str, Any]) -> dict[s
 class ZenohAdapter:
     """Subscribes to submissions and publishes job events.
 
-    Every refused submission gets a `rejected` event with the gRPC code name and the field; the submission
+    A submission must carry the submit token (when one is set) as its attachment, `Bearer <token>`. Every
+    refused submission gets a `rejected` event with the gRPC code name and the field; the submission
     thread outlives any one message (`alive` says whether it runs, and health follows it).
     """
 
@@ -68,6 +69,7 @@ class ZenohAdapter:
         self._session: zenoh.Session | None = None
         self._subscriber: Any = None
         settings = service.settings
+        self._token = settings.submit_token.get_secret_value()
         self._max_bytes = settings.zenoh_max_submission_bytes
         self._inbox: queue.Queue[_Submission | None] = queue.Queue(maxsize=settings.zenoh_inbox_size)
         self._thread: threading.Thread | None = None
@@ -106,11 +108,15 @@ class ZenohAdapter:
             self._session.put(job_event_key(record.job_id), json.dumps(event_payload(kind, record, extra)))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: check the size, queue the rest (never blocks)."""
+        """Zenoh callback: check the size and the token, queue the rest (never blocks)."""
         if len(sample.payload) > self._max_bytes:
             self._reject("", InvalidArgument("payload", f"more than {self._max_bytes} bytes"))
             return
         payload = sample.payload.to_bytes()
+        if not zenoh_authorized(sample.attachment, self._token):
+            denied = PermissionDenied("authorization", "a valid submit token is required (attachment)")
+            self._reject(_request_id(payload), denied)
+            return
         try:
             self._inbox.put_nowait(_Submission(payload))
         except queue.Full:
