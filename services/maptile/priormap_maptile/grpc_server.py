@@ -6,6 +6,7 @@ import asyncio
 import itertools
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
+from functools import partial
 from typing import Any, TypeVar
 
 import grpc
@@ -16,12 +17,13 @@ from grpc_reflection.v1alpha import reflection
 
 from priormap import wire
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
-from priormap.mapformat import TileKey
+from priormap.mapformat import TileKey, column_specs
 from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService
 from priormap_maptile.settings import MapTileSettings
+from priormap_maptile.uploads import LayerUpload
 
 SERVICE_NAME = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
 
@@ -175,33 +177,24 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         request_iterator: AsyncIterator[maptile_pb2.PutLayerChunk],
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> maptile_pb2.PutLayerResponse:
-        """Receive one layer (header, then every byte of every column), then write it."""
+        """Receive one layer (header, then every byte of every column), then write it.
+
+        However the stream ends without an answer (an error, a cancel, a message over the size
+        limit that grpc ends the call for without waking this handler), the upload is cancelled,
+        so the session is as if the layer had never started and a retry of the tile works.
+        """
         start = time.perf_counter()
         upload = None
         try:
             self._authorize(context, True)
-            first = await anext(aiter(request_iterator), None)
-            if first is None or first.WhichOneof("part") != "header":
-                raise InvalidArgument("header", "a PutLayer stream starts with a LayerHeader")
-            header = first.header
-            declared = {c.name: (c.dtype, c.width) for c in header.columns}
-            from priormap.mapformat import column_specs
-
-            for name, (dtype, width) in column_specs(self.service.descriptor_dim).items():
-                if declared.get(name) != (dtype.name, width):
-                    raise InvalidArgument(
-                        f"columns.{name}",
-                        f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})",
-                    )
-            upload = self.service.open_layer(
-                header.session_id, wire.tile_from_proto(header.tile), int(header.point_count)
-            )
+            upload = await self._open_upload(request_iterator)
+            # grpc-stubs declares the callback as a class; grpc takes any callable of the context
+            context.add_done_callback(partial(self._settle_upload, upload))  # type: ignore[arg-type]
             async for message in request_iterator:
                 if message.WhichOneof("part") != "data":
                     raise InvalidArgument("header", "a second LayerHeader in one PutLayer stream")
                 upload.write(message.data.column, int(message.data.byte_offset), message.data.data)
-            finishing, upload = upload, None
-            record = await asyncio.to_thread(self.service.finish_layer, finishing)
+            record = await asyncio.to_thread(self.service.finish_layer, upload)
         except PriormapError as exc:
             if upload is not None:
                 self.service.cancel_layer(upload)
@@ -211,9 +204,32 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             if upload is not None:
                 self.service.cancel_layer(upload)
             raise
+        upload.answered = True
         self.metrics.requests.labels("grpc", "PutLayer", "OK").inc()
         self.metrics.latency.labels("grpc", "PutLayer").observe(time.perf_counter() - start)
         return maptile_pb2.PutLayerResponse(layer_id=record.layer_id, point_count=record.point_count)
+
+    async def _open_upload(self, request_iterator: AsyncIterator[maptile_pb2.PutLayerChunk]) -> LayerUpload:
+        """Read the stream's LayerHeader and open the upload it declares."""
+        first = await anext(aiter(request_iterator), None)
+        if first is None or first.WhichOneof("part") != "header":
+            raise InvalidArgument("header", "a PutLayer stream starts with a LayerHeader")
+        header = first.header
+        declared = {c.name: (c.dtype, c.width) for c in header.columns}
+        for name, (dtype, width) in column_specs(self.service.descriptor_dim).items():
+            if declared.get(name) != (dtype.name, width):
+                raise InvalidArgument(
+                    f"columns.{name}",
+                    f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})",
+                )
+        return self.service.open_layer(
+            header.session_id, wire.tile_from_proto(header.tile), int(header.point_count)
+        )
+
+    def _settle_upload(self, upload: LayerUpload, context: grpc.aio.ServicerContext[Any, Any]) -> None:
+        """When the call is over: an upload whose writer did not get its answer is cancelled."""
+        if not upload.answered or context.cancelled():
+            self.service.cancel_layer(upload)
 
     async def CommitTraversal(  # noqa: N802
         self, request: maptile_pb2.CommitTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]

@@ -35,6 +35,9 @@ def open_service(settings: MapTileSettings) -> MapTileService:
         exclude_window_s=settings.exclude_window_s,
         max_range_m=settings.max_range_m,
         cities=settings.cities or None,
+        max_uploads=settings.max_uploads,
+        max_uploads_per_session=settings.max_uploads_per_session,
+        upload_buffer_bytes=settings.upload_buffer_bytes,
     )
 
 

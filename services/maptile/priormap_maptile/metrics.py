@@ -42,6 +42,14 @@ class Metrics:
         )
         self.traversals = Gauge("priormap_maptile_traversals", "Committed traversals", registry=self.registry)
         self.layers = Gauge("priormap_maptile_layers", "Committed layers", registry=self.registry)
+        self.open_uploads = Gauge(
+            "priormap_maptile_open_uploads", "Layer uploads in progress", registry=self.registry
+        )
+        self.upload_bytes = Gauge(
+            "priormap_maptile_upload_buffer_bytes",
+            "Layer bytes buffered by uploads in progress",
+            registry=self.registry,
+        )
 
     def render(self) -> bytes:
         """The text exposition format."""

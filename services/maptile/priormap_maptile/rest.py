@@ -13,7 +13,14 @@ from fastapi import FastAPI, Header, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    PriormapError,
+    ResourceExhausted,
+)
 from priormap.geometry import SE3
 from priormap.mapformat import TraversalManifest
 from priormap.retrieval import PATCH_COLUMNS
@@ -28,6 +35,7 @@ _HTTP_STATUS: dict[type[PriormapError], int] = {
     PermissionDenied: 401,
     NotFound: 404,
     FailedPrecondition: 409,
+    ResourceExhausted: 429,
 }
 
 
@@ -147,6 +155,9 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         metrics.cache_misses.set(service.cache.misses)
         metrics.traversals.set(len(service.list_traversals()))
         metrics.layers.set(service.layer_count())
+        uploads, upload_bytes = service.upload_stats()
+        metrics.open_uploads.set(uploads)
+        metrics.upload_bytes.set(upload_bytes)
         return Response(metrics.render(), media_type="text/plain; version=0.0.4")
 
     @app.get("/v1/catalog", response_model=list[TraversalOut])

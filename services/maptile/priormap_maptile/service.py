@@ -15,18 +15,16 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
 from priormap.geometry import SE3
 from priormap.mapformat import (
+    MAX_LAYER_POINTS,
     STORED_COLUMNS,
     LayerPoints,
     LayerRecord,
     TileKey,
     TraversalManifest,
     TraversalMeta,
-    column_specs,
     validate_city,
     validate_id,
 )
@@ -42,6 +40,7 @@ from priormap.retrieval import (
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.store import MapStore, StoreCorrupt
+from priormap_maptile.uploads import LayerUpload, UploadBudget, UploadState
 
 log = logging.getLogger(__name__)
 
@@ -88,64 +87,6 @@ class TileDiff:
 
 
 @dataclass
-class LayerUpload:
-    """A layer arriving in chunks; becomes a layer only when every declared byte has arrived."""
-
-    session_id: str
-    tile: TileKey
-    point_count: int
-    descriptor_dim: int
-    buffers: dict[str, bytearray] = field(default_factory=dict)
-    received: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        for name, (dtype, width) in column_specs(self.descriptor_dim).items():
-            self.buffers[name] = bytearray(self.point_count * width * dtype.itemsize)
-            self.received[name] = 0
-
-    def write(self, column: str, byte_offset: int, data: bytes | memoryview) -> None:
-        """Append a chunk; chunks of a column arrive in order."""
-        if column not in self.buffers:
-            raise InvalidArgument(
-                "column", f"unknown column {column!r}; expected one of {', '.join(STORED_COLUMNS)}"
-            )
-        buffer = self.buffers[column]
-        if byte_offset != self.received[column]:
-            raise InvalidArgument(
-                f"{column}.byte_offset",
-                f"chunk at {byte_offset}, expected {self.received[column]} (in order)",
-            )
-        end = byte_offset + len(data)
-        if end > len(buffer):
-            raise InvalidArgument(
-                column, f"{end} bytes exceed the declared {len(buffer)} ({self.point_count} points)"
-            )
-        buffer[byte_offset:end] = data
-        self.received[column] = end
-
-    def missing(self) -> list[str]:
-        """Columns that have not received every byte, as 'name: got/expected'."""
-        return [
-            f"{name}: {self.received[name]}/{len(buf)} bytes"
-            for name, buf in self.buffers.items()
-            if self.received[name] != len(buf)
-        ]
-
-    def to_points(self) -> LayerPoints:
-        """The validated points (raises InvalidArgument naming the field)."""
-        specs = column_specs(self.descriptor_dim)
-        arrays: dict[str, NDArrayAny] = {}
-        for name, (dtype, width) in specs.items():
-            flat = np.frombuffer(self.buffers[name], dtype=dtype.newbyteorder("<"))
-            arrays[name] = (
-                flat.reshape(self.point_count)
-                if name == "confidence"
-                else flat.reshape(self.point_count, width)
-            )
-        return LayerPoints.from_columns(arrays)
-
-
-@dataclass
 class WriteSession:
     """An open traversal write: layers written but not yet visible."""
 
@@ -177,6 +118,9 @@ class MapTileService:
         cities: Iterable[str] | None = None,
         session_ttl_s: float = 3600.0,
         read_threads: int = 4,
+        max_uploads: int = 16,
+        max_uploads_per_session: int = 4,
+        upload_buffer_bytes: int = 1 << 30,
     ) -> None:
         self.store = store
         self.descriptor_dim = store.descriptor_dim
@@ -185,6 +129,10 @@ class MapTileService:
         self.max_range_m = max_range_m
         self.cities = frozenset(validate_city(c) for c in cities) if cities else None
         self.session_ttl_s = session_ttl_s
+        self.max_uploads = max_uploads
+        self.max_uploads_per_session = max_uploads_per_session
+        self._upload_budget = UploadBudget(upload_buffer_bytes)
+        self._uploads: dict[int, LayerUpload] = {}  # streamed uploads in progress, by id()
         self._lock = threading.RLock()
         self._manifests: dict[str, TraversalManifest] = {}
         self._generation = 0  # bumped by every local commit and delete (see refresh)
@@ -195,6 +143,7 @@ class MapTileService:
         self._commit_lock = threading.Lock()  # orders commits and deletes; reads never take it
         self._listeners: list[Callable[[TileEvent], None]] = []
         self._reader = ThreadPoolExecutor(max_workers=read_threads, thread_name_prefix="maptile-read")
+        self._janitor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="maptile-janitor")
         self.refresh()
 
     # ------------------------------------------------------------- lifecycle
@@ -202,6 +151,7 @@ class MapTileService:
     def close(self) -> None:
         """Stop worker threads and release the store."""
         self._reader.shutdown(wait=True)
+        self._janitor.shutdown(wait=True)
         self.store.close()
 
     def add_listener(self, callback: Callable[[TileEvent], None]) -> None:
@@ -297,6 +247,7 @@ class MapTileService:
         expired = [s for s in self._sessions.values() if now - s.last_active_s > self.session_ttl_s]
         for session in expired:
             del self._sessions[session.session_id]
+            self._cancel_uploads_of(session)
         return expired
 
     def _session(self, session_id: str) -> WriteSession:
@@ -309,60 +260,113 @@ class MapTileService:
         return session
 
     def _session_for_tile(self, session_id: str, tile: TileKey) -> WriteSession:
-        """The session, checked to accept one more layer for `tile` (call with the lock held)."""
+        """The session, checked to accept an upload for `tile` (call with the lock held).
+
+        A tile whose earlier layer in this session is written but not committed may be written
+        again (the retry of a writer that never learned the first layer's id): the newer layer
+        replaces it. Two uploads of one tile at the same time are refused.
+        """
         session = self._session(session_id)
         if tile.city != session.meta.city:
             raise InvalidArgument(
                 "tile.city", f"{tile.city!r} differs from the traversal's {session.meta.city!r}"
             )
-        if (
-            any(layer.tile == tile for layer in session.layers.values())
-            or tile in session.open_uploads.values()
-        ):
+        if tile in session.open_uploads.values():
             raise InvalidArgument(
-                "tile", f"the traversal already has a layer for tile ({tile.tx}, {tile.ty})"
+                "tile", f"a layer for tile ({tile.tx}, {tile.ty}) is being written in this session"
             )
         return session
 
     def open_layer(self, session_id: str, tile: TileKey, point_count: int) -> LayerUpload:
-        """Start a layer upload; the session cannot commit until it finishes."""
+        """Start a layer upload; the session cannot commit until it finishes or is cancelled.
+
+        Raises:
+            InvalidArgument: a point count outside [1, MAX_LAYER_POINTS].
+            ResourceExhausted: the layer exceeds the upload buffer budget, or the session or the
+                server has as many uploads in progress as its limit allows.
+        """
+        if not 1 <= point_count <= MAX_LAYER_POINTS:
+            raise InvalidArgument("point_count", f"{point_count} is outside [1, {MAX_LAYER_POINTS}]")
+        upload = LayerUpload(session_id, tile, point_count, self.descriptor_dim, self._upload_budget)
+        if upload.declared_bytes > self._upload_budget.capacity_bytes:
+            raise ResourceExhausted(
+                "point_count",
+                f"{point_count} points are {upload.declared_bytes} bytes, more than the server's "
+                f"upload buffer of {self._upload_budget.capacity_bytes} bytes",
+            )
         with self._lock:
             session = self._session_for_tile(session_id, tile)
-            if point_count <= 0:
-                raise InvalidArgument("point_count", f"{point_count} must be >= 1")
-            from priormap.mapformat import MAX_LAYER_POINTS
-
-            if point_count > MAX_LAYER_POINTS:
-                raise InvalidArgument("point_count", f"{point_count} exceeds the limit of {MAX_LAYER_POINTS}")
-            upload = LayerUpload(session_id, tile, point_count, self.descriptor_dim)
+            self._check_upload_slots(session)
             session.open_uploads[id(upload)] = tile
-            return upload
+            self._uploads[id(upload)] = upload
+        return upload
+
+    def _check_upload_slots(self, session: WriteSession) -> None:
+        """Raise ResourceExhausted when no further upload may start (call with the lock held)."""
+        if len(session.open_uploads) >= self.max_uploads_per_session:
+            raise ResourceExhausted(
+                "session_id",
+                f"{len(session.open_uploads)} layers of this session are being written, the limit "
+                "per session; finish one first",
+            )
+        if len(self._uploads) >= self.max_uploads:
+            raise ResourceExhausted(
+                "layer", f"{len(self._uploads)} layer uploads are in progress, the server's limit; retry"
+            )
+
+    def upload_stats(self) -> tuple[int, int]:
+        """(uploads in progress, bytes they buffer)."""
+        with self._lock:
+            return len(self._uploads), self._upload_budget.used_bytes
 
     def cancel_layer(self, upload: LayerUpload) -> None:
-        """Forget an upload that will not finish (its stream broke)."""
+        """Undo an upload whose stream broke: its session is left as if it had never started it.
+
+        Idempotent and safe at any point: while data arrives, while the layer is written (it is
+        then dropped instead of joining the session), or after it joined the session but before
+        the writer learned its id.
+        """
         with self._lock:
+            if upload.state is UploadState.CANCELLED:
+                return
+            upload.state = UploadState.CANCELLED
+            self._uploads.pop(id(upload), None)
             session = self._sessions.get(upload.session_id)
+            orphan = None
             if session is not None:
                 session.open_uploads.pop(id(upload), None)
+                orphan = session.layers.pop(upload.layer_id, None) if upload.layer_id else None
+        upload.release()
+        if orphan is not None:
+            self._janitor.submit(self._delete_layer_data, orphan.layer_id)
+
+    def _cancel_uploads_of(self, session: WriteSession) -> None:
+        """Cancel the uploads of a session that ended (call with the lock held)."""
+        for key in list(session.open_uploads):
+            upload = self._uploads.pop(key, None)
+            if upload is not None:
+                upload.state = UploadState.CANCELLED
+                self._janitor.submit(upload.release)
+        session.open_uploads.clear()
 
     def finish_layer(self, upload: LayerUpload) -> LayerRecord:
-        """Validate a completed upload and write it to the store (still invisible)."""
-        missing = upload.missing()
-        if missing:
-            self.cancel_layer(upload)
-            raise FailedPrecondition(
-                "layer",
-                f"incomplete layer for tile ({upload.tile.tx}, {upload.tile.ty}): " + "; ".join(missing),
-            )
+        """Validate a completed upload and write it to the store (still invisible).
+
+        On any failure the upload is cancelled; either way its buffers are released.
+        """
         try:
-            points = upload.to_points()
-        except InvalidArgument:
+            missing = upload.missing()
+            if missing:
+                raise FailedPrecondition(
+                    "layer",
+                    f"incomplete layer for tile ({upload.tile.tx}, {upload.tile.ty}): " + "; ".join(missing),
+                )
+            return self._write_layer(upload.session_id, upload.tile, upload.to_points(), upload)
+        except BaseException:
             self.cancel_layer(upload)
             raise
-        try:
-            return self._write_layer(upload.session_id, upload.tile, points)
         finally:
-            self.cancel_layer(upload)
+            upload.release()
 
     def put_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
         """In-process layer write (the gRPC path goes through open/finish_layer)."""
@@ -376,7 +380,9 @@ class MapTileService:
             with self._lock:
                 session.open_uploads.pop(id(token), None)
 
-    def _write_layer(self, session_id: str, tile: TileKey, points: LayerPoints) -> LayerRecord:
+    def _write_layer(
+        self, session_id: str, tile: TileKey, points: LayerPoints, upload: LayerUpload | None = None
+    ) -> LayerRecord:
         if points.descriptor_dim != self.descriptor_dim:
             raise InvalidArgument(
                 "descriptor", f"width {points.descriptor_dim} differs from the map's D={self.descriptor_dim}"
@@ -398,14 +404,42 @@ class MapTileService:
             bbox=points.bbox(),
             descriptor_dim=points.descriptor_dim,
         )
+        self._add_to_session(session_id, record, upload)
+        return record
+
+    def _add_to_session(self, session_id: str, record: LayerRecord, upload: LayerUpload | None) -> None:
+        """Put a written layer into its session, replacing an uncommitted layer of the same tile.
+
+        A layer whose session ended or whose upload was cancelled meanwhile is deleted instead.
+        """
         with self._lock:
             session = self._sessions.get(session_id)
-            if session is not None:
-                session.layers[layer_id] = record
-        if session is None:  # aborted while writing
-            self.store.delete_layer(layer_id)
+            cancelled = upload is not None and upload.state is UploadState.CANCELLED
+            replaced = None
+            if session is not None and not cancelled:
+                replaced = next((r for r in session.layers.values() if r.tile == record.tile), None)
+                if replaced is not None:
+                    del session.layers[replaced.layer_id]
+                session.layers[record.layer_id] = record
+                if upload is not None:
+                    upload.state, upload.layer_id = UploadState.WRITTEN, record.layer_id
+                    self._uploads.pop(id(upload), None)
+                    session.open_uploads.pop(id(upload), None)
+        if replaced is not None:
+            self._delete_layer_data(replaced.layer_id)
+        if session is None:
+            self._delete_layer_data(record.layer_id)
             raise NotFound("session_id", f"session {session_id!r} ended while the layer was written")
-        return record
+        if cancelled:
+            self._delete_layer_data(record.layer_id)
+            raise FailedPrecondition("layer", "the upload was cancelled while its layer was written")
+
+    def _delete_layer_data(self, layer_id: str) -> None:
+        """Delete an uncommitted layer's data; what fails is left to garbage collection."""
+        try:
+            self.store.delete_layer(layer_id)
+        except Exception:  # unreferenced data is removed later by garbage_collect
+            log.warning("could not delete layer %s; garbage collection will", layer_id)
 
     def commit_traversal(self, session_id: str, layer_ids: Sequence[str]) -> TraversalManifest:
         """Make every layer of the session visible at once, replacing an earlier ingest of the traversal.
@@ -491,14 +525,12 @@ class MapTileService:
         with self._lock:
             session = self._session(session_id)
             del self._sessions[session_id]
+            self._cancel_uploads_of(session)
         self._delete_session_layers(session)
 
     def _delete_session_layers(self, session: WriteSession) -> None:
         for layer_id in session.layers:
-            try:
-                self.store.delete_layer(layer_id)
-            except Exception:  # left to garbage collection
-                log.warning("could not delete layer %s of aborted session", layer_id)
+            self._delete_layer_data(layer_id)
 
     def delete_traversal(self, traversal_id: str) -> tuple[TileKey, ...]:
         """Remove a committed traversal from retrieval at once; returns the tiles it covered."""

@@ -38,6 +38,13 @@ class MapTileSettings(BaseSettings):
     cache_bytes: int = Field(1 << 30, ge=0, description="byte budget of decoded layers")
     max_message_bytes: int = Field(64 << 20, ge=1 << 20, description="gRPC send/receive limit per message")
     chunk_bytes: int = Field(4 << 20, ge=64 << 10, description="column chunk size in streams")
+    max_uploads: int = Field(16, ge=1, description="layer uploads (PutLayer streams) in progress at once")
+    max_uploads_per_session: int = Field(4, ge=1, description="layer uploads in progress per write session")
+    upload_buffer_bytes: int = Field(
+        1 << 30,
+        ge=1 << 20,
+        description="layer bytes buffered over all uploads in progress (and largest layer)",
+    )
     exclude_window_s: float = Field(120.0, ge=0)
     max_range_m: float = Field(
         500.0, gt=0, le=MAX_ABS_COORD_M, description="largest L-infinity half width a patch query may ask"
