@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import io
 
 import numpy as np
@@ -52,3 +53,34 @@ def _frame(i: int, *, vehicle: str = "veh-1", cameras=None, ts=None, use_prior=T
         cams,
         use_prior,
     )
+
+
+def _pose_json(pose: SE3) -> dict:
+    return {"rotation": pose.rotation.ravel().tolist(), "translation_m": pose.translation.tolist()}
+
+
+def rest_body(frame: FrameRequest) -> dict:
+    """The JSON body of `POST /v1/perceive` for a frame."""
+    return {
+        "vehicle_id": frame.vehicle_id,
+        "log_id": frame.log_id,
+        "city": frame.city,
+        "timestamp_ns": frame.timestamp_ns,
+        "city_T_ego": _pose_json(frame.city_T_ego),
+        "cameras": [
+            {
+                "name": c.name,
+                "jpeg_base64": base64.b64encode(c.jpeg).decode(),
+                "intrinsics": {
+                    "fx_px": c.fx_px,
+                    "fy_px": c.fy_px,
+                    "cx_px": c.cx_px,
+                    "cy_px": c.cy_px,
+                    "width_px": c.width_px,
+                    "height_px": c.height_px,
+                },
+                "ego_T_cam": _pose_json(c.ego_T_cam),
+            }
+            for c in frame.cameras
+        ],
+    }

@@ -6,19 +6,26 @@ only that frame, and never degrades another vehicle or stalls the event loop.
 
 from __future__ import annotations
 
+import dataclasses
+import io
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
+import httpx
+import numpy as np
 import pytest
 import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from PIL import Image
 
+from priormap.errors import InvalidArgument
 from priormap.mapformat import TileKey
 from priormap_client import MapTileClient
+from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
-from tests.perception_service.frames import _frame
+from tests.perception_service.frames import _frame, rest_body
 from tests.support.procs import (
     MapTileProcess,
     PerceptionProcess,
@@ -30,6 +37,9 @@ from tests.support.procs import (
 CORRUPT = b"\xff\xff\xff\xff\x0f"  # a varint that never ends: no message parses from it
 STREAM = "/priormap.v1.PerceptionService/PerceiveStream"
 UNARY = "/priormap.v1.PerceptionService/Perceive"
+MAX_MESSAGE_BYTES = 4 << 20
+MAX_STREAMS = 2
+JSON = {"content-type": "application/json"}
 
 
 @dataclass
@@ -63,7 +73,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         with MapTileClient(maptile.grpc_target) as client:
             meta, layers = synthetic_traversal(0, city="SYN", tiles=tiles, points_per_tile=300)
             client.ingest_traversal(meta, layers)
-        perception = start_perception(checkpoint, maptile.grpc_target, root)
+        env = {
+            "PRIORMAP_PERCEPTION_MAX_MESSAGE_BYTES": str(MAX_MESSAGE_BYTES),
+            "PRIORMAP_PERCEPTION_MAX_STREAMS": str(MAX_STREAMS),
+            "PRIORMAP_PERCEPTION_MAPTILE_TIMEOUT_S": "3",
+        }
+        perception = start_perception(checkpoint, maptile.grpc_target, root, env=env)
         try:
             with grpc.insecure_channel(perception.grpc_target) as channel:
                 yield Stack(maptile, perception, channel)
@@ -91,3 +106,52 @@ def test_undecodable_request_bytes_are_invalid_argument(stack: Stack) -> None:
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert stack.serving()
     assert "Traceback" not in stack.log()
+
+
+def _with_cameras(frame: FrameRequest, cameras: list[CameraInput]) -> FrameRequest:
+    return dataclasses.replace(frame, cameras=tuple(cameras))
+
+
+def _declaring(width: int, height: int) -> bytes:
+    """A few hundred bytes of JPEG whose frame header declares width x height (a decompression bomb)."""
+    buffer = io.BytesIO()
+    Image.new("RGB", (8, 8), (90, 120, 30)).save(buffer, format="JPEG")
+    data = bytearray(buffer.getvalue())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5 : sof + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(data)
+
+
+def _large_jpeg(side: int) -> bytes:
+    """A legal side x side JPEG (smooth, so the file stays small while decoding still costs)."""
+    yy, xx = np.indices((side, side))
+    rgb = np.stack([(xx // 8) % 256, (yy // 8) % 256, ((xx + yy) // 16) % 256], -1).astype(np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="JPEG", quality=80)
+    return buffer.getvalue()
+
+
+def _camera(base: CameraInput, jpeg: bytes, width: int, height: int) -> CameraInput:
+    return dataclasses.replace(base, jpeg=jpeg, width_px=width, height_px=height)
+
+
+# ---------------------------------------------------------------- finding 11
+
+
+def test_a_decompression_bomb_is_a_per_frame_error_and_the_stream_goes_on(stack: Stack) -> None:
+    bomb = _declaring(20_000, 20_000)
+    assert len(bomb) < 1000
+    base = _frame(12)
+    bombed = _with_cameras(base, [_camera(base.cameras[0], bomb, 20_000, 20_000), *base.cameras[1:]])
+    with PerceptionClient(stack.perception.grpc_target) as client:
+        results = list(client.stream([_frame(11), bombed, _frame(13)]))
+        codes = [r.error_code for r in results]
+        assert codes == ["", "INVALID_ARGUMENT", ""], [r.error_message for r in results]
+        assert "too large" in results[1].error_message and "jpeg" in results[1].error_message
+        with pytest.raises(InvalidArgument) as err:
+            client.perceive(bombed)
+        assert err.value.field.endswith(".jpeg")
+    with httpx.Client(base_url=stack.perception.http_base, timeout=60) as http:
+        reply = http.post("/v1/perceive", json=rest_body(bombed))
+    assert reply.status_code == 400 and reply.json()["field"].endswith(".jpeg"), reply.text
+    assert stack.serving()

@@ -17,6 +17,9 @@ from priormap.typing import NDArrayF32, NDArrayU8
 from priormap.v1 import perception_pb2
 
 MAX_IMAGE_PIXELS = 4096 * 4096
+# Start-of-frame markers that carry the image size (SOF0..SOF15 without DHT, JPG and DAC).
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD9)})
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,24 +53,79 @@ class FrameInput:
     score_threshold: float
 
 
-def decode_jpeg(data: bytes, field: str) -> NDArrayU8:
-    """(H, W, 3) uint8 RGB; a clear error for anything that is not a decodable image."""
+def declared_jpeg_size(data: bytes, field: str) -> tuple[int, int]:
+    """(width, height) that a JPEG's start-of-frame header declares, read without decoding anything.
+
+    Raises:
+        InvalidArgument: the bytes are not a JPEG or declare no size before the image data.
+    """
+    if data[:2] != b"\xff\xd8":
+        raise InvalidArgument(field, "not a JPEG (no start-of-image marker)")
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise InvalidArgument(field, f"not a decodable JPEG (no marker at byte {i})")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _STANDALONE_MARKERS:
+            i += 2
+            continue
+        if marker == 0xDA:  # start of scan: the size should have come before
+            break
+        if marker in _SOF_MARKERS and i + 9 <= len(data):
+            height = int.from_bytes(data[i + 5 : i + 7], "big")
+            width = int.from_bytes(data[i + 7 : i + 9], "big")
+            if width == 0 or height == 0:
+                raise InvalidArgument(field, f"declares a {width}x{height} image")
+            return width, height
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    raise InvalidArgument(field, "not a decodable JPEG (no frame header)")
+
+
+def decode_jpeg(data: bytes, field: str, max_pixels: int = MAX_IMAGE_PIXELS) -> NDArrayU8:
+    """(H, W, 3) uint8 RGB; a clear error for anything that is not a decodable JPEG of at most `max_pixels`.
+
+    The size the header declares is checked before any pixel is decoded, so a small file that declares a
+    huge image (a decompression bomb) costs nothing.
+    """
     if not data:
         raise InvalidArgument(field, "empty image")
+    width, height = declared_jpeg_size(data, field)
+    if width * height > max_pixels:
+        raise InvalidArgument(field, f"{width}x{height} image is too large (at most {max_pixels} px)")
     try:
-        with Image.open(io.BytesIO(data)) as image:
-            if image.width * image.height > MAX_IMAGE_PIXELS:
+        with Image.open(io.BytesIO(data), formats=["JPEG"]) as image:
+            if image.width * image.height > max_pixels:
                 raise InvalidArgument(field, f"{image.width}x{image.height} image is too large")
             rgb = np.asarray(image.convert("RGB"))
+    except Image.DecompressionBombError as exc:  # PIL's own limit, should a header say more than ours saw
+        raise InvalidArgument(field, f"image is too large ({exc})") from exc
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise InvalidArgument(field, f"not a decodable JPEG ({exc})") from exc
     return rgb
 
 
+def _check_camera(camera: perception_pb2.CameraImage, field: str) -> SE3:
+    """Calibration of one camera; returns its validated `ego_T_cam`."""
+    k = camera.intrinsics
+    values = np.array([k.fx_px, k.fy_px, k.cx_px, k.cy_px])
+    if not np.all(np.isfinite(values)) or k.fx_px <= 0 or k.fy_px <= 0:
+        raise InvalidArgument(f"{field}.intrinsics", "focal lengths must be finite and > 0")
+    ego_T_cam = wire.se3_from_proto(camera.ego_T_cam, f"{field}.ego_T_cam")
+    return ego_T_cam
+
+
 def frame_from_request(
-    request: perception_pb2.PerceiveRequest, image_hw: tuple[int, int], num_cameras: int
+    request: perception_pb2.PerceiveRequest,
+    image_hw: tuple[int, int],
+    num_cameras: int,
+    max_image_pixels: int = MAX_IMAGE_PIXELS,
 ) -> FrameInput:
     """Validate a request and resize its images to `image_hw` (intrinsics scaled to match).
+
+    Everything but the images is checked first, and each image's declared size before it is decoded.
 
     Raises:
         InvalidArgument: naming the field (camera count or names, JPEG, calibration, pose).
@@ -75,6 +133,9 @@ def frame_from_request(
     validate_city(request.city)
     if request.timestamp_ns <= 0:
         raise InvalidArgument("timestamp_ns", "must be > 0")
+    threshold = float(request.score_threshold)
+    if not 0 <= threshold <= 1:
+        raise InvalidArgument("score_threshold", f"{threshold} is outside [0, 1]")
     expected = RING_CAMERAS[:num_cameras]
     names = [c.name for c in request.cameras]
     if len(names) != num_cameras:
@@ -86,6 +147,7 @@ def frame_from_request(
         raise InvalidArgument("cameras", f"unexpected or repeated cameras: {', '.join(unknown)}")
     pose = wire.se3_from_proto(request.city_T_ego, "city_T_ego")
     by_name = {c.name: c for c in request.cameras}
+    poses = {name: _check_camera(by_name[name], f"cameras[{name}]") for name in expected}
     h, w = image_hw
     images = np.empty((num_cameras, 3, h, w), np.uint8)
     intrinsics = np.zeros((num_cameras, 3, 3), np.float32)
@@ -93,26 +155,20 @@ def frame_from_request(
     for i, name in enumerate(expected):
         camera = by_name[name]
         field = f"cameras[{name}]"
-        rgb = decode_jpeg(camera.jpeg, f"{field}.jpeg")
         k = camera.intrinsics
-        if (rgb.shape[1], rgb.shape[0]) != (k.width_px, k.height_px):
+        declared = declared_jpeg_size(camera.jpeg, f"{field}.jpeg") if camera.jpeg else (0, 0)
+        if camera.jpeg and declared != (k.width_px, k.height_px):
             raise InvalidArgument(
                 f"{field}.intrinsics",
-                f"calibration is for {k.width_px}x{k.height_px}, the image is {rgb.shape[1]}x{rgb.shape[0]}",
+                f"calibration is for {k.width_px}x{k.height_px}, the image is {declared[0]}x{declared[1]}",
             )
-        values = np.array([k.fx_px, k.fy_px, k.cx_px, k.cy_px])
-        if not np.all(np.isfinite(values)) or k.fx_px <= 0 or k.fy_px <= 0:
-            raise InvalidArgument(f"{field}.intrinsics", "focal lengths must be finite and > 0")
-        ego_T_cam = wire.se3_from_proto(camera.ego_T_cam, f"{field}.ego_T_cam")
+        rgb = decode_jpeg(camera.jpeg, f"{field}.jpeg", max_image_pixels)
         sx, sy = w / rgb.shape[1], h / rgb.shape[0]
         resized = np.asarray(Image.fromarray(rgb).resize((w, h), Image.Resampling.BILINEAR))
         images[i] = resized.transpose(2, 0, 1)  # (3, H, W)
         # The data layer's convention (pixel i covers [i, i + 1)): a point at u moves to u * sx.
         intrinsics[i] = [[k.fx_px * sx, 0, k.cx_px * sx], [0, k.fy_px * sy, k.cy_px * sy], [0, 0, 1]]
-        extrinsics[i] = ego_T_cam.as_matrix()
-    threshold = float(request.score_threshold)
-    if not 0 <= threshold <= 1:
-        raise InvalidArgument("score_threshold", f"{threshold} is outside [0, 1]")
+        extrinsics[i] = poses[name].as_matrix()
     return FrameInput(
         vehicle_id=request.vehicle_id,
         log_id=request.log_id,

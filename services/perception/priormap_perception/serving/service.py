@@ -92,7 +92,10 @@ class PerceptionService:
 
     def decode(self, request: perception_pb2.PerceiveRequest) -> FrameInput:
         """Validate a request (raises InvalidArgument naming the field)."""
-        return frame_from_request(request, self.runner.config.image_hw, self.runner.config.num_cameras)
+        config = self.runner.config
+        return frame_from_request(
+            request, config.image_hw, config.num_cameras, self.settings.max_image_pixels
+        )
 
     def _prior(self, frame: FrameInput) -> PriorResult:
         if not self.runner.uses_prior:

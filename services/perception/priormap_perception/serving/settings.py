@@ -54,6 +54,9 @@ class PerceptionSettings(BaseSettings):
         0.0, ge=0, le=10, description="widen that radius to this x half of the better box's larger extent"
     )
     max_message_bytes: int = Field(64 << 20, ge=1 << 20)
+    max_image_pixels: int = Field(
+        4096 * 4096, ge=1, description="a JPEG whose header declares more pixels is refused undecoded"
+    )
     stream_gap_s: float = Field(2.0, gt=0, description="a longer gap restarts a stream's temporal state")
     grace_s: float = Field(5.0, ge=0)
 
