@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +24,7 @@ from PIL import Image
 
 from priormap.errors import InvalidArgument
 from priormap.mapformat import TileKey
-from priormap_client import MapTileClient
+from priormap_client import MapTileClient, ServiceUnavailable
 from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
 from tests.perception_service.frames import _frame, rest_body
@@ -155,3 +157,64 @@ def test_a_decompression_bomb_is_a_per_frame_error_and_the_stream_goes_on(stack:
         reply = http.post("/v1/perceive", json=rest_body(bombed))
     assert reply.status_code == 400 and reply.json()["field"].endswith(".jpeg"), reply.text
     assert stack.serving()
+
+
+# ---------------------------------------------------------------- finding 12
+
+
+def test_decoding_a_large_frame_leaves_the_event_loop_free(stack: Stack) -> None:
+    big = _large_jpeg(2048)
+    base = _frame(20)
+    # Six legal 2048 x 2048 images and a seventh cut short: decoding costs seconds, then the frame fails
+    # (so no model time blurs the measurement).
+    cameras = [_camera(c, big, 2048, 2048) for c in base.cameras[:6]]
+    cameras.append(_camera(base.cameras[6], big[: len(big) // 2], 2048, 2048))
+    frame = _with_cameras(base, cameras)
+    outcome: dict[str, object] = {}
+
+    def send() -> None:
+        start = time.monotonic()
+        try:
+            with PerceptionClient(stack.perception.grpc_target) as client:
+                client.perceive(frame, timeout_s=120)
+        except InvalidArgument as exc:
+            outcome["error"] = exc
+        outcome["seconds"] = time.monotonic() - start
+
+    sender = threading.Thread(target=send)
+    sender.start()
+    time.sleep(0.3)
+    latencies = []
+    while sender.is_alive():
+        start = time.monotonic()
+        assert stack.serving(timeout_s=60)
+        latencies.append(time.monotonic() - start)
+        time.sleep(0.05)
+    sender.join()
+    assert isinstance(outcome.get("error"), InvalidArgument), outcome
+    seconds = float(outcome["seconds"])  # type: ignore[arg-type]
+    assert len(latencies) >= 3, (seconds, latencies)
+    # Decoding on the loop would hold every health call for about the whole decode.
+    assert max(latencies) < 0.5 * seconds, (seconds, latencies)
+
+
+def test_the_number_of_open_streams_is_bounded(stack: Stack) -> None:
+    with PerceptionClient(stack.perception.grpc_target) as client:
+        first, second = client.open_stream(), client.open_stream()
+        assert not first.send(_frame(30, vehicle="s1")).error_code
+        assert not second.send(_frame(30, vehicle="s2")).error_code
+        with pytest.raises(ServiceUnavailable) as err:
+            list(client.stream([_frame(30, vehicle="s3")], timeout_s=30))
+        assert err.value.field == "RESOURCE_EXHAUSTED" and "streams" in err.value.message
+        first.close()
+        second.close()
+        deadline = time.monotonic() + 20
+        while True:  # the server counts a stream closed once it has seen the end
+            try:
+                results = list(client.stream([_frame(31, vehicle="s3")], timeout_s=30))
+                break
+            except ServiceUnavailable:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        assert not results[0].error_code

@@ -11,7 +11,7 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
+from priormap.errors import InvalidArgument, PermissionDenied, PriormapError, ResourceExhausted
 from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
@@ -80,6 +80,7 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
     def __init__(self, service: PerceptionService) -> None:
         self.service = service
         self._token = service.settings.token.get_secret_value()
+        self._streams = 0  # open PerceiveStream calls (all on the event loop's thread)
 
     def _authorize(self, context: grpc.aio.ServicerContext[Any, Any]) -> None:
         if not self._token:
@@ -94,7 +95,7 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
         """One frame without temporal state."""
         try:
             self._authorize(context)
-            answer = await self.service.perceive(self.service.decode(request))
+            answer = await self.service.perceive(await self.service.decode(request))
         except PriormapError as exc:
             self.service.metrics.requests.labels("grpc", status_of(exc).name).inc()
             await context.abort(status_of(exc), str(exc))
@@ -110,16 +111,18 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
         """One vehicle's frames in order; a bad frame gets an error result and the stream goes on."""
         try:
             self._authorize(context)
+            self._check_stream_count()
         except PriormapError as exc:
             await context.abort(status_of(exc), str(exc))
         state = StreamState()
+        self._streams += 1
         self.service.metrics.streams.inc()
         try:
             async for request in request_iterator:
                 try:
                     if state.vehicle_id and request.vehicle_id != state.vehicle_id:
                         raise InvalidArgument("vehicle_id", f"this stream belongs to {state.vehicle_id!r}")
-                    frame = self.service.decode(request)
+                    frame = await self.service.decode(request)
                     state.vehicle_id = state.vehicle_id or request.vehicle_id
                     answer = await self.service.perceive(frame, state)
                 except PriormapError as exc:
@@ -135,7 +138,13 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
                 self.service.metrics.requests.labels("grpc-stream", "OK").inc()
                 yield answer_to_proto(answer)
         finally:
+            self._streams -= 1
             self.service.metrics.streams.dec()
+
+    def _check_stream_count(self) -> None:
+        limit = self.service.settings.max_streams
+        if self._streams >= limit:
+            raise ResourceExhausted("streams", f"{limit} streams are open, the most this service takes")
 
 
 async def start_grpc_server(

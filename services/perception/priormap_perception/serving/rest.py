@@ -192,7 +192,7 @@ def create_app(service: PerceptionService, ready: dict[str, Any]) -> FastAPI:
         """Boxes and polylines of one frame (no temporal state; use gRPC PerceiveStream for streams)."""
         if token and not hmac.compare_digest((authorization or "").encode(), f"Bearer {token}".encode()):
             raise PermissionDenied("authorization", "a valid token is required")
-        answer = await service.perceive(service.decode(request_from_json(body)))
+        answer = await service.perceive(await service.decode(request_from_json(body)))
         r, p = answer.result, answer.prior
         service.metrics.requests.labels("http", "200").inc()
         return PerceiveOut(

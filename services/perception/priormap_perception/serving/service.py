@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 from priormap.errors import InvalidArgument
@@ -59,6 +60,7 @@ class PerceptionService:
         self.priors = priors
         self.settings = settings
         self.metrics = metrics
+        self._decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
         self.batcher: DynamicBatcher[_Job, tuple[FrameResult, int, float]] = DynamicBatcher(
             self._run_batch,
             settings.max_batch,
@@ -75,8 +77,9 @@ class PerceptionService:
         self.batcher.start()
 
     async def stop(self) -> None:
-        """Stop batching."""
+        """Stop batching and decoding."""
         await self.batcher.stop()
+        self._decoder.shutdown(wait=False, cancel_futures=True)
 
     def _run_batch(self, jobs: Sequence[_Job]) -> list[tuple[FrameResult, int, float]]:
         start = time.perf_counter()
@@ -90,12 +93,16 @@ class PerceptionService:
         elapsed = time.perf_counter() - start
         return [(r, len(jobs), elapsed) for r in results]
 
-    def decode(self, request: perception_pb2.PerceiveRequest) -> FrameInput:
-        """Validate a request (raises InvalidArgument naming the field)."""
+    def decode_now(self, request: perception_pb2.PerceiveRequest) -> FrameInput:
+        """Validate and decode a request in the calling thread (raises InvalidArgument naming the field)."""
         config = self.runner.config
         return frame_from_request(
             request, config.image_hw, config.num_cameras, self.settings.max_image_pixels
         )
+
+    async def decode(self, request: perception_pb2.PerceiveRequest) -> FrameInput:
+        """`decode_now` in the decode pool: off the event loop, at most `decode_threads` frames at once."""
+        return await asyncio.get_running_loop().run_in_executor(self._decoder, self.decode_now, request)
 
     def _prior(self, frame: FrameInput) -> PriorResult:
         if not self.runner.uses_prior:

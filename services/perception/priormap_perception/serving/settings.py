@@ -57,6 +57,12 @@ class PerceptionSettings(BaseSettings):
     max_image_pixels: int = Field(
         4096 * 4096, ge=1, description="a JPEG whose header declares more pixels is refused undecoded"
     )
+    decode_threads: int = Field(
+        2, ge=1, le=64, description="frames decoded at once, off the event loop; later frames wait"
+    )
+    max_streams: int = Field(
+        64, ge=1, description="concurrent PerceiveStream calls; one more gets RESOURCE_EXHAUSTED"
+    )
     stream_gap_s: float = Field(2.0, gt=0, description="a longer gap restarts a stream's temporal state")
     grace_s: float = Field(5.0, ge=0)
 
