@@ -23,6 +23,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from PIL import Image
 
 from priormap.errors import InvalidArgument
+from priormap.geometry import SE3
 from priormap.mapformat import TileKey
 from priormap_client import MapTileClient, ServiceUnavailable
 from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
@@ -218,3 +219,38 @@ def test_the_number_of_open_streams_is_bounded(stack: Stack) -> None:
                     raise
                 time.sleep(0.2)
         assert not results[0].error_code
+
+
+# ---------------------------------------------------------------- finding 13
+
+
+def test_one_vehicle_s_absurd_pose_does_not_degrade_another(stack: Stack) -> None:
+    far = dataclasses.replace(_frame(40, vehicle="far"), city_T_ego=SE3.from_yaw(0.0, np.array([3e10, 0, 0])))
+    with PerceptionClient(stack.perception.grpc_target) as client:
+        assert client.perceive(_frame(40, vehicle="near")).prior_status == "ok"
+        with pytest.raises(InvalidArgument) as err:
+            client.perceive(far, timeout_s=60)
+        assert err.value.field == "city_T_ego.translation"
+        stream = client.open_stream()
+        bad = stream.send(far)
+        good = stream.send(_frame(41, vehicle="far"))
+        stream.close()
+        near = client.perceive(_frame(42, vehicle="near"))
+    assert bad.error_code == "INVALID_ARGUMENT" and not good.error_code
+    assert near.prior_used and near.prior_status == "ok", near.prior_status
+
+
+def test_a_refused_prior_query_is_not_an_outage(stack: Stack) -> None:
+    from priormap.retrieval import PatchQuery
+    from priormap_perception.serving.priors import PriorSource
+
+    # A cache range over the service's limit: every query of this source is refused (INVALID_ARGUMENT).
+    source = PriorSource(stack.maptile.grpc_target, range_m=480.0, margin_m=30.0, retry_s=30.0)
+    try:
+        query = PatchQuery("SYN", SE3.from_yaw(0.0, np.array([1.0, 1.0, 0.0])), 50.0, _frame(0).timestamp_ns)
+        first = source.fetch("SYN", query, True)
+        second = source.fetch("SYN", query, True)
+    finally:
+        source.close()
+    assert first.status == second.status == "refused", (first.detail, second.detail)
+    assert "range_m" in first.detail and source.available

@@ -12,11 +12,14 @@ from priormap import wire
 from priormap.data.samples import RING_CAMERAS
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
-from priormap.mapformat import validate_city
+from priormap.mapformat import MAX_ABS_COORD_M, validate_city
 from priormap.typing import NDArrayF32, NDArrayU8
-from priormap.v1 import perception_pb2
+from priormap.v1 import common_pb2, perception_pb2
 
 MAX_IMAGE_PIXELS = 4096 * 4096
+# A camera sits on its vehicle; focal lengths and principal points of any real camera are far below this.
+MAX_CAMERA_OFFSET_M = 100.0
+MAX_INTRINSIC_PX = 1.0e6
 # Start-of-frame markers that carry the image size (SOF0..SOF15 without DHT, JPG and DAC).
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD9)})
@@ -108,13 +111,29 @@ def decode_jpeg(data: bytes, field: str, max_pixels: int = MAX_IMAGE_PIXELS) -> 
 
 
 def _check_camera(camera: perception_pb2.CameraImage, field: str) -> SE3:
-    """Calibration of one camera; returns its validated `ego_T_cam`."""
+    """Calibration of one camera within physical bounds; returns its validated `ego_T_cam`."""
     k = camera.intrinsics
     values = np.array([k.fx_px, k.fy_px, k.cx_px, k.cy_px])
     if not np.all(np.isfinite(values)) or k.fx_px <= 0 or k.fy_px <= 0:
         raise InvalidArgument(f"{field}.intrinsics", "focal lengths must be finite and > 0")
+    if np.any(np.abs(values) > MAX_INTRINSIC_PX):
+        raise InvalidArgument(f"{field}.intrinsics", f"values beyond +-{MAX_INTRINSIC_PX:g} px")
     ego_T_cam = wire.se3_from_proto(camera.ego_T_cam, f"{field}.ego_T_cam")
+    if np.any(np.abs(ego_T_cam.translation) > MAX_CAMERA_OFFSET_M):
+        raise InvalidArgument(
+            f"{field}.ego_T_cam.translation", f"a camera more than {MAX_CAMERA_OFFSET_M:g} m from the ego"
+        )
     return ego_T_cam
+
+
+def _check_pose(message: common_pb2.SE3) -> SE3:
+    """The ego pose, inside the world that a map can hold (`mapformat.MAX_ABS_COORD_M`)."""
+    pose = wire.se3_from_proto(message, "city_T_ego")
+    if np.any(np.abs(pose.translation) > MAX_ABS_COORD_M):
+        raise InvalidArgument(
+            "city_T_ego.translation", f"{pose.translation.tolist()} is beyond +-{MAX_ABS_COORD_M:g} m"
+        )
+    return pose
 
 
 def frame_from_request(
@@ -145,7 +164,7 @@ def frame_from_request(
     if sorted(names) != sorted(expected):
         unknown = sorted(set(names) - set(expected)) or sorted(n for n in names if names.count(n) > 1)
         raise InvalidArgument("cameras", f"unexpected or repeated cameras: {', '.join(unknown)}")
-    pose = wire.se3_from_proto(request.city_T_ego, "city_T_ego")
+    pose = _check_pose(request.city_T_ego)
     by_name = {c.name: c for c in request.cameras}
     poses = {name: _check_camera(by_name[name], f"cameras[{name}]") for name in expected}
     h, w = image_hw

@@ -11,7 +11,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from priormap.errors import NotFound, PriormapError
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PriormapError
 from priormap.mapformat import TileKey
 from priormap.retrieval import Patch, PatchQuery
 from priormap_client import MapTileClient, ServiceUnavailable, TileCache
@@ -22,6 +22,7 @@ STATUS_OK = "ok"
 STATUS_DISABLED = "disabled"
 STATUS_NO_COVERAGE = "no_coverage"
 STATUS_UNAVAILABLE = "maptile_unavailable"
+STATUS_REFUSED = "refused"  # the map-tile service refused this frame's query (bad input)
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,8 +52,10 @@ class _CityCache:
 class PriorSource:
     """Fetches prior patches from the map-tile service through a local tile cache.
 
-    Degraded mode: any failure to reach the service yields a camera-only answer (status
-    `maptile_unavailable`) and the next attempt waits `retry_s`; it recovers by itself.
+    Degraded mode: a failure to reach the service yields a camera-only answer (status
+    `maptile_unavailable`) and the next attempt waits `retry_s`; it recovers by itself. A query that the
+    service refuses (status `refused`) or that alone runs out of time while the service answers a probe
+    costs only its own frame: no pause, no cache dropped, so one vehicle's bad input degrades no other.
     """
 
     def __init__(
@@ -140,15 +143,25 @@ class PriorSource:
                 patch = entry.cache.patch(query)
         except NotFound as exc:
             return PriorResult(None, STATUS_NO_COVERAGE, str(exc), time.perf_counter() - start)
-        except (ServiceUnavailable, PriormapError) as exc:
-            self.last_error = str(exc)
-            self._down_until = time.monotonic() + self.retry_s
-            with self._lock:
-                self._cities.clear()  # rebuild caches after an outage: versions may have moved on
-                self._descriptor_dim = None
-            log.warning("map-tile service unavailable, answering camera-only: %s", exc)
-            return PriorResult(None, STATUS_UNAVAILABLE, str(exc), time.perf_counter() - start)
+        except (InvalidArgument, FailedPrecondition) as exc:  # this query's fault: no one else's concern
+            return PriorResult(None, STATUS_REFUSED, str(exc), time.perf_counter() - start)
+        except ServiceUnavailable as exc:
+            if exc.field == "DEADLINE_EXCEEDED" and self.probe():  # others are answered: this query is slow
+                return PriorResult(None, STATUS_UNAVAILABLE, str(exc), time.perf_counter() - start)
+            return self._outage(exc, start)
+        except PriormapError as exc:  # e.g. a wrong map-tile token: every frame would fail alike
+            return self._outage(exc, start)
         elapsed = time.perf_counter() - start
         if patch.point_count == 0:
             return PriorResult(patch, STATUS_NO_COVERAGE, "no prior points around the ego pose", elapsed)
         return PriorResult(patch, STATUS_OK, "", elapsed)
+
+    def _outage(self, exc: PriormapError, start: float) -> PriorResult:
+        """The service is unreachable for everyone: pause, and rebuild the caches when it is back."""
+        self.last_error = str(exc)
+        self._down_until = time.monotonic() + self.retry_s
+        with self._lock:
+            self._cities.clear()  # versions may have moved on meanwhile
+            self._descriptor_dim = None
+        log.warning("map-tile service unavailable, answering camera-only: %s", exc)
+        return PriorResult(None, STATUS_UNAVAILABLE, str(exc), time.perf_counter() - start)
