@@ -6,13 +6,16 @@ only that frame, and never degrades another vehicle or stalls the event loop.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
+import json
 import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import grpc
 import httpx
@@ -254,3 +257,56 @@ def test_a_refused_prior_query_is_not_an_outage(stack: Stack) -> None:
         source.close()
     assert first.status == second.status == "refused", (first.detail, second.detail)
     assert "range_m" in first.detail and source.available
+
+
+# ---------------------------------------------------------------- finding 14
+
+
+def _set(body: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
+    out = copy.deepcopy(body)
+    *parents, leaf = path.split(".")
+    node: Any = out
+    for part in parents:
+        node = node[int(part)] if part.isdigit() else node[part]
+    node[leaf] = value
+    return out
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [
+        ("cameras.0.intrinsics.width_px", 2**40),
+        ("cameras.0.intrinsics.height_px", -1),
+        ("timestamp_ns", 2**70),
+        ("timestamp_ns", -5),
+        ("vehicle_id", "\ud800"),
+        ("cameras.0.name", "\udfff"),
+        ("log_id", "x" * 10_000),
+        ("score_threshold", 7.0),
+        ("cameras.0.intrinsics.fx_px", float("nan")),
+        ("city_T_ego.translation_m", [float("inf"), 0.0, 0.0]),
+    ],
+)
+def test_rest_out_of_range_values_are_422_naming_the_field(stack: Stack, path: str, value: Any) -> None:
+    body = _set(rest_body(_frame(50)), path, value)
+    with httpx.Client(base_url=stack.perception.http_base, timeout=60) as http:
+        reply = http.post("/v1/perceive", content=json.dumps(body), headers=JSON)
+    assert reply.status_code == 422, reply.text
+    located = [".".join(str(p) for p in e["loc"]) for e in reply.json()["detail"]]
+    assert any(loc.startswith(f"body.{path}") for loc in located), located
+
+
+def test_rest_bodies_over_the_message_limit_are_413(stack: Stack) -> None:
+    body = rest_body(_frame(51))
+    body["cameras"][0]["jpeg_base64"] = "A" * (MAX_MESSAGE_BYTES + 10)
+    raw = json.dumps(body).encode()
+    with httpx.Client(base_url=stack.perception.http_base, timeout=60) as http:
+        declared = http.post("/v1/perceive", content=raw, headers=JSON)
+        chunked = http.post(
+            "/v1/perceive",
+            content=(raw[i : i + 65536] for i in range(0, len(raw), 65536)),
+            headers=JSON,
+        )
+        fine = http.post("/v1/perceive", json=rest_body(_frame(52)))
+    assert declared.status_code == chunked.status_code == 413, (declared.text, chunked.text)
+    assert fine.status_code == 200, fine.text

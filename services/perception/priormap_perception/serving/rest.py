@@ -5,14 +5,22 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
-import hmac
 from typing import Annotated, Any, Literal
 
 from fastapi import FastAPI, Header
-from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse
+from pydantic import AfterValidator, BaseModel, Field
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
+from priormap.errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    PriormapError,
+    ResourceExhausted,
+)
+from priormap.transport import bearer_matches
 from priormap.v1 import common_pb2, perception_pb2
 from priormap_perception.serving.service import PerceptionService
 
@@ -21,31 +29,57 @@ _HTTP: dict[type[PriormapError], int] = {
     PermissionDenied: 401,
     NotFound: 404,
     FailedPrecondition: 409,
+    ResourceExhausted: 429,
 }
+INT64_MAX = 2**63 - 1
+JPEG_MAX_SIDE_PX = 65_535  # the largest side a JPEG header can declare
+MAX_CAMERAS = 16
+MAX_TEXT_CHARS = 256
+
+
+def _wire_text(value: str) -> str:
+    """Text that a protobuf string can carry (UTF-8: no lone surrogates, which JSON escapes allow)."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise ValueError("is not valid UTF-8 (a lone surrogate)") from exc
+    return value
+
+
+WireText = Annotated[str, Field(max_length=MAX_TEXT_CHARS), AfterValidator(_wire_text)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class ErrorOut(BaseModel):
+    """A refused request: the error's kind, the field it names, and why."""
+
+    error: str
+    field: str
+    message: str
 
 
 class PoseIn(BaseModel):
     """A rigid transform dst_T_src: rotation (row-major 3x3) and translation in metres."""
 
-    rotation: list[float] = Field(min_length=9, max_length=9)
-    translation_m: list[float] = Field(min_length=3, max_length=3)
+    rotation: list[Finite] = Field(min_length=9, max_length=9)
+    translation_m: list[Finite] = Field(min_length=3, max_length=3)
 
 
 class IntrinsicsIn(BaseModel):
     """Pinhole intrinsics of the image as sent."""
 
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    width_px: int
-    height_px: int
+    fx_px: Finite
+    fy_px: Finite
+    cx_px: Finite
+    cy_px: Finite
+    width_px: int = Field(ge=1, le=JPEG_MAX_SIDE_PX)
+    height_px: int = Field(ge=1, le=JPEG_MAX_SIDE_PX)
 
 
 class CameraIn(BaseModel):
     """One ring camera's JPEG (base64) and calibration."""
 
-    name: str
+    name: WireText
     jpeg_base64: str
     intrinsics: IntrinsicsIn
     ego_T_cam: PoseIn
@@ -54,14 +88,14 @@ class CameraIn(BaseModel):
 class PerceiveIn(BaseModel):
     """One multi-camera frame."""
 
-    vehicle_id: str = ""
-    log_id: str = ""
-    city: str
-    timestamp_ns: int
+    vehicle_id: WireText = ""
+    log_id: WireText = ""
+    city: WireText
+    timestamp_ns: int = Field(ge=1, le=INT64_MAX)
     city_T_ego: PoseIn
-    cameras: list[CameraIn]
+    cameras: list[CameraIn] = Field(max_length=MAX_CAMERAS)
     prior: Literal["auto", "off"] = "auto"
-    score_threshold: float = 0.0
+    score_threshold: float = Field(0.0, ge=0, le=1)
 
 
 class BoxOut(BaseModel):
@@ -104,6 +138,48 @@ class PerceiveOut(BaseModel):
     timing_ms: dict[str, float]
 
 
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: Literal["ok"]
+
+
+class ReadyOut(BaseModel):
+    """Readiness: 200 once the model is loaded, 503 before."""
+
+    model_loaded: bool
+    maptile_reachable: bool
+    mode: Literal["prior", "camera-only"]
+    device: str
+    config: str
+
+
+class TooLargeOut(BaseModel):
+    """A body over `max_message_bytes` (the framework's body limit answers it)."""
+
+    detail: str
+
+
+def _error(status: int, kind: str, field: str, message: str) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"error": kind, "field": field, "message": message})
+
+
+def _validation_details(exc: RequestValidationError) -> list[dict[str, Any]]:
+    """Where and why a body failed validation, without echoing its values.
+
+    The default handler repeats each bad input, which fails to encode (a 500) when the input is text that
+    JSON cannot carry, such as a lone surrogate.
+    """
+    return [
+        {
+            "loc": list(error.get("loc", ())),
+            "msg": str(error.get("msg", "")),
+            "type": str(error.get("type", "")),
+        }
+        for error in exc.errors()
+    ]
+
+
 def _pose(p: PoseIn) -> common_pb2.SE3:
     return common_pb2.SE3(rotation_row_major=p.rotation, translation_m=p.translation_m)
 
@@ -144,30 +220,41 @@ def request_from_json(body: PerceiveIn) -> perception_pb2.PerceiveRequest:
     )
 
 
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "bad input, naming the field"},
+    401: {"model": ErrorOut, "description": "no valid token (when the service has one)"},
+    413: {"model": TooLargeOut, "description": "body over max_message_bytes"},
+    429: {"model": ErrorOut, "description": "over a limit of the moment"},
+}
+
+
 def create_app(service: PerceptionService, ready: dict[str, Any]) -> FastAPI:
     """The FastAPI application; `ready["model"]` is set once the model is loaded and warmed up."""
     app = FastAPI(
         title="priormap perception service",
         version="1",
         description="Camera 3D detection and vectorized mapping with a vision-only prior map.",
+        max_body_size=service.settings.max_message_bytes,
     )
     token = service.settings.token.get_secret_value()
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_body(_: Any, exc: RequestValidationError) -> JSONResponse:
+        service.metrics.requests.labels("http", "422").inc()
+        return JSONResponse(status_code=422, content={"detail": _validation_details(exc)})
+
     @app.exception_handler(PriormapError)
-    async def _error(_: Any, exc: PriormapError) -> JSONResponse:
+    async def _priormap_error(_: Any, exc: PriormapError) -> JSONResponse:
         status = next((code for kind, code in _HTTP.items() if isinstance(exc, kind)), 500)
         service.metrics.requests.labels("http", str(status)).inc()
-        return JSONResponse(
-            status_code=status,
-            content={"error": type(exc).__name__, "field": exc.field, "message": exc.message},
-        )
+        return _error(status, type(exc).__name__, exc.field, exc.message)
 
-    @app.get("/healthz")
-    async def healthz() -> dict[str, str]:
+    @app.get("/healthz", response_model=HealthOut)
+    async def healthz() -> HealthOut:
         """Liveness."""
-        return {"status": "ok"}
+        return HealthOut(status="ok")
 
-    @app.get("/readyz")
+    @app.get("/readyz", response_model=ReadyOut, responses={503: {"model": ReadyOut}})
     async def readyz() -> JSONResponse:
         """Ready when the model is loaded; reports whether the map-tile service answers (degraded if not)."""
         maptile = await asyncio.to_thread(service.priors.probe) if service.priors is not None else False
@@ -180,17 +267,17 @@ def create_app(service: PerceptionService, ready: dict[str, Any]) -> FastAPI:
         }
         return JSONResponse(status_code=200 if body["model_loaded"] else 503, content=body)
 
-    @app.get("/metrics")
-    async def metrics() -> Response:
+    @app.get("/metrics", response_class=PlainTextResponse)
+    async def metrics() -> PlainTextResponse:
         """Prometheus text exposition."""
-        return Response(service.metrics.render(), media_type="text/plain; version=0.0.4")
+        return PlainTextResponse(service.metrics.render(), media_type="text/plain; version=0.0.4")
 
-    @app.post("/v1/perceive", response_model=PerceiveOut)
+    @app.post("/v1/perceive", response_model=PerceiveOut, responses=ERROR_RESPONSES)
     async def perceive(
         body: PerceiveIn, authorization: Annotated[str | None, Header()] = None
     ) -> PerceiveOut:
         """Boxes and polylines of one frame (no temporal state; use gRPC PerceiveStream for streams)."""
-        if token and not hmac.compare_digest((authorization or "").encode(), f"Bearer {token}".encode()):
+        if token and not bearer_matches(authorization, token):
             raise PermissionDenied("authorization", "a valid token is required")
         answer = await service.perceive(await service.decode(request_from_json(body)))
         r, p = answer.result, answer.prior

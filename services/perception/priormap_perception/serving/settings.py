@@ -53,7 +53,9 @@ class PerceptionSettings(BaseSettings):
     box_nms_size_scale: float = Field(
         0.0, ge=0, le=10, description="widen that radius to this x half of the better box's larger extent"
     )
-    max_message_bytes: int = Field(64 << 20, ge=1 << 20)
+    max_message_bytes: int = Field(
+        64 << 20, ge=1 << 20, description="largest gRPC message and REST body (REST answers 413 above)"
+    )
     max_image_pixels: int = Field(
         4096 * 4096, ge=1, description="a JPEG whose header declares more pixels is refused undecoded"
     )
