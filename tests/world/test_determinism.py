@@ -31,6 +31,23 @@ def test_same_seed_gives_identical_bytes(tiny_world: Path, tiny_config: WorldCon
     assert any(k.endswith(".jpg") for k in a) and any(k.endswith(".feather") for k in a)
 
 
+def test_a_world_written_in_part_holds_the_same_bytes_for_its_logs(
+    tiny_world: Path, tiny_config: WorldConfig, tmp_path: Path
+) -> None:
+    part = tmp_path / "part"
+    desc = generate_world(tiny_config, part, only_logs=[1])
+    (kept,) = desc["logs"]
+    assert desc["written_logs"] == [1]
+    whole = json.loads((tiny_world / "world.json").read_text())
+    assert kept == whole["logs"][1] and kept["split"] == "val"
+    prefix = f"{kept['split']}/{kept['log_id']}/"
+    a = {k: v for k, v in _files(tiny_world).items() if k.startswith(prefix)}
+    b = {k: v for k, v in _files(part).items() if k != "world.json"}
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    with pytest.raises(InvalidArgument):
+        generate_world(tiny_config, tmp_path / "bad", only_logs=[2])
+
+
 def test_different_seed_gives_a_different_world(
     tiny_world: Path, tiny_config: WorldConfig, tmp_path: Path
 ) -> None:

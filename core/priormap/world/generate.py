@@ -8,7 +8,7 @@ import math
 import multiprocessing
 import shutil
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -447,6 +447,7 @@ def generate_world(
     workers: int = 1,
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
+    only_logs: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Write the whole world to `out_dir` (AV2 layout plus `synthetic/` extras and `world.json`).
 
@@ -456,12 +457,22 @@ def generate_world(
         workers: processes rendering frames in parallel (the output does not depend on it).
         overwrite: delete an existing non-empty `out_dir` first.
         progress: called with the number of frames just finished.
+        only_logs: write only these log indices (None: all). Every log is still planned, so each one
+            written is byte for byte the log of the whole world (a held-out log stays held out).
 
     Returns:
-        The `world.json` content.
+        The `world.json` content (its `logs` list the written logs).
     """
     if workers < 1 or workers > 64:
         raise InvalidArgument("workers", f"must be in [1, 64], got {workers}")
+    if only_logs is not None and (
+        not only_logs
+        or len(set(only_logs)) != len(only_logs)
+        or not all(0 <= i < cfg.num_logs for i in only_logs)
+    ):
+        raise InvalidArgument(
+            "only_logs", f"need distinct log indices in [0, {cfg.num_logs}), got {only_logs}"
+        )
     if out_dir.exists() and not out_dir.is_dir():
         raise InvalidArgument("out", f"{out_dir} exists and is not a directory")
     if out_dir.exists() and any(out_dir.iterdir()):
@@ -475,6 +486,8 @@ def generate_world(
     out_dir.mkdir(parents=True, exist_ok=True)
     city = build_city(cfg.city, cfg.seed)
     plans = plan_logs(city, cfg)
+    if only_logs is not None:
+        plans = [plans[i] for i in sorted(only_logs)]
     rig = build_rig(cfg.width_px, cfg.image_height_px)
     for plan in plans:
         ldir = log_dir(out_dir, plan)
@@ -502,5 +515,6 @@ def generate_world(
         log_rows = [row for k in range(cfg.num_frames) for row in rows[(li, k)]]
         av2io.write_annotations(log_dir(out_dir, plan), log_rows)
     desc = world_description(cfg, city, plans)
+    desc["written_logs"] = sorted(only_logs) if only_logs is not None else list(range(cfg.num_logs))
     (out_dir / "world.json").write_text(json.dumps(desc, indent=2, sort_keys=True) + "\n")
     return desc
