@@ -68,13 +68,16 @@ def test_in_process_store_on_s3_matches_a_local_store(s3, tmp_path):
         assert a.point_count == b.point_count > 0
         for name in a.columns:
             assert np.array_equal(a.columns[name], b.columns[name])
-        # Re-ingest on S3 replaces layers; the replaced ones are gone from the bucket.
+        # Re-ingest on S3 replaces layers; garbage collection removes the replaced ones from the bucket
+        # (after a grace period that lets reads which chose them finish; none here).
         meta, layers = synthetic_traversal(0, city="PIT", points_per_tile=100, seed=6)
         old = {layer.layer_id for layer in remote.get_traversal(meta.traversal_id).layers}
         session = remote.begin_traversal(meta)
         remote.commit_traversal(
             session, [remote.put_layer(session, t, p).layer_id for t, p in layers.items()]
         )
+        assert old <= set(remote.store.list_layer_ids())
+        assert set(remote.garbage_collect(grace_s=0)) == old
         assert old.isdisjoint(remote.store.list_layer_ids())
     finally:
         remote.close()

@@ -471,7 +471,7 @@ class MapTileService:
                 touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
                 event = self._event("commit", manifest.meta, touched)
         if previous is not None:
-            self._drop_layer_data(layer.layer_id for layer in previous.layers)
+            self._retire_layers(layer.layer_id for layer in previous.layers)
         self._emit(event)
         return manifest
 
@@ -544,7 +544,7 @@ class MapTileService:
             with self._lock:
                 self._apply_change(traversal_id, None)
                 event = self._event("delete", manifest.meta, set(manifest.tiles))
-        self._drop_layer_data(layer.layer_id for layer in manifest.layers)
+        self._retire_layers(layer.layer_id for layer in manifest.layers)
         self._emit(event)
         return manifest.tiles
 
@@ -559,19 +559,27 @@ class MapTileService:
             time.time_ns(),
         )
 
-    def _drop_layer_data(self, layer_ids: Iterable[str]) -> None:
+    def _retire_layers(self, layer_ids: Iterable[str]) -> None:
+        """Layers no manifest names any more: drop them from the cache, keep their data for readers.
+
+        A read may have chosen them just before the change; `garbage_collect` deletes them once the
+        grace period has passed since now.
+        """
+        now_ns = time.time_ns()
         for layer_id in layer_ids:
             self.cache.discard_prefix(layer_id)
             try:
-                self.store.delete_layer(layer_id)
-            except Exception:  # unreferenced data is removed later by garbage_collect
-                log.warning("could not delete layer %s; garbage collection will", layer_id)
+                self.store.mark_layer_retired(layer_id, now_ns)
+            except Exception:  # garbage collection then counts from the layer's creation
+                log.warning("could not mark layer %s retired", layer_id)
 
     def garbage_collect(self, grace_s: float = 3600.0) -> list[str]:
-        """Delete layers no manifest names and no open session owns, older than `grace_s`.
+        """Delete layers no manifest names and no open session owns, `grace_s` after their last use.
 
-        These are left by crashed writers, abandoned sessions and replaced traversals. Layers younger
-        than the grace period may belong to a writer on another replica that has not committed yet.
+        These are left by crashed writers, abandoned sessions and replaced or deleted traversals.
+        A layer's age counts from its creation, or from its retirement when a commit replaced it or
+        a delete removed it: younger layers may belong to a writer on another replica that has not
+        committed yet, or be read by a request that chose them before the change.
         """
         with self._lock:
             referenced = {layer.layer_id for m in self._manifests.values() for layer in m.layers}
@@ -582,9 +590,9 @@ class MapTileService:
         for layer_id in self.store.list_layer_ids():
             if layer_id in referenced:
                 continue
-            attrs = self.store.layer_attributes(layer_id)
-            created = int(attrs.get("created_time_ns", 0)) if attrs else 0
-            if now_ns - created >= grace_s * 1e9:
+            attrs = self.store.layer_attributes(layer_id) or {}
+            last_used = max(int(attrs.get("created_time_ns", 0)), int(attrs.get("retired_time_ns", 0)))
+            if now_ns - last_used >= grace_s * 1e9:
                 self.store.delete_layer(layer_id)
                 removed.append(layer_id)
         return removed
@@ -732,28 +740,29 @@ class MapTileService:
             if key.city != city:
                 raise InvalidArgument("cached", f"tile {key} is not in city {city}")
         cx, cy = probe.center_xy
-        tiles, all_versions = self._city_index(city)
-        in_range = {k: list(tiles[k]) for k in tiles_in_range(tiles, city, cx, cy, range_m)}
-        versions = {k: all_versions[k] for k in in_range}
-        send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
-        unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
-        remove = tuple(sorted(k for k in cached if k not in versions))
-        layers = [
-            layer for k in send for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))
-        ]
-        data = self._read_columns(layers, names)
-        out = tuple(
-            TileData(
-                k,
-                versions[k],
-                tuple(
-                    (layer, data[layer.layer_id])
-                    for layer in sorted(in_range[k], key=lambda r: (r.traversal_id, r.layer_id))
-                ),
+        for attempt in range(2):
+            tiles, all_versions = self._city_index(city)
+            in_range = {
+                k: sorted(tiles[k], key=lambda r: (r.traversal_id, r.layer_id))
+                for k in tiles_in_range(tiles, city, cx, cy, range_m)
+            }
+            versions = {k: all_versions[k] for k in in_range}
+            send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
+            try:
+                data = self._read_columns([layer for k in send for layer in in_range[k]], names)
+            except StoreCorrupt:
+                if attempt:
+                    raise
+                self.refresh()  # another replica replaced or deleted a layer meanwhile
+                continue
+            out = tuple(
+                TileData(k, versions[k], tuple((layer, data[layer.layer_id]) for layer in in_range[k]))
+                for k in send
             )
-            for k in send
-        )
-        return TileDiff(out, remove, unchanged, names)
+            unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
+            remove = tuple(sorted(k for k in cached if k not in versions))
+            return TileDiff(out, remove, unchanged, names)
+        raise AssertionError("unreachable")
 
     def tile_version(self, key: TileKey) -> str:
         """Current version of a tile ('' when empty)."""

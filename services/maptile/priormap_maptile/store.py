@@ -13,7 +13,9 @@ manifest names them. Writing `catalog/<traversal_id>/zarr.json` (one object put,
 directory through rename and on S3 by the protocol) is the commit: it makes all layers of the
 traversal visible at once, and replacing it swaps a re-ingested traversal's layers atomically.
 Writers of different traversals never write the same key, so concurrent writers need no lock;
-replaced or abandoned layers are unreferenced and removed by `garbage_collect` after a grace period.
+replaced or abandoned layers are unreferenced and removed by `garbage_collect` after a grace period
+(counted, for a replaced layer, from the `retired_time_ns` its group records, so a read that chose
+it just before the commit still finds its data).
 A future compaction writes one merged layer for several traversals of a tile and a manifest naming
 it; retrieval only ever asks the catalog which layers cover a tile, so its API does not change.
 
@@ -297,6 +299,12 @@ class MapStore:
             return ids
 
         return sorted(sync(collect()))
+
+    def mark_layer_retired(self, layer_id: str, time_ns: int) -> None:
+        """Record when a commit or delete stopped naming the layer (garbage collection waits from then)."""
+        attrs = self.layer_attributes(layer_id)
+        if attrs is not None:
+            self._put_group(f"layers/{layer_id}", dict(attrs, retired_time_ns=time_ns))
 
     def layer_attributes(self, layer_id: str) -> dict[str, Any] | None:
         """The layer group's attributes, or None when its metadata was never written."""
