@@ -1,4 +1,8 @@
-"""`priormap eval` end to end on the real fixture: baseline side by side, coverage subsets, files, errors."""
+"""`priormap eval` end to end: baseline side by side, coverage subsets, files, errors, sample selections.
+
+Most tests run on the real fixture; the benchmark's sample selection needs camera images, which the
+fixture lacks, so it is tested on a tiny synthetic world.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,13 @@ import pyarrow.feather as pa_feather
 import pytest
 
 from priormap.cli.main import main
+from priormap.data.av2_reader import AV2Reader
+from priormap.data.mapgt import MapGTConfig, map_polylines
+from priormap.data.splits import protocol_index
 from priormap.evaluation.coverage import trajectory_tiles
+from priormap.evaluation.predictions import PredictionWriter, SampleId
 from priormap.mapformat import TileKey
+from priormap.world.generate import WorldConfig, generate_world
 from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore
 from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
@@ -114,17 +123,84 @@ def test_unknown_sample_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "12345" in capsys.readouterr().err
 
 
-def test_index_mode_evaluates_every_2hz_sweep_of_the_split(
+def test_protocol_mode_on_a_split_without_images_exits_2(
     runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # The fixture log has one LiDAR sweep, so the 2 Hz index is one sample, whatever the runs list.
+    # The fixture has no camera images: no sweep is synchronised, so the benchmark has no sample there.
     prior, _, _ = runs
+    out = tmp_path / "report"
     argv = ["eval", "--predictions", str(prior), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
-    assert main([*argv, "--samples", "index", "--no-roi", "--bev", "0", "--out", str(tmp_path)]) == 0
-    report = json.loads((tmp_path / "metrics.json").read_text())
-    assert report["num_samples"] == 1
-    assert report["results"][0]["detection"]["CDS"] == 1.0
-    assert not list(tmp_path.glob("bev_*.png"))
+    assert main([*argv, "--samples", "protocol", "--no-roi", "--bev", "0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no protocol sample" in err[0]
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny synthetic world (one val log of 6 sweeps) whose first val sweep lacks one camera image."""
+    root = tmp_path_factory.mktemp("world") / "w"
+    generate_world(WorldConfig(seed=7, num_logs=2, num_frames=6, width_px=64, val_logs=1), root)
+    reader = AV2Reader(root, "val")
+    (log_id,) = reader.log_ids()
+    reader.image_path(log_id, "ring_front_center", reader.lidar_timestamps(log_id)[0]).unlink()
+    return root
+
+
+def write_world_predictions(
+    directory: Path, reader: AV2Reader, samples: list[SampleId], exact: set[SampleId]
+) -> Path:
+    """Predictions from the world's ground truth: exact at the `exact` samples, 2 m off at the others."""
+    with PredictionWriter(directory, model="oracle", prior="none", split=reader.split) as writer:
+        for log_id, ts in samples:
+            shift = 0.0 if (log_id, ts) in exact else 2.0
+            b = reader.boxes(log_id, ts)
+            assert b is not None
+            keep = b.num_interior_pts > 0
+            writer.add_detections(
+                log_id,
+                ts,
+                b.center_m[keep] + np.array([shift, 0.0, 0.0]),
+                b.size_lwh_m[keep],
+                b.yaw_rad[keep],
+                [c for c, k in zip(b.category, keep, strict=True) if k],
+                np.linspace(1.0, 0.5, int(keep.sum())),
+            )
+            elements = map_polylines(reader.vector_map(log_id), reader.city_T_ego(log_id, ts), MapGTConfig())
+            writer.add_map(
+                log_id, ts, elements.points_m + np.float32(shift), elements.labels, np.ones(len(elements))
+            )
+    return directory
+
+
+def test_protocol_mode_evaluates_exactly_the_benchmark_samples(world: Path, tmp_path: Path) -> None:
+    reader = AV2Reader(world, "val")
+    (log_id,) = reader.log_ids()
+    sweeps = reader.lidar_timestamps(log_id)
+    protocol = [(key.log_id, key.timestamp_ns) for key in protocol_index(reader)]
+    # Sweep 0 is not synchronised: the protocol keeps sweeps 1 to 5 and takes every 5th, sweep 1 alone
+    # (every 5th sweep of the log would be sweeps 0 and 5).
+    assert len(sweeps) == 6 and protocol == [(log_id, sweeps[1])]
+    # Every sweep has predictions, exact only at the protocol sample: another sample counted costs score.
+    predictions = write_world_predictions(
+        tmp_path / "P", reader, [(log_id, ts) for ts in sweeps], exact=set(protocol)
+    )
+    argv = ["eval", "--predictions", str(predictions), "--data", str(world), "--split", "val"]
+    argv += ["--no-roi", "--bev", "0"]
+
+    assert main([*argv, "--samples", "protocol", "--out", str(tmp_path / "protocol")]) == 0
+    report = json.loads((tmp_path / "protocol" / "metrics.json").read_text())
+    assert report["num_samples"] == len(protocol)
+    (result,) = report["results"]
+    assert result["num_samples"] == len(protocol)
+    assert result["detection"]["CDS"] == 1.0 and result["mapping"]["mAP"] == pytest.approx(1.0)
+
+    # The default evaluates every listed sweep, the five shifted ones too.
+    assert main([*argv, "--out", str(tmp_path / "listed")]) == 0
+    report = json.loads((tmp_path / "listed" / "metrics.json").read_text())
+    (result,) = report["results"]
+    assert report["num_samples"] == len(sweeps) and result["num_samples"] == len(sweeps)
+    assert result["detection"]["CDS"] < 0.9 and result["mapping"]["mAP"] < 0.5
 
 
 def test_bootstrap_of_the_map_difference(

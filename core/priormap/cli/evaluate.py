@@ -41,9 +41,12 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--samples",
-        choices=("predictions", "index"),
+        choices=("predictions", "protocol"),
         default="predictions",
-        help="evaluate the samples the runs list (default) or every 2 Hz sample of the split",
+        help="which samples to evaluate. predictions (default): those every run lists. protocol: those "
+        "StreamMapNet's AV2 map benchmark evaluates: the split's logs sorted by id, less the logs it "
+        "skips, each log's sweeps with an image of every ring camera within 25 ms, all concatenated, "
+        "then every 5th; a sample a run does not list counts as one without predictions",
     )
     parser.add_argument(
         "--no-roi", action="store_true", help="detection: do not restrict boxes to the map ROI"
@@ -69,7 +72,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write the report, print the main table; returns the exit code."""
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
-    from priormap.data.splits import build_index
+    from priormap.data.splits import protocol_index
     from priormap.errors import InvalidArgument
     from priormap.evaluation.bootstrap import BootstrapSettings
     from priormap.evaluation.coverage import catalog_from_address, catalog_from_store
@@ -94,8 +97,14 @@ def run(args: argparse.Namespace) -> int:
         ReaderConfig(read_images=False, read_depth=False, read_map=False, read_boxes=True),
     )
     samples = None
-    if args.samples == "index":
-        samples = [(key.log_id, key.timestamp_ns) for key in build_index(reader)]
+    if args.samples == "protocol":
+        samples = [(key.log_id, key.timestamp_ns) for key in protocol_index(reader)]
+        if not samples:
+            raise InvalidArgument(
+                "samples",
+                f"split {args.split} has no protocol sample: no sweep of the logs it keeps has an image "
+                "of every ring camera",
+            )
     catalog = None
     if args.maptile:
         catalog = catalog_from_address(args.maptile, token=args.token)

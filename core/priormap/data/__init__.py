@@ -13,7 +13,7 @@ from priormap.data.samples import (
     Sample,
     SparseDepth,
 )
-from priormap.data.splits import SPLITS, SampleKey, build_index, read_log_list, subsample
+from priormap.data.splits import SPLITS, SampleKey, build_index, protocol_index, read_log_list, subsample
 
 __all__ = [
     "MAP_CLASSES",
@@ -34,6 +34,7 @@ __all__ = [
     "SampleKey",
     "SparseDepth",
     "build_index",
+    "protocol_index",
     "read_log_list",
     "subsample",
 ]
