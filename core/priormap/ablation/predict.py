@@ -83,7 +83,7 @@ def predict_row(
         prior: the prior's description (`none` without one).
         store: the row's prior store, or None.
         largest_k: layer policy of the queries (0: all layers).
-        interval: sample every n-th sweep.
+        interval: sample every n-th sweep of each log that has an image of every ring camera.
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
@@ -135,7 +135,7 @@ def predict_decodings(
         service = MapTileService(MapStore(str(store), create=False))
         provider = RecordingProvider(service, dim, largest_k)
     reader = AV2Reader(world, split)
-    keys = build_index(reader, log_ids, interval=interval)
+    keys = build_index(reader, log_ids, interval=interval, with_images=True)
     h, w = config.image_hw
     dataset = AV2Dataset(
         [reader],

@@ -171,7 +171,7 @@ def _train(args: argparse.Namespace) -> int:
         dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
         provider = open_store_provider(args.prior, dim, largest_k=args.prior_largest_k)
     reader = AV2Reader(Path(args.data), args.split)
-    keys = build_index(reader, args.logs, interval=args.interval)
+    keys = build_index(reader, args.logs, interval=args.interval, with_images=True)
     h, w = config.image_hw
     dataset = AV2Dataset(
         [reader],
