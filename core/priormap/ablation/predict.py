@@ -83,7 +83,7 @@ def predict_row(
         prior: the prior's description (`none` without one).
         store: the row's prior store, or None.
         largest_k: layer policy of the queries (0: all layers).
-        interval: sample every n-th sweep of each log that has an image of every ring camera.
+        interval: keep every n-th of each log's sweeps that have an image of every ring camera.
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
