@@ -77,6 +77,7 @@ def start_maptile(
     env: dict[str, str] | None = None,
     extra: Sequence[str] = (),
     zenoh: bool = True,
+    cwd: Path | None = None,
 ) -> MapTileProcess:
     """Start the map-tile service as a process with free loopback ports and wait until healthy."""
     grpc_port, http_port, zenoh_port = free_port(), free_port(), free_port()
@@ -98,9 +99,9 @@ def start_maptile(
     args += list(extra)
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"maptile-{grpc_port}.log"
-    full_env = dict(os.environ, PRIORMAP_MAPTILE_REFRESH_INTERVAL_S="0.5", **(env or {}))
+    full_env = {**os.environ, "PRIORMAP_MAPTILE_REFRESH_INTERVAL_S": "0.5", **(env or {})}
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env)
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env, cwd=cwd)
     target = f"127.0.0.1:{grpc_port}"
     try:
         wait_grpc_healthy(target, proc=proc)
@@ -138,6 +139,7 @@ def start_perception(
     zenoh_connect: str = "",
     extra: Sequence[str] = (),
     env: dict[str, str] | None = None,
+    cwd: Path | None = None,
 ) -> PerceptionProcess:
     """Start the perception service as a process on free loopback ports and wait until healthy."""
     grpc_port, http_port = free_port(), free_port()
@@ -164,7 +166,7 @@ def start_perception(
         os.environ, PRIORMAP_PERCEPTION_MAPTILE_RETRY_S="0.5", PRIORMAP_PERCEPTION_THREADS="1", **(env or {})
     )
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env)
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env, cwd=cwd)
     target = f"127.0.0.1:{grpc_port}"
     try:
         wait_grpc_healthy(target, timeout_s=120, proc=proc)

@@ -66,7 +66,7 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
             app, host=settings.http_host, port=settings.http_port, log_level="warning", lifespan="off"
         )
     )
-    zenoh_adapter = ZenohAdapter(service, settings) if settings.zenoh_enabled else None
+    zenoh_adapter = ZenohAdapter(service, settings, metrics) if settings.zenoh_enabled else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

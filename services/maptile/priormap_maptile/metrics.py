@@ -42,6 +42,16 @@ class Metrics:
         )
         self.traversals = Gauge("priormap_maptile_traversals", "Committed traversals", registry=self.registry)
         self.layers = Gauge("priormap_maptile_layers", "Committed layers", registry=self.registry)
+        self.event_reloads = Counter(
+            "priormap_maptile_event_reloads",
+            "Catalog reloads caused by other replicas' tile events",
+            registry=self.registry,
+        )
+        self.events_rejected = Counter(
+            "priormap_maptile_events_rejected",
+            "Tile events dropped: malformed or without a valid signature",
+            registry=self.registry,
+        )
         self.open_uploads = Gauge(
             "priormap_maptile_open_uploads", "Layer uploads in progress", registry=self.registry
         )

@@ -33,7 +33,13 @@ class MapTileSettings(BaseSettings):
     zenoh_multicast_scouting: bool = False
 
     write_token: SecretStr = Field(SecretStr(""), description="required for writes and deletes when set")
-    read_token: SecretStr = Field(SecretStr(""), description="required for reads when set")
+    read_token: SecretStr = Field(
+        SecretStr(""), description="required for reads when set (gRPC/REST header, Zenoh query attachment)"
+    )
+    event_token: SecretStr = Field(
+        SecretStr(""),
+        description="HMAC key of tile events: signs those published, drops unsigned ones received",
+    )
 
     cache_bytes: int = Field(1 << 30, ge=0, description="byte budget of decoded layers")
     max_message_bytes: int = Field(64 << 20, ge=1 << 20, description="gRPC send/receive limit per message")
@@ -52,6 +58,9 @@ class MapTileSettings(BaseSettings):
     cities: list[str] = Field(default_factory=list, description="cities accepted for writes (empty: any)")
     refresh_interval_s: float = Field(
         10.0, ge=0, description="catalog reload period (other replicas' commits)"
+    )
+    event_refresh_interval_s: float = Field(
+        1.0, ge=0, description="least time between two catalog reloads caused by tile events"
     )
     gc_grace_s: float = Field(3600.0, ge=0, description="age before an unreferenced layer is deleted")
     grace_s: float = Field(5.0, ge=0, description="shutdown grace period of in-flight calls")

@@ -2,7 +2,12 @@
 
 One Zenoh session per process. Events are published from the service's commit/delete listener;
 queries are received on a channel and answered by a worker thread (Zenoh callbacks must not block).
-Events from other replicas sharing the store trigger a catalog refresh here.
+Events from other replicas sharing the store trigger a catalog refresh here, coalesced so that a
+flood costs one reload per `event_refresh_interval_s`.
+
+Tokens, as on gRPC and REST: a patch query carries `Bearer <read token>` in its attachment when a
+read token is set; events carry an HMAC signature (`priormap.tile_events`) when an event token is
+set, and events without a valid one are dropped.
 """
 
 from __future__ import annotations
@@ -11,14 +16,17 @@ import json
 import logging
 import threading
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
 from priormap import keys, wire
-from priormap.errors import PriormapError
-from priormap.transport import zenoh_config
+from priormap.errors import PermissionDenied, PriormapError
+from priormap.tile_events import accept_tile_event, event_signature
+from priormap.transport import zenoh_authorized, zenoh_config
 from priormap.v1 import maptile_pb2
+from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService, TileEvent
 from priormap_maptile.settings import MapTileSettings
 
@@ -36,17 +44,64 @@ def event_payload(event: TileEvent, origin: str) -> dict[str, Any]:
     }
 
 
+class CoalescedReload:
+    """Reloads the catalog in one thread when asked, at most once per `min_interval_s`.
+
+    Requests made while a reload runs or waits fold into the next one: a flood of events costs a
+    reload per interval at most, never a thread per event.
+    """
+
+    def __init__(
+        self, reload: Callable[[], object], min_interval_s: float, on_reload: Callable[[], None]
+    ) -> None:
+        self._reload = reload
+        self._min_interval_s = min_interval_s
+        self._on_reload = on_reload
+        self._wanted = threading.Event()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="zenoh-reload", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        """Ask for a reload (cheap; callable from Zenoh callbacks)."""
+        self._wanted.set()
+
+    def close(self) -> None:
+        """Stop the thread (a reload in progress finishes first)."""
+        self._closed.set()
+        self._wanted.set()
+        self._thread.join(timeout=10.0)
+
+    def _run(self) -> None:
+        while True:
+            self._wanted.wait()
+            if self._closed.is_set():
+                return
+            self._wanted.clear()
+            try:
+                self._reload()
+            except Exception:  # the periodic refresh retries; this thread must go on
+                log.exception("catalog reload after a tile event failed")
+            self._on_reload()
+            if self._closed.wait(self._min_interval_s):
+                return
+
+
 class ZenohAdapter:
     """Publishes tile events and answers patch queries over one Zenoh session."""
 
-    def __init__(self, service: MapTileService, settings: MapTileSettings) -> None:
+    def __init__(self, service: MapTileService, settings: MapTileSettings, metrics: Metrics) -> None:
         self.service = service
         self.settings = settings
+        self.metrics = metrics
         self.origin = uuid.uuid4().hex
+        self._read_token = settings.read_token.get_secret_value()
+        self._event_token = settings.event_token.get_secret_value()
         self._session: zenoh.Session | None = None
         self._queryable: Any = None
         self._subscriber: Any = None
         self._worker: threading.Thread | None = None
+        self._reload: CoalescedReload | None = None
 
     def start(self) -> None:
         """Open the session, declare the queryable and subscribe to other replicas' events."""
@@ -55,6 +110,9 @@ class ZenohAdapter:
             zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
         )
         self._queryable = self._session.declare_queryable(keys.PATCH_QUERYABLE)
+        self._reload = CoalescedReload(
+            self.service.refresh, s.event_refresh_interval_s, self.metrics.event_reloads.inc
+        )
         self._subscriber = self._session.declare_subscriber(keys.TILE_EVENTS_ALL, self._on_event)
         self.service.add_listener(self.publish)
         self._worker = threading.Thread(target=self._serve_queries, name="zenoh-patch", daemon=True)
@@ -68,6 +126,8 @@ class ZenohAdapter:
             self._worker.join(timeout=5.0)
         if self._subscriber is not None:
             self._subscriber.undeclare()
+        if self._reload is not None:
+            self._reload.close()
         if self._session is not None:
             self._session.close()  # type: ignore[no-untyped-call]  # zenoh ships no annotation for close
         self._session = None
@@ -79,16 +139,19 @@ class ZenohAdapter:
         payload = event_payload(event, self.origin)
         for tile in event.tiles:
             body = dict(payload, tx=tile.tx, ty=tile.ty, version=event.versions.get(tile, ""))
-            self._session.put(keys.tile_event_key(tile), json.dumps(body).encode())
+            key, data = keys.tile_event_key(tile), json.dumps(body).encode()
+            signature = event_signature(key, data, self._event_token) if self._event_token else None
+            self._session.put(key, data, attachment=signature)
 
     def _on_event(self, sample: Any) -> None:
         # Thin callback: a commit by another replica of the same store means our catalog is stale.
-        try:
-            body = json.loads(sample.payload.to_bytes())
-        except (ValueError, AttributeError):
+        payload = sample.payload.to_bytes()
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        if accept_tile_event(str(sample.key_expr), payload, attachment, self._event_token) is None:
+            self.metrics.events_rejected.inc()
             return
-        if body.get("origin") != self.origin:
-            threading.Thread(target=self.service.refresh, name="zenoh-refresh", daemon=True).start()
+        if json.loads(payload).get("origin") != self.origin and self._reload is not None:
+            self._reload.request()
 
     def _serve_queries(self) -> None:
         for query in self._queryable:
@@ -97,6 +160,8 @@ class ZenohAdapter:
 
     def _answer(self, query: Any) -> None:
         try:
+            if not zenoh_authorized(query.attachment, self._read_token):
+                raise PermissionDenied("authorization", "a valid read token is required (query attachment)")
             payload = query.payload.to_bytes() if query.payload is not None else b""
             request = wire.parse_message(maptile_pb2.PatchRequest, payload)
             patch_query = wire.query_from_proto(
