@@ -41,7 +41,7 @@ def http(server):
 
 
 def test_health_metrics_catalog_coverage(http):
-    assert http.get("/healthz").json()["traversals"] == 2
+    assert http.get("/v1/status").json()["traversals"] == 2
     catalog = http.get("/v1/catalog").json()
     assert sorted(t["traversal_id"] for t in catalog) == ["trav-0000", "trav-0001"]
     assert all(t["status"] == "committed" and t["layer_count"] == 9 for t in catalog)
@@ -108,7 +108,7 @@ def test_delete_needs_the_token(http):
     assert (
         http.delete("/v1/traversals/trav-0000", headers={"Authorization": "Bearer nope"}).status_code == 401
     )
-    assert http.get("/healthz").json()["traversals"] == 2
+    assert http.get("/v1/status").json()["traversals"] == 2
     assert (
         http.delete("/v1/traversals/none-such", headers={"Authorization": f"Bearer {TOKEN}"}).status_code
         == 404

@@ -1,6 +1,6 @@
 """Tokens on every transport of a real map-tile service on loopback: the Zenoh patch queryable asks
-for the read token as gRPC and REST do, and tile events are signed and a flood of spoofed ones costs
-nothing."""
+for the read token as gRPC and REST do, tile events are signed and a flood of spoofed ones costs
+nothing, and liveness tells nothing about the map without the read token."""
 
 from __future__ import annotations
 
@@ -154,3 +154,21 @@ def test_a_flood_of_signed_events_costs_a_few_reloads(server, session):
     added = _metric(server, "priormap_maptile_event_reloads_total") - reloads
     assert 1 <= added <= 12, added  # at most one per 0.2 s while the flood lasts, not one per event
     assert _threads(server.proc.pid) <= threads + 2
+
+
+# ------------------------------------------------------------------------ health, status
+
+
+def test_liveness_tells_nothing_about_the_map(server):
+    with _http(server) as http:
+        response = http.get("/healthz")
+        assert response.status_code == 200 and response.json() == {"status": "ok"}
+        assert http.get("/v1/status").status_code == 401
+        metrics = http.get("/metrics").text
+        assert "priormap_maptile_traversals" not in metrics and "priormap_maptile_layers " not in metrics
+    with _http(server, "wrong") as http:
+        assert http.get("/v1/status").status_code == 401
+    with _http(server, READ) as http:
+        status = http.get("/v1/status").json()
+    assert status["status"] == "ok" and status["traversals"] >= 1 and status["layers"] >= 9
+    assert status["cities"] == ["PIT"]

@@ -40,8 +40,12 @@ class Metrics:
         self.cache_misses = Gauge(
             "priormap_maptile_cache_misses", "Cache misses since start", registry=self.registry
         )
-        self.traversals = Gauge("priormap_maptile_traversals", "Committed traversals", registry=self.registry)
-        self.layers = Gauge("priormap_maptile_layers", "Committed layers", registry=self.registry)
+        # Catalog sizes describe the map: exported only while reads need no token (see rest.py).
+        self.catalog_registry = CollectorRegistry()
+        self.traversals = Gauge(
+            "priormap_maptile_traversals", "Committed traversals", registry=self.catalog_registry
+        )
+        self.layers = Gauge("priormap_maptile_layers", "Committed layers", registry=self.catalog_registry)
         self.event_reloads = Counter(
             "priormap_maptile_event_reloads",
             "Catalog reloads caused by other replicas' tile events",
@@ -61,6 +65,7 @@ class Metrics:
             registry=self.registry,
         )
 
-    def render(self) -> bytes:
-        """The text exposition format."""
-        return generate_latest(self.registry)
+    def render(self, with_catalog: bool) -> bytes:
+        """The text exposition format; catalog sizes only when `with_catalog`."""
+        text = generate_latest(self.registry)
+        return text + generate_latest(self.catalog_registry) if with_catalog else text

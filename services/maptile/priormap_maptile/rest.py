@@ -78,6 +78,24 @@ class CoverageOut(BaseModel):
     version: str
 
 
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: str
+
+
+class StatusOut(BaseModel):
+    """What the service holds and does now."""
+
+    status: str
+    traversals: int
+    layers: int
+    cities: list[str]
+    descriptor_dim: int
+    uploads_in_progress: int
+    upload_buffer_bytes: int
+
+
 class ErrorOut(BaseModel):
     """Body of every 4xx answer."""
 
@@ -142,23 +160,39 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             content={"error": type(exc).__name__, "field": exc.field, "message": exc.message},
         )
 
-    @app.get("/healthz")
-    async def healthz() -> dict[str, Any]:
-        """Liveness and a summary of the catalog."""
-        return {"status": "ok", "traversals": len(service.list_traversals()), "layers": service.layer_count()}
+    @app.get("/healthz", response_model=HealthOut)
+    async def healthz() -> HealthOut:
+        """Liveness, open to probes: says nothing about the map (that is `/v1/status`)."""
+        return HealthOut(status="ok")
+
+    @app.get("/v1/status", response_model=StatusOut)
+    async def status(authorization: Annotated[str | None, Header()] = None) -> StatusOut:
+        """What the service holds and does now (requires the read token when one is set)."""
+        authorize(authorization, write=False)
+        uploads, upload_bytes = service.upload_stats()
+        return StatusOut(
+            status="ok",
+            traversals=len(service.list_traversals()),
+            layers=service.layer_count(),
+            cities=service.cities_served(),
+            descriptor_dim=service.descriptor_dim,
+            uploads_in_progress=uploads,
+            upload_buffer_bytes=upload_bytes,
+        )
 
     @app.get("/metrics")
     async def prometheus_metrics() -> Response:
-        """Prometheus text exposition."""
+        """Prometheus text exposition (open to scrapers; catalog sizes only when reads are open)."""
         metrics.cache_bytes.set(service.cache.nbytes)
         metrics.cache_hits.set(service.cache.hits)
         metrics.cache_misses.set(service.cache.misses)
-        metrics.traversals.set(len(service.list_traversals()))
-        metrics.layers.set(service.layer_count())
+        if not read_token:
+            metrics.traversals.set(len(service.list_traversals()))
+            metrics.layers.set(service.layer_count())
         uploads, upload_bytes = service.upload_stats()
         metrics.open_uploads.set(uploads)
         metrics.upload_bytes.set(upload_bytes)
-        return Response(metrics.render(), media_type="text/plain; version=0.0.4")
+        return Response(metrics.render(with_catalog=not read_token), media_type="text/plain; version=0.0.4")
 
     @app.get("/v1/catalog", response_model=list[TraversalOut])
     async def catalog(
