@@ -120,6 +120,7 @@ services:
       PRIORMAP_MAPTILE_ZENOH_MULTICAST_SCOUTING: "false"
       PRIORMAP_MAPTILE_WRITE_TOKEN: ${PRIORMAP_WRITE_TOKEN:?set PRIORMAP_WRITE_TOKEN (token for map writes and job submission)}
       PRIORMAP_MAPTILE_READ_TOKEN: ${PRIORMAP_READ_TOKEN:?set PRIORMAP_READ_TOKEN (token for map reads)}
+      PRIORMAP_MAPTILE_EVENT_TOKEN: ${PRIORMAP_EVENT_TOKEN:?set PRIORMAP_EVENT_TOKEN (HMAC key that signs tile-updated events)}
       # decoded-layer cache: about half of the memory limit below
       PRIORMAP_MAPTILE_CACHE_BYTES: "${MAPTILE_CACHE_BYTES:-1073741824}"
       PRIORMAP_MAPTILE_REFRESH_INTERVAL_S: "10"

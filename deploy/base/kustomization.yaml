@@ -2,7 +2,7 @@
 #   kubectl kustomize deploy/overlays/prod
 #
 # Expects, from the overlay or out of band:
-#   Secret priormap-tokens  keys write-token, read-token, inference-token
+#   Secret priormap-tokens  keys write-token, read-token, inference-token, event-token
 #   Secret priormap-s3      keys access-key, secret-key
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization

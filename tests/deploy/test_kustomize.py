@@ -178,6 +178,7 @@ def test_secret_and_config_references(overlay: str) -> None:
             ("priormap-tokens", "write-token"),
             ("priormap-tokens", "read-token"),
             ("priormap-tokens", "inference-token"),
+            ("priormap-tokens", "event-token"),
             ("priormap-s3", "access-key"),
             ("priormap-s3", "secret-key"),
         }

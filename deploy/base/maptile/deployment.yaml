@@ -86,6 +86,11 @@ spec:
                 secretKeyRef:
                   name: priormap-tokens
                   key: read-token
+            - name: PRIORMAP_MAPTILE_EVENT_TOKEN  # HMAC key of tile-updated events (signed, verified)
+              valueFrom:
+                secretKeyRef:
+                  name: priormap-tokens
+                  key: event-token
             - name: PRIORMAP_MAPTILE_GRPC_HOST
               value: 0.0.0.0
             - name: PRIORMAP_MAPTILE_GRPC_PORT

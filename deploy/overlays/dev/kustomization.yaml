@@ -32,6 +32,7 @@ secretGenerator:
       - write-token=dev-write-token-not-a-secret
       - read-token=dev-read-token-not-a-secret
       - inference-token=dev-inference-token-not-a-secret
+      - event-token=dev-event-token-not-a-secret
   - name: priormap-s3
     literals:
       - access-key=dev-access-key
