@@ -309,4 +309,6 @@ def test_rest_bodies_over_the_message_limit_are_413(stack: Stack) -> None:
         )
         fine = http.post("/v1/perceive", json=rest_body(_frame(52)))
     assert declared.status_code == chunked.status_code == 413, (declared.text, chunked.text)
+    for reply in (declared, chunked):  # the documented JSON error body, as every refusal has
+        assert reply.headers["content-type"] == "application/json" and reply.json()["field"] == "request"
     assert fine.status_code == 200, fine.text

@@ -11,6 +11,8 @@ from fastapi import FastAPI, Header
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import AfterValidator, BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from priormap.errors import (
     FailedPrecondition,
@@ -154,14 +156,65 @@ class ReadyOut(BaseModel):
     config: str
 
 
-class TooLargeOut(BaseModel):
-    """A body over `max_message_bytes` (the framework's body limit answers it)."""
-
-    detail: str
-
-
 def _error(status: int, kind: str, field: str, message: str) -> JSONResponse:
     return JSONResponse(status_code=status, content={"error": kind, "field": field, "message": message})
+
+
+class BodyLimit:
+    """ASGI middleware: a request body over `max_bytes` is answered 413 (JSON) before the app reads it.
+
+    A declared `content-length` over the limit is refused at once; a body of unknown length is read up to
+    the limit and refused when it goes over, so no request holds more than `max_bytes` in memory.
+    (Starlette's own limit answers in plain text, which the OpenAPI document would not match.)
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass a request on with its body buffered, or refuse it with 413."""
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length")
+        too_long = declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes)
+        body = None if too_long else await self._read(receive)
+        if body is None:
+            refusal = _error(413, "HTTPError", "request", f"body over {self.max_bytes} bytes")
+            await refusal(scope, receive, send)
+            return
+        await self.app(scope, _replay(body, receive), send)
+
+    async def _read(self, receive: Receive) -> bytes | None:
+        """The whole body, or None as soon as it passes the limit."""
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return b"".join(chunks)
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                return None
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                return b"".join(chunks)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """A `receive` that hands the buffered body over once, then passes on (e.g. the disconnect)."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if sent:
+            return await receive()
+        sent = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return replay
 
 
 def _validation_details(exc: RequestValidationError) -> list[dict[str, Any]]:
@@ -223,7 +276,7 @@ def request_from_json(body: PerceiveIn) -> perception_pb2.PerceiveRequest:
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorOut, "description": "bad input, naming the field"},
     401: {"model": ErrorOut, "description": "no valid token (when the service has one)"},
-    413: {"model": TooLargeOut, "description": "body over max_message_bytes"},
+    413: {"model": ErrorOut, "description": "body over max_message_bytes"},
     429: {"model": ErrorOut, "description": "over a limit of the moment"},
 }
 
@@ -234,9 +287,18 @@ def create_app(service: PerceptionService, ready: dict[str, Any]) -> FastAPI:
         title="priormap perception service",
         version="1",
         description="Camera 3D detection and vectorized mapping with a vision-only prior map.",
-        max_body_size=service.settings.max_message_bytes,
     )
+    app.add_middleware(BodyLimit, max_bytes=service.settings.max_message_bytes)
     token = service.settings.token.get_secret_value()
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Any, exc: StarletteHTTPException) -> JSONResponse:
+        # The framework's own refusals (a body it cannot parse, over max_body_size, an unknown path) take
+        # the same JSON shape as the service's errors.
+        service.metrics.requests.labels("http", str(exc.status_code)).inc()
+        response = _error(exc.status_code, "HTTPError", "request", str(exc.detail))
+        response.headers.update(exc.headers or {})
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def _invalid_body(_: Any, exc: RequestValidationError) -> JSONResponse:
