@@ -37,6 +37,8 @@ MAX_LAYER_POINTS = 4_000_000  # a 50 m tile at 0.2 m holds 62,500 cells per heig
 # City-frame coordinates beyond this are not a street map (AV2 city frames span a few tens of km).
 MAX_ABS_COORD_M = 1.0e6
 
+# Free-text metadata of a traversal (builder version, backends, PCA basis) is a label, not a document.
+MAX_LABEL_CHARS = 256
 # Matched with `fullmatch`: `$` in `re.match` also accepts a trailing newline.
 _ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _CITY_PATTERN = re.compile(r"[A-Z][A-Z0-9_]{1,15}")
@@ -46,6 +48,13 @@ def validate_id(value: str, field_name: str) -> str:
     """Identifiers become store keys: letters, digits, '.', '_' and '-', at most 128 characters."""
     if not isinstance(value, str) or not _ID_PATTERN.fullmatch(value):
         raise InvalidArgument(field_name, f"{value!r} is not a valid id (letters, digits, . _ -; <= 128)")
+    return value
+
+
+def validate_label(value: str, field_name: str) -> str:
+    """Free-text metadata: at most MAX_LABEL_CHARS characters."""
+    if len(value) > MAX_LABEL_CHARS:
+        raise InvalidArgument(field_name, f"{len(value)} characters; at most {MAX_LABEL_CHARS}")
     return value
 
 

@@ -16,7 +16,14 @@ from google.protobuf.message import DecodeError, Message
 
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3
-from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalManifest, TraversalMeta
+from priormap.mapformat import (
+    LayerPoints,
+    LayerRecord,
+    TileKey,
+    TraversalManifest,
+    TraversalMeta,
+    validate_label,
+)
 from priormap.retrieval import LayerPolicy, Patch, PatchLayer, PatchPlan, PatchQuery
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, maptile_pb2
@@ -98,11 +105,11 @@ def meta_from_proto(message: maptile_pb2.TraversalMeta) -> TraversalMeta:
             city=message.city,
             start_time_ns=int(message.start_time_ns),
             end_time_ns=int(message.end_time_ns),
-            builder_version=message.builder_version,
-            feature_backend=message.feature_backend or "none",
-            pca_basis_version=message.pca_basis_version,
+            builder_version=validate_label(message.builder_version, "builder_version"),
+            feature_backend=validate_label(message.feature_backend, "feature_backend") or "none",
+            pca_basis_version=validate_label(message.pca_basis_version, "pca_basis_version"),
             descriptor_dim=int(message.descriptor_dim),
-            reconstruction_backend=message.reconstruction_backend,
+            reconstruction_backend=validate_label(message.reconstruction_backend, "reconstruction_backend"),
         )
     except InvalidArgument as exc:
         raise InvalidArgument(f"meta.{exc.field}", exc.message) from exc

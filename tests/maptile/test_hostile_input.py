@@ -14,6 +14,7 @@ import zenoh
 
 from priormap import keys, wire
 from priormap.geometry import SE3
+from priormap.mapformat import TileKey
 from priormap.retrieval import PatchQuery
 from priormap.transport import zenoh_config
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
@@ -207,3 +208,33 @@ def test_undecodable_zenoh_queries_are_invalid_arguments(server):
     body = json.loads(replies[0].err.payload.to_bytes())
     assert body["error"] == "InvalidArgument" and body["field"] == "request"
     assert "Traceback" not in server.log()
+
+
+# ---------------------------------------------------------------- inputs whose cost grows with their size
+
+
+def test_a_differential_fetch_naming_too_many_cached_tiles_is_refused(stub):
+    cached = [
+        maptile_pb2.CachedTile(key=wire.tile_to_proto(TileKey("PIT", i, 0)), version="v")
+        for i in range(70_000)
+    ]
+    request = maptile_pb2.TilesRequest(
+        city="PIT", city_T_ego=wire.se3_to_proto(SE3.identity()), range_m=50.0, cached=cached
+    )
+    with pytest.raises(grpc.RpcError) as err:
+        list(stub.GetTiles(request, timeout=10))
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, err.value.details()
+    assert err.value.details().startswith("cached")
+
+
+@pytest.mark.parametrize(
+    "field", ["builder_version", "feature_backend", "pca_basis_version", "reconstruction_backend"]
+)
+def test_huge_metadata_strings_are_refused(server, stub, field):
+    meta, _ = synthetic_traversal(2, city="PIT")
+    message = wire.meta_to_proto(meta)
+    setattr(message, field, "x" * 100_000)
+    with pytest.raises(grpc.RpcError) as err:
+        stub.BeginTraversal(maptile_pb2.BeginTraversalRequest(meta=message), timeout=5, metadata=AUTH)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.value.details().startswith(f"meta.{field}")

@@ -17,7 +17,7 @@ import pytest
 from priormap import wire
 from priormap.mapformat import MAX_LAYER_POINTS, TileKey
 from priormap.v1 import common_pb2, maptile_pb2, maptile_pb2_grpc
-from priormap_client import MapTileClient
+from priormap_client import MapTileClient, ServiceUnavailable
 from priormap_maptile.synthetic import synthetic_tile_layer, synthetic_traversal
 from tests.support.procs import maptile_process
 
@@ -265,3 +265,18 @@ def test_a_cancel_while_the_layer_is_written_leaves_the_session_as_before(server
     stream.future.cancel()
     _wait_open_uploads(server, 0)
     _retry_and_commit(client, meta, session, tile, points)
+
+
+def test_open_write_sessions_are_capped(tmp_path):
+    env = {"PRIORMAP_MAPTILE_WRITE_TOKEN": TOKEN, "PRIORMAP_MAPTILE_MAX_SESSIONS": "3"}
+    with (
+        maptile_process(tmp_path / "map.zarr", tmp_path, env=env, zenoh=False) as mp,
+        MapTileClient(mp.grpc_target, token=TOKEN) as client,
+    ):
+        sessions = [_session(client, 130 + i)[1] for i in range(3)]
+        with pytest.raises(ServiceUnavailable) as err:  # the client's name for RESOURCE_EXHAUSTED
+            _session(client, 133)
+        assert err.value.field == "RESOURCE_EXHAUSTED"
+        client.abort_traversal(sessions[0])
+        meta, layers = synthetic_traversal(134, city="PIT", points_per_tile=20)
+        client.ingest_traversal(meta, layers)  # a slot is free again

@@ -21,7 +21,7 @@ from priormap.mapformat import TileKey, column_specs
 from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
-from priormap_maptile.service import MapTileService
+from priormap_maptile.service import MapTileService, check_cached_count
 from priormap_maptile.settings import MapTileSettings
 from priormap_maptile.uploads import LayerUpload
 
@@ -122,6 +122,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
         def run() -> Any:
             pose = wire.se3_from_proto(request.city_T_ego, "city_T_ego")
+            check_cached_count(len(request.cached))
             cached: dict[TileKey, str] = {}
             for item in request.cached:
                 cached[wire.tile_from_proto(item.key)] = item.version

@@ -38,6 +38,7 @@ def open_service(settings: MapTileSettings) -> MapTileService:
         max_uploads=settings.max_uploads,
         max_uploads_per_session=settings.max_uploads_per_session,
         upload_buffer_bytes=settings.upload_buffer_bytes,
+        max_sessions=settings.max_sessions,
     )
 
 

@@ -200,7 +200,8 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     ) -> list[TraversalOut]:
         """Every committed traversal (optionally of one city)."""
         authorize(authorization, write=False)
-        return [_traversal_out(m) for m in service.list_traversals(city)]
+        manifests = await asyncio.to_thread(service.list_traversals, city)
+        return [_traversal_out(m) for m in manifests]
 
     @app.get("/v1/traversals/{traversal_id}", response_model=TraversalOut)
     async def traversal(
@@ -232,7 +233,7 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
                 point_count=r.point_count,
                 version=r.version,
             )
-            for r in service.coverage(city)
+            for r in await asyncio.to_thread(service.coverage, city)
         ]
 
     @app.get(

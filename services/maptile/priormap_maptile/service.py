@@ -44,6 +44,18 @@ from priormap_maptile.uploads import LayerUpload, UploadBudget, UploadState
 
 log = logging.getLogger(__name__)
 
+# A differential fetch names the tiles a client holds: a vehicle keeps a few hundred (a 500 m range
+# covers 21 x 21 tiles); the work of an answer grows with this list, so it is bounded.
+MAX_CACHED_TILES = 65_536
+
+
+def check_cached_count(count: int) -> None:
+    """Raise InvalidArgument when a differential fetch names more cached tiles than allowed."""
+    if count > MAX_CACHED_TILES:
+        raise InvalidArgument(
+            "cached", f"{count} tiles; a differential fetch names at most {MAX_CACHED_TILES}"
+        )
+
 
 @dataclass(frozen=True)
 class TileEvent:
@@ -121,6 +133,7 @@ class MapTileService:
         max_uploads: int = 16,
         max_uploads_per_session: int = 4,
         upload_buffer_bytes: int = 1 << 30,
+        max_sessions: int = 1024,
     ) -> None:
         self.store = store
         self.descriptor_dim = store.descriptor_dim
@@ -130,6 +143,7 @@ class MapTileService:
         self.cities = frozenset(validate_city(c) for c in cities) if cities else None
         self.session_ttl_s = session_ttl_s
         self.max_uploads = max_uploads
+        self.max_sessions = max_sessions
         self.max_uploads_per_session = max_uploads_per_session
         self._upload_budget = UploadBudget(upload_buffer_bytes)
         self._uploads: dict[int, LayerUpload] = {}  # streamed uploads in progress, by id()
@@ -236,6 +250,12 @@ class MapTileService:
         session = WriteSession(uuid.uuid4().hex, meta)
         with self._lock:
             expired = self._take_expired_sessions()
+            if len(self._sessions) >= self.max_sessions:
+                raise ResourceExhausted(
+                    "session_id",
+                    f"{len(self._sessions)} write sessions are open, the server's limit; "
+                    "commit or abort one, or retry later",
+                )
             self._sessions[session.session_id] = session
         for old in expired:
             self._delete_session_layers(old)
@@ -736,6 +756,7 @@ class MapTileService:
         if "xyz_city" not in names:
             raise InvalidArgument("columns", "xyz_city is always sent; include it")
         probe = self.make_query(city=city, city_T_ego=city_T_ego, range_m=range_m)
+        check_cached_count(len(cached))
         for key in cached:
             if key.city != city:
                 raise InvalidArgument("cached", f"tile {key} is not in city {city}")

@@ -44,6 +44,7 @@ class MapTileSettings(BaseSettings):
     cache_bytes: int = Field(1 << 30, ge=0, description="byte budget of decoded layers")
     max_message_bytes: int = Field(64 << 20, ge=1 << 20, description="gRPC send/receive limit per message")
     chunk_bytes: int = Field(4 << 20, ge=64 << 10, description="column chunk size in streams")
+    max_sessions: int = Field(1024, ge=1, description="write sessions open at once (BeginTraversal)")
     max_uploads: int = Field(16, ge=1, description="layer uploads (PutLayer streams) in progress at once")
     max_uploads_per_session: int = Field(4, ge=1, description="layer uploads in progress per write session")
     upload_buffer_bytes: int = Field(
