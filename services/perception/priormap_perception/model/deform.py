@@ -8,7 +8,8 @@ Notation:
 Every key point is projected into every camera; points behind a camera (depth <= 1 mm) or outside its image
 (normalised coordinate not strictly inside (0, 1), as in the CUDA op) contribute nothing. Sampling is
 bilinear (`grid_sample`, align_corners=False, which matches the op's `loc * W - 0.5` convention). The
-weighted sum loops over levels and cameras and accumulates, so memory holds one (B, E, A, P) sample at a time.
+weighted sum samples every camera of a level in one call and contracts cameras and points in one product,
+so memory holds one level's (B, N, E, A, P) samples at a time.
 """
 
 # Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
@@ -102,17 +103,18 @@ def aggregate(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Te
     B, A, N, P, _ = uv.shape
     G = weights.shape[-1]
     E = features[0].shape[2]
-    out = features[0].new_zeros(B, G, E // G, A)
     w_all = (weights * valid[:, :, :, None, :, None]).to(features[0].dtype)  # (B, A, N, L, P, G)
-    grid = (uv * 2.0 - 1.0).to(features[0].dtype)  # (B, A, N, P, 2)
+    w_all = w_all.permute(3, 0, 2, 5, 1, 4)  # (L, B, N, G, A, P)
+    grid = (uv * 2.0 - 1.0).to(features[0].dtype).transpose(1, 2).flatten(0, 1)  # (B N, A, P, 2)
+    out = features[0].new_zeros(B, G, E // G, A)
     for level, fmap in enumerate(features):
-        for cam in range(N):
-            sampled = F.grid_sample(
-                fmap[:, cam], grid[:, :, cam], mode="bilinear", padding_mode="zeros", align_corners=False
-            )  # (B, E, A, P)
-            sampled = sampled.view(B, G, E // G, A, P)  # (B, G, E/G, A, P)
-            w = w_all[:, :, cam, level].permute(0, 3, 1, 2)[:, :, None]  # (B, G, 1, A, P)
-            out = out + (sampled * w).sum(dim=-1)  # (B, G, E/G, A)
+        # every camera of the level in one call, the cameras folded into the batch
+        sampled = F.grid_sample(
+            fmap.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )  # (B N, E, A, P)
+        sampled = sampled.view(B, N, G, E // G, A, P)
+        # a batched product over cameras and points: the weighted samples are never materialised
+        out = out + torch.einsum("bngcap,bngap->bgca", sampled, w_all[level])  # (B, G, E/G, A)
     return out.flatten(1, 2).transpose(1, 2)  # (B, A, E)
 
 
