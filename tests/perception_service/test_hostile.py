@@ -22,12 +22,15 @@ import httpx
 import numpy as np
 import pytest
 import torch
+import zenoh
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from PIL import Image
 
+from priormap import keys
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey
+from priormap.tile_events import event_signature
 from priormap_client import MapTileClient, ServiceUnavailable
 from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
@@ -35,6 +38,7 @@ from tests.perception_service.frames import _frame, rest_body
 from tests.support.procs import (
     MapTileProcess,
     PerceptionProcess,
+    free_port,
     start_maptile,
     start_perception,
     stop_process,
@@ -46,6 +50,7 @@ UNARY = "/priormap.v1.PerceptionService/Perceive"
 MAX_MESSAGE_BYTES = 4 << 20
 MAX_STREAMS = 2
 JSON = {"content-type": "application/json"}
+EVENT_TOKEN = "event-secret"
 
 
 @dataclass
@@ -53,6 +58,7 @@ class Stack:
     maptile: MapTileProcess
     perception: PerceptionProcess
     channel: grpc.Channel
+    zenoh_endpoint: str  # the perception service's
 
     def log(self) -> str:
         return self.perception.log_path.read_text(errors="replace")
@@ -73,21 +79,26 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     root: Path = tmp_path_factory.mktemp("hostile-perception")
     torch.manual_seed(0)
     checkpoint = save_checkpoint(root / "tiny.pt", PerceptionModel(preset("tiny")))
-    maptile = start_maptile(root / "map.zarr", root, zenoh=False)
+    maptile = start_maptile(root / "map.zarr", root, env={"PRIORMAP_MAPTILE_EVENT_TOKEN": EVENT_TOKEN})
     try:
         tiles = [TileKey("SYN", tx, ty) for tx in range(-2, 2) for ty in range(-2, 2)]
         with MapTileClient(maptile.grpc_target) as client:
             meta, layers = synthetic_traversal(0, city="SYN", tiles=tiles, points_per_tile=300)
             client.ingest_traversal(meta, layers)
+        zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
         env = {
             "PRIORMAP_PERCEPTION_MAX_MESSAGE_BYTES": str(MAX_MESSAGE_BYTES),
             "PRIORMAP_PERCEPTION_MAX_STREAMS": str(MAX_STREAMS),
             "PRIORMAP_PERCEPTION_MAPTILE_TIMEOUT_S": "3",
+            "PRIORMAP_PERCEPTION_EVENT_TOKEN": EVENT_TOKEN,
+            "PRIORMAP_PERCEPTION_ZENOH_LISTEN": json.dumps([zenoh_endpoint]),
         }
-        perception = start_perception(checkpoint, maptile.grpc_target, root, env=env)
+        perception = start_perception(
+            checkpoint, maptile.grpc_target, root, zenoh_connect=maptile.zenoh_endpoint, env=env
+        )
         try:
             with grpc.insecure_channel(perception.grpc_target) as channel:
-                yield Stack(maptile, perception, channel)
+                yield Stack(maptile, perception, channel, zenoh_endpoint)
         finally:
             stop_process(perception.proc)
     finally:
@@ -312,3 +323,40 @@ def test_rest_bodies_over_the_message_limit_are_413(stack: Stack) -> None:
     for reply in (declared, chunked):  # the documented JSON error body, as every refusal has
         assert reply.headers["content-type"] == "application/json" and reply.json()["field"] == "request"
     assert fine.status_code == 200, fine.text
+
+
+# ------------------------------------------------- Zenoh: tile events need the event key's signature
+
+
+def _metric(stack: Stack, name: str) -> float:
+    with httpx.Client(base_url=stack.perception.http_base, timeout=30) as http:
+        text = http.get("/metrics").text
+    return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith(name))
+
+
+def test_tile_events_without_the_event_signature_are_dropped(stack: Stack) -> None:
+    accepted = 'priormap_perception_tile_events_total{outcome="accepted"}'
+    rejected = 'priormap_perception_tile_events_total{outcome="rejected"}'
+    before = _metric(stack, accepted), _metric(stack, rejected)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([stack.zenoh_endpoint]))
+    key = keys.tile_event_key(TileKey("SYN", 0, 0))
+    payload = json.dumps({"kind": "committed", "city": "SYN", "tx": 0, "ty": 0}).encode()
+    with zenoh.open(conf) as session:
+        time.sleep(1.0)  # let the peers connect
+        session.put(key, payload)
+        session.put(key, payload, attachment=event_signature(key, payload, "a guess"))
+        deadline = time.monotonic() + 20
+        while _metric(stack, rejected) < before[1] + 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+    assert _metric(stack, rejected) == before[1] + 2
+    # The map-tile service's own events, signed with the shared key, are taken.
+    with MapTileClient(stack.maptile.grpc_target) as client:
+        meta, layers = synthetic_traversal(7, city="SYN", tiles=[TileKey("SYN", 0, 0)], points_per_tile=50)
+        client.ingest_traversal(meta, layers)
+    deadline = time.monotonic() + 20
+    while _metric(stack, accepted) <= before[0] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _metric(stack, accepted) > before[0]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import signal
 from typing import Any
@@ -13,6 +12,7 @@ import torch
 import uvicorn
 
 from priormap import keys
+from priormap.tile_events import accept_tile_event
 from priormap_perception.model.decode import BoxDecoding
 from priormap_perception.serving.grpc_server import SERVICE_NAME, start_grpc_server
 from priormap_perception.serving.metrics import Metrics
@@ -26,13 +26,18 @@ log = logging.getLogger("priormap.perception")
 
 
 class TileEventListener:
-    """Invalidates cached tiles on the map-tile service's `tile updated` events (one Zenoh session)."""
+    """Invalidates cached tiles on the map-tile service's `tile updated` events (one Zenoh session).
 
-    def __init__(self, priors: PriorSource, settings: PerceptionSettings) -> None:
+    With an event token, only events that the map-tile service signed with it are taken; others are
+    counted as rejected and change nothing.
+    """
+
+    def __init__(self, priors: PriorSource, settings: PerceptionSettings, metrics: Metrics) -> None:
         self.priors = priors
         self.settings = settings
+        self.metrics = metrics
+        self._token = settings.event_token.get_secret_value()
         self._session: Any = None
-        self.events = 0
 
     def start(self) -> None:
         """Open the session and subscribe."""
@@ -47,12 +52,13 @@ class TileEventListener:
         self._session.declare_subscriber(keys.TILE_EVENTS_ALL, self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
-        try:
-            tile = keys.parse_tile_event_key(str(sample.key_expr))
-            json.loads(sample.payload.to_bytes())
-        except ValueError:
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        payload = sample.payload.to_bytes()
+        tile = accept_tile_event(str(sample.key_expr), payload, attachment, self._token)
+        if tile is None:
+            self.metrics.tile_events.labels("rejected").inc()
             return
-        self.events += 1
+        self.metrics.tile_events.labels("accepted").inc()
         self.priors.invalidate(tile)  # cheap: drops one cache entry
 
     def close(self) -> None:
@@ -95,7 +101,7 @@ async def serve(settings: PerceptionSettings) -> None:
             lifespan="off",
         )
     )
-    listener = TileEventListener(priors, settings) if settings.zenoh_enabled else None
+    listener = TileEventListener(priors, settings, metrics) if settings.zenoh_enabled else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

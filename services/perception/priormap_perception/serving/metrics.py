@@ -31,6 +31,12 @@ class Metrics:
         self.prior = Counter(
             "priormap_perception_prior", "Prior outcome per frame", ["status"], registry=self.registry
         )
+        self.tile_events = Counter(
+            "priormap_perception_tile_events",
+            "Tile-updated events received, by outcome (rejected: unsigned, badly signed or malformed)",
+            ["outcome"],
+            registry=self.registry,
+        )
         self.streams = Gauge("priormap_perception_streams", "Open vehicle streams", registry=self.registry)
         self.ready = Gauge("priormap_perception_ready", "1 when the model is loaded", registry=self.registry)
 

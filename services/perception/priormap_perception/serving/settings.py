@@ -38,6 +38,10 @@ class PerceptionSettings(BaseSettings):
     zenoh_multicast_scouting: bool = False
 
     token: SecretStr = Field(SecretStr(""), description="required for inference calls when set")
+    event_token: SecretStr = Field(
+        SecretStr(""),
+        description="the map-tile service's event key: tile events without its signature are dropped",
+    )
     max_batch: int = Field(4, ge=1, le=64)
     batch_timeout_ms: float = Field(10.0, ge=0, description="how long a request waits for others to batch")
     score_threshold: float = Field(0.05, ge=0, le=1)
