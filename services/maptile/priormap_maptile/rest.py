@@ -29,6 +29,7 @@ from priormap_maptile.service import MapTileService
 from priormap_maptile.settings import MapTileSettings
 
 NPZ_MEDIA_TYPE = "application/x-npz"
+PROMETHEUS_MEDIA_TYPE = "text/plain; version=0.0.4"
 
 _HTTP_STATUS: dict[type[PriormapError], int] = {
     InvalidArgument: 400,
@@ -180,7 +181,11 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             upload_buffer_bytes=upload_bytes,
         )
 
-    @app.get("/metrics")
+    @app.get(
+        "/metrics",
+        response_class=Response,
+        responses={200: {"content": {PROMETHEUS_MEDIA_TYPE: {}}, "description": "Prometheus text format"}},
+    )
     async def prometheus_metrics() -> Response:
         """Prometheus text exposition (open to scrapers; catalog sizes only when reads are open)."""
         metrics.cache_bytes.set(service.cache.nbytes)
@@ -192,7 +197,7 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         uploads, upload_bytes = service.upload_stats()
         metrics.open_uploads.set(uploads)
         metrics.upload_bytes.set(upload_bytes)
-        return Response(metrics.render(with_catalog=not read_token), media_type="text/plain; version=0.0.4")
+        return Response(metrics.render(with_catalog=not read_token), media_type=PROMETHEUS_MEDIA_TYPE)
 
     @app.get("/v1/catalog", response_model=list[TraversalOut])
     async def catalog(
