@@ -1,6 +1,7 @@
 """What every service's transports share: gRPC status mapping and channel options, tokens, Zenoh config.
 
-Also the refusal of undecodable request bytes with `INVALID_ARGUMENT` (`RefuseUndecodable`).
+Also the refusal of undecodable request bytes with `INVALID_ARGUMENT` (`RefuseUndecodable`), and TLS:
+`add_grpc_port` and `grpc_channel` for gRPC, a Zenoh configuration file (`transport/link/tls`) for Zenoh.
 """
 
 from __future__ import annotations
@@ -8,7 +9,10 @@ from __future__ import annotations
 import hmac
 import inspect
 import json
+import os
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -23,6 +27,8 @@ from priormap.errors import (
     PriormapError,
     ResourceExhausted,
 )
+
+ZENOH_CONFIG_VARIABLE = "ZENOH_CONFIG"  # Zenoh's own: the path of a JSON5 configuration file
 
 GRPC_STATUS: dict[type[PriormapError], grpc.StatusCode] = {
     InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
@@ -52,16 +58,93 @@ def grpc_server_options(max_message_bytes: int) -> list[tuple[str, Any]]:
     ]
 
 
+def read_pem(path: str, field: str) -> bytes:
+    """The bytes of a PEM file named by setting `field`."""
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise InvalidArgument(field, f"cannot read {path} ({exc.strerror})") from exc
+
+
+def add_grpc_port(
+    server: grpc.aio.Server, address: str, cert_file: str = "", key_file: str = "", client_ca_file: str = ""
+) -> int:
+    """Bind `address`: TLS with a certificate and its key, mutual TLS with a client CA too, else plaintext.
+
+    Returns:
+        The bound port (0 when binding failed).
+
+    Raises:
+        InvalidArgument: only one of certificate and key, a client CA without them, or an unreadable file.
+    """
+    if not (cert_file or key_file or client_ca_file):
+        return server.add_insecure_port(address)
+    if not (cert_file and key_file):
+        raise InvalidArgument("grpc_tls_cert_file", "TLS needs both a certificate and its private key")
+    credentials = grpc.ssl_server_credentials(
+        [(read_pem(key_file, "grpc_tls_key_file"), read_pem(cert_file, "grpc_tls_cert_file"))],
+        root_certificates=read_pem(client_ca_file, "grpc_tls_client_ca_file") if client_ca_file else None,
+        require_client_auth=bool(client_ca_file),
+    )
+    return server.add_secure_port(address, credentials)
+
+
+@dataclass(frozen=True)
+class ClientTls:
+    """TLS of a client channel (PEM file paths; empty: not used).
+
+    Attributes:
+        ca_file: the CA that signed the server's certificate (empty: the system's roots).
+        cert_file: the client's certificate, for mutual TLS.
+        key_file: its private key.
+    """
+
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
+
+    def credentials(self) -> grpc.ChannelCredentials:
+        """The channel credentials these files describe."""
+        if bool(self.cert_file) != bool(self.key_file):
+            raise InvalidArgument("tls_cert_file", "a client certificate needs its private key")
+        return grpc.ssl_channel_credentials(
+            root_certificates=read_pem(self.ca_file, "tls_ca_file") if self.ca_file else None,
+            private_key=read_pem(self.key_file, "tls_key_file") if self.key_file else None,
+            certificate_chain=read_pem(self.cert_file, "tls_cert_file") if self.cert_file else None,
+        )
+
+
+def grpc_channel(
+    target: str, options: Sequence[tuple[str, Any]], tls: ClientTls | None = None
+) -> grpc.Channel:
+    """A client channel: TLS when `tls` is given, else plaintext."""
+    if tls is None:
+        return grpc.insecure_channel(target, options=list(options))
+    return grpc.secure_channel(target, tls.credentials(), options=list(options))
+
+
 def bearer_matches(authorization: str | None, token: str) -> bool:
     """Whether an `authorization` value is `Bearer <token>` (constant-time comparison)."""
     return hmac.compare_digest((authorization or "").encode(), f"Bearer {token}".encode())
 
 
 def zenoh_config(
-    mode: str, connect: Sequence[str], listen: Sequence[str], multicast_scouting: bool
+    mode: str,
+    connect: Sequence[str],
+    listen: Sequence[str],
+    multicast_scouting: bool,
+    config_file: str = "",
 ) -> zenoh.Config:
-    """A Zenoh configuration from explicit settings (no config file needed)."""
-    config = zenoh.Config()
+    """A Zenoh configuration from explicit settings, over an optional Zenoh configuration file.
+
+    The file (`config_file`, else Zenoh's own `ZENOH_CONFIG` variable when set) carries what the explicit
+    settings do not: TLS certificates (`transport/link/tls`), access control. The explicit mode, scouting
+    and endpoints always win over it.
+    """
+    path = config_file or os.environ.get(ZENOH_CONFIG_VARIABLE, "")
+    if path and not os.path.isfile(path):
+        raise InvalidArgument("zenoh_config_file", f"{path} is not a file")
+    config = zenoh.Config.from_file(path) if path else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     if connect:

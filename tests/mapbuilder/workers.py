@@ -9,6 +9,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from priormap.transport import ClientTls
 from tests.support.procs import free_port, stop_process, wait_grpc_healthy
 
 
@@ -29,6 +30,7 @@ def start_worker(
     connect: str = "",
     lease_s: float = 30.0,
     env: dict[str, str] | None = None,
+    tls: ClientTls | None = None,
 ) -> Worker:
     """A healthy `priormap_mapbuilder.main` process on free loopback ports; `env` overrides settings."""
     port, zport = free_port(), free_port()
@@ -47,8 +49,8 @@ def start_worker(
         PRIORMAP_MAPBUILDER_HEARTBEAT_INTERVAL_S="0.5",
         PRIORMAP_MAPBUILDER_LEASE_TIMEOUT_S=str(lease_s),
         PRIORMAP_MAPBUILDER_PLANESWEEP_PLANES="64",
-        **(env or {}),
     )
+    full_env.update(env or {})
     log = tmp / f"{name}.log"
     with open(log, "wb") as f:
         proc = subprocess.Popen(
@@ -59,7 +61,7 @@ def start_worker(
         )
     target = f"127.0.0.1:{port}"
     try:
-        wait_grpc_healthy(target, proc=proc)
+        wait_grpc_healthy(target, proc=proc, tls=tls)
     except BaseException:
         stop_process(proc)
         raise RuntimeError(log.read_text()) from None

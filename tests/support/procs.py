@@ -16,6 +16,8 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from priormap.transport import ClientTls, grpc_channel
+
 
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
@@ -37,11 +39,14 @@ def stop_process(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
 
 
 def wait_grpc_healthy(
-    target: str, timeout_s: float = 30.0, proc: subprocess.Popen[bytes] | None = None
+    target: str,
+    timeout_s: float = 30.0,
+    proc: subprocess.Popen[bytes] | None = None,
+    tls: ClientTls | None = None,
 ) -> None:
-    """Poll the standard health service until it reports SERVING."""
+    """Poll the standard health service until it reports SERVING (over TLS when `tls` is given)."""
     deadline = time.monotonic() + timeout_s
-    with grpc.insecure_channel(target) as channel:
+    with grpc_channel(target, [], tls) as channel:
         stub = health_pb2_grpc.HealthStub(channel)
         while time.monotonic() < deadline:
             if proc is not None and proc.poll() is not None:

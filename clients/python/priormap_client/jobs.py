@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 
 import grpc
 
+from priormap.transport import ClientTls, grpc_channel
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_client.errors import ServiceUnavailable
 from priormap_client.maptile import channel_options, translate
@@ -24,10 +25,12 @@ def state_name(state: mapbuilder_pb2.JobState.ValueType) -> str:
 class MapBuilderClient:
     """Typed gRPC client of `priormap.v1.MapBuilderService`, with deadlines."""
 
-    def __init__(self, target: str, *, token: str = "", timeout_s: float = 30.0) -> None:
+    def __init__(
+        self, target: str, *, token: str = "", timeout_s: float = 30.0, tls: ClientTls | None = None
+    ) -> None:
         self.timeout_s = timeout_s
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = grpc.insecure_channel(target, options=channel_options(16 << 20))
+        self._channel = grpc_channel(target, channel_options(16 << 20), tls)
         self._stub = mapbuilder_pb2_grpc.MapBuilderServiceStub(self._channel)
 
     def close(self) -> None:

@@ -20,6 +20,7 @@ from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, Permi
 from priormap.geometry import SE3
 from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalMeta
 from priormap.retrieval import Patch, PatchQuery, assemble_patch, select_layers
+from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_client.errors import ServiceUnavailable
@@ -58,7 +59,7 @@ def translate(error: grpc.RpcError) -> Exception:
 
 
 class MapTileClient:
-    """Typed gRPC client with deadlines and retries of idempotent reads."""
+    """Typed gRPC client with deadlines and retries of idempotent reads (TLS when `tls` is given)."""
 
     def __init__(
         self,
@@ -68,12 +69,13 @@ class MapTileClient:
         timeout_s: float = 30.0,
         retries: int = 3,
         max_message_bytes: int = 64 << 20,
+        tls: ClientTls | None = None,
     ) -> None:
         self.target = target
         self.timeout_s = timeout_s
         self.retries = retries
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._channel = grpc_channel(target, channel_options(max_message_bytes), tls)
         self._stub = maptile_pb2_grpc.MapTileServiceStub(self._channel)
 
     def close(self) -> None:

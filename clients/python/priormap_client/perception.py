@@ -13,6 +13,7 @@ import numpy as np
 
 from priormap import wire
 from priormap.geometry import SE3
+from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny, NDArrayF32
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
 from priormap_client.maptile import channel_options, translate
@@ -144,11 +145,17 @@ class PerceptionClient:
     """Typed gRPC client of the perception service, with deadlines."""
 
     def __init__(
-        self, target: str, *, token: str = "", timeout_s: float = 60.0, max_message_bytes: int = 64 << 20
+        self,
+        target: str,
+        *,
+        token: str = "",
+        timeout_s: float = 60.0,
+        max_message_bytes: int = 64 << 20,
+        tls: ClientTls | None = None,
     ) -> None:
         self.timeout_s = timeout_s
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._channel = grpc_channel(target, channel_options(max_message_bytes), tls)
         self._stub = perception_pb2_grpc.PerceptionServiceStub(self._channel)
 
     def close(self) -> None:

@@ -17,6 +17,7 @@ from typing import Any, cast
 
 from priormap.data import RING_CAMERAS
 from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap.transport import ClientTls
 from priormap_mapbuilder.drive import Drive, DriveConfig, resolve_log_dir
 from priormap_mapbuilder.features.base import FEATURE_BACKENDS, make_feature_backend
 from priormap_mapbuilder.pca import PcaStore
@@ -185,16 +186,19 @@ def build_drive(
 class LayerWriter:
     """Writes a built traversal through the map-tile gRPC API (the SDK), all or nothing."""
 
-    def __init__(self, target: str, token: str = "", timeout_s: float = 120.0) -> None:
+    def __init__(
+        self, target: str, token: str = "", timeout_s: float = 120.0, tls: ClientTls | None = None
+    ) -> None:
         self.target = target
         self.token = token
         self.timeout_s = timeout_s
+        self.tls = tls
 
     def write(self, built: BuiltTraversal, cancelled: Callable[[], bool] | None = None) -> dict[str, Any]:
         """Begin, put every layer, commit (abort on failure or cancellation); returns the commit summary."""
         from priormap_client.maptile import MapTileClient
 
-        with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s) as client:
+        with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s, tls=self.tls) as client:
             session = client.begin_traversal(built.meta)
             try:
                 ids: list[str] = []

@@ -17,7 +17,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap.errors import FailedPrecondition, PermissionDenied, PriormapError
-from priormap.transport import RefuseUndecodable, grpc_status
+from priormap.transport import RefuseUndecodable, add_grpc_port, grpc_status
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_mapbuilder.jobs import JobRecord
 from priormap_mapbuilder.worker import MapBuilderService
@@ -157,7 +157,13 @@ async def start_grpc_server(
     health_servicer = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection((SERVICE_NAME, reflection.SERVICE_NAME, health.SERVICE_NAME), server)
-    port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
+    port = add_grpc_port(
+        server,
+        f"{settings.grpc_host}:{settings.grpc_port}",
+        settings.grpc_tls_cert_file,
+        settings.grpc_tls_key_file,
+        settings.grpc_tls_client_ca_file,
+    )
     if port == 0:
         raise FailedPrecondition("grpc_port", f"cannot bind {settings.grpc_host}:{settings.grpc_port}")
     await server.start()

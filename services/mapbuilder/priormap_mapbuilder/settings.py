@@ -21,11 +21,17 @@ class MapBuilderSettings(BaseSettings):
     pca_dir: str = Field("./data/pca", description="versioned PCA bases (<version>.npz)")
     maptile_target: str = "127.0.0.1:50051"
     maptile_token: SecretStr = SecretStr("")
+    maptile_tls_ca_file: str = Field("", description="PEM CA of the map-tile service's TLS certificate")
     worker_id: str = Field("", description="name in job records and events (default: host-pid)")
 
     grpc_host: str = "127.0.0.1"
     grpc_port: int = Field(50053, ge=0, le=65535)
     grpc_enabled: bool = True
+    grpc_tls_cert_file: str = Field("", description="PEM certificate: gRPC over TLS (with its key)")
+    grpc_tls_key_file: str = Field("", description="PEM private key of grpc_tls_cert_file")
+    grpc_tls_client_ca_file: str = Field(
+        "", description="PEM CA: clients must present a certificate it signed (mutual TLS)"
+    )
     submit_token: SecretStr = Field(SecretStr(""), description="required for submit/cancel when set")
     read_token: SecretStr = Field(SecretStr(""), description="required for job reads when set")
 
@@ -34,6 +40,7 @@ class MapBuilderSettings(BaseSettings):
     zenoh_connect: list[str] = Field(default_factory=list)
     zenoh_listen: list[str] = Field(default_factory=list)
     zenoh_multicast_scouting: bool = False
+    zenoh_config_file: str = Field("", description="Zenoh JSON5 file under the settings above (TLS, ACL)")
     zenoh_max_submission_bytes: int = Field(
         64 << 10, ge=1 << 10, description="a larger Zenoh submission is rejected unread"
     )

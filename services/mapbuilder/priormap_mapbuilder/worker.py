@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import FailedPrecondition, InvalidArgument, PriormapError
+from priormap.transport import ClientTls
 from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
 from priormap_mapbuilder.consistency import ConsistencyConfig
@@ -65,7 +66,10 @@ class MapBuilderService:
         self.store = store or JobStore(settings.jobs_dir, settings.lease_timeout_s, settings.max_attempts)
         self.env = environment(settings)
         self.worker_id = settings.worker_id or f"{socket.gethostname()}-{os.getpid()}"
-        self.writer = LayerWriter(settings.maptile_target, settings.maptile_token.get_secret_value())
+        maptile_tls = ClientTls(settings.maptile_tls_ca_file) if settings.maptile_tls_ca_file else None
+        self.writer = LayerWriter(
+            settings.maptile_target, settings.maptile_token.get_secret_value(), tls=maptile_tls
+        )
         self._listeners: list[Listener] = []
         self._stop = threading.Event()
 

@@ -83,7 +83,9 @@ class ZenohAdapter:
         """Open the session, subscribe, and start the submission thread."""
         s = self.service.settings
         self._session = zenoh.open(
-            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+            zenoh_config(
+                s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting, s.zenoh_config_file
+            )
         )
         self._subscriber = self._session.declare_subscriber(keys.JOB_SUBMIT, self._on_sample)
         self.service.add_listener(self.publish)

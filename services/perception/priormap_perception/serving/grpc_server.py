@@ -12,7 +12,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError, ResourceExhausted
-from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
+from priormap.transport import (
+    RefuseUndecodable,
+    add_grpc_port,
+    bearer_matches,
+    grpc_server_options,
+    grpc_status,
+)
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
 from priormap_perception.serving.service import Answer, PerceptionService, StreamState
@@ -162,7 +168,13 @@ async def start_grpc_server(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
         server,
     )
-    port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
+    port = add_grpc_port(
+        server,
+        f"{settings.grpc_host}:{settings.grpc_port}",
+        settings.grpc_tls_cert_file,
+        settings.grpc_tls_key_file,
+        settings.grpc_tls_client_ca_file,
+    )
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.grpc_host}:{settings.grpc_port}")
     await server.start()

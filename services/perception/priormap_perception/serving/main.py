@@ -13,6 +13,7 @@ import uvicorn
 
 from priormap import keys
 from priormap.tile_events import accept_tile_event
+from priormap.transport import ClientTls
 from priormap_perception.model.decode import BoxDecoding
 from priormap_perception.serving.grpc_server import SERVICE_NAME, start_grpc_server
 from priormap_perception.serving.metrics import Metrics
@@ -47,7 +48,9 @@ class TileEventListener:
 
         s = self.settings
         self._session = zenoh.open(
-            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+            zenoh_config(
+                s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting, s.zenoh_config_file
+            )
         )
         self._session.declare_subscriber(keys.TILE_EVENTS_ALL, self._on_sample)
 
@@ -83,6 +86,7 @@ async def serve(settings: PerceptionSettings) -> None:
     priors = PriorSource(
         settings.maptile,
         token=settings.maptile_token.get_secret_value(),
+        tls=ClientTls(settings.maptile_tls_ca_file) if settings.maptile_tls_ca_file else None,
         timeout_s=settings.maptile_timeout_s,
         retry_s=settings.maptile_retry_s,
         range_m=settings.prior_range_m,

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PriormapError
 from priormap.mapformat import TileKey
 from priormap.retrieval import Patch, PatchQuery
+from priormap.transport import ClientTls
 from priormap_client import MapTileClient, ServiceUnavailable, TileCache
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,7 @@ class PriorSource:
         margin_m: float = 30.0,
         refresh_s: float = 10.0,
         columns: tuple[str, ...] = ("xyz_ego", "confidence", "rgb", "descriptor"),
+        tls: ClientTls | None = None,
     ) -> None:
         self.target = target
         self.range_m = range_m
@@ -76,7 +78,7 @@ class PriorSource:
         self.retry_s = retry_s
         self.refresh_s = refresh_s
         self.columns = columns
-        self._client = MapTileClient(target, token=token, timeout_s=timeout_s, retries=0)
+        self._client = MapTileClient(target, token=token, timeout_s=timeout_s, retries=0, tls=tls)
         self._cities: dict[str, _CityCache] = {}
         self._lock = threading.Lock()
         self._down_until = 0.0

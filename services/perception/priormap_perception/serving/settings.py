@@ -22,6 +22,7 @@ class PerceptionSettings(BaseSettings):
 
     maptile: str = Field("127.0.0.1:50051", description="gRPC address of the map-tile service")
     maptile_token: SecretStr = SecretStr("")
+    maptile_tls_ca_file: str = Field("", description="PEM CA of the map-tile service's TLS certificate")
     maptile_timeout_s: float = Field(5.0, gt=0)
     maptile_retry_s: float = Field(2.0, ge=0, description="pause after a failure before trying again")
     prior_range_m: float = Field(DEFAULT_PRIOR_RANGE_M, gt=0, le=500)
@@ -29,6 +30,11 @@ class PerceptionSettings(BaseSettings):
 
     grpc_host: str = "127.0.0.1"
     grpc_port: int = Field(50061, ge=0, le=65535)
+    grpc_tls_cert_file: str = Field("", description="PEM certificate: gRPC over TLS (with its key)")
+    grpc_tls_key_file: str = Field("", description="PEM private key of grpc_tls_cert_file")
+    grpc_tls_client_ca_file: str = Field(
+        "", description="PEM CA: clients must present a certificate it signed (mutual TLS)"
+    )
     http_host: str = "127.0.0.1"
     http_port: int = Field(8082, ge=0, le=65535)
     zenoh_enabled: bool = True
@@ -36,6 +42,7 @@ class PerceptionSettings(BaseSettings):
     zenoh_connect: list[str] = Field(default_factory=list)
     zenoh_listen: list[str] = Field(default_factory=list)
     zenoh_multicast_scouting: bool = False
+    zenoh_config_file: str = Field("", description="Zenoh JSON5 file under the settings above (TLS, ACL)")
 
     token: SecretStr = Field(SecretStr(""), description="required for inference calls when set")
     event_token: SecretStr = Field(
