@@ -477,6 +477,8 @@ class MapTileService:
         with self._commit_lock:
             with self._lock:
                 session = self._claim_for_commit(session_id, layer_ids)
+                # Taken now: a refresh between the put and the catalog update may already hold the new one.
+                previous = self._manifests.get(session.meta.traversal_id)
             manifest = self._manifest_of(session)
             try:
                 self.store.put_manifest(manifest)  # the commit point
@@ -486,7 +488,6 @@ class MapTileService:
                 raise
             with self._lock:
                 del self._committing[session_id]
-                previous = self._manifests.get(session.meta.traversal_id)
                 self._apply_change(session.meta.traversal_id, manifest)
                 touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
                 event = self._event("commit", manifest.meta, touched)
