@@ -234,7 +234,32 @@ def standard() -> AblationConfig:
     )
 
 
-PRESETS = {"miniature": miniature, "standard": standard}
+def small() -> AblationConfig:
+    """The `small` model on a world of its image size: 16 logs of 60 frames at 192 px, 4 held out.
+
+    The budget keeps a row under two hours on a 2-core CPU (docs/results.md has the measured times).
+    """
+    return AblationConfig(
+        preset="small",
+        world_seed=0,
+        num_logs=16,
+        val_logs=4,
+        num_frames=60,
+        width_px=192,
+        model="small",
+        steps=4000,
+        warmup_steps=200,
+        batch_size=2,
+        lr=1e-3,
+        interval=2,
+        vision_backend="planesweep",
+        planes=32,
+        ingest_frame_stride=2,
+        num_workers=1,
+    )
+
+
+PRESETS = {"miniature": miniature, "standard": standard, "small": small}
 
 
 def preset(
