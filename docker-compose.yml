@@ -4,6 +4,7 @@
 #   docker compose up -d --build
 #   docker compose up -d --scale mapbuilder=4                            # more builder workers
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up -d # CUDA images, GPU reservations
+#   docker compose -f docker-compose.yml -f docker-compose.tls.yml up -d # TLS (deploy/README.md, "TLS")
 #
 # Required settings have no default (`${VAR:?message}`): compose refuses to start without them.
 # Ports published on the host: map-tile gRPC 50051 / HTTP 8081, perception gRPC 50061 / HTTP 8082.
@@ -172,6 +173,7 @@ services:
       PRIORMAP_PERCEPTION_DEVICE: cpu
       PRIORMAP_PERCEPTION_MAPTILE_TOKEN: ${PRIORMAP_READ_TOKEN:?set PRIORMAP_READ_TOKEN (token for map reads)}
       PRIORMAP_PERCEPTION_TOKEN: ${PRIORMAP_INFERENCE_TOKEN:?set PRIORMAP_INFERENCE_TOKEN (token for perception inference calls)}
+      PRIORMAP_PERCEPTION_EVENT_TOKEN: ${PRIORMAP_EVENT_TOKEN:?set PRIORMAP_EVENT_TOKEN (HMAC key that signs tile-updated events)}
       PRIORMAP_PERCEPTION_ZENOH_MODE: client
       PRIORMAP_PERCEPTION_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
     volumes:

@@ -84,6 +84,11 @@ spec:
                 secretKeyRef:
                   name: priormap-tokens
                   key: inference-token
+            - name: PRIORMAP_PERCEPTION_EVENT_TOKEN  # drops tile events the map-tile service did not sign
+              valueFrom:
+                secretKeyRef:
+                  name: priormap-tokens
+                  key: event-token
             - name: PRIORMAP_PERCEPTION_ZENOH_MODE
               value: client
             - name: PRIORMAP_PERCEPTION_ZENOH_CONNECT

@@ -1,0 +1,29 @@
+# TLS for gRPC (perception, builders) and mutual TLS for Zenoh (every service and the router).
+# Add it to an overlay:
+#
+#   components:
+#     - ../../components/tls
+#
+# and create the Secret `priormap-tls` with keys ca.crt, tls.crt and tls.key (a cert-manager Certificate
+# writes exactly these), e.g. from deploy/components/tls/make-dev-certs.sh:
+#
+#   kubectl -n priormap create secret generic priormap-tls \
+#       --from-file=ca.crt=DIR/ca.crt --from-file=tls.crt=DIR/tls.crt --from-file=tls.key=DIR/tls.key
+#
+# The certificate must name perception, mapbuilder and zenoh-router (the probes and clients check it).
+# Map-tile's gRPC stays plaintext until the service has TLS settings (docs/security.md).
+apiVersion: kustomize.config.k8s.io/v1alpha1
+kind: Component
+configMapGenerator:
+  - name: zenoh-router
+    behavior: replace
+    files:
+      - router.json5
+  - name: zenoh-client-tls
+    files:
+      - client.json5
+patches:
+  - path: zenoh-router.yaml
+  - path: maptile.yaml
+  - path: perception.yaml
+  - path: mapbuilder.yaml
