@@ -83,10 +83,16 @@ def start_maptile(
     extra: Sequence[str] = (),
     zenoh: bool = True,
     cwd: Path | None = None,
+    tls: ClientTls | None = None,
+    zenoh_link: str = "tcp",
 ) -> MapTileProcess:
-    """Start the map-tile service as a process with free loopback ports and wait until healthy."""
+    """Start the map-tile service as a process with free loopback ports and wait until healthy.
+
+    With `tls`, the health check goes over TLS (the service then needs its certificate settings in
+    `env`); `zenoh_link` "tls" listens for Zenoh over TLS (its certificates in a Zenoh config file).
+    """
     grpc_port, http_port, zenoh_port = free_port(), free_port(), free_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    endpoint = f"{zenoh_link}/127.0.0.1:{zenoh_port}"
     args = [
         sys.executable,
         "-m",
@@ -109,7 +115,7 @@ def start_maptile(
         proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=full_env, cwd=cwd)
     target = f"127.0.0.1:{grpc_port}"
     try:
-        wait_grpc_healthy(target, proc=proc)
+        wait_grpc_healthy(target, proc=proc, tls=tls)
     except BaseException:
         stop_process(proc)
         raise RuntimeError(f"maptile failed to start:\n{log_path.read_text(errors='replace')}") from None

@@ -18,7 +18,13 @@ from grpc_reflection.v1alpha import reflection
 from priormap import wire
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
 from priormap.mapformat import TileKey, column_specs
-from priormap.transport import RefuseUndecodable, bearer_matches, grpc_server_options, grpc_status
+from priormap.transport import (
+    RefuseUndecodable,
+    add_grpc_port,
+    bearer_matches,
+    grpc_server_options,
+    grpc_status,
+)
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService, check_cached_count
@@ -360,7 +366,13 @@ async def start_grpc_server(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
         server,
     )
-    port = server.add_insecure_port(f"{settings.grpc_host}:{settings.grpc_port}")
+    port = add_grpc_port(
+        server,
+        f"{settings.grpc_host}:{settings.grpc_port}",
+        settings.grpc_tls_cert_file,
+        settings.grpc_tls_key_file,
+        settings.grpc_tls_client_ca_file,
+    )
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.grpc_host}:{settings.grpc_port}")
     await server.start()

@@ -24,6 +24,11 @@ class MapTileSettings(BaseSettings):
 
     grpc_host: str = "127.0.0.1"
     grpc_port: int = Field(50051, ge=0, le=65535)
+    grpc_tls_cert_file: str = Field("", description="PEM certificate: gRPC over TLS (with its key)")
+    grpc_tls_key_file: str = Field("", description="PEM private key of grpc_tls_cert_file")
+    grpc_tls_client_ca_file: str = Field(
+        "", description="PEM CA: clients must present a certificate it signed (mutual TLS)"
+    )
     http_host: str = "127.0.0.1"
     http_port: int = Field(8081, ge=0, le=65535)
     zenoh_enabled: bool = True
@@ -31,6 +36,7 @@ class MapTileSettings(BaseSettings):
     zenoh_connect: list[str] = Field(default_factory=list, description="e.g. tcp/10.0.0.5:7447")
     zenoh_listen: list[str] = Field(default_factory=list)
     zenoh_multicast_scouting: bool = False
+    zenoh_config_file: str = Field("", description="Zenoh JSON5 file under the settings above (TLS, ACL)")
 
     write_token: SecretStr = Field(SecretStr(""), description="required for writes and deletes when set")
     read_token: SecretStr = Field(

@@ -107,7 +107,9 @@ class ZenohAdapter:
         """Open the session, declare the queryable and subscribe to other replicas' events."""
         s = self.settings
         self._session = zenoh.open(
-            zenoh_config(s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting)
+            zenoh_config(
+                s.zenoh_mode, s.zenoh_connect, s.zenoh_listen, s.zenoh_multicast_scouting, s.zenoh_config_file
+            )
         )
         self._queryable = self._session.declare_queryable(keys.PATCH_QUERYABLE)
         self._reload = CoalescedReload(
