@@ -34,10 +34,6 @@ from tests.support.procs import start_maptile, start_perception, stop_process
 
 EXAMPLES_PER_OPERATION = 25  # per generation mode; about 30 s for both apps on a loaded 2-core machine
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
-# Failures found in code this suite does not own, reported rather than hidden: (app, operation, failure).
-KNOWN: set[tuple[str, str, str]] = {
-    ("maptile", "GET /metrics", "Undocumented Content-Type"),  # documents JSON, answers Prometheus text
-}
 
 
 @dataclass
@@ -137,7 +133,6 @@ def test_rest_fuzz_finds_no_5xx_no_schema_violation_and_writes_nothing_outside_t
     print(f"\nREST fuzz: {report.summary()}")
     assert report.requests >= 100, report.summary()
     assert not [s for s in report.statuses if s >= 500], report.summary()
-    unexpected = {k: n for k, n in report.failures.items() if k not in KNOWN}
-    assert not unexpected, report.summary()
+    assert not report.failures, report.summary()
     assert _snapshot(services["root"], services["store"]) == before
     assert services["maptile"].proc.poll() is None and services["perception"].proc.poll() is None
