@@ -7,7 +7,13 @@ import math
 import torch
 
 from priormap_perception.model.config import BevGridConfig
-from priormap_perception.model.deform import Cameras, aggregate, project_to_bev, project_to_images
+from priormap_perception.model.deform import (
+    Cameras,
+    _aggregate_dense,
+    aggregate,
+    project_to_bev,
+    project_to_images,
+)
 
 from .fixtures import ring_cameras
 
@@ -48,6 +54,24 @@ def test_aggregate_matches_naive_reference() -> None:
                         w = weights[b, a, n, lvl, p].repeat_interleave(E // G)
                         ref[b, a] += w * s
     torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_sampling_only_valid_pairs_equals_sampling_all_and_keeps_gradients() -> None:
+    g = torch.Generator().manual_seed(1)
+    B, A, N, P, G, E = 2, 5, 3, 6, 2, 8
+    features = [torch.randn(B, N, E, 6, 9, generator=g, requires_grad=True) for _ in range(2)]
+    uv = torch.rand(B, A, N, P, 2, generator=g) * 1.6 - 0.3
+    valid = (uv > 0).all(-1) & (uv < 1).all(-1)
+    valid[1] = False  # a sample with no valid pair at all
+    weights = torch.rand(B, A, N, len(features), P, G, generator=g, requires_grad=True)
+    dense = _aggregate_dense(features, uv, valid, weights)
+    sparse = aggregate(features, uv, valid, weights)
+    torch.testing.assert_close(sparse, dense, atol=1e-5, rtol=1e-5)
+    grads = torch.autograd.grad(sparse.square().sum(), [*features, weights])
+    expected = torch.autograd.grad(dense.square().sum(), [*features, weights])
+    for got, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert not aggregate(features, uv, torch.zeros_like(valid), weights).any()
 
 
 def test_projection_masks_points_behind_and_outside() -> None:

@@ -91,6 +91,9 @@ def project_to_bev(points: Tensor, grid: BevGridConfig) -> tuple[Tensor, Tensor]
 def aggregate(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Tensor) -> Tensor:
     """Weighted bilinear samples summed over cameras, levels and points, per group.
 
+    With several cameras only the valid (point, camera) pairs are sampled: a key point lies in one or
+    two of seven images, so sampling every camera would do most of the work for nothing.
+
     Args:
         features: L maps, each (B, N, E, h_l, w_l).
         uv: (B, A, N, P, 2) normalised sampling locations.
@@ -100,6 +103,13 @@ def aggregate(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Te
     Returns:
         (B, A, E).
     """
+    if uv.shape[2] == 1:
+        return _aggregate_dense(features, uv, valid, weights)
+    return _aggregate_valid(features, uv, valid, weights)
+
+
+def _aggregate_dense(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Tensor) -> Tensor:
+    """`aggregate` sampling every (point, camera) pair, invalid ones with weight 0."""
     B, A, N, P, _ = uv.shape
     G = weights.shape[-1]
     E = features[0].shape[2]
@@ -116,6 +126,41 @@ def aggregate(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Te
         # a batched product over cameras and points: the weighted samples are never materialised
         out = out + torch.einsum("bngcap,bngap->bgca", sampled, w_all[level])  # (B, G, E/G, A)
     return out.flatten(1, 2).transpose(1, 2)  # (B, A, E)
+
+
+def _aggregate_valid(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weights: Tensor) -> Tensor:
+    """`aggregate` sampling only the K valid (point, camera) pairs.
+
+    The pairs are grouped by image (b, n) and padded to the most any image has, so each level is one
+    `grid_sample` over B N images of at most K_max points; the weighted samples are added into their
+    instances with `index_add`.
+    """
+    B, A, N, P, _ = uv.shape
+    G = weights.shape[-1]
+    E = features[0].shape[2]
+    dtype = features[0].dtype
+    b, a, n, p = torch.nonzero(valid, as_tuple=True)  # (K,) each
+    out = features[0].new_zeros(B * A, G, E // G)
+    if b.numel() == 0:
+        return out.view(B, A, E)
+    image = b * N + n  # (K,)
+    order = torch.argsort(image, stable=True)
+    b, a, n, p, image = b[order], a[order], n[order], p[order], image[order]
+    counts = torch.bincount(image, minlength=B * N)  # (B N,)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(image.numel(), device=image.device) - starts[image]  # (K,) place within its image
+    grid = uv.new_full((B * N, int(counts.max()), 1, 2), -2.0)  # padding lies outside every image
+    grid[image, slot, 0] = uv[b, a, n, p] * 2.0 - 1.0
+    grid = grid.to(dtype)
+    target = b * A + a  # (K,) instance of each pair
+    for level, fmap in enumerate(features):
+        sampled = F.grid_sample(
+            fmap.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )  # (B N, E, K_max, 1)
+        picked = sampled[image, :, slot, 0].view(-1, G, E // G)  # (K, G, E/G)
+        w = weights[b, a, n, level, p].to(dtype)  # (K, G)
+        out = out.index_add(0, target, picked * w[..., None])  # (B A, G, E/G)
+    return out.view(B, A, E)
 
 
 class DeformableAggregation(nn.Module):
