@@ -135,7 +135,7 @@ def _aggregate_valid(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weig
     `grid_sample` over B N images of at most K_max points; the weighted samples are added into their
     instances with `index_add`.
     """
-    B, A, N, P, _ = uv.shape
+    B, A, N = uv.shape[:3]
     G = weights.shape[-1]
     E = features[0].shape[2]
     dtype = features[0].dtype
