@@ -34,7 +34,7 @@ from tests.support.procs import free_port
 
 COMPONENT = REPO / "deploy" / "components" / "tls"
 MOUNT = "/etc/priormap/tls/"
-TLS_SERVICES = {"perception": 50061, "mapbuilder": 50053}  # gRPC over TLS; map-tile has no TLS settings yet
+TLS_SERVICES = {"maptile": 50051, "perception": 50061, "mapbuilder": 50053}  # gRPC ports, all over TLS
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,7 @@ def test_compose_tls_sets_only_real_settings() -> None:
         unknown = [k for k in env if k.startswith(prefix) and k[len(prefix) :].lower() not in fields]
         assert not unknown, f"{name}: {unknown}"
         assert "tls/zenoh:7447" in env[f"{prefix}ZENOH_CONNECT"]
+        assert env[f"{prefix}GRPC_TLS_CERT_FILE"] and env[f"{prefix}ZENOH_CONFIG_FILE"], name
 
 
 @pytest.fixture
@@ -163,18 +164,21 @@ def test_the_tls_component_renders_over_an_overlay(tmp_path: Path) -> None:
     for name in ("maptile", "perception", "mapbuilder", "zenoh-router"):
         pod = objects[("Deployment", name)]["spec"]["template"]["spec"]
         assert any(v.get("secret", {}).get("secretName") == "priormap-tls" for v in pod["volumes"]), name
-    for name in ("maptile", *TLS_SERVICES):
+    for name in TLS_SERVICES:
         container = objects[("Deployment", name)]["spec"]["template"]["spec"]["containers"][0]
         env = {e["name"]: e.get("value", "") for e in container["env"]}
         assert "tls/zenoh-router:7447" in env[f"{ENV_PREFIX[name]}ZENOH_CONNECT"], name
         fields = set(settings_class(name).model_fields)
         prefix = ENV_PREFIX[name]
         assert all(k[len(prefix) :].lower() in fields for k in env if k.startswith(prefix)), name
-    for name in TLS_SERVICES:
-        container = objects[("Deployment", name)]["spec"]["template"]["spec"]["containers"][0]
-        for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
-            assert "grpc" not in container[probe] and "ssl_channel_credentials" in str(
-                container[probe]["exec"]
-            )
+        assert env[f"{prefix}GRPC_TLS_CERT_FILE"] and env[f"{prefix}ZENOH_CONFIG_FILE"], name
+        if name != "maptile":
+            assert env[f"{prefix}MAPTILE_TLS_CA_FILE"], name
+        # kubelet's gRPC probes speak no TLS: each is the same health check run over TLS
+        # (map-tile's liveness is GET /healthz on the REST port, which stays plaintext).
+        probes = ("startupProbe", "readinessProbe") + (() if name == "maptile" else ("livenessProbe",))
+        for probe in probes:
+            assert "grpc" not in container[probe], (name, probe)
+            assert "ssl_channel_credentials" in str(container[probe]["exec"]), (name, probe)
     routers = [d for (kind, n), d in objects.items() if kind == "ConfigMap" and n.startswith("zenoh-router")]
     assert len(routers) == 1 and "tls/0.0.0.0:7447" in routers[0]["data"]["router.json5"]

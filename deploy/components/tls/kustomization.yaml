@@ -1,4 +1,5 @@
-# TLS for gRPC (perception, builders) and mutual TLS for Zenoh (every service and the router).
+# TLS for gRPC (every service, and their clients of map-tile) and mutual TLS for Zenoh (every service and
+# the router).
 # Add it to an overlay:
 #
 #   components:
@@ -10,8 +11,8 @@
 #   kubectl -n priormap create secret generic priormap-tls \
 #       --from-file=ca.crt=DIR/ca.crt --from-file=tls.crt=DIR/tls.crt --from-file=tls.key=DIR/tls.key
 #
-# The certificate must name perception, mapbuilder and zenoh-router (the probes and clients check it).
-# Map-tile's gRPC stays plaintext until the service has TLS settings (docs/security.md).
+# The certificate must name maptile, perception, mapbuilder and zenoh-router (probes and clients check
+# it). The REST ports stay plaintext: terminate TLS for them at the ingress (docs/security.md).
 apiVersion: kustomize.config.k8s.io/v1alpha1
 kind: Component
 configMapGenerator:

@@ -8,10 +8,22 @@ spec:
       containers:
         - name: maptile
           env:
-            - name: ZENOH_CONFIG  # Zenoh's own variable: the map-tile service has no setting for the file
+            - name: PRIORMAP_MAPTILE_GRPC_TLS_CERT_FILE
+              value: /etc/priormap/tls/tls.crt
+            - name: PRIORMAP_MAPTILE_GRPC_TLS_KEY_FILE
+              value: /etc/priormap/tls/tls.key
+            - name: PRIORMAP_MAPTILE_ZENOH_CONFIG_FILE
               value: /etc/priormap/zenoh/client.json5
             - name: PRIORMAP_MAPTILE_ZENOH_CONNECT
               value: '["tls/zenoh-router:7447"]'
+          startupProbe:
+            grpc: null  # kubelet's gRPC probe speaks no TLS: the same health check, over TLS
+            exec:
+              command: ["python", "-c", "import sys, grpc; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; c = grpc.ssl_channel_credentials(open('/etc/priormap/tls/ca.crt', 'rb').read()); r = g.HealthStub(grpc.secure_channel('127.0.0.1:50051', c, options=[('grpc.ssl_target_name_override', 'maptile')])).Check(h.HealthCheckRequest(service=''), timeout=3); sys.exit(0 if r.status == h.HealthCheckResponse.SERVING else 1)"]
+          readinessProbe:
+            grpc: null  # (liveness stays GET /healthz on the plaintext REST port)
+            exec:
+              command: ["python", "-c", "import sys, grpc; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; c = grpc.ssl_channel_credentials(open('/etc/priormap/tls/ca.crt', 'rb').read()); r = g.HealthStub(grpc.secure_channel('127.0.0.1:50051', c, options=[('grpc.ssl_target_name_override', 'maptile')])).Check(h.HealthCheckRequest(service=''), timeout=3); sys.exit(0 if r.status == h.HealthCheckResponse.SERVING else 1)"]
           volumeMounts:
             - name: tls
               mountPath: /etc/priormap/tls

@@ -12,6 +12,8 @@ spec:
               value: /etc/priormap/tls/tls.crt
             - name: PRIORMAP_PERCEPTION_GRPC_TLS_KEY_FILE
               value: /etc/priormap/tls/tls.key
+            - name: PRIORMAP_PERCEPTION_MAPTILE_TLS_CA_FILE
+              value: /etc/priormap/tls/ca.crt
             - name: PRIORMAP_PERCEPTION_ZENOH_CONFIG_FILE
               value: /etc/priormap/zenoh/client.json5
             - name: PRIORMAP_PERCEPTION_ZENOH_CONNECT
