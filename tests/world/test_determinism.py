@@ -13,7 +13,7 @@ from PIL import Image
 
 from priormap.cli.main import main
 from priormap.errors import InvalidArgument
-from priormap.world.generate import WorldConfig, generate_world
+from priormap.world.generate import WorldConfig, generate_world, logs_sharing_streets
 from priormap.world.scene import CLASS_NAMES
 
 
@@ -46,6 +46,16 @@ def test_a_world_written_in_part_holds_the_same_bytes_for_its_logs(
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
     with pytest.raises(InvalidArgument):
         generate_world(tiny_config, tmp_path / "bad", only_logs=[2])
+
+
+def test_the_logs_sharing_a_drive_s_streets_are_train_logs_that_drove_them(tiny_config: WorldConfig) -> None:
+    cfg = dataclasses.replace(tiny_config, num_logs=4, val_logs=1)
+    # every log after the first starts on a street an earlier log drove, so log 3 shares one at least
+    chosen = logs_sharing_streets(cfg, 3, 3)
+    assert chosen and set(chosen) <= {0, 1, 2} and len(set(chosen)) == len(chosen)
+    assert logs_sharing_streets(cfg, 3, 1) == chosen[:1]
+    with pytest.raises(InvalidArgument):
+        logs_sharing_streets(cfg, 4, 1)
 
 
 def test_different_seed_gives_a_different_world(

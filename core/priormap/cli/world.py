@@ -30,6 +30,14 @@ def register(subparsers: Any) -> None:
         metavar=("NX", "NY"),
         help="streets along y and along x",
     )
+    gen.add_argument(
+        "--only-logs",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="I",
+        help="write only these log indices (each byte for byte the log of the whole world)",
+    )
     gen.add_argument("--workers", type=int, default=2, help="rendering processes")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing world in --out")
     gen.set_defaults(run=run_generate)
@@ -63,9 +71,15 @@ def run_generate(args: argparse.Namespace) -> int:
         density=args.density,
         city=CityConfig(num_x_streets=args.streets[0], num_y_streets=args.streets[1]),
     )
-    with tqdm(total=cfg.num_logs * cfg.num_frames, unit="frame", desc="world") as bar:
+    logs = cfg.num_logs if args.only_logs is None else len(args.only_logs)
+    with tqdm(total=logs * cfg.num_frames, unit="frame", desc="world") as bar:
         desc = generate_world(
-            cfg, args.out, workers=args.workers, overwrite=args.overwrite, progress=bar.update
+            cfg,
+            args.out,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            progress=bar.update,
+            only_logs=args.only_logs,
         )
     print(f"wrote {len(desc['logs'])} logs of {cfg.num_frames} frames to {args.out}")
     return 0

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import multiprocessing
@@ -192,6 +193,29 @@ def plan_logs(city: City, cfg: WorldConfig) -> list[LogPlan]:
         ts = start_ns + np.arange(cfg.num_frames, dtype=np.int64) * cfg.frame_period_ns
         plans.append(LogPlan(i, log_id, split, ts, ego, tuple(agents), _lighting(rng, start_ns)))
     return plans
+
+
+def logs_sharing_streets(cfg: WorldConfig, target: int, count: int) -> list[int]:
+    """The `count` train logs whose routes share the most street segments with log `target`.
+
+    Ties go to the earlier log. Only planning runs (no rendering), so this is cheap.
+
+    Raises:
+        InvalidArgument: `target` is not a log index or `count` < 1.
+    """
+    if not 0 <= target < cfg.num_logs or count < 1:
+        raise InvalidArgument("target", f"need a log index in [0, {cfg.num_logs}) and count >= 1")
+    plans = plan_logs(build_city(cfg.city, cfg.seed), cfg)
+
+    def segments(plan: LogPlan) -> set[frozenset[tuple[int, int]]]:
+        nodes = plan.ego.nodes
+        return {frozenset(pair) for pair in itertools.pairwise(nodes)}
+
+    wanted = segments(plans[target])
+    shared = [
+        (len(wanted & segments(p)), -p.index) for p in plans if p.split == "train" and p.index != target
+    ]
+    return [-i for n, i in sorted(shared, reverse=True)[:count] if n > 0]
 
 
 def track_uuid(log_id: str, key: str) -> str:
