@@ -321,6 +321,50 @@ def plot_bev(
     return path
 
 
+def plot_prior_patch(
+    xyz_ego: np.ndarray[Any, Any],
+    rgb: np.ndarray[Any, Any] | None,
+    sample: SampleId,
+    truth: GroundTruth | None,
+    path: Path,
+    title: str = "",
+) -> Path:
+    """A bird's-eye view of a prior patch as the model receives it, with the sample's map ground truth.
+
+    Points are drawn in the ego frame as `plot_bev` draws (x forward up the page), in their own colour
+    (grey without RGB), lowest first; the map elements of the 60 x 30 m region are drawn over them.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    inside = (np.abs(xyz_ego[:, 0]) <= 52) & (np.abs(xyz_ego[:, 1]) <= 52)
+    xyz = xyz_ego[inside]
+    order = np.argsort(xyz[:, 2], kind="stable")
+    colours = np.full((len(xyz), 3), 0.5) if rgb is None else np.asarray(rgb)[inside] / 255.0
+    fig, ax = plt.subplots(figsize=(7, 9))
+    ax.set_facecolor("black")
+    ax.scatter(-xyz[order, 1], xyz[order, 0], c=colours[order], s=0.3, marker=".", linewidths=0)
+    if truth is not None and truth.map_elements is not None and sample in truth.map_elements:
+        elements = truth.map_elements[sample]
+        for points, label in zip(elements.points_m, elements.labels, strict=True):
+            colour = CLASS_COLOURS[MAP_CLASSES[int(label)]]
+            ax.plot(-points[:, 1], points[:, 0], color=colour, lw=1.2, alpha=0.9)
+    ax.plot([-15, 15, 15, -15, -15], [-30, -30, 30, 30, -30], color="white", lw=0.6, ls=":")
+    ax.plot([0], [0], marker="^", color="white")
+    ax.set_aspect("equal")
+    ax.set_xlim(-52, 52)
+    ax.set_ylim(-52, 52)
+    ax.set_xlabel("-y (m, right)")
+    ax.set_ylabel("x (m, forward)")
+    ax.set_title(title or f"prior patch, {len(xyz)} points: {sample[0][:8]} @ {sample[1]}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def write_report(
     report: EvaluationReport,
     out_dir: Path,
