@@ -159,7 +159,7 @@ def _aggregate_valid(features: Sequence[Tensor], uv: Tensor, valid: Tensor, weig
         )  # (B N, E, K_max, 1)
         picked = sampled[image, :, slot, 0].view(-1, G, E // G)  # (K, G, E/G)
         w = weights[b, a, n, level, p].to(dtype)  # (K, G)
-        out = out.index_add(0, target, picked * w[..., None])  # (B A, G, E/G)
+        out = out.index_add(0, target, (picked * w[..., None]).to(out.dtype))  # (B A, G, E/G)
     return out.view(B, A, E)
 
 
