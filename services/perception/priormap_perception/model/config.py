@@ -304,6 +304,24 @@ class PerspectiveConfig:
 
 
 @dataclass(frozen=True)
+class BevSegmentationConfig:
+    """Auxiliary BEV map segmentation in training (`bev_segmentation`); no head while `weight` is 0.
+
+    Attributes:
+        weight: loss weight (0: off, no head).
+        half_width_cells: a cell is labelled with an element whose nearest segment passes within this
+            many cell edges of its centre.
+    """
+
+    weight: float = 0.0
+    half_width_cells: float = 0.75
+
+    def __post_init__(self) -> None:
+        if self.weight < 0 or self.half_width_cells <= 0:
+            raise InvalidArgument("bev_segmentation", "weight must be >= 0 and the half width > 0")
+
+
+@dataclass(frozen=True)
 class GridMaskConfig:
     """Image and prior-point grid masking in training (DualViewMapDet's GridMask / GridMaskPcl).
 
@@ -348,6 +366,7 @@ class ModelConfig:
         detection, mapping: heads.
         grid_mask: training-time masking.
         perspective: auxiliary perspective heatmap supervision (off while its weight is 0).
+        bev_segmentation: auxiliary BEV map segmentation (off while its weight is 0).
     """
 
     name: str = "paper"
@@ -365,6 +384,7 @@ class ModelConfig:
     mapping: MapHeadConfig = field(default_factory=MapHeadConfig)
     grid_mask: GridMaskConfig = field(default_factory=GridMaskConfig)
     perspective: PerspectiveConfig = field(default_factory=PerspectiveConfig)
+    bev_segmentation: BevSegmentationConfig = field(default_factory=BevSegmentationConfig)
 
     def __post_init__(self) -> None:
         dims = {
@@ -652,6 +672,7 @@ def config_from_dict(data: dict[str, object]) -> ModelConfig:
         "fusion": FusionConfig,
         "grid_mask": GridMaskConfig,
         "perspective": PerspectiveConfig,
+        "bev_segmentation": BevSegmentationConfig,
     }
     heads: dict[str, type] = {"detection": DetectionHeadConfig, "mapping": MapHeadConfig}
 

@@ -14,6 +14,7 @@ import torch.nn.functional as F  # noqa: N812  # the usual alias
 from torch import Tensor
 
 from priormap_perception.model.anchors import COS_YAW, SIN_YAW
+from priormap_perception.model.bev_segmentation import segmentation_targets
 from priormap_perception.model.config import DetectionHeadConfig, MapHeadConfig, ModelConfig
 from priormap_perception.model.denoising import IGNORE
 from priormap_perception.model.heads.detection import DetectionOutput
@@ -274,6 +275,21 @@ def map_loss(output: MapOutput, targets: Targets, config: MapHeadConfig) -> dict
     return {"map_cls": cls_sum, "map_line": line_sum}
 
 
+def bev_segmentation_loss(logits: Tensor, targets: Targets, config: ModelConfig) -> Tensor:
+    """Weighted focal loss of the BEV map segmentation over the mapping region, per positive cell."""
+    masks, region = segmentation_targets(
+        targets.polylines,
+        targets.polyline_labels,
+        config.grid,
+        config.mapping.roi_m,
+        config.mapping.num_classes,
+        config.bev_segmentation.half_width_cells,
+    )
+    focal = sigmoid_focal(logits.float(), masks) * region  # (B, C, S, S)
+    num_pos = _mean_count(int((masks * region).sum()), logits.device)
+    return config.bev_segmentation.weight * focal.sum() / num_pos
+
+
 def perspective_loss(logits: Tensor, targets: Tensor, weight: float) -> Tensor:
     """Weighted Gaussian focal loss of perspective heatmap logits, normalised by the number of peaks."""
     num_peaks = _mean_count(int(targets.eq(1.0).sum()), logits.device)
@@ -284,7 +300,8 @@ def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> Lo
     """All losses of a forward pass; the map encoder learns only through these task losses.
 
     Raises:
-        ValueError: the config has a perspective head but the output or the targets lack its heatmap.
+        ValueError: the config has a perspective or BEV segmentation head but the output or the targets
+            lack what it needs.
     """
     parts = {
         **detection_loss(output.detection, targets, config.detection),
@@ -297,5 +314,9 @@ def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> Lo
         parts["perspective"] = perspective_loss(
             output.heatmap_logits, targets.heatmap, config.perspective.weight
         )
+    if config.bev_segmentation.weight > 0:
+        if output.segmentation_logits is None:
+            raise ValueError("the config has a BEV segmentation head; the output needs its logits")
+        parts["bev_seg"] = bev_segmentation_loss(output.segmentation_logits, targets, config)
     total = torch.stack(list(parts.values())).sum()
     return LossBreakdown(total, {k: v.detach() for k, v in parts.items()})

@@ -4,7 +4,8 @@
     splat:  frustum -> camera BEV (B, C, S, S); prior patch -> voxels -> sparse 3D net -> map BEV
     fuse:   concat -> 3x3 Conv-BN-ReLU -> light ResNet + FPN -> fused BEV
     decode: SparseDrive heads, each layer aggregating from the fused BEV, then from the image features
-    (training only, when weighted: per-camera heatmaps of the projected box centres from one FPN level)
+    (training only, when weighted: per-camera heatmaps of the projected box centres from one FPN level,
+    and a map segmentation of the fused BEV)
 
 Notation:
     B: batch size; N: cameras; H, W: input size; S: BEV cells per side; E: embed dims.
@@ -24,6 +25,7 @@ from torch import Tensor, nn
 
 from priormap_perception.model.anchors import default_box_anchors, polyline_anchors
 from priormap_perception.model.backbones import LoadReport, build_backbone, load_backbone_checkpoint
+from priormap_perception.model.bev_segmentation import BevSegmentationHead
 from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.deform import Cameras
 from priormap_perception.model.denoising import DenoisingQueries
@@ -120,6 +122,7 @@ class ModelOutput:
         fused_bev: (B, E, S, S).
         memory: instances to pass to the next frame of the same streams.
         heatmap_logits: (B, N, K, h, w) perspective heatmap logits in training, else None.
+        segmentation_logits: (B, C, S, S) BEV map segmentation logits in training, else None.
     """
 
     detection: DetectionOutput
@@ -130,6 +133,7 @@ class ModelOutput:
     fused_bev: Tensor
     memory: InstanceMemory
     heatmap_logits: Tensor | None = None
+    segmentation_logits: Tensor | None = None
 
 
 class PerceptionModel(nn.Module):
@@ -188,6 +192,9 @@ class PerceptionModel(nn.Module):
         self.perspective = None
         if config.perspective.weight > 0:
             self.perspective = PerspectiveHead(config.fpn.channels, det.num_classes)
+        self.bev_segmentation = None
+        if config.bev_segmentation.weight > 0:
+            self.bev_segmentation = BevSegmentationHead(config.fusion.out_channels, mp.num_classes)
         self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
 
@@ -241,7 +248,11 @@ class PerceptionModel(nn.Module):
         cameras = Cameras(inputs.intrinsics, inputs.ego_T_cam, self.config.image_hw)
         detection, new_memory = self.detection(bev, pv, cameras, inputs.frame, memory, dn)  # decode
         mapping = self.mapping(bev, pv, cameras)
-        heatmap = None
-        if self.perspective is not None and self.training:  # a training signal only
+        heatmap = segmentation = None
+        if self.perspective is not None and self.training:  # training signals only
             heatmap = self.perspective(pv[LEVEL_OF_STRIDE[self.config.perspective.stride]])
-        return ModelOutput(detection, mapping, depth, camera_bev, map_bev, bev, new_memory, heatmap)
+        if self.bev_segmentation is not None and self.training:
+            segmentation = self.bev_segmentation(bev)
+        return ModelOutput(
+            detection, mapping, depth, camera_bev, map_bev, bev, new_memory, heatmap, segmentation
+        )
