@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from priormap.cli.main import main
 from priormap.errors import InvalidArgument
 from priormap_perception.model.config import config_from_dict, config_to_dict, preset, with_overrides
 from priormap_perception.model.decode import decode_detections, decode_map
@@ -317,6 +318,24 @@ def test_checkpoint_round_trip(model: PerceptionModel, tmp_path: Path) -> None:
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception, match=r"checkpoint|pickle|load"):
         load_model(tmp_path / "junk.pt")
+
+
+def test_exported_weights_load_as_the_model_to_float16_rounding(
+    model: PerceptionModel, tmp_path: Path
+) -> None:
+    source = save_checkpoint(tmp_path / "full.pt", model, optimizer=torch.optim.AdamW(model.parameters()))
+    assert main(["export-weights", "--checkpoint", str(source), "--out", str(tmp_path / "w.pt")]) == 0
+    exported = read_checkpoint(tmp_path / "w.pt")
+    assert exported["optimizer"] is None and exported["config"] == read_checkpoint(source)["config"]
+    assert all(v.dtype != torch.float32 for v in exported["model"].values() if v.is_floating_point())
+    loaded = load_model(tmp_path / "w.pt")
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[name], value, atol=1e-3, rtol=1e-3)
+    assert (tmp_path / "w.pt").stat().st_size < 0.6 * source.stat().st_size  # half the bytes per weight
+    assert (
+        main(["export-weights", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "x")]) == 2
+    )
+    assert not (tmp_path / "x").exists()
 
 
 def test_rows_with_and_without_a_prior_start_from_the_same_weights() -> None:

@@ -99,6 +99,25 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
 
+    e = subparsers.add_parser(
+        "export-weights", help="write an inference-only copy of a checkpoint (no optimizer; float16 weights)"
+    )
+    e.add_argument("--checkpoint", required=True, help="a `priormap train` checkpoint (last.pt)")
+    e.add_argument("--out", required=True, help="file to write")
+    e.add_argument("--float32", action="store_true", help="keep float32 weights (default: float16)")
+    e.set_defaults(run=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Export the weights; prints the written file and its size."""
+    from pathlib import Path
+
+    from priormap_perception.train.checkpoint import export_weights
+
+    path = export_weights(args.checkpoint, Path(args.out), half=not args.float32)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")  # CLI output
+    return 0
+
 
 def run(args: argparse.Namespace) -> int:
     """Train; torch's deterministic and thread settings are put back afterwards (callers run in process)."""

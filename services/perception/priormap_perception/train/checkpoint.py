@@ -109,3 +109,36 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> Percepti
     model = PerceptionModel(config)
     model.load_state_dict(payload["model"])
     return model.to(device).eval()
+
+
+def export_weights(source: str | Path, target: str | Path, half: bool = True) -> Path:
+    """A checkpoint for inference only: config, weights (float16 when `half`) and step, no optimizer.
+
+    Loading casts the weights back to the model's float32; a float16 copy differs from the float32
+    weights by their rounding alone (3 significant digits).
+
+    Raises:
+        NotFound, InvalidArgument: `source` is not a readable checkpoint.
+    """
+    payload = read_checkpoint(source)
+    weights = {
+        k: v.half() if half and v.is_floating_point() and v.dtype == torch.float32 else v
+        for k, v in payload["model"].items()
+    }
+    out: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "config": payload["config"],
+        "model": weights,
+        "state": payload.get("state"),
+        "optimizer": None,
+        "scheduler": None,
+        "scaler": None,
+        "environment": payload.get("environment", {}),
+        "extra": payload.get("extra", {}) | {"exported_from_step": (payload.get("state") or {}).get("step")},
+    }
+    file = Path(target)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = file.with_name(file.name + ".tmp")
+    torch.save(out, tmp)
+    os.replace(tmp, file)
+    return file
