@@ -12,12 +12,13 @@ import time
 import pytest
 import torch
 
-from priormap.processes import ServiceProcess, free_port
+from priormap.processes import NatsServer, ServiceProcess, free_port
 from priormap.retrieval import PatchQuery
 from priormap_client import MapTileClient
 from priormap_client.jobs import MapBuilderClient, state_name
 from priormap_client.perception import FrameRequest, PerceptionClient
 from priormap_client.replay import frames_of_log
+from tests.support.nats import nats_server
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +63,11 @@ def world(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def stack(world):
+    with nats_server(world) as nats:
+        yield from _stack(world, nats)
+
+
+def _stack(world, nats: NatsServer):
     from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.checkpoint import save_checkpoint
@@ -90,8 +96,8 @@ def stack(world):
             [
                 "serve",
                 "mapbuilder",
-                "--jobs-dir",
-                str(world / "jobs"),
+                "--nats-url",
+                nats.url,
                 "--data-root",
                 str(world / "w"),
                 "--pca-dir",

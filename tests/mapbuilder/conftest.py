@@ -1,4 +1,4 @@
-"""Fixtures of the map-builder tests: one tiny synthetic world per session, a real map-tile process."""
+"""Fixtures of the map-builder tests: a tiny synthetic world per session, real map-tile and NATS processes."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from priormap.processes import NatsServer
 from priormap.world.generate import WorldConfig, generate_world
+from tests.support.nats import nats_server
 from tests.support.procs import MapTileProcess, maptile_process
 
 # 2 logs x 6 frames at 64 px: seconds to generate, enough for chunks of 3 and a few tiles.
@@ -40,3 +42,10 @@ def world_copy(world: Path, tmp_path: Path) -> Path:
 def maptile(tmp_path: Path) -> Iterator[MapTileProcess]:
     with maptile_process(tmp_path / "map.zarr", tmp_path / "logs", zenoh=False) as mp:
         yield mp
+
+
+@pytest.fixture
+def nats(tmp_path: Path) -> Iterator[NatsServer]:
+    """A private nats-server for one test."""
+    with nats_server(tmp_path) as server:
+        yield server

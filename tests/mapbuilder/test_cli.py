@@ -63,8 +63,8 @@ def test_serve_mapbuilder_arguments_build_valid_settings(tmp_path: Path) -> None
     args = parser.parse_args(
         [
             "mapbuilder",
-            "--jobs-dir",
-            str(tmp_path / "jobs"),
+            "--nats-url",
+            "nats://127.0.0.1:4333,nats://127.0.0.1:4334",
             "--data-root",
             str(tmp_path),
             "--backend",
@@ -72,18 +72,27 @@ def test_serve_mapbuilder_arguments_build_valid_settings(tmp_path: Path) -> None
             "--grpc-port",
             "0",
             "--no-zenoh",
+            "--no-worker",
         ]
     )
     settings = load_settings(
-        jobs_dir=args.jobs_dir,
+        nats_url=args.nats_url,
         data_roots=args.data_root,
         default_reconstruction=args.backend,
         grpc_port=args.grpc_port,
         zenoh_enabled=False if args.no_zenoh else None,
+        worker_enabled=False if args.no_worker else None,
     )
     assert settings.data_roots == [str(tmp_path)] and settings.default_reconstruction == "oracle"
-    assert not settings.zenoh_enabled and args.run.__name__ == "run_serve"
+    assert not settings.zenoh_enabled and not settings.worker_enabled and args.run.__name__ == "run_serve"
+    from priormap_mapbuilder.worker import queue_config
+
+    assert queue_config(settings).servers == ("nats://127.0.0.1:4333", "nats://127.0.0.1:4334")
     with pytest.raises(ValueError, match="default_reconstruction"):
         load_settings(default_reconstruction="colmap")
     with pytest.raises(ValueError, match="extra"):
         load_settings(no_such_knob=1)
+    with pytest.raises(ValueError, match="jobs_dir"):  # the directory queue is gone
+        load_settings(jobs_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="heartbeat_interval_s"):
+        load_settings(heartbeat_interval_s=30, lease_timeout_s=10)

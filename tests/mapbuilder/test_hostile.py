@@ -21,10 +21,12 @@ import zenoh
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from priormap import keys
+from priormap.processes import NatsServer
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_client.maptile import MapTileClient
 from tests.mapbuilder.conftest import CAMS
 from tests.mapbuilder.workers import Worker, start_worker
+from tests.support.nats import nats_server
 from tests.support.procs import maptile_process, stop_process
 
 SUBMIT_TOKEN = "submit-secret"
@@ -70,10 +72,10 @@ class Node:
 @pytest.fixture(scope="module")
 def node(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Node]:
     tmp = tmp_path_factory.mktemp("hostile")
-    with maptile_process(tmp / "map.zarr", tmp / "logs", zenoh=False) as mp:
+    with nats_server(tmp) as nats, maptile_process(tmp / "map.zarr", tmp / "logs", zenoh=False) as mp:
         worker = start_worker(
             "hw",
-            tmp / "jobs",
+            nats.url,
             [world],
             mp.grpc_target,
             tmp,
@@ -230,7 +232,7 @@ def test_the_submission_loop_outlives_any_message(node: Node, log_dirs: list[Pat
     assert "Traceback" not in node.worker.log.read_text(errors="replace")
 
 
-def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Path) -> None:
+def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Path, nats: NatsServer) -> None:
     from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
     from priormap_mapbuilder.settings import MapBuilderSettings
     from priormap_mapbuilder.worker import MapBuilderService
@@ -238,7 +240,7 @@ def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Pa
     from tests.support.procs import free_port
 
     settings = MapBuilderSettings(
-        jobs_dir=str(tmp_path / "jobs"),
+        nats_url=nats.url,
         data_roots=[str(tmp_path)],
         grpc_port=0,
         zenoh_listen=[f"tcp/127.0.0.1:{free_port()}"],
@@ -269,6 +271,7 @@ def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Pa
             await watch
             await server.stop(0)
             await asyncio.to_thread(adapter.close)
+            await asyncio.to_thread(service.close)
         return seen
 
     seen = asyncio.run(scenario())

@@ -18,6 +18,7 @@ from priormap.transport import ClientTls
 from priormap_client import ServiceUnavailable
 from priormap_client.jobs import MapBuilderClient
 from tests.mapbuilder.workers import Worker, start_worker
+from tests.support.nats import nats_server
 from tests.support.procs import free_port, stop_process
 from tests.support.tls import TlsFiles, make_tls
 
@@ -25,6 +26,11 @@ from tests.support.tls import TlsFiles, make_tls
 @pytest.fixture(scope="module")
 def tls_worker(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Worker, TlsFiles]]:
     tmp = tmp_path_factory.mktemp("tls-worker")
+    with nats_server(tmp) as nats:
+        yield from _tls_worker(world, tmp, nats.url)
+
+
+def _tls_worker(world: Path, tmp: Path, nats_url: str) -> Iterator[tuple[Worker, TlsFiles]]:
     tls = make_tls(tmp / "certs")
     zenoh_file = tmp / "zenoh.json5"
     zenoh_file.write_text(
@@ -51,7 +57,7 @@ def tls_worker(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterato
         "PRIORMAP_MAPBUILDER_ZENOH_LISTEN": json.dumps([endpoint]),
     }
     client_tls = ClientTls(str(tls.ca), str(tls.cert), str(tls.key))
-    worker = start_worker("tw", tmp / "jobs", [world], "127.0.0.1:1", tmp, env=env, tls=client_tls)
+    worker = start_worker("tw", nats_url, [world], "127.0.0.1:1", tmp, env=env, tls=client_tls)
     try:
         yield Worker(worker.proc, worker.target, endpoint, worker.log), tls
     finally:

@@ -1,4 +1,6 @@
-"""Two real worker processes over one job directory, a real map-tile process, gRPC and Zenoh on loopback."""
+"""Two real worker processes over one JetStream queue (a real nats-server), a real map-tile process, gRPC and
+Zenoh on loopback: jobs run once, bad jobs fail with a reason, a commit announces its tiles and the patch
+reads them, the NATS server and a worker are killed with SIGKILL mid-job and nothing is lost."""
 
 from __future__ import annotations
 
@@ -12,14 +14,20 @@ from pathlib import Path
 from typing import Any
 
 import grpc
+import numpy as np
 import pytest
 import zenoh
 
 from priormap import keys
+from priormap.geometry import SE3
+from priormap.mapformat import TILE_SIZE_M
+from priormap.processes import NatsServer
+from priormap.retrieval import PatchQuery
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
 from priormap_client.maptile import MapTileClient
 from tests.mapbuilder.conftest import CAMS
 from tests.mapbuilder.workers import Worker, start_worker
+from tests.support.nats import nats_server
 from tests.support.procs import maptile_process, stop_process
 
 OPTIONS = mapbuilder_pb2.IngestOptions(reconstruction="oracle", cameras=list(CAMS), frames_per_chunk=3)
@@ -35,7 +43,9 @@ class Cluster:
     maptile_target: str
     workers: list[Worker]
     stubs: list[mapbuilder_pb2_grpc.MapBuilderServiceStub]
+    nats: NatsServer
     events: list[dict] = field(default_factory=list)  # type: ignore[type-arg]
+    tile_events: list[dict] = field(default_factory=list)  # type: ignore[type-arg]
     lock: threading.Lock = field(default_factory=threading.Lock)
     session: Any = None
 
@@ -65,38 +75,58 @@ def world_copy(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def cluster(world_copy: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
-    # One map-tile process and two workers for the module (starting them costs ~13 s); the tests run in
-    # file order and the last one kills a worker.
+    # One NATS server, one map-tile process and two workers for the module (starting them costs ~13 s);
+    # the tests run in file order and the last one kills a worker.
     tmp_path = tmp_path_factory.mktemp("cluster")
-    with maptile_process(tmp_path / "map.zarr", tmp_path / "logs", zenoh=False) as mp:
-        jobs = tmp_path / "jobs"
-        w1 = start_worker("w1", jobs, [world_copy], mp.grpc_target, tmp_path, lease_s=3.0)
+    with (
+        nats_server(tmp_path) as nats,
+        maptile_process(tmp_path / "map.zarr", tmp_path / "logs") as mp,
+    ):
+        w1 = start_worker("w1", nats.url, [world_copy], mp.grpc_target, tmp_path, lease_s=3.0)
         workers = [w1]
         try:
             workers.append(
                 start_worker(
-                    "w2", jobs, [world_copy], mp.grpc_target, tmp_path, connect=w1.zenoh_endpoint, lease_s=3.0
+                    "w2",
+                    nats.url,
+                    [world_copy],
+                    mp.grpc_target,
+                    tmp_path,
+                    connect=w1.zenoh_endpoint,
+                    lease_s=3.0,
                 )
             )
             conf = zenoh.Config()
             conf.insert_json5("mode", '"peer"')
             conf.insert_json5("scouting/multicast/enabled", "false")
-            conf.insert_json5("connect/endpoints", json.dumps([w.zenoh_endpoint for w in workers]))
+            endpoints = [w.zenoh_endpoint for w in workers] + [mp.zenoh_endpoint]
+            conf.insert_json5("connect/endpoints", json.dumps(endpoints))
             channels = [grpc.insecure_channel(w.target) for w in workers]
             c = Cluster(
-                mp.grpc_target, workers, [mapbuilder_pb2_grpc.MapBuilderServiceStub(ch) for ch in channels]
+                mp.grpc_target,
+                workers,
+                [mapbuilder_pb2_grpc.MapBuilderServiceStub(ch) for ch in channels],
+                nats,
             )
 
             def on_event(sample: zenoh.Sample) -> None:
                 with c.lock:
                     c.events.append(json.loads(sample.payload.to_bytes()))
 
+            def on_tile(sample: zenoh.Sample) -> None:
+                with c.lock:
+                    c.tile_events.append(json.loads(sample.payload.to_bytes()))
+
             with zenoh.open(conf) as session:
-                sub = session.declare_subscriber(f"{keys.JOB_EVENTS}/**", on_event)
+                subs = [
+                    session.declare_subscriber(f"{keys.JOB_EVENTS}/**", on_event),
+                    session.declare_subscriber(keys.TILE_EVENTS_ALL, on_tile),
+                ]
                 c.session = session
                 time.sleep(1.0)  # let the peers connect
                 yield c
-                sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub leaves it untyped
+                for sub in subs:
+                    sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub leaves it untyped
             for ch in channels:
                 ch.close()
         finally:
@@ -213,6 +243,66 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(
             break
         time.sleep(0.1)
     assert rejected and rejected[0]["error"]["field"] == "log_dir"
+
+
+def test_a_commit_announces_its_tiles_and_the_patch_reads_them(cluster: Cluster, world_copy: Path) -> None:
+    log1 = _logs(world_copy)[0]  # the other drive has a corrupt image now
+    options = mapbuilder_pb2.IngestOptions(
+        reconstruction="oracle", cameras=[CAMS[0], CAMS[2]], frames_per_chunk=3
+    )
+    with cluster.lock:
+        before = len(cluster.tile_events)
+    job = cluster.stubs[0].SubmitTraversal(
+        mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log1), options=options)
+    )
+    done = cluster.wait(job.job_id)
+    assert done.state == mapbuilder_pb2.JOB_STATE_SUCCEEDED, done.error_message
+    version = json.loads(done.result_json)["commit"]["version"]
+    deadline = time.monotonic() + 20
+    announced: list[dict[str, Any]] = []
+    while not announced and time.monotonic() < deadline:
+        with cluster.lock:
+            new = cluster.tile_events[before:]
+            announced = [e for e in new if e.get("traversal_id") == log1.name and e.get("version")]
+        time.sleep(0.1)
+    assert announced, "no tile-updated event for the commit"
+    assert {e["kind"] for e in announced} == {"commit"}
+    tile = announced[0]
+    center = np.array([(tile["tx"] + 0.5) * TILE_SIZE_M, (tile["ty"] + 0.5) * TILE_SIZE_M, 0.0])
+    query = PatchQuery(city=tile["city"], city_T_ego=SE3.from_yaw(0.0, center), range_m=TILE_SIZE_M / 2)
+    with MapTileClient(cluster.maptile_target) as client:
+        patch = client.get_patch(query)
+        assert {t.meta.traversal_id: t.version for t in client.list_traversals()}[log1.name] == version
+    assert patch.point_count > 0
+    assert log1.name in {pl.layer.traversal_id for pl in patch.layers}
+
+
+def test_a_nats_server_killed_mid_job_loses_nothing(cluster: Cluster, world_copy: Path) -> None:
+    log0 = _logs(world_copy)[0]  # the other drive has a corrupt image now
+    jobs = [
+        cluster.stubs[0].SubmitTraversal(
+            mapbuilder_pb2.SubmitTraversalRequest(
+                log_dir=str(log0),
+                options=mapbuilder_pb2.IngestOptions(
+                    reconstruction="oracle", cameras=[cam], frames_per_chunk=chunk
+                ),
+            )
+        )
+        for cam in CAMS
+        for chunk in (2, 3)
+    ]
+    cluster.nats.kill()  # accepted submissions are queued or running when the server dies
+    time.sleep(1.0)
+    with pytest.raises(grpc.RpcError) as err:  # meanwhile a submission gets a clear error
+        cluster.stubs[0].SubmitTraversal(
+            mapbuilder_pb2.SubmitTraversalRequest(log_dir=str(log0), options=OPTIONS), timeout=30
+        )
+    assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "nats_url" in (err.value.details() or "")
+    cluster.nats.restart()
+    cluster.nats.wait_ready()
+    done = [cluster.wait(j.job_id, timeout_s=120) for j in jobs]
+    assert all(d.state == mapbuilder_pb2.JOB_STATE_SUCCEEDED for d in done), [d.error_message for d in done]
+    assert len({d.job_id for d in done}) == len(jobs)
 
 
 def test_a_killed_worker_s_job_is_retried_by_the_other(cluster: Cluster, world_copy: Path) -> None:

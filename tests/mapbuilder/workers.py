@@ -23,7 +23,7 @@ class Worker:
 
 def start_worker(
     name: str,
-    jobs: Path,
+    nats_url: str,
     roots: list[Path],
     maptile: str,
     tmp: Path,
@@ -37,7 +37,7 @@ def start_worker(
     endpoint = f"tcp/127.0.0.1:{zport}"
     full_env = dict(
         os.environ,
-        PRIORMAP_MAPBUILDER_JOBS_DIR=str(jobs),
+        PRIORMAP_MAPBUILDER_NATS_URL=nats_url,
         PRIORMAP_MAPBUILDER_DATA_ROOTS=json.dumps([str(r) for r in roots]),
         PRIORMAP_MAPBUILDER_PCA_DIR=str(tmp / "pca"),
         PRIORMAP_MAPBUILDER_MAPTILE_TARGET=maptile,

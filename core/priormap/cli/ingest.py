@@ -124,14 +124,15 @@ def run_ingest(args: argparse.Namespace) -> int:
 def register_serve(services: Any) -> None:
     """Add `serve mapbuilder` to the `serve` sub-command group."""
     p = services.add_parser("mapbuilder", help="the map-builder worker (gRPC, Zenoh)")
-    p.add_argument("--jobs-dir", help="durable job directory shared by the workers")
+    p.add_argument("--nats-url", help="NATS JetStream server(s) of the job queue, comma-separated")
     p.add_argument("--data-root", action="append", help="drives must lie under these (repeatable)")
     p.add_argument("--city", action="append", help="accepted city codes (repeatable)")
     p.add_argument("--pca-dir")
     p.add_argument("--maptile", help="map-tile gRPC address")
     p.add_argument("--grpc-host")
     p.add_argument("--grpc-port", type=int)
-    p.add_argument("--no-grpc", action="store_true", help="Zenoh and the job directory only")
+    p.add_argument("--no-grpc", action="store_true", help="Zenoh and the job queue only")
+    p.add_argument("--no-worker", action="store_true", help="submit and answer queries only, run no job")
     p.add_argument("--zenoh-listen", action="append")
     p.add_argument("--zenoh-connect", action="append")
     p.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
@@ -157,7 +158,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
     try:
         settings = load_settings(
-            jobs_dir=args.jobs_dir,
+            nats_url=args.nats_url,
             data_roots=args.data_root,
             cities=args.city,
             pca_dir=args.pca_dir,
@@ -165,6 +166,7 @@ def run_serve(args: argparse.Namespace) -> int:
             grpc_host=args.grpc_host,
             grpc_port=args.grpc_port,
             grpc_enabled=False if args.no_grpc else None,
+            worker_enabled=False if args.no_worker else None,
             zenoh_listen=args.zenoh_listen,
             zenoh_connect=args.zenoh_connect,
             zenoh_mode=args.zenoh_mode,

@@ -19,7 +19,7 @@ from grpc_reflection.v1alpha import reflection
 from priormap.errors import FailedPrecondition, PermissionDenied, PriormapError
 from priormap.transport import RefuseUndecodable, add_grpc_port, grpc_status
 from priormap.v1 import mapbuilder_pb2, mapbuilder_pb2_grpc
-from priormap_mapbuilder.jobs import JobRecord
+from priormap_mapbuilder.jobs import JobRecord, QueueUnavailable
 from priormap_mapbuilder.worker import MapBuilderService
 
 log = logging.getLogger("priormap.mapbuilder")
@@ -113,7 +113,7 @@ class MapBuilderGrpc(mapbuilder_pb2_grpc.MapBuilderServiceServicer):
                     raise PermissionDenied("authorization", "a valid token is required")
             return await asyncio.to_thread(fn)
         except PriormapError as exc:
-            code = grpc_status(exc)
+            code = grpc.StatusCode.UNAVAILABLE if isinstance(exc, QueueUnavailable) else grpc_status(exc)
             await context.abort(code, str(exc))
             raise AssertionError("abort returned") from exc
 

@@ -1,40 +1,82 @@
-"""Durable job store in a directory shared by every worker; claims are atomic renames.
+"""Durable job queue of the map builder on NATS JetStream, shared by every worker on every machine.
 
-Layout under `jobs_dir`: `pending/<id>.json` (queued), `running/<id>.json` plus `running/<id>.lease`
-(heartbeat and progress of the worker that holds it), `succeeded/`, `failed/`, `cancelled/` (final records)
-`cancel/<id>` (a cancellation request) and `active/<hash>` (the job id of the pending or running job for one
-(drive, options), created exclusively, so concurrent submissions of the same drive make one job). A worker
-claims a job by renaming it from `pending/` to `running/`: exactly one rename succeeds, so no job runs twice
-at once. A running job whose lease has not been renewed for `lease_timeout_s` (its worker died) is renamed
-back to `pending/` and retried, at most `max_attempts` times. Every file is written to a temporary name and
-renamed, so a crash never leaves a half-written record. Layers become visible only through the map-tile
-service's atomic traversal commit, and a retried job recommits the same traversal id, so a crash between
-commit and `succeeded/` costs a rebuild, never a duplicate or a half-visible traversal.
+The embedded default (one local `nats-server`) and a cluster are the same code path:
+
+- The stream `stream` (work-queue retention, file storage, `replicas` copies) holds one message per
+  queued job on one subject. All workers pull from one durable consumer, so a message is delivered to one
+  worker at a time and more workers on more machines simply pull more.
+- The lease is the consumer's ack wait (`lease_timeout_s`): a running worker sends in-progress acks as its
+  heartbeat. A worker that dies (even by SIGKILL) stops acking and the message is delivered again after
+  the ack wait. The consumer's `max_deliver` is `max_attempts + 1`: a delivery beyond `max_attempts`
+  does not run the job, it records it as failed (its worker was lost every time), so a poisoned job ends
+  failed with its error and is never retried forever.
+- Job records (state, progress, result, error) live in the KV bucket `bucket` under `job.<id>`, and every
+  write of a running job is a compare-and-set on the revision its worker last wrote: a worker whose job
+  was delivered to another after its lease expired finds out at its next write and stops (`LeaseLost`).
+  A record names the stream sequence of the message that carries its job; a delivery of any other
+  message for the same job (a duplicate beyond the de-duplication window) is dropped, so two workers
+  never run one job at once.
+- Submissions of the same (drive, options) make one job: the key `active.<hash>` names the job that is
+  pending or running for them (created by compare-and-set, so concurrent submitters agree), and messages
+  carry the job id as `Nats-Msg-Id`, so a publish retried within the stream's de-duplication window is
+  stored once. The KV key keeps the job's state beyond that window.
+- Cancellation: a pending job's record becomes `cancelled` (and its message is deleted); a running job gets
+  the key `cancel.<id>`, which its worker reads at every chunk and before its commit.
+
+A submission is accepted once the stream has stored its message (the server acknowledged the publish), so
+a restart of the server (file storage) loses none. A submitter that dies between its steps leaves a
+marker or a record that the next submission of the same drive completes after `STALE_S`. Layers become
+visible only through the map-tile service's atomic traversal commit and a retried job recommits the same
+traversal id, so a worker lost between commit and ack costs a rebuild, never a duplicate.
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import contextlib
+import dataclasses
 import hashlib
 import json
-import os
-import tempfile
+import logging
+import ssl
+import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Coroutine
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
+import nats
+import nats.errors
+import nats.js.errors
+from nats.aio.client import Client
+from nats.aio.msg import Msg
+from nats.js import JetStreamContext, api
+from nats.js.kv import KeyValue
+
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PriormapError
+
+log = logging.getLogger("priormap.mapbuilder.jobs")
+T = TypeVar("T")
 
 STATES = ("pending", "running", "succeeded", "failed", "cancelled")
 FINAL_STATES = ("succeeded", "failed", "cancelled")
+STALE_S = 10.0  # a submitter silent this long between its steps has died; the next submission finishes
+_CAS_TRIES = 50
+
+
+class QueueUnavailable(PriormapError):
+    """The NATS servers of the job queue cannot be reached (gRPC `UNAVAILABLE`)."""
+
+
+class LeaseLost(Exception):
+    """The job was delivered to another worker (this worker's lease expired) or its record is gone."""
 
 
 @dataclass(frozen=True)
 class JobRecord:
-    """One job as stored."""
+    """One job as stored in the KV bucket."""
 
     job_id: str
     log_dir: str
@@ -51,6 +93,7 @@ class JobRecord:
     error_message: str = ""
     result: dict[str, Any] = field(default_factory=dict)
     dedupe_key: str = ""
+    stream_seq: int = 0  # the stream message that carries the job (0: not known yet)
 
     def to_json(self) -> dict[str, Any]:
         """Stored form."""
@@ -58,254 +101,611 @@ class JobRecord:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> JobRecord:
-        """Inverse of `to_json`."""
-        return cls(**data)
+        """Inverse of `to_json` (keys of a newer version are ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+    def encode(self) -> bytes:
+        """The KV value."""
+        return json.dumps(self.to_json()).encode()
+
+
+@dataclass
+class Claim:
+    """A delivered job held by one worker: its record, the record's KV revision and the message."""
+
+    record: JobRecord
+    revision: int
+    msg: Msg
+    previous_worker: str = ""  # the worker of the delivery before this one (lost, or it gave the job back)
+
+
+@dataclass(frozen=True)
+class QueueConfig:
+    """Where the queue lives and how it behaves (from the worker's settings).
+
+    Attributes:
+        servers: NATS server URLs (`nats://` or `tls://`).
+        stream: JetStream stream of submissions (work-queue retention).
+        consumer: durable pull consumer shared by every worker.
+        bucket: KV bucket of job records.
+        replicas: copies of the stream and the bucket (3 on a 3-node cluster).
+        lease_timeout_s: the consumer's ack wait.
+        max_attempts: runs of one job before it fails (the consumer's max_deliver is one more).
+        duplicate_window_s: the stream's message-id de-duplication window.
+        record_ttl_s: job records untouched this long expire (0: never).
+        token: NATS authentication token ("" for none).
+        creds_file: NATS credentials file (JWT and NKey seed; "" for none).
+        tls_ca_file: PEM CA of the servers' certificates ("" for the system roots when TLS is used).
+        tls_cert_file: PEM client certificate for mutual TLS.
+        tls_key_file: PEM key of `tls_cert_file`.
+        connect_timeout_s: how long the first connection may take.
+        op_timeout_s: time limit of one queue operation.
+    """
+
+    servers: tuple[str, ...] = ("nats://127.0.0.1:4222",)
+    stream: str = "PRIORMAP_MAPBUILDER_JOBS"
+    consumer: str = "builders"
+    bucket: str = "priormap_mapbuilder_jobs"
+    replicas: int = 1
+    lease_timeout_s: float = 30.0
+    max_attempts: int = 3
+    duplicate_window_s: float = 120.0
+    record_ttl_s: float = 0.0
+    token: str = ""
+    creds_file: str = ""
+    tls_ca_file: str = ""
+    tls_cert_file: str = ""
+    tls_key_file: str = ""
+    connect_timeout_s: float = 30.0
+    op_timeout_s: float = 10.0
+
+    @property
+    def subject(self) -> str:
+        """The one subject of the stream."""
+        return f"{self.stream.lower()}.submit"
+
+
+def dedupe_key(log_dir: str, options: dict[str, Any]) -> str:
+    """The key that makes submissions of one drive with the same options one job."""
+    return hashlib.sha256(json.dumps([log_dir, options], sort_keys=True).encode()).hexdigest()[:32]
+
+
+def check_job_id(job_id: str) -> str:
+    """A job id (32 hex digits), or InvalidArgument."""
+    try:
+        if uuid.UUID(hex=job_id).hex != job_id:
+            raise ValueError(job_id)
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise InvalidArgument("job_id", f"{job_id!r} is not a job id") from exc
+    return job_id
 
 
 def _now_ns() -> int:
     return time.time_ns()
 
 
-class JobStore:
-    """The job directory."""
+def _age_s(time_ns: int) -> float:
+    return (_now_ns() - time_ns) / 1e9
 
-    def __init__(self, root: Path | str, lease_timeout_s: float = 30.0, max_attempts: int = 3) -> None:
-        self.root = Path(root)
-        self.lease_timeout_s = lease_timeout_s
-        self.max_attempts = max_attempts
-        for name in (*STATES, "cancel", "active"):
-            (self.root / name).mkdir(parents=True, exist_ok=True)
 
-    # ----------------------------------------------------------------- files
+def _body(record: JobRecord, attempts_before: int) -> bytes:
+    """The stream message of a job: what a worker needs to recreate its record."""
+    return json.dumps(
+        {
+            "job_id": record.job_id,
+            "log_dir": record.log_dir,
+            "options": record.options,
+            "dedupe_key": record.dedupe_key,
+            "submitted_time_ns": record.submitted_time_ns,
+            "attempts_before": attempts_before,
+        }
+    ).encode()
 
-    def _path(self, state: str, job_id: str, suffix: str = ".json") -> Path:
-        return self.root / state / f"{job_id}{suffix}"
 
-    def _write(self, path: Path, data: dict[str, Any]) -> None:
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".tmp-")
+def _record_of_body(body: dict[str, Any]) -> JobRecord:
+    return JobRecord(
+        check_job_id(str(body["job_id"])),
+        str(body["log_dir"]),
+        dict(body["options"]),
+        submitted_time_ns=int(body.get("submitted_time_ns", 0)),
+        dedupe_key=str(body.get("dedupe_key", "")),
+    )
+
+
+class _LoopThread:
+    """An asyncio loop in a daemon thread: the NATS connection lives there and callers block on it."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="nats-queue", daemon=True)
+        self._thread.start()
+
+    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float) -> T:
+        future = asyncio.run_coroutine_threadsafe(coro, self.loop)
         try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(data, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            return future.result(timeout_s)
+        except concurrent.futures.TimeoutError as exc:
+            future.cancel()
+            raise QueueUnavailable("nats_url", f"no answer from NATS in {timeout_s:.0f} s") from exc
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(timeout=5.0)
+        if not self._thread.is_alive():
+            self.loop.close()
+
+
+class JobQueue:
+    """The job queue: a blocking API over one NATS connection, safe to call from any thread."""
+
+    def __init__(self, config: QueueConfig) -> None:
+        self.config = config
+        self._loop = _LoopThread()
+        self._nc: Client | None = None
+        self._js: JetStreamContext | None = None
+        self._kv: KeyValue | None = None
+        self._sub: JetStreamContext.PullSubscription | None = None
+
+    # ------------------------------------------------------------ connection
+
+    def connect(self) -> JobQueue:
+        """Connect and create (or update) the stream, the consumer and the bucket; returns self."""
+        timeout = self.config.connect_timeout_s + 2 * self.config.op_timeout_s
+        try:
+            self._run(self._connect(), timeout)
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            self.close()
             raise
+        return self
+
+    def close(self) -> None:
+        """Drain the connection and stop the loop thread."""
+        if self._nc is not None:
+            with contextlib.suppress(Exception):
+                self._loop.run(self._nc.close(), self.config.op_timeout_s)
+            self._nc = None
+        self._loop.close()
+
+    def __enter__(self) -> JobQueue:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self, coro: Coroutine[Any, Any, T], timeout_s: float | None = None) -> T:
+        """Run a coroutine on the loop thread; NATS failures become QueueUnavailable."""
+        try:
+            return self._loop.run(self._guard(coro), timeout_s or 3 * self.config.op_timeout_s)
+        except RuntimeError as exc:  # the loop is closed
+            raise QueueUnavailable("nats_url", "the job queue is closed") from exc
 
     @staticmethod
-    def _read(path: Path) -> dict[str, Any] | None:
+    async def _guard(coro: Coroutine[Any, Any, T]) -> T:
         try:
-            data: dict[str, Any] = json.loads(path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+            return await coro
+        except (nats.errors.Error, TimeoutError, OSError) as exc:
+            raise QueueUnavailable("nats_url", f"{type(exc).__name__}: {exc}") from exc
+
+    async def _connect(self) -> None:
+        c = self.config
+        options: dict[str, Any] = {
+            "servers": list(c.servers),
+            "name": "priormap-mapbuilder",
+            "connect_timeout": min(c.op_timeout_s, c.connect_timeout_s),
+            "max_reconnect_attempts": -1,  # a server restart or failover: keep trying
+            "reconnect_time_wait": 0.5,
+            "error_cb": _on_error,
+            "disconnected_cb": _on_disconnected,
+            "reconnected_cb": _on_reconnected,
+        }
+        if c.token:
+            options["token"] = c.token
+        if c.creds_file:
+            options["user_credentials"] = c.creds_file
+        tls = _tls_context(c)
+        if tls is not None:
+            options["tls"] = tls
+        try:
+            self._nc = await asyncio.wait_for(nats.connect(**options), c.connect_timeout_s)
+        except TimeoutError as exc:
+            raise QueueUnavailable(
+                "nats_url", f"cannot reach {', '.join(c.servers)} in {c.connect_timeout_s:.0f} s"
+            ) from exc
+        self._js = self._nc.jetstream(timeout=c.op_timeout_s)
+        await self._ensure_stream()
+        await self._ensure_consumer()
+        self._kv = await self._ensure_bucket()
+        self._sub = await self._js.pull_subscribe_bind(c.consumer, c.stream)
+
+    async def _ensure_stream(self) -> None:
+        c = self.config
+        config = api.StreamConfig(
+            name=c.stream,
+            subjects=[c.subject],
+            retention=api.RetentionPolicy.WORK_QUEUE,
+            storage=api.StorageType.FILE,
+            num_replicas=c.replicas,
+            duplicate_window=c.duplicate_window_s,
+        )
+        try:
+            await self.js.add_stream(config)
+        except nats.js.errors.BadRequestError as exc:
+            if exc.err_code != 10058:  # the stream exists with another configuration: update it
+                raise
+            await self.js.update_stream(config)
+
+    async def _ensure_consumer(self) -> None:
+        c = self.config
+        await self.js.add_consumer(  # creates it, or updates ack wait and max_deliver of the existing one
+            c.stream,
+            api.ConsumerConfig(
+                durable_name=c.consumer,
+                ack_policy=api.AckPolicy.EXPLICIT,
+                ack_wait=c.lease_timeout_s,
+                max_deliver=c.max_attempts + 1,
+                filter_subject=c.subject,
+                deliver_policy=api.DeliverPolicy.ALL,
+            ),
+        )
+
+    async def _ensure_bucket(self) -> KeyValue:
+        c = self.config
+        config = api.KeyValueConfig(
+            bucket=c.bucket,
+            history=1,
+            storage=api.StorageType.FILE,
+            replicas=c.replicas,
+            ttl=c.record_ttl_s or None,
+        )
+        try:
+            return await self.js.create_key_value(config)
+        except nats.js.errors.BadRequestError as exc:
+            if exc.err_code != 10058:
+                raise
+            return await self.js.key_value(c.bucket)  # exists with other limits: use it as it is
+
+    @property
+    def js(self) -> JetStreamContext:
+        """The JetStream context (after `connect`)."""
+        if self._js is None:
+            raise QueueUnavailable("nats_url", "the job queue is not connected")
+        return self._js
+
+    @property
+    def kv(self) -> KeyValue:
+        """The KV bucket of job records (after `connect`)."""
+        if self._kv is None:
+            raise QueueUnavailable("nats_url", "the job queue is not connected")
+        return self._kv
+
+    # ------------------------------------------------------------ records
+
+    async def _entry(self, key: str) -> KeyValue.Entry | None:
+        try:
+            return await self.kv.get(key)
+        except nats.js.errors.KeyNotFoundError:
             return None
-        return data
 
-    @staticmethod
-    def _check_id(job_id: str) -> str:
+    async def _record(self, job_id: str) -> tuple[JobRecord, int] | None:
+        entry = await self._entry(f"job.{job_id}")
+        if entry is None or not entry.value or entry.revision is None:
+            return None
+        return JobRecord.from_json(json.loads(entry.value)), entry.revision
+
+    async def _create_record(self, record: JobRecord) -> bool:
+        """Write a record that does not exist yet; False when one does."""
         try:
-            uuid.UUID(hex=job_id)
-        except (ValueError, TypeError) as exc:
-            raise InvalidArgument("job_id", f"{job_id!r} is not a job id") from exc
-        return job_id
+            await self.kv.create(f"job.{record.job_id}", record.encode())
+        except nats.js.errors.KeyWrongLastSequenceError:
+            return False
+        return True
 
-    # ------------------------------------------------------------------- API
+    async def _swap(self, record: JobRecord, revision: int) -> int | None:
+        """Compare-and-set a record; its new revision, or None when another write came first."""
+        try:
+            return await self.kv.update(f"job.{record.job_id}", record.encode(), last=revision)
+        except nats.js.errors.KeyWrongLastSequenceError:
+            return None
+
+    async def _drop_marker(self, record: JobRecord) -> None:
+        """Remove `active.<hash>` if it still names this job (so the next submission makes a new job)."""
+        if not record.dedupe_key:
+            return
+        key = f"active.{record.dedupe_key}"
+        entry = await self._entry(key)
+        if entry is None or not entry.value or json.loads(entry.value).get("job_id") != record.job_id:
+            return
+        with contextlib.suppress(nats.js.errors.KeyWrongLastSequenceError):
+            await self.kv.delete(key, last=entry.revision)
+
+    # ------------------------------------------------------------ submission
 
     def submit(self, log_dir: str, options: dict[str, Any]) -> tuple[JobRecord, bool]:
         """Queue a job; returns (record, created).
 
-        While a job for the same drive and options is pending or running, it is returned instead: an
-        exclusive marker file `active/<hash>` makes this atomic across workers (several workers receive the
-        same Zenoh submission).
+        While a job for the same drive and options is pending or running, that job is returned instead,
+        across every worker and every submitter (several workers receive the same Zenoh submission).
         """
-        key = hashlib.sha256(json.dumps([log_dir, options], sort_keys=True).encode()).hexdigest()[:32]
-        marker = self.root / "active" / key
-        for _ in range(200):
-            try:
-                fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                existing = self._active_job(marker)
-                if existing is not None:
-                    return existing, False
-                time.sleep(0.01)  # being created, or stale and being removed
-                continue
+        return self._run(self._submit(log_dir, options))
+
+    async def _submit(self, log_dir: str, options: dict[str, Any]) -> tuple[JobRecord, bool]:
+        key = dedupe_key(log_dir, options)
+        marker_key = f"active.{key}"
+        deadline = time.monotonic() + self.config.op_timeout_s
+        while time.monotonic() < deadline:
+            entry = await self._entry(marker_key)
+            if entry is not None and entry.value:
+                holder = json.loads(entry.value)
+                found = await self._holder(holder, log_dir, options, key)
+                if found == "wait":
+                    await asyncio.sleep(0.02)
+                    continue
+                if isinstance(found, JobRecord):
+                    return found, False
             record = JobRecord(
                 uuid.uuid4().hex, log_dir, options, submitted_time_ns=_now_ns(), dedupe_key=key
             )
-            self._write(self._path("pending", record.job_id), record.to_json())
-            with os.fdopen(fd, "w") as f:
-                f.write(record.job_id)
-            return record, True
-        raise FailedPrecondition("jobs_dir", f"cannot create a job marker in {marker.parent}")
+            marker = json.dumps({"job_id": record.job_id, "time_ns": record.submitted_time_ns}).encode()
+            try:
+                if entry is None:
+                    await self.kv.create(marker_key, marker)
+                else:
+                    await self.kv.update(marker_key, marker, last=entry.revision)
+            except nats.js.errors.KeyWrongLastSequenceError:
+                continue  # another submission of the same drive came first: look again
+            return await self._enqueue(record), True
+        raise QueueUnavailable("nats_url", f"could not record a submission in {self.config.op_timeout_s} s")
 
-    def _active_job(self, marker: Path) -> JobRecord | None:
-        """The pending/running job a marker names; a marker of a finished job is removed."""
-        try:
-            job_id = marker.read_text().strip()
-            age_s = (_now_ns() - marker.stat().st_mtime_ns) / 1e9
-        except FileNotFoundError:
-            return None
-        if not job_id:
-            if age_s > 10.0:  # its creator died before writing it
-                marker.unlink(missing_ok=True)
-            return None
-        try:
-            record = self.get(job_id)
-        except NotFound:
-            return None
+    async def _holder(
+        self, holder: dict[str, Any], log_dir: str, options: dict[str, Any], key: str
+    ) -> JobRecord | str | None:
+        """The live job a marker names, "wait" while its submitter is still at work, None when stale."""
+        job_id = str(holder.get("job_id", ""))
+        found = await self._record(job_id)
+        if found is None:
+            if _age_s(int(holder.get("time_ns", 0))) < STALE_S:
+                return "wait"
+            # Its submitter died before writing the record: finish its work (idempotent).
+            orphan = JobRecord(
+                job_id, log_dir, options, submitted_time_ns=int(holder["time_ns"]), dedupe_key=key
+            )
+            return await self._enqueue(orphan)
+        record, _ = found
         if record.state in FINAL_STATES:
-            self._drop_marker(record)
             return None
+        if (
+            record.state == "pending"
+            and record.stream_seq == 0
+            and _age_s(record.submitted_time_ns) > STALE_S
+        ):
+            return await self._enqueue(record)  # its submitter may have died before the publish
         return record
 
-    def _drop_marker(self, record: JobRecord) -> None:
-        if not record.dedupe_key:
-            return
-        marker = self.root / "active" / record.dedupe_key
-        with contextlib.suppress(FileNotFoundError):
-            if marker.read_text().strip() == record.job_id:
-                marker.unlink()
+    async def _enqueue(self, record: JobRecord) -> JobRecord:
+        """Write the record (if absent), publish its message and note the message's stream sequence."""
+        await self._create_record(record)
+        ack = await self.js.publish(
+            self.config.subject,
+            _body(record, 0),
+            headers={"Nats-Msg-Id": record.job_id},  # a repeated publish is stored once
+        )
+        await self._note_sequence(record.job_id, ack.seq)
+        return replace(record, stream_seq=ack.seq)
+
+    async def _note_sequence(self, job_id: str, seq: int) -> None:
+        for _ in range(_CAS_TRIES):
+            found = await self._record(job_id)
+            if found is None or found[0].stream_seq != 0:
+                return  # a worker bound the message already
+            if await self._swap(replace(found[0], stream_seq=seq), found[1]) is not None:
+                return
+
+    # ------------------------------------------------------------ queries
 
     def get(self, job_id: str) -> JobRecord:
         """The current record of a job (with live progress while running)."""
-        self._check_id(job_id)
-        for state in STATES:
-            data = self._read(self._path(state, job_id))
-            if data is not None:
-                record = replace(JobRecord.from_json(data), state=state)
-                if state == "running":
-                    lease = self._read(self._path("running", job_id, ".lease")) or {}
-                    record = replace(
-                        record,
-                        worker_id=str(lease.get("worker_id", record.worker_id)),
-                        chunks_done=int(lease.get("chunks_done", 0)),
-                        chunks_total=int(lease.get("chunks_total", 0)),
-                    )
-                return record
-        raise NotFound("job_id", f"no job {job_id}")
+        check_job_id(job_id)
+        found = self._run(self._record(job_id))
+        if found is None:
+            raise NotFound("job_id", f"no job {job_id}")
+        return found[0]
 
     def list_jobs(self, states: tuple[str, ...] = STATES) -> list[JobRecord]:
         """Jobs in the given states, oldest submission first."""
-        out = []
-        for state in states:
-            for path in (self.root / state).glob("*.json"):
-                try:
-                    out.append(self.get(path.stem))
-                except NotFound:  # moved on meanwhile
-                    continue
-        return sorted(out, key=lambda r: (r.submitted_time_ns, r.job_id))
+        records = self._run(self._all_records())
+        chosen = [r for r in records if r.state in states]
+        return sorted(chosen, key=lambda r: (r.submitted_time_ns, r.job_id))
 
-    def claim(self, worker_id: str) -> JobRecord | None:
-        """Take the oldest pending job (atomic rename); None when there is none."""
-        for record in self.list_jobs(("pending",)):
-            src, dst = self._path("pending", record.job_id), self._path("running", record.job_id)
-            try:
-                os.rename(src, dst)
-            except FileNotFoundError:
-                continue  # another worker was faster
-            claimed = replace(
-                record,
-                state="running",
-                attempts=record.attempts + 1,
-                worker_id=worker_id,
-                started_time_ns=_now_ns(),
-            )
-            self._write(dst, claimed.to_json())
-            self.heartbeat(claimed.job_id, worker_id)
-            return claimed
-        return None
+    async def _all_records(self) -> list[JobRecord]:
+        watcher = await self.kv.watch("job.*", ignore_deletes=True)
+        out: list[JobRecord] = []
+        try:
+            async for entry in watcher:
+                if entry is None:  # the end of the current values
+                    break
+                if entry.value:
+                    out.append(JobRecord.from_json(json.loads(entry.value)))
+        finally:
+            await watcher.stop()  # type: ignore[no-untyped-call]  # untyped in nats-py
+        return out
 
-    def heartbeat(self, job_id: str, worker_id: str, chunks_done: int = 0, chunks_total: int = 0) -> None:
-        """Renew the lease of a running job and record its progress (no-op once the job left `running/`)."""
-        if not self._path("running", job_id).exists():
-            return
-        self._write(
-            self._path("running", job_id, ".lease"),
-            {
-                "worker_id": worker_id,
-                "heartbeat_ns": _now_ns(),
-                "chunks_done": chunks_done,
-                "chunks_total": chunks_total,
-            },
-        )
+    def backlog(self) -> tuple[int, int]:
+        """(messages not yet delivered, messages delivered and not yet acknowledged) of the consumer."""
+        info = self._run(self.js.consumer_info(self.config.stream, self.config.consumer))
+        return int(info.num_pending or 0), int(info.num_ack_pending or 0)
 
-    def finish(self, record: JobRecord, state: str, **changes: Any) -> JobRecord:
-        """Move a running job to a final state (the final record is written before the running one goes)."""
-        if state not in FINAL_STATES:
-            raise ValueError(state)
-        final = replace(record, state=state, finished_time_ns=_now_ns(), **changes)
-        self._write(self._path(state, record.job_id), final.to_json())
-        self._path("running", record.job_id).unlink(missing_ok=True)
-        self._path("running", record.job_id, ".lease").unlink(missing_ok=True)
-        self._path("cancel", record.job_id, "").unlink(missing_ok=True)
-        self._drop_marker(final)
-        return final
-
-    def release(self, record: JobRecord, count_attempt: bool = False) -> None:
-        """Give a running job back to the queue: on shutdown (the attempt does not count) or for a retry."""
-        attempts = record.attempts if count_attempt else max(0, record.attempts - 1)
-        queued = replace(record, state="pending", attempts=attempts, worker_id="")
-        self._write(self._path("running", record.job_id), queued.to_json())
-        os.rename(self._path("running", record.job_id), self._path("pending", record.job_id))
-        self._path("running", record.job_id, ".lease").unlink(missing_ok=True)
+    # ------------------------------------------------------------ cancellation
 
     def cancel(self, job_id: str) -> JobRecord:
         """Cancel a pending job now, or ask the worker of a running one to stop before its commit."""
-        record = self.get(job_id)
-        if record.state in FINAL_STATES:
-            raise FailedPrecondition("job_id", f"job {job_id} is already {record.state}")
-        if record.state == "pending":
-            try:
-                os.rename(self._path("pending", job_id), self._path("cancelled", job_id))
-            except FileNotFoundError:
-                return self.cancel(job_id)  # claimed meanwhile
-            final = replace(record, state="cancelled", finished_time_ns=_now_ns())
-            self._write(self._path("cancelled", job_id), final.to_json())
-            self._drop_marker(final)
+        check_job_id(job_id)
+        return self._run(self._cancel(job_id))
+
+    async def _cancel(self, job_id: str) -> JobRecord:
+        for _ in range(_CAS_TRIES):
+            found = await self._record(job_id)
+            if found is None:
+                raise NotFound("job_id", f"no job {job_id}")
+            record, revision = found
+            if record.state in FINAL_STATES:
+                raise FailedPrecondition("job_id", f"job {job_id} is already {record.state}")
+            if record.state == "running":
+                await self.kv.put(f"cancel.{job_id}", b"1")
+                return record
+            final = replace(record, state="cancelled", finished_time_ns=_now_ns(), worker_id="")
+            if await self._swap(final, revision) is None:
+                continue  # claimed or changed meanwhile: look again
+            await self._drop_marker(final)
+            if record.stream_seq:  # the message would be dropped on delivery anyway; spare the backlog
+                with contextlib.suppress(nats.js.errors.Error):
+                    await self.js.delete_msg(self.config.stream, record.stream_seq)
             return final
-        self._path("cancel", job_id, "").write_text("")
-        return record
+        raise QueueUnavailable("nats_url", f"job {job_id} kept changing; retry")
 
     def cancel_requested(self, job_id: str) -> bool:
         """Whether someone asked to cancel a running job."""
-        return self._path("cancel", job_id, "").exists()
+        return self._run(self._entry(f"cancel.{job_id}")) is not None
 
-    def recover_expired(self) -> list[str]:
-        """Requeue running jobs whose lease expired (or fail them after `max_attempts`); returns their ids."""
-        recovered = []
-        now = _now_ns()
-        for stale in list(self.root.glob(".requeue-*")):  # a recoverer died between its two renames
-            with contextlib.suppress(FileNotFoundError):
-                if now - stale.stat().st_mtime_ns > self.lease_timeout_s * 1e9:
-                    os.rename(stale, self._path("pending", stale.name.split("-")[1]))
-        for path in list((self.root / "running").glob("*.json")):
-            job_id = path.stem
-            lease = self._read(self._path("running", job_id, ".lease"))
-            beat = int(lease["heartbeat_ns"]) if lease else int(path.stat().st_mtime_ns)
-            if now - beat < self.lease_timeout_s * 1e9:
-                continue
-            data = self._read(path)
-            if data is None:
-                continue
-            record = replace(JobRecord.from_json(data), state="running")
-            if record.attempts >= self.max_attempts:
-                self.finish(
-                    record,
-                    "failed",
-                    error_field="worker",
-                    error_message=f"worker lost {record.attempts} times (last: {record.worker_id})",
-                )
-            else:
-                requeue = self.root / f".requeue-{job_id}-{uuid.uuid4().hex}"
-                try:
-                    os.rename(path, requeue)  # only one recovering worker wins this rename
-                except FileNotFoundError:
-                    continue
-                self._path("running", job_id, ".lease").unlink(missing_ok=True)
-                self._write(requeue, replace(record, state="pending", worker_id="").to_json())
-                os.rename(requeue, self._path("pending", job_id))
-            recovered.append(job_id)
-        return recovered
+    # ------------------------------------------------------------ workers
 
-    def __iter__(self) -> Iterator[JobRecord]:
-        return iter(self.list_jobs())
+    def claim(self, worker_id: str, timeout_s: float) -> Claim | None:
+        """Wait up to `timeout_s` for a job and take it; None when none came.
+
+        A delivery beyond `max_attempts` is returned too (its `record.attempts` says so): the caller
+        records it as failed instead of running it.
+        """
+        return self._run(self._claim(worker_id, timeout_s), timeout_s + 3 * self.config.op_timeout_s)
+
+    async def _claim(self, worker_id: str, timeout_s: float) -> Claim | None:
+        if self._sub is None:
+            raise QueueUnavailable("nats_url", "the job queue is not connected")
+        try:
+            msgs = await self._sub.fetch(1, timeout=timeout_s)
+        except nats.js.errors.FetchDisconnectedError:
+            await asyncio.sleep(min(timeout_s, 0.5))  # reconnecting: do not spin
+            return None
+        except nats.errors.TimeoutError:
+            return None
+        msg = msgs[0]
+        try:
+            body = json.loads(msg.data)
+            record = _record_of_body(body)
+        except (ValueError, KeyError, TypeError, InvalidArgument):
+            log.error("dropping an unreadable job message (stream sequence %s)", msg.metadata.sequence.stream)
+            await msg.term()
+            return None
+        return await self._bind(msg, record, int(body.get("attempts_before", 0)), worker_id)
+
+    async def _bind(self, msg: Msg, fresh: JobRecord, attempts_before: int, worker_id: str) -> Claim | None:
+        """Mark the job running for this delivery, or drop a message that no longer carries a job."""
+        seq, delivered = msg.metadata.sequence.stream, msg.metadata.num_delivered
+        for _ in range(_CAS_TRIES):
+            found = await self._record(fresh.job_id)
+            if found is None:
+                await self._create_record(fresh)  # it expired, or its submitter is between two steps
+                continue
+            record, revision = found
+            if record.state in FINAL_STATES or record.stream_seq not in (0, seq):
+                await msg.ack_sync()  # finished or cancelled, or a stale copy of a job queued again
+                return None
+            claimed = replace(
+                record,
+                state="running",
+                attempts=attempts_before + delivered,
+                worker_id=worker_id,
+                started_time_ns=_now_ns(),
+                stream_seq=seq,
+            )
+            new_revision = await self._swap(claimed, revision)
+            if new_revision is not None:
+                return Claim(claimed, new_revision, msg, record.worker_id)
+        return None  # left to its next delivery
+
+    def update(self, claim: Claim, **changes: Any) -> None:
+        """Write a running job's record (progress); LeaseLost when another delivery owns the job now."""
+        self._run(self._update(claim, replace(claim.record, **changes)))
+
+    async def _update(self, claim: Claim, record: JobRecord) -> None:
+        revision = await self._swap(record, claim.revision)
+        if revision is None:
+            raise LeaseLost(claim.record.job_id)
+        claim.record, claim.revision = record, revision
+
+    def heartbeat(self, claim: Claim) -> None:
+        """Renew the lease: an in-progress ack resets the consumer's ack wait."""
+        self._run(claim.msg.in_progress())
+
+    def finish(self, claim: Claim, state: str, **changes: Any) -> JobRecord:
+        """Store a final state, then acknowledge the message (which removes it from the stream)."""
+        if state not in FINAL_STATES:
+            raise ValueError(state)
+        final = replace(claim.record, state=state, finished_time_ns=_now_ns(), **changes)
+        return self._run(self._finish(claim, final))
+
+    async def _finish(self, claim: Claim, final: JobRecord) -> JobRecord:
+        await self._update(claim, final)
+        await self._drop_marker(final)
+        with contextlib.suppress(nats.js.errors.Error):
+            await self.kv.delete(f"cancel.{final.job_id}")
+        await claim.msg.ack_sync()
+        return final
+
+    def retry(self, claim: Claim, delay_s: float, error_field: str, error_message: str) -> JobRecord:
+        """Give the job back for another attempt after `delay_s` (the attempt counts)."""
+        record = replace(
+            claim.record, state="pending", worker_id="", error_field=error_field, error_message=error_message
+        )
+        return self._run(self._retry(claim, record, delay_s))
+
+    async def _retry(self, claim: Claim, record: JobRecord, delay_s: float) -> JobRecord:
+        await self._update(claim, record)
+        await claim.msg.nak(delay=delay_s)
+        return record
+
+    def release(self, claim: Claim) -> JobRecord:
+        """Give a running job back on shutdown; the interrupted attempt does not count.
+
+        The job is queued again as a new message (a redelivery would count towards `max_deliver`); the
+        record names the new message, so the old one is dropped if it is ever delivered again.
+        """
+        return self._run(self._release(claim))
+
+    async def _release(self, claim: Claim) -> JobRecord:
+        record = claim.record
+        attempts = max(0, record.attempts - 1)
+        ack = await self.js.publish(
+            self.config.subject,
+            _body(record, attempts),
+            headers={"Nats-Msg-Id": f"{record.job_id}.{record.stream_seq}.released"},
+        )
+        queued = replace(record, state="pending", attempts=attempts, worker_id="", stream_seq=ack.seq)
+        await self._update(claim, queued)
+        await claim.msg.ack_sync()
+        return queued
+
+
+def _tls_context(config: QueueConfig) -> ssl.SSLContext | None:
+    """The client TLS context: with a CA file, a client certificate or a `tls://` URL."""
+    wanted = config.tls_ca_file or config.tls_cert_file or any(s.startswith("tls://") for s in config.servers)
+    if not wanted:
+        return None
+    try:
+        context = ssl.create_default_context(cafile=config.tls_ca_file or None)
+        if config.tls_cert_file:
+            context.load_cert_chain(config.tls_cert_file, config.tls_key_file or None)
+    except (OSError, ssl.SSLError) as exc:
+        raise InvalidArgument("nats_tls_ca_file", f"cannot load the NATS TLS files: {exc}") from exc
+    return context
+
+
+async def _on_error(exc: Exception) -> None:
+    log.warning("NATS: %s: %s", type(exc).__name__, exc)
+
+
+async def _on_disconnected() -> None:
+    log.warning("NATS: disconnected; reconnecting")
+
+
+async def _on_reconnected() -> None:
+    log.info("NATS: reconnected")

@@ -1,4 +1,4 @@
-"""Map-builder worker process: settings → job store → service object → gRPC and Zenoh → worker loop."""
+"""Map-builder worker process: settings → job queue (NATS) → service object → gRPC and Zenoh → worker loop."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import signal
 import threading
 
 from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
-from priormap_mapbuilder.jobs import JobStore
+from priormap_mapbuilder.jobs import JobQueue
 from priormap_mapbuilder.settings import MapBuilderSettings
-from priormap_mapbuilder.worker import MapBuilderService
+from priormap_mapbuilder.worker import MapBuilderService, queue_config
 from priormap_mapbuilder.zenoh_adapter import ZenohAdapter
 
 log = logging.getLogger("priormap.mapbuilder")
@@ -19,8 +19,8 @@ log = logging.getLogger("priormap.mapbuilder")
 
 async def serve(settings: MapBuilderSettings) -> None:
     """Run the transports and the worker loop until SIGINT/SIGTERM; a running job is handed back."""
-    store = JobStore(settings.jobs_dir, settings.lease_timeout_s, settings.max_attempts)
-    service = MapBuilderService(settings, store)
+    queue = await asyncio.to_thread(JobQueue(queue_config(settings)).connect)
+    service = MapBuilderService(settings, queue)
     zenoh_adapter = ZenohAdapter(service) if settings.zenoh_enabled else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -32,18 +32,21 @@ async def serve(settings: MapBuilderSettings) -> None:
     worker = threading.Thread(target=service.run_forever, name="mapbuilder-worker", daemon=True)
 
     def alive() -> bool:
-        return worker.is_alive() and (zenoh_adapter is None or zenoh_adapter.alive)
+        working = worker.is_alive() or not settings.worker_enabled
+        return working and (zenoh_adapter is None or zenoh_adapter.alive)
 
     try:
         if zenoh_adapter is not None:
             await asyncio.to_thread(zenoh_adapter.start)
         port = 0
-        worker.start()
+        if settings.worker_enabled:
+            worker.start()
         if settings.grpc_enabled:
             server, port, health = await start_grpc_server(service)
             watch = asyncio.create_task(follow_health(health, alive, stop, settings.health_check_interval_s))
         print(
-            f"mapbuilder: worker={service.worker_id} jobs={settings.jobs_dir} "
+            f"mapbuilder: worker={service.worker_id if settings.worker_enabled else 'off'} "
+            f"queue={settings.nats_url} "
             f"grpc={settings.grpc_host}:{port} "
             f"zenoh={'on' if zenoh_adapter else 'off'} maptile={settings.maptile_target}",
             flush=True,
@@ -60,6 +63,7 @@ async def serve(settings: MapBuilderSettings) -> None:
             await server.stop(settings.grace_s)
         if zenoh_adapter is not None:
             zenoh_adapter.close()
+        await asyncio.to_thread(service.close)
 
 
 def run(settings: MapBuilderSettings) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -11,7 +11,35 @@ class MapBuilderSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="PRIORMAP_MAPBUILDER_", extra="forbid")
 
-    jobs_dir: str = Field("./data/jobs", description="durable job directory, shared by every worker")
+    nats_url: str = Field(
+        "nats://127.0.0.1:4222",
+        min_length=1,
+        description="NATS JetStream server(s) of the job queue, comma-separated (nats:// or tls://)",
+    )
+    nats_token: SecretStr = Field(SecretStr(""), description="NATS authentication token (empty: none)")
+    nats_creds_file: str = Field("", description="NATS credentials file (user JWT and NKey seed)")
+    nats_tls_ca_file: str = Field("", description="PEM CA of the NATS servers' certificates")
+    nats_tls_cert_file: str = Field("", description="PEM client certificate for NATS (mutual TLS)")
+    nats_tls_key_file: str = Field("", description="PEM private key of nats_tls_cert_file")
+    nats_stream: str = Field(
+        "PRIORMAP_MAPBUILDER_JOBS", pattern=r"^[A-Za-z0-9_-]+$", description="JetStream work-queue stream"
+    )
+    nats_consumer: str = Field(
+        "builders", pattern=r"^[A-Za-z0-9_-]+$", description="durable pull consumer every worker shares"
+    )
+    nats_bucket: str = Field(
+        "priormap_mapbuilder_jobs", pattern=r"^[A-Za-z0-9_-]+$", description="KV bucket of job records"
+    )
+    nats_replicas: int = Field(1, ge=1, le=5, description="copies of the stream and bucket (3 on a cluster)")
+    nats_connect_timeout_s: float = Field(30.0, gt=0, description="how long the first connection may take")
+    nats_op_timeout_s: float = Field(10.0, gt=0, description="time limit of one queue operation")
+    duplicate_window_s: float = Field(
+        120.0, gt=0, description="the stream's message-id de-duplication window"
+    )
+    job_record_ttl_s: float = Field(0.0, ge=0, description="job records untouched this long expire (0: kept)")
+    worker_enabled: bool = Field(
+        True, description="run jobs (false: an API replica that only submits and answers queries)"
+    )
     data_roots: list[str] = Field(
         default_factory=lambda: ["./data"],
         min_length=1,
@@ -51,12 +79,17 @@ class MapBuilderSettings(BaseSettings):
         1.0, gt=0, description="how often health checks that the worker and submission threads run"
     )
 
-    poll_interval_s: float = Field(1.0, gt=0, description="how often an idle worker looks for jobs")
-    heartbeat_interval_s: float = Field(2.0, gt=0)
-    lease_timeout_s: float = Field(
-        30.0, gt=0, description="a running job without heartbeat this long is retried"
+    poll_interval_s: float = Field(1.0, gt=0, description="how long one pull from the queue waits for a job")
+    heartbeat_interval_s: float = Field(
+        2.0, gt=0, description="in-progress acks of a running job (its lease renewals)"
     )
-    max_attempts: int = Field(3, ge=1)
+    lease_timeout_s: float = Field(
+        30.0, gt=0, description="the consumer's ack wait: a job without heartbeat this long is redelivered"
+    )
+    max_attempts: int = Field(3, ge=1, description="runs of one job before it fails (max_deliver - 1)")
+    retry_delay_s: float = Field(
+        5.0, ge=0, description="delay before a job whose map-tile service was unavailable runs again"
+    )
 
     default_reconstruction: str = Field("planesweep", pattern="^(planesweep|pi3x|oracle)$")
     default_features: str = Field("none", pattern="^(none|oracle-semantic|dinov3)$")
@@ -69,6 +102,12 @@ class MapBuilderSettings(BaseSettings):
         1, ge=0, description="keep points that this many neighbouring views confirm (0: no check)"
     )
     grace_s: float = Field(5.0, ge=0)
+
+    @model_validator(mode="after")
+    def _lease_outlasts_heartbeats(self) -> MapBuilderSettings:
+        if self.heartbeat_interval_s >= self.lease_timeout_s:
+            raise ValueError("heartbeat_interval_s must be shorter than lease_timeout_s")
+        return self
 
 
 def load_settings(**overrides: object) -> MapBuilderSettings:

@@ -1,7 +1,8 @@
 """The map-builder service object: job submission and queries, and the worker loop that runs jobs.
 
-Transports (gRPC, Zenoh) are thin adapters over `MapBuilderService`; events (submitted, started,
-progress, succeeded, failed, cancelled, released) go to listeners, which the Zenoh adapter publishes.
+Jobs go through the JetStream queue of `jobs.py`. Transports (gRPC, Zenoh) are thin adapters over
+`MapBuilderService`; events (submitted, started, progress, retrying, succeeded, failed, cancelled,
+released) go to listeners, which the Zenoh adapter publishes.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,15 @@ from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
 from priormap_mapbuilder.consistency import ConsistencyConfig
 from priormap_mapbuilder.drive import resolve_log_dir
-from priormap_mapbuilder.jobs import JobRecord, JobStore
+from priormap_mapbuilder.jobs import (
+    FINAL_STATES,
+    Claim,
+    JobQueue,
+    JobRecord,
+    LeaseLost,
+    QueueConfig,
+    QueueUnavailable,
+)
 from priormap_mapbuilder.pipeline import BuildConfig, StageCounts
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 from priormap_mapbuilder.settings import MapBuilderSettings
@@ -61,9 +69,9 @@ def environment(settings: MapBuilderSettings) -> BuilderEnvironment:
 class MapBuilderService:
     """Submits, lists and cancels jobs; runs them one at a time in `run_forever`."""
 
-    def __init__(self, settings: MapBuilderSettings, store: JobStore | None = None) -> None:
+    def __init__(self, settings: MapBuilderSettings, queue: JobQueue | None = None) -> None:
         self.settings = settings
-        self.store = store or JobStore(settings.jobs_dir, settings.lease_timeout_s, settings.max_attempts)
+        self.queue = queue if queue is not None else JobQueue(queue_config(settings)).connect()
         self.env = environment(settings)
         self.worker_id = settings.worker_id or f"{socket.gethostname()}-{os.getpid()}"
         maptile_tls = ClientTls(settings.maptile_tls_ca_file) if settings.maptile_tls_ca_file else None
@@ -72,6 +80,10 @@ class MapBuilderService:
         )
         self._listeners: list[Listener] = []
         self._stop = threading.Event()
+
+    def close(self) -> None:
+        """Close the job queue's connection."""
+        self.queue.close()
 
     # ---------------------------------------------------------------- events
 
@@ -99,22 +111,22 @@ class MapBuilderService:
         }
         merged = {**defaults, **{k: v for k, v in options.items() if v not in ("", 0, None, [], ())}}
         parsed = IngestOptions.from_json(merged)
-        record, created = self.store.submit(str(real), parsed.to_json())
+        record, created = self.queue.submit(str(real), parsed.to_json())
         if created:
             self._emit("submitted", record)
         return record
 
     def get(self, job_id: str) -> JobRecord:
         """A job's record."""
-        return self.store.get(job_id)
+        return self.queue.get(job_id)
 
     def list_jobs(self, state: str = "") -> list[JobRecord]:
         """Jobs, optionally of one state."""
-        return self.store.list_jobs((state,)) if state else self.store.list_jobs()
+        return self.queue.list_jobs((state,)) if state else self.queue.list_jobs()
 
     def cancel(self, job_id: str) -> JobRecord:
         """Cancel a job."""
-        record = self.store.cancel(job_id)
+        record = self.queue.cancel(job_id)
         if record.state == "cancelled":
             self._emit("cancelled", record)
         return record
@@ -126,95 +138,153 @@ class MapBuilderService:
         self._stop.set()
 
     def run_forever(self) -> None:
-        """Recover expired leases, claim and run jobs until `stop()`."""
+        """Pull jobs from the queue and run them until `stop()`; rides out NATS outages."""
         while not self._stop.is_set():
-            for job_id in self.store.recover_expired():
-                log.warning("job %s lost its worker; requeued or failed", job_id)
-            record = self.store.claim(self.worker_id)
-            if record is None:
+            try:
+                claim = self.queue.claim(self.worker_id, self.settings.poll_interval_s)
+            except QueueUnavailable as exc:
+                log.warning("job queue unavailable (%s); retrying", exc.message)
                 self._stop.wait(self.settings.poll_interval_s)
                 continue
-            self.run_job(record)
+            if claim is not None:
+                self.run_job(claim)
 
-    def run_job(self, record: JobRecord) -> JobRecord:
-        """Build and write one claimed job; the final state is stored and emitted."""
-        self._emit("started", record)
-        progress = {"done": 0, "total": 0}
+    def run_job(self, claim: Claim) -> JobRecord:
+        """Run one delivered job; the outcome is stored and emitted and the message settled.
+
+        A delivery beyond `max_attempts` (its workers were lost every time) is recorded as failed without
+        running. A job delivered to another worker meanwhile (this worker's lease expired) is left to it.
+        """
+        try:
+            return self._settle(claim)
+        except LeaseLost:
+            log.warning("job %s was delivered to another worker meanwhile; left to it", claim.record.job_id)
+        except QueueUnavailable as exc:
+            log.error(
+                "job %s: the queue is unavailable (%s); it will be delivered again", claim.record.job_id, exc
+            )
+        return claim.record
+
+    def _settle(self, claim: Claim) -> JobRecord:
+        record = claim.record
+        if self._cancel_requested(record.job_id):
+            final = self._finish(claim, "cancelled")
+        elif record.attempts > self.settings.max_attempts:
+            lost = f"worker lost {record.attempts - 1} times (last: {claim.previous_worker or 'unknown'})"
+            final = self._finish(claim, "failed", error_field="worker", error_message=lost)
+        else:
+            self._emit("started", record)
+            final = self._attempt(claim)
+        if final.state in FINAL_STATES:
+            self._emit(final.state, final)
+        return final
+
+    def _attempt(self, claim: Claim) -> JobRecord:
+        """Build and write the job, with the lease renewed meanwhile; returns its new record."""
+        record = claim.record
         beat_stop = threading.Event()
-
-        def heartbeat() -> None:
-            while not beat_stop.wait(self.settings.heartbeat_interval_s):
-                self.store.heartbeat(record.job_id, self.worker_id, progress["done"], progress["total"])
-
-        def on_progress(done: int, total: int, counts: StageCounts) -> None:
-            progress.update(done=done, total=total)
-            self.store.heartbeat(record.job_id, self.worker_id, done, total)
-            self._emit("progress", record, chunks_done=done, chunks_total=total, counts=counts.to_json())
-            self._check_stop(record)
-
-        beater = threading.Thread(target=heartbeat, name=f"lease-{record.job_id[:8]}", daemon=True)
+        beater = threading.Thread(
+            target=self._heartbeats, args=(claim, beat_stop), name=f"lease-{record.job_id[:8]}", daemon=True
+        )
         beater.start()
         try:
             options = IngestOptions.from_json(record.options)
-            built = build_drive(record.log_dir, options, self.env, on_progress)
-            self._check_stop(record)
-            written = self.writer.write(built, cancelled=lambda: self.store.cancel_requested(record.job_id))
-            result = summary(built, written)
-            final = self.store.finish(
-                record,
-                "succeeded",
-                result=result,
-                chunks_done=progress["done"],
-                chunks_total=progress["total"],
-                worker_id=self.worker_id,
+            built = build_drive(
+                record.log_dir, options, self.env, lambda d, t, c: self._progress(claim, d, t, c)
             )
+            self._check_stop(claim)
+            written = self.writer.write(built, cancelled=lambda: self._cancel_requested(record.job_id))
+            return self._finish(claim, "succeeded", result=summary(built, written))
         except _Stop as stop:
             if stop.reason == "cancelled":
-                final = self.store.finish(record, "cancelled", worker_id=self.worker_id)
-            else:
-                self.store.release(record)
-                self._emit("released", record)
-                return replace(record, state="pending")
+                return self._finish(claim, "cancelled")
+            queued = self.queue.release(claim)
+            self._emit("released", queued)
+            return queued
+        except (LeaseLost, QueueUnavailable):
+            raise
         except ServiceUnavailable as exc:  # the map-tile service is down: retry later, up to max_attempts
-            if record.attempts < self.settings.max_attempts:
-                log.warning("job %s: map-tile unavailable (%s); requeued", record.job_id, exc)
-                self.store.release(record, count_attempt=True)
-                self._emit("retrying", record, error={"field": exc.field, "message": exc.message})
-                return replace(record, state="pending")
-            final = self.store.finish(
-                record, "failed", error_field=exc.field, error_message=exc.message, worker_id=self.worker_id
-            )
+            return self._unavailable(claim, exc)
         except PriormapError as exc:
-            if exc.field == "job" and self.store.cancel_requested(record.job_id):
-                final = self.store.finish(record, "cancelled", worker_id=self.worker_id)
-            else:
-                final = self.store.finish(
-                    record,
-                    "failed",
-                    error_field=exc.field,
-                    error_message=exc.message,
-                    worker_id=self.worker_id,
-                )
-        except Exception as exc:  # a bug or an unavailable map-tile service: record it, keep the worker alive
+            if exc.field == "job" and self._cancel_requested(record.job_id):
+                return self._finish(claim, "cancelled")
+            return self._finish(claim, "failed", error_field=exc.field, error_message=exc.message)
+        except Exception as exc:  # a bug: record it, keep the worker alive
             log.error("job %s crashed:\n%s", record.job_id, traceback.format_exc())
-            final = self.store.finish(
-                record,
-                "failed",
-                error_field="internal",
-                error_message=f"{type(exc).__name__}: {exc}",
-                worker_id=self.worker_id,
-            )
+            message = f"{type(exc).__name__}: {exc}"
+            return self._finish(claim, "failed", error_field="internal", error_message=message)
         finally:
             beat_stop.set()
             beater.join(timeout=5.0)
-        self._emit(final.state, final)
-        return final
 
-    def _check_stop(self, record: JobRecord) -> None:
-        if self.store.cancel_requested(record.job_id):
+    def _unavailable(self, claim: Claim, exc: ServiceUnavailable) -> JobRecord:
+        if claim.record.attempts >= self.settings.max_attempts:
+            return self._finish(claim, "failed", error_field=exc.field, error_message=exc.message)
+        log.warning("job %s: map-tile unavailable (%s); retried later", claim.record.job_id, exc)
+        queued = self.queue.retry(claim, self.settings.retry_delay_s, exc.field, exc.message)
+        self._emit("retrying", queued, error={"field": exc.field, "message": exc.message})
+        return queued
+
+    def _finish(self, claim: Claim, state: str, **changes: Any) -> JobRecord:
+        """Store a final state; rides out a short NATS outage (up to the lease) before giving up."""
+        deadline = time.monotonic() + self.settings.lease_timeout_s
+        changes.setdefault("worker_id", self.worker_id)
+        while True:
+            try:
+                return self.queue.finish(claim, state, **changes)
+            except QueueUnavailable:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(min(1.0, self.settings.poll_interval_s))
+
+    def _heartbeats(self, claim: Claim, stop: threading.Event) -> None:
+        while not stop.wait(self.settings.heartbeat_interval_s):
+            try:
+                self.queue.heartbeat(claim)
+            except QueueUnavailable as exc:
+                log.warning("job %s: lease not renewed (%s)", claim.record.job_id, exc.message)
+
+    def _progress(self, claim: Claim, done: int, total: int, counts: StageCounts) -> None:
+        try:
+            self.queue.update(claim, chunks_done=done, chunks_total=total)
+        except QueueUnavailable as exc:
+            log.warning("job %s: progress not stored (%s)", claim.record.job_id, exc.message)
+        self._emit("progress", claim.record, chunks_done=done, chunks_total=total, counts=counts.to_json())
+        self._check_stop(claim)
+
+    def _cancel_requested(self, job_id: str) -> bool:
+        try:
+            return self.queue.cancel_requested(job_id)
+        except QueueUnavailable:
+            return False
+
+    def _check_stop(self, claim: Claim) -> None:
+        if self._cancel_requested(claim.record.job_id):
             raise _Stop("cancelled")
         if self._stop.is_set():
             raise _Stop("shutdown")
+
+
+def queue_config(settings: MapBuilderSettings) -> QueueConfig:
+    """The job queue's configuration from the worker's settings."""
+    return QueueConfig(
+        servers=tuple(s.strip() for s in settings.nats_url.split(",") if s.strip()),
+        stream=settings.nats_stream,
+        consumer=settings.nats_consumer,
+        bucket=settings.nats_bucket,
+        replicas=settings.nats_replicas,
+        lease_timeout_s=settings.lease_timeout_s,
+        max_attempts=settings.max_attempts,
+        duplicate_window_s=settings.duplicate_window_s,
+        record_ttl_s=settings.job_record_ttl_s,
+        token=settings.nats_token.get_secret_value(),
+        creds_file=settings.nats_creds_file,
+        tls_ca_file=settings.nats_tls_ca_file,
+        tls_cert_file=settings.nats_tls_cert_file,
+        tls_key_file=settings.nats_tls_key_file,
+        connect_timeout_s=settings.nats_connect_timeout_s,
+        op_timeout_s=settings.nats_op_timeout_s,
+    )
 
 
 def wait_for(service: MapBuilderService, job_id: str, timeout_s: float) -> JobRecord:
@@ -222,7 +292,7 @@ def wait_for(service: MapBuilderService, job_id: str, timeout_s: float) -> JobRe
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         record = service.get(job_id)
-        if record.state in ("succeeded", "failed", "cancelled"):
+        if record.state in FINAL_STATES:
             return record
         time.sleep(0.1)
     raise FailedPrecondition("job_id", f"job {job_id} did not finish in {timeout_s} s")
