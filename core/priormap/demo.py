@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from priormap.processes import ServiceProcess, free_port
+from priormap.processes import NatsServer, ServiceProcess, free_port
 
 T = TypeVar("T")
 
@@ -160,7 +160,7 @@ class Demo:
             )
             marker.write_text(json.dumps(wanted))
         # The prior is rebuilt on every run: it is what the demo shows.
-        for stale in (self.store, self.root / "jobs", self.root / "pca"):
+        for stale in (self.store, self.root / "nats", self.root / "pca"):
             if stale.exists():
                 shutil.rmtree(stale)
 
@@ -175,7 +175,7 @@ class Demo:
         service.wait_healthy(target)
 
     def start_map_services(self) -> None:
-        """The map-tile service (listening for Zenoh peers) and one map-builder worker."""
+        """The map-tile service (listening for Zenoh peers), the job queue's nats-server and one worker."""
         mt_port = self.maptile_target.rsplit(":", 1)[1]
         _say(f"starting the map-tile service (gRPC {self.maptile_target}, Zenoh {self.zenoh})")
         self._start(
@@ -194,15 +194,18 @@ class Demo:
             ],
             self.maptile_target,
         )
+        nats = NatsServer(self.root / "nats", self.logs_dir / "nats.log")
+        self.processes.append(nats)
+        nats.wait_ready()
         b_port = self.builder_target.rsplit(":", 1)[1]
-        _say(f"starting a map-builder worker (gRPC {self.builder_target})")
+        _say(f"starting a map-builder worker (gRPC {self.builder_target}, job queue {nats.url})")
         self._start(
             "mapbuilder",
             [
                 "serve",
                 "mapbuilder",
-                "--jobs-dir",
-                str(self.root / "jobs"),
+                "--nats-url",
+                nats.url,
                 "--data-root",
                 str(self.world),
                 "--pca-dir",
