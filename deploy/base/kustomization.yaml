@@ -1,6 +1,8 @@
 # priormap on Kubernetes, environment-neutral. Render an overlay, not this directory:
 #   kubectl kustomize deploy/overlays/prod
 #
+# Needs KEDA in the cluster (the builders scale on the job queue's pending count, mapbuilder/scaledobject.yaml).
+#
 # Expects, from the overlay or out of band:
 #   Secret priormap-tokens  keys write-token, read-token, inference-token, event-token
 #   Secret priormap-s3      keys access-key, secret-key
@@ -12,6 +14,7 @@ labels:
     includeSelectors: false
 resources:
   - ../zenoh
+  - ../nats
   - storage.yaml
   - maptile/deployment.yaml
   - maptile/service.yaml
@@ -21,8 +24,9 @@ resources:
   - perception/service.yaml
   - perception/pdb.yaml
   - mapbuilder/deployment.yaml
+  - mapbuilder/api.yaml
   - mapbuilder/service.yaml
-  - mapbuilder/hpa.yaml
+  - mapbuilder/scaledobject.yaml
   - mapbuilder/pdb.yaml
 configMapGenerator:
   # Where the map lives; overlays merge their own values.
@@ -38,3 +42,7 @@ images:
     newTag: dev-cuda
   - name: priormap/mapbuilder
     newTag: dev-cuda
+  # the builders' API replicas need no GPU: the CPU image of the same build (overlays name it
+  # priormap/mapbuilder:<tag without -cuda>)
+  - name: priormap/mapbuilder-cpu
+    newTag: dev

@@ -1,7 +1,6 @@
 # Shared volumes, ReadWriteMany (NFS, EFS, CephFS, Filestore, ...); the dev overlay uses ReadWriteOnce
-# on one node. models and drives: filled by a loader, mounted read-only by the services. jobs: the
-# builders' job queue, read-write by every worker; it needs atomic rename within a directory (any POSIX
-# network filesystem; not an object-store FUSE mount).
+# on one node. models and drives: filled by a loader, mounted read-only by the services. The builders'
+# job queue is NATS JetStream (deploy/nats), with a volume per NATS node, not a shared volume.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -25,15 +24,3 @@ spec:
   resources:
     requests:
       storage: 2Ti
----
-apiVersion: v1
-kind: PersistentVolumeClaim
-metadata:
-  name: priormap-jobs
-  labels:
-    app.kubernetes.io/component: jobs
-spec:
-  accessModes: ["ReadWriteMany"]
-  resources:
-    requests:
-      storage: 5Gi

@@ -14,8 +14,8 @@ ARG CUDA_IMAGE=nvidia/cuda:12.8.1-runtime-ubuntu24.04
 ARG TORCH_SPEC=torch==2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ARG TORCH_CUDA_INDEX=https://download.pytorch.org/whl/cu128
-# model: reconstruction and feature backends; data: the AV2 reader of drives; maptile: the gRPC health
-# service and the layer-writing client's dependencies.
+# model: reconstruction and feature backends and the job queue's NATS client; data: the AV2 reader of
+# drives; maptile: the gRPC health service and the layer-writing client's dependencies.
 ARG EXTRAS=model,data,maptile
 
 # ---- CUDA: Python from the distribution of the CUDA base (Ubuntu 24.04: 3.12) ----
@@ -45,12 +45,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PRIORMAP_MAPBUILDER_GRPC_HOST=0.0.0.0 \
-    PRIORMAP_MAPBUILDER_JOBS_DIR=/var/lib/priormap/jobs \
     PRIORMAP_MAPBUILDER_DEVICE=cuda
 RUN groupadd --system --gid 10001 priormap \
- && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap \
- && mkdir -p /var/lib/priormap/jobs \
- && chown -R priormap:priormap /var/lib/priormap
+ && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap
 COPY --from=build-cuda /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001
@@ -80,12 +77,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PRIORMAP_MAPBUILDER_GRPC_HOST=0.0.0.0 \
-    PRIORMAP_MAPBUILDER_JOBS_DIR=/var/lib/priormap/jobs \
     PRIORMAP_MAPBUILDER_DEVICE=cpu
 RUN groupadd --system --gid 10001 priormap \
- && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap \
- && mkdir -p /var/lib/priormap/jobs \
- && chown -R priormap:priormap /var/lib/priormap
+ && useradd --system --uid 10001 --gid priormap --home-dir /home/priormap --create-home priormap
 COPY --from=build-cpu /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001

@@ -345,15 +345,18 @@ def objects(overlay: str, kind: str) -> dict[str, dict[str, Any]]:
     return {o["metadata"]["name"]: o for o in render(overlay) if o["kind"] == kind}
 
 
+WORKLOAD_KINDS = ("Deployment", "StatefulSet", "Job")
+
+
 def containers(workload: dict[str, Any]) -> list[dict[str, Any]]:
-    """The containers (init containers included) of a Deployment or Job."""
+    """The containers (init containers included) of a Deployment, StatefulSet or Job."""
     spec = workload["spec"]["template"]["spec"]
     return [*spec.get("initContainers", []), *spec["containers"]]
 
 
 def manifest_environment(overlay: str) -> Iterator[tuple[str, str, dict[str, Any]]]:
-    """(workload, container, env entry) of every rendered Deployment and Job."""
-    for kind in ("Deployment", "Job"):
+    """(workload, container, env entry) of every rendered Deployment, StatefulSet and Job."""
+    for kind in WORKLOAD_KINDS:
         for name, workload in objects(overlay, kind).items():
             for container in containers(workload):
                 for entry in container.get("env", []):

@@ -161,11 +161,12 @@ def test_the_tls_component_renders_over_an_overlay(tmp_path: Path) -> None:
         [kubectl(), "kustomize", str(overlay)], capture_output=True, text=True, timeout=60, check=True
     ).stdout
     objects = {(d["kind"], d["metadata"]["name"]): d for d in yaml.safe_load_all(out) if d}
-    for name in ("maptile", "perception", "mapbuilder", "zenoh-router"):
+    for name in ("maptile", "perception", "mapbuilder", "mapbuilder-api", "zenoh-router"):
         pod = objects[("Deployment", name)]["spec"]["template"]["spec"]
         assert any(v.get("secret", {}).get("secretName") == "priormap-tls" for v in pod["volumes"]), name
-    for name in TLS_SERVICES:
-        container = objects[("Deployment", name)]["spec"]["template"]["spec"]["containers"][0]
+    for deployment in (*TLS_SERVICES, "mapbuilder-api"):
+        name = deployment.removesuffix("-api")
+        container = objects[("Deployment", deployment)]["spec"]["template"]["spec"]["containers"][0]
         env = {e["name"]: e.get("value", "") for e in container["env"]}
         assert "tls/zenoh-router:7447" in env[f"{ENV_PREFIX[name]}ZENOH_CONNECT"], name
         fields = set(settings_class(name).model_fields)

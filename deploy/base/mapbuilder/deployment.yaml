@@ -1,8 +1,9 @@
-# Builder workers: any worker accepts a submission (gRPC through the Service, or Zenoh) into the shared
-# job directory (PVC priormap-jobs); every worker claims pending jobs from it by an atomic rename, so a
-# job runs on exactly one worker, and renews a lease while it runs. A worker that dies loses its lease
-# and the job is retried elsewhere; layers become visible only through the map-tile commit, so a dead
-# worker leaves only unreferenced layers, which map-tile garbage collection removes.
+# Builder workers (GPU): every worker pulls jobs from one durable consumer of the JetStream work queue
+# (deploy/nats), so a job runs on one worker at a time, and renews its lease (the consumer's ack wait)
+# with in-progress acks while it runs. A worker that dies stops acking and the job is delivered to
+# another; layers become visible only through the map-tile commit, so a dead worker leaves only
+# unreferenced layers, which map-tile garbage collection removes. KEDA scales the workers on the
+# consumer's pending count (scaledobject.yaml); submissions and queries go to mapbuilder-api (api.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -11,7 +12,7 @@ metadata:
     app.kubernetes.io/name: mapbuilder
     app.kubernetes.io/component: map-builder
 spec:
-  replicas: 2
+  replicas: 1  # KEDA sets the count (scaledobject.yaml)
   revisionHistoryLimit: 5
   strategy:
     type: RollingUpdate
@@ -29,7 +30,7 @@ spec:
     spec:
       enableServiceLinks: false
       automountServiceAccountToken: false
-      # on SIGTERM a worker hands its running job back to pending/ (another worker resumes it)
+      # on SIGTERM (scale-down, rolling update) a worker queues its running job again at its next chunk
       terminationGracePeriodSeconds: 60
       securityContext:
         runAsNonRoot: true
@@ -65,9 +66,11 @@ spec:
                 secretKeyRef:
                   name: priormap-tokens
                   key: read-token
-            # the durable job queue every worker claims from (atomic renames in one shared directory)
-            - name: PRIORMAP_MAPBUILDER_JOBS_DIR
-              value: /var/lib/priormap/jobs
+            # the durable job queue every worker pulls from: the 3-node JetStream cluster, 3 replicas
+            - name: PRIORMAP_MAPBUILDER_NATS_URL
+              value: nats://nats:4222
+            - name: PRIORMAP_MAPBUILDER_NATS_REPLICAS
+              value: "3"
             - name: PRIORMAP_MAPBUILDER_GRPC_HOST
               value: 0.0.0.0
             - name: PRIORMAP_MAPBUILDER_GRPC_PORT
@@ -117,8 +120,6 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
-            - name: jobs
-              mountPath: /var/lib/priormap/jobs
             - name: drives
               mountPath: /data/drives
               readOnly: true
@@ -130,9 +131,6 @@ spec:
             - name: shm
               mountPath: /dev/shm
       volumes:
-        - name: jobs
-          persistentVolumeClaim:
-            claimName: priormap-jobs
         - name: drives
           persistentVolumeClaim:
             claimName: priormap-drives

@@ -5,8 +5,9 @@ metadata:
   labels:
     app.kubernetes.io/name: mapbuilder
 spec:
+  # submissions and queries go to the API replicas, which are up while the workers are scaled to zero
   selector:
-    app.kubernetes.io/name: mapbuilder
+    app.kubernetes.io/name: mapbuilder-api
   ports:
     - name: grpc
       port: 50053

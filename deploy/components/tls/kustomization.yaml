@@ -28,3 +28,4 @@ patches:
   - path: maptile.yaml
   - path: perception.yaml
   - path: mapbuilder.yaml
+  - path: mapbuilder-api.yaml

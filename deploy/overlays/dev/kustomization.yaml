@@ -19,6 +19,9 @@ images:
     newTag: dev
   - name: priormap/mapbuilder
     newTag: dev
+  - name: priormap/mapbuilder-cpu
+    newName: priormap/mapbuilder
+    newTag: dev
 configMapGenerator:
   - name: priormap-storage
     behavior: merge

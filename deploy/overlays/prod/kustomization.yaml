@@ -25,6 +25,9 @@ images:
     newTag: 0.1.0-cuda
   - name: priormap/mapbuilder
     newTag: 0.1.0-cuda
+  - name: priormap/mapbuilder-cpu
+    newName: priormap/mapbuilder
+    newTag: 0.1.0
 configMapGenerator:
   - name: priormap-storage
     behavior: merge

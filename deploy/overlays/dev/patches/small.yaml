@@ -26,15 +26,33 @@ kind: Deployment
 metadata:
   name: mapbuilder
 spec:
-  replicas: 1
+  replicas: 0
 ---
-apiVersion: autoscaling/v2
-kind: HorizontalPodAutoscaler
+# No builder runs while the queue is empty; the API replica takes submissions meanwhile.
+apiVersion: keda.sh/v1alpha1
+kind: ScaledObject
 metadata:
   name: mapbuilder
 spec:
-  minReplicas: 1
-  maxReplicas: 2
+  minReplicaCount: 0
+  maxReplicaCount: 2
+  triggers:
+    - type: nats-jetstream
+      metadata:
+        natsServerMonitoringEndpoint: nats-headless.priormap-dev.svc.cluster.local:8222
+        account: $G
+        stream: PRIORMAP_MAPBUILDER_JOBS
+        consumer: builders
+        lagThreshold: "1"
+        activationLagThreshold: "0"
+        useHttps: "false"
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: mapbuilder-api
+spec:
+  replicas: 1
 ---
 apiVersion: v1
 kind: PersistentVolumeClaim
@@ -55,13 +73,3 @@ spec:
   resources:
     requests:
       storage: 20Gi
----
-apiVersion: v1
-kind: PersistentVolumeClaim
-metadata:
-  name: priormap-jobs
-spec:
-  accessModes: ["ReadWriteOnce"]
-  resources:
-    requests:
-      storage: 1Gi

@@ -41,12 +41,19 @@ kind: Deployment
 metadata:
   name: mapbuilder
 spec:
-  replicas: 4
+  replicas: 1
 ---
-apiVersion: autoscaling/v2
-kind: HorizontalPodAutoscaler
+apiVersion: keda.sh/v1alpha1
+kind: ScaledObject
 metadata:
   name: mapbuilder
 spec:
-  minReplicas: 4
-  maxReplicas: 16
+  minReplicaCount: 1
+  maxReplicaCount: 16
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: mapbuilder-api
+spec:
+  replicas: 2
