@@ -112,9 +112,12 @@ class NatsServer(ServiceProcess):
     Its configuration file and store live in `store_dir`, so the server can be killed (even with
     SIGKILL) and started again on the same port with everything it had acknowledged. Every write is
     synced to disk before it is acknowledged (`sync_interval: always`): a single server has no replica.
+    `extra_config` is appended to the configuration file (e.g. an `authorization` or a `tls` block).
     """
 
-    def __init__(self, store_dir: Path, log_path: Path, port: int = 0, host: str = "127.0.0.1") -> None:
+    def __init__(
+        self, store_dir: Path, log_path: Path, port: int = 0, host: str = "127.0.0.1", extra_config: str = ""
+    ) -> None:
         self.store_dir = store_dir.resolve()
         self.port = port or free_port(host)
         self.monitor_port = free_port(host)
@@ -125,7 +128,7 @@ class NatsServer(ServiceProcess):
             f'listen: "{host}:{self.port}"\n'
             f'http: "{host}:{self.monitor_port}"\n'
             "server_name: priormap-local\n"
-            f'jetstream {{ store_dir: "{self.store_dir}", sync_interval: always }}\n'
+            f'jetstream {{ store_dir: "{self.store_dir}", sync_interval: always }}\n' + extra_config
         )
         super().__init__("nats", [], log_path, command=[nats_server_binary(), "-c", str(config)])
 

@@ -215,3 +215,29 @@ def test_an_unreachable_server_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(QueueUnavailable) as err:
         JobQueue(config).connect()
     assert err.value.field == "nats_url" and "cannot reach" in err.value.message
+
+
+def test_a_token_and_tls_protect_the_queue(tmp_path: Path) -> None:
+    from tests.support.tls import make_tls
+
+    tls = make_tls(tmp_path / "certs")
+    extra = (
+        'authorization { token: "queue-secret" }\n'
+        f'tls {{ cert_file: "{tls.cert}", key_file: "{tls.key}" }}\n'
+    )
+    server = NatsServer(tmp_path / "nats", tmp_path / "nats.log", extra_config=extra)
+    try:
+        server.wait_ready()
+        secure = QueueConfig(
+            servers=(f"tls://127.0.0.1:{server.port}",),
+            token="queue-secret",
+            tls_ca_file=str(tls.ca),
+            connect_timeout_s=5.0,
+        )
+        with JobQueue(secure) as queue:
+            assert queue.submit("/data/log", {})[1]
+        for refused in (replace(secure, token=""), replace(secure, tls_ca_file="")):  # no token; unknown CA
+            with pytest.raises(QueueUnavailable):
+                JobQueue(replace(refused, connect_timeout_s=2.0)).connect()
+    finally:
+        server.stop()
