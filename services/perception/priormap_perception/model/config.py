@@ -424,7 +424,7 @@ def tiny() -> ModelConfig:
     boxes within 50 m and about 12 map elements, so 96 box anchors (64 kept) and 32 polyline anchors
     leave every object a query; with 32 and 16 the matching ran out of queries. It trains with the
     perspective heatmap supervision, which gave the randomly initialised image path a better fit
-    (docs/results.md); `--set perspective.weight=0` trains without.
+    (`docs/experiments/`); `--set perspective.weight=0` trains without.
     """
     dims = 32
     decoder = DecoderConfig(

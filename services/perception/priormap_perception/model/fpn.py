@@ -41,7 +41,7 @@ def unit_scale(levels: Sequence[Tensor]) -> list[Tensor]:
     One scalar per frame keeps the levels' relative scale and every contrast inside a frame, and a frame's
     result does not depend on the other frames of its batch (a norm per pixel or per image would also
     blow up the near-constant features of empty views). The scale is not differentiated: it normalises,
-    and the loss cannot push it. `docs/results.md` has what it changed in the fit check.
+    and the loss cannot push it. `docs/experiments/` has what it changed in the fit check.
 
     Args:
         levels: L maps, each (B, N, E, h, w).
