@@ -112,12 +112,17 @@ class JobRecord:
 
 @dataclass
 class Claim:
-    """A delivered job held by one worker: its record, the record's KV revision and the message."""
+    """A delivered job held by one worker: its record, the record's KV revision and the message.
+
+    Settle it (`finish`, `retry`, `release`) through the queue that claimed it: the message belongs to
+    that queue's connection.
+    """
 
     record: JobRecord
     revision: int
     msg: Msg
     previous_worker: str = ""  # the worker of the delivery before this one (lost, or it gave the job back)
+    settled: bool = False  # acknowledged, or given back: no more in-progress acks
 
 
 @dataclass(frozen=True)
@@ -633,8 +638,13 @@ class JobQueue:
         claim.record, claim.revision = record, revision
 
     def heartbeat(self, claim: Claim) -> None:
-        """Renew the lease: an in-progress ack resets the consumer's ack wait."""
-        self._run(claim.msg.in_progress())
+        """Renew the lease: an in-progress ack resets the consumer's ack wait (none once settled)."""
+        self._run(self._heartbeat(claim))
+
+    @staticmethod
+    async def _heartbeat(claim: Claim) -> None:
+        if not claim.settled:  # runs on the loop thread, as the settling calls do: no race with them
+            await claim.msg.in_progress()
 
     def finish(self, claim: Claim, state: str, **changes: Any) -> JobRecord:
         """Store a final state, then acknowledge the message (which removes it from the stream)."""
@@ -648,6 +658,7 @@ class JobQueue:
         await self._drop_marker(final)
         with contextlib.suppress(nats.js.errors.Error):
             await self.kv.delete(f"cancel.{final.job_id}")
+        claim.settled = True
         await claim.msg.ack_sync()
         return final
 
@@ -660,6 +671,7 @@ class JobQueue:
 
     async def _retry(self, claim: Claim, record: JobRecord, delay_s: float) -> JobRecord:
         await self._update(claim, record)
+        claim.settled = True
         await claim.msg.nak(delay=delay_s)
         return record
 
@@ -681,6 +693,7 @@ class JobQueue:
         )
         queued = replace(record, state="pending", attempts=attempts, worker_id="", stream_seq=ack.seq)
         await self._update(claim, queued)
+        claim.settled = True
         await claim.msg.ack_sync()
         return queued
 
