@@ -154,6 +154,23 @@ def test_every_frame_of_a_log_shares_the_bev_augmentation_of_its_epoch(root: Pat
     assert not np.allclose(per_item[0].aug_matrix, per_item[1].aug_matrix)
 
 
+def test_prior_points_outside_the_model_s_box_are_dropped_after_augmentation(root: Path) -> None:
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)
+    box = ((-6.0, 6.0), (-5.0, 5.0), (-1.0, 1.0))
+    config = DatasetConfig(image=ImageAugConfig(64, 48), bev=BevAugConfig(), train=True, seed=3)
+    full = AV2Dataset([reader], keys, config, prior_provider=prior_of)[0]
+    cropped = AV2Dataset([reader], keys, DatasetConfig(**{**config.__dict__, "prior_box_m": box}), prior_of)[
+        0
+    ]
+    assert full.prior_points is not None and cropped.prior_points is not None
+    inside = np.ones(len(full.prior_points), dtype=bool)
+    for axis, (lo, hi) in enumerate(box):
+        inside &= (full.prior_points[:, axis] >= lo) & (full.prior_points[:, axis] < hi)
+    assert 0 < inside.sum() < len(full.prior_points)
+    np.testing.assert_array_equal(cropped.prior_points, full.prior_points[inside])
+
+
 class ThreeDrives:
     """A prior of three earlier drives, 10, 20 and 30 points, each point's x its drive's number."""
 

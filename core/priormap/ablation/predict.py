@@ -28,7 +28,7 @@ from priormap.typing import NDArrayF32
 from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
 from priormap_perception.model.heads.detection import InstanceMemory
 from priormap_perception.model.model import ModelInputs
-from priormap_perception.prior import ServicePriorProvider, pack_patch
+from priormap_perception.prior import ServicePriorProvider, pack_patch, prior_box_m
 from priormap_perception.train.checkpoint import load_model
 
 
@@ -140,7 +140,12 @@ def predict_decodings(
     dataset = AV2Dataset(
         [reader],
         keys,
-        DatasetConfig(image=ImageAugConfig(w, h), bev=None, train=False),
+        DatasetConfig(
+            image=ImageAugConfig(w, h),
+            bev=None,
+            train=False,
+            prior_box_m=None if provider is None else prior_box_m(config),
+        ),
         prior_provider=provider,
     )
     writers = {

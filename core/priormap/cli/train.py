@@ -147,6 +147,7 @@ def _train(args: argparse.Namespace) -> int:
     from priormap.errors import InvalidArgument, NotFound
     from priormap_perception.model.config import preset, with_overrides
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.prior import prior_box_m
     from priormap_perception.train.ddp import DistributedContext
     from priormap_perception.train.loop import TrainConfig, Trainer, seed_everything
     from priormap_perception.train.sampler import StreamBatchSampler
@@ -201,6 +202,7 @@ def _train(args: argparse.Namespace) -> int:
             train=True,
             seed=args.seed,
             prior_drive_drop_prob=config.grid_mask.prior_drive_drop_prob if provider is not None else 0.0,
+            prior_box_m=prior_box_m(config) if provider is not None else None,
         ),
         prior_provider=provider,
     )

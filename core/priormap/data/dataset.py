@@ -82,6 +82,10 @@ class DatasetConfig:
             features from frame to frame), instead of once per item.
         prior_drive_drop_prob: in training, each earlier drive of a sample's prior is left out with this
             probability (one is always kept), drawn anew every epoch; needs a `DrivePriorProvider`.
+        prior_box_m: ((x_min, x_max), (y_min, y_max), (z_min, z_max)) of the model's frame: prior points
+            outside it after augmentation are dropped (the model's voxel grid would drop them anyway; a
+            training patch is fetched wider than the grid so that a rotation leaves no corner empty, and
+            carrying the rest costs time and memory). None: keep every point.
     """
 
     image: ImageAugConfig = field(default_factory=ImageAugConfig)
@@ -90,6 +94,7 @@ class DatasetConfig:
     seed: int = 0
     bev_per_log: bool = True
     prior_drive_drop_prob: float = 0.0
+    prior_box_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.prior_drive_drop_prob <= 1.0:
@@ -150,6 +155,8 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
         sample = augment_sample_images(sample, augs)
         if rng is not None and self.config.bev is not None:
             sample = augment_sample_bev(sample, self.config.bev.draw(self._bev_rng(key, index)))
+        if self.config.prior_box_m is not None and sample.prior_points is not None:
+            sample = _with_prior(sample, _inside(sample.prior_points, self.config.prior_box_m))
         return sample
 
     def _bev_rng(self, key: SampleKey, index: int) -> np.random.Generator:
@@ -176,6 +183,15 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
             keep[rng.integers(num_drives)] = True
         kept: NDArrayF32 = points[keep[drive]]
         return kept
+
+
+def _inside(points: NDArrayF32, box_m: tuple[tuple[float, float], ...]) -> NDArrayF32:
+    """The points whose x, y and z lie in the half-open ranges of `box_m`."""
+    keep = np.ones(points.shape[0], dtype=bool)
+    for axis, (lo, hi) in enumerate(box_m):
+        keep &= (points[:, axis] >= lo) & (points[:, axis] < hi)
+    kept: NDArrayF32 = points[keep]
+    return kept
 
 
 def _with_prior(sample: Sample, points: NDArrayF32) -> Sample:

@@ -18,6 +18,7 @@ from priormap.data.samples import Sample
 from priormap.errors import InvalidArgument
 from priormap.retrieval import Patch
 from priormap.typing import NDArrayF32, NDArrayI64
+from priormap_perception.model.config import ModelConfig
 
 PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
 """L-infinity retrieval half width that covers the +-51.2 m BEV grid at any BEV-augmentation rotation."""
@@ -113,6 +114,17 @@ class ServicePriorProvider:
             number = numbers.setdefault(part.layer.traversal_id, len(numbers))
             drive[part.row_offset : part.row_offset + part.point_count] = number
         return points, drive
+
+
+def prior_box_m(config: ModelConfig) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+    """The box of the model's frame whose prior points the map encoder reads (its voxel grid).
+
+    Raises:
+        InvalidArgument: the model has no map encoder.
+    """
+    if config.map_encoder is None:
+        raise InvalidArgument("config", f"{config.name} has no map encoder")
+    return (config.grid.x_range_m, config.grid.y_range_m, config.map_encoder.z_range_m)
 
 
 def open_store_provider(
