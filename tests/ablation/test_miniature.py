@@ -337,7 +337,9 @@ def test_another_seed_reads_the_first_runs_stores(
     # Paired exactly: each seed's prior row starts with its camera-only twin's losses (same weights as a
     # function, same batches, same image masks), up to rounding: the two fusers sum over other channel
     # counts. The yawness target of the quality loss is a threshold (cos > 0) that a rounding can flip,
-    # so that part and the total that holds it are left out; the old pairing differed in every part.
+    # so that part and the total that holds it are left out; the matching can swap two near-tied queries
+    # of one class (the class loss unchanged, the box loss off by ~1e-4), so the box part gets 1e-3. The
+    # old pairing differed in every part by far more.
     for run in (out, tmp_path / "seed1"):
         first_rows = []
         for name in ("no-prior", "semantic"):
@@ -346,7 +348,8 @@ def test_another_seed_reads_the_first_runs_stores(
         twin_row, prior_row = first_rows
         assert twin_row["step"] == prior_row["step"] == "1"
         for part in set(twin_row) - {"step", "lr", "grad_norm", "loss", "det_quality"}:
-            assert float(prior_row[part]) == pytest.approx(float(twin_row[part]), rel=1e-5), part
+            tolerance = 1e-3 if part == "det_box" else 1e-5
+            assert float(prior_row[part]) == pytest.approx(float(twin_row[part]), rel=tolerance), part
     for twin in semantic["twins"]:
         assert twin["steps"][0] == 1 and twin["relative"][0] < 1e-3
     assert "twins" not in summary["rows"]["no-prior"]
