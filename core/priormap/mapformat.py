@@ -15,6 +15,25 @@ descriptor     float16    D      PCA-compressed semantic feature (D = 64; 0 for 
 Within a layer, points are sorted by `xyz_city[:, 0]` (stable), so that a crop in x is a contiguous
 row range. Every point of a layer lies in its tile: `floor(x / 50) == tx` and `floor(y / 50) == ty`,
 computed in float64 from the stored float32 values.
+
+A **merged layer** (written by compaction) stands for the layers of several traversals of one tile:
+one row per 0.2 m voxel of the city frame, with the four columns above holding per-voxel means, and
+
+===============  =========  =====  ========================================================
+column           dtype      width  meaning
+===============  =========  =====  ========================================================
+traversal_count  uint32     1      traversals whose layer has a point in the voxel
+merged_points    uint32     1      points of those layers in the voxel (the weight of the means)
+first_seen_ns    int64      1      earliest start time of those traversals
+last_seen_ns     int64      1      latest end time of those traversals
+voxel            int32      3      the voxel, floor(xyz / 0.2) of its points in float64
+acc_xyz_city     float64    3      the means at full precision, so that merging new layers into
+acc_confidence   float32    1      a merged layer later rounds once, not once per merge
+acc_rgb          float32    3
+acc_descriptor   float32    D
+===============  =========  =====  ========================================================
+
+Its **compaction manifest** names the tile, the merged layer and the (traversal, layer) pairs it covers.
 """
 
 from __future__ import annotations
@@ -152,6 +171,37 @@ def column_specs(descriptor_dim: int) -> dict[str, tuple[np.dtype[np.generic], i
 
 
 STORED_COLUMNS = ("xyz_city", "confidence", "rgb", "descriptor")
+# Columns only a merged layer stores: what retrieval may return beside the four above ...
+VOXEL_COLUMNS = ("traversal_count", "merged_points", "first_seen_ns", "last_seen_ns")
+# ... and what only compaction reads (the merge state at full precision).
+ACCUMULATOR_COLUMNS = ("voxel", "acc_xyz_city", "acc_confidence", "acc_rgb", "acc_descriptor")
+MERGED_COLUMNS = STORED_COLUMNS + VOXEL_COLUMNS + ACCUMULATOR_COLUMNS
+# Columns stored as (N,) arrays; every other column is (N, width).
+FLAT_COLUMNS = frozenset({"confidence", "acc_confidence", *VOXEL_COLUMNS})
+
+
+def merged_column_specs(descriptor_dim: int) -> dict[str, tuple[np.dtype[np.generic], int]]:
+    """Stored columns of a merged layer: name -> (dtype, width); a superset of `column_specs`."""
+    specs = column_specs(descriptor_dim)
+    specs.update(
+        {
+            "traversal_count": (np.dtype(np.uint32), 1),
+            "merged_points": (np.dtype(np.uint32), 1),
+            "first_seen_ns": (np.dtype(np.int64), 1),
+            "last_seen_ns": (np.dtype(np.int64), 1),
+            "voxel": (np.dtype(np.int32), 3),
+            "acc_xyz_city": (np.dtype(np.float64), 3),
+            "acc_confidence": (np.dtype(np.float32), 1),
+            "acc_rgb": (np.dtype(np.float32), 3),
+            "acc_descriptor": (np.dtype(np.float32), descriptor_dim),
+        }
+    )
+    return specs
+
+
+def column_shape(name: str, point_count: int, width: int) -> tuple[int, ...]:
+    """The array shape of a stored column with `point_count` rows."""
+    return (point_count,) if name in FLAT_COLUMNS else (point_count, width)
 
 
 @dataclass(frozen=True, eq=False)
@@ -303,7 +353,11 @@ class TraversalMeta:
 
 @dataclass(frozen=True)
 class LayerRecord:
-    """A committed layer as the catalog knows it (no point data)."""
+    """A committed layer as the catalog knows it (no point data).
+
+    A merged layer has no traversal of its own: `traversal_id` and `log_id` are empty, `covers`
+    names the traversals it merges and the time span is theirs.
+    """
 
     layer_id: str
     traversal_id: str
@@ -314,6 +368,12 @@ class LayerRecord:
     end_time_ns: int
     bbox: tuple[float, float, float, float]  # (x_min, y_min, x_max, y_max) of the stored points
     descriptor_dim: int
+    covers: tuple[str, ...] = ()  # a merged layer: the traversals it stands for, sorted
+
+    @property
+    def is_merged(self) -> bool:
+        """Whether this is a merged layer (written by compaction)."""
+        return bool(self.covers)
 
     def to_json(self) -> dict[str, object]:
         """Manifest entry (traversal fields live in the traversal manifest)."""
@@ -405,3 +465,88 @@ class TraversalManifest:
             status=str(data.get("status", "committed")),
             tiles=tuple(sorted({layer.tile for layer in layers})),
         )
+
+
+COMPACTION_FORMAT = "priormap-merged/1"
+
+
+@dataclass(frozen=True)
+class CompactionManifest:
+    """The commit record of a tile's merged layer (once stored, retrieval may read that layer).
+
+    Retrieval reads it instead of the per-traversal layers it covers, where a query allows.
+
+    Attributes:
+        tile: the tile.
+        layer_id: the merged layer.
+        point_count: its rows (voxels).
+        bbox: (x_min, y_min, x_max, y_max) of its stored points.
+        covers: the (traversal_id, layer_id) pairs it merges, sorted; it stands for the tile only while
+            each of these layers is the traversal's current layer of the tile.
+        voxel_size_m: edge of its voxels.
+        committed_time_ns: when it was written.
+        version: a fresh id per compaction.
+    """
+
+    tile: TileKey
+    layer_id: str
+    point_count: int
+    bbox: tuple[float, float, float, float]
+    covers: tuple[tuple[str, str], ...]
+    voxel_size_m: float
+    committed_time_ns: int
+    version: str
+
+    @property
+    def covered_traversal_ids(self) -> tuple[str, ...]:
+        """The traversals the merged layer stands for, sorted."""
+        return tuple(sorted(t for t, _ in self.covers))
+
+    @property
+    def covered_layer_ids(self) -> frozenset[str]:
+        """The per-traversal layers the merged layer stands for."""
+        return frozenset(lid for _, lid in self.covers)
+
+    def to_json(self) -> dict[str, object]:
+        """The JSON stored as the tile's compaction entry."""
+        return {
+            "format": COMPACTION_FORMAT,
+            "city": self.tile.city,
+            "tx": self.tile.tx,
+            "ty": self.tile.ty,
+            "layer_id": self.layer_id,
+            "point_count": self.point_count,
+            "bbox": list(self.bbox),
+            "covers": [{"traversal_id": t, "layer_id": lid} for t, lid in self.covers],
+            "voxel_size_m": self.voxel_size_m,
+            "committed_time_ns": self.committed_time_ns,
+            "version": self.version,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, object]) -> CompactionManifest:
+        """Parse a stored compaction entry.
+
+        Raises:
+            InvalidArgument: the entry is not a compaction manifest of this format.
+        """
+        if data.get("format") != COMPACTION_FORMAT:
+            raise InvalidArgument("format", f"{data.get('format')!r} is not {COMPACTION_FORMAT}")
+        try:
+            raw_covers = data["covers"]
+            raw_bbox = data["bbox"]
+            if not isinstance(raw_covers, list) or not isinstance(raw_bbox, list) or len(raw_bbox) != 4:
+                raise TypeError("covers and bbox must be lists")
+            bbox = tuple(float(v) for v in raw_bbox)
+            return cls(
+                tile=TileKey(validate_city(str(data["city"])), int(str(data["tx"])), int(str(data["ty"]))),
+                layer_id=validate_id(str(data["layer_id"]), "layer_id"),
+                point_count=int(str(data["point_count"])),
+                bbox=(bbox[0], bbox[1], bbox[2], bbox[3]),
+                covers=tuple(sorted((str(c["traversal_id"]), str(c["layer_id"])) for c in raw_covers)),
+                voxel_size_m=float(str(data["voxel_size_m"])),
+                committed_time_ns=int(str(data["committed_time_ns"])),
+                version=str(data["version"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidArgument("compaction", f"malformed manifest ({exc})") from exc

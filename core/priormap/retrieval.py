@@ -13,8 +13,15 @@ Query semantics (the paper's):
     * output in the ego frame: `xyz_ego = ego_T_city(xyz_city)` with `transform_points_f32`;
     * optionally merged into voxels of the city frame (mean of every column).
 
-Rows are ordered by tile (city, tx, ty), then by layer (traversal id, layer id), then by x within a
-layer, so the result is deterministic.
+Compaction. A tile may have a merged layer (one row per 0.2 m voxel, see `priormap.mapformat`) that
+stands for the layers of the traversals it covers. A query reads it instead of those layers when it
+keeps every one of them (none is excluded by the rules above), takes all layers and merges into no
+other voxel size; otherwise it reads the per-traversal layers, so the exclusion rules stay exact. A
+merged layer's rows are whole voxels, cropped by their mean position. Layers of traversals committed
+after the compaction are read as they are, beside the merged layer.
+
+Rows are ordered by tile (city, tx, ty), then by layer (traversal id, layer id; a merged layer first),
+then by x within a layer, so the result is deterministic.
 """
 
 from __future__ import annotations
@@ -29,9 +36,16 @@ import numpy as np
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, transform_points_f32
 from priormap.mapformat import MAX_ABS_COORD_M, LayerRecord, TileKey, tile_span, validate_city
-from priormap.typing import NDArrayAny, NDArrayBool, NDArrayF32
+from priormap.typing import NDArrayAny, NDArrayBool, NDArrayF32, NDArrayI64
 
 PATCH_COLUMNS = ("xyz_ego", "confidence", "rgb", "descriptor")
+# Per-voxel columns a query may ask for beside those (never returned unless asked): for a merged
+# layer's voxel, the traversals that saw it and their first and last time; for a point of a
+# traversal's own layer, 1 and that traversal's time span.
+VOXEL_PATCH_COLUMNS = ("traversal_count", "first_seen_ns", "last_seen_ns")
+KNOWN_PATCH_COLUMNS = PATCH_COLUMNS + VOXEL_PATCH_COLUMNS
+# The weight of a merged layer's row in a query-time merge: the points it stands for.
+WEIGHT_COLUMN = "merged_points"
 DEFAULT_EXCLUDE_WINDOW_S = 120.0
 MAX_RANGE_M = 500.0
 
@@ -53,7 +67,7 @@ class PatchQuery:
         layer_policy: "all" or "largest_k".
         k: layers per tile under "largest_k".
         merge_voxel_m: 0 for no merge, else the voxel edge of the merge.
-        columns: output columns, a subset of PATCH_COLUMNS that includes xyz_ego.
+        columns: output columns, a subset of KNOWN_PATCH_COLUMNS that includes xyz_ego.
     """
 
     city: str
@@ -93,14 +107,14 @@ class PatchQuery:
             raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} is outside [0, 10] m")
         if 0 < self.merge_voxel_m < 0.01:
             raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} m voxels are too small (>= 0.01)")
-        unknown = [c for c in self.columns if c not in PATCH_COLUMNS]
+        unknown = [c for c in self.columns if c not in KNOWN_PATCH_COLUMNS]
         if unknown:
             raise InvalidArgument(
-                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(PATCH_COLUMNS)}"
+                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(KNOWN_PATCH_COLUMNS)}"
             )
         if "xyz_ego" not in self.columns:
             raise InvalidArgument("columns", "xyz_ego is always returned; include it")
-        object.__setattr__(self, "columns", tuple(c for c in PATCH_COLUMNS if c in self.columns))
+        object.__setattr__(self, "columns", tuple(c for c in KNOWN_PATCH_COLUMNS if c in self.columns))
 
     @property
     def center_xy(self) -> tuple[float, float]:
@@ -109,9 +123,20 @@ class PatchQuery:
         return float(t[0]), float(t[1])
 
     def stored_columns(self) -> tuple[str, ...]:
-        """Stored columns this query reads."""
-        names = {"xyz_ego": "xyz_city", "confidence": "confidence", "rgb": "rgb", "descriptor": "descriptor"}
-        return tuple(names[c] for c in self.columns)
+        """Stored columns this query reads (of a merged layer; `columns_to_read` says per layer)."""
+        return tuple("xyz_city" if c == "xyz_ego" else c for c in self.columns)
+
+
+def columns_to_read(layer: LayerRecord, query: PatchQuery) -> tuple[str, ...]:
+    """The stored columns of `layer` that the query needs.
+
+    A traversal's own layer stores no per-voxel columns (retrieval fills them in); a merged layer adds
+    its weights when the query merges voxels.
+    """
+    names = query.stored_columns()
+    if not layer.is_merged:
+        return tuple(n for n in names if n not in VOXEL_PATCH_COLUMNS)
+    return (*names, WEIGHT_COLUMN) if query.merge_voxel_m > 0 else names
 
 
 def is_excluded(layer: LayerRecord, query: PatchQuery) -> bool:
@@ -128,14 +153,67 @@ def is_excluded(layer: LayerRecord, query: PatchQuery) -> bool:
     return False
 
 
+@dataclass(frozen=True, eq=False)
+class MergedTile:
+    """A tile's merged layer with the per-traversal layers it stands for and those it does not cover.
+
+    Attributes:
+        layer: the merged layer (`covers` names its traversals).
+        covered: the per-traversal layers it stands for (each its traversal's current layer of the tile).
+        uncovered: the tile's other layers (traversals committed after the compaction).
+        voxel_m: edge of its voxels.
+    """
+
+    layer: LayerRecord
+    covered: tuple[LayerRecord, ...]
+    uncovered: tuple[LayerRecord, ...]
+    voxel_m: float
+    _traversal_ids: frozenset[str] = field(init=False, repr=False)
+    _log_ids: frozenset[str] = field(init=False, repr=False)
+    _starts_ns: NDArrayI64 = field(init=False, repr=False)
+    _ends_ns: NDArrayI64 = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.covered:
+            raise InvalidArgument("covered", "a merged layer stands for at least one layer")
+        object.__setattr__(self, "_traversal_ids", frozenset(r.traversal_id for r in self.covered))
+        object.__setattr__(self, "_log_ids", frozenset(r.log_id for r in self.covered))
+        object.__setattr__(self, "_starts_ns", np.array([r.start_time_ns for r in self.covered], np.int64))
+        object.__setattr__(self, "_ends_ns", np.array([r.end_time_ns for r in self.covered], np.int64))
+
+    def stands_for(self, query: PatchQuery) -> bool:
+        """Whether the query may read the merged layer instead of the layers it covers.
+
+        True when the query keeps every covered traversal (decided exactly as `is_excluded` does, in
+        one vectorised test instead of one call per traversal), takes all layers and merges into no
+        voxel size but the merged layer's.
+        """
+        if query.layer_policy != "all" or query.merge_voxel_m not in (0.0, self.voxel_m):
+            return False
+        if not self._traversal_ids.isdisjoint(query.exclude_traversal_ids):
+            return False
+        if query.current_log_id and query.current_log_id in self._log_ids:
+            return False
+        if query.query_time_ns > 0 and query.exclude_window_s > 0:
+            t = query.query_time_ns
+            gaps = np.maximum(np.maximum(self._starts_ns - t, t - self._ends_ns), 0)
+            # An integer gap <= a float window iff gap <= floor(window): the comparison stays exact.
+            if int(gaps.min()) <= math.floor(query.exclude_window_s * 1e9):
+                return False
+        return True
+
+
 def select_layers(
-    layers_by_tile: Mapping[TileKey, Sequence[LayerRecord]], query: PatchQuery
+    layers_by_tile: Mapping[TileKey, Sequence[LayerRecord]],
+    query: PatchQuery,
+    merged_by_tile: Mapping[TileKey, MergedTile] | None = None,
 ) -> tuple[list[LayerRecord], list[str], int]:
     """Apply tile selection, exclusion and the layer policy.
 
     Args:
         layers_by_tile: committed layers of the query's city, by tile.
         query: the request.
+        merged_by_tile: merged layers of the city's compacted tiles (see the module docstring).
 
     Returns:
         (selected layers in output order, sorted ids of excluded traversals, tiles considered).
@@ -150,6 +228,11 @@ def select_layers(
             continue
         considered += 1
         kept = []
+        merged = merged_by_tile.get(tile) if merged_by_tile else None
+        if merged is not None and merged.stands_for(query):
+            candidates = merged.uncovered
+            if _bbox_reaches(merged.layer.bbox, cx, cy, query.range_m):
+                kept.append(merged.layer)
         for layer in candidates:
             if is_excluded(layer, query):
                 excluded.add(layer.traversal_id)
@@ -200,9 +283,11 @@ class Patch:
 
     Attributes:
         columns: name -> array; xyz_ego (N, 3) float32, confidence (N,) float16, rgb (N, 3) uint8,
-            descriptor (N, D) float16 (only the requested ones).
-        layers: where each layer's rows are (empty when merged).
-        merged: whether points were merged into voxels across layers.
+            descriptor (N, D) float16, traversal_count (N,) uint32, first_seen_ns and last_seen_ns
+            (N,) int64 (only the requested ones).
+        layers: where each layer's rows are (empty when merged); a merged layer's record names the
+            traversals it covers.
+        merged: whether points were merged into voxels across layers at query time.
         excluded_traversal_ids: traversals dropped by the exclusion rules.
         tiles_considered: tiles with layers inside the query square.
     """
@@ -229,14 +314,37 @@ class Patch:
         return cls(_allocate(0, descriptor_dim, tuple(columns)))
 
 
-def _allocate(n: int, descriptor_dim: int, columns: tuple[str, ...]) -> dict[str, NDArrayAny]:
-    shapes: dict[str, tuple[tuple[int, ...], type[np.generic]]] = {
-        "xyz_ego": ((n, 3), np.float32),
-        "confidence": ((n,), np.float16),
-        "rgb": ((n, 3), np.uint8),
-        "descriptor": ((n, descriptor_dim), np.float16),
+def column_layout(descriptor_dim: int) -> dict[str, tuple[type[np.generic], tuple[int, ...]]]:
+    """Column -> (dtype, shape after the row axis), for patch columns and the stored ones they come from."""
+    return {
+        "xyz_ego": (np.float32, (3,)),
+        "xyz_city": (np.float32, (3,)),
+        "confidence": (np.float16, ()),
+        "rgb": (np.uint8, (3,)),
+        "descriptor": (np.float16, (descriptor_dim,)),
+        "traversal_count": (np.uint32, ()),
+        "first_seen_ns": (np.int64, ()),
+        "last_seen_ns": (np.int64, ()),
+        WEIGHT_COLUMN: (np.uint32, ()),
     }
-    return {c: np.empty(shapes[c][0], dtype=shapes[c][1]) for c in columns}
+
+
+def _allocate(n: int, descriptor_dim: int, columns: tuple[str, ...]) -> dict[str, NDArrayAny]:
+    layout = column_layout(descriptor_dim)
+    return {c: np.empty((n, *layout[c][1]), dtype=layout[c][0]) for c in columns}
+
+
+def _default_value(layer: LayerRecord, name: str) -> int:
+    """A per-voxel column of a traversal's own point: one traversal, one point, its time span."""
+    if layer.is_merged:
+        raise InvalidArgument(name, f"merged layer {layer.layer_id} lacks the column")
+    if name in ("traversal_count", WEIGHT_COLUMN):
+        return 1
+    if name == "first_seen_ns":
+        return layer.start_time_ns
+    if name == "last_seen_ns":
+        return layer.end_time_ns
+    raise InvalidArgument(name, f"layer {layer.layer_id} lacks the column")
 
 
 @dataclass(frozen=True)
@@ -304,27 +412,40 @@ class PatchPlan:
 
     def column_shapes(self) -> dict[str, tuple[type[np.generic], tuple[int, ...]]]:
         """Output column -> (dtype, shape after the row axis)."""
-        shapes: dict[str, tuple[type[np.generic], tuple[int, ...]]] = {
-            "xyz_ego": (np.float32, (3,)),
-            "confidence": (np.float16, ()),
-            "rgb": (np.uint8, (3,)),
-            "descriptor": (np.float16, (self.descriptor_dim,)),
-        }
-        return {c: shapes[c] for c in self.query.columns}
+        layout = column_layout(self.descriptor_dim)
+        return {c: layout[c] for c in self.query.columns}
 
     def iter_layers(self) -> Iterator[tuple[PatchLayer, dict[str, NDArrayAny]]]:
         """Each contributing layer's rows of the patch, cropped and in the ego frame, in order."""
         ego_T_city = self.query.city_T_ego.inverse()
+        layout = column_layout(self.descriptor_dim)
         placed = iter(self.layers())
-        for (_layer, cols), crop in zip(self.sources, self.crops, strict=True):
+        for (layer, cols), crop in zip(self.sources, self.crops, strict=True):
             if crop.count == 0:
                 continue
             out: dict[str, NDArrayAny] = {}
             for name in self.query.columns:
-                stored = cols["xyz_city" if name == "xyz_ego" else name][crop.start : crop.stop]
-                part = stored if crop.mask is None else np.compress(crop.mask, stored, axis=0)
+                stored_name = "xyz_city" if name == "xyz_ego" else name
+                dtype, tail = layout[stored_name]
+                part = np.empty((crop.count, *tail), dtype=dtype)
+                _fill_rows(part, layer, cols, stored_name, crop)
                 out[name] = transform_points_f32(ego_T_city, part) if name == "xyz_ego" else part
             yield next(placed), out
+
+
+def _fill_rows(
+    dst: NDArrayAny, layer: LayerRecord, cols: Mapping[str, NDArrayAny], name: str, crop: _Crop
+) -> None:
+    """Write the cropped rows of a stored column (or of its per-voxel default) into `dst`."""
+    stored = cols.get(name)
+    if stored is None:
+        dst[...] = _default_value(layer, name)
+        return
+    src = stored[crop.start : crop.stop]
+    if crop.mask is None:
+        dst[...] = src
+    else:
+        np.compress(crop.mask, src, axis=0, out=dst)
 
 
 def plan_patch(
@@ -367,33 +488,34 @@ def assemble_patch(
         The patch (merged into voxels when the query asks for it).
     """
     plan = plan_patch(sources, query, descriptor_dim, excluded_traversal_ids, tiles_considered)
-    total = plan.point_count
-    wanted = ("xyz_city", *[c for c in query.columns if c != "xyz_ego"])
-    widths = {
-        "xyz_city": (np.float32, (3,)),
-        "confidence": (np.float16, ()),
-        "rgb": (np.uint8, (3,)),
-        "descriptor": (np.float16, (descriptor_dim,)),
-    }
-    out: dict[str, NDArrayAny] = {}
-    for name in wanted:
-        dtype, tail = widths[name]
-        out[name] = np.empty((total, *tail), dtype=dtype)
+    merging = query.merge_voxel_m > 0
+    contributing = [layer for (layer, _), crop in zip(plan.sources, plan.crops, strict=True) if crop.count]
+    weighted = merging and any(layer.is_merged for layer in contributing)
+    wanted = (
+        "xyz_city",
+        *[c for c in query.columns if c != "xyz_ego"],
+        *([WEIGHT_COLUMN] if weighted else []),
+    )
+    layout = column_layout(descriptor_dim)
+    out = {name: np.empty((plan.point_count, *layout[name][1]), dtype=layout[name][0]) for name in wanted}
+    sources_of_rows = np.empty(plan.point_count, np.int64)  # (N,) index of each row's layer
     row = 0
-    for (_layer, cols), crop in zip(plan.sources, plan.crops, strict=True):
+    for index, ((layer, cols), crop) in enumerate(zip(plan.sources, plan.crops, strict=True)):
         if crop.count == 0:
             continue
         for name in wanted:
-            src = cols[name][crop.start : crop.stop]
-            dst = out[name][row : row + crop.count]
-            if crop.mask is None:
-                dst[...] = src
-            else:
-                np.compress(crop.mask, src, axis=0, out=dst)
+            _fill_rows(out[name][row : row + crop.count], layer, cols, name, crop)
+        sources_of_rows[row : row + crop.count] = index
         row += crop.count
     xyz_city = out.pop("xyz_city")
-    if query.merge_voxel_m > 0:
-        return _merged_patch(xyz_city, out, query, descriptor_dim, excluded_traversal_ids, tiles_considered)
+    if merging and contributing and all(layer.is_merged for layer in contributing):
+        # Every row already is a voxel of the query's size: the merged layers are the merge.
+        out.pop(WEIGHT_COLUMN)
+        return _merged_patch(xyz_city, out, query, excluded_traversal_ids, tiles_considered)
+    if merging:
+        weights = out.pop(WEIGHT_COLUMN) if weighted else None
+        merged = merge_voxels(xyz_city, out, query.merge_voxel_m, weights=weights, sources=sources_of_rows)
+        return _merged_patch(merged.pop("xyz_city"), merged, query, excluded_traversal_ids, tiles_considered)
     columns: dict[str, NDArrayAny] = {"xyz_ego": transform_points_f32(query.city_T_ego.inverse(), xyz_city)}
     columns.update(out)
     return Patch(
@@ -409,15 +531,38 @@ def _merged_patch(
     xyz_city: NDArrayF32,
     others: dict[str, NDArrayAny],
     query: PatchQuery,
-    descriptor_dim: int,
     excluded: Sequence[str],
     tiles_considered: int,
 ) -> Patch:
-    merged = merge_voxels(xyz_city, others, query.merge_voxel_m)
-    xyz = merged.pop("xyz_city")
-    columns: dict[str, NDArrayAny] = {"xyz_ego": transform_points_f32(query.city_T_ego.inverse(), xyz)}
-    columns.update(merged)
+    columns: dict[str, NDArrayAny] = {"xyz_ego": transform_points_f32(query.city_T_ego.inverse(), xyz_city)}
+    columns.update(others)
     return Patch({c: columns[c] for c in query.columns}, (), True, tuple(excluded), tiles_considered)
+
+
+def voxel_groups(keys: NDArrayAny) -> tuple[NDArrayI64, NDArrayI64]:
+    """Group rows by voxel: (order, starts).
+
+    Args:
+        keys: (N, 3) integer voxel coordinates, N >= 1.
+
+    Returns:
+        order: (N,) the rows sorted by voxel (x, then y, then z), stable within a voxel.
+        starts: (V,) positions in `order` where each voxel's run of rows begins.
+    """
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo
+    if np.all(span < 1 << 21):  # one int64 per key: a single stable argsort instead of a lexsort
+        k = (keys - lo).astype(np.int64)
+        packed = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+        order = np.argsort(packed, kind="stable")
+        ordered = packed[order]
+        boundary = ordered[1:] != ordered[:-1]
+    else:
+        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        ordered_keys = keys[order]
+        boundary = np.any(ordered_keys[1:] != ordered_keys[:-1], axis=1)
+    starts = np.concatenate(([0], np.flatnonzero(boundary) + 1)).astype(np.int64)
+    return order.astype(np.int64), starts
 
 
 def voxel_keys(xyz: NDArrayF32, voxel_m: float) -> NDArrayAny:
@@ -426,17 +571,27 @@ def voxel_keys(xyz: NDArrayF32, voxel_m: float) -> NDArrayAny:
 
 
 def merge_voxels(
-    xyz_city: NDArrayF32, columns: Mapping[str, NDArrayAny], voxel_m: float
+    xyz_city: NDArrayF32,
+    columns: Mapping[str, NDArrayAny],
+    voxel_m: float,
+    *,
+    weights: NDArrayAny | None = None,
+    sources: NDArrayAny | None = None,
 ) -> dict[str, NDArrayAny]:
     """Average every column over the points of each voxel of edge `voxel_m` (city-frame grid).
 
     Means are accumulated in float64; rgb is rounded to the nearest integer (ties to even), the
     float16 columns are rounded from the float64 mean. Output rows are sorted by voxel key (x, y, z).
+    The per-voxel columns reduce by their meaning instead: `first_seen_ns` by min, `last_seen_ns` by
+    max, `traversal_count` by summing, over the voxel's sources, each source's largest value (a
+    traversal's own layer counts once however many of its points the voxel holds).
 
     Args:
         xyz_city: (N, 3) float32 positions.
-        columns: other columns with N rows (confidence, rgb, descriptor; any subset).
+        columns: other columns with N rows (any subset of the patch columns).
         voxel_m: voxel edge in metres.
+        weights: (N,) points each row stands for (a merged layer's rows stand for several); None: 1.
+        sources: (N,) non-decreasing index of each row's layer; None: every row its own.
 
     Returns:
         The merged columns, including xyz_city (mean position of each voxel's points).
@@ -446,28 +601,48 @@ def merge_voxels(
         empty: dict[str, NDArrayAny] = {"xyz_city": xyz_city.copy()}
         empty.update({k: v.copy() for k, v in columns.items()})
         return empty
-    keys = voxel_keys(xyz_city, voxel_m)
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-    sorted_keys = keys[order]
-    boundary = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
-    starts = np.concatenate(([0], np.flatnonzero(boundary) + 1))
-    counts = np.diff(np.concatenate((starts, [n]))).astype(np.float64)
+    if sources is not None and np.any(np.diff(sources) < 0):
+        raise InvalidArgument("sources", "must be non-decreasing (rows grouped by layer)")
+    order, starts = voxel_groups(voxel_keys(xyz_city, voxel_m))
+    w = None if weights is None else weights[order].astype(np.float64)
+    totals: NDArrayAny = (
+        np.diff(np.concatenate((starts, [n]))).astype(np.float64) if w is None else np.add.reduceat(w, starts)
+    )
 
     def mean(values: NDArrayAny) -> NDArrayAny:
         v = values[order].astype(np.float64)
+        if w is not None:
+            v *= w if v.ndim == 1 else w[:, None]
         sums = np.add.reduceat(v, starts, axis=0)
-        return sums / (counts if v.ndim == 1 else counts[:, None])
+        return sums / (totals if v.ndim == 1 else totals[:, None])
 
     out: dict[str, NDArrayAny] = {"xyz_city": mean(xyz_city).astype(np.float32)}
     for name, values in columns.items():
         if values.shape[0] != n:
             raise InvalidArgument(name, f"has {values.shape[0]} rows, xyz_city has {n}")
-        m = mean(values)
-        if values.dtype == np.uint8:
-            out[name] = np.clip(np.rint(m), 0, 255).astype(np.uint8)
+        if name == "first_seen_ns":
+            out[name] = np.minimum.reduceat(values[order], starts)
+        elif name == "last_seen_ns":
+            out[name] = np.maximum.reduceat(values[order], starts)
+        elif name == "traversal_count":
+            out[name] = _count_per_source(values[order], starts, None if sources is None else sources[order])
+        elif values.dtype == np.uint8:
+            out[name] = np.clip(np.rint(mean(values)), 0, 255).astype(np.uint8)
         else:
-            out[name] = m.astype(values.dtype)
+            out[name] = mean(values).astype(values.dtype)
     return out
+
+
+def _count_per_source(counts: NDArrayAny, starts: NDArrayI64, sources: NDArrayAny | None) -> NDArrayAny:
+    """Per voxel, the sum over its sources of each source's largest count (rows in voxel order)."""
+    if sources is None:
+        return np.add.reduceat(counts, starts).astype(counts.dtype)
+    change = np.zeros(len(counts), dtype=bool)
+    change[starts] = True
+    change[1:] |= sources[1:] != sources[:-1]
+    runs = np.flatnonzero(change)  # each (voxel, source) run of rows
+    per_run = np.maximum.reduceat(counts, runs)
+    return np.add.reduceat(per_run, np.searchsorted(runs, starts)).astype(counts.dtype)
 
 
 def points_in_square(xyz_city: NDArrayF32, cx: float, cy: float, r: float) -> NDArrayBool:
@@ -480,12 +655,17 @@ def points_in_square(xyz_city: NDArrayF32, cx: float, cy: float, r: float) -> ND
 
 __all__ = [
     "DEFAULT_EXCLUDE_WINDOW_S",
+    "KNOWN_PATCH_COLUMNS",
     "PATCH_COLUMNS",
+    "VOXEL_PATCH_COLUMNS",
+    "MergedTile",
     "Patch",
     "PatchLayer",
     "PatchPlan",
     "PatchQuery",
     "assemble_patch",
+    "column_layout",
+    "columns_to_read",
     "crop_rows",
     "is_excluded",
     "merge_voxels",

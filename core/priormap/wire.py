@@ -17,6 +17,7 @@ from google.protobuf.message import DecodeError, Message
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import (
+    FLAT_COLUMNS,
     LayerPoints,
     LayerRecord,
     TileKey,
@@ -251,7 +252,7 @@ class ColumnAssembler:
                 raise InvalidArgument(f"columns.{spec.name}.dtype", f"unknown dtype {spec.dtype!r}") from exc
             if spec.width < 0:
                 raise InvalidArgument(f"columns.{spec.name}.width", "must be >= 0")
-            shape = (point_count,) if spec.name == "confidence" else (point_count, int(spec.width))
+            shape = (point_count,) if spec.name in FLAT_COLUMNS else (point_count, int(spec.width))
             self.arrays[spec.name] = np.empty(shape, dtype=dtype.newbyteorder("<"))
             self._filled[spec.name] = 0
             self._end[spec.name] = 0
@@ -368,6 +369,7 @@ def _patch_header(
                 tile=tile_to_proto(pl.layer.tile),
                 point_count=pl.point_count,
                 row_offset=pl.row_offset,
+                covered_traversal_ids=list(pl.layer.covers),
             )
             for pl in layers
         ],
@@ -425,6 +427,7 @@ def patch_chunks(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[mapti
                 tile=tile_to_proto(pl.layer.tile),
                 point_count=pl.point_count,
                 row_offset=pl.row_offset,
+                covered_traversal_ids=list(pl.layer.covers),
             )
             for pl in patch.layers
         ],
@@ -462,6 +465,7 @@ def patch_from_chunks(chunks: Iterable[maptile_pb2.PatchChunk]) -> Patch:
                 0,
                 (0.0, 0.0, 0.0, 0.0),
                 0,
+                tuple(pl.covered_traversal_ids),
             ),
             int(pl.row_offset),
             int(pl.point_count),

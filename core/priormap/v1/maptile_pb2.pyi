@@ -71,7 +71,7 @@ class PatchRequest(_message.Message):
     def exclude_traversal_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]: ...
     @_builtins.property
     def columns(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
-        """empty: all of xyz_ego, confidence, rgb, descriptor"""
+        """empty: all of xyz_ego, confidence, rgb, descriptor;"""
 
     def __init__(
         self,
@@ -110,6 +110,7 @@ class PatchLayer(_message.Message):
     TILE_FIELD_NUMBER: _builtins.int
     POINT_COUNT_FIELD_NUMBER: _builtins.int
     ROW_OFFSET_FIELD_NUMBER: _builtins.int
+    COVERED_TRAVERSAL_IDS_FIELD_NUMBER: _builtins.int
     layer_id: _builtins.str
     traversal_id: _builtins.str
     log_id: _builtins.str
@@ -117,6 +118,12 @@ class PatchLayer(_message.Message):
     row_offset: _builtins.int
     @_builtins.property
     def tile(self) -> _common_pb2.TileKey: ...
+    @_builtins.property
+    def covered_traversal_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """A merged layer (tile compaction): the traversals whose points it merges into voxels; its
+        traversal_id and log_id are empty.
+        """
+
     def __init__(
         self,
         *,
@@ -126,10 +133,11 @@ class PatchLayer(_message.Message):
         tile: _common_pb2.TileKey | None = ...,
         point_count: _builtins.int = ...,
         row_offset: _builtins.int = ...,
+        covered_traversal_ids: _abc.Iterable[_builtins.str] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["tile", b"tile"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["layer_id", b"layer_id", "log_id", b"log_id", "point_count", b"point_count", "row_offset", b"row_offset", "tile", b"tile", "traversal_id", b"traversal_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["covered_traversal_ids", b"covered_traversal_ids", "layer_id", b"layer_id", "log_id", b"log_id", "point_count", b"point_count", "row_offset", b"row_offset", "tile", b"tile", "traversal_id", b"traversal_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
