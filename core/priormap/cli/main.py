@@ -18,6 +18,7 @@ from priormap.errors import PriormapError
 COMMAND_MODULES: tuple[str, ...] = (
     "priormap.cli.serve",
     "priormap.cli.mapcmds",
+    "priormap.cli.compact",
     "priormap.cli.bench",
     "priormap.cli.world",
     "priormap.cli.ingest",

@@ -31,6 +31,11 @@ def register(subparsers: Any) -> None:
     patch.add_argument("--largest-k", type=int, default=0, help="keep only the k largest layers per tile")
     patch.add_argument("--merge-voxel", type=float, default=0.0, help="merge layers into voxels of this size")
     patch.add_argument("--no-descriptors", action="store_true")
+    patch.add_argument(
+        "--voxel-columns",
+        action="store_true",
+        help="also return traversal_count, first_seen_ns and last_seen_ns per point (merged layers' voxels)",
+    )
     patch.add_argument("--out", help="write the patch as .npz")
     patch.set_defaults(run=_patch)
 
@@ -54,11 +59,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 def _patch(args: argparse.Namespace) -> int:
     from priormap.geometry import SE3
-    from priormap.retrieval import DEFAULT_EXCLUDE_WINDOW_S, PATCH_COLUMNS, PatchQuery
+    from priormap.retrieval import DEFAULT_EXCLUDE_WINDOW_S, PATCH_COLUMNS, VOXEL_PATCH_COLUMNS, PatchQuery
     from priormap_client import MapTileClient
 
     pose = SE3.from_yaw(math.radians(args.yaw_deg), np.array([args.x, args.y, args.z]))
     columns = tuple(c for c in PATCH_COLUMNS if not (args.no_descriptors and c == "descriptor"))
+    if args.voxel_columns:
+        columns += VOXEL_PATCH_COLUMNS
     query = PatchQuery(
         city=args.city,
         city_T_ego=pose,
@@ -78,7 +85,8 @@ def _patch(args: argparse.Namespace) -> int:
         elapsed = time.perf_counter() - start
     if args.out:
         np.savez(args.out, allow_pickle=False, **patch.columns)
-    traversals = sorted({pl.layer.traversal_id for pl in patch.layers})
+    # A merged layer (tile compaction) stands for the traversals it covers.
+    traversals = sorted({t for pl in patch.layers for t in (pl.layer.covers or (pl.layer.traversal_id,))})
     summary = {
         "points": patch.point_count,
         "bytes": patch.nbytes,
@@ -86,6 +94,7 @@ def _patch(args: argparse.Namespace) -> int:
         "traversals": traversals,
         "excluded": list(patch.excluded_traversal_ids),
         "merged": patch.merged,
+        "merged_layers": sum(pl.layer.is_merged for pl in patch.layers),
         "seconds": round(elapsed, 4),
     }
     if args.json:

@@ -20,17 +20,21 @@ from priormap_maptile.zenoh_adapter import ZenohAdapter
 log = logging.getLogger("priormap.maptile")
 
 
-def open_service(settings: MapTileSettings) -> MapTileService:
-    """The store and the service object the transports share."""
+def open_store(settings: MapTileSettings, create: bool = True) -> MapStore:
+    """The map store the settings name (created when missing, if `create`)."""
     s3 = S3Options(
         endpoint_url=settings.s3_endpoint_url,
         access_key=settings.s3_access_key.get_secret_value(),
         secret_key=settings.s3_secret_key.get_secret_value(),
         region=settings.s3_region,
     )
-    store = MapStore(settings.store, s3=s3, descriptor_dim=settings.descriptor_dim)
+    return MapStore(settings.store, s3=s3, create=create, descriptor_dim=settings.descriptor_dim)
+
+
+def open_service(settings: MapTileSettings) -> MapTileService:
+    """The store and the service object the transports share."""
     return MapTileService(
-        store,
+        open_store(settings),
         cache_bytes=settings.cache_bytes,
         exclude_window_s=settings.exclude_window_s,
         max_range_m=settings.max_range_m,
@@ -39,6 +43,7 @@ def open_service(settings: MapTileSettings) -> MapTileService:
         max_uploads_per_session=settings.max_uploads_per_session,
         upload_buffer_bytes=settings.upload_buffer_bytes,
         max_sessions=settings.max_sessions,
+        use_merged_layers=settings.use_merged_layers,
     )
 
 
@@ -54,6 +59,22 @@ async def _maintenance(service: MapTileService, settings: MapTileSettings) -> No
         cycles += 1
         if cycles % 60 == 0:
             await asyncio.to_thread(service.garbage_collect, settings.gc_grace_s)
+
+
+async def _compaction(service: MapTileService, settings: MapTileSettings) -> None:
+    """Compact tiles periodically (off unless `compact_interval_s` > 0); a failed run is retried."""
+    if settings.compact_interval_s <= 0:
+        return
+    while True:
+        await asyncio.sleep(settings.compact_interval_s)
+        try:
+            results = await asyncio.to_thread(service.compact, min_new_layers=settings.compact_min_new_layers)
+        except Exception:  # the store is unchanged by a failed tile; the next run tries again
+            log.exception("tile compaction failed")
+            continue
+        if results:
+            merged = sum(r.merged_traversals for r in results)
+            log.info("compacted %d tiles (%d traversal layers merged)", len(results), merged)
 
 
 async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -> None:
@@ -75,6 +96,7 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
             loop.add_signal_handler(sig, stop.set)
     http_task = asyncio.create_task(http.serve())
     maintenance = asyncio.create_task(_maintenance(service, settings))
+    compaction = asyncio.create_task(_compaction(service, settings))
     try:
         if zenoh_adapter is not None:
             await asyncio.to_thread(zenoh_adapter.start)
@@ -94,6 +116,7 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
     finally:
         await health_servicer.enter_graceful_shutdown()
         maintenance.cancel()
+        compaction.cancel()
         http.should_exit = True
         await server.stop(settings.grace_s)
         with contextlib.suppress(Exception):

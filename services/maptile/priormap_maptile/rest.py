@@ -247,7 +247,8 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         responses={
             200: {
                 "content": {NPZ_MEDIA_TYPE: {}},
-                "description": "numpy .npz with xyz_ego, confidence, rgb, descriptor, layer_rows",
+                "description": "numpy .npz with the requested columns (default xyz_ego, confidence, rgb, "
+                "descriptor), layer_rows, layer_traversal_ids, layer_covered_traversal_ids",
             }
         },
     )
@@ -293,8 +294,15 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             [[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64
         ).reshape(-1, 2)
         layer_ids = np.array([pl.layer.traversal_id for pl in result.layers], dtype=np.str_)
+        # A merged layer (tile compaction) has no traversal of its own: the ones it covers, comma-separated.
+        covers = np.array([",".join(pl.layer.covers) for pl in result.layers], dtype=np.str_)
         np.savez(
-            buffer, allow_pickle=False, **result.columns, layer_rows=layer_rows, layer_traversal_ids=layer_ids
+            buffer,
+            allow_pickle=False,
+            **result.columns,
+            layer_rows=layer_rows,
+            layer_traversal_ids=layer_ids,
+            layer_covered_traversal_ids=covers,
         )
         return Response(
             buffer.getvalue(),

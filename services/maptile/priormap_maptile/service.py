@@ -1,4 +1,4 @@
-"""The map-tile service object: catalog, layer writes, retrieval and differential tile fetch.
+"""The map-tile service object: catalog, layer writes, retrieval, differential tile fetch, compaction.
 
 Every transport (gRPC, REST, Zenoh) is a thin adapter over one `MapTileService`. Methods are
 synchronous and thread-safe; the asyncio transports call them in worker threads.
@@ -14,12 +14,18 @@ import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal
 
+from priormap.compaction import VoxelState, merge_layers
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
 from priormap.geometry import SE3
 from priormap.mapformat import (
+    ACCUMULATOR_COLUMNS,
     MAX_LAYER_POINTS,
     STORED_COLUMNS,
+    VOXEL_COLUMNS,
+    VOXEL_SIZE_M,
+    CompactionManifest,
     LayerPoints,
     LayerRecord,
     TileKey,
@@ -29,10 +35,12 @@ from priormap.mapformat import (
     validate_id,
 )
 from priormap.retrieval import (
+    MergedTile,
     Patch,
     PatchPlan,
     PatchQuery,
     assemble_patch,
+    columns_to_read,
     plan_patch,
     select_layers,
     tiles_in_range,
@@ -109,6 +117,54 @@ class WriteSession:
     last_active_s: float = field(default_factory=time.monotonic)
 
 
+@dataclass(frozen=True)
+class CompactionResult:
+    """What compaction did to one tile.
+
+    Attributes:
+        tile: the tile.
+        action: "incremental" (new layers merged into the previous merged layer), "full" (merged from
+            the traversal layers alone) or "withdrawn" (the tile has no layers left).
+        traversal_count: traversals the tile's merged layer now covers.
+        merged_traversals: traversals whose layers this compaction read.
+        voxel_count: rows of the new merged layer.
+        seconds: time it took.
+    """
+
+    tile: TileKey
+    action: Literal["incremental", "full", "withdrawn"]
+    traversal_count: int
+    merged_traversals: int
+    voxel_count: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class _CompactionJob:
+    tile: TileKey
+    new_layers: tuple[LayerRecord, ...]  # to merge (empty: withdraw the tile's merged layer)
+    base: CompactionManifest | None  # the merged layer to merge them into, or None
+    previous: CompactionManifest | None  # the tile's current compaction, replaced
+
+
+def covered_layers(
+    manifest: CompactionManifest, layers: Sequence[LayerRecord]
+) -> tuple[LayerRecord, ...] | None:
+    """The tile's layers a compaction covers, or None when it is stale.
+
+    A compaction stands for a tile only while every (traversal, layer) pair it names is the
+    traversal's current layer of the tile; a re-ingest or a delete of one of them makes it stale.
+    """
+    by_id = {layer.layer_id: layer for layer in layers}
+    covered = []
+    for traversal_id, layer_id in manifest.covers:
+        layer = by_id.get(layer_id)
+        if layer is None or layer.traversal_id != traversal_id:
+            return None
+        covered.append(layer)
+    return tuple(covered)
+
+
 def tile_version(layer_ids: Iterable[str]) -> str:
     """Version of a tile: a digest of the ids of its committed layers (identical on every replica)."""
     ids = sorted(layer_ids)
@@ -118,7 +174,11 @@ def tile_version(layer_ids: Iterable[str]) -> str:
 
 
 class MapTileService:
-    """The sole owner of the tiled global prior map."""
+    """The sole owner of the tiled global prior map.
+
+    Retrieval reads a tile's merged layer (see `compact`) where the query allows it, unless
+    `use_merged_layers` is False; the per-traversal layers stay the source of truth either way.
+    """
 
     def __init__(
         self,
@@ -134,8 +194,10 @@ class MapTileService:
         max_uploads_per_session: int = 4,
         upload_buffer_bytes: int = 1 << 30,
         max_sessions: int = 1024,
+        use_merged_layers: bool = True,
     ) -> None:
         self.store = store
+        self.use_merged_layers = use_merged_layers
         self.descriptor_dim = store.descriptor_dim
         self.cache = ByteLRU(cache_bytes)
         self.exclude_window_s = exclude_window_s
@@ -152,6 +214,11 @@ class MapTileService:
         self._generation = 0  # bumped by every local commit and delete (see refresh)
         self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         self._versions: dict[TileKey, str] = {}
+        self._compactions: dict[TileKey, CompactionManifest] = {}  # committed, stale ones included
+        self._merged: dict[str, dict[TileKey, MergedTile]] = {}  # the usable ones, by city
+        self._compacting: set[str] = set()  # merged layers being written (kept from garbage collection)
+        self._compact_lock = threading.Lock()  # one compaction at a time; close waits for it
+        self._closing = False
         self._sessions: dict[str, WriteSession] = {}
         self._committing: dict[str, WriteSession] = {}  # claimed by a commit that is being written
         self._commit_lock = threading.Lock()  # orders commits and deletes; reads never take it
@@ -163,7 +230,10 @@ class MapTileService:
     # ------------------------------------------------------------- lifecycle
 
     def close(self) -> None:
-        """Stop worker threads and release the store."""
+        """Stop worker threads and release the store (after the tile being compacted, if any)."""
+        self._closing = True
+        with self._compact_lock:
+            pass
         self._reader.shutdown(wait=True)
         self._janitor.shutdown(wait=True)
         self.store.close()
@@ -192,16 +262,23 @@ class MapTileService:
             generation = self._generation
             if attempt == 2:
                 with self._lock:
-                    return self._apply_listing({m.meta.traversal_id: m for m in self.store.list_manifests()})
-            manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
+                    return self._apply_listing(*self._list_store())
+            listing = self._list_store()
             with self._lock:
                 if generation == self._generation:
-                    return self._apply_listing(manifests)
+                    return self._apply_listing(*listing)
         raise AssertionError("unreachable")
 
-    def _apply_listing(self, manifests: dict[str, TraversalManifest]) -> list[TileKey]:
+    def _list_store(self) -> tuple[dict[str, TraversalManifest], dict[TileKey, CompactionManifest]]:
+        manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
+        return manifests, {c.tile: c for c in self.store.list_compactions()}
+
+    def _apply_listing(
+        self, manifests: dict[str, TraversalManifest], compactions: dict[TileKey, CompactionManifest]
+    ) -> list[TileKey]:
         before = dict(self._versions)
         self._manifests = manifests
+        self._compactions = compactions
         self._rebuild_index()
         return sorted(k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k))
 
@@ -216,6 +293,45 @@ class MapTileService:
             for tiles in by_tile.values()
             for key, layers in tiles.items()
         }
+        merged: dict[str, dict[TileKey, MergedTile]] = {}
+        for tile in self._compactions:
+            entry = self._merged_tile(tile)
+            if entry is not None:
+                merged.setdefault(tile.city, {})[tile] = entry
+        self._merged = merged
+
+    def _merged_tile(self, tile: TileKey) -> MergedTile | None:
+        """The tile's usable merged layer, from the catalog as it is now (call with the lock held)."""
+        manifest = self._compactions.get(tile)
+        layers = self._by_tile.get(tile.city, {}).get(tile, [])
+        if not self.use_merged_layers or manifest is None or not layers:
+            return None
+        covered = covered_layers(manifest, layers)
+        if covered is None:
+            return None
+        record = LayerRecord(
+            layer_id=manifest.layer_id,
+            traversal_id="",
+            log_id="",
+            tile=tile,
+            point_count=manifest.point_count,
+            start_time_ns=min(r.start_time_ns for r in covered),
+            end_time_ns=max(r.end_time_ns for r in covered),
+            bbox=manifest.bbox,
+            descriptor_dim=self.descriptor_dim,
+            covers=manifest.covered_traversal_ids,
+        )
+        ids = manifest.covered_layer_ids
+        uncovered = tuple(r for r in layers if r.layer_id not in ids)
+        return MergedTile(record, covered, uncovered, manifest.voxel_size_m)
+
+    def _retrieval_index(
+        self, city: str
+    ) -> tuple[Mapping[TileKey, Sequence[LayerRecord]], Mapping[TileKey, MergedTile]]:
+        """A consistent snapshot of a readable city's layers and merged layers by tile."""
+        with self._lock:
+            self._check_city_readable(city)
+            return self._by_tile.get(city, {}), self._merged.get(city, {})
 
     def _city_index(self, city: str) -> tuple[Mapping[TileKey, Sequence[LayerRecord]], Mapping[TileKey, str]]:
         """A consistent snapshot of a readable city's layers by tile and of the tile versions.
@@ -597,7 +713,8 @@ class MapTileService:
     def garbage_collect(self, grace_s: float = 3600.0) -> list[str]:
         """Delete layers no manifest names and no open session owns, `grace_s` after their last use.
 
-        These are left by crashed writers, abandoned sessions and replaced or deleted traversals.
+        These are left by crashed writers and compactions, abandoned sessions, replaced or deleted
+        traversals and replaced merged layers.
         A layer's age counts from its creation, or from its retirement when a commit replaced it or
         a delete removed it: younger layers may belong to a writer on another replica that has not
         committed yet, or be read by a request that chose them before the change.
@@ -606,6 +723,7 @@ class MapTileService:
             referenced = {layer.layer_id for m in self._manifests.values() for layer in m.layers}
             sessions = [*self._sessions.values(), *self._committing.values()]
             referenced |= {lid for s in sessions for lid in s.layers}
+            referenced |= {c.layer_id for c in self._compactions.values()} | self._compacting
         now_ns = time.time_ns()
         removed = []
         for layer_id in self.store.list_layer_ids():
@@ -617,6 +735,171 @@ class MapTileService:
                 self.store.delete_layer(layer_id)
                 removed.append(layer_id)
         return removed
+
+    # ------------------------------------------------------------ compaction
+
+    def compact(
+        self,
+        city: str = "",
+        *,
+        min_new_layers: int = 1,
+        full: bool = False,
+        tiles: Iterable[TileKey] | None = None,
+    ) -> list[CompactionResult]:
+        """Write merged layers: per tile, one layer of 0.2 m voxels over its traversals.
+
+        A tile is compacted when its layers include at least `min_new_layers` that its merged layer
+        does not cover; those are merged into the previous merged layer (incremental). A tile whose
+        merged layer is stale (a covered traversal was re-ingested or deleted) is merged again from
+        its traversal layers, as is every tile with layers when `full` is set. Each tile is committed
+        on its own, atomically (`MapStore.put_compaction`); the replaced merged layer is retired.
+
+        Args:
+            city: only this city ("" for all).
+            min_new_layers: uncovered layers that make a tile worth compacting, >= 1.
+            full: merge every tile from its traversal layers, ignoring previous merged layers.
+            tiles: only these tiles (None: all).
+
+        Returns:
+            What was done, per compacted tile, in tile order.
+
+        Raises:
+            InvalidArgument: a bad city or `min_new_layers`.
+        """
+        if city:
+            validate_city(city)
+        if min_new_layers < 1:
+            raise InvalidArgument("min_new_layers", f"{min_new_layers} must be >= 1")
+        only = None if tiles is None else frozenset(tiles)
+        with self._compact_lock:
+            results = []
+            for job in self._compaction_jobs(city, min_new_layers, full, only):
+                if self._closing:
+                    break
+                try:
+                    results.append(self._compact_tile(job))
+                except StoreCorrupt as exc:  # a layer changed under us; the next run sees the new catalog
+                    log.warning("compaction of tile %s skipped: %s", job.tile, exc)
+            return results
+
+    def compactions(self, city: str = "") -> list[CompactionManifest]:
+        """The committed compaction manifests (stale ones included), optionally of one city, by tile."""
+        with self._lock:
+            found = list(self._compactions.values())
+        return sorted((c for c in found if not city or c.tile.city == city), key=lambda c: c.tile)
+
+    def _compaction_jobs(
+        self, city: str, min_new_layers: int, full: bool, only: frozenset[TileKey] | None
+    ) -> list[_CompactionJob]:
+        """The tiles to compact and what to merge, from a snapshot of the catalog."""
+        with self._lock:
+            by_tile = {
+                k: v for c, tiles in self._by_tile.items() if not city or c == city for k, v in tiles.items()
+            }
+            compactions = {k: v for k, v in self._compactions.items() if not city or k.city == city}
+        jobs = []
+        for tile in sorted(set(by_tile) | set(compactions)):
+            if only is not None and tile not in only:
+                continue
+            layers = sorted(by_tile.get(tile, []), key=lambda r: (r.traversal_id, r.layer_id))
+            previous = compactions.get(tile)
+            if not layers:
+                jobs.append(_CompactionJob(tile, (), None, previous))
+                continue
+            covered = None if previous is None else covered_layers(previous, layers)
+            if full or covered is None:
+                if full or previous is not None or len(layers) >= min_new_layers:
+                    jobs.append(_CompactionJob(tile, tuple(layers), None, previous))
+                continue
+            ids = previous.covered_layer_ids if previous is not None else frozenset()
+            new = tuple(r for r in layers if r.layer_id not in ids)
+            if len(new) >= min_new_layers:
+                jobs.append(_CompactionJob(tile, new, previous, previous))
+        return jobs
+
+    def _compact_tile(self, job: _CompactionJob) -> CompactionResult:
+        """Merge, write and commit one tile's merged layer (or withdraw it)."""
+        start = time.perf_counter()
+        if not job.new_layers:
+            self.store.delete_compaction(job.tile)
+            self._set_compaction(job.tile, None)
+            if job.previous is not None:
+                self._retire_layers([job.previous.layer_id])
+            return CompactionResult(job.tile, "withdrawn", 0, 0, 0, time.perf_counter() - start)
+        state = merge_layers(self._base_state(job.base), self._layer_inputs(job.new_layers))
+        columns = state.to_columns()
+        covers = tuple(sorted({*(job.base.covers if job.base else ()), *self._pairs(job.new_layers)}))
+        layer_id = self.store.new_layer_id()
+        with self._lock:
+            self._compacting.add(layer_id)
+        try:
+            self.store.write_merged_layer(layer_id, job.tile, columns, len(covers))
+            xyz = columns["xyz_city"]
+            lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+            manifest = CompactionManifest(
+                tile=job.tile,
+                layer_id=layer_id,
+                point_count=state.voxel_count,
+                bbox=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                covers=covers,
+                voxel_size_m=VOXEL_SIZE_M,
+                committed_time_ns=time.time_ns(),
+                version=uuid.uuid4().hex,
+            )
+            self.store.put_compaction(manifest)  # the commit point
+        except BaseException:
+            with self._lock:
+                self._compacting.discard(layer_id)
+            self._delete_layer_data(layer_id)
+            raise
+        self._set_compaction(job.tile, manifest, layer_id)
+        if job.previous is not None:
+            self._retire_layers([job.previous.layer_id])
+        return CompactionResult(
+            job.tile,
+            "incremental" if job.base is not None else "full",
+            len(covers),
+            len(job.new_layers),
+            state.voxel_count,
+            time.perf_counter() - start,
+        )
+
+    @staticmethod
+    def _pairs(layers: Iterable[LayerRecord]) -> list[tuple[str, str]]:
+        return [(r.traversal_id, r.layer_id) for r in layers]
+
+    def _base_state(self, base: CompactionManifest | None) -> VoxelState | None:
+        if base is None:
+            return None
+        names = (*VOXEL_COLUMNS, *ACCUMULATOR_COLUMNS)
+        return VoxelState.of_merged_layer(
+            self.store.read_layer_columns(base.layer_id, base.point_count, names)
+        )
+
+    def _layer_inputs(
+        self, layers: Sequence[LayerRecord]
+    ) -> Iterable[tuple[Mapping[str, NDArrayAny], int, int]]:
+        """Each layer's stored columns, read one at a time (not through the patch cache)."""
+        for layer in layers:
+            columns = self.store.read_layer_columns(layer.layer_id, layer.point_count)
+            yield columns, layer.start_time_ns, layer.end_time_ns
+
+    def _set_compaction(self, tile: TileKey, manifest: CompactionManifest | None, written: str = "") -> None:
+        """Record a committed (or withdrawn) compaction in the catalog; the city's index is replaced."""
+        with self._lock:
+            self._generation += 1
+            self._compacting.discard(written)
+            if manifest is None:
+                self._compactions.pop(tile, None)
+            else:
+                self._compactions[tile] = manifest
+            city = dict(self._merged.get(tile.city, {}))
+            entry = self._merged_tile(tile)
+            if entry is None:
+                city.pop(tile, None)
+            else:
+                city[tile] = entry
+            self._merged = {**self._merged, tile.city: city}
 
     # ------------------------------------------------------------- catalog
 
@@ -684,10 +967,10 @@ class MapTileService:
         self, query: PatchQuery
     ) -> tuple[list[tuple[LayerRecord, dict[str, NDArrayAny]]], list[str], int]:
         for attempt in range(2):
-            tiles, _ = self._city_index(query.city)
-            selected, excluded, considered = select_layers(tiles, query)
+            tiles, merged = self._retrieval_index(query.city)
+            selected, excluded, considered = select_layers(tiles, query, merged)
             try:
-                columns = self._read_columns(selected, query.stored_columns())
+                columns = self._read_columns([(layer, columns_to_read(layer, query)) for layer in selected])
             except StoreCorrupt:
                 if attempt:
                     raise
@@ -697,12 +980,12 @@ class MapTileService:
         raise AssertionError("unreachable")
 
     def _read_columns(
-        self, layers: Sequence[LayerRecord], names: Sequence[str]
+        self, wanted: Sequence[tuple[LayerRecord, Sequence[str]]]
     ) -> dict[str, dict[str, NDArrayAny]]:
-        """Columns of each layer, from the cache or (in parallel) from the store."""
+        """The named columns of each layer, from the cache or (in parallel) from the store."""
         out: dict[str, dict[str, NDArrayAny]] = {}
         missing: list[tuple[LayerRecord, tuple[str, ...]]] = []
-        for layer in layers:
+        for layer, names in wanted:
             cols: dict[str, NDArrayAny] = {}
             absent = []
             for name in names:
@@ -771,7 +1054,7 @@ class MapTileService:
             versions = {k: all_versions[k] for k in in_range}
             send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
             try:
-                data = self._read_columns([layer for k in send for layer in in_range[k]], names)
+                data = self._read_columns([(layer, names) for k in send for layer in in_range[k]])
             except StoreCorrupt:
                 if attempt:
                     raise

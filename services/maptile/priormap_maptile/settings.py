@@ -70,6 +70,19 @@ class MapTileSettings(BaseSettings):
         1.0, ge=0, description="least time between two catalog reloads caused by tile events"
     )
     gc_grace_s: float = Field(3600.0, ge=0, description="age before an unreferenced layer is deleted")
+    compact_interval_s: float = Field(
+        0.0,
+        ge=0,
+        description="period of tile compaction (merged layers; 0: off, `priormap compact` still works)",
+    )
+    compact_min_new_layers: int = Field(
+        4,
+        ge=1,
+        description="layers a tile's merged layer does not cover that make the periodic task compact it",
+    )
+    use_merged_layers: bool = Field(
+        True, description="read merged layers where a query allows (False: always the traversal layers)"
+    )
     grace_s: float = Field(5.0, ge=0, description="shutdown grace period of in-flight calls")
 
     @field_validator("cities")

@@ -7,6 +7,7 @@ Layout (keys relative to the store root; every node is a standard zarr v3 group 
     layers/<layer_id>/<column>/zarr.json    one array per column (xyz_city, confidence, rgb, descriptor),
     layers/<layer_id>/<column>/c/...        a single uncompressed chunk each
     catalog/<traversal_id>/zarr.json        group; attributes: the traversal's commit manifest
+    compactions/<city>_<tx>_<ty>/zarr.json  group; attributes: the tile's compaction manifest
 
 Commit protocol. A writer first writes its layers under fresh ids; they are invisible because no
 manifest names them. Writing `catalog/<traversal_id>/zarr.json` (one object put, atomic on a local
@@ -16,8 +17,10 @@ Writers of different traversals never write the same key, so concurrent writers 
 replaced or abandoned layers are unreferenced and removed by `garbage_collect` after a grace period
 (counted, for a replaced layer, from the `retired_time_ns` its group records, so a read that chose
 it just before the commit still finds its data).
-A future compaction writes one merged layer for several traversals of a tile and a manifest naming
-it; retrieval only ever asks the catalog which layers cover a tile, so its API does not change.
+Compaction follows the same protocol: it writes a tile's merged layer under a fresh id (a layer group
+with the merged columns, see `priormap.mapformat`), then puts `compactions/<tile>/zarr.json`, which names
+it and the traversal layers it covers; that put is the commit, and it replaces the tile's previous
+merged layer, which is retired and collected like a replaced traversal layer.
 
 Reads of uncompressed single-chunk arrays bypass zarr's codec pipeline (measured several times slower
 than the raw read) and read the chunk object directly; other encodings go through zarr.
@@ -45,13 +48,16 @@ from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap.mapformat import (
     DEFAULT_DESCRIPTOR_DIM,
     FORMAT_VERSION,
+    MERGED_COLUMNS,
     STORED_COLUMNS,
     TILE_SIZE_M,
     VOXEL_SIZE_M,
+    CompactionManifest,
     LayerPoints,
     TileKey,
     TraversalManifest,
-    column_specs,
+    column_shape,
+    merged_column_specs,
     validate_id,
 )
 from priormap.typing import NDArrayAny
@@ -214,7 +220,47 @@ class MapStore:
                 "sorted_by": "x",
             },
         )
-        for name, values in points.columns().items():
+        self._write_arrays(prefix, points.columns())
+
+    def write_merged_layer(
+        self, layer_id: str, tile: TileKey, columns: Mapping[str, NDArrayAny], traversal_count: int
+    ) -> None:
+        """Write a merged layer's arrays (not yet visible: only a compaction manifest makes it so).
+
+        Args:
+            layer_id: from `new_layer_id`.
+            tile: the tile all points lie in.
+            columns: every column of `MERGED_COLUMNS`, x-sorted, with the map's D.
+            traversal_count: traversals it covers (recorded for inspection).
+        """
+        specs = merged_column_specs(self.descriptor_dim)
+        n = int(columns["xyz_city"].shape[0])
+        for name in MERGED_COLUMNS:
+            dtype, width = specs[name]
+            if name not in columns:
+                raise InvalidArgument(name, "column of a merged layer is missing")
+            value = columns[name]
+            if value.dtype != dtype or value.shape != column_shape(name, n, width):
+                raise InvalidArgument(name, f"is {value.shape} {value.dtype}, expected {dtype} x {width}")
+        prefix = f"layers/{layer_id}"
+        self._put_group(
+            prefix,
+            {
+                "kind": "merged",
+                "traversal_id": "",
+                "covers": traversal_count,
+                "city": tile.city,
+                "tx": tile.tx,
+                "ty": tile.ty,
+                "point_count": n,
+                "created_time_ns": time.time_ns(),
+                "sorted_by": "x",
+            },
+        )
+        self._write_arrays(prefix, {name: columns[name] for name in MERGED_COLUMNS})
+
+    def _write_arrays(self, prefix: str, columns: Mapping[str, NDArrayAny]) -> None:
+        for name, values in columns.items():
             chunks = tuple(max(1, s) for s in values.shape)
             array = zarr.create_array(
                 self._store,
@@ -232,13 +278,17 @@ class MapStore:
     def read_layer_columns(
         self, layer_id: str, point_count: int, columns: tuple[str, ...] = STORED_COLUMNS
     ) -> dict[str, NDArrayAny]:
-        """Read stored columns of a layer; raises StoreCorrupt when sizes disagree with the catalog."""
-        specs = column_specs(self.descriptor_dim)
+        """Read stored columns of a layer; raises StoreCorrupt when sizes disagree with the catalog.
+
+        Columns only a merged layer has (`MERGED_COLUMNS`) are read the same way.
+        """
+        specs = merged_column_specs(self.descriptor_dim)
         out: dict[str, NDArrayAny] = {}
         for name in columns:
             dtype, width = specs[name]
-            shape: tuple[int, ...] = (point_count,) if name == "confidence" else (point_count, width)
-            out[name] = self._read_array(f"layers/{layer_id}/{name}", shape, dtype)
+            out[name] = self._read_array(
+                f"layers/{layer_id}/{name}", column_shape(name, point_count, width), dtype
+            )
         return out
 
     def _read_array(self, key: str, shape: tuple[int, ...], dtype: np.dtype[Any]) -> NDArrayAny:
@@ -336,6 +386,46 @@ class MapStore:
             if name == "zarr.json":
                 continue
             manifest = self.read_manifest(name)
+            if manifest is not None:
+                manifests.append(manifest)
+        return manifests
+
+    # ----------------------------------------------------------- compaction
+
+    @staticmethod
+    def _compaction_key(tile: TileKey) -> str:
+        return f"compactions/{tile.city}_{tile.tx}_{tile.ty}"
+
+    def put_compaction(self, manifest: CompactionManifest) -> None:
+        """Commit a tile's merged layer: one atomic object put that makes (or replaces) it visible."""
+        if self._get_json("compactions/zarr.json") is None:  # stores made before compaction lack the group
+            self._put_group("compactions", {})
+        self._put_group(self._compaction_key(manifest.tile), manifest.to_json())
+
+    def delete_compaction(self, tile: TileKey) -> None:
+        """Withdraw a tile's merged layer (its data is removed by GC)."""
+        self._delete_prefix(self._compaction_key(tile))
+
+    def read_compaction(self, tile: TileKey) -> CompactionManifest | None:
+        """The tile's compaction manifest, or None."""
+        return self._compaction_at(self._compaction_key(tile))
+
+    def _compaction_at(self, key: str) -> CompactionManifest | None:
+        meta = self._get_json(f"{key}/zarr.json")
+        if meta is None:
+            return None
+        try:
+            return CompactionManifest.from_json(meta.get("attributes", {}))
+        except InvalidArgument as exc:
+            raise StoreCorrupt(key, exc.message) from exc
+
+    def list_compactions(self) -> list[CompactionManifest]:
+        """Every tile's compaction manifest."""
+        manifests = []
+        for name in self._list_dir("compactions"):
+            if name == "zarr.json":
+                continue
+            manifest = self._compaction_at(f"compactions/{name}")
             if manifest is not None:
                 manifests.append(manifest)
         return manifests
