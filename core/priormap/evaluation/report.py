@@ -328,11 +328,13 @@ def plot_prior_patch(
     truth: GroundTruth | None,
     path: Path,
     title: str = "",
+    colour: str = "height",
 ) -> Path:
     """A bird's-eye view of a prior patch as the model receives it, with the sample's map ground truth.
 
-    Points are drawn in the ego frame as `plot_bev` draws (x forward up the page), in their own colour
-    (grey without RGB), lowest first; the map elements of the 60 x 30 m region are drawn over them.
+    Points are drawn in the ego frame as `plot_bev` draws (x forward up the page), lowest first, coloured
+    by height (`colour="height"`, the default: dark camera colours vanish on a page) or in their own colour
+    (`colour="rgb"`, grey without RGB); the map elements of the 60 x 30 m region are drawn over them.
     """
     import matplotlib
 
@@ -342,10 +344,20 @@ def plot_prior_patch(
     inside = (np.abs(xyz_ego[:, 0]) <= 52) & (np.abs(xyz_ego[:, 1]) <= 52)
     xyz = xyz_ego[inside]
     order = np.argsort(xyz[:, 2], kind="stable")
-    colours = np.full((len(xyz), 3), 0.5) if rgb is None else np.asarray(rgb)[inside] / 255.0
     fig, ax = plt.subplots(figsize=(7, 9))
-    ax.set_facecolor("black")
-    ax.scatter(-xyz[order, 1], xyz[order, 0], c=colours[order], s=0.3, marker=".", linewidths=0)
+    if colour == "height":
+        ax.set_facecolor("#202020")
+        drawn = ax.scatter(
+            -xyz[order, 1], xyz[order, 0], c=xyz[order, 2], cmap="viridis", vmin=-0.5, vmax=3.0, s=0.6,
+            marker=".", linewidths=0,
+        )  # fmt: skip
+        fig.colorbar(drawn, ax=ax, shrink=0.5, label="height above the ego frame (m)")
+    elif colour == "rgb":
+        colours = np.full((len(xyz), 3), 0.5) if rgb is None else np.asarray(rgb)[inside] / 255.0
+        ax.set_facecolor("black")
+        ax.scatter(-xyz[order, 1], xyz[order, 0], c=colours[order], s=0.3, marker=".", linewidths=0)
+    else:
+        raise ValueError(f"colour must be 'height' or 'rgb', not {colour!r}")
     if truth is not None and truth.map_elements is not None and sample in truth.map_elements:
         elements = truth.map_elements[sample]
         for points, label in zip(elements.points_m, elements.labels, strict=True):
