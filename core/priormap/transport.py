@@ -128,6 +128,16 @@ def bearer_matches(authorization: str | None, token: str) -> bool:
     return hmac.compare_digest((authorization or "").encode(), f"Bearer {token}".encode())
 
 
+def require_bearer(authorization: str | None, token: str, role: str) -> None:
+    """The token check of every transport: `authorization` must be `Bearer <token>` when a token is set.
+
+    Raises:
+        PermissionDenied: naming the `role` (read, write) of the token that is required.
+    """
+    if token and not bearer_matches(authorization, token):
+        raise PermissionDenied("authorization", f"a valid {role} token is required")
+
+
 def zenoh_config(
     mode: str,
     connect: Sequence[str],

@@ -16,14 +16,14 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap import wire
-from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
+from priormap.errors import InvalidArgument, PriormapError
 from priormap.mapformat import TileKey, column_specs
 from priormap.transport import (
     RefuseUndecodable,
     add_grpc_port,
-    bearer_matches,
     grpc_server_options,
     grpc_status,
+    require_bearer,
 )
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_maptile.metrics import Metrics
@@ -53,10 +53,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         if not wanted:
             return
         metadata = dict(context.invocation_metadata() or ())
-        if not bearer_matches(str(metadata.get("authorization", "")), wanted):
-            raise PermissionDenied(
-                "authorization", f"a valid {'write' if write else 'read'} token is required"
-            )
+        require_bearer(str(metadata.get("authorization", "")), wanted, "write" if write else "read")
 
     async def _abort(
         self, context: grpc.aio.ServicerContext[Any, Any], method: str, exc: PriormapError

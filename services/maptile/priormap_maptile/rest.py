@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import hmac
 import io
 import time
 from typing import Annotated, Any
@@ -24,6 +23,7 @@ from priormap.errors import (
 from priormap.geometry import SE3
 from priormap.mapformat import TraversalManifest
 from priormap.retrieval import PATCH_COLUMNS
+from priormap.transport import require_bearer
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.service import MapTileService
 from priormap_maptile.settings import MapTileSettings
@@ -137,11 +137,7 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     read_token = settings.read_token.get_secret_value()
 
     def authorize(authorization: str | None, write: bool) -> None:
-        wanted = write_token if write else read_token
-        if wanted and not hmac.compare_digest((authorization or "").encode(), f"Bearer {wanted}".encode()):
-            raise PermissionDenied(
-                "authorization", f"a valid {'write' if write else 'read'} token is required"
-            )
+        require_bearer(authorization, write_token if write else read_token, "write" if write else "read")
 
     @app.middleware("http")
     async def _count(request: Request, call_next: Any) -> Response:
