@@ -163,7 +163,7 @@ class SE3:
         return out
 
 
-def transform_points_f32(dst_T_src: SE3, points: NDArrayF32) -> NDArrayF32:
+def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | None = None) -> NDArrayF32:
     """Apply a transform to float32 (N, 3) points with a fixed, documented arithmetic.
 
     Each output coordinate is computed in float64 as `((R[i,0]*x + R[i,1]*y) + R[i,2]*z) + t[i]` with
@@ -174,11 +174,15 @@ def transform_points_f32(dst_T_src: SE3, points: NDArrayF32) -> NDArrayF32:
     Args:
         dst_T_src: the transform.
         points: (N, 3) float32 points in the source frame.
+        out: where to write the result ((N, 3) float32); a new array when None.
 
     Returns:
-        (N, 3) float32 points in the destination frame.
+        (N, 3) float32 points in the destination frame (`out` when given).
     """
-    out = np.empty(points.shape, dtype=np.float32)
+    if out is None:
+        out = np.empty(points.shape, dtype=np.float32)
+    elif out.shape != points.shape or out.dtype != np.float32:
+        raise InvalidArgument("out", f"expected {points.shape} float32, got {out.shape} {out.dtype}")
     x = points[:, 0].astype(np.float64)
     y = points[:, 1].astype(np.float64)
     z = points[:, 2].astype(np.float64)

@@ -415,8 +415,14 @@ class PatchPlan:
         layout = column_layout(self.descriptor_dim)
         return {c: layout[c] for c in self.query.columns}
 
-    def iter_layers(self) -> Iterator[tuple[PatchLayer, dict[str, NDArrayAny]]]:
-        """Each contributing layer's rows of the patch, cropped and in the ego frame, in order."""
+    def iter_layers(
+        self, scratch: ScratchColumns | None = None
+    ) -> Iterator[tuple[PatchLayer, dict[str, NDArrayAny]]]:
+        """Each contributing layer's rows of the patch, cropped and in the ego frame, in order.
+
+        With `scratch`, the arrays of a layer are views of its buffers and the next layer overwrites
+        them: a consumer that keeps them past the next step must copy them (a stream encodes them first).
+        """
         ego_T_city = self.query.city_T_ego.inverse()
         layout = column_layout(self.descriptor_dim)
         placed = iter(self.layers())
@@ -427,10 +433,33 @@ class PatchPlan:
             for name in self.query.columns:
                 stored_name = "xyz_city" if name == "xyz_ego" else name
                 dtype, tail = layout[stored_name]
-                part = np.empty((crop.count, *tail), dtype=dtype)
+                shape = (crop.count, *tail)
+                part = np.empty(shape, dtype) if scratch is None else scratch.get(stored_name, dtype, shape)
                 _fill_rows(part, layer, cols, stored_name, crop)
-                out[name] = transform_points_f32(ego_T_city, part) if name == "xyz_ego" else part
+                if name == "xyz_ego":
+                    ego = None if scratch is None else scratch.get(name, np.float32, shape)
+                    part = transform_points_f32(ego_T_city, part, ego)
+                out[name] = part
             yield next(placed), out
+
+
+class ScratchColumns:
+    """Buffers reused from layer to layer of a stream, one per column, grown to the largest layer.
+
+    Cropping into memory already touched costs a plain copy, where a new array of a few MB costs page
+    faults as well.
+    """
+
+    def __init__(self) -> None:
+        self._raw: dict[str, NDArrayAny] = {}
+
+    def get(self, name: str, dtype: type[np.generic], shape: tuple[int, ...]) -> NDArrayAny:
+        """An array of `shape` over the column's buffer (its previous contents are overwritten next)."""
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        raw = self._raw.get(name)
+        if raw is None or raw.nbytes < nbytes:
+            raw = self._raw[name] = np.empty(max(nbytes, 1), np.uint8)
+        return raw[:nbytes].view(dtype).reshape(shape)
 
 
 def _fill_rows(

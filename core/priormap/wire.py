@@ -3,13 +3,20 @@
 Arrays travel as little-endian bytes in `ColumnChunk`s of at most `CHUNK_BYTES`; a stream starts
 with a header that declares every column (name, dtype, width) and the number of points, so the
 receiver preallocates its arrays and copies each chunk once.
+
+The bulk streams (patches, tiles) skip protobuf's message objects on both ends, which would copy each
+payload twice more: the sender encodes frames itself (`column_chunk_frame`, byte-identical to
+protobuf's serialization) and the receiver reads the payload as a view of the frame
+(`decode_data_frame`) and copies it straight into its preallocated column. Frames in any other valid
+protobuf encoding are parsed by protobuf, so the wire contract is unchanged.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from typing import Any, TypeVar, cast
+from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar, cast
 
 import numpy as np
 from google.protobuf.message import DecodeError, Message
@@ -25,7 +32,7 @@ from priormap.mapformat import (
     TraversalMeta,
     validate_label,
 )
-from priormap.retrieval import LayerPolicy, Patch, PatchLayer, PatchPlan, PatchQuery
+from priormap.retrieval import LayerPolicy, Patch, PatchLayer, PatchPlan, PatchQuery, ScratchColumns
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, maptile_pb2
 
@@ -233,6 +240,26 @@ def iter_column_chunks(
             )
 
 
+class ChunkLike(Protocol):
+    """What a receiver needs of a column chunk: a `ColumnChunk` message or a `FrameChunk` view."""
+
+    @property
+    def column(self) -> str:
+        """Declared column name."""
+
+    @property
+    def byte_offset(self) -> int:
+        """Where `data` starts in the column's little-endian bytes."""
+
+    @property
+    def data(self) -> bytes | memoryview:
+        """The bytes."""
+
+    @property
+    def layer_id(self) -> str:
+        """The layer, in a stream of several."""
+
+
 class ColumnAssembler:
     """Receives ColumnChunks into preallocated arrays declared by a header; checks completeness.
 
@@ -257,7 +284,7 @@ class ColumnAssembler:
             self._filled[spec.name] = 0
             self._end[spec.name] = 0
 
-    def add(self, chunk: common_pb2.ColumnChunk) -> None:
+    def add(self, chunk: ChunkLike) -> None:
         """Copy one chunk into place."""
         array = self.arrays.get(chunk.column)
         if array is None:
@@ -345,6 +372,87 @@ def iter_column_frames(
 
 PATCH_DATA_FIELD = maptile_pb2.PatchChunk.DESCRIPTOR.fields_by_name["data"].number
 TILES_DATA_FIELD = maptile_pb2.TilesChunk.DESCRIPTOR.fields_by_name["data"].number
+# ColumnChunk field number -> protobuf wire type (0 varint, 2 length-delimited)
+_CHUNK_WIRE_TYPES = {1: 2, 2: 0, 3: 2, 4: 2}
+
+
+@dataclass(frozen=True)
+class FrameChunk:
+    """A ColumnChunk read from its encoded frame: `data` is a view of the frame's bytes, not a copy."""
+
+    column: str
+    byte_offset: int
+    data: memoryview
+    layer_id: str
+
+
+class _NotPlain(Exception):
+    """The frame is valid protobuf, perhaps, but not in the plain encoding `decode_data_frame` reads."""
+
+
+def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
+    """(value, position after it) of the varint at `pos`."""
+    value = shift = 0
+    while pos < len(view) and shift < 64:
+        byte = view[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            if value >> 64:
+                raise _NotPlain
+            return value, pos
+        shift += 7
+    raise _NotPlain
+
+
+def decode_data_frame(frame: bytes | memoryview, outer_field: int) -> FrameChunk | None:
+    """The ColumnChunk of a serialized `PatchChunk`/`TilesChunk`, its payload a view into `frame`.
+
+    Reads the encoding senders produce (`column_chunk_frame` and protobuf's own): the chunk as the
+    frame's only field, each of its fields at most once and no unknown field. For anything else (a
+    header, a repeated or unknown field, a truncated frame) it returns None and the caller parses the
+    frame with protobuf, so every valid frame decodes as protobuf would decode it.
+    """
+    view = memoryview(frame).cast("B")
+    try:
+        tag, pos = _read_varint(view, 0)
+        length, pos = _read_varint(view, pos)
+        if tag != (outer_field << 3 | 2) or pos + length != len(view):
+            return None
+        seen: set[int] = set()
+        parts: dict[int, memoryview] = {}
+        byte_offset = 0
+        while pos < len(view):
+            key, pos = _read_varint(view, pos)
+            number = key >> 3
+            if _CHUNK_WIRE_TYPES.get(number) != key & 7 or number in seen:
+                return None
+            seen.add(number)
+            value, pos = _read_varint(view, pos)
+            if number == 2:
+                byte_offset = value
+            elif pos + value > len(view):
+                return None
+            else:
+                parts[number] = view[pos : pos + value]
+                pos += value
+        empty = view[:0]
+        column, layer_id = bytes(parts.get(1, empty)).decode(), bytes(parts.get(4, empty)).decode()
+        return FrameChunk(column, byte_offset, parts.get(3, empty), layer_id)
+    except (_NotPlain, UnicodeDecodeError):
+        return None
+
+
+def parse_frame(message_type: type[M], frame: bytes | memoryview, stream: str) -> M:
+    """A stream's frame parsed by protobuf; undecodable bytes are FailedPrecondition (the sender is wrong)."""
+    message = message_type()
+    try:
+        message.ParseFromString(bytes(frame))
+    except DecodeError as exc:
+        raise FailedPrecondition(
+            "stream", f"undecodable {message_type.__name__} in a {stream} ({exc})"
+        ) from exc
+    return message
 
 
 # ----------------------------------------------------------------------- patches
@@ -379,30 +487,20 @@ def _patch_header(
     )
 
 
-def plan_frames(plan: PatchPlan, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
-    """A planned patch as encoded PatchChunk frames: the header, then each layer's rows as it is cropped.
-
-    Layers are cropped one at a time while earlier ones are on the wire, so the sender never holds
-    the whole patch; the receiver places each chunk at its byte offset.
-    """
+def plan_header(plan: PatchPlan) -> maptile_pb2.PatchHeader:
+    """The header of a planned patch: its columns, points and layers (before any row is copied)."""
     specs = []
-    row_bytes = {}
     for name, (dtype, tail) in plan.column_shapes().items():
         width = int(math.prod(tail)) if tail else 1
         specs.append(common_pb2.ColumnSpec(name=name, dtype=np.dtype(dtype).name, width=width))
-        row_bytes[name] = width * np.dtype(dtype).itemsize
-    header = _patch_header(
+    return _patch_header(
         plan.point_count, specs, plan.layers(), False, plan.excluded_traversal_ids, plan.tiles_considered
     )
-    yield maptile_pb2.PatchChunk(header=header).SerializeToString()
-    for placed, cols in plan.iter_layers():
-        offsets = {name: placed.row_offset * row_bytes[name] for name in cols}
-        yield from iter_column_frames(PATCH_DATA_FIELD, cols, offsets, chunk_bytes=chunk_bytes)
 
 
-def patch_frames(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
-    """An assembled patch (e.g. merged) as encoded PatchChunk frames."""
-    header = _patch_header(
+def patch_header(patch: Patch) -> maptile_pb2.PatchHeader:
+    """The header of an assembled patch (e.g. merged)."""
+    return _patch_header(
         patch.point_count,
         [column_spec(n, a) for n, a in patch.columns.items()],
         patch.layers,
@@ -410,7 +508,31 @@ def patch_frames(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes
         patch.excluded_traversal_ids,
         patch.tiles_considered,
     )
+
+
+def row_bytes(spec: common_pb2.ColumnSpec) -> int:
+    """Bytes of one row of a declared column."""
+    return np.dtype(spec.dtype).itemsize * (1 if spec.name in FLAT_COLUMNS else int(spec.width))
+
+
+def plan_frames(plan: PatchPlan, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """A planned patch as encoded PatchChunk frames: the header, then each layer's rows as it is cropped.
+
+    Layers are cropped one at a time while earlier ones are on the wire, so the sender never holds
+    the whole patch; the receiver places each chunk at its byte offset.
+    """
+    header = plan_header(plan)
+    sizes = {spec.name: row_bytes(spec) for spec in header.columns}
     yield maptile_pb2.PatchChunk(header=header).SerializeToString()
+    scratch = ScratchColumns()  # each layer is cropped into the same buffers, then copied into its frames
+    for placed, cols in plan.iter_layers(scratch):
+        offsets = {name: placed.row_offset * sizes[name] for name in cols}
+        yield from iter_column_frames(PATCH_DATA_FIELD, cols, offsets, chunk_bytes=chunk_bytes)
+
+
+def patch_frames(patch: Patch, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """An assembled patch (e.g. merged) as encoded PatchChunk frames."""
+    yield maptile_pb2.PatchChunk(header=patch_header(patch)).SerializeToString()
     yield from iter_column_frames(PATCH_DATA_FIELD, patch.columns, {}, chunk_bytes=chunk_bytes)
 
 
@@ -452,7 +574,40 @@ def patch_from_chunks(chunks: Iterable[maptile_pb2.PatchChunk]) -> Patch:
         if chunk.WhichOneof("part") != "data":
             raise FailedPrecondition("stream", "second header in a patch stream")
         assembler.add(chunk.data)
-    columns = assembler.finish()
+    return patch_from_header(header, assembler.finish())
+
+
+def patch_from_frames(frames: Iterable[bytes | memoryview]) -> Patch:
+    """Reassemble a patch from its serialized PatchChunk frames, each payload copied once, into place."""
+    iterator = iter(frames)
+    first = next(iterator, None)
+    head = None if first is None else parse_frame(maptile_pb2.PatchChunk, first, "patch stream")
+    if head is None or head.WhichOneof("part") != "header":
+        raise FailedPrecondition("stream", "patch stream did not start with a header")
+    assembler = ColumnAssembler(head.header.columns, int(head.header.point_count), "patch")
+    for frame in iterator:
+        assembler.add(_data_of_frame(maptile_pb2.PatchChunk, PATCH_DATA_FIELD, frame, "patch stream"))
+    return patch_from_header(head.header, assembler.finish())
+
+
+def _data_of_frame(
+    message_type: type[maptile_pb2.PatchChunk] | type[maptile_pb2.TilesChunk],
+    outer_field: int,
+    frame: bytes | memoryview,
+    stream: str,
+) -> ChunkLike:
+    """The column chunk a data frame carries (a view where it can be); a second header is refused."""
+    chunk = decode_data_frame(frame, outer_field)
+    if chunk is not None:
+        return chunk
+    message = parse_frame(message_type, frame, stream)
+    if message.WhichOneof("part") != "data":
+        raise FailedPrecondition("stream", f"second header in a {stream}")
+    return message.data
+
+
+def patch_from_header(header: maptile_pb2.PatchHeader, columns: dict[str, NDArrayAny]) -> Patch:
+    """The patch a header describes, over its received columns."""
     layers = tuple(
         PatchLayer(
             LayerRecord(
@@ -535,8 +690,14 @@ def tile_records_from_header(header: maptile_pb2.TilesHeader) -> dict[str, mapti
     return {layer.layer_id: layer for tile in header.tiles for layer in tile.layers}
 
 
+def tile_chunks_of_frames(frames: Iterable[bytes | memoryview]) -> Iterator[ChunkLike]:
+    """The column chunks of a tiles stream's serialized data frames (views where they can be)."""
+    for frame in frames:
+        yield _data_of_frame(maptile_pb2.TilesChunk, TILES_DATA_FIELD, frame, "tiles stream")
+
+
 def layers_from_tile_stream(
-    header: maptile_pb2.TilesHeader, chunks: Iterable[common_pb2.ColumnChunk]
+    header: maptile_pb2.TilesHeader, chunks: Iterable[ChunkLike]
 ) -> dict[str, dict[str, NDArrayAny]]:
     """Reassemble the per-layer columns of a tiles stream."""
     infos = tile_records_from_header(header)

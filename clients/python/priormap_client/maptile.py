@@ -27,6 +27,8 @@ from priormap_client.errors import ServiceUnavailable
 
 T = TypeVar("T")
 
+_SERVICE = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
+
 _RETRYABLE = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED}
 _ERRORS: dict[grpc.StatusCode, type[PriormapError]] = {
     grpc.StatusCode.INVALID_ARGUMENT: InvalidArgument,
@@ -77,6 +79,18 @@ class MapTileClient:
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._channel = grpc_channel(target, channel_options(max_message_bytes), tls)
         self._stub = maptile_pb2_grpc.MapTileServiceStub(self._channel)
+        # The bulk streams as serialized frames: `priormap.wire` reads payloads as views of them and
+        # copies each once into its column, where protobuf's message objects would copy it twice more.
+        self._patch_frames = self._channel.unary_stream(
+            f"/{_SERVICE}/GetPatch",
+            request_serializer=maptile_pb2.PatchRequest.SerializeToString,
+            response_deserializer=None,
+        )
+        self._tile_frames = self._channel.unary_stream(
+            f"/{_SERVICE}/GetTiles",
+            request_serializer=maptile_pb2.TilesRequest.SerializeToString,
+            response_deserializer=None,
+        )
 
     def close(self) -> None:
         """Close the channel."""
@@ -109,9 +123,7 @@ class MapTileClient:
         """The patch of `query`, assembled from the streamed chunks."""
         request = wire.query_to_proto(query)
         return self._retry(
-            lambda t: wire.patch_from_chunks(
-                self._stub.GetPatch(request, timeout=t, metadata=self._metadata)
-            ),
+            lambda t: wire.patch_from_frames(self._patch_frames(request, timeout=t, metadata=self._metadata)),
             timeout_s,
         )
 
@@ -159,11 +171,12 @@ class MapTileClient:
         )
 
         def call(t: float) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
-            stream = iter(self._stub.GetTiles(request, timeout=t, metadata=self._metadata))
-            first = next(stream, None)
+            stream = iter(self._tile_frames(request, timeout=t, metadata=self._metadata))
+            frame = next(stream, None)
+            first = None if frame is None else wire.parse_frame(maptile_pb2.TilesChunk, frame, "tiles stream")
             if first is None or first.WhichOneof("part") != "header":
                 raise FailedPrecondition("stream", "tiles stream did not start with a header")
-            layers = wire.layers_from_tile_stream(first.header, (c.data for c in stream))
+            layers = wire.layers_from_tile_stream(first.header, wire.tile_chunks_of_frames(stream))
             return first.header, layers
 
         return self._retry(call, timeout_s)

@@ -32,6 +32,8 @@ from priormap_maptile.settings import MapTileSettings
 from priormap_maptile.uploads import LayerUpload
 
 SERVICE_NAME = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
+# Frames a patch stream encodes ahead of the one on the wire (two batches of this many bytes at most).
+_PREFETCH_BYTES = 16 << 20
 
 T = TypeVar("T")
 
@@ -106,15 +108,10 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
         stream = await self._call(context, "GetPatch", False, frames)
         sent = 0
-        # Layers are cropped in a worker thread, a batch of frames at a time, while the loop sends.
-        while True:
-            batch = await asyncio.to_thread(_take, stream, 8)
-            if not batch:
-                break
+        async for frame in _prefetched(stream, max(1, _PREFETCH_BYTES // self.settings.chunk_bytes)):
             self._check_deadline(context)
-            for frame in batch:
-                sent += len(frame)
-                yield frame
+            sent += len(frame)
+            yield frame
         self.metrics.patch_bytes.inc(sent)
         self.metrics.latency.labels("grpc", "GetPatch.stream").observe(time.perf_counter() - start)
 
@@ -314,6 +311,25 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
 
 def _take(iterator: Iterator[bytes], n: int) -> list[bytes]:
     return list(itertools.islice(iterator, n))
+
+
+async def _prefetched(frames: Iterator[bytes], batch: int) -> AsyncIterator[bytes]:
+    """The frames, encoded in a worker thread one batch ahead of those the loop is sending.
+
+    Cropping the next layers overlaps with gRPC writing the previous ones; at most two batches are
+    held. A stream that ends early (cancelled, deadline) drops the batch in progress.
+    """
+    pending = asyncio.ensure_future(asyncio.to_thread(_take, frames, batch))
+    try:
+        while True:
+            ready = await pending
+            if not ready:
+                return
+            pending = asyncio.ensure_future(asyncio.to_thread(_take, frames, batch))
+            for frame in ready:
+                yield frame
+    finally:
+        pending.cancel()
 
 
 def _serialize(message: Any) -> bytes:
