@@ -1,4 +1,5 @@
-"""The map-tile service with TLS on both transports: gRPC with mutual TLS, Zenoh over a TLS link."""
+"""The map-tile service with TLS on every transport: gRPC and Arrow Flight with mutual TLS, Zenoh over a
+TLS link."""
 
 from __future__ import annotations
 
@@ -37,7 +38,9 @@ def tls_server(tmp_path_factory):
         "PRIORMAP_MAPTILE_ZENOH_CONFIG_FILE": str(zenoh_file),
     }
     client_tls = ClientTls(str(tls.ca), str(tls.cert), str(tls.key))
-    with maptile_process(root / "map.zarr", root, env=env, tls=client_tls, zenoh_link="tls") as mp:
+    with maptile_process(
+        root / "map.zarr", root, env=env, tls=client_tls, zenoh_link="tls", flight=True
+    ) as mp:
         with MapTileClient(mp.grpc_target, tls=client_tls) as client:
             meta, layers = synthetic_traversal(0, city="PIT", points_per_tile=200)
             client.ingest_traversal(meta, layers)
@@ -55,6 +58,27 @@ def test_grpc_needs_tls_and_a_client_certificate(tls_server):
         ):
             client.list_traversals()
         assert err.value.field == grpc.StatusCode.UNAVAILABLE.name
+
+
+def test_flight_needs_tls_and_a_client_certificate(tls_server):
+    from priormap_client.flight import FlightPatchClient
+
+    server, tls = tls_server
+    client_tls = ClientTls(str(tls.ca), str(tls.cert), str(tls.key))
+    with (
+        FlightPatchClient(server.flight_location, tls=client_tls) as flight,
+        MapTileClient(server.grpc_target, tls=client_tls) as grpc_client,
+    ):
+        patch, expected = flight.get_patch(QUERY), grpc_client.get_patch(QUERY)
+    assert patch.point_count == expected.point_count > 0
+    assert all(np.array_equal(patch.columns[n], a) for n, a in expected.columns.items())
+    plain = server.flight_location.replace("grpc+tls", "grpc+tcp")
+    for location, client_side in ((plain, None), (server.flight_location, ClientTls(str(tls.ca)))):
+        with (
+            FlightPatchClient(location, tls=client_side, timeout_s=5) as flight,
+            pytest.raises(ServiceUnavailable),
+        ):
+            flight.get_patch(QUERY)
 
 
 def _session(endpoint, tls):

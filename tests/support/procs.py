@@ -70,6 +70,7 @@ class MapTileProcess:
     http_base: str
     zenoh_endpoint: str
     log_path: Path
+    flight_location: str = ""  # grpc+tcp://127.0.0.1:PORT (grpc+tls:// with TLS) when Flight is on
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -85,13 +86,16 @@ def start_maptile(
     cwd: Path | None = None,
     tls: ClientTls | None = None,
     zenoh_link: str = "tcp",
+    flight: bool = False,
 ) -> MapTileProcess:
     """Start the map-tile service as a process with free loopback ports and wait until healthy.
 
     With `tls`, the health check goes over TLS (the service then needs its certificate settings in
-    `env`); `zenoh_link` "tls" listens for Zenoh over TLS (its certificates in a Zenoh config file).
+    `env`); `zenoh_link` "tls" listens for Zenoh over TLS (its certificates in a Zenoh config file);
+    `flight` serves Arrow Flight too, on another free port.
     """
     grpc_port, http_port, zenoh_port = free_port(), free_port(), free_port()
+    flight_port = free_port() if flight else 0
     endpoint = f"{zenoh_link}/127.0.0.1:{zenoh_port}"
     args = [
         sys.executable,
@@ -107,6 +111,7 @@ def start_maptile(
         str(http_port),
     ]
     args += ["--zenoh-listen", endpoint] if zenoh else ["--no-zenoh"]
+    args += ["--flight-port", str(flight_port)] if flight else []
     args += list(extra)
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"maptile-{grpc_port}.log"
@@ -119,7 +124,9 @@ def start_maptile(
     except BaseException:
         stop_process(proc)
         raise RuntimeError(f"maptile failed to start:\n{log_path.read_text(errors='replace')}") from None
-    return MapTileProcess(proc, target, f"http://127.0.0.1:{http_port}", endpoint, log_path)
+    scheme = "grpc+tls" if tls is not None else "grpc+tcp"
+    location = f"{scheme}://127.0.0.1:{flight_port}" if flight else ""
+    return MapTileProcess(proc, target, f"http://127.0.0.1:{http_port}", endpoint, log_path, location)
 
 
 @contextlib.contextmanager

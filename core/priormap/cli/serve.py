@@ -14,6 +14,7 @@ def register(subparsers: Any) -> None:
     maptile.add_argument("--store", help="local directory or s3://bucket/prefix (default ./data/map.zarr)")
     maptile.add_argument("--grpc-host")
     maptile.add_argument("--grpc-port", type=int)
+    maptile.add_argument("--flight-port", type=int, help="serve patches over Arrow Flight on this port too")
     maptile.add_argument("--http-host")
     maptile.add_argument("--http-port", type=int)
     maptile.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
@@ -94,6 +95,8 @@ def _serve_maptile(args: argparse.Namespace) -> int:
             grpc_port=args.grpc_port,
             http_host=args.http_host,
             http_port=args.http_port,
+            flight_enabled=True if args.flight_port is not None else None,
+            flight_port=args.flight_port,
             zenoh_listen=args.zenoh_listen,
             zenoh_connect=args.zenoh_connect,
             zenoh_mode=args.zenoh_mode,

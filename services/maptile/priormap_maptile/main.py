@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+from typing import Any
 
 import uvicorn
 
@@ -47,6 +48,15 @@ def open_service(settings: MapTileSettings) -> MapTileService:
     )
 
 
+def _start_flight(service: MapTileService, settings: MapTileSettings, metrics: Metrics) -> Any:
+    """The Arrow Flight server when enabled (pyarrow is imported only then)."""
+    if not settings.flight_enabled:
+        return None
+    from priormap_maptile.flight_server import start_flight_server
+
+    return start_flight_server(service, settings, metrics)
+
+
 async def _maintenance(service: MapTileService, settings: MapTileSettings) -> None:
     """Reload the catalog periodically (other replicas) and collect unreferenced layers."""
     await asyncio.to_thread(service.garbage_collect, settings.gc_grace_s)
@@ -81,6 +91,8 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
     """Run all transports until SIGINT/SIGTERM, then stop them within the grace period."""
     service = await asyncio.to_thread(open_service, settings)
     metrics = Metrics()
+    # Flight first: once gRPC health says SERVING, every transport is listening.
+    flight_server = await asyncio.to_thread(_start_flight, service, settings, metrics)
     server, grpc_port, health_servicer = await start_grpc_server(service, settings, metrics)
     app = create_app(service, settings, metrics)
     http = uvicorn.Server(
@@ -107,6 +119,7 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
         print(
             f"maptile: serving store={settings.store} grpc={settings.grpc_host}:{grpc_port} "
             f"http={settings.http_host}:{settings.http_port} zenoh={'on' if zenoh_adapter else 'off'} "
+            f"flight={f'{settings.flight_host}:{flight_server.port}' if flight_server else 'off'} "
             f"traversals={len(service.list_traversals())}",
             flush=True,
         )
@@ -119,6 +132,8 @@ async def serve(settings: MapTileSettings, ready: asyncio.Event | None = None) -
         compaction.cancel()
         http.should_exit = True
         await server.stop(settings.grace_s)
+        if flight_server is not None:
+            await asyncio.to_thread(flight_server.shutdown)  # waits for the streams in flight
         with contextlib.suppress(Exception):
             await http_task
         if zenoh_adapter is not None:

@@ -29,6 +29,11 @@ class MapTileSettings(BaseSettings):
     grpc_tls_client_ca_file: str = Field(
         "", description="PEM CA: clients must present a certificate it signed (mutual TLS)"
     )
+    flight_enabled: bool = Field(
+        False, description="serve patches over Arrow Flight too (DoGet, the bulk path; needs pyarrow)"
+    )
+    flight_host: str = "127.0.0.1"
+    flight_port: int = Field(50053, ge=0, le=65535, description="Arrow Flight port (TLS as gRPC's)")
     http_host: str = "127.0.0.1"
     http_port: int = Field(8081, ge=0, le=65535)
     zenoh_enabled: bool = True
