@@ -6,7 +6,11 @@ Builds (or reuses) a synthetic map of realistic density and measures, in one run
     * throughput with several concurrent gRPC clients;
     * the baseline layout of one `.npy` per (tile, traversal) with float32 columns, read by `np.load`
       and filtered in numpy (the public DualViewMapDet loader's layout);
-    * the memcpy time of the returned bytes (the floor any retrieval pays).
+    * the memcpy time of the returned bytes (the floor any retrieval pays);
+    * the wire: one patch read in-process, by gRPC `GetPatch`, by Arrow Flight `DoGet` and as its raw
+      column bytes over a plain TCP socket on loopback (the floor of any transport), each the same
+      number of times, interleaved so that the load of a busy machine falls on all alike; the gRPC and
+      Flight patches are checked to equal the in-process one exactly.
 "Cold" means the service's decoded-layer cache is empty; the operating system's page cache is warm
 for both the zarr store and the baseline files (`--drop-caches` drops it first where permitted).
 
@@ -20,6 +24,7 @@ traversal layers, then the store is compacted (incrementally after the first cou
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -38,8 +43,8 @@ import numpy as np
 
 from priormap.geometry import SE3, transform_points_f32
 from priormap.mapformat import TILE_SIZE_M, TileKey
-from priormap.retrieval import PatchQuery
-from priormap.typing import NDArrayF32
+from priormap.retrieval import Patch, PatchQuery
+from priormap.typing import NDArrayAny, NDArrayF32
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,7 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queries", type=int, default=10, help="queries per measurement")
     parser.add_argument("--clients", type=int, default=8, help="concurrent gRPC clients for throughput")
     parser.add_argument("--throughput-s", type=float, default=8.0)
-    parser.add_argument("--skip-grpc", action="store_true")
+    parser.add_argument("--skip-grpc", action="store_true", help="no gRPC, Flight or wire measurements")
+    parser.add_argument("--wire-repeats", type=int, default=10, help="reads of the one patch, each way")
+    parser.add_argument("--chunk-bytes", type=int, help="the service's column chunk size in streams")
     parser.add_argument("--drop-caches", action="store_true", help="drop the OS page cache before cold reads")
     parser.add_argument(
         "--merge-queries", type=int, default=3, help="scaling study: queries with a 0.2 m merge"
@@ -207,7 +214,10 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _serve(store: Path, cache_bytes: int, log_path: Path) -> tuple[subprocess.Popen[bytes], str]:
+def _serve(
+    store: Path, cache_bytes: int, log_path: Path, flight_port: int = 0, chunk_bytes: int | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
+    """A service process on loopback (with Arrow Flight on `flight_port` when given); its gRPC target."""
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -215,6 +225,10 @@ def _serve(store: Path, cache_bytes: int, log_path: Path) -> tuple[subprocess.Po
     env = dict(
         os.environ, PRIORMAP_MAPTILE_CACHE_BYTES=str(cache_bytes), PRIORMAP_MAPTILE_REFRESH_INTERVAL_S="0"
     )
+    if flight_port:
+        env.update(PRIORMAP_MAPTILE_FLIGHT_ENABLED="true", PRIORMAP_MAPTILE_FLIGHT_PORT=str(flight_port))
+    if chunk_bytes:
+        env["PRIORMAP_MAPTILE_CHUNK_BYTES"] = str(chunk_bytes)
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
             [
@@ -336,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.skip_grpc:
         result.update(_grpc_measurements(args, store_path, poses, query))
+        result["wire"] = _wire_comparison(args, store_path, query(poses[0]))
 
     goals = {
         "cold_beats_npy": result["inprocess_cold"]["p50_ms"] < result["npy_baseline"]["p50_ms"],
@@ -345,6 +360,10 @@ def run(args: argparse.Namespace) -> int:
         goals["grpc_within_1.5x_inprocess"] = (
             result["grpc_warm"]["p50_ms"] <= 1.5 * result["inprocess_warm"]["p50_ms"]
         )
+    if "wire" in result:
+        for path, ratio in result["wire"]["ratio_to_inprocess"].items():
+            if path in ("grpc", "flight"):
+                goals[f"wire_{path}_within_1.5x_inprocess"] = ratio <= 1.5
     result["goals"] = goals
     text = json.dumps(result, indent=2)
     print(text)
@@ -361,7 +380,7 @@ def _grpc_measurements(
 
     out: dict[str, Any] = {}
     logs = Path(args.workdir)
-    proc, target = _serve(store_path, 0, logs / "bench-cold.log")
+    proc, target = _serve(store_path, 0, logs / "bench-cold.log", chunk_bytes=args.chunk_bytes)
     try:
         with MapTileClient(target, timeout_s=120) as client:
             client.get_patch(query(poses[0]))  # connection set-up
@@ -374,7 +393,7 @@ def _grpc_measurements(
     finally:
         _stop(proc)
     _log(f"gRPC cold p50 {out['grpc_cold']['p50_ms']:.0f} ms")
-    proc, target = _serve(store_path, 8 << 30, logs / "bench-warm.log")
+    proc, target = _serve(store_path, 8 << 30, logs / "bench-warm.log", chunk_bytes=args.chunk_bytes)
     try:
         with MapTileClient(target, timeout_s=120) as client:
             for pose in poses:
@@ -441,6 +460,178 @@ def _grpc_measurements(
     return out
 
 
+# ------------------------------------------------------------------ the wire: one patch, every way
+
+_WIRE_PATHS = {
+    "inprocess": "in-process read",
+    "grpc": "gRPC GetPatch",
+    "flight": "Arrow Flight DoGet",
+    "raw_tcp": "raw TCP, column bytes only",
+}
+
+
+def _wire_comparison(args: argparse.Namespace, store_path: Path, query: PatchQuery) -> dict[str, Any]:
+    """One patch read `--wire-repeats` times each way, the ways interleaved; times, ratios, equality.
+
+    Beside the wall time of each read, the CPU time it costs the reader and the sending process (Linux;
+    means over the repeats), which a busy machine disturbs less.
+    """
+    from priormap_client import MapTileClient
+    from priormap_client.flight import FlightPatchClient
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    logs = Path(args.workdir)
+    with contextlib.ExitStack() as stack:
+        service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
+        stack.callback(service.close)
+        reference = service.get_patch(query)
+        flight_port = _free_port()
+        proc, target = _serve(store_path, 8 << 30, logs / "bench-wire.log", flight_port, args.chunk_bytes)
+        stack.callback(_stop, proc)
+        sender = _RawTcpSender(reference, logs / "wire-patch.bin")
+        stack.callback(sender.close)
+        grpc_client = stack.enter_context(MapTileClient(target, timeout_s=120))
+        flight_client = stack.enter_context(
+            FlightPatchClient(f"grpc+tcp://127.0.0.1:{flight_port}", timeout_s=120)
+        )
+        reads: dict[str, tuple[Any, int | None]] = {
+            "inprocess": (lambda: service.get_patch(query), None),
+            "grpc": (lambda: grpc_client.get_patch(query), proc.pid),
+            "flight": (lambda: flight_client.get_patch(query), proc.pid),
+            "raw_tcp": (sender.receive, sender.proc.pid),
+        }
+        equal = {name: _same_patch(reads[name][0](), reference) for name in ("grpc", "flight")}
+        sender.receive()  # connection set-up of the last path
+        times: dict[str, list[float]] = {name: [] for name in reads}
+        cpu = {name: [0.0, 0.0] for name in reads}  # reader, sender: seconds in all
+        for _ in range(args.wire_repeats):
+            for name, (read, pid) in reads.items():
+                here, there = time.process_time(), _process_cpu_s(pid)
+                start = time.perf_counter()
+                read()
+                times[name].append(time.perf_counter() - start)
+                cpu[name][0] += time.process_time() - here
+                cpu[name][1] += _process_cpu_s(pid) - there
+    stats = {name: _stats(samples) for name, samples in times.items()}
+    for name, (reader, sending) in cpu.items():
+        stats[name]["cpu_reader_ms"] = reader / args.wire_repeats * 1e3
+        stats[name]["cpu_sender_ms"] = sending / args.wire_repeats * 1e3
+    base, floor = stats["inprocess"]["p50_ms"], stats["raw_tcp"]["p50_ms"]
+    out = {
+        "bytes": reference.nbytes,
+        "points": reference.point_count,
+        "repeats": args.wire_repeats,
+        "paths": stats,
+        "ratio_to_inprocess": {name: st["p50_ms"] / base for name, st in stats.items()},
+        "ratio_to_raw_tcp": {name: st["p50_ms"] / floor for name, st in stats.items()},
+        "equal_to_inprocess": equal,
+    }
+    _log(
+        "wire: "
+        + ", ".join(
+            f"{name} {st['p50_ms']:.0f} ms ({out['ratio_to_inprocess'][name]:.2f}x)"
+            for name, st in stats.items()
+        )
+    )
+    return out
+
+
+def _process_cpu_s(pid: int | None) -> float:
+    """User and system CPU seconds of a process so far (Linux /proc; 0 where it cannot be read)."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _same_patch(got: Patch, want: Patch) -> bool:
+    """Exact equality of two patches: columns (dtype, shape, every value) and what the header says."""
+    same_columns = got.columns.keys() == want.columns.keys() and all(
+        got.columns[n].dtype == a.dtype and np.array_equal(got.columns[n], a) for n, a in want.columns.items()
+    )
+
+    def described(patch: Patch) -> tuple[Any, ...]:
+        layers = [
+            (
+                p.layer.layer_id,
+                p.layer.traversal_id,
+                p.layer.tile,
+                p.layer.covers,
+                p.row_offset,
+                p.point_count,
+            )
+            for p in patch.layers
+        ]
+        return (layers, patch.merged, patch.excluded_traversal_ids, patch.tiles_considered)
+
+    return bool(same_columns and described(got) == described(want))
+
+
+class _RawTcpSender:
+    """The floor of any transport: a process that writes a patch's column bytes to each connection.
+
+    No framing, no encoding: `sendall` of the bytes as they lie in memory; the receiver reads them with
+    `recv_into` straight into new column arrays of the known shapes.
+    """
+
+    def __init__(self, patch: Patch, path: Path) -> None:
+        self.columns = {name: (a.dtype, a.shape) for name, a in patch.columns.items()}
+        with open(path, "wb") as f:
+            for array in patch.columns.values():
+                f.write(np.ascontiguousarray(array).data)
+        code = "import sys; from priormap_maptile.bench import serve_raw_tcp; serve_raw_tcp(sys.argv[1])"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline().decode()
+        path.unlink(missing_ok=True)  # the sender holds the bytes in memory now
+        if not line.startswith("port "):
+            self.close()
+            raise RuntimeError("the raw TCP sender did not start")
+        self.port = int(line.split()[1])
+
+    def receive(self) -> dict[str, NDArrayAny]:
+        """One patch's columns, read from a new connection."""
+        import socket
+
+        out = {name: np.empty(shape, dtype) for name, (dtype, shape) in self.columns.items()}
+        with socket.create_connection(("127.0.0.1", self.port)) as conn:
+            conn.sendall(b"\x01")
+            for array in out.values():
+                view, got = array.reshape(-1).view(np.uint8).data, 0
+                while got < len(view):
+                    n = conn.recv_into(view[got:])
+                    if n == 0:
+                        raise RuntimeError("the raw TCP sender closed early")
+                    got += n
+        return out
+
+    def close(self) -> None:
+        """Stop the sender process."""
+        _stop(self.proc)
+
+
+def serve_raw_tcp(path: str) -> None:
+    """The raw sender's process: print `port N`, then send the file's bytes to every connection."""
+    import socket
+
+    data = Path(path).read_bytes()
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        print(f"port {server.getsockname()[1]}", flush=True)
+        while True:
+            conn, _ = server.accept()
+            with conn, contextlib.suppress(OSError):  # a reader that went away
+                if conn.recv(1):
+                    conn.sendall(data)
+
+
 def _table(result: dict[str, Any]) -> str:
     rows = [
         ("in-process, cold", result["inprocess_cold"]),
@@ -470,8 +661,31 @@ def _table(result: dict[str, Any]) -> str:
             f"throughput, {t['clients']} gRPC clients: {t['patches_per_s']:.2f} patches/s, "
             f"{t['mb_per_s']:.0f} MB/s, p50 {t['p50_ms']:.0f} ms"
         )
+    if "wire" in result:
+        lines += _wire_table(result["wire"])
     lines.append("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in result["goals"].items()))
     return "\n".join(lines)
+
+
+def _wire_table(wire: dict[str, Any]) -> list[str]:
+    lines = [
+        f"wire: one patch of {wire['bytes'] / 1e6:.1f} MB ({wire['points']} points), read {wire['repeats']} "
+        "times each way, interleaved:",
+        f"  {'path':<28} {'p50 ms':>8} {'p99 ms':>8} {'x in-process':>13} {'x raw TCP':>10} "
+        f"{'CPU ms reader+sender':>21}",
+    ]
+    for name, label in _WIRE_PATHS.items():
+        st = wire["paths"][name]
+        lines.append(
+            f"  {label:<28} {st['p50_ms']:>8.1f} {st['p99_ms']:>8.1f} "
+            f"{wire['ratio_to_inprocess'][name]:>12.2f}x {wire['ratio_to_raw_tcp'][name]:>9.2f}x "
+            f"{st['cpu_reader_ms']:>12.0f} + {st['cpu_sender_ms']:<6.0f}"
+        )
+    lines.append(
+        "  equal to the in-process patch: "
+        + ", ".join(f"{_WIRE_PATHS[k]} {'yes' if v else 'NO'}" for k, v in wire["equal_to_inprocess"].items())
+    )
+    return lines
 
 
 # ------------------------------------------------------------------ scaling with traversals per tile
