@@ -1,11 +1,13 @@
 """The end-to-end demo on the embedded default: every service a local process, Zenoh on loopback.
 
-world      generate a small synthetic city and drives that revisit its streets (AV2 layout)
+world      render one held-out drive of the `small` ablation world and the earlier drives of its streets
 services   start the map-tile service, a map-builder worker and (later) the perception service
-prior      submit the training drives to the worker: plane-sweep reconstruction from the images
-train      train the `tiny` model on the training drives with their prior (or reuse the cached one)
-replay     stream the held-out drive through the perception service, with and without the prior
-evaluate   AV2 detection metrics and vectorized-map mAP for both runs; BEV and PR plots; HTML report
+prior      submit the earlier drives to the worker: plane-sweep reconstruction from the images alone
+model      the shipped `small:geometry` checkpoint, trained on that world's training drives by a documented
+           command (`models/README.md`); the held-out drive was in none of its training data
+replay     warm the perception service up, then stream the held-out drive through it with and without the
+           prior
+evaluate   AV2 detection metrics and vectorized-map mAP for both runs; BEV, prior and PR plots; HTML report
 stop       stop every service; nothing is left running
 """
 
@@ -28,39 +30,42 @@ from priormap.processes import NatsServer, ServiceProcess, free_port
 T = TypeVar("T")
 
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CHECKPOINT = REPO_ROOT / "models" / "small-geometry" / "last.pt"
+
+
 @dataclass(frozen=True)
 class DemoConfig:
     """Sizes of the demo; the defaults fit in a few minutes on a 2-core CPU.
 
+    The world is the `small` ablation preset's (`priormap.ablation.config.small`): the demo renders only
+    `val_log`, a drive held out of the checkpoint's training, and the `prior_logs` training drives that
+    share most of its streets, byte for byte as in that world.
+
     Attributes:
         workdir: where everything goes (`world/`, `map.zarr`, `report/`, ...).
-        seed: world seed.
-        logs: drives in the world; the last `val_logs` are held out.
-        val_logs: held-out drives (replayed; never in the prior they are evaluated with).
-        frames: frames per drive (10 Hz).
-        width_px, height_px: camera image size.
+        checkpoint: the perception checkpoint (trained on the world's training drives with their prior).
+        val_log: index of the held-out drive in the world.
+        prior_logs: earlier drives built into the prior map.
         builder_frame_stride: the map builder uses every n-th frame.
         builder_max_frames: frames per drive the map builder reconstructs (0: all).
-        planesweep_planes: depth hypotheses of the plane sweep.
-        train_steps: optimizer steps of the tiny model.
+        planesweep_planes: depth hypotheses of the plane sweep (as the checkpoint's training stores).
         replay_interval: replay every n-th sweep of the held-out drive.
         vehicles: simulated vehicles replaying it.
+        warmup_frames: frames per vehicle and run sent first and left out of every figure.
         fresh: regenerate everything (ignore caches).
     """
 
     workdir: Path = Path("data/demo")
-    seed: int = 7
-    logs: int = 4
-    val_logs: int = 1
-    frames: int = 40
-    width_px: int = 96
-    height_px: int = 64
+    checkpoint: Path = DEFAULT_CHECKPOINT
+    val_log: int = 13
+    prior_logs: int = 3
     builder_frame_stride: int = 2
-    builder_max_frames: int = 12
-    planesweep_planes: int = 48
-    train_steps: int = 200
+    builder_max_frames: int = 0
+    planesweep_planes: int = 32
     replay_interval: int = 2
     vehicles: int = 2
+    warmup_frames: int = 2
     fresh: bool = False
 
 
@@ -98,7 +103,7 @@ class Demo:
             self._timed("world", self.make_world)
             self._timed("services", self.start_map_services)
             self._timed("prior", self.build_prior)
-            checkpoint = self._timed("train", self.train)
+            checkpoint = self._timed("model", self.model_checkpoint)
             self._timed("perception", lambda: self.start_perception(checkpoint))
             runs = self._timed("replay", self.replay)
             summary = self._timed("evaluate", lambda: self.evaluate(runs))
@@ -117,17 +122,29 @@ class Demo:
         self.timings[name] = time.perf_counter() - start
         return result
 
+    def world_config(self) -> Any:
+        """The `small` ablation preset's world."""
+        from priormap.ablation.config import small
+        from priormap.world.generate import WorldConfig
+
+        a = small()
+        return WorldConfig(
+            seed=a.world_seed,
+            num_logs=a.num_logs,
+            num_frames=a.num_frames,
+            width_px=a.width_px,
+            val_logs=a.val_logs,
+        )
+
     def make_world(self) -> None:
-        """Generate the world unless an identical one is already there."""
-        c = self.config
-        wanted = {
-            "seed": c.seed,
-            "logs": c.logs,
-            "frames": c.frames,
-            "width": c.width_px,
-            "height": c.height_px,
-            "val": c.val_logs,
-        }
+        """Render the held-out drive and the earlier drives of its streets, unless already there."""
+        from priormap.world.generate import logs_sharing_streets
+
+        c, world = self.config, self.world_config()
+        if world.num_logs - world.val_logs > c.val_log or c.val_log >= world.num_logs:
+            raise RuntimeError(f"log {c.val_log} is not a held-out drive of the checkpoint's world")
+        logs = sorted([*logs_sharing_streets(world, c.val_log, c.prior_logs), c.val_log])
+        wanted = {"world": asdict(world), "logs": logs}
         marker = self.root / "world.params.json"
         if c.fresh and self.root.exists():
             shutil.rmtree(self.root)
@@ -137,26 +154,17 @@ class Demo:
             if self.world.exists():
                 shutil.rmtree(self.world)
             _say(
-                f"generating a world: {c.logs} drives x {c.frames} frames, 7 cameras at "
-                f"{c.width_px}x{c.height_px}"
+                f"rendering drives {logs} of the checkpoint's world (seed {world.seed}): held-out drive "
+                f"{c.val_log} and the earlier drives of its streets, 7 cameras at {world.width_px} px"
             )
             self._priormap(
                 "world",
                 "generate",
                 "--out",
                 str(self.world),
-                "--seed",
-                str(c.seed),
-                "--logs",
-                str(c.logs),
-                "--frames",
-                str(c.frames),
-                "--width",
-                str(c.width_px),
-                "--height",
-                str(c.height_px),
-                "--val-logs",
-                str(c.val_logs),
+                *("--seed", str(world.seed), "--logs", str(world.num_logs)),
+                *("--frames", str(world.num_frames), "--width", str(world.width_px)),
+                *("--val-logs", str(world.val_logs), "--only-logs", *map(str, logs)),
             )
             marker.write_text(json.dumps(wanted))
         # The prior is rebuilt on every run: it is what the demo shows.
@@ -234,9 +242,10 @@ class Demo:
 
         c = self.config
         drives = self._split_logs("train")
+        frames = f"at most {c.builder_max_frames} frames each" if c.builder_max_frames else "all frames"
         _say(
             f"building the prior from {len(drives)} drives (plane-sweep stereo from the images alone, "
-            f"every {c.builder_frame_stride}th frame, at most {c.builder_max_frames} frames each)"
+            f"frame stride {c.builder_frame_stride}, {frames})"
         )
         with MapBuilderClient(self.builder_target) as builder:
             jobs = [
@@ -279,48 +288,24 @@ class Demo:
             for j in done
         ]
 
-    def train(self) -> Path:
-        """Train the tiny model with the prior, or reuse the checkpoint of an identical earlier run."""
-        from priormap_perception.model.config import config_to_dict, preset
+    def model_checkpoint(self) -> Path:
+        """The shipped checkpoint, checked against the world it was trained for.
 
-        c = self.config
-        key = _digest(
-            {
-                "world": json.loads((self.world / "world.json").read_text()).get("seed"),
-                "config": asdict(c) | {"workdir": "", "fresh": False},
-                "model": config_to_dict(preset("tiny")),  # a changed preset must not reuse old weights
-            }
-        )
-        cache = self.root / "cache" / f"tiny-{key}"
-        checkpoint = cache / "last.pt"
-        if checkpoint.exists():
-            _say(f"reusing the trained checkpoint {checkpoint}")
-            return checkpoint
-        _say(f"training the tiny model for {c.train_steps} steps on the training drives with their prior")
-        self._priormap(
-            "train",
-            "--config",
-            "tiny",
-            "--data",
-            str(self.world),
-            "--split",
-            "train",
-            "--prior",
-            str(self.store),
-            "--out",
-            str(cache),
-            "--steps",
-            str(c.train_steps),
-            "--batch-size",
-            "1",
-            "--interval",
-            "1",
-            "--log-every",
-            "10",
-            "--seed",
-            "0",
-        )
-        return checkpoint
+        Raises:
+            RuntimeError: no checkpoint there, or one trained for another preset or image size.
+        """
+        from priormap_perception.train.checkpoint import read_checkpoint
+
+        path = self.config.checkpoint
+        if not path.is_file():
+            raise RuntimeError(
+                f"no checkpoint at {path}; models/README.md has the command that trains it (about 2 h)"
+            )
+        config = read_checkpoint(path)["config"]
+        if not str(config.get("name", "")).startswith("small:geometry"):
+            raise RuntimeError(f"{path} holds {config.get('name')!r}, not a small:geometry model")
+        _say(f"model: {config['name']} from {path} (trained on the world's training drives only)")
+        return path
 
     def start_perception(self, checkpoint: Path) -> None:
         """The perception service, fetching priors from the map-tile service."""
@@ -356,6 +341,12 @@ class Demo:
         logs = self._split_logs("val")
         frames = {log.name: frames_of_log(self.world, "val", log.name, c.replay_interval) for log in logs}
         for label, use_prior in (("camera-only", False), ("with prior", True)):
+            # A first pass warms the service up (model, tile cache); its latencies are not reported.
+            warm = [
+                VehicleRun(f"warmup-{i}", frames[logs[i % len(logs)].name][: c.warmup_frames])
+                for i in range(c.vehicles)
+            ]
+            replay(self.perception_target, warm, rate_hz=0.0, use_prior=use_prior)
             runs = [VehicleRun(f"vehicle-{i}", frames[logs[i % len(logs)].name]) for i in range(c.vehicles)]
             report = replay(self.perception_target, runs, rate_hz=0.0, use_prior=use_prior)
             _say(
@@ -370,7 +361,7 @@ class Demo:
             out[name] = write_predictions(
                 runs,
                 self.root / "predictions" / name,
-                model="tiny (demo)",
+                model="small:geometry (demo)",
                 prior="map-tile service, planesweep, features none" if use_prior else "none",
                 split="val",
             )
@@ -396,6 +387,7 @@ class Demo:
         if self.report.exists():
             shutil.rmtree(self.report)
         written = write_report(report, self.report, truth, named, bev_samples=2)
+        written.append(self.plot_prior(report.samples[len(report.samples) // 2], truth))
         table = markdown_table([(name, report.result(name, ALL)) for name, _ in named], delta=True)
         print()
         print(table)
@@ -406,6 +398,31 @@ class Demo:
             "prior_jobs": getattr(self, "prior_jobs", []),
             "notes": list(report.notes),
         }
+
+    def plot_prior(self, sample: tuple[str, int], truth: Any) -> Path:
+        """The prior patch of one held-out sample, fetched from the map-tile service as perception does."""
+        from priormap.data.av2_reader import AV2Reader, ReaderConfig
+        from priormap.evaluation.report import plot_prior_patch
+        from priormap.retrieval import PatchQuery
+        from priormap_client import MapTileClient
+
+        log_id, timestamp_ns = sample
+        reader = AV2Reader(self.world, "val", ReaderConfig(read_images=False, read_depth=False))
+        query = PatchQuery(
+            city=reader.city_name(log_id),
+            city_T_ego=reader.city_T_ego(log_id, timestamp_ns),
+            range_m=51.2,
+            query_time_ns=timestamp_ns,
+            current_log_id=log_id,
+        )
+        with MapTileClient(self.maptile_target) as client:
+            patch = client.get_patch(query)
+        xyz, rgb = patch.columns["xyz_ego"], patch.columns.get("rgb")
+        path = self.report / f"prior_{log_id[:8]}_{timestamp_ns}.png"
+        title = (
+            f"prior patch the model reads: {len(xyz)} points of earlier drives, {log_id[:8]} @ {timestamp_ns}"
+        )
+        return plot_prior_patch(xyz, rgb, sample, truth, path, title)
 
     def stop(self) -> None:
         """Stop every service, last started first."""
@@ -443,8 +460,9 @@ class Demo:
 td,th{{border:1px solid #bbb;padding:4px 8px}}img{{max-width:520px}}
 figure{{display:inline-block;margin:6px}}</style>
 </head><body><h1>priormap demo</h1>
-<p>A tiny model trained for a few minutes on a small synthetic world: the numbers show that the loop runs
-end to end, not what the method achieves (see docs/results.md for the ablation).</p>
+<p>The <code>small</code> model with a plane-sweep geometry prior, trained on the training drives of a
+synthetic world (models/README.md), on a drive of that world it never saw: once with its prior, once
+with the prior removed. docs/results.md has the ablation over seeds.</p>
 <h2>Held-out drive: camera-only vs with the vision-built prior</h2><table>{table}</table>
 <h2>Prior map</h2><ul>{jobs}</ul><h2>Timings</h2><ul>{timings}</ul><h2>Plots</h2>{images}</body></html>"""
         (self.report / "index.html").write_text(page)
