@@ -340,7 +340,7 @@ class Demo:
         out: dict[str, Path] = {}
         logs = self._split_logs("val")
         frames = {log.name: frames_of_log(self.world, "val", log.name, c.replay_interval) for log in logs}
-        for label, use_prior in (("camera-only", False), ("with prior", True)):
+        for label, use_prior in (("prior removed", False), ("with prior", True)):
             # A first pass warms the service up (model, tile cache); its latencies are not reported.
             warm = [
                 VehicleRun(f"warmup-{i}", frames[logs[i % len(logs)].name][: c.warmup_frames])
@@ -376,7 +376,7 @@ class Demo:
         from priormap.evaluation.runner import ALL, EvalSettings, evaluate_runs
 
         named = [
-            ("camera-only", read_predictions(runs["camera"])),
+            ("prior removed", read_predictions(runs["camera"])),
             ("with prior", read_predictions(runs["prior"])),
         ]
         reader = AV2Reader(
@@ -463,7 +463,7 @@ figure{{display:inline-block;margin:6px}}</style>
 <p>The <code>small</code> model with a plane-sweep geometry prior, trained on the training drives of a
 synthetic world (models/README.md), on a drive of that world it never saw: once with its prior, once
 with the prior removed. docs/results.md has the ablation over seeds.</p>
-<h2>Held-out drive: camera-only vs with the vision-built prior</h2><table>{table}</table>
+<h2>Held-out drive: the prior removed vs the vision-built prior</h2><table>{table}</table>
 <h2>Prior map</h2><ul>{jobs}</ul><h2>Timings</h2><ul>{timings}</ul><h2>Plots</h2>{images}</body></html>"""
         (self.report / "index.html").write_text(page)
 
