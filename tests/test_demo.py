@@ -1,0 +1,30 @@
+"""The demo's shipped checkpoint: present, the model it claims, and refused when it is another one."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from priormap.demo import DEFAULT_CHECKPOINT, Demo, DemoConfig
+
+
+def test_the_shipped_checkpoint_is_a_small_geometry_model_for_the_demo_world(tmp_path: Path) -> None:
+    demo = Demo(DemoConfig(workdir=tmp_path))
+    assert demo.model_checkpoint() == DEFAULT_CHECKPOINT
+    shipped = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    world = demo.world_config()
+    assert tuple(shipped["config"]["image_hw"]) == (128, 192) and world.width_px == 192
+    assert world.num_logs - world.val_logs <= demo.config.val_log < world.num_logs  # a held-out drive
+    assert DEFAULT_CHECKPOINT.stat().st_size < 8 * 2**20  # weights only, small enough for the repo
+
+
+def test_a_checkpoint_of_another_model_or_none_is_refused(tmp_path: Path) -> None:
+    shipped = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    other = tmp_path / "other.pt"
+    torch.save({**shipped, "config": {**shipped["config"], "name": "small:no-prior"}}, other)
+    with pytest.raises(RuntimeError, match="not a small:geometry model"):
+        Demo(DemoConfig(workdir=tmp_path, checkpoint=other)).model_checkpoint()
+    with pytest.raises(RuntimeError, match=r"models/README\.md"):
+        Demo(DemoConfig(workdir=tmp_path, checkpoint=tmp_path / "absent.pt")).model_checkpoint()
