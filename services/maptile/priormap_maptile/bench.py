@@ -365,11 +365,16 @@ def run(args: argparse.Namespace) -> int:
             if path in ("grpc", "flight"):
                 goals[f"wire_{path}_within_1.5x_inprocess"] = ratio <= 1.5
     result["goals"] = goals
+    return _report(result, _table(result), args.out)
+
+
+def _report(result: dict[str, Any], table: str, out: str | None) -> int:
+    """Print the result as JSON and as a table; write the JSON to `out` when given."""
     text = json.dumps(result, indent=2)
     print(text)
-    print(_table(result))
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    print(table)
+    if out:
+        Path(out).write_text(text + "\n")
     return 0
 
 
@@ -754,12 +759,7 @@ def _run_scaling(args: argparse.Namespace) -> int:
         "compacted_cold_within_1.5x": ratios["with"]["cold_p50"] <= 1.5,
         "compacted_warm_within_1.5x": ratios["with"]["warm_p50"] <= 1.5,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    print(_scaling_table(result))
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    return 0
+    return _report(result, _scaling_table(result), args.out)
 
 
 def _measure_scaling(
