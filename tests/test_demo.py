@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from priormap.demo import DEFAULT_CHECKPOINT, Demo, DemoConfig
+from priormap.errors import InvalidArgument, NotFound
 
 
 def test_the_shipped_checkpoint_is_a_small_geometry_model_for_the_demo_world(tmp_path: Path) -> None:
@@ -24,7 +25,7 @@ def test_a_checkpoint_of_another_model_or_none_is_refused(tmp_path: Path) -> Non
     shipped = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
     other = tmp_path / "other.pt"
     torch.save({**shipped, "config": {**shipped["config"], "name": "small:no-prior"}}, other)
-    with pytest.raises(RuntimeError, match="not a small:geometry model"):
+    with pytest.raises(InvalidArgument, match="not a small:geometry model"):
         Demo(DemoConfig(workdir=tmp_path, checkpoint=other)).model_checkpoint()
-    with pytest.raises(RuntimeError, match=r"models/README\.md"):
+    with pytest.raises(NotFound, match=r"models/README\.md"):
         Demo(DemoConfig(workdir=tmp_path, checkpoint=tmp_path / "absent.pt")).model_checkpoint()

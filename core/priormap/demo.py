@@ -17,6 +17,7 @@ import hashlib
 import html
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from priormap.errors import InvalidArgument, NotFound
 from priormap.processes import NatsServer, ServiceProcess, free_port
 
 T = TypeVar("T")
@@ -99,16 +101,18 @@ class Demo:
     def run(self) -> dict[str, Any]:
         """Every stage; returns the summary written to `report/summary.json`."""
         started = time.perf_counter()
+        checkpoint = self._timed("model", self.model_checkpoint)  # before minutes of work, not after
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)  # so `finally` stops the services
         try:
             self._timed("world", self.make_world)
             self._timed("services", self.start_map_services)
             self._timed("prior", self.build_prior)
-            checkpoint = self._timed("model", self.model_checkpoint)
             self._timed("perception", lambda: self.start_perception(checkpoint))
             runs = self._timed("replay", self.replay)
             summary = self._timed("evaluate", lambda: self.evaluate(runs))
         finally:
             self.stop()
+            signal.signal(signal.SIGTERM, previous)
         self.timings["total"] = time.perf_counter() - started
         summary["timings_s"] = self.timings
         (self.report / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -292,18 +296,22 @@ class Demo:
         """The shipped checkpoint, checked against the world it was trained for.
 
         Raises:
-            RuntimeError: no checkpoint there, or one trained for another preset or image size.
+            NotFound: no checkpoint there.
+            InvalidArgument: a checkpoint of another model.
         """
         from priormap_perception.train.checkpoint import read_checkpoint
 
         path = self.config.checkpoint
         if not path.is_file():
-            raise RuntimeError(
-                f"no checkpoint at {path}; models/README.md has the command that trains it (about 2 h)"
+            raise NotFound(
+                "checkpoint",
+                f"no checkpoint at {path}; models/README.md has the command that trains it (about 2 h)",
             )
         config = read_checkpoint(path)["config"]
         if not str(config.get("name", "")).startswith("small:geometry"):
-            raise RuntimeError(f"{path} holds {config.get('name')!r}, not a small:geometry model")
+            raise InvalidArgument(
+                "checkpoint", f"{path} holds {config.get('name')!r}, not a small:geometry model"
+            )
         _say(f"model: {config['name']} from {path} (trained on the world's training drives only)")
         return path
 
@@ -466,6 +474,10 @@ with the prior removed. docs/results.md has the ablation over seeds.</p>
 <h2>Held-out drive: the prior removed vs the vision-built prior</h2><table>{table}</table>
 <h2>Prior map</h2><ul>{jobs}</ul><h2>Timings</h2><ul>{timings}</ul><h2>Plots</h2>{images}</body></html>"""
         (self.report / "index.html").write_text(page)
+
+
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
 def run_demo(config: DemoConfig) -> int:

@@ -22,7 +22,7 @@ def register(subparsers: Any) -> None:
     """Add the `demo` command."""
     demo = subparsers.add_parser("demo", help="run the end-to-end demo on the embedded default")
     demo.add_argument("--workdir", default="./data/demo", help="where the demo's files go")
-    demo.add_argument("--fresh", action="store_true", help="regenerate the world and retrain (ignore caches)")
+    demo.add_argument("--fresh", action="store_true", help="render the world again (ignore the cached one)")
     demo.add_argument(
         "--checkpoint", type=Path, default=None, help="perception checkpoint (default: the shipped one)"
     )
