@@ -178,39 +178,41 @@ def test_a_decompression_bomb_is_a_per_frame_error_and_the_stream_goes_on(stack:
 
 
 def test_decoding_a_large_frame_leaves_the_event_loop_free(stack: Stack) -> None:
-    big = _large_jpeg(2048)
+    big = _large_jpeg(3072)
     base = _frame(20)
-    # Six legal 2048 x 2048 images and a seventh cut short: decoding costs seconds, then the frame fails
-    # (so no model time blurs the measurement).
-    cameras = [_camera(c, big, 2048, 2048) for c in base.cameras[:6]]
-    cameras.append(_camera(base.cameras[6], big[: len(big) // 2], 2048, 2048))
+    # Six legal 3072 x 3072 images and a seventh cut short: decoding costs a while, then the frame fails
+    # (so no model time blurs the measurement). The frame is sent until two seconds have passed, so a
+    # fast machine still gives the health probes enough decodes to overlap.
+    cameras = [_camera(c, big, 3072, 3072) for c in base.cameras[:6]]
+    cameras.append(_camera(base.cameras[6], big[: len(big) // 2], 3072, 3072))
     frame = _with_cameras(base, cameras)
-    outcome: dict[str, object] = {}
+    frame_seconds: list[float] = []
+    errors: list[object] = []
 
     def send() -> None:
-        start = time.monotonic()
-        try:
-            with PerceptionClient(stack.perception.grpc_target) as client:
-                client.perceive(frame, timeout_s=120)
-        except InvalidArgument as exc:
-            outcome["error"] = exc
-        outcome["seconds"] = time.monotonic() - start
+        with PerceptionClient(stack.perception.grpc_target) as client:
+            while len(frame_seconds) < 3 or sum(frame_seconds) < 2.0:
+                start = time.monotonic()
+                try:
+                    client.perceive(frame, timeout_s=120)
+                    errors.append("accepted")
+                except InvalidArgument as exc:
+                    errors.append(exc)
+                frame_seconds.append(time.monotonic() - start)
 
     sender = threading.Thread(target=send)
     sender.start()
-    time.sleep(0.3)
     latencies = []
     while sender.is_alive():
         start = time.monotonic()
         assert stack.serving(timeout_s=60)
         latencies.append(time.monotonic() - start)
-        time.sleep(0.05)
+        time.sleep(0.02)
     sender.join()
-    assert isinstance(outcome.get("error"), InvalidArgument), outcome
-    seconds = float(outcome["seconds"])  # type: ignore[arg-type]
-    assert len(latencies) >= 3, (seconds, latencies)
-    # Decoding on the loop would hold every health call for about the whole decode.
-    assert max(latencies) < 0.5 * seconds, (seconds, latencies)
+    assert errors and all(isinstance(e, InvalidArgument) for e in errors), errors
+    assert len(latencies) >= 5, (frame_seconds, latencies)
+    # Decoding on the loop would hold a health call for up to a whole decode.
+    assert max(latencies) < 0.5 * min(frame_seconds), (frame_seconds, latencies)
 
 
 def test_the_number_of_open_streams_is_bounded(stack: Stack) -> None:
