@@ -1,4 +1,4 @@
-# ruff: noqa: N802  # transforms are named dst_T_src (DESIGN.md section 3)
+# ruff: noqa: N802  # transforms are named dst_T_src (docs/design.md §3)
 """Generation of a synthetic multi-traversal world in the Argoverse 2 sensor-dataset layout."""
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ Notation:
     M: dynamic-object boxes.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 
@@ -102,7 +102,7 @@ class DriveConfig:
 
     Attributes:
         cameras: cameras used, in this order (default: the 7 ring cameras).
-        frames_per_chunk: synchronized timestamps per chunk (DESIGN.md §1: 12).
+        frames_per_chunk: synchronized timestamps per chunk (docs/design.md §1: 12).
         frame_stride: use every n-th LiDAR timestamp.
         max_frames: stop after this many timestamps (0: all).
         dynamic_categories: box categories masked out.

@@ -1,4 +1,4 @@
-"""Vision-only prior-map construction of one traversal (DESIGN.md §1), chunk by chunk.
+"""Vision-only prior-map construction of one traversal (docs/design.md §1), chunk by chunk.
 
 Chunks → reconstruction → metric scale → confidence, multi-view consistency, range and dynamic-object
 filters → features and PCA → 0.2 m voxels → 50 m tile layers.
@@ -12,7 +12,7 @@ Notation:
     C: raw feature width; D: descriptor width of the map.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ class Reconstruction:
             axes, z forward), in the backend's own scale.
         confidence: V arrays (H, W) float32 in [0, 1] (Pi3X: sigmoid of the logit).
         world_T_cam_pred: (V, 4, 4) float64 predicted camera-to-world poses (OpenCV), in the same scale
-            as the points; they give the metric scale only (DESIGN.md §1.3).
+            as the points; they give the metric scale only (docs/design.md §1.3).
     """
 
     local_points_m: tuple[NDArrayF32, ...]

@@ -12,7 +12,7 @@ weighted sum samples every camera of a level in one call and contracts cameras a
 so memory holds one level's (B, N, E, A, P) samples at a time.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class Cameras:
     ego_T_cam: Tensor
     image_hw: tuple[int, int]
 
-    def img_T_ego(self) -> Tensor:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
+    def img_T_ego(self) -> Tensor:  # noqa: N802  (dst_T_src frame name, docs/design.md §3)
         """(B, N, 3, 4) projection from the ego frame to pixels (homogeneous)."""
         cam_T_ego = torch.linalg.inv(self.ego_T_cam.float())  # (B, N, 4, 4)
         img_T_ego: Tensor = self.intrinsics.float() @ cam_T_ego[..., :3, :]

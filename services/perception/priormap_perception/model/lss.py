@@ -10,7 +10,7 @@ geometry, so a caller with fixed calibration can reuse a plan), and `splat` accu
 `depth[ranks_depth] * feature[ranks_feat]` into `bev[ranks_bev]` in bounded chunks.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ Notation:
     B: batch size; N: prior points; F: point features after xyz; P: map elements; K: points per element.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

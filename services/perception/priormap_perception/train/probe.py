@@ -16,7 +16,7 @@ Notation:
     B: batch size; N: cameras; M: boxes per frame; L: decoder layers.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ Notation:
     B: batch size; A: anchors; T: temporal instances; K: classes; E: embed dims; P: key points (13).
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 
