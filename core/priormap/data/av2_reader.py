@@ -24,6 +24,7 @@ from PIL import Image
 
 from priormap.data.boxes import LogAnnotations
 from priormap.data.depth import project_to_camera
+from priormap.data.depth_cache import CameraDepthInputs, DepthCache, depth_key
 from priormap.data.mapgt import MapGTConfig, find_map_file, load_vector_map, map_polylines
 from priormap.data.samples import RING_CAMERAS, Boxes3D, CameraFrame, PinholeIntrinsics, Sample, SparseDepth
 from priormap.errors import InvalidArgument, NotFound, PriormapError
@@ -197,6 +198,9 @@ class ReaderConfig:
         read_map: derive the map ground truth (needs the vector map).
         read_boxes: read the annotations (a log without `annotations.feather` gives `boxes = None`).
         map_gt: region and sampling of the map ground truth.
+        depth_cache_dir: directory caching each sweep's sparse depth (`depth_cache.DepthCache`), so that
+            a sweep is read and projected once across epochs and runs; None: project at every read.
+            `default_depth_cache_dir(root)` is the conventional place.
     """
 
     read_images: bool = True
@@ -204,6 +208,12 @@ class ReaderConfig:
     read_map: bool = True
     read_boxes: bool = True
     map_gt: MapGTConfig = field(default_factory=MapGTConfig)
+    depth_cache_dir: Path | None = None
+
+
+def default_depth_cache_dir(root: Path) -> Path:
+    """The conventional depth cache of a dataset root: `<root>/.cache/depth`, beside its splits."""
+    return Path(root) / ".cache" / "depth"
 
 
 @dataclass
@@ -240,6 +250,8 @@ class AV2Reader:
         self.config = config or ReaderConfig()
         self._loader = AV2SensorDataLoader(data_dir=self.split_dir, labels_dir=self.split_dir)
         self._logs: dict[str, _LogCache] = {}
+        cache_dir = self.config.depth_cache_dir
+        self.depth_cache = DepthCache(Path(cache_dir)) if cache_dir is not None else None
 
     def log_ids(self) -> list[str]:
         """All log ids of the split, sorted."""
@@ -360,35 +372,73 @@ class AV2Reader:
         return None if path is None else Path(path)
 
     def _camera_frame(
-        self, log_id: str, camera: str, timestamp_ns: int, city_T_ego: SE3, points: NDArrayF64 | None
+        self, log_id: str, camera: str, timestamp_ns: int, path: Path | None, depth: SparseDepth | None
     ) -> CameraFrame:
-        """One camera of a sample: its image (when read), calibration and sparse depth (when read).
+        """One camera of a sample: its image (when read) from `path`, calibration and sparse depth.
 
         Without an image file (a log without images, read with `read_images=False`) the frame takes the
-        sweep's timestamp and an empty `image_path`, and the depth is not motion-compensated.
+        sweep's timestamp and an empty `image_path`.
         """
-        cache = self._log(log_id)
-        calib = cache.calibration[camera]
-        path = self._paired_image(log_id, camera, timestamp_ns)
+        calib = self._log(log_id).calibration[camera]
         image = read_image(path) if self.config.read_images and path is not None else None
         if image is not None and path is not None:
             _check_image_size(path, image, calib.intrinsics)
-        cam_timestamp_ns = int(path.stem) if path is not None else timestamp_ns
-        depth: SparseDepth | None = None
-        if points is not None:
-            city_T_ego_cam = (
-                cache.poses.city_T_ego(cam_timestamp_ns) if cache.poses.has(cam_timestamp_ns) else None
-            )
-            depth = project_to_camera(points, calib.intrinsics, calib.ego_T_cam, city_T_ego, city_T_ego_cam)
         return CameraFrame(
             name=camera,
-            timestamp_ns=cam_timestamp_ns,
+            timestamp_ns=_image_timestamp(path, timestamp_ns),
             image=image,
             intrinsics=calib.intrinsics,
             ego_T_cam=calib.ego_T_cam,
             image_path="" if path is None else str(path),
             depth=depth,
         )
+
+    def _depth_inputs(
+        self, log_id: str, timestamp_ns: int, paths: dict[str, Path | None]
+    ) -> tuple[CameraDepthInputs, ...]:
+        """What each ring camera's sparse depth of a sweep is projected with, besides the points.
+
+        The points are motion-compensated to the image time when a pose is recorded at it (a camera
+        without an image takes the sweep's time, which leaves them where they are).
+        """
+        cache = self._log(log_id)
+        inputs = []
+        for camera in RING_CAMERAS:
+            calib = cache.calibration[camera]
+            image_ts = _image_timestamp(paths[camera], timestamp_ns)
+            city_T_ego_cam = cache.poses.city_T_ego(image_ts) if cache.poses.has(image_ts) else None
+            inputs.append(
+                CameraDepthInputs(camera, calib.intrinsics, calib.ego_T_cam, image_ts, city_T_ego_cam)
+            )
+        return tuple(inputs)
+
+    def _project_sweep(
+        self, log_id: str, timestamp_ns: int, city_T_ego: SE3, cameras: tuple[CameraDepthInputs, ...]
+    ) -> tuple[SparseDepth, ...]:
+        """Read a sweep and project it into each camera."""
+        points = self.lidar_points(log_id, timestamp_ns)
+        return tuple(
+            project_to_camera(points, cam.intrinsics, cam.ego_T_cam, city_T_ego, cam.city_T_ego_cam)
+            for cam in cameras
+        )
+
+    def _sweep_depth(
+        self, log_id: str, timestamp_ns: int, lidar_path: Path, city_T_ego: SE3, paths: dict[str, Path | None]
+    ) -> tuple[SparseDepth, ...]:
+        """Each ring camera's sparse depth of a sweep, from the depth cache when it holds the sweep.
+
+        On a hit the sweep is not read at all: nothing else of a sample needs its points.
+        """
+        cameras = self._depth_inputs(log_id, timestamp_ns, paths)
+        if self.depth_cache is None:
+            return self._project_sweep(log_id, timestamp_ns, city_T_ego, cameras)
+        key = depth_key(lidar_path, timestamp_ns, city_T_ego, cameras)  # stats the sweep before reading it
+        cached = self.depth_cache.load(log_id, timestamp_ns, key, cameras)
+        if cached is not None:
+            return cached
+        depths = self._project_sweep(log_id, timestamp_ns, city_T_ego, cameras)
+        self.depth_cache.store(log_id, timestamp_ns, key, depths)
+        return depths
 
     def read_sample(self, log_id: str, timestamp_ns: int) -> Sample:
         """Read one sample: the 7 ring images, calibration, pose, boxes, sparse depth and map GT.
@@ -414,9 +464,13 @@ class AV2Reader:
         if not lidar_path.is_file():
             raise NotFound(str(lidar_path), "no LiDAR sweep at this timestamp")
         city_T_ego = cache.poses.city_T_ego(timestamp_ns)
-        points = self.lidar_points(log_id, timestamp_ns) if self.config.read_depth else None
+        paths = {cam: self._paired_image(log_id, cam, timestamp_ns) for cam in RING_CAMERAS}
+        depths: tuple[SparseDepth | None, ...] = (None,) * len(RING_CAMERAS)
+        if self.config.read_depth:
+            depths = self._sweep_depth(log_id, timestamp_ns, lidar_path, city_T_ego, paths)
         cameras = tuple(
-            self._camera_frame(log_id, cam, timestamp_ns, city_T_ego, points) for cam in RING_CAMERAS
+            self._camera_frame(log_id, cam, timestamp_ns, paths[cam], depth)
+            for cam, depth in zip(RING_CAMERAS, depths, strict=True)
         )
         boxes = self.boxes(log_id, timestamp_ns) if self.config.read_boxes else None
         polylines = (
@@ -437,3 +491,8 @@ class AV2Reader:
             )
         except PriormapError as exc:
             raise InvalidArgument(str(self.log_dir(log_id)), f"sample {timestamp_ns}: {exc}") from exc
+
+
+def _image_timestamp(path: Path | None, sweep_timestamp_ns: int) -> int:
+    """The timestamp of a paired image (its file name), or the sweep's when there is none."""
+    return int(path.stem) if path is not None else sweep_timestamp_ns
