@@ -167,7 +167,7 @@ class DepthCache:
                 if str(entry["key"]) != key:
                     return None
                 return _unpack(entry, cameras)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             return None
         except _READ_ERRORS as exc:
             logger.warning("depth cache entry %s is unreadable, recomputing it: %s", path, exc)
