@@ -1,4 +1,8 @@
-"""REST transport of the map-tile service (FastAPI): health, metrics, catalog, coverage, patch download."""
+"""REST transport of the map-tile service (FastAPI): one router per resource over `MapTileService`.
+
+Service (health, status, metrics), catalog (traversals, coverage) and patch; each operation that needs a
+token says so with the one bearer dependency of `priormap.rest`.
+"""
 
 from __future__ import annotations
 
@@ -8,136 +12,47 @@ import time
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import FastAPI, Header, Query, Request
-from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel
+from fastapi import APIRouter, FastAPI, Path, Query, Request
+from fastapi.responses import Response
 
-from priormap.errors import (
-    FailedPrecondition,
-    InvalidArgument,
-    NotFound,
-    PermissionDenied,
-    PriormapError,
-    ResourceExhausted,
-)
 from priormap.geometry import SE3
-from priormap.mapformat import TraversalManifest
-from priormap.retrieval import PATCH_COLUMNS
-from priormap.transport import require_bearer
+from priormap.rest import bearer_token, create_rest_app, error_responses
+from priormap.retrieval import Patch, PatchQuery
 from priormap_maptile.metrics import Metrics
+from priormap_maptile.rest_models import (
+    CoverageOut,
+    DeletedOut,
+    HealthOut,
+    PatchParams,
+    StatusOut,
+    TileOut,
+    TraversalOut,
+)
 from priormap_maptile.service import MapTileService
 from priormap_maptile.settings import MapTileSettings
 
 NPZ_MEDIA_TYPE = "application/x-npz"
 PROMETHEUS_MEDIA_TYPE = "text/plain; version=0.0.4"
 
-_HTTP_STATUS: dict[type[PriormapError], int] = {
-    InvalidArgument: 400,
-    PermissionDenied: 401,
-    NotFound: 404,
-    FailedPrecondition: 409,
-    ResourceExhausted: 429,
-}
-
-
-class TileOut(BaseModel):
-    """A tile key."""
-
-    city: str
-    tx: int
-    ty: int
-
-
-class TraversalOut(BaseModel):
-    """A catalog entry."""
-
-    traversal_id: str
-    log_id: str
-    city: str
-    start_time_ns: int
-    end_time_ns: int
-    status: str
-    point_count: int
-    layer_count: int
-    tiles: list[TileOut]
-    feature_backend: str
-    reconstruction_backend: str
-    builder_version: str
-    pca_basis_version: str
-    committed_time_ns: int
-    version: str
-
-
-class CoverageOut(BaseModel):
-    """Traversals covering a tile."""
-
-    city: str
-    tx: int
-    ty: int
-    traversal_count: int
-    point_count: int
-    version: str
-
-
-class HealthOut(BaseModel):
-    """Liveness."""
-
-    status: str
-
-
-class StatusOut(BaseModel):
-    """What the service holds and does now."""
-
-    status: str
-    traversals: int
-    layers: int
-    cities: list[str]
-    descriptor_dim: int
-    uploads_in_progress: int
-    upload_buffer_bytes: int
-
-
-class ErrorOut(BaseModel):
-    """Body of every 4xx answer."""
-
-    error: str
-    field: str
-    message: str
-
-
-def _traversal_out(m: TraversalManifest) -> TraversalOut:
-    return TraversalOut(
-        traversal_id=m.meta.traversal_id,
-        log_id=m.meta.log_id,
-        city=m.meta.city,
-        start_time_ns=m.meta.start_time_ns,
-        end_time_ns=m.meta.end_time_ns,
-        status=m.status,
-        point_count=m.point_count,
-        layer_count=len(m.layers),
-        tiles=[TileOut(city=t.city, tx=t.tx, ty=t.ty) for t in m.tiles],
-        feature_backend=m.meta.feature_backend,
-        reconstruction_backend=m.meta.reconstruction_backend,
-        builder_version=m.meta.builder_version,
-        pca_basis_version=m.meta.pca_basis_version,
-        committed_time_ns=m.committed_time_ns,
-        version=m.version,
-    )
+TraversalId = Annotated[str, Path(description="id of a committed traversal")]
 
 
 def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metrics) -> FastAPI:
     """The FastAPI application over one service object."""
-    app = FastAPI(
-        title="priormap map-tile service",
-        version="1",
-        description="Tiled vision-only prior map: catalog, coverage and patch retrieval.",
-        responses={400: {"model": ErrorOut}, 401: {"model": ErrorOut}, 404: {"model": ErrorOut}},
+    app = create_rest_app(
+        "priormap map-tile service", "Tiled vision-only prior map: catalog, coverage and patch retrieval."
     )
-    write_token = settings.write_token.get_secret_value()
-    read_token = settings.read_token.get_secret_value()
+    read = bearer_token(settings.read_token.get_secret_value(), "read")
+    write = bearer_token(settings.write_token.get_secret_value(), "write")
+    app.include_router(_service_router(service, metrics, read, open_reads=not settings.read_token))
+    app.include_router(_catalog_router(service, read, write))
+    app.include_router(_patch_router(service, read))
+    _count_requests(app, metrics)
+    return app
 
-    def authorize(authorization: str | None, write: bool) -> None:
-        require_bearer(authorization, write_token if write else read_token, "write" if write else "read")
+
+def _count_requests(app: FastAPI, metrics: Metrics) -> None:
+    """Every answer counted and timed by route and status."""
 
     @app.middleware("http")
     async def _count(request: Request, call_next: Any) -> Response:
@@ -149,23 +64,19 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         metrics.latency.labels("http", path).observe(time.perf_counter() - start)
         return response
 
-    @app.exception_handler(PriormapError)
-    async def _priormap_error(request: Request, exc: PriormapError) -> JSONResponse:
-        status = next((code for kind, code in _HTTP_STATUS.items() if isinstance(exc, kind)), 500)
-        return JSONResponse(
-            status_code=status,
-            content={"error": type(exc).__name__, "field": exc.field, "message": exc.message},
-        )
 
-    @app.get("/healthz", response_model=HealthOut)
+def _service_router(service: MapTileService, metrics: Metrics, read: Any, open_reads: bool) -> APIRouter:
+    """Liveness, the service's state and its Prometheus metrics."""
+    router = APIRouter(tags=["service"])
+
+    @router.get("/healthz", response_model=HealthOut)
     async def healthz() -> HealthOut:
         """Liveness, open to probes: says nothing about the map (that is `/v1/status`)."""
         return HealthOut(status="ok")
 
-    @app.get("/v1/status", response_model=StatusOut)
-    async def status(authorization: Annotated[str | None, Header()] = None) -> StatusOut:
+    @router.get("/v1/status", response_model=StatusOut, dependencies=[read], responses=error_responses(401))
+    async def status() -> StatusOut:
         """What the service holds and does now (requires the read token when one is set)."""
-        authorize(authorization, write=False)
         uploads, upload_bytes = service.upload_stats()
         return StatusOut(
             status="ok",
@@ -177,7 +88,7 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             upload_buffer_bytes=upload_bytes,
         )
 
-    @app.get(
+    @router.get(
         "/metrics",
         response_class=Response,
         responses={200: {"content": {PROMETHEUS_MEDIA_TYPE: {}}, "description": "Prometheus text format"}},
@@ -187,44 +98,48 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
         metrics.cache_bytes.set(service.cache.nbytes)
         metrics.cache_hits.set(service.cache.hits)
         metrics.cache_misses.set(service.cache.misses)
-        if not read_token:
+        if open_reads:
             metrics.traversals.set(len(service.list_traversals()))
             metrics.layers.set(service.layer_count())
         uploads, upload_bytes = service.upload_stats()
         metrics.open_uploads.set(uploads)
         metrics.upload_bytes.set(upload_bytes)
-        return Response(metrics.render(with_catalog=not read_token), media_type=PROMETHEUS_MEDIA_TYPE)
+        return Response(metrics.render(with_catalog=open_reads), media_type=PROMETHEUS_MEDIA_TYPE)
 
-    @app.get("/v1/catalog", response_model=list[TraversalOut])
+    return router
+
+
+def _catalog_router(service: MapTileService, read: Any, write: Any) -> APIRouter:
+    """The committed traversals and how they cover the tiles."""
+    router = APIRouter(tags=["catalog"], responses=error_responses(400, 401, 404, 422))
+
+    @router.get("/v1/catalog", response_model=list[TraversalOut], dependencies=[read])
     async def catalog(
-        city: str = "", authorization: Annotated[str | None, Header()] = None
+        city: Annotated[str, Query(description="only this city's traversals; empty for all")] = "",
     ) -> list[TraversalOut]:
         """Every committed traversal (optionally of one city)."""
-        authorize(authorization, write=False)
         manifests = await asyncio.to_thread(service.list_traversals, city)
-        return [_traversal_out(m) for m in manifests]
+        return [TraversalOut.of(m) for m in manifests]
 
-    @app.get("/v1/traversals/{traversal_id}", response_model=TraversalOut)
-    async def traversal(
-        traversal_id: str, authorization: Annotated[str | None, Header()] = None
-    ) -> TraversalOut:
+    @router.get("/v1/traversals/{traversal_id}", response_model=TraversalOut, dependencies=[read])
+    async def traversal(traversal_id: TraversalId) -> TraversalOut:
         """One catalog entry."""
-        authorize(authorization, write=False)
-        return _traversal_out(service.get_traversal(traversal_id))
+        return TraversalOut.of(service.get_traversal(traversal_id))
 
-    @app.delete("/v1/traversals/{traversal_id}")
-    async def delete_traversal(
-        traversal_id: str, authorization: Annotated[str | None, Header()] = None
-    ) -> dict[str, Any]:
+    @router.delete(
+        "/v1/traversals/{traversal_id}",
+        response_model=DeletedOut,
+        dependencies=[write],
+        responses=error_responses(409),
+    )
+    async def delete_traversal(traversal_id: TraversalId) -> DeletedOut:
         """Remove a traversal from the map (requires the write token when one is set)."""
-        authorize(authorization, write=True)
         tiles = await asyncio.to_thread(service.delete_traversal, traversal_id)
-        return {"deleted": traversal_id, "tiles": [{"city": t.city, "tx": t.tx, "ty": t.ty} for t in tiles]}
+        return DeletedOut(deleted=traversal_id, tiles=[TileOut(city=t.city, tx=t.tx, ty=t.ty) for t in tiles])
 
-    @app.get("/v1/coverage", response_model=list[CoverageOut])
-    async def coverage(city: str, authorization: Annotated[str | None, Header()] = None) -> list[CoverageOut]:
+    @router.get("/v1/coverage", response_model=list[CoverageOut], dependencies=[read])
+    async def coverage(city: Annotated[str, Query(description="city code, e.g. `PIT`")]) -> list[CoverageOut]:
         """How many traversals cover each tile of a city."""
-        authorize(authorization, write=False)
         return [
             CoverageOut(
                 city=r.key.city,
@@ -237,9 +152,17 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             for r in await asyncio.to_thread(service.coverage, city)
         ]
 
-    @app.get(
+    return router
+
+
+def _patch_router(service: MapTileService, read: Any) -> APIRouter:
+    """Prior points around a pose, as one numpy `.npz` download."""
+    router = APIRouter(tags=["patch"], responses=error_responses(400, 401, 404, 422, 429))
+
+    @router.get(
         "/v1/patch",
         response_class=Response,
+        dependencies=[read],
         responses={
             200: {
                 "content": {NPZ_MEDIA_TYPE: {}},
@@ -248,60 +171,11 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             }
         },
     )
-    async def patch(
-        city: str,
-        tx_m: float,
-        ty_m: float,
-        range_m: float,
-        tz_m: float = 0.0,
-        qw: float = 1.0,
-        qx: float = 0.0,
-        qy: float = 0.0,
-        qz: float = 0.0,
-        query_time_ns: int = 0,
-        current_log_id: str = "",
-        exclude_window_s: float | None = None,
-        exclude: Annotated[list[str] | None, Query()] = None,
-        layer_policy: str = "all",
-        k: int = 0,
-        merge_voxel_m: float = 0.0,
-        columns: str = ",".join(PATCH_COLUMNS),
-        authorization: Annotated[str | None, Header()] = None,
-    ) -> Response:
+    async def patch(params: Annotated[PatchParams, Query()]) -> Response:
         """Prior points around `city_T_ego` (AV2 convention: quaternion qw qx qy qz, translation) as .npz."""
-        authorize(authorization, write=False)
-        pose = SE3.from_quaternion(qw, qx, qy, qz, np.array([tx_m, ty_m, tz_m]), "city_T_ego")
-        query = service.make_query(
-            city=city,
-            city_T_ego=pose,
-            range_m=range_m,
-            query_time_ns=query_time_ns,
-            current_log_id=current_log_id,
-            exclude_window_s=settings.exclude_window_s if exclude_window_s is None else exclude_window_s,
-            exclude_traversal_ids=frozenset(exclude or ()),
-            layer_policy=layer_policy,
-            k=k,
-            merge_voxel_m=merge_voxel_m,
-            columns=tuple(c for c in columns.split(",") if c),
-        )
-        result = await asyncio.to_thread(service.get_patch, query)
-        buffer = io.BytesIO()
-        layer_rows = np.array(
-            [[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64
-        ).reshape(-1, 2)
-        layer_ids = np.array([pl.layer.traversal_id for pl in result.layers], dtype=np.str_)
-        # A merged layer (tile compaction) has no traversal of its own: the ones it covers, comma-separated.
-        covers = np.array([",".join(pl.layer.covers) for pl in result.layers], dtype=np.str_)
-        np.savez(
-            buffer,
-            allow_pickle=False,
-            **result.columns,
-            layer_rows=layer_rows,
-            layer_traversal_ids=layer_ids,
-            layer_covered_traversal_ids=covers,
-        )
+        result = await asyncio.to_thread(service.get_patch, _patch_query(service, params))
         return Response(
-            buffer.getvalue(),
+            _npz(result),
             media_type=NPZ_MEDIA_TYPE,
             headers={
                 "X-Priormap-Point-Count": str(result.point_count),
@@ -309,4 +183,43 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
             },
         )
 
-    return app
+    return router
+
+
+def _patch_query(service: MapTileService, p: PatchParams) -> PatchQuery:
+    """The service's query of the request (its defaults where the request leaves a value out)."""
+    pose = SE3.from_quaternion(p.qw, p.qx, p.qy, p.qz, np.array([p.tx_m, p.ty_m, p.tz_m]), "city_T_ego")
+    window = {} if p.exclude_window_s is None else {"exclude_window_s": p.exclude_window_s}
+    return service.make_query(
+        city=p.city,
+        city_T_ego=pose,
+        range_m=p.range_m,
+        query_time_ns=p.query_time_ns,
+        current_log_id=p.current_log_id,
+        exclude_traversal_ids=frozenset(p.exclude or ()),
+        layer_policy=p.layer_policy,
+        k=p.k,
+        merge_voxel_m=p.merge_voxel_m,
+        columns=tuple(c for c in p.columns.split(",") if c),
+        **window,
+    )
+
+
+def _npz(result: Patch) -> bytes:
+    """The patch's columns and per-layer rows and ids as one `.npz` file."""
+    buffer = io.BytesIO()
+    layer_rows = np.array([[pl.row_offset, pl.point_count] for pl in result.layers], dtype=np.int64).reshape(
+        -1, 2
+    )
+    layer_ids = np.array([pl.layer.traversal_id for pl in result.layers], dtype=np.str_)
+    # A merged layer (tile compaction) has no traversal of its own: the ones it covers, comma-separated.
+    covers = np.array([",".join(pl.layer.covers) for pl in result.layers], dtype=np.str_)
+    np.savez(
+        buffer,
+        allow_pickle=False,
+        **result.columns,
+        layer_rows=layer_rows,
+        layer_traversal_ids=layer_ids,
+        layer_covered_traversal_ids=covers,
+    )
+    return buffer.getvalue()

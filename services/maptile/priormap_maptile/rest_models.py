@@ -1,0 +1,122 @@
+"""Bodies and query parameters of the map-tile service's REST transport (as its OpenAPI document shows)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from priormap.mapformat import TraversalManifest
+from priormap.retrieval import KNOWN_PATCH_COLUMNS, PATCH_COLUMNS
+
+
+class TileOut(BaseModel):
+    """A tile key."""
+
+    city: str
+    tx: int
+    ty: int
+
+
+class TraversalOut(BaseModel):
+    """A catalog entry."""
+
+    traversal_id: str
+    log_id: str
+    city: str
+    start_time_ns: int
+    end_time_ns: int
+    status: str
+    point_count: int
+    layer_count: int
+    tiles: list[TileOut]
+    feature_backend: str
+    reconstruction_backend: str
+    builder_version: str
+    pca_basis_version: str
+    committed_time_ns: int
+    version: str
+
+    @classmethod
+    def of(cls, m: TraversalManifest) -> TraversalOut:
+        """The entry of one manifest."""
+        return cls(
+            traversal_id=m.meta.traversal_id,
+            log_id=m.meta.log_id,
+            city=m.meta.city,
+            start_time_ns=m.meta.start_time_ns,
+            end_time_ns=m.meta.end_time_ns,
+            status=m.status,
+            point_count=m.point_count,
+            layer_count=len(m.layers),
+            tiles=[TileOut(city=t.city, tx=t.tx, ty=t.ty) for t in m.tiles],
+            feature_backend=m.meta.feature_backend,
+            reconstruction_backend=m.meta.reconstruction_backend,
+            builder_version=m.meta.builder_version,
+            pca_basis_version=m.meta.pca_basis_version,
+            committed_time_ns=m.committed_time_ns,
+            version=m.version,
+        )
+
+
+class DeletedOut(BaseModel):
+    """A removed traversal and the tiles it leaves changed."""
+
+    deleted: str
+    tiles: list[TileOut]
+
+
+class CoverageOut(BaseModel):
+    """Traversals covering a tile."""
+
+    city: str
+    tx: int
+    ty: int
+    traversal_count: int
+    point_count: int
+    version: str
+
+
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: str
+
+
+class StatusOut(BaseModel):
+    """What the service holds and does now."""
+
+    status: str
+    traversals: int
+    layers: int
+    cities: list[str]
+    descriptor_dim: int
+    uploads_in_progress: int
+    upload_buffer_bytes: int
+
+
+class PatchParams(BaseModel):
+    """The query of `GET /v1/patch`: the ego pose `city_T_ego` (AV2 convention) and what to leave out."""
+
+    city: str = Field(description="city code, e.g. `PIT` (upper case)")
+    tx_m: float = Field(description="ego x in the city frame, metres")
+    ty_m: float = Field(description="ego y in the city frame, metres")
+    range_m: float = Field(description="half width of the square around the ego, metres (> 0)")
+    tz_m: float = Field(0.0, description="ego z in the city frame, metres")
+    qw: float = Field(1.0, description="rotation city_T_ego as a unit quaternion: w")
+    qx: float = Field(0.0, description="rotation quaternion: x")
+    qy: float = Field(0.0, description="rotation quaternion: y")
+    qz: float = Field(0.0, description="rotation quaternion: z")
+    query_time_ns: int = Field(0, description="time of the query; 0 turns the time-window exclusion off")
+    current_log_id: str = Field("", description="log of the querying drive, left out of the prior")
+    exclude_window_s: float | None = Field(
+        None,
+        description="traversals within this many seconds of `query_time_ns` are left out "
+        "(default: the service's setting)",
+    )
+    exclude: list[str] | None = Field(None, description="traversal ids left out (repeat the parameter)")
+    layer_policy: str = Field("all", description="`all` layers of each tile, or the `largest_k`")
+    k: int = Field(0, description="layers per tile under `largest_k`")
+    merge_voxel_m: float = Field(0.0, description="voxel edge of a merge of the layers, metres; 0 for none")
+    columns: str = Field(
+        ",".join(PATCH_COLUMNS),
+        description=f"comma-separated output columns, from {', '.join(KNOWN_PATCH_COLUMNS)}",
+    )
