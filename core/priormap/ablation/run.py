@@ -18,19 +18,21 @@ Layout of OUT:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from priormap.ablation.config import REMOVED, ROWS, WITHOUT_PRIOR, AblationConfig, RowSpec
 from priormap.ablation.records import claim_directory
 from priormap.ablation.stores import build_stores, store_dir
 from priormap.errors import FailedPrecondition
+
+if TYPE_CHECKING:
+    from priormap_perception.train.run import TrainRun
 
 Say = Callable[[str], None]
 
@@ -159,61 +161,44 @@ def with_finished_rows(config: AblationConfig, out: Path, say: Say) -> AblationC
     return dataclasses.replace(config, rows=rows)
 
 
-def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:
-    """Train one row (claimed by `claim_row`) with `priormap train` in process; skipped at the budget."""
-    from priormap.cli import train as train_cli
+def train_run(config: AblationConfig, row: RowSpec, world: Path, out: Path, stores: Path) -> TrainRun:
+    """The training run of one row: the preset with the row's variant and store, deterministic on CPU."""
+    from priormap_perception.train.run import TrainRun
 
-    run_dir = out / "rows" / row.name / "train"
-    checkpoint = run_dir / "last.pt"
-    if checkpoint.is_file() and _train_step(checkpoint) >= config.steps:
+    return TrainRun(
+        data=world,
+        out=out / "rows" / row.name / "train",
+        config=f"{config.model}:{row.variant}",
+        overrides=tuple(config.model_settings),
+        split="train",
+        store=None if row.store is None else store_dir(stores, row.store),
+        largest_k=row.largest_k if row.store is not None else 0,
+        steps=config.steps,
+        warmup_steps=config.warmup_steps,
+        batch_size=config.batch_size,
+        lr=config.lr,
+        interval=config.interval,
+        seed=config.seed,
+        num_workers=config.num_workers,
+        checkpoint_every=100,
+        log_every=max(1, min(10, config.steps // 10)),
+        device="cpu",
+        deterministic=True,  # paired rows then differ by their prior alone, and a rerun repeats a row
+        resume="auto",
+    )
+
+
+def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:
+    """Train one row (claimed by `claim_row`) in process; skipped once its checkpoint is at the budget."""
+    from priormap_perception.train.run import train
+
+    run = train_run(config, row, world, out, stores)
+    if run.checkpoint.is_file() and _train_step(run.checkpoint) >= config.steps:
         say(f"train {row.name}: done ({config.steps} steps), skipping")
-        return checkpoint
-    argv = [
-        "train",
-        "--config",
-        f"{config.model}:{row.variant}",
-        "--data",
-        str(world),
-        "--split",
-        "train",
-        "--out",
-        str(run_dir),
-        "--steps",
-        str(config.steps),
-        "--warmup-steps",
-        str(config.warmup_steps),
-        "--batch-size",
-        str(config.batch_size),
-        "--lr",
-        str(config.lr),
-        "--interval",
-        str(config.interval),
-        "--seed",
-        str(config.seed),
-        "--num-workers",
-        str(config.num_workers),
-        "--checkpoint-every",
-        "100",
-        "--log-every",
-        str(max(1, min(10, config.steps // 10))),
-        "--device",
-        "cpu",
-        "--deterministic",  # paired rows then differ by their prior alone, and a rerun repeats a row
-        "--resume",
-        "auto",
-    ]
-    if row.store is not None:
-        argv += ["--prior", str(store_dir(stores, row.store)), "--prior-largest-k", str(row.largest_k)]
-    for setting in config.model_settings:
-        argv += ["--set", setting]
-    parser = argparse.ArgumentParser(prog="priormap")
-    train_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    say(f"train {row.name}: priormap {' '.join(argv)}")
+        return run.checkpoint
+    say(f"train {row.name}: {run.config}, store {run.store or 'none'}, {run.steps} steps into {run.out}")
     started = time.perf_counter()
-    code = int(args.run(args))
-    if code != 0:
-        raise FailedPrecondition("train", f"row {row.name}: training exited with {code}")
+    checkpoint = train(run)
     say(f"train {row.name}: {config.steps} steps in {time.perf_counter() - started:.1f} s")
     return checkpoint
 
