@@ -166,9 +166,9 @@ class Demo:
                 "generate",
                 "--out",
                 str(self.world),
-                *("--seed", str(world.seed), "--logs", str(world.num_logs)),
+                *("--seed", str(world.seed), "--num-logs", str(world.num_logs)),
                 *("--frames", str(world.num_frames), "--width", str(world.width_px)),
-                *("--val-logs", str(world.val_logs), "--only-logs", *map(str, logs)),
+                *("--num-val-logs", str(world.val_logs), "--only-logs", *map(str, logs)),
             )
             marker.write_text(json.dumps(wanted))
         # The prior is rebuilt on every run: it is what the demo shows.

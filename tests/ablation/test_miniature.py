@@ -194,9 +194,9 @@ def test_cli_rejects_bad_rows_and_world(
     # the existing world does not match the standard preset: one line, exit code 2, nothing trained
     assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--preset", "standard"]) == 2
     # so does a world size other than the one it was generated with
-    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--logs", "4"]) == 2
+    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--num-logs", "4"]) == 2
     # and a split that leaves one train log
-    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--val-logs", "2"]) == 2
+    assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--num-val-logs", "2"]) == 2
     # an unknown model preset, or one with a variant (each row adds its own)
     for model in ("huge", "tiny:geometry"):
         assert main(["ablation", "--world", str(world), "--out", str(tmp_path), "--model", model]) == 2

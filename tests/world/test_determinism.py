@@ -107,13 +107,15 @@ def test_revisits_share_streets(tiny_world: Path) -> None:
 def test_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(InvalidArgument, match="val_logs"):
         WorldConfig(num_logs=2, val_logs=3)
-    code = main(["world", "generate", "--out", str(tmp_path / "x"), "--logs", "0"])
+    code = main(["world", "generate", "--out", str(tmp_path / "x"), "--num-logs", "0"])
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "logs" in err[0]
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "keep.txt").write_text("mine")
-    assert main(["world", "generate", "--out", str(tmp_path / "busy"), "--frames", "1", "--logs", "1"]) == 2
+    assert (
+        main(["world", "generate", "--out", str(tmp_path / "busy"), "--frames", "1", "--num-logs", "1"]) == 2
+    )
     assert (tmp_path / "busy" / "keep.txt").exists()
     assert main(["world", "show", "--world", str(tmp_path), "--out", str(tmp_path / "a.png")]) == 2
 
@@ -137,7 +139,7 @@ def test_bench_reports_images_per_second(capsys: pytest.CaptureFixture[str]) -> 
 
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)
-    args = parser.parse_args(["--logs", "1", "--frames", "2", "--width", "32", "--workers", "1"])
+    args = parser.parse_args(["--num-logs", "1", "--frames", "2", "--width", "32", "--workers", "1"])
     assert bench.run(args) == 0
     result = json.loads(capsys.readouterr().out.splitlines()[0])
     assert result["images"] == 14 and result["images_per_s"] > 0

@@ -46,8 +46,12 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--sweep-cross-camera", action="store_true", default=None, help="also match overlapping cameras"
     )
-    p.add_argument("--logs", type=int, default=None, help="traversals in the world (default: the preset's)")
-    p.add_argument("--val-logs", type=int, default=None, help="the last logs, held out")
+    p.add_argument(
+        "--num-logs", type=int, default=None, help="traversals in the world (default: the preset's)"
+    )
+    p.add_argument(
+        "--num-val-logs", type=int, default=None, help="the last logs, held out (default: the preset's)"
+    )
     add_settings_argument(p)
     p.set_defaults(run=run)
     seeds = subparsers.add_parser(
@@ -90,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
         planes=args.sweep_planes,
         sweep_offsets=None if args.sweep_offsets is None else tuple(args.sweep_offsets),
         sweep_cross_camera=args.sweep_cross_camera,
-        num_logs=args.logs,
-        val_logs=args.val_logs,
+        num_logs=args.num_logs,
+        val_logs=args.num_val_logs,
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output

@@ -7,6 +7,9 @@ import json
 import time
 from typing import Any
 
+from priormap.cli.common import add_setting_argument, validated_settings
+from priormap.cli.serve import MAPTILE
+
 
 def register(subparsers: Any) -> None:
     """Add the `compact` command."""
@@ -18,9 +21,13 @@ def register(subparsers: Any) -> None:
             "catalog reload). S3 settings come from the PRIORMAP_MAPTILE_ environment, as for the service."
         ),
     )
-    compact.add_argument("--store", help="local directory or s3://bucket/prefix (default ./data/map.zarr)")
-    compact.add_argument("--city", default="", help="only this city")
-    compact.add_argument("--tile", action="append", default=[], help="only tile TX,TY of --city (repeatable)")
+    add_setting_argument(
+        compact, "--store", MAPTILE, "store", "map store: a local directory or s3://bucket/prefix"
+    )
+    compact.add_argument("--city", default="", help="only this city (default: every city)")
+    compact.add_argument(
+        "--tile", action="append", default=[], help="only tile TX,TY of --city (repeatable; default: all)"
+    )
     compact.add_argument(
         "--min-new-layers",
         type=int,
@@ -55,13 +62,12 @@ def _tiles(city: str, specs: list[str]) -> list[Any] | None:
 
 
 def _compact(args: argparse.Namespace) -> int:
-    from priormap.cli.serve import _validated
     from priormap_maptile.main import open_store
     from priormap_maptile.service import MapTileService
     from priormap_maptile.settings import load_settings
 
     tiles = _tiles(args.city, args.tile)
-    settings = _validated(load_settings, store=args.store)
+    settings = validated_settings(load_settings, "PRIORMAP_MAPTILE_", store=args.store)
     service = MapTileService(open_store(settings, create=False), cache_bytes=0, read_threads=1)
     try:
         start = time.perf_counter()

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from priormap.cli.common import READ_TOKEN, add_token_argument
 
 if TYPE_CHECKING:
     from priormap.evaluation.bootstrap import BootstrapSettings
@@ -32,9 +33,7 @@ def register(subparsers: Any) -> None:
     catalog = parser.add_mutually_exclusive_group()
     catalog.add_argument("--maptile", help="gRPC address of the map-tile service (for coverage subsets)")
     catalog.add_argument("--store", type=Path, help="map store directory (for coverage subsets)")
-    parser.add_argument(
-        "--token", default=os.environ.get("PRIORMAP_TOKEN", ""), help="read token for --maptile"
-    )
+    add_token_argument(parser, READ_TOKEN, "map-tile read token for --maptile")
     parser.add_argument("--out", type=Path, help="report directory (default: P/eval)")
     parser.add_argument(
         "--baseline", type=Path, help="a second predictions directory, e.g. without the prior"

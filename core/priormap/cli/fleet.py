@@ -8,6 +8,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from priormap.cli.common import INFERENCE_TOKEN, add_token_argument
+
 
 def register(subparsers: Any) -> None:
     """Add the fleet commands."""
@@ -24,7 +26,7 @@ def register(subparsers: Any) -> None:
         "load", help="N concurrent vehicle streams for a bounded time; latency split"
     )
     _common(load)
-    load.add_argument("--duration", type=float, default=30.0, help="seconds")
+    load.add_argument("--duration", type=float, default=30.0, help="seconds of load")
     load.add_argument(
         "--rate", type=float, default=0.0, help="frames per second per vehicle (0: closed loop)"
     )
@@ -33,12 +35,16 @@ def register(subparsers: Any) -> None:
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--perception", default=os.environ.get("PRIORMAP_PERCEPTION_ADDR", "127.0.0.1:50061"))
-    parser.add_argument("--token", default=os.environ.get("PRIORMAP_TOKEN", ""))
+    parser.add_argument(
+        "--perception",
+        default=os.environ.get("PRIORMAP_PERCEPTION_ADDR", "127.0.0.1:50061"),
+        help="gRPC address of the perception service (env PRIORMAP_PERCEPTION_ADDR)",
+    )
+    add_token_argument(parser, INFERENCE_TOKEN, "perception inference token")
     parser.add_argument("--data", required=True, help="dataset root (AV2 layout)")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--logs", nargs="*", help="logs to replay (default: every log of the split)")
-    parser.add_argument("--vehicles", type=int, default=1)
+    parser.add_argument("--split", default="val", help="split directory under --data")
+    parser.add_argument("--logs", nargs="+", help="logs to replay (default: every log of the split)")
+    parser.add_argument("--vehicles", type=int, default=1, help="concurrent simulated vehicles")
     parser.add_argument("--interval", type=int, default=5, help="keep every n-th sweep (5: 2 Hz)")
     parser.add_argument("--limit", type=int, default=0, help="frames per log (0: all)")
     parser.add_argument("--no-prior", action="store_true", help="camera-only")
@@ -88,13 +94,11 @@ def _replay(args: argparse.Namespace) -> int:
     )
     print(f"predictions in {out}")
     if args.eval:
-        from priormap.cli import evaluate
+        from priormap.cli.main import main
 
-        parser = argparse.ArgumentParser(prog="priormap")
-        evaluate.register(parser.add_subparsers())
-        evaluate.run(
-            parser.parse_args(["eval", "--predictions", str(out), "--data", args.data, "--split", args.split])
-        )
+        code = main(["eval", "--predictions", str(out), "--data", args.data, "--split", args.split])
+        if code != 0:
+            return code
     return 0 if report.errors == 0 else 1
 
 

@@ -2,7 +2,8 @@
 
 Each command module exposes `register(subparsers)`, which adds its sub-commands and binds each to a
 function `run(args) -> int`. Modules are imported lazily, so `priormap patch` on a vehicle does not import
-torch or zarr. Bad input exits with code 2 and one line on stderr.
+torch or zarr. Bad input exits with code 2 and a runtime failure with code 1, each with one line on stderr
+(`priormap.cli.common.EXIT_CODES`).
 """
 
 from __future__ import annotations
@@ -11,8 +12,20 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any
 
-from priormap.errors import PriormapError
+from priormap.cli.common import EXIT_CODES, DefaultsHelpFormatter, resolve_tokens
+from priormap.errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    PriormapError,
+)
+
+# Errors of the request itself (exit 2); any other PriormapError is a failure while running (exit 1),
+# e.g. the client SDK's ServiceUnavailable for a refused connection or a timeout.
+USAGE_ERRORS = (InvalidArgument, NotFound, FailedPrecondition, PermissionDenied)
 
 # (module, help) for each command group, in the order `priormap --help` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -34,7 +47,11 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 class _ArgumentParser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are one line and exit code 2."""
+    """An ArgumentParser whose usage errors are one line and exit code 2, and whose help shows defaults."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]  # argparse types it NoReturn
         sys.stderr.write(f"{self.prog}: error: {message}\n")
@@ -43,7 +60,12 @@ class _ArgumentParser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The full parser; command modules that are not installed in this role are skipped."""
-    parser = _ArgumentParser(prog="priormap", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _ArgumentParser(
+        prog="priormap",
+        description=__doc__.splitlines()[0] if __doc__ else None,
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     subparsers = parser.add_subparsers(dest="command", required=True, parser_class=_ArgumentParser)
     for name in COMMAND_MODULES:
         try:
@@ -63,11 +85,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown and not getattr(args, "passes_unknown_args", False):
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.unknown_args = unknown
+    resolve_tokens(args)
     try:
         code: int = args.run(args)
     except PriormapError as exc:
         sys.stderr.write(f"priormap: error: {exc}\n")
-        return 2
+        return 2 if isinstance(exc, USAGE_ERRORS) else 1
     except KeyboardInterrupt:
         return 130
     return code

@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from priormap.cli.common import READ_TOKEN, add_token_argument
+
 DEFAULT_TARGET = os.environ.get("PRIORMAP_MAPTILE_ADDR", "127.0.0.1:50051")
 
 
@@ -18,11 +20,11 @@ def register(subparsers: Any) -> None:
     """Add the map query commands."""
     patch = subparsers.add_parser("patch", help="fetch a prior-map patch around a pose")
     _common(patch)
-    patch.add_argument("--city", required=True)
+    patch.add_argument("--city", required=True, help="city code of the pose")
     patch.add_argument("--x", type=float, required=True, help="ego x in the city frame, m")
     patch.add_argument("--y", type=float, required=True, help="ego y in the city frame, m")
-    patch.add_argument("--z", type=float, default=0.0)
-    patch.add_argument("--yaw-deg", type=float, default=0.0)
+    patch.add_argument("--z", type=float, default=0.0, help="ego z in the city frame, m")
+    patch.add_argument("--yaw-deg", type=float, default=0.0, help="ego heading in the city frame, degrees")
     patch.add_argument("--range", dest="range_m", type=float, default=51.2, help="L-infinity half width, m")
     patch.add_argument("--time-ns", type=int, default=0, help="query time (0: no time-window exclusion)")
     patch.add_argument("--log-id", default="", help="current log, excluded")
@@ -30,7 +32,7 @@ def register(subparsers: Any) -> None:
     patch.add_argument("--window-s", type=float, default=None, help="exclusion window (default: service's)")
     patch.add_argument("--largest-k", type=int, default=0, help="keep only the k largest layers per tile")
     patch.add_argument("--merge-voxel", type=float, default=0.0, help="merge layers into voxels of this size")
-    patch.add_argument("--no-descriptors", action="store_true")
+    patch.add_argument("--no-descriptors", action="store_true", help="leave the descriptor column out")
     patch.add_argument(
         "--voxel-columns",
         action="store_true",
@@ -41,19 +43,23 @@ def register(subparsers: Any) -> None:
 
     catalog = subparsers.add_parser("catalog", help="list committed traversals")
     _common(catalog)
-    catalog.add_argument("--city", default="")
+    catalog.add_argument("--city", default="", help="only this city (default: every city)")
     catalog.set_defaults(run=_catalog)
 
     coverage = subparsers.add_parser("coverage", help="traversals per tile of a city")
     _common(coverage)
-    coverage.add_argument("--city", required=True)
+    coverage.add_argument("--city", required=True, help="city code")
     coverage.set_defaults(run=_coverage)
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--maptile", default=DEFAULT_TARGET, help="gRPC address of the map-tile service")
-    parser.add_argument("--token", default=os.environ.get("PRIORMAP_TOKEN", ""))
-    parser.add_argument("--timeout", type=float, default=30.0)
+    parser.add_argument(
+        "--maptile",
+        default=DEFAULT_TARGET,
+        help="gRPC address of the map-tile service (env PRIORMAP_MAPTILE_ADDR)",
+    )
+    add_token_argument(parser, READ_TOKEN, "map-tile read token")
+    parser.add_argument("--timeout", type=float, default=30.0, help="seconds the call may take")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 

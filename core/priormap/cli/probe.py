@@ -33,12 +33,12 @@ def register(subparsers: Any) -> None:
     )
     add_settings_argument(p)
     p.add_argument("--steps", type=int, default=400, help="training steps, one fresh batch each")
-    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--batch-size", type=int, default=2, help="fresh samples per step")
     p.add_argument("--boxes", type=int, default=6, help="boxes: cars per frame")
     p.add_argument("--cities", type=int, default=8, help="map: training cities (poses are fresh every step)")
     p.add_argument("--eval-samples", type=int, default=24, help="map: held-out samples (in other cities)")
     p.add_argument("--warmup-steps", type=int, default=100, help="map: linear warm-up steps")
-    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     p.add_argument(
         "--seed",
         type=int,

@@ -15,11 +15,11 @@ def register(subparsers: Any) -> None:
     gen = sub.add_parser("generate", help="write a synthetic world")
     gen.add_argument("--out", type=Path, required=True, help="output directory (absent or empty)")
     gen.add_argument("--seed", type=int, default=0, help="world seed (same seed, same bytes)")
-    gen.add_argument("--logs", type=int, default=4, help="number of traversals")
+    gen.add_argument("--num-logs", type=int, default=4, help="number of traversals")
     gen.add_argument("--frames", type=int, default=150, help="frames per traversal")
     gen.add_argument("--width", type=int, default=320, help="width of the landscape cameras in px")
     gen.add_argument("--height", type=int, default=0, help="their height in px (0: AV2 aspect ratio)")
-    gen.add_argument("--val-logs", type=int, default=0, help="how many of the last logs go to split val")
+    gen.add_argument("--num-val-logs", type=int, default=0, help="how many of the last logs go to split val")
     gen.add_argument("--frame-rate", type=float, default=10.0, help="synchronized frame rate in Hz")
     gen.add_argument("--density", type=float, default=1.0, help="multiplier of dynamic objects")
     gen.add_argument(
@@ -62,11 +62,11 @@ def run_generate(args: argparse.Namespace) -> int:
         raise InvalidArgument("out", f"expected a directory, got {args.out}")
     cfg = WorldConfig(
         seed=args.seed,
-        num_logs=args.logs,
+        num_logs=args.num_logs,
         num_frames=args.frames,
         width_px=args.width,
         height_px=args.height,
-        val_logs=args.val_logs,
+        val_logs=args.num_val_logs,
         frame_rate_hz=args.frame_rate,
         density=args.density,
         city=CityConfig(num_x_streets=args.streets[0], num_y_streets=args.streets[1]),

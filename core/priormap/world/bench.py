@@ -11,7 +11,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `priormap bench world`."""
-    parser.add_argument("--logs", type=int, default=2, help="traversals to generate")
+    parser.add_argument("--num-logs", type=int, default=2, help="traversals to generate")
     parser.add_argument("--frames", type=int, default=10, help="frames per traversal")
     parser.add_argument("--width", type=int, default=320, help="width of the landscape cameras in px")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes")
@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from priormap.world.generate import WorldConfig, generate_world
     from priormap.world.sensors import RING_CAMERAS
 
-    cfg = WorldConfig(seed=args.seed, num_logs=args.logs, num_frames=args.frames, width_px=args.width)
+    cfg = WorldConfig(seed=args.seed, num_logs=args.num_logs, num_frames=args.frames, width_px=args.width)
     with tempfile.TemporaryDirectory(prefix="priormap-bench-world-") as tmp:
         start = time.perf_counter()
         generate_world(cfg, Path(tmp) / "world", workers=args.workers)
