@@ -24,6 +24,7 @@ from pyarrow import flight
 
 from priormap import arrow_patch, wire
 from priormap.errors import InvalidArgument, PermissionDenied, PriormapError
+from priormap.retrieval import Patch
 from priormap.transport import grpc_status, read_pem, require_bearer
 from priormap.v1 import maptile_pb2
 from priormap_maptile.metrics import Metrics
@@ -87,15 +88,13 @@ class MapTileFlight(flight.FlightServerBase):  # type: ignore[misc]
         query = wire.query_from_proto(
             request, default_window_s=self.settings.exclude_window_s, max_range_m=self.settings.max_range_m
         )
-        if query.merge_voxel_m > 0:  # a merge needs every point first
-            patch = self.service.get_patch(query)
-            self.metrics.patch_points.inc(patch.point_count)
-            schema = arrow_patch.patch_schema(wire.patch_header(patch))
-            return schema, arrow_patch.record_batches(schema, patch.columns)
-        plan = self.service.plan_patch(query)
-        self.metrics.patch_points.inc(plan.point_count)
-        schema = arrow_patch.patch_schema(wire.plan_header(plan))
-        return schema, arrow_patch.plan_batches(plan, schema)
+        streamed = self.service.stream_patch(query)
+        self.metrics.patch_points.inc(streamed.point_count)
+        if isinstance(streamed, Patch):
+            schema = arrow_patch.patch_schema(wire.patch_header(streamed))
+            return schema, arrow_patch.record_batches(schema, streamed.columns)
+        schema = arrow_patch.patch_schema(wire.plan_header(streamed))
+        return schema, arrow_patch.plan_batches(streamed, schema)
 
     def _counted(
         self, context: flight.ServerCallContext, batches: Iterator[pa.RecordBatch], start: float

@@ -17,7 +17,8 @@ from grpc_reflection.v1alpha import reflection
 
 from priormap import wire
 from priormap.errors import InvalidArgument, PriormapError
-from priormap.mapformat import TileKey, column_specs
+from priormap.mapformat import TileKey
+from priormap.retrieval import Patch
 from priormap.transport import (
     RefuseUndecodable,
     add_grpc_port,
@@ -98,13 +99,11 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
                 default_window_s=self.settings.exclude_window_s,
                 max_range_m=self.settings.max_range_m,
             )
-            if query.merge_voxel_m > 0:  # a merge needs every point first
-                patch = self.service.get_patch(query)
-                self.metrics.patch_points.inc(patch.point_count)
-                return wire.patch_frames(patch, self.settings.chunk_bytes)
-            plan = self.service.plan_patch(query)
-            self.metrics.patch_points.inc(plan.point_count)
-            return wire.plan_frames(plan, self.settings.chunk_bytes)
+            streamed = self.service.stream_patch(query)
+            self.metrics.patch_points.inc(streamed.point_count)
+            if isinstance(streamed, Patch):
+                return wire.patch_frames(streamed, self.settings.chunk_bytes)
+            return wire.plan_frames(streamed, self.settings.chunk_bytes)
 
         stream = await self._call(context, "GetPatch", False, frames)
         sent = 0
@@ -216,15 +215,11 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         if first is None or first.WhichOneof("part") != "header":
             raise InvalidArgument("header", "a PutLayer stream starts with a LayerHeader")
         header = first.header
-        declared = {c.name: (c.dtype, c.width) for c in header.columns}
-        for name, (dtype, width) in column_specs(self.service.descriptor_dim).items():
-            if declared.get(name) != (dtype.name, width):
-                raise InvalidArgument(
-                    f"columns.{name}",
-                    f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})",
-                )
         return self.service.open_layer(
-            header.session_id, wire.tile_from_proto(header.tile), int(header.point_count)
+            header.session_id,
+            wire.tile_from_proto(header.tile),
+            int(header.point_count),
+            {c.name: (c.dtype, c.width) for c in header.columns},
         )
 
     def _settle_upload(self, upload: LayerUpload, context: grpc.aio.ServicerContext[Any, Any]) -> None:

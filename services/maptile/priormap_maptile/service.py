@@ -31,6 +31,7 @@ from priormap.mapformat import (
     TileKey,
     TraversalManifest,
     TraversalMeta,
+    column_specs,
     validate_city,
     validate_id,
 )
@@ -413,14 +414,21 @@ class MapTileService:
             )
         return session
 
-    def open_layer(self, session_id: str, tile: TileKey, point_count: int) -> LayerUpload:
+    def open_layer(
+        self, session_id: str, tile: TileKey, point_count: int, columns: Mapping[str, tuple[str, int]]
+    ) -> LayerUpload:
         """Start a layer upload; the session cannot commit until it finishes or is cancelled.
 
+        `columns` are the columns the writer declares, name -> (dtype name, width); they must be the
+        ones the map stores.
+
         Raises:
-            InvalidArgument: a point count outside [1, MAX_LAYER_POINTS].
+            InvalidArgument: a declared column the map does not store as declared, or a point count
+                outside [1, MAX_LAYER_POINTS].
             ResourceExhausted: the layer exceeds the upload buffer budget, or the session or the
                 server has as many uploads in progress as its limit allows.
         """
+        self._check_declared_columns(columns)
         if not 1 <= point_count <= MAX_LAYER_POINTS:
             raise InvalidArgument("point_count", f"{point_count} is outside [1, {MAX_LAYER_POINTS}]")
         upload = LayerUpload(session_id, tile, point_count, self.descriptor_dim, self._upload_budget)
@@ -436,6 +444,15 @@ class MapTileService:
             session.open_uploads[id(upload)] = tile
             self._uploads[id(upload)] = upload
         return upload
+
+    def _check_declared_columns(self, declared: Mapping[str, tuple[str, int]]) -> None:
+        """Every stored column declared with the map's dtype and width."""
+        for name, (dtype, width) in column_specs(self.descriptor_dim).items():
+            if declared.get(name) != (dtype.name, width):
+                raise InvalidArgument(
+                    f"columns.{name}",
+                    f"declared {declared.get(name)}, the map stores ({dtype.name}, {width})",
+                )
 
     def _check_upload_slots(self, session: WriteSession) -> None:
         """Raise ResourceExhausted when no further upload may start (call with the lock held)."""
@@ -962,6 +979,13 @@ class MapTileService:
         """The crops of a patch without copying points (streaming transports send layer by layer)."""
         sources, excluded, considered = self._patch_sources(query)
         return plan_patch(sources, query, self.descriptor_dim, excluded, considered)
+
+    def stream_patch(self, query: PatchQuery) -> Patch | PatchPlan:
+        """What a streaming transport sends: the plan of crops, or the patch when the query merges.
+
+        A merge needs every point first; otherwise the layers are cropped one by one as they are sent.
+        """
+        return self.get_patch(query) if query.merge_voxel_m > 0 else self.plan_patch(query)
 
     def _patch_sources(
         self, query: PatchQuery
