@@ -157,6 +157,15 @@ def test_a_layer_over_the_buffer_budget_is_resource_exhausted(client, stub):
     client.abort_traversal(session)
 
 
+def test_a_header_declaring_other_columns_than_the_map_stores_is_invalid(client, stub):
+    _, session = _session(client, 111)
+    header = _header(session, TileKey("PIT", 0, 0), 10, descriptor_dim=32)  # the map stores 64
+    error = _refused(stub.PutLayer.future(iter([header]), timeout=20, metadata=AUTH))
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT, error.details()
+    assert error.details().startswith("columns.descriptor")
+    client.abort_traversal(session)
+
+
 def test_uploads_are_capped_per_session_and_per_server(server, client, stub):
     _, first = _session(client, 111)
     _, second = _session(client, 112)
