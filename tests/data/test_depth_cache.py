@@ -14,10 +14,12 @@ from av2.utils.io import read_feather
 from priormap.data import av2_reader, depth, depth_cache
 from priormap.data.augment import BevAugConfig, ImageAugConfig
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
+from priormap.data.bench import time_depth_cache
 from priormap.data.dataset import AV2Dataset, DatasetConfig, collate
 from priormap.data.depth_cache import CameraDepthInputs, DepthCache
 from priormap.data.samples import Sample, SparseDepth
 from priormap.data.splits import SampleKey
+from priormap.errors import InvalidArgument
 
 from .av2_fixture import LIDAR_TS, LOG_ID, annotated_timestamps, make_log_copy
 
@@ -256,3 +258,12 @@ def test_a_failed_write_leaves_nothing_and_the_read_still_works(
     not_a_dir.write_text("")
     monkeypatch.undo()
     assert_same_depth(read(root, cached(not_a_dir)), expected)
+
+
+def test_benchmark_times_three_passes_and_refuses_a_filled_cache(root: Path, tmp_path: Path) -> None:
+    keys = [SampleKey("train", LOG_ID, LIDAR_TS)]
+    timing = time_depth_cache(root, "train", keys, LIGHT, tmp_path / "depth")
+    assert timing.samples == 1 and timing.entry_mb > 0
+    assert timing.warm.cpu_s_per_sample < timing.uncached.cpu_s_per_sample
+    with pytest.raises(InvalidArgument, match="already holds entries"):
+        time_depth_cache(root, "train", keys, LIGHT, tmp_path / "depth")
