@@ -163,6 +163,7 @@ def with_finished_rows(config: AblationConfig, out: Path, say: Say) -> AblationC
 
 def train_run(config: AblationConfig, row: RowSpec, world: Path, out: Path, stores: Path) -> TrainRun:
     """The training run of one row: the preset with the row's variant and store, deterministic on CPU."""
+    from priormap.data.av2_reader import default_depth_cache_dir
     from priormap_perception.train.run import TrainRun
 
     return TrainRun(
@@ -173,6 +174,7 @@ def train_run(config: AblationConfig, row: RowSpec, world: Path, out: Path, stor
         split="train",
         store=None if row.store is None else store_dir(stores, row.store),
         largest_k=row.largest_k if row.store is not None else 0,
+        depth_cache=default_depth_cache_dir(world),  # shared by every row and seed of this world
         steps=config.steps,
         warmup_steps=config.warmup_steps,
         batch_size=config.batch_size,

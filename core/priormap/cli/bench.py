@@ -12,6 +12,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "world": ("priormap.world.bench", "synthetic world generation speed (images per second)"),
     "mapbuilder": ("priormap_mapbuilder.bench", "map-builder frames per second and depth error"),
     "model": ("priormap_perception.bench", "perception model latency and peak memory"),
+    "depth": (
+        "priormap.data.bench",
+        "sparse-depth cache: CPU seconds per sample read, uncached, cold and warm",
+    ),
 }
 
 

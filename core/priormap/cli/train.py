@@ -42,6 +42,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--store", default="", help="local map store of the prior (omit: train without a prior)")
     p.add_argument(
+        "--depth-cache",
+        default="",
+        help="directory caching each sweep's LiDAR depth targets across epochs and runs, e.g. "
+        "DATA/.cache/depth (omit: project the sweep at every read)",
+    )
+    p.add_argument(
         "--largest-k",
         type=int,
         default=0,
@@ -143,6 +149,7 @@ def train_run(args: argparse.Namespace) -> Any:
             logs=None if args.logs is None else tuple(args.logs),
             store=Path(args.store) if args.store else None,
             largest_k=args.largest_k,
+            depth_cache=Path(args.depth_cache) if args.depth_cache else None,
             steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,

@@ -36,6 +36,7 @@ class TrainRun:
         logs: train on these logs of the split only (None: all).
         store: local map store of the prior (None: train without a prior).
         largest_k: query only the k largest layers per tile (0: all layers).
+        depth_cache: directory caching each sweep's LiDAR depth targets (None: project every read).
         steps: optimizer steps in total (the cosine schedule's length).
         batch_size: samples per step and process.
         lr, warmup_steps, grad_clip, amp: optimisation (`TrainConfig`).
@@ -64,6 +65,7 @@ class TrainRun:
     logs: tuple[str, ...] | None = None
     store: Path | None = None
     largest_k: int = 0
+    depth_cache: Path | None = None
     steps: int = 1000
     batch_size: int = 1
     lr: float = 2e-4
@@ -166,7 +168,7 @@ def _train(run: TrainRun) -> None:
     """Build data, model and trainer, then train (torch is imported here, not at CLI start-up)."""
     import torch
 
-    from priormap.data.av2_reader import AV2Reader
+    from priormap.data.av2_reader import AV2Reader, ReaderConfig
     from priormap.data.splits import build_index
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.ddp import DistributedContext
@@ -179,7 +181,7 @@ def _train(run: TrainRun) -> None:
     ctx = DistributedContext.from_env(run.device)
     seed_everything(run.seed + ctx.rank, run.deterministic)
     provider = _prior_provider(run, config)
-    reader = AV2Reader(run.data, run.split)
+    reader = AV2Reader(run.data, run.split, ReaderConfig(depth_cache_dir=run.depth_cache))
     logs = None if run.logs is None else list(run.logs)
     keys = build_index(reader, logs, interval=run.interval, with_images=True)
     epoch = _loader(run, config, reader, keys, provider, ctx)
