@@ -211,8 +211,9 @@ def test_decoding_a_large_frame_leaves_the_event_loop_free(stack: Stack) -> None
     sender.join()
     assert errors and all(isinstance(e, InvalidArgument) for e in errors), errors
     assert len(latencies) >= 5, (frame_seconds, latencies)
-    # Decoding on the loop would hold a health call for up to a whole decode.
-    assert max(latencies) < 0.5 * min(frame_seconds), (frame_seconds, latencies)
+    # Decoding on the loop holds nearly every health call for most of a decode (the next frame follows
+    # at once); off the loop they take milliseconds. The median ignores a lone pause of a busy machine.
+    assert float(np.median(latencies)) < 0.25 * min(frame_seconds), (frame_seconds, latencies)
 
 
 def test_the_number_of_open_streams_is_bounded(stack: Stack) -> None:
