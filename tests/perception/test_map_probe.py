@@ -13,10 +13,17 @@ from shapely.geometry import LineString, Polygon
 
 from priormap.cli.main import main
 from priormap.errors import InvalidArgument
+from priormap.evaluation.mapping import MapGroundTruth
 from priormap.world import scene
 from priormap_perception.model.config import preset
+from priormap_perception.model.decode import MapElements
 from priormap_perception.model.model import PerceptionModel
-from priormap_perception.train.map_probe import MapProbeConfig, ProbeScenes, run_map_probe
+from priormap_perception.train.map_probe import (
+    MapProbeConfig,
+    ProbeScenes,
+    line_offsets,
+    run_map_probe,
+)
 
 # The prior class that marks each map class on the ground (MAP_CLASSES order).
 MARKS = (scene.CLASS_ID["crosswalk"], scene.CLASS_ID["lane_marking"], scene.CLASS_ID["curb"])
@@ -67,10 +74,27 @@ def test_the_probe_trains_and_scores_with_and_without_the_prior(tmp_path: Path) 
     report = run_map_probe(PerceptionModel(preset("tiny")), probe, tmp_path)
     assert report.steps == 2 and (tmp_path / "last.pt").is_file()
     assert report.with_prior.num_samples == report.without_prior.num_samples == 2
-    assert set(report.to_json()) == {"steps", "seconds", "with_prior", "without_prior"}
+    assert set(report.to_json()) == {"steps", "seconds", "with_prior", "without_prior", "offsets"}
     args = ["probe", "--task", "map", "--steps", "1", "--eval-samples", "1", "--cities", "1"]
     code = main([*args, "--out", str(tmp_path / "cli")])
     assert code == 0
     written = json.loads((tmp_path / "cli" / "probe.json").read_text())
     assert written["config"] == "tiny" and "map" in written["with_prior"]
     assert main(["probe", "--task", "map", "--config", "tiny:no-prior", "--steps", "1"]) == 2
+
+
+def test_line_offsets_read_a_shift_of_the_predictions() -> None:
+    ends = [((5.0, 4.0), (25.0, 4.0)), ((-20.0, -6.0), (0.0, -6.0))]
+    truth = MapGroundTruth.from_polylines([np.array(e) for e in ends], [1, 2])
+    shift = np.array([0.0, 0.5])  # every prediction 0.5 m to the left
+    t = np.linspace(0.0, 1.0, 20)[:, None]
+    points = torch.tensor(np.stack([np.add(a, t * np.subtract(b, a)) + shift for a, b in ends]))
+    elements = MapElements(points.float(), torch.tensor([0.9, 0.8]), torch.tensor([1, 2]))
+    offsets = line_offsets([elements], [truth])
+    assert offsets.lines == offsets.matched == 2
+    assert offsets.mean_offset_m[0] == pytest.approx(0.0, abs=0.05)
+    assert offsets.mean_offset_m[1] == pytest.approx(0.5, abs=0.05)
+    # the left line moves away from the ego, the right one towards it
+    assert offsets.radial_m == pytest.approx(0.25 * (4 / np.hypot(15, 4) - 6 / np.hypot(10, 6)), abs=0.02)
+    wrong_class = MapElements(points.float(), torch.tensor([0.9, 0.8]), torch.tensor([0, 0]))
+    assert line_offsets([wrong_class], [truth]).lines == 0

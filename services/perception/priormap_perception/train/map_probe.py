@@ -20,7 +20,7 @@ import json
 import math
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -31,7 +31,13 @@ from av2.map.map_api import ArgoverseStaticMap
 from priormap.data.dataset import Batch
 from priormap.data.mapgt import MapGTConfig, extract_map_geometries, load_vector_map, vectorize
 from priormap.errors import InvalidArgument
-from priormap.evaluation.mapping import MapGroundTruth, MapMetrics, evaluate_map
+from priormap.evaluation.mapping import (
+    MapGroundTruth,
+    MapMetrics,
+    chamfer_matrix,
+    evaluate_map,
+    resample_polylines,
+)
 from priormap.evaluation.predictions import MapPredictions
 from priormap.geometry import SE3
 from priormap.typing import NDArrayF32, NDArrayF64
@@ -84,18 +90,95 @@ class MapProbeConfig:
 
 
 @dataclass(frozen=True)
+class LineOffsets:
+    """Where the predicted lines sit against the true ones (a frame or grid misalignment shows here).
+
+    Each true line is paired with its nearest prediction of the same class (Chamfer distance, scores
+    above `SCORE_CUT`); pairs within `MATCH_M` count. The offset of a pair is the mean, over the true
+    line's points, of (nearest predicted point - true point), in the ego frame.
+
+    Attributes:
+        lines: true lines with a prediction of their class.
+        matched: of those, pairs within `MATCH_M`.
+        median_chamfer_m: median Chamfer distance of the matched pairs.
+        mean_offset_m: (x, y) mean offset of the matched pairs; near zero unless something is shifted.
+        offset_se_m: (x, y) standard error of that mean.
+        radial_m: mean offset along the direction from the ego to the true line (+: away from the ego).
+        radial_se_m: its standard error.
+    """
+
+    lines: int
+    matched: int
+    median_chamfer_m: float
+    mean_offset_m: tuple[float, float]
+    offset_se_m: tuple[float, float]
+    radial_m: float
+    radial_se_m: float
+
+    SCORE_CUT = 0.3
+    MATCH_M = 3.0
+
+    def to_markdown(self) -> str:
+        """One sentence with the figures."""
+        (dx, dy), (sx, sy) = self.mean_offset_m, self.offset_se_m
+        return (
+            f"{self.matched} of {self.lines} true lines within {self.MATCH_M:g} m of a prediction: median "
+            f"Chamfer {self.median_chamfer_m:.2f} m; mean offset x {dx:+.2f} ± {sx:.2f} m, "
+            f"y {dy:+.2f} ± {sy:.2f} m; radial {self.radial_m:+.2f} ± {self.radial_se_m:.2f} m."
+        )
+
+
+def line_offsets(predictions: list[MapElements], truths: list[MapGroundTruth]) -> LineOffsets:
+    """`LineOffsets` of decoded predictions against the resampled ground truth of the same samples."""
+    pairs: list[tuple[float, NDArrayF64, NDArrayF64]] = []  # (chamfer, offset, true centroid)
+    lines = 0
+    for elements, truth in zip(predictions, truths, strict=True):
+        keep = (elements.score > LineOffsets.SCORE_CUT).numpy()
+        pred_points = elements.points_m.double().numpy()[keep]
+        pred_labels = elements.label.numpy()[keep]
+        for true_line, label in zip(truth.points_m, truth.labels, strict=True):
+            same = pred_points[pred_labels == label]
+            if len(same) == 0:
+                continue
+            lines += 1
+            dense = resample_polylines(list(same), true_line.shape[0])  # (P, S, 2)
+            distance = chamfer_matrix(dense, true_line[None])[:, 0]  # (P,)
+            best = dense[int(np.argmin(distance))]  # (S, 2)
+            nearest = best[np.linalg.norm(true_line[:, None] - best[None], axis=-1).argmin(axis=1)]
+            pairs.append((float(distance.min()), (nearest - true_line).mean(axis=0), true_line.mean(axis=0)))
+    near = [p for p in pairs if p[0] < LineOffsets.MATCH_M]
+    if not near:
+        return LineOffsets(lines, 0, math.nan, (math.nan, math.nan), (math.nan, math.nan), math.nan, math.nan)
+    offset = np.stack([p[1] for p in near])  # (M, 2)
+    centre = np.stack([p[2] for p in near])  # (M, 2)
+    radial = (offset * centre).sum(axis=1) / np.maximum(np.linalg.norm(centre, axis=1), 1e-6)  # (M,)
+    se = offset.std(axis=0) / math.sqrt(len(near))
+    return LineOffsets(
+        lines=lines,
+        matched=len(near),
+        median_chamfer_m=float(np.median([p[0] for p in near])),
+        mean_offset_m=(float(offset[:, 0].mean()), float(offset[:, 1].mean())),
+        offset_se_m=(float(se[0]), float(se[1])),
+        radial_m=float(radial.mean()),
+        radial_se_m=float(radial.std() / math.sqrt(len(near))),
+    )
+
+
+@dataclass(frozen=True)
 class MapProbeReport:
     """What the probe measured on held-out samples.
 
     Attributes:
         with_prior: metrics with the exact prior.
         without_prior: metrics of the same checkpoint and samples with the prior removed.
+        offsets: where the predicted lines sit against the true ones, with the prior.
         steps: training steps run.
         seconds: wall time of training and scoring.
     """
 
     with_prior: MapMetrics
     without_prior: MapMetrics
+    offsets: LineOffsets | None = None
     steps: int = 0
     seconds: float = 0.0
 
@@ -106,6 +189,7 @@ class MapProbeReport:
             "seconds": round(self.seconds, 1),
             "with_prior": {"map": self.with_prior.map, "ap": dict(self.with_prior.ap)},
             "without_prior": {"map": self.without_prior.map, "ap": dict(self.without_prior.ap)},
+            "offsets": None if self.offsets is None else asdict(self.offsets),
         }
 
     def to_markdown(self) -> str:
@@ -114,6 +198,8 @@ class MapProbeReport:
         rows = ["| prior | mAP | " + " | ".join(classes) + " |", "|" + " --- |" * (2 + len(classes))]
         for name, m in (("exact", self.with_prior), ("removed", self.without_prior)):
             rows.append(f"| {name} | {m.map:.3f} | " + " | ".join(f"{m.ap[c]:.3f}" for c in classes) + " |")
+        if self.offsets is not None:
+            rows += ["", "With the prior: " + self.offsets.to_markdown()]
         return "\n".join(rows)
 
 
@@ -325,6 +411,7 @@ def score(model: PerceptionModel, probe: MapProbeConfig) -> MapProbeReport:
         for i, s in enumerate(samples)
     }
     metrics = []
+    decoded: list[list[MapElements]] = []
     for keep_prior in (True, False):
         predictions = []
         for start in range(0, len(samples), probe.batch_size):
@@ -337,7 +424,9 @@ def score(model: PerceptionModel, probe: MapProbeConfig) -> MapProbeReport:
             output = model(inputs)
             predictions += decode_map(output.mapping, model.config.mapping.num_output)
         metrics.append(evaluate_map(_as_predictions(predictions), truth))
-    return MapProbeReport(metrics[0], metrics[1])
+        decoded.append(predictions)
+    offsets = line_offsets(decoded[0], [truth[("probe", i)] for i in range(len(samples))])
+    return MapProbeReport(metrics[0], metrics[1], offsets)
 
 
 def _as_predictions(elements: list[MapElements]) -> MapPredictions:
@@ -394,6 +483,4 @@ def run_map_probe(
         progress=False,
     )
     report = score(model, probe)
-    return MapProbeReport(
-        report.with_prior, report.without_prior, trainer.state.step, time.perf_counter() - started
-    )
+    return replace(report, steps=trainer.state.step, seconds=time.perf_counter() - started)
