@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar, cast
+from typing import Protocol, TypeVar, cast
 
 import numpy as np
 from google.protobuf.message import DecodeError, Message
@@ -717,8 +717,3 @@ def bbox_of(xyz_city: NDArrayAny) -> tuple[float, float, float, float]:
     """Exact (x_min, y_min, x_max, y_max) of stored float32 points."""
     lo, hi = xyz_city[:, :2].min(axis=0), xyz_city[:, :2].max(axis=0)
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
-
-
-def as_str_list(values: Sequence[Any]) -> list[str]:
-    """Plain list of strings (protobuf repeated fields)."""
-    return [str(v) for v in values]
