@@ -34,6 +34,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy core services clients
+	$(PY) scripts/check_sizes.py
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

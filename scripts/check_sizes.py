@@ -1,0 +1,94 @@
+"""Size limits of the source (outside tests): files of at most 600 lines, functions of at most 80.
+
+Run by `make lint`. A file or function over its limit fails the check unless it is listed in
+`EXCEPTIONS` with the reason it is still that long; a listed entry that is back under its limit fails
+too, so the list only shrinks.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+ROOTS = ("core", "services", "clients")
+MAX_FILE_LINES = 600
+MAX_FUNCTION_LINES = 80
+
+EXCEPTIONS: dict[str, str] = {
+    # files
+    "core/priormap/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
+    "core/priormap/ablation/seeds.py": "pairing, bootstrap and the report; the report can move out",
+    "services/perception/priormap_perception/model/config.py": "module configs and presets; presets can move",
+    "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
+    "core/priormap/wire.py": "codecs of every message; patch and tile codecs can split",
+    "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",
+    "core/priormap/world/city.py": "streets, blocks and the vector map; the vector map can move",
+    "core/priormap/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
+    "services/maptile/priormap_maptile/bench.py": "the scaling and wire studies; one module each",
+    "services/maptile/priormap_maptile/service.py": "catalog, reads, writes and GC in one class; split them",
+    # functions
+    "core/priormap/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; to split",
+    "core/priormap/evaluation/runner.py::evaluate_runs": "loads, scores and reports both tasks; to split",
+    "core/priormap/world/render.py::raycast": "one vectorised ray-casting kernel; splitting costs speed",
+    "core/priormap/world/agents.py::make_agents": "agent kinds drawn in one place; to split per kind",
+    "core/priormap/world/agents.py::agent_boxes": "boxes of every agent kind; to split per kind",
+    "core/priormap/world/city.py::_build_vector_map": "lanes, dividers, boundaries, crossings; to split",
+    "core/priormap/world/city.py::_populate_blocks": "buildings, poles and parked cars; one helper each",
+    "core/priormap/world/show.py::show_world": "one figure of many panels; one helper per panel",
+    "core/priormap/cli/demo.py::_run": "the demo's stages in order; one function per stage",
+    "core/priormap/cli/train.py::register": "the train command's flags, one call each",
+    "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
+    "core/priormap/ablation/seeds.py::summary_markdown": "the seeds report's tables; one helper per table",
+    "core/priormap/ablation/predict.py::predict_decodings": "every decoding variant's prediction; to split",
+    "services/maptile/priormap_maptile/bench.py::run": "the study's stages in order; to split",
+    "services/maptile/priormap_maptile/bench.py::_grpc_measurements": "interleaved transport timings",
+    "services/perception/priormap_perception/bench.py::run": "the benchmark's stages in order; to split",
+    "services/perception/priormap_perception/model/denoising.py::make_denoising": "denoising queries "
+    "and their attention mask in the order of SparseDrive's",
+    "clients/python/priormap_client/replay.py::replay": "replay loop with warm-up, timing and results",
+}
+
+
+def _functions(tree: ast.AST) -> list[tuple[str, int]]:
+    """(name, lines) of every function and method."""
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            assert node.end_lineno is not None
+            found.append((node.name, node.end_lineno - node.lineno + 1))
+    return found
+
+
+def violations(root: Path) -> dict[str, int]:
+    """Every file and `file::function` over its limit, with its length."""
+    over: dict[str, int] = {}
+    for top in ROOTS:
+        for path in sorted((root / top).rglob("*.py")):
+            if "_pb2" in path.name:
+                continue  # generated stubs
+            name = path.relative_to(root).as_posix()
+            text = path.read_text()
+            lines = text.count("\n") + 1
+            if lines > MAX_FILE_LINES:
+                over[name] = lines
+            for function, length in _functions(ast.parse(text)):
+                if length > MAX_FUNCTION_LINES:
+                    over[f"{name}::{function}"] = length
+    return over
+
+
+def main() -> int:
+    """Print what breaks the limits and is not excepted, and exceptions no longer needed."""
+    over = violations(Path(__file__).resolve().parents[1])
+    failures = [f"{name}: {length} lines" for name, length in over.items() if name not in EXCEPTIONS]
+    failures += [f"{name}: within its limit now, unlist it" for name in EXCEPTIONS if name not in over]
+    for line in failures:
+        print(line)  # the report of a lint step
+    if failures:
+        print(f"limits: {MAX_FILE_LINES} lines a file, {MAX_FUNCTION_LINES} a function")
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
