@@ -121,3 +121,20 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     assert plain["mAP"] == eval_plain["mAP"] and plain["CDS"] == eval_plain["CDS"]
     assert (sweep / "decoding.png").stat().st_size > 0 and (sweep / "eval" / "metrics.md").is_file()
     assert "| 1 | 30 | 0 |" in (sweep / "decoding.md").read_text()
+
+
+def test_a_run_repeats_from_the_config_file_beside_its_checkpoint(tmp_path: Path) -> None:
+    root = make_log_copy(tmp_path / "data", extra_sweeps=1)
+    args = ["train", "--data", str(root), "--interval", "1", "--steps", "1", "--num-workers", "0"]
+    args += ["--warmup-steps", "1", "--no-progress"]
+    first, second = tmp_path / "first", tmp_path / "second"
+    tuned = ["--config", "tiny:no-prior", "--set", "fpn.unit_scale=true"]
+    assert main([*args, *tuned, "--out", str(first)]) == 0
+    assert (first / "config.yaml").is_file()
+    assert main([*args, "--config", str(first / "config.yaml"), "--out", str(second)]) == 0
+    assert load_model(second / "last.pt").config == load_model(first / "last.pt").config
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("grid: {size: 32, colour: red}\n")
+    for config in (str(bad), str(tmp_path / "missing.yaml")):
+        assert main([*args, "--config", config, "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x" / "last.pt").exists()

@@ -10,7 +10,14 @@ import torch
 
 from priormap.cli.main import main
 from priormap.errors import InvalidArgument
-from priormap_perception.model.config import config_from_dict, config_to_dict, preset, with_overrides
+from priormap_perception.model.config import (
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    preset,
+    with_overrides,
+    write_config,
+)
 from priormap_perception.model.decode import decode_detections, decode_map
 from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.fpn import unit_scale
@@ -356,3 +363,14 @@ def test_rows_with_and_without_a_prior_start_from_the_same_weights() -> None:
     other = PerceptionModel(preset("tiny:no-prior")).state_dict()
     key = "detection.anchor_encoder.pos.0.weight"
     assert not torch.equal(other[key], camera[key])
+
+
+def test_every_preset_survives_its_yaml_file(tmp_path: Path) -> None:
+    for name in ("paper", "paper-16", "tiny", "tiny-fine", "small", "small:no-prior", "tiny:geometry"):
+        path = write_config(preset(name), tmp_path / f"{name.replace(':', '-')}.yaml")
+        assert load_config(str(path)) == preset(name)
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    (tmp_path / "typo.yaml").write_text("name: x\nimage_hw: [64, 96]\nbackbon: {}\n")
+    for bad in ("list.yaml", "typo.yaml"):
+        with pytest.raises(InvalidArgument):
+            load_config(str(tmp_path / bad))

@@ -29,7 +29,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--config",
         default=None,
-        help="model preset (default: tiny:no-prior for boxes, tiny for map, which needs a prior)",
+        help="model preset or configuration file (.yaml) (default: tiny:no-prior for boxes, tiny for map, "
+        "which needs a prior)",
     )
     add_settings_argument(p)
     p.add_argument("--steps", type=int, default=400, help="training steps, one fresh batch each")
@@ -63,12 +64,12 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from priormap.errors import InvalidArgument
-    from priormap_perception.model.config import preset, with_overrides
+    from priormap_perception.model.config import load_config, with_overrides
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.probe import ProbeConfig, ProbeReport, run_probe, summary_markdown
 
     name = args.config or ("tiny" if args.task == "map" else "tiny:no-prior")
-    config = with_overrides(preset(name), args.overrides)
+    config = with_overrides(load_config(name), args.overrides)
     seeds: list[int] = args.seed
     if len(set(seeds)) != len(seeds):
         raise InvalidArgument("seed", f"seeds must differ, got {seeds}")

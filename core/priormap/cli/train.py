@@ -24,7 +24,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--config",
         default="tiny",
-        help="preset: paper, paper-16, tiny, tiny-fine, optionally :no-prior/:geometry/:full",
+        help="preset (paper, paper-16, tiny, tiny-fine, small; optionally :no-prior, :geometry or :full) "
+        "or a configuration file (.yaml), e.g. the config.yaml written beside every checkpoint",
     )
     p.add_argument(
         "--image-hw",

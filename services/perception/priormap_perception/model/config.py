@@ -17,12 +17,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
-from priormap.errors import InvalidArgument
+from priormap.errors import InvalidArgument, NotFound
 
 
 @dataclass(frozen=True)
@@ -699,3 +701,50 @@ def config_from_dict(data: dict[str, object]) -> ModelConfig:
     out = build(ModelConfig, top)
     assert isinstance(out, ModelConfig)
     return out
+
+
+CONFIG_FILE_SUFFIXES = (".yaml", ".yml")
+
+
+def load_config(name_or_file: str) -> ModelConfig:
+    """A preset by name (`preset`), or the YAML file of a `write_config` (e.g. a run's `config.yaml`).
+
+    Raises:
+        InvalidArgument: an unknown preset, or a file that is not a valid configuration.
+        NotFound: a configuration file that does not exist.
+    """
+    if not name_or_file.endswith(CONFIG_FILE_SUFFIXES):
+        return preset(name_or_file)
+    import yaml  # the model extra's; imported where a file is read
+
+    path = Path(name_or_file)
+    if not path.is_file():
+        raise NotFound("config", f"no configuration file {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InvalidArgument("config", f"{path} is not YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise InvalidArgument("config", f"{path} must hold a mapping of configuration fields")
+    try:
+        return config_from_dict(data)
+    except (TypeError, ValueError) as exc:  # a field of the wrong type, checked by the dataclasses
+        raise InvalidArgument("config", f"{path}: {exc}") from exc
+
+
+def write_config(config: ModelConfig, path: str | Path) -> Path:
+    """Write `config` as YAML that `load_config` reads back equal (atomically: a temporary file renamed)."""
+    import yaml
+
+    def plain(value: object) -> object:
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [plain(v) for v in value]
+        return value
+
+    file = Path(path)
+    tmp = file.with_name(file.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(plain(config_to_dict(config)), sort_keys=False))
+    os.replace(tmp, file)
+    return file

@@ -11,10 +11,12 @@ from typing import Any
 import torch
 
 from priormap.errors import InvalidArgument, NotFound
-from priormap_perception.model.config import config_from_dict, config_to_dict
+from priormap_perception.model.config import config_from_dict, config_to_dict, write_config
 from priormap_perception.model.model import PerceptionModel
 
 FORMAT_VERSION = 1
+CONFIG_FILE = "config.yaml"
+"""Beside every checkpoint: its model configuration, for `--config FILE`."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,7 @@ def save_checkpoint(
     tmp = file.with_name(file.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, file)
+    write_config(model.config, file.parent / CONFIG_FILE)  # a run repeats from its own output
     return file
 
 

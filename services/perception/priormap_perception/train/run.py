@@ -133,9 +133,9 @@ def train(run: TrainRun) -> Path:
 
 def model_config(run: TrainRun) -> ModelConfig:
     """The run's model configuration: the preset, its input size, overrides and backbone weights."""
-    from priormap_perception.model.config import preset, with_overrides
+    from priormap_perception.model.config import load_config, with_overrides
 
-    config = preset(run.config)
+    config = load_config(run.config)
     if run.image_hw is not None:
         height, width = run.image_hw
         config = dataclasses.replace(
