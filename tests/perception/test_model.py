@@ -371,6 +371,7 @@ def test_every_preset_survives_its_yaml_file(tmp_path: Path) -> None:
         assert load_config(str(path)) == preset(name)
     (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
     (tmp_path / "typo.yaml").write_text("name: x\nimage_hw: [64, 96]\nbackbon: {}\n")
-    for bad in ("list.yaml", "typo.yaml"):
+    (tmp_path / "type.yaml").write_text("name: x\nfpn: {unit_scale: 1}\n")  # an int for a bool
+    for bad in ("list.yaml", "typo.yaml", "type.yaml"):
         with pytest.raises(InvalidArgument):
             load_config(str(tmp_path / bad))

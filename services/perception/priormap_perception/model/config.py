@@ -727,9 +727,41 @@ def load_config(name_or_file: str) -> ModelConfig:
     if not isinstance(data, dict):
         raise InvalidArgument("config", f"{path} must hold a mapping of configuration fields")
     try:
-        return config_from_dict(data)
+        config = config_from_dict(data)
     except (TypeError, ValueError) as exc:  # a field of the wrong type, checked by the dataclasses
         raise InvalidArgument("config", f"{path}: {exc}") from exc
+    _check_types(config, paper(), "")
+    return config
+
+
+def _check_types(value: object, reference: object, where: str) -> None:
+    """Raise `InvalidArgument` where a field of `value` has another type than in `reference` (a preset)."""
+    if dataclasses.is_dataclass(reference) and dataclasses.is_dataclass(value):
+        for f in dataclasses.fields(reference):
+            _check_types(getattr(value, f.name), getattr(reference, f.name), f"{where}{f.name}.")
+        return
+    if value is None or reference is None:
+        return  # an optional section (a camera-only model has no map encoder)
+    if isinstance(reference, tuple) and isinstance(value, tuple):
+        if reference and value:
+            for item in value:
+                _check_types(item, reference[0], where)
+        return
+    ok = _same_kind(value, reference)
+    if not ok:
+        name = where.rstrip(".")
+        raise InvalidArgument("config", f"{name}: expected {type(reference).__name__}, got {value!r}")
+
+
+def _same_kind(value: object, reference: object) -> bool:
+    """Whether `value` may stand where `reference` does (an int for a float; a bool only for a bool)."""
+    if isinstance(reference, bool):
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if isinstance(reference, float):
+        return isinstance(value, int | float)
+    return isinstance(value, type(reference))
 
 
 def write_config(config: ModelConfig, path: str | Path) -> Path:
