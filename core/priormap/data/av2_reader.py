@@ -1,11 +1,11 @@
 """Reader of AV2 sensor-dataset logs (real AV2 and the synthetic world) into typed `Sample`s.
 
-The on-disk layout is `<root>/<split>/<log_id>/...` (DESIGN.md §3). Files are read with the official
+The on-disk layout is `<root>/<split>/<log_id>/...` (docs/design.md §3). Files are read with the official
 `av2` devkit (`AV2SensorDataLoader` for log listing, LiDAR paths, image/LiDAR synchronisation and city
 name; `read_feather`; `ArgoverseStaticMap`); every failure is turned into an error that names the file.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 
@@ -118,7 +118,7 @@ class PoseTable:
         """Whether a pose is recorded at exactly `timestamp_ns`."""
         return int(timestamp_ns) in self._row
 
-    def city_T_ego(self, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
+    def city_T_ego(self, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, docs/design.md §3)
         """The ego pose recorded at exactly `timestamp_ns` (AV2 records one per sensor timestamp).
 
         Raises:
@@ -296,7 +296,7 @@ class AV2Reader:
         """Intrinsics and `ego_T_cam` of the 7 ring cameras."""
         return self._log(log_id).calibration
 
-    def city_T_ego(self, log_id: str, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
+    def city_T_ego(self, log_id: str, timestamp_ns: int) -> SE3:  # noqa: N802  (dst_T_src frame name, docs/design.md §3)
         """The ego pose at exactly `timestamp_ns` (raises `NotFound` naming the pose file)."""
         return self._log(log_id).poses.city_T_ego(timestamp_ns)
 

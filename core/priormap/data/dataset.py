@@ -8,7 +8,7 @@ Notation:
     N: most prior points; F: prior feature channels after xyz.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ Notation:
     N: number of depth points of all cameras of an entry together.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ Notation:
     V: number of vertices of an input polyline.
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 

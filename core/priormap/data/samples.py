@@ -10,7 +10,7 @@ Notation:
     F: number of prior-point feature channels after xyz (the "C" of an (N, 3+C) prior array).
 """
 
-# Frame names follow the project convention `dst_T_src` (DESIGN.md §3), which pep8-naming flags.
+# Frame names follow the project convention `dst_T_src` (docs/design.md §3), which pep8-naming flags.
 
 from __future__ import annotations
 
@@ -371,7 +371,7 @@ class Sample:
         assert self.aug_T_ego is not None  # set in __post_init__
         return self.aug_T_ego
 
-    def aug_T_cam(self, index: int) -> NDArrayF64:  # noqa: N802  (dst_T_src frame name, DESIGN.md §3)
+    def aug_T_cam(self, index: int) -> NDArrayF64:  # noqa: N802  (dst_T_src frame name, docs/design.md §3)
         """(4, 4) matrix mapping camera `index`'s frame into the frame the labels live in."""
         out: NDArrayF64 = self.aug_matrix @ self.cameras[index].ego_T_cam.as_matrix()
         return out
