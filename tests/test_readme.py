@@ -92,19 +92,17 @@ def test_skipped_python_blocks_import() -> None:
             exec(compile(ast.Module(body=imports, type_ignores=[]), "README.md", "exec"), {})
 
 
+def _run(argv: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """Run one example in `cwd`, bounded in time; it must succeed."""
+    done = subprocess.run(argv, cwd=cwd, env=env, check=False, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done
+
+
 @pytest.mark.parametrize("index", range(len(_runnable("sh"))))
 def test_shell_block_runs(index: int, tmp_path: Path) -> None:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
-    done = subprocess.run(
-        ["bash", "-e", "-c", _runnable("sh")[index]],
-        cwd=tmp_path,
-        env=env,
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
+    _run(["bash", "-e", "-c", _runnable("sh")[index]], tmp_path, env)
 
 
 @pytest.fixture(scope="module")
@@ -122,16 +120,7 @@ def maptile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 @pytest.mark.parametrize("index", range(len(_runnable("python"))))
 def test_python_block_runs(index: int, maptile: str, tmp_path: Path) -> None:
     env = dict(os.environ, PRIORMAP_MAPTILE_ADDR=maptile)
-    done = subprocess.run(
-        [sys.executable, "-c", _runnable("python")[index]],
-        cwd=tmp_path,
-        env=env,
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
+    done = _run([sys.executable, "-c", _runnable("python")[index]], tmp_path, env)
     assert " points from " in done.stdout
 
 
