@@ -372,6 +372,10 @@ def test_every_preset_survives_its_yaml_file(tmp_path: Path) -> None:
     (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
     (tmp_path / "typo.yaml").write_text("name: x\nimage_hw: [64, 96]\nbackbon: {}\n")
     (tmp_path / "type.yaml").write_text("name: x\nfpn: {unit_scale: 1}\n")  # an int for a bool
+    (tmp_path / "broken.yaml").write_text("grid: [1, 2\n")
+    with pytest.raises(InvalidArgument, match=r"is not YAML \(line \d+\)") as err:
+        load_config(str(tmp_path / "broken.yaml"))
+    assert "\n" not in str(err.value)  # one line for the command line's error
     for bad in ("list.yaml", "typo.yaml", "type.yaml"):
         with pytest.raises(InvalidArgument):
             load_config(str(tmp_path / bad))

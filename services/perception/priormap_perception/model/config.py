@@ -723,7 +723,10 @@ def load_config(name_or_file: str) -> ModelConfig:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise InvalidArgument("config", f"{path} is not YAML: {exc}") from exc
+        where = getattr(exc, "problem_mark", None)
+        line = f" (line {where.line + 1})" if where is not None else ""
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise InvalidArgument("config", f"{path} is not YAML{line}: {problem}") from exc
     if not isinstance(data, dict):
         raise InvalidArgument("config", f"{path} must hold a mapping of configuration fields")
     try:
