@@ -70,11 +70,15 @@ def test_a_camera_only_model_is_refused() -> None:
 
 def test_the_probe_trains_and_scores_with_and_without_the_prior(tmp_path: Path) -> None:
     torch.manual_seed(0)
-    probe = MapProbeConfig(steps=2, eval_samples=2, cities=1)
+    probe = MapProbeConfig(steps=2, eval_samples=2, cities=1, score_every=1)
     report = run_map_probe(PerceptionModel(preset("tiny")), probe, tmp_path)
     assert report.steps == 2 and (tmp_path / "last.pt").is_file()
     assert report.with_prior.num_samples == report.without_prior.num_samples == 2
-    assert set(report.to_json()) == {"steps", "seconds", "with_prior", "without_prior", "offsets"}
+    assert set(report.to_json()) == {"steps", "seconds", "with_prior", "without_prior", "offsets", "curve"}
+    assert [row[0] for row in report.curve] == [1, 2]  # scored after step 1 and at the end
+    assert report.curve[-1][1:] == (report.with_prior.map, report.without_prior.map)
+    curve = (tmp_path / "curve.csv").read_text().splitlines()
+    assert curve[0] == "step,map_with_prior,map_without_prior" and len(curve) == 3
     args = ["probe", "--task", "map", "--steps", "1", "--eval-samples", "1", "--cities", "1"]
     code = main([*args, "--out", str(tmp_path / "cli")])
     assert code == 0

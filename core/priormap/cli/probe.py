@@ -41,6 +41,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--warmup-steps", type=int, default=100, help="map: linear warm-up steps")
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     p.add_argument(
+        "--score-every",
+        type=int,
+        default=0,
+        help="map: also score the held-out samples every N steps, into curve.csv (0: only at the end)",
+    )
+    p.add_argument(
         "--seed",
         type=int,
         nargs="+",
@@ -131,6 +137,7 @@ def _run_map(args: argparse.Namespace, config: Any, seeds: list[int]) -> int:
             cities=args.cities,
             eval_samples=args.eval_samples,
             seed=seed,
+            score_every=args.score_every,
         )
         for seed in seeds
     ]  # every setting is checked before any training

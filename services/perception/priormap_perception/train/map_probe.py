@@ -20,6 +20,7 @@ import json
 import math
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -71,6 +72,8 @@ class MapProbeConfig:
         eval_samples: held-out samples scored after training (in other cities).
         point_spacing_m: spacing of the jittered grid of prior points.
         seed: seed of the model, the cities and the poses.
+        score_every: score the held-out samples every this many steps too (0: only at the end); the
+            learning curve goes to `curve.csv` as it is measured.
     """
 
     steps: int = 1500
@@ -81,12 +84,13 @@ class MapProbeConfig:
     eval_samples: int = 24
     point_spacing_m: float = 0.2
     seed: int = 0
+    score_every: int = 0
 
     def __post_init__(self) -> None:
         if min(self.steps, self.batch_size, self.cities, self.eval_samples) <= 0:
             raise InvalidArgument("map probe", "steps, batch size, cities and eval samples must be > 0")
-        if self.warmup_steps < 0 or not self.lr > 0 or not self.point_spacing_m > 0:
-            raise InvalidArgument("map probe", "warm-up must be >= 0, lr and point spacing > 0")
+        if self.warmup_steps < 0 or self.score_every < 0 or not self.lr > 0 or not self.point_spacing_m > 0:
+            raise InvalidArgument("map probe", "warm-up and score interval must be >= 0, lr and spacing > 0")
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,7 @@ class MapProbeReport:
         offsets: where the predicted lines sit against the true ones, with the prior.
         steps: training steps run.
         seconds: wall time of training and scoring.
+        curve: (step, mAP with the prior, mAP without) at each scoring point, the last at the end.
     """
 
     with_prior: MapMetrics
@@ -181,6 +186,7 @@ class MapProbeReport:
     offsets: LineOffsets | None = None
     steps: int = 0
     seconds: float = 0.0
+    curve: tuple[tuple[int, float, float], ...] = ()
 
     def to_json(self) -> dict[str, object]:
         """The mAP and class APs of both runs."""
@@ -190,6 +196,7 @@ class MapProbeReport:
             "with_prior": {"map": self.with_prior.map, "ap": dict(self.with_prior.ap)},
             "without_prior": {"map": self.without_prior.map, "ap": dict(self.without_prior.ap)},
             "offsets": None if self.offsets is None else asdict(self.offsets),
+            "curve": [{"step": s, "map_with_prior": w, "map_without_prior": o} for s, w, o in self.curve],
         }
 
     def to_markdown(self) -> str:
@@ -476,11 +483,38 @@ def run_map_probe(
     trainer = Trainer(model, train, out_dir=out_dir)
     seeds = [probe.seed * 1000 + i for i in range(probe.cities)]
     scenes = ProbeScenes(model.config, probe, seeds, seed=probe.seed)
-    trainer.fit(
-        lambda epoch: (
-            scenes.batch([scenes.sample() for _ in range(probe.batch_size)]) for _ in range(probe.steps)
-        ),
-        progress=False,
-    )
+    curve = LearningCurve(None if out_dir is None else out_dir / CURVE_FILE)
+
+    def batches(epoch: int) -> Iterator[Batch]:
+        for step in range(probe.steps):
+            if probe.score_every and step and step % probe.score_every == 0:
+                curve.add(step, score(model, probe))
+            yield scenes.batch([scenes.sample() for _ in range(probe.batch_size)])
+
+    trainer.fit(batches, progress=False)
     report = score(model, probe)
-    return replace(report, steps=trainer.state.step, seconds=time.perf_counter() - started)
+    curve.add(trainer.state.step, report)
+    return replace(
+        report, steps=trainer.state.step, seconds=time.perf_counter() - started, curve=tuple(curve.rows)
+    )
+
+
+CURVE_FILE = "curve.csv"
+
+
+class LearningCurve:
+    """Held-out scores at points of a probe's training, appended to a CSV file as they come."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.rows: list[tuple[int, float, float]] = []
+        if path is not None:
+            path.write_text("step,map_with_prior,map_without_prior\n")
+
+    def add(self, step: int, report: MapProbeReport) -> None:
+        """Record the mAP with and without the prior at `step`."""
+        row = (step, report.with_prior.map, report.without_prior.map)
+        self.rows.append(row)
+        if self.path is not None:
+            with self.path.open("a") as f:
+                f.write(f"{row[0]},{row[1]:.4f},{row[2]:.4f}\n")
