@@ -33,7 +33,8 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/mypy core services clients
+	$(VENV)/bin/mypy core services clients apps
+	$(VENV)/bin/lint-imports
 	$(PY) scripts/check_sizes.py
 
 format: $(STAMP)

@@ -11,42 +11,42 @@ import ast
 import sys
 from pathlib import Path
 
-ROOTS = ("core", "services", "clients")
+ROOTS = ("core", "services", "clients", "apps")
 MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "core/priormap/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
-    "core/priormap/ablation/seeds.py": "pairing, bootstrap and the report; the report can move out",
+    "apps/priormap_apps/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
+    "apps/priormap_apps/ablation/seeds.py": "pairing, bootstrap and the report; the report can move out",
     "services/perception/priormap_perception/model/config.py": "module configs and presets; presets can move",
     "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
     "core/priormap/wire.py": "codecs of every message; patch and tile codecs can split",
     "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",
-    "core/priormap/world/city.py": "streets, blocks and the vector map; the vector map can move",
-    "core/priormap/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
-    "services/maptile/priormap_maptile/bench.py": "the scaling and wire studies; one module each",
+    "apps/priormap_apps/world/city.py": "streets, blocks and the vector map; the vector map can move",
+    "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
+    "apps/priormap_apps/bench/maptile.py": "the scaling and wire studies; one module each",
     "services/maptile/priormap_maptile/service.py": "catalog, reads, writes and GC in one class; split them",
     # functions
-    "core/priormap/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; to split",
-    "core/priormap/evaluation/runner.py::evaluate_runs": "loads, scores and reports both tasks; to split",
-    "core/priormap/world/render.py::raycast": "one vectorised ray-casting kernel; splitting costs speed",
-    "core/priormap/world/agents.py::make_agents": "agent kinds drawn in one place; to split per kind",
-    "core/priormap/world/agents.py::agent_boxes": "boxes of every agent kind; to split per kind",
-    "core/priormap/world/city.py::_build_vector_map": "lanes, dividers, boundaries, crossings; to split",
-    "core/priormap/world/city.py::_populate_blocks": "buildings, poles and parked cars; one helper each",
-    "core/priormap/world/show.py::show_world": "one figure of many panels; one helper per panel",
-    "core/priormap/cli/demo.py::_run": "the demo's stages in order; one function per stage",
-    "core/priormap/cli/train.py::register": "the train command's flags, one call each",
+    "apps/priormap_apps/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; split",
+    "apps/priormap_apps/evaluation/runner.py::evaluate_runs": "loads, scores, reports both tasks; split",
+    "apps/priormap_apps/world/render.py::raycast": "one vectorised ray-casting kernel; splitting costs speed",
+    "apps/priormap_apps/world/agents.py::make_agents": "agent kinds drawn in one place; to split per kind",
+    "apps/priormap_apps/world/agents.py::agent_boxes": "boxes of every agent kind; to split per kind",
+    "apps/priormap_apps/world/city.py::_build_vector_map": "lanes, dividers, boundaries, crossings; to split",
+    "apps/priormap_apps/world/city.py::_populate_blocks": "buildings, poles and parked cars; one helper each",
+    "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
+    "apps/priormap_apps/cli/demo.py::_run": "the demo's stages in order; one function per stage",
+    "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
-    "core/priormap/ablation/seeds.py::summary_markdown": "the seeds report's tables; one helper per table",
-    "core/priormap/ablation/predict.py::predict_decodings": "every decoding variant's prediction; to split",
-    "services/maptile/priormap_maptile/bench.py::run": "the study's stages in order; to split",
-    "services/maptile/priormap_maptile/bench.py::_grpc_measurements": "interleaved transport timings",
-    "services/perception/priormap_perception/bench.py::run": "the benchmark's stages in order; to split",
+    "apps/priormap_apps/ablation/seeds.py::summary_markdown": "the seeds report's tables; a helper each",
+    "apps/priormap_apps/ablation/predict.py::predict_decodings": "every decoding variant's prediction; split",
+    "apps/priormap_apps/bench/maptile.py::run": "the study's stages in order; to split",
+    "apps/priormap_apps/bench/maptile.py::_grpc_measurements": "interleaved transport timings",
+    "apps/priormap_apps/bench/perception.py::run": "the benchmark's stages in order; to split",
     "services/perception/priormap_perception/model/denoising.py::make_denoising": "denoising queries "
     "and their attention mask in the order of SparseDrive's",
-    "clients/python/priormap_client/replay.py::replay": "replay loop with warm-up, timing and results",
+    "apps/priormap_apps/replay.py::replay": "replay loop with warm-up, timing and results",
 }
 
 

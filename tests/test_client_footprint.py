@@ -43,7 +43,7 @@ def test_sdk_imports_without_heavy_dependencies():
     done = _run(
         """
         import priormap_client, priormap_client.perception, priormap_client.jobs
-        from priormap.cli.main import build_parser
+        from priormap_apps.cli.main import build_parser
         build_parser()
         print("ok")
         """
@@ -65,7 +65,7 @@ def test_cli_patch_and_local_tile_cache_without_heavy_dependencies(tmp_path):
         done = _run(
             f"""
             import json, numpy as np
-            from priormap.cli.main import main
+            from priormap_apps.cli.main import main
             from priormap.geometry import SE3
             from priormap.retrieval import PatchQuery
             from priormap_client import MapTileClient, TileCache

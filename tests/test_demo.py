@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from priormap.demo import DEFAULT_CHECKPOINT, Demo, DemoConfig
 from priormap.errors import InvalidArgument, NotFound
+from priormap_apps.demo import DEFAULT_CHECKPOINT, Demo, DemoConfig
 
 
 def test_the_shipped_checkpoint_is_a_small_geometry_model_for_the_demo_world(tmp_path: Path) -> None:

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from priormap.cli.main import build_parser
 from priormap.mapformat import TileKey
+from priormap_apps.cli.main import build_parser
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
 from tests.support.procs import maptile_process

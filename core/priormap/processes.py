@@ -44,7 +44,7 @@ class ServiceProcess:
         self.name = name
         self.log_path = log_path
         self.argv = (
-            list(command) if command is not None else [sys.executable, "-m", "priormap.cli.main", *args]
+            list(command) if command is not None else [sys.executable, "-m", "priormap_apps.cli.main", *args]
         )
         self.env = dict(os.environ, **(env or {}))
         log_path.parent.mkdir(parents=True, exist_ok=True)

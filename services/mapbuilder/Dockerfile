@@ -36,6 +36,7 @@ RUN pip install --upgrade "pip>=24" \
  && pip install --index-url "${TORCH_CUDA_INDEX}" "${TORCH_SPEC}"
 COPY constraints.txt pyproject.toml README.md ./
 COPY core/ core/
+COPY apps/ apps/
 COPY clients/ clients/
 COPY services/ services/
 RUN pip install -c constraints.txt ".[${EXTRAS}]"
@@ -68,6 +69,7 @@ RUN pip install --upgrade "pip>=24" \
  && pip install --index-url "${TORCH_INDEX}" "${TORCH_SPEC}"
 COPY constraints.txt pyproject.toml README.md ./
 COPY core/ core/
+COPY apps/ apps/
 COPY clients/ clients/
 COPY services/ services/
 RUN pip install -c constraints.txt ".[${EXTRAS}]"

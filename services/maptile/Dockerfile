@@ -15,6 +15,7 @@ WORKDIR /src
 # Dependencies change less often than the code: pin the layer on the metadata first.
 COPY constraints.txt pyproject.toml README.md ./
 COPY core/ core/
+COPY apps/ apps/
 COPY clients/ clients/
 COPY services/ services/
 RUN pip install --upgrade "pip>=24" \

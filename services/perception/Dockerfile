@@ -38,6 +38,7 @@ RUN pip install --upgrade "pip>=24" \
  && pip install --index-url "${TORCH_CUDA_INDEX}" "${TORCH_SPEC}"
 COPY constraints.txt pyproject.toml README.md ./
 COPY core/ core/
+COPY apps/ apps/
 COPY clients/ clients/
 COPY services/ services/
 RUN pip install -c constraints.txt "${SPCONV_CUDA_SPEC}" ".[${EXTRAS}]"
@@ -72,6 +73,7 @@ RUN pip install --upgrade "pip>=24" \
  && pip install --index-url "${TORCH_INDEX}" "${TORCH_SPEC}"
 COPY constraints.txt pyproject.toml README.md ./
 COPY core/ core/
+COPY apps/ apps/
 COPY clients/ clients/
 COPY services/ services/
 RUN pip install -c constraints.txt "${SPCONV_SPEC}" ".[${EXTRAS}]"

@@ -14,13 +14,13 @@ import pytest
 import torch
 
 import priormap_perception
-from priormap.ablation.config import DEFAULT_ROWS, REMOVED, ROWS, WITHOUT_PRIOR, miniature, preset
-from priormap.ablation.run import claim_row, run_ablation
-from priormap.ablation.seeds import write_summary
-from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import FailedPrecondition, InvalidArgument
-from priormap.evaluation.predictions import read_predictions
+from priormap_apps.ablation.config import DEFAULT_ROWS, REMOVED, ROWS, WITHOUT_PRIOR, miniature, preset
+from priormap_apps.ablation.run import claim_row, run_ablation
+from priormap_apps.ablation.seeds import write_summary
+from priormap_apps.cli.main import main
+from priormap_apps.evaluation.predictions import read_predictions
 from priormap_perception.train.checkpoint import read_checkpoint
 
 torch.set_num_threads(2)
@@ -407,8 +407,8 @@ def test_stores_of_other_build_settings_are_not_completed(
 ) -> None:
     import dataclasses
 
-    from priormap.ablation import stores as stores_module
-    from priormap.ablation.stores import build_stores
+    from priormap_apps.ablation import stores as stores_module
+    from priormap_apps.ablation.stores import build_stores
 
     world, out, _, _ = ablation
     stores = out / "stores"

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from priormap.cli.common import (
+from priormap_apps.cli.common import (
     INFERENCE_TOKEN,
     READ_TOKEN,
     WRITE_TOKEN,
@@ -23,7 +23,7 @@ from priormap.cli.common import (
     settings_message,
     validated_settings,
 )
-from priormap.cli.main import build_parser
+from priormap_apps.cli.main import build_parser
 from tests.support.procs import free_port
 
 
@@ -42,7 +42,7 @@ def _flags(parser: argparse.ArgumentParser) -> list[argparse.Action]:
 
 def _priormap(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "priormap.cli.main", *args],
+        [sys.executable, "-m", "priormap_apps.cli.main", *args],
         check=False,
         capture_output=True,
         text=True,

@@ -14,12 +14,12 @@ from av2.utils.io import read_feather
 from priormap.data import av2_reader, depth, depth_cache
 from priormap.data.augment import BevAugConfig, ImageAugConfig
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
-from priormap.data.bench import time_depth_cache
 from priormap.data.dataset import AV2Dataset, DatasetConfig, collate
 from priormap.data.depth_cache import CameraDepthInputs, DepthCache
 from priormap.data.samples import Sample, SparseDepth
 from priormap.data.splits import SampleKey
 from priormap.errors import InvalidArgument
+from priormap_apps.bench.data import time_depth_cache
 
 from .av2_fixture import LIDAR_TS, LOG_ID, annotated_timestamps, make_log_copy
 

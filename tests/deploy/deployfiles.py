@@ -205,11 +205,11 @@ def dockerignore_patterns() -> list[str]:
 # ---------------------------------------------------------------- the CLI
 
 
-# Prints, as JSON, what `python -m priormap.cli.main serve [<service>] --help` prints, building the
+# Prints, as JSON, what `python -m priormap_apps.cli.main serve [<service>] --help` prints, building the
 # parser once: one process instead of one per command (the parser imports every command module).
 _HELP_SCRIPT = """
 import contextlib, io, json, re, sys
-from priormap.cli.main import build_parser
+from priormap_apps.cli.main import build_parser
 
 def help_of(argv):
     out = io.StringIO()
@@ -241,7 +241,7 @@ def _cli_helps() -> dict[str, str]:
 
 
 def cli_help(*argv: str) -> str:
-    """The output of `python -m priormap.cli.main <argv> --help` (argv: `serve` or `serve <service>`)."""
+    """The output of `python -m priormap_apps.cli.main <argv> --help` (argv: `serve` or `serve <service>`)."""
     key = " ".join(argv)
     helps = _cli_helps()
     assert key in helps, f"`priormap {key}` does not exist"

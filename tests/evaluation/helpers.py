@@ -10,8 +10,8 @@ import pandas as pd
 
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, map_polylines
-from priormap.evaluation.predictions import MapPredictions, PredictionWriter, SampleId, detections_frame
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
+from priormap_apps.evaluation.predictions import MapPredictions, PredictionWriter, SampleId, detections_frame
 from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID, annotated_timestamps
 
 LOG = "log-a"

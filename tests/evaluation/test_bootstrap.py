@@ -7,14 +7,14 @@ import pytest
 
 from priormap.data.samples import MAP_CLASSES
 from priormap.errors import InvalidArgument
-from priormap.evaluation.bootstrap import (
+from priormap_apps.evaluation.bootstrap import (
     BootstrapSettings,
     paired_map_bootstrap,
     pool_trainings,
     sample_blocks,
 )
-from priormap.evaluation.mapping import MapGroundTruth, evaluate_map
-from priormap.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.mapping import MapGroundTruth, evaluate_map
+from priormap_apps.evaluation.predictions import MapPredictions, SampleId
 
 from .helpers import map_predictions
 

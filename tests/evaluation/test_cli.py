@@ -13,14 +13,14 @@ import numpy as np
 import pyarrow.feather as pa_feather
 import pytest
 
-from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, map_polylines
 from priormap.data.splits import protocol_index
-from priormap.evaluation.coverage import trajectory_tiles
-from priormap.evaluation.predictions import PredictionWriter, SampleId
 from priormap.mapformat import TileKey
-from priormap.world.generate import WorldConfig, generate_world
+from priormap_apps.cli.main import main
+from priormap_apps.evaluation.coverage import trajectory_tiles
+from priormap_apps.evaluation.predictions import PredictionWriter, SampleId
+from priormap_apps.world.generate import WorldConfig, generate_world
 from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore
 from tests.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID

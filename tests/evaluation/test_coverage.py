@@ -9,7 +9,8 @@ import pytest
 
 from priormap import wire
 from priormap.errors import InvalidArgument
-from priormap.evaluation.coverage import (
+from priormap.mapformat import TileKey
+from priormap_apps.evaluation.coverage import (
     catalog_from_client,
     catalog_from_service,
     catalog_from_store,
@@ -19,7 +20,6 @@ from priormap.evaluation.coverage import (
     tiles_by_log,
     trajectory_tiles,
 )
-from priormap.mapformat import TileKey
 from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore
 

@@ -11,14 +11,14 @@ import pandas as pd
 import pytest
 
 from priormap.errors import InvalidArgument
-from priormap.evaluation.detection import (
+from priormap_apps.evaluation.detection import (
     COMPETITION_CATEGORIES,
     DetectionEvalConfig,
     boxes_to_gt_frame,
     evaluate_detections,
     score_separation,
 )
-from priormap.evaluation.predictions import boxes_frame
+from priormap_apps.evaluation.predictions import boxes_frame
 from tests.data.av2_fixture import FIXTURE_LOG, FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
 
 from .helpers import FIXTURE_SAMPLES, boxes, fixture_reader

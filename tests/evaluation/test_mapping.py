@@ -11,7 +11,7 @@ from shapely.geometry import LineString
 from priormap.data.mapgt import MapGTConfig, extract_map_geometries, map_polylines
 from priormap.data.samples import MAP_CLASSES
 from priormap.errors import InvalidArgument
-from priormap.evaluation.mapping import (
+from priormap_apps.evaluation.mapping import (
     MapEvalConfig,
     MapGroundTruth,
     average_precision,
@@ -20,7 +20,7 @@ from priormap.evaluation.mapping import (
     match_sample,
     resample_polylines,
 )
-from priormap.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions import MapPredictions, SampleId
 
 from .helpers import FIXTURE_SAMPLES, LOG, TS, fixture_reader, map_predictions
 

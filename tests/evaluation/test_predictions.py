@@ -12,7 +12,7 @@ import pyarrow.parquet as pa_parquet
 import pytest
 
 from priormap.errors import InvalidArgument, NotFound
-from priormap.evaluation.predictions import (
+from priormap_apps.evaluation.predictions import (
     DETECTION_COLUMNS,
     FORMAT,
     MapPredictions,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from priormap.errors import InvalidArgument
-from priormap.evaluation.prior import evaluate_prior, nearest_distances
+from priormap_apps.evaluation.prior import evaluate_prior, nearest_distances
 
 
 def _grid(step: float = 1.0, n: int = 10) -> np.ndarray:

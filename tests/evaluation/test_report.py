@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from priormap.evaluation.report import plot_prior_patch
+from priormap_apps.evaluation.report import plot_prior_patch
 
 
 def _pixels(path: Path) -> np.ndarray:

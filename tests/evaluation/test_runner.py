@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from priormap.evaluation.predictions import read_predictions
-from priormap.evaluation.runner import common_samples
+from priormap_apps.evaluation.predictions import read_predictions
+from priormap_apps.evaluation.runner import common_samples
 
 from .helpers import FIXTURE_SAMPLES, write_oracle_predictions
 

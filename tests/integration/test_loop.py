@@ -14,10 +14,10 @@ import torch
 
 from priormap.processes import NatsServer, ServiceProcess, free_port
 from priormap.retrieval import PatchQuery
+from priormap_apps.replay import frames_of_log
 from priormap_client import MapTileClient
 from priormap_client.jobs import MapBuilderClient, state_name
 from priormap_client.perception import FrameRequest, PerceptionClient
-from priormap_client.replay import frames_of_log
 from tests.support.nats import nats_server
 
 
@@ -28,7 +28,7 @@ def world(tmp_path_factory):
         [
             sys.executable,
             "-m",
-            "priormap.cli.main",
+            "priormap_apps.cli.main",
             "world",
             "generate",
             "--out",

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from priormap.processes import NatsServer
-from priormap.world.generate import WorldConfig, generate_world
+from priormap_apps.world.generate import WorldConfig, generate_world
 from tests.support.nats import nats_server
 from tests.support.procs import MapTileProcess, maptile_process
 

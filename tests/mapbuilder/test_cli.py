@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from priormap.cli.ingest import register_serve
-from priormap.cli.main import main
+from priormap_apps.cli.ingest import register_serve
+from priormap_apps.cli.main import main
 from priormap_client.maptile import MapTileClient
 from tests.mapbuilder.conftest import CAMS
 from tests.support.procs import MapTileProcess

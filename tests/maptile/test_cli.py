@@ -18,7 +18,7 @@ from tests.support.procs import maptile_process
 
 def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "priormap.cli.main", *args],
+        [sys.executable, "-m", "priormap_apps.cli.main", *args],
         capture_output=True,
         text=True,
         timeout=timeout,

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from priormap.cli.main import main as cli_main
 from priormap.compaction import VoxelState
 from priormap.geometry import SE3
 from priormap.mapformat import MERGED_COLUMNS, LayerPoints, TileKey, TraversalMeta
 from priormap.retrieval import KNOWN_PATCH_COLUMNS, PatchQuery
+from priormap_apps.cli.main import main as cli_main
 from priormap_client import MapTileClient
 from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore
@@ -346,7 +346,7 @@ def test_sigkill_during_compaction_leaves_the_previous_state(tmp_path):
         service.close()
     known = _layer_dirs(store)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "priormap.cli.main", "compact", "--store", str(store)],
+        [sys.executable, "-m", "priormap_apps.cli.main", "compact", "--store", str(store)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -20,8 +20,8 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from priormap.cli.main import main
 from priormap.data.dataset import Batch
+from priormap_apps.cli.main import main
 from priormap_perception.model.losses import LossBreakdown
 from priormap_perception.train import loop
 from priormap_perception.train.checkpoint import TrainState

@@ -10,8 +10,8 @@ import math
 import torch
 
 from priormap.data.dataset import Batch
+from priormap_apps.probes.boxes import ring_rig
 from priormap_perception.model.config import ModelConfig
-from priormap_perception.train.probe import ring_rig
 
 CAM_HEIGHT_M = 1.5
 

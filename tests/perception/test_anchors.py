@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from priormap.cli.main import main
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.splits import build_index
+from priormap_apps.cli.main import main
 from priormap_perception.model.anchors import (
     COS_YAW,
     SIN_YAW,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from priormap.cli.main import main
-from priormap.evaluation.predictions import read_predictions
+from priormap_apps.cli.main import main
+from priormap_apps.evaluation.predictions import read_predictions
 from priormap_perception.train.checkpoint import load_model
 
 from ..data.av2_fixture import make_log_copy

@@ -11,19 +11,19 @@ import shapely
 import torch
 from shapely.geometry import LineString, Polygon
 
-from priormap.cli.main import main
 from priormap.errors import InvalidArgument
-from priormap.evaluation.mapping import MapGroundTruth
-from priormap.world import scene
-from priormap_perception.model.config import preset
-from priormap_perception.model.decode import MapElements
-from priormap_perception.model.model import PerceptionModel
-from priormap_perception.train.map_probe import (
+from priormap_apps.cli.main import main
+from priormap_apps.evaluation.mapping import MapGroundTruth
+from priormap_apps.probes.mapping import (
     MapProbeConfig,
     ProbeScenes,
     line_offsets,
     run_map_probe,
 )
+from priormap_apps.world import scene
+from priormap_perception.model.config import preset
+from priormap_perception.model.decode import MapElements
+from priormap_perception.model.model import PerceptionModel
 
 # The prior class that marks each map class on the ground (MAP_CLASSES order).
 MARKS = (scene.CLASS_ID["crosswalk"], scene.CLASS_ID["lane_marking"], scene.CLASS_ID["curb"])

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from priormap.cli.main import main
-from priormap.world.generate import WorldConfig, generate_world
+from priormap_apps.cli.main import main
+from priormap_apps.world.generate import WorldConfig, generate_world
 
 WORLD = WorldConfig(seed=7, num_logs=3, num_frames=6, width_px=96, val_logs=1)
 STEPS = 300

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from priormap.cli.main import main
 from priormap.errors import InvalidArgument
+from priormap_apps.cli.main import main
 from priormap_perception.model.config import (
     config_from_dict,
     config_to_dict,

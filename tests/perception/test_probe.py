@@ -9,13 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from priormap.cli.main import main
 from priormap.errors import InvalidArgument
-from priormap_perception.model.config import preset
-from priormap_perception.model.deform import Cameras, project_to_images
-from priormap_perception.model.model import PerceptionModel
-from priormap_perception.train.checkpoint import load_model
-from priormap_perception.train.probe import (
+from priormap_apps.cli.main import main
+from priormap_apps.probes.boxes import (
     COLUMNS,
     VEHICLE,
     ProbeConfig,
@@ -24,6 +20,10 @@ from priormap_perception.train.probe import (
     probe_batch,
     run_probe,
 )
+from priormap_perception.model.config import preset
+from priormap_perception.model.deform import Cameras, project_to_images
+from priormap_perception.model.model import PerceptionModel
+from priormap_perception.train.checkpoint import load_model
 
 
 def test_silhouettes_sit_where_the_model_projects_the_boxes() -> None:

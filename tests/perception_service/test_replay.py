@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from priormap_client.replay import VehicleRun, frames_of_log, replay, write_predictions
+from priormap_apps.replay import VehicleRun, frames_of_log, replay, write_predictions
 from tests.support.procs import maptile_process, start_perception, stop_process
 
 
@@ -19,7 +19,7 @@ def world(tmp_path_factory):
         [
             sys.executable,
             "-m",
-            "priormap.cli.main",
+            "priormap_apps.cli.main",
             "world",
             "generate",
             "--out",
@@ -49,7 +49,7 @@ def world(tmp_path_factory):
 
 
 def test_replay_writes_predictions_for_every_frame(world, tmp_path):
-    from priormap.evaluation.predictions import read_predictions
+    from priormap_apps.evaluation.predictions import read_predictions
     from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.checkpoint import save_checkpoint

@@ -46,7 +46,7 @@ def stack(tmp_path_factory):
         [
             sys.executable,
             "-m",
-            "priormap.cli.main",
+            "priormap_apps.cli.main",
             "serve",
             "perception",
             "--checkpoint",
@@ -225,7 +225,7 @@ def test_degraded_mode_when_the_map_tile_service_is_down_and_recovery(stack):
             [
                 sys.executable,
                 "-m",
-                "priormap.cli.main",
+                "priormap_apps.cli.main",
                 "serve",
                 "maptile",
                 "--store",

@@ -100,7 +100,7 @@ def start_maptile(
     args = [
         sys.executable,
         "-m",
-        "priormap.cli.main",
+        "priormap_apps.cli.main",
         "serve",
         "maptile",
         "--store",
@@ -164,7 +164,7 @@ def start_perception(
     args = [
         sys.executable,
         "-m",
-        "priormap.cli.main",
+        "priormap_apps.cli.main",
         "serve",
         "perception",
         "--checkpoint",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from priormap.world.generate import WorldConfig, generate_world
+from priormap_apps.world.generate import WorldConfig, generate_world
 
 TINY = WorldConfig(seed=7, num_logs=2, num_frames=6, width_px=64, val_logs=1)
 

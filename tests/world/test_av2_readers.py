@@ -12,7 +12,7 @@ from av2.datasets.sensor.constants import RingCameras
 from av2.map.map_api import ArgoverseStaticMap, RasterLayerType
 from av2.structures.sweep import Sweep
 
-from priormap.world.generate import CITY_CODE
+from priormap_apps.world.generate import CITY_CODE
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "av2" / "logs" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 

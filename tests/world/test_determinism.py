@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from priormap.cli.main import main
 from priormap.errors import InvalidArgument
-from priormap.world.generate import WorldConfig, generate_world, logs_sharing_streets
-from priormap.world.scene import CLASS_NAMES
+from priormap_apps.cli.main import main
+from priormap_apps.world.generate import WorldConfig, generate_world, logs_sharing_streets
+from priormap_apps.world.scene import CLASS_NAMES
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -135,7 +135,7 @@ def test_show_writes_pictures(tiny_world: Path, tmp_path: Path) -> None:
 def test_bench_reports_images_per_second(capsys: pytest.CaptureFixture[str]) -> None:
     import argparse
 
-    from priormap.world import bench
+    from priormap_apps.world import bench
 
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)

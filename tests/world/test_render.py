@@ -10,10 +10,10 @@ import pytest
 
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
-from priormap.world.city import CityConfig, build_city
-from priormap.world.render import ImageCuller, raycast, tile_order
-from priormap.world.scene import BoxBuilder
-from priormap.world.sensors import AV2_EXTRINSICS, build_rig
+from priormap_apps.world.city import CityConfig, build_city
+from priormap_apps.world.render import ImageCuller, raycast, tile_order
+from priormap_apps.world.scene import BoxBuilder
+from priormap_apps.world.sensors import AV2_EXTRINSICS, build_rig
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "av2" / "logs" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 

@@ -1,7 +1,8 @@
 """Torch DDP through `torchrun`: the process group, the device of each rank and the model wrapper.
 
-`torchrun --nproc_per_node=G -m priormap.cli.main train ...` sets RANK, LOCAL_RANK and WORLD_SIZE; without
-them training runs in one process. Each rank walks its own share of the logs (`StreamBatchSampler`).
+`torchrun --nproc_per_node=G -m priormap_apps.cli.main train ...` sets RANK, LOCAL_RANK and
+WORLD_SIZE; without them training runs in one process. Each rank walks its own share of the logs
+(`StreamBatchSampler`).
 """
 
 from __future__ import annotations

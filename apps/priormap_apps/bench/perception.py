@@ -1,0 +1,130 @@
+"""`priormap bench model`: inference latency and peak memory of a model preset on random inputs.
+
+Prints one JSON object, then a table. CPU peak memory is the growth of the process's peak RSS during the
+run (includes weights); CUDA peak memory is `torch.cuda.max_memory_allocated`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of the benchmark."""
+    parser.add_argument(
+        "--config", default="tiny", help="preset (paper, paper-16, tiny[:no-prior|:geometry])"
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default="fp32", help="autocast dtype")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--prior-points", type=int, default=50_000, help="points in the random prior patch")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark; returns 0."""
+    import torch
+
+    from priormap_perception.model.config import preset
+    from priormap_perception.model.heads.detection import FrameContext
+    from priormap_perception.model.model import ModelInputs, PerceptionModel
+
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    config = preset(args.config)
+    torch.manual_seed(0)
+    model = PerceptionModel(config).to(device).eval()
+    b, n = args.batch_size, config.num_cameras
+    h, w = config.image_hw
+    k = torch.tensor([[w / 2, 0.0, w / 2], [0.0, w / 2, h / 2], [0.0, 0.0, 1.0]], device=device)
+    ego_T_cam = torch.eye(4, device=device).repeat(b, n, 1, 1)  # frame name
+    optical = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], device=device)
+    for i in range(n):
+        a = torch.tensor(2 * torch.pi * i / n)
+        rz = torch.tensor([[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]], device=device)
+        ego_T_cam[:, i, :3, :3] = rz @ optical
+        ego_T_cam[:, i, 2, 3] = 1.5
+    prior = mask = None
+    if config.map_encoder is not None:
+        width = 7 + config.map_encoder.descriptor_dim
+        prior = torch.rand(b, args.prior_points, width, device=device)
+        prior[..., :2] = prior[..., :2] * 100 - 50
+        prior[..., 2] = prior[..., 2] * 4 - 1
+        mask = torch.ones(b, args.prior_points, dtype=torch.bool, device=device)
+    frame = FrameContext(
+        torch.zeros(b, dtype=torch.int64, device=device),
+        torch.eye(4, dtype=torch.float64, device=device).repeat(b, 1, 1),
+        torch.eye(4, device=device).repeat(b, 1, 1),
+        torch.zeros(b, dtype=torch.bool, device=device),
+    )
+    inputs = ModelInputs(
+        torch.randint(0, 256, (b, n, 3, h, w), dtype=torch.uint8, device=device),
+        k.expand(b, n, 3, 3),
+        ego_T_cam,
+        prior,
+        mask,
+        frame,
+    )
+    dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
+
+    def once() -> None:
+        with (
+            torch.no_grad(),
+            torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None),
+        ):
+            model(inputs)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(args.warmup):
+        once()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    times = []
+    for _ in range(args.iterations):
+        start = time.perf_counter()
+        once()
+        times.append(time.perf_counter() - start)
+    times.sort()
+    median = times[len(times) // 2]
+    if device.type == "cuda":
+        peak_mb = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is in KiB on Linux
+    result: dict[str, Any] = {
+        "config": config.name,
+        "device": str(device),
+        "dtype": args.dtype,
+        "batch_size": b,
+        "image_hw": list(config.image_hw),
+        "cameras": n,
+        "prior_points": args.prior_points if prior is not None else 0,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "latency_ms_median": round(median * 1e3, 2),
+        "latency_ms_min": round(times[0] * 1e3, 2),
+        "frames_per_s": round(b / median, 3),
+        "peak_memory_mb": round(peak_mb, 1),
+        "rss_growth_mb": round((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024, 1),
+    }
+    print(json.dumps(result))  # the command's output
+    for key, value in result.items():
+        print(f"{key:<20} {value}")  # the command's output
+    return 0
+
+
+def main() -> int:
+    """Standalone entry point (`python -m priormap_apps.bench.perception`)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    add_arguments(parser)
+    return run(parser.parse_args())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
