@@ -11,13 +11,13 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap.errors import InvalidArgument, PermissionDenied, PriormapError, ResourceExhausted
+from priormap.errors import InvalidArgument, PriormapError, ResourceExhausted
 from priormap.transport import (
     RefuseUndecodable,
     add_grpc_port,
-    bearer_matches,
     grpc_server_options,
     grpc_status,
+    require_bearer,
 )
 from priormap.typing import NDArrayAny
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
@@ -89,11 +89,8 @@ class PerceptionGrpc(perception_pb2_grpc.PerceptionServiceServicer):
         self._streams = 0  # open PerceiveStream calls (all on the event loop's thread)
 
     def _authorize(self, context: grpc.aio.ServicerContext[Any, Any]) -> None:
-        if not self._token:
-            return
         given = str(dict(context.invocation_metadata() or ()).get("authorization", ""))
-        if not bearer_matches(given, self._token):
-            raise PermissionDenied("authorization", "a valid token is required")
+        require_bearer(given, self._token, "inference")
 
     async def Perceive(  # noqa: N802  (gRPC method names)
         self, request: perception_pb2.PerceiveRequest, context: grpc.aio.ServicerContext[Any, Any]

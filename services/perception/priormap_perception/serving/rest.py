@@ -178,7 +178,7 @@ def _service_router(service: PerceptionService, ready: dict[str, Any]) -> APIRou
 def _perceive_router(service: PerceptionService) -> APIRouter:
     """One frame in, boxes and polylines out."""
     router = APIRouter(tags=["perception"], responses=error_responses(400, 401, 413, 422, 429))
-    token = bearer_token(service.settings.token.get_secret_value(), "service")
+    token = bearer_token(service.settings.token.get_secret_value(), "inference")
 
     @router.post("/v1/perceive", response_model=PerceiveOut, dependencies=[token])
     async def perceive(body: PerceiveIn) -> PerceiveOut:
