@@ -1,4 +1,5 @@
-"""SE3: validation at construction, immutability, algebra, and round trips via matrices and quaternions."""
+"""SE3: validation at construction, immutability, algebra, and round trips via matrices and quaternions;
+the yaw/quaternion helpers and the pinhole intrinsics of the kernel."""
 
 from __future__ import annotations
 
@@ -8,7 +9,13 @@ import numpy as np
 import pytest
 
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3, transform_points_f32
+from priormap.geometry import (
+    SE3,
+    PinholeIntrinsics,
+    transform_points_f32,
+    yaw_from_quaternions,
+    yaw_to_quaternions,
+)
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -102,3 +109,41 @@ def test_float32_points_are_the_same_for_any_batch_and_close_to_float64() -> Non
     np.testing.assert_allclose(whole, pose.transform_points(points), rtol=0, atol=1e-4)
     with pytest.raises(InvalidArgument):
         pose.transform_points(points[:, :2])
+
+
+def test_yaw_quaternion_round_trip() -> None:
+    yaw = np.linspace(-math.pi + 1e-9, math.pi, 101)
+    quaternions = yaw_to_quaternions(yaw)
+    assert quaternions.shape == (101, 4)
+    np.testing.assert_allclose(np.linalg.norm(quaternions, axis=1), 1.0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(yaw_from_quaternions(quaternions), yaw, rtol=0, atol=1e-12)
+
+
+def test_yaw_of_known_quaternions() -> None:
+    quarter_turn = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]  # wxyz
+    np.testing.assert_allclose(yaw_to_quaternions(np.array([math.pi / 2])), [quarter_turn], atol=1e-15)
+    known = yaw_from_quaternions(np.array([[1.0, 0.0, 0.0, 0.0], quarter_turn, [0.0, 0.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(known, [0.0, math.pi / 2, math.pi], atol=1e-12)
+
+
+def test_yaw_of_any_rotation_is_the_heading_of_its_x_axis() -> None:
+    rng = np.random.default_rng(3)
+    quaternions = rng.normal(size=(50, 4))
+    quaternions /= np.linalg.norm(quaternions, axis=1, keepdims=True)
+    headings = [SE3.from_quaternion(*q, np.zeros(3)).yaw_rad for q in quaternions]
+    np.testing.assert_allclose(yaw_from_quaternions(quaternions), headings, atol=1e-9)
+
+
+def test_pinhole_intrinsics_refuse_a_bad_focal_length_and_follow_a_resize_and_crop() -> None:
+    with pytest.raises(InvalidArgument) as err:
+        PinholeIntrinsics(fx_px=0.0, fy_px=100.0, cx_px=50.0, cy_px=40.0, width_px=100, height_px=80)
+    assert err.value.field == "fx_px"
+    intrinsics = PinholeIntrinsics(
+        fx_px=100.0, fy_px=90.0, cx_px=50.0, cy_px=40.0, width_px=100, height_px=80
+    )
+    moved = intrinsics.resized_cropped(0.5, 2.0, crop_x_px=5, crop_y_px=10, width_px=40, height_px=100)
+    point_cam = np.array([0.3, -0.2, 2.0])
+    u, v, w = intrinsics.K @ point_cam
+    u_moved, v_moved, w_moved = moved.K @ point_cam
+    assert (u_moved / w_moved, v_moved / w_moved) == pytest.approx((u / w * 0.5 - 5, v / w * 2.0 - 10))
+    assert (moved.width_px, moved.height_px) == (40, 100)

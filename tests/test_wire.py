@@ -7,7 +7,7 @@ import pytest
 
 from priormap import wire
 from priormap.errors import FailedPrecondition, InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.retrieval import Patch
 from priormap.v1 import common_pb2, maptile_pb2
 
@@ -52,6 +52,16 @@ def test_pose_round_trip_and_validation():
     with pytest.raises(InvalidArgument) as err:
         wire.se3_from_proto(bad, "city_T_ego")
     assert err.value.field == "city_T_ego.translation_m"
+
+
+def test_intrinsics_round_trip_and_validation():
+    intrinsics = PinholeIntrinsics(fx_px=80.5, fy_px=81.0, cx_px=48.25, cy_px=32.0, width_px=96, height_px=64)
+    assert wire.intrinsics_from_proto(wire.intrinsics_to_proto(intrinsics), "k") == intrinsics
+    bad = wire.intrinsics_to_proto(intrinsics)
+    bad.width_px = 0
+    with pytest.raises(InvalidArgument) as err:
+        wire.intrinsics_from_proto(bad, "cameras[ring_front_center].intrinsics")
+    assert err.value.field == "cameras[ring_front_center].intrinsics.width_px"
 
 
 @pytest.mark.parametrize("offset", [0, 1, 300, 2**35 + 7])

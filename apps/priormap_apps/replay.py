@@ -48,17 +48,11 @@ def frames_of_log(
     for ts in stamps:
         cameras = []
         for name in RING_CAMERAS:
-            k = calibration[name].intrinsics
             cameras.append(
                 CameraInput(
                     name,
                     reader.image_path(log_id, name, ts).read_bytes(),
-                    k.fx_px,
-                    k.fy_px,
-                    k.cx_px,
-                    k.cy_px,
-                    k.width_px,
-                    k.height_px,
+                    calibration[name].intrinsics,
                     calibration[name].ego_T_cam,
                 )
             )

@@ -1,8 +1,11 @@
-"""Rigid transforms (SE3) with validation at construction, named `dst_T_src` by convention.
+"""Rigid transforms (SE3, named `dst_T_src` by convention), pinhole intrinsics and yaw/quaternion helpers.
 
 A transform `city_T_ego` maps points from the ego frame into the city frame:
 `p_city = R @ p_ego + t`. Rotations are checked (orthonormal, det +1) whenever a transform is built,
-so an invalid pose is rejected at the boundary where it enters the system.
+so an invalid pose is rejected at the boundary where it enters the system. `PinholeIntrinsics` is the
+one camera-calibration type of every layer (data, world generator, services, vehicle SDK).
+
+Quaternions are unit and scalar first (w, x, y, z), as in AV2's feathers.
 """
 
 from __future__ import annotations
@@ -190,3 +193,90 @@ def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | N
     for i in range(3):
         out[:, i] = ((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i]
     return out
+
+
+@dataclass(frozen=True)
+class PinholeIntrinsics:
+    """Pinhole intrinsics of one camera (zero skew), with the image size they belong to.
+
+    Attributes:
+        fx_px: focal length along u.
+        fy_px: focal length along v.
+        cx_px: principal point u.
+        cy_px: principal point v.
+        width_px: image width.
+        height_px: image height.
+    """
+
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    width_px: int
+    height_px: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx_px", "fy_px", "cx_px", "cy_px"):
+            value = float(getattr(self, name))
+            if not np.isfinite(value):
+                raise InvalidArgument(name, "must be finite")
+            object.__setattr__(self, name, value)
+        if self.fx_px <= 0 or self.fy_px <= 0:
+            raise InvalidArgument("fx_px", f"focal lengths must be positive, got {self.fx_px}, {self.fy_px}")
+        if int(self.width_px) <= 0 or int(self.height_px) <= 0:
+            raise InvalidArgument(
+                "width_px", f"image size must be positive, got {self.width_px}x{self.height_px}"
+            )
+        object.__setattr__(self, "width_px", int(self.width_px))
+        object.__setattr__(self, "height_px", int(self.height_px))
+
+    @property
+    def K(self) -> NDArrayF64:  # noqa: N802  (camera matrix K, standard notation)
+        """The (3, 3) camera matrix."""
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+
+    def resized_cropped(
+        self, scale_x: float, scale_y: float, *, crop_x_px: int, crop_y_px: int, width_px: int, height_px: int
+    ) -> PinholeIntrinsics:
+        """Intrinsics after resizing the image by (scale_x, scale_y), then cropping at (crop_x_px, crop_y_px).
+
+        Pixel coordinates are continuous, pixel (i, j) covering [i, i + 1) x [j, j + 1), so a point at
+        (u, v) moves to (u * scale_x - crop_x_px, v * scale_y - crop_y_px).
+        """
+        return PinholeIntrinsics(
+            fx_px=self.fx_px * scale_x,
+            fy_px=self.fy_px * scale_y,
+            cx_px=self.cx_px * scale_x - crop_x_px,
+            cy_px=self.cy_px * scale_y - crop_y_px,
+            width_px=width_px,
+            height_px=height_px,
+        )
+
+
+def yaw_from_quaternions(q_wxyz: NDArrayF64) -> NDArrayF64:
+    """Heading about +z of (M, 4) unit quaternions (scalar first): atan2(R[1, 0], R[0, 0]).
+
+    Args:
+        q_wxyz: (M, 4) unit quaternions (qw, qx, qy, qz).
+
+    Returns:
+        (M,) headings in (-pi, pi].
+    """
+    w, x, y, z = q_wxyz[:, 0], q_wxyz[:, 1], q_wxyz[:, 2], q_wxyz[:, 3]
+    yaw: NDArrayF64 = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return yaw
+
+
+def yaw_to_quaternions(yaw_rad: NDArrayF64) -> NDArrayF64:
+    """(M,) headings about +z to (M, 4) unit quaternions (qw, qx, qy, qz), a rotation about z only.
+
+    Args:
+        yaw_rad: (M,) headings.
+
+    Returns:
+        (M, 4) quaternions with qx = qy = 0.
+    """
+    half = 0.5 * np.asarray(yaw_rad, dtype=np.float64)
+    zeros = np.zeros_like(half)
+    q: NDArrayF64 = np.stack([np.cos(half), zeros, zeros, np.sin(half)], axis=-1)
+    return q

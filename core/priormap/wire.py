@@ -22,7 +22,7 @@ import numpy as np
 from google.protobuf.message import DecodeError, Message
 
 from priormap.errors import FailedPrecondition, InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.mapformat import (
     FLAT_COLUMNS,
     LayerPoints,
@@ -34,7 +34,7 @@ from priormap.mapformat import (
 )
 from priormap.retrieval import LayerPolicy, Patch, PatchLayer, PatchPlan, PatchQuery, ScratchColumns
 from priormap.typing import NDArrayAny
-from priormap.v1 import common_pb2, maptile_pb2
+from priormap.v1 import common_pb2, maptile_pb2, perception_pb2
 
 CHUNK_BYTES = 4 << 20
 M = TypeVar("M", bound=Message)
@@ -76,6 +76,33 @@ def se3_from_proto(message: common_pb2.SE3, field: str) -> SE3:
         )
     rotation = np.array(message.rotation_row_major, dtype=np.float64).reshape(3, 3)
     return SE3(rotation, np.array(message.translation_m, dtype=np.float64), field)
+
+
+def intrinsics_to_proto(intrinsics: PinholeIntrinsics) -> perception_pb2.PinholeIntrinsics:
+    """Camera intrinsics message."""
+    return perception_pb2.PinholeIntrinsics(
+        fx_px=intrinsics.fx_px,
+        fy_px=intrinsics.fy_px,
+        cx_px=intrinsics.cx_px,
+        cy_px=intrinsics.cy_px,
+        width_px=intrinsics.width_px,
+        height_px=intrinsics.height_px,
+    )
+
+
+def intrinsics_from_proto(message: perception_pb2.PinholeIntrinsics, field: str) -> PinholeIntrinsics:
+    """Validated camera intrinsics; errors name `field`."""
+    try:
+        return PinholeIntrinsics(
+            fx_px=message.fx_px,
+            fy_px=message.fy_px,
+            cx_px=message.cx_px,
+            cy_px=message.cy_px,
+            width_px=message.width_px,
+            height_px=message.height_px,
+        )
+    except InvalidArgument as exc:
+        raise InvalidArgument(f"{field}.{exc.field}", exc.message) from exc
 
 
 def tile_to_proto(key: TileKey) -> common_pb2.TileKey:

@@ -9,8 +9,8 @@ from scipy.spatial import cKDTree
 
 from priormap.data.av2_reader import AV2Reader, ReaderConfig
 from priormap.data.depth import project_to_camera
-from priormap.data.samples import PinholeIntrinsics, SparseDepth
-from priormap.geometry import SE3
+from priormap.data.samples import SparseDepth
+from priormap.geometry import SE3, PinholeIntrinsics
 
 from .av2_fixture import LOG_ID, annotated_timestamps, make_log_copy
 

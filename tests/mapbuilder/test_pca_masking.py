@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from priormap.data import PinholeIntrinsics
 from priormap.errors import InvalidArgument, NotFound
+from priormap.geometry import PinholeIntrinsics
 from priormap_mapbuilder.masking import box_mask
 from priormap_mapbuilder.pca import PcaStore, fit_pca
 

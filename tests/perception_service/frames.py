@@ -9,7 +9,7 @@ import numpy as np
 from PIL import Image
 
 from priormap.data.samples import RING_CAMERAS
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap_client.perception import CameraInput, FrameRequest
 
 T0 = 1_700_000_000 * 10**9 + 10 * 86_400 * 10**9  # ten days after the map drives
@@ -31,12 +31,7 @@ def _frame(i: int, *, vehicle: str = "veh-1", cameras=None, ts=None, use_prior=T
             CameraInput(
                 name,
                 _jpeg(rng),
-                80.0,
-                80.0,
-                48.0,
-                32.0,
-                96,
-                64,
+                PinholeIntrinsics(fx_px=80.0, fy_px=80.0, cx_px=48.0, cy_px=32.0, width_px=96, height_px=64),
                 SE3.from_yaw(yaw[k], np.array([1.0, 0.0, 1.6])).compose(
                     SE3(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), np.zeros(3))
                 ),
@@ -72,12 +67,12 @@ def rest_body(frame: FrameRequest) -> dict:
                 "name": c.name,
                 "jpeg_base64": base64.b64encode(c.jpeg).decode(),
                 "intrinsics": {
-                    "fx_px": c.fx_px,
-                    "fy_px": c.fy_px,
-                    "cx_px": c.cx_px,
-                    "cy_px": c.cy_px,
-                    "width_px": c.width_px,
-                    "height_px": c.height_px,
+                    "fx_px": c.intrinsics.fx_px,
+                    "fy_px": c.intrinsics.fy_px,
+                    "cx_px": c.intrinsics.cx_px,
+                    "cy_px": c.intrinsics.cy_px,
+                    "width_px": c.intrinsics.width_px,
+                    "height_px": c.intrinsics.height_px,
                 },
                 "ego_T_cam": _pose_json(c.ego_T_cam),
             }

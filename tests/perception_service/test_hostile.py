@@ -149,7 +149,8 @@ def _large_jpeg(side: int) -> bytes:
 
 
 def _camera(base: CameraInput, jpeg: bytes, width: int, height: int) -> CameraInput:
-    return dataclasses.replace(base, jpeg=jpeg, width_px=width, height_px=height)
+    intrinsics = dataclasses.replace(base.intrinsics, width_px=width, height_px=height)
+    return dataclasses.replace(base, jpeg=jpeg, intrinsics=intrinsics)
 
 
 # ---------------------------------------------------------------- finding 11

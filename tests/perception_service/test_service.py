@@ -4,6 +4,7 @@ unary and streaming inference, prior usage, bad input per frame, and degraded mo
 from __future__ import annotations
 
 import base64
+import dataclasses
 import os
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey
 from priormap_client import MapTileClient
-from priormap_client.perception import CameraInput, FrameRequest, PerceptionClient
+from priormap_client.perception import FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
 from tests.perception_service.frames import T0, _frame
 from tests.support.procs import free_port, start_maptile, stop_process, wait_grpc_healthy
@@ -114,12 +115,12 @@ def test_bad_frames_get_clear_errors_and_other_streams_are_unaffected(stack):
     good = _frame(5)
     wrong_count = _frame(5, cameras=good.cameras[:5])
     broken = (
-        CameraInput(good.cameras[0].name, b"not a jpeg", 80, 80, 48, 32, 96, 64, good.cameras[0].ego_T_cam),
+        dataclasses.replace(good.cameras[0], jpeg=b"not a jpeg"),
         *good.cameras[1:],
     )
     mismatched = (
-        CameraInput(
-            good.cameras[0].name, good.cameras[0].jpeg, 80, 80, 48, 32, 128, 64, good.cameras[0].ego_T_cam
+        dataclasses.replace(
+            good.cameras[0], intrinsics=dataclasses.replace(good.cameras[0].intrinsics, width_px=128)
         ),
         *good.cameras[1:],
     )
@@ -171,12 +172,12 @@ def test_rest_perceive_health_and_metrics(stack):
                 "name": c.name,
                 "jpeg_base64": base64.b64encode(c.jpeg).decode(),
                 "intrinsics": {
-                    "fx_px": c.fx_px,
-                    "fy_px": c.fy_px,
-                    "cx_px": c.cx_px,
-                    "cy_px": c.cy_px,
-                    "width_px": c.width_px,
-                    "height_px": c.height_px,
+                    "fx_px": c.intrinsics.fx_px,
+                    "fy_px": c.intrinsics.fy_px,
+                    "cx_px": c.intrinsics.cx_px,
+                    "cy_px": c.intrinsics.cy_px,
+                    "width_px": c.intrinsics.width_px,
+                    "height_px": c.intrinsics.height_px,
                 },
                 "ego_T_cam": {
                     "rotation": c.ego_T_cam.rotation.ravel().tolist(),

@@ -23,15 +23,14 @@ def test_rig_constants_match_the_devkit_calibration() -> None:
     extr = pd.read_feather(FIXTURE / "calibration" / "egovehicle_SE3_sensor.feather").set_index("sensor_name")
     for cam in build_rig(2048, 1550):
         row = intr.loc[cam.name]
-        assert (cam.width_px, cam.height_px) == (int(row.width_px), int(row.height_px))
-        assert np.allclose(
-            [cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px], [row.fx_px, row.fy_px, row.cx_px, row.cy_px]
-        )
+        k = cam.intrinsics
+        assert (k.width_px, k.height_px) == (int(row.width_px), int(row.height_px))
+        assert np.allclose([k.fx_px, k.fy_px, k.cx_px, k.cy_px], [row.fx_px, row.fy_px, row.cx_px, row.cy_px])
     for name, values in AV2_EXTRINSICS.items():
         assert np.allclose(
             values, extr.loc[name, ["qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]].to_numpy(), atol=1e-6
         )
-    small = {c.name: c for c in build_rig(320, 242)}
+    small = {c.name: c.intrinsics for c in build_rig(320, 242)}
     assert (small["ring_front_center"].width_px, small["ring_front_center"].height_px) == (242, 320)
     with pytest.raises(InvalidArgument):
         build_rig(4, 4)
@@ -56,18 +55,9 @@ def test_image_culling_equals_cone_culling() -> None:
     city_T_ego = SE3.from_yaw(0.3, np.array([city.x_streets[1].coord_m + 15.0, st.coord_m - 1.75, 0.0]))
     for cam in build_rig(96, 72):
         city_T_cam = city_T_ego @ cam.ego_T_cam
-        order = tile_order(cam.height_px, cam.width_px)
+        order = tile_order(cam.intrinsics.height_px, cam.intrinsics.width_px)
         dirs = (cam.ray_directions() @ city_T_cam.rotation.T)[order]
-        culler = ImageCuller(
-            city_T_cam.rotation.T,
-            city_T_cam.translation,
-            cam.fx_px,
-            cam.fy_px,
-            cam.cx_px,
-            cam.cy_px,
-            cam.width_px,
-            cam.height_px,
-        )
+        culler = ImageCuller(city_T_cam.rotation.T, city_T_cam.translation, cam.intrinsics)
         fast = raycast(city_T_cam.translation, dirs, city.boxes, 150.0, image=culler)
         slow = raycast(city_T_cam.translation, dirs, city.boxes, 150.0, group=1)
         assert np.array_equal(fast.box, slow.box), cam.name

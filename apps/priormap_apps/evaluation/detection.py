@@ -44,13 +44,9 @@ import pandas as pd
 
 from priormap.data.samples import Boxes3D
 from priormap.errors import InvalidArgument
+from priormap.geometry import yaw_to_quaternions
 from priormap_apps.evaluation.curves import PRCurve
-from priormap_apps.evaluation.predictions import (
-    CUBOID_COLUMNS,
-    DETECTION_COLUMNS,
-    SampleId,
-    yaw_to_quaternion,
-)
+from priormap_apps.evaluation.predictions import CUBOID_COLUMNS, DETECTION_COLUMNS, SampleId
 
 COMPETITION_CATEGORIES: Final = (
     "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS", "CONSTRUCTION_BARREL",
@@ -367,7 +363,7 @@ def boxes_to_gt_frame(samples: Iterable[tuple[SampleId, Boxes3D]]) -> pd.DataFra
     """
     frames = []
     for (log_id, timestamp_ns), boxes in samples:
-        quat = yaw_to_quaternion(boxes.yaw_rad)
+        quat = yaw_to_quaternions(boxes.yaw_rad)
         n = len(boxes)
         frames.append(
             pd.DataFrame(

@@ -80,6 +80,7 @@ import pyarrow.parquet as pa_parquet
 
 from priormap.data.samples import MAP_CLASSES, Boxes3D
 from priormap.errors import InvalidArgument, NotFound
+from priormap.geometry import yaw_to_quaternions
 from priormap.typing import NDArrayF64, NDArrayI64
 
 FORMAT: Final = "priormap-predictions/1"
@@ -312,14 +313,6 @@ def _detection_sample_ids(frame: pd.DataFrame) -> set[SampleId]:
     return {(str(log), int(ts)) for log, ts in zip(frame["log_id"], frame["timestamp_ns"], strict=True)}
 
 
-def yaw_to_quaternion(yaw_rad: NDArrayF64) -> NDArrayF64:
-    """(M,) headings about +z to (M, 4) unit quaternions (qw, qx, qy, qz)."""
-    half = 0.5 * np.asarray(yaw_rad, dtype=np.float64)
-    zeros = np.zeros_like(half)
-    q: NDArrayF64 = np.stack([np.cos(half), zeros, zeros, np.sin(half)], axis=-1)
-    return q
-
-
 def detections_frame(
     log_id: str,
     timestamp_ns: int,
@@ -344,7 +337,7 @@ def detections_frame(
     """
     center = np.asarray(center_m, dtype=np.float64).reshape(-1, 3)
     size = np.asarray(size_lwh_m, dtype=np.float64).reshape(-1, 3)
-    quat = yaw_to_quaternion(np.asarray(yaw_rad, dtype=np.float64).reshape(-1))
+    quat = yaw_to_quaternions(np.asarray(yaw_rad, dtype=np.float64).reshape(-1))
     n = len(center)
     frame = pd.DataFrame(
         {

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from priormap.data.samples import MAP_CLASSES
+from priormap.geometry import yaw_from_quaternions
 from priormap_apps.evaluation.groundtruth import GroundTruth
 from priormap_apps.evaluation.predictions import Predictions, SampleId
 from priormap_apps.evaluation.runner import ALL, EvaluationReport, SettingResult
@@ -249,9 +250,7 @@ def style_pr_axes(ax: Any, legend_loc: str) -> None:
 
 def _footprints(frame: Any) -> np.ndarray[Any, Any]:
     """(M, 5, 2) closed BEV rectangles of a box table (tx, ty, length, width, quaternion yaw)."""
-    qw, qz = frame["qw"].to_numpy(), frame["qz"].to_numpy()
-    qx, qy = frame["qx"].to_numpy(), frame["qy"].to_numpy()
-    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    yaw = yaw_from_quaternions(frame[["qw", "qx", "qy", "qz"]].to_numpy(dtype=np.float64))
     half = np.stack([frame["length_m"].to_numpy() / 2, frame["width_m"].to_numpy() / 2], axis=-1)  # (M, 2)
     unit = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], dtype=np.float64)  # (5, 2)
     local = unit[None] * half[:, None]  # (M, 5, 2)

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 from pyarrow import feather
 
-from priormap.geometry import SE3
+from priormap.geometry import SE3, yaw_to_quaternions
 from priormap.typing import NDArrayF64, NDArrayI64
 from priormap_apps.world.sensors import DOWN_LIDAR_NAME, LIDAR_NAME, CameraModel, extrinsic
 
@@ -40,15 +40,15 @@ def write_calibration(log_dir: Path, rig: tuple[CameraModel, ...]) -> None:
         log_dir / "calibration" / "intrinsics.feather",
         {
             "sensor_name": pa.array([c.name for c in rig], pa.string()),
-            "fx_px": pa.array([c.fx_px for c in rig], f64),
-            "fy_px": pa.array([c.fy_px for c in rig], f64),
-            "cx_px": pa.array([c.cx_px for c in rig], f64),
-            "cy_px": pa.array([c.cy_px for c in rig], f64),
+            "fx_px": pa.array([c.intrinsics.fx_px for c in rig], f64),
+            "fy_px": pa.array([c.intrinsics.fy_px for c in rig], f64),
+            "cx_px": pa.array([c.intrinsics.cx_px for c in rig], f64),
+            "cy_px": pa.array([c.intrinsics.cy_px for c in rig], f64),
             "k1": pa.array([0.0] * len(rig), f64),
             "k2": pa.array([0.0] * len(rig), f64),
             "k3": pa.array([0.0] * len(rig), f64),
-            "height_px": pa.array([c.height_px for c in rig], pa.uint16()),
-            "width_px": pa.array([c.width_px for c in rig], pa.uint16()),
+            "height_px": pa.array([c.intrinsics.height_px for c in rig], pa.uint16()),
+            "width_px": pa.array([c.intrinsics.width_px for c in rig], pa.uint16()),
         },
     )
     names = [c.name for c in rig] + [LIDAR_NAME, DOWN_LIDAR_NAME]
@@ -104,7 +104,7 @@ class CuboidRow:
 def write_annotations(log_dir: Path, rows: list[CuboidRow]) -> None:
     """`annotations.feather` (yaw-only rotations, as a wxyz quaternion)."""
     f64 = pa.float64()
-    half = np.array([r.yaw_rad for r in rows], dtype=np.float64) / 2
+    quat = yaw_to_quaternions(np.array([r.yaw_rad for r in rows], dtype=np.float64))
     _write_table(
         log_dir / "annotations.feather",
         {
@@ -114,10 +114,7 @@ def write_annotations(log_dir: Path, rows: list[CuboidRow]) -> None:
             "length_m": pa.array([r.length_m for r in rows], f64),
             "width_m": pa.array([r.width_m for r in rows], f64),
             "height_m": pa.array([r.height_m for r in rows], f64),
-            "qw": pa.array(np.cos(half), f64),
-            "qx": pa.array(np.zeros(len(rows)), f64),
-            "qy": pa.array(np.zeros(len(rows)), f64),
-            "qz": pa.array(np.sin(half), f64),
+            **{k: pa.array(quat[:, i], f64) for i, k in enumerate(("qw", "qx", "qy", "qz"))},
             "tx_m": pa.array([r.tx_m for r in rows], f64),
             "ty_m": pa.array([r.ty_m for r in rows], f64),
             "tz_m": pa.array([r.tz_m for r in rows], f64),

@@ -280,22 +280,13 @@ def render_camera(
         Image, depth and semantic classes.
     """
     city_T_cam = city_T_ego @ cam.ego_T_cam
-    order = tile_order(cam.height_px, cam.width_px)
+    hw = (cam.intrinsics.height_px, cam.intrinsics.width_px)
+    order = tile_order(*hw)
     # einsum, not `@`: BLAS threads would spin on the other core and stall the parallel workers.
     dirs = np.einsum("nc,dc->nd", cam.ray_directions(), city_T_cam.rotation)[order]
-    culler = ImageCuller(
-        city_T_cam.rotation.T,
-        city_T_cam.translation,
-        cam.fx_px,
-        cam.fy_px,
-        cam.cx_px,
-        cam.cy_px,
-        cam.width_px,
-        cam.height_px,
-    )
+    culler = ImageCuller(city_T_cam.rotation.T, city_T_cam.translation, cam.intrinsics)
     hits = raycast(city_T_cam.translation, dirs, boxes, CAMERA_MAX_RANGE_M, image=culler)
     rgb, sem = shade(hits, dirs, boxes, city.ground, lighting, seed)
-    hw = (cam.height_px, cam.width_px)
     out_rgb = np.empty_like(rgb)
     out_rgb[order] = rgb
     out_sem = np.empty_like(sem)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from priormap.geometry import PinholeIntrinsics
 from priormap.typing import NDArrayBool, NDArrayF64, NDArrayI64, NDArrayU8
 from priormap_apps.world import scene
 from priormap_apps.world.city import GroundRaster
@@ -108,33 +109,25 @@ class ImageCuller:
     Attributes:
         cam_R_city: (3, 3) rotation from the city frame into the camera frame.
         cam_origin_m: (3,) camera centre in the city frame.
-        fx_px: focal length x.
-        fy_px: focal length y.
-        cx_px: principal point x.
-        cy_px: principal point y.
-        width_px: image width.
-        height_px: image height.
+        intrinsics: the camera's pinhole intrinsics and image size.
         tile: tile size of the ray order.
     """
 
     cam_R_city: NDArrayF64
     cam_origin_m: NDArrayF64
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    width_px: int
-    height_px: int
+    intrinsics: PinholeIntrinsics
     tile: int = 8
 
     def candidates(self, boxes: BoxSet, sel: NDArrayI64, n: int) -> tuple[NDArrayI64, NDArrayI64]:
         """(box, ray) pairs: every ray of every tile that the box's projected corners' rectangle touches."""
         t = self.tile
-        ntx = (self.width_px + t - 1) // t
-        nty = (self.height_px + t - 1) // t
+        pinhole = self.intrinsics
+        width_px, height_px = pinhole.width_px, pinhole.height_px
+        ntx = (width_px + t - 1) // t
+        nty = (height_px + t - 1) // t
         # Rays per tile in tile order (edge tiles are smaller).
-        tw = np.minimum(t, self.width_px - np.arange(ntx) * t)
-        th = np.minimum(t, self.height_px - np.arange(nty) * t)
+        tw = np.minimum(t, width_px - np.arange(ntx) * t)
+        th = np.minimum(t, height_px - np.arange(nty) * t)
         tile_count = (th[:, None] * tw[None, :]).ravel()
         tile_start = np.cumsum(tile_count) - tile_count
         if sel.size == 0:
@@ -169,21 +162,19 @@ class ImageCuller:
         pts = np.concatenate([cam, cross_pts], axis=1)  # (B', 20, 3)
         valid = np.concatenate([z >= near, crosses], axis=1)
         zc = np.maximum(pts[..., 2], near)
-        u = self.fx_px * pts[..., 0] / zc + self.cx_px
-        v = self.fy_px * pts[..., 1] / zc + self.cy_px
+        u = pinhole.fx_px * pts[..., 0] / zc + pinhole.cx_px
+        v = pinhole.fy_px * pts[..., 1] / zc + pinhole.cy_px
         big = 1e9
         u0 = np.floor(np.where(valid, u, big).min(axis=1))
         u1 = np.ceil(np.where(valid, u, -big).max(axis=1))
         v0 = np.floor(np.where(valid, v, big).min(axis=1))
         v1 = np.ceil(np.where(valid, v, -big).max(axis=1))
-        keep = (
-            valid.any(axis=1) & (u1 >= 0) & (v1 >= 0) & (u0 <= self.width_px - 1) & (v0 <= self.height_px - 1)
-        )
+        keep = valid.any(axis=1) & (u1 >= 0) & (v1 >= 0) & (u0 <= width_px - 1) & (v0 <= height_px - 1)
         b, u0, u1, v0, v1 = b[keep], u0[keep], u1[keep], v0[keep], v1[keep]
-        tx0 = (np.clip(u0, 0, self.width_px - 1) // t).astype(np.int64)
-        tx1 = (np.clip(u1, 0, self.width_px - 1) // t).astype(np.int64)
-        ty0 = (np.clip(v0, 0, self.height_px - 1) // t).astype(np.int64)
-        ty1 = (np.clip(v1, 0, self.height_px - 1) // t).astype(np.int64)
+        tx0 = (np.clip(u0, 0, width_px - 1) // t).astype(np.int64)
+        tx1 = (np.clip(u1, 0, width_px - 1) // t).astype(np.int64)
+        ty0 = (np.clip(v0, 0, height_px - 1) // t).astype(np.int64)
+        ty1 = (np.clip(v1, 0, height_px - 1) // t).astype(np.int64)
         wt, ht = tx1 - tx0 + 1, ty1 - ty0 + 1
         nb, k = _expand(np.arange(b.size), np.zeros(b.size, np.int64), wt * ht)
         tiles = (ty0[nb] + k // wt[nb]) * ntx + tx0[nb] + k % wt[nb]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.typing import NDArrayF64, NDArrayU8
 
 RING_CAMERAS: tuple[str, ...] = (
@@ -66,29 +66,19 @@ class CameraModel:
 
     Attributes:
         name: AV2 sensor name, e.g. `ring_front_center`.
-        fx_px: focal length along image x.
-        fy_px: focal length along image y.
-        cx_px: principal point x.
-        cy_px: principal point y.
-        width_px: image width.
-        height_px: image height.
+        intrinsics: pinhole intrinsics at the generated resolution (focal lengths are positive by
+            construction of `PinholeIntrinsics`).
         ego_T_cam: pose of the camera (x right, y down, z forward) in the egovehicle frame.
     """
 
     name: str
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    width_px: int
-    height_px: int
+    intrinsics: PinholeIntrinsics
     ego_T_cam: SE3
 
     def __post_init__(self) -> None:
-        if self.width_px < 8 or self.height_px < 8:
-            raise InvalidArgument("width", f"camera {self.name} would be {self.width_px}x{self.height_px} px")
-        if self.fx_px <= 0 or self.fy_px <= 0:
-            raise InvalidArgument("intrinsics", f"focal length of {self.name} must be positive")
+        k = self.intrinsics
+        if k.width_px < 8 or k.height_px < 8:
+            raise InvalidArgument("width", f"camera {self.name} would be {k.width_px}x{k.height_px} px")
 
     def ray_directions(self) -> NDArrayF64:
         """Directions through every pixel centre in the camera frame, with z = 1, row-major.
@@ -96,8 +86,9 @@ class CameraModel:
         Returns:
             (H * W, 3) directions; a hit at ray parameter t has depth t along the optical axis.
         """
-        u = (np.arange(self.width_px, dtype=np.float64) + 0.5 - self.cx_px) / self.fx_px
-        v = (np.arange(self.height_px, dtype=np.float64) + 0.5 - self.cy_px) / self.fy_px
+        k = self.intrinsics
+        u = (np.arange(k.width_px, dtype=np.float64) + 0.5 - k.cx_px) / k.fx_px
+        v = (np.arange(k.height_px, dtype=np.float64) + 0.5 - k.cy_px) / k.fy_px
         uu, vv = np.meshgrid(u, v)
         return np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
 
@@ -137,18 +128,10 @@ def build_rig(width_px: int, height_px: int) -> tuple[CameraModel, ...]:
         # For the portrait camera, its width corresponds to the landscape height and vice versa.
         sw, sh = (sy, sx) if portrait else (sx, sy)
         out_w, out_h = (height_px, width_px) if portrait else (width_px, height_px)
-        cams.append(
-            CameraModel(
-                name=name,
-                fx_px=fx * sw,
-                fy_px=fy * sh,
-                cx_px=cx * sw,
-                cy_px=cy * sh,
-                width_px=out_w,
-                height_px=out_h,
-                ego_T_cam=extrinsic(name),
-            )
+        intrinsics = PinholeIntrinsics(
+            fx_px=fx * sw, fy_px=fy * sh, cx_px=cx * sw, cy_px=cy * sh, width_px=out_w, height_px=out_h
         )
+        cams.append(CameraModel(name=name, intrinsics=intrinsics, ego_T_cam=extrinsic(name)))
     return tuple(cams)
 
 

@@ -12,7 +12,7 @@ import grpc
 import numpy as np
 
 from priormap import wire
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny, NDArrayF32
 from priormap.v1 import common_pb2, perception_pb2, perception_pb2_grpc
@@ -21,16 +21,18 @@ from priormap_client.maptile import channel_options, translate
 
 @dataclass(frozen=True)
 class CameraInput:
-    """One camera of a frame: JPEG bytes with their calibration."""
+    """One camera of a frame: JPEG bytes with their calibration.
+
+    Attributes:
+        name: ring camera name.
+        jpeg: the encoded image.
+        intrinsics: pinhole intrinsics of the image as encoded (its width and height).
+        ego_T_cam: pose of the camera in the ego frame.
+    """
 
     name: str
     jpeg: bytes
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    width_px: int
-    height_px: int
+    intrinsics: PinholeIntrinsics
     ego_T_cam: SE3
 
 
@@ -59,14 +61,7 @@ class FrameRequest:
                 perception_pb2.CameraImage(
                     name=c.name,
                     jpeg=c.jpeg,
-                    intrinsics=perception_pb2.PinholeIntrinsics(
-                        fx_px=c.fx_px,
-                        fy_px=c.fy_px,
-                        cx_px=c.cx_px,
-                        cy_px=c.cy_px,
-                        width_px=c.width_px,
-                        height_px=c.height_px,
-                    ),
+                    intrinsics=wire.intrinsics_to_proto(c.intrinsics),
                     ego_T_cam=wire.se3_to_proto(c.ego_T_cam),
                 )
                 for c in self.cameras

@@ -9,7 +9,6 @@ from priormap.data.samples import (
     Boxes3D,
     CameraFrame,
     MapPolylines,
-    PinholeIntrinsics,
     Sample,
     SparseDepth,
 )
@@ -28,7 +27,6 @@ __all__ = [
     "ImageAugConfig",
     "MapGTConfig",
     "MapPolylines",
-    "PinholeIntrinsics",
     "ReaderConfig",
     "Sample",
     "SampleKey",

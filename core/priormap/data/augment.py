@@ -20,8 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from priormap.data.samples import Boxes3D, CameraFrame, MapPolylines, PinholeIntrinsics, Sample, SparseDepth
+from priormap.data.samples import Boxes3D, CameraFrame, MapPolylines, Sample, SparseDepth
 from priormap.errors import InvalidArgument
+from priormap.geometry import PinholeIntrinsics
 from priormap.typing import NDArrayF32, NDArrayF64
 
 

@@ -26,9 +26,9 @@ from priormap.data.boxes import LogAnnotations
 from priormap.data.depth import project_to_camera
 from priormap.data.depth_cache import CameraDepthInputs, DepthCache, depth_key
 from priormap.data.mapgt import MapGTConfig, find_map_file, load_vector_map, map_polylines
-from priormap.data.samples import RING_CAMERAS, Boxes3D, CameraFrame, PinholeIntrinsics, Sample, SparseDepth
+from priormap.data.samples import RING_CAMERAS, Boxes3D, CameraFrame, Sample, SparseDepth
 from priormap.errors import InvalidArgument, NotFound, PriormapError
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.typing import NDArrayF64, NDArrayI64, NDArrayU8
 
 logger = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ import pandas as pd
 
 from priormap.data.samples import Boxes3D
 from priormap.errors import InvalidArgument, NotFound
-from priormap.geometry import SE3
+from priormap.geometry import SE3, yaw_from_quaternions
 from priormap.typing import NDArrayF64, NDArrayI64
 
 ANNOTATION_COLUMNS = (
@@ -34,13 +34,6 @@ ANNOTATION_COLUMNS = (
     "ty_m",
     "tz_m",
 )
-
-
-def yaw_from_quaternions(q_wxyz: NDArrayF64) -> NDArrayF64:
-    """Heading about +z of (M, 4) unit quaternions (scalar first): atan2(R[1, 0], R[0, 0])."""
-    w, x, y, z = q_wxyz[:, 0], q_wxyz[:, 1], q_wxyz[:, 2], q_wxyz[:, 3]
-    yaw: NDArrayF64 = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return yaw
 
 
 class LogAnnotations:

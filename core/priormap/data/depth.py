@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from priormap.data.samples import PinholeIntrinsics, SparseDepth
+from priormap.data.samples import SparseDepth
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.typing import NDArrayF64
 
 MIN_DEPTH_M = 1e-3

@@ -38,9 +38,9 @@ import numpy as np
 
 from priormap import geometry
 from priormap.data import depth
-from priormap.data.samples import PinholeIntrinsics, SparseDepth
+from priormap.data.samples import SparseDepth
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 
 logger = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from typing import Final
 import numpy as np
 
 from priormap.errors import InvalidArgument
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.typing import NDArrayAny, NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI64, NDArrayU8
 
 RING_CAMERAS: Final[tuple[str, ...]] = (
@@ -49,64 +49,6 @@ def _readonly(array: NDArrayAny, dtype: type, shape: tuple[int | None, ...], fie
         raise InvalidArgument(field, "contains NaN or infinite values")
     out.setflags(write=False)
     return out
-
-
-@dataclass(frozen=True)
-class PinholeIntrinsics:
-    """Pinhole intrinsics of one camera (zero skew), with the image size they belong to.
-
-    Attributes:
-        fx_px: focal length along u.
-        fy_px: focal length along v.
-        cx_px: principal point u.
-        cy_px: principal point v.
-        width_px: image width.
-        height_px: image height.
-    """
-
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    width_px: int
-    height_px: int
-
-    def __post_init__(self) -> None:
-        for name in ("fx_px", "fy_px", "cx_px", "cy_px"):
-            value = float(getattr(self, name))
-            if not np.isfinite(value):
-                raise InvalidArgument(name, "must be finite")
-            object.__setattr__(self, name, value)
-        if self.fx_px <= 0 or self.fy_px <= 0:
-            raise InvalidArgument("fx_px", f"focal lengths must be positive, got {self.fx_px}, {self.fy_px}")
-        if int(self.width_px) <= 0 or int(self.height_px) <= 0:
-            raise InvalidArgument(
-                "width_px", f"image size must be positive, got {self.width_px}x{self.height_px}"
-            )
-        object.__setattr__(self, "width_px", int(self.width_px))
-        object.__setattr__(self, "height_px", int(self.height_px))
-
-    @property
-    def K(self) -> NDArrayF64:  # noqa: N802  (camera matrix K, standard notation)
-        """The (3, 3) camera matrix."""
-        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
-
-    def resized_cropped(
-        self, scale_x: float, scale_y: float, *, crop_x_px: int, crop_y_px: int, width_px: int, height_px: int
-    ) -> PinholeIntrinsics:
-        """Intrinsics after resizing the image by (scale_x, scale_y), then cropping at (crop_x_px, crop_y_px).
-
-        Pixel coordinates are continuous, pixel (i, j) covering [i, i + 1) x [j, j + 1), so a point at
-        (u, v) moves to (u * scale_x - crop_x_px, v * scale_y - crop_y_px).
-        """
-        return PinholeIntrinsics(
-            fx_px=self.fx_px * scale_x,
-            fy_px=self.fy_px * scale_y,
-            cx_px=self.cx_px * scale_x - crop_x_px,
-            cy_px=self.cy_px * scale_y - crop_y_px,
-            width_px=width_px,
-            height_px=height_px,
-        )
 
 
 @dataclass(frozen=True, eq=False)

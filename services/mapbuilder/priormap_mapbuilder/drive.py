@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from priormap.data import RING_CAMERAS, AV2Reader, PinholeIntrinsics, ReaderConfig, SparseDepth
+from priormap.data import RING_CAMERAS, AV2Reader, ReaderConfig, SparseDepth
 from priormap.errors import InvalidArgument, NotFound
-from priormap.geometry import SE3
+from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.mapformat import validate_city
 from priormap.typing import NDArrayF64, NDArrayU8
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priormap.data import PinholeIntrinsics
+from priormap.geometry import PinholeIntrinsics
 from priormap.typing import NDArrayBool, NDArrayF64
 
 NEAR_M = 0.1

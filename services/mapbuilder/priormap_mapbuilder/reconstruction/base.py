@@ -12,8 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
-from priormap.data import PinholeIntrinsics
 from priormap.errors import InvalidArgument
+from priormap.geometry import PinholeIntrinsics
 from priormap.typing import NDArrayF32, NDArrayF64
 from priormap_mapbuilder.drive import Chunk
 

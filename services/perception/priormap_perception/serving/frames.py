@@ -185,8 +185,10 @@ def frame_from_request(
         sx, sy = w / rgb.shape[1], h / rgb.shape[0]
         resized = np.asarray(Image.fromarray(rgb).resize((w, h), Image.Resampling.BILINEAR))
         images[i] = resized.transpose(2, 0, 1)  # (3, H, W)
+        calibration = wire.intrinsics_from_proto(k, f"{field}.intrinsics")
         # The data layer's convention (pixel i covers [i, i + 1)): a point at u moves to u * sx.
-        intrinsics[i] = [[k.fx_px * sx, 0, k.cx_px * sx], [0, k.fy_px * sy, k.cy_px * sy], [0, 0, 1]]
+        scaled = calibration.resized_cropped(sx, sy, crop_x_px=0, crop_y_px=0, width_px=w, height_px=h)
+        intrinsics[i] = scaled.K
         extrinsics[i] = poses[name].as_matrix()
     return FrameInput(
         vehicle_id=request.vehicle_id,
