@@ -264,6 +264,8 @@ class MapHeadConfig:
         ground_height_m: ground height in the ego frame (AV2's ego origin is near the ground).
         num_output: polylines kept by top-k decoding.
         cls_weight, line_weight, line_beta: loss weights (focal, smooth L1 on roi-normalised points).
+        vertex_refinement: each vertex also regresses its own offset from the BEV under it
+            (`heads.mapping.VertexRefinement`); off: SparseDrive's instance-level refinement only.
     """
 
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -278,6 +280,7 @@ class MapHeadConfig:
     cls_weight: float = 1.0
     line_weight: float = 10.0
     line_beta: float = 0.01
+    vertex_refinement: bool = False
 
 
 @dataclass(frozen=True)

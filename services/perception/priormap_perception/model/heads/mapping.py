@@ -11,10 +11,11 @@ from dataclasses import dataclass
 from typing import cast
 
 import torch
+import torch.nn.functional as F  # noqa: N812  # the usual alias
 from torch import Tensor, nn
 
 from priormap_perception.model.config import BevGridConfig, MapHeadConfig
-from priormap_perception.model.deform import Cameras
+from priormap_perception.model.deform import Cameras, project_to_bev
 from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
 from priormap_perception.model.heads.detection import PRIOR_PROB
 
@@ -80,6 +81,41 @@ class PolylineKeyPoints(nn.Module):
         return bev, pv  # pv: (B, Q, K Lp Z, 3)
 
 
+class VertexRefinement(nn.Module):
+    """Offsets of every vertex from the fused BEV under that vertex (point-level, as MapTR's point queries).
+
+    SparseDrive's refinement regresses all K vertices from the instance feature alone, into which the
+    deformable aggregation has summed the samples of every vertex: what lies under vertex k reaches
+    the regression only through that sum, so a layer can correct few vertices at once. Here each
+    vertex also reads the BEV where it stands, and a shared MLP turns (that sample, the instance
+    feature, the vertex's index) into its offset in metres. The last layer starts at zero, so the
+    head starts as SparseDrive's.
+    """
+
+    def __init__(self, embed_dims: int, num_points: int, grid: BevGridConfig) -> None:
+        super().__init__()
+        self.grid = grid
+        self.index_embed = nn.Parameter(torch.zeros(num_points, embed_dims))
+        nn.init.normal_(self.index_embed, std=0.02)
+        self.mlp = nn.Sequential(
+            *linear_relu_ln(embed_dims, 1, 1, in_dims=2 * embed_dims), nn.Linear(embed_dims, 2)
+        )
+        last = cast(nn.Linear, self.mlp[-1])
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+
+    def forward(self, bev: Tensor, points_m: Tensor, feature: Tensor) -> Tensor:
+        """(B, E, S, S), (B, Q, K, 2) vertices, (B, Q, E) instances -> (B, Q, K, 2) offsets in metres."""
+        K = points_m.shape[2]
+        uv, _ = project_to_bev(points_m, self.grid)  # (B, Q, 1, K, 2) in [0, 1]; outside reads zeros
+        where = (uv[:, :, 0] * 2.0 - 1.0).to(bev.dtype)  # (B, Q, K, 2)
+        local = F.grid_sample(bev, where, mode="bilinear", padding_mode="zeros", align_corners=False)
+        local = local.permute(0, 2, 3, 1)  # (B, Q, K, E)
+        context = feature[:, :, None].expand(-1, -1, K, -1) + self.index_embed.to(bev.dtype)
+        out: Tensor = self.mlp(torch.cat([local, context], dim=-1))
+        return out
+
+
 class MapHead(nn.Module):
     """Sparse polyline decoder (no temporal memory, plain attention, as SparseDrive's map head)."""
 
@@ -119,6 +155,13 @@ class MapHead(nn.Module):
             nn.Sequential(linear_relu_ln(e, 1, 2), nn.Linear(e, config.num_classes))
             for _ in range(config.decoder.num_layers)
         )
+        self.vertex = (
+            nn.ModuleList(
+                VertexRefinement(e, config.num_points, grid) for _ in range(config.decoder.num_layers)
+            )
+            if config.vertex_refinement
+            else None
+        )
         for head in self.cls:
             bias = cast(nn.Sequential, head)[-1].bias
             assert isinstance(bias, Tensor)  # the final Linear has a bias
@@ -132,11 +175,13 @@ class MapHead(nn.Module):
         points = self.anchors[None].expand(B, -1, -1, -1)  # (B, Q, K, 2)
         x = self.instance_feature[None].expand(B, -1, -1).to(bev.dtype)  # (B, Q, E)
         outputs = []
-        for layer, reg, cls in zip(self.layers, self.reg, self.cls, strict=True):
+        for i, (layer, reg, cls) in enumerate(zip(self.layers, self.reg, self.cls, strict=True)):
             embed = self.anchor_encoder((points / self.roi_m).flatten(2))  # (B, Q, E)
             points_bev, points_pv = self.key_points(points, x)
             x = layer(x, embed, points_bev, points_pv, bev, pv, cameras, None)
             delta = reg(x + embed).view(B, -1, self.config.num_points, 2)  # metres, as SparseDrive's
+            if self.vertex is not None:
+                delta = delta + self.vertex[i](bev, points, x)
             refined = points + delta
             outputs.append(MapLayerOutput(cls(x), refined))
             points = refined.detach()
