@@ -41,6 +41,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--warmup-steps", type=int, default=100, help="map: linear warm-up steps")
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate")
     p.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="map: start from this checkpoint's weights and configuration (e.g. a probe's last.pt) instead "
+        "of a fresh model; --config and --set are then refused",
+    )
+    p.add_argument(
         "--score-every",
         type=int,
         default=0,
@@ -73,12 +80,17 @@ def run(args: argparse.Namespace) -> int:
     from priormap_apps.probes.boxes import ProbeConfig, ProbeReport, run_probe, summary_markdown
     from priormap_perception.model.config import load_config, with_overrides
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.train.checkpoint import load_model
 
     name = args.config or ("tiny" if args.task == "map" else "tiny:no-prior")
     config = with_overrides(load_config(name), args.overrides)
     seeds: list[int] = args.seed
     if len(set(seeds)) != len(seeds):
         raise InvalidArgument("seed", f"seeds must differ, got {seeds}")
+    if args.init is not None:
+        if args.task != "map" or args.config or args.overrides:
+            raise InvalidArgument("init", "starts a map probe from a checkpoint and keeps its configuration")
+        config = load_model(args.init).config  # refuses a file that is not a checkpoint, before training
     if args.task == "map":
         return _run_map(args, config, seeds)
     probes = [
@@ -127,6 +139,7 @@ def _run_map(args: argparse.Namespace, config: Any, seeds: list[int]) -> int:
 
     from priormap_apps.probes.mapping import MapProbeConfig, run_map_probe
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.train.checkpoint import load_model
 
     probes = [
         MapProbeConfig(
@@ -150,7 +163,8 @@ def _run_map(args: argparse.Namespace, config: Any, seeds: list[int]) -> int:
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(probe.seed)
-        report = run_map_probe(PerceptionModel(config), probe, out)
+        model = PerceptionModel(config) if args.init is None else load_model(args.init)
+        report = run_map_probe(model, probe, out)
         text = (
             f"# Map probe: {config.name}, seed {probe.seed}, {report.steps} steps, {report.seconds:.0f} s\n\n"
             f"Map mAP on {probe.eval_samples} held-out samples of unseen cities, camera blinded:\n\n"

@@ -85,6 +85,11 @@ def test_the_probe_trains_and_scores_with_and_without_the_prior(tmp_path: Path) 
     written = json.loads((tmp_path / "cli" / "probe.json").read_text())
     assert written["config"] == "tiny" and "map" in written["with_prior"]
     assert main(["probe", "--task", "map", "--config", "tiny:no-prior", "--steps", "1"]) == 2
+    last = tmp_path / "cli" / "last.pt"  # a probe continues from a checkpoint, with its configuration
+    assert main([*args, "--init", str(last), "--out", str(tmp_path / "again")]) == 0
+    assert json.loads((tmp_path / "again" / "probe.json").read_text())["config"] == "tiny"
+    assert main([*args, "--init", str(last), "--config", "tiny"]) == 2
+    assert main([*args, "--init", str(tmp_path / "cli" / "probe.json")]) == 2
 
 
 def test_line_offsets_read_a_shift_of_the_predictions() -> None:
