@@ -26,7 +26,6 @@ EXCEPTIONS: dict[str, str] = {
     "apps/priormap_apps/world/city.py": "streets, blocks and the vector map; the vector map can move",
     "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
     "apps/priormap_apps/bench/maptile.py": "the scaling and wire studies; one module each",
-    "services/maptile/priormap_maptile/service.py": "catalog, reads, writes and GC in one class; split them",
     # functions
     "apps/priormap_apps/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; split",
     "apps/priormap_apps/evaluation/runner.py::evaluate_runs": "loads, scores, reports both tasks; split",
@@ -36,7 +35,6 @@ EXCEPTIONS: dict[str, str] = {
     "apps/priormap_apps/world/city.py::_build_vector_map": "lanes, dividers, boundaries, crossings; to split",
     "apps/priormap_apps/world/city.py::_populate_blocks": "buildings, poles and parked cars; one helper each",
     "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
-    "apps/priormap_apps/cli/demo.py::_run": "the demo's stages in order; one function per stage",
     "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
     "apps/priormap_apps/ablation/seeds.py::summary_markdown": "the seeds report's tables; a helper each",

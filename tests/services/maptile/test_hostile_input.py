@@ -20,7 +20,7 @@ from priormap.transport import zenoh_config
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
-from tests.maptile.conftest import ingest
+from tests.services.maptile.conftest import ingest
 from tests.support.procs import maptile_process
 
 TOKEN = "hostile-write"
@@ -147,7 +147,7 @@ def test_a_huge_square_costs_what_the_map_holds(wide_server):
 
 
 def test_tile_selection_runs_outside_the_service_lock(service, monkeypatch):
-    from priormap_maptile import service as service_module
+    from priormap_maptile import reads as reads_module
 
     meta, layers = synthetic_traversal(0, city="PIT", points_per_tile=50, descriptor_dim=8)
     ingest(service, meta, layers)
@@ -155,13 +155,13 @@ def test_tile_selection_runs_outside_the_service_lock(service, monkeypatch):
 
     def spy(real):
         def run(*args, **kwargs):
-            held.append((real.__name__, service._lock._is_owned()))
+            held.append((real.__name__, service.catalog.lock._is_owned()))
             return real(*args, **kwargs)
 
         return run
 
     for name in ("select_layers", "tiles_in_range"):
-        monkeypatch.setattr(service_module, name, spy(getattr(service_module, name)))
+        monkeypatch.setattr(reads_module, name, spy(getattr(reads_module, name)))
     service.get_patch(service.make_query(city="PIT", city_T_ego=SE3.identity(), range_m=60.0))
     service.get_tiles("PIT", SE3.identity(), 60.0, {})
     assert held == [("select_layers", False), ("tiles_in_range", False)]

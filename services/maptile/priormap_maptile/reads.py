@@ -1,0 +1,213 @@
+"""Reads of the map: prior patches around a pose, and the differential tile fetch of caching clients.
+
+Layer columns come from a byte-bounded cache or, in parallel, from the store. Tile selection runs on
+a snapshot of the catalog, outside its lock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+from priormap.errors import InvalidArgument
+from priormap.geometry import SE3
+from priormap.mapformat import STORED_COLUMNS, LayerRecord, TileKey
+from priormap.retrieval import (
+    Patch,
+    PatchPlan,
+    PatchQuery,
+    assemble_patch,
+    columns_to_read,
+    plan_patch,
+    select_layers,
+    tiles_in_range,
+)
+from priormap.typing import NDArrayAny
+from priormap_maptile.cache import ByteLRU
+from priormap_maptile.catalog import Catalog
+from priormap_maptile.store import StoreCorrupt
+
+# A differential fetch names the tiles a client holds: a vehicle keeps a few hundred (a 500 m range
+# covers 21 x 21 tiles); the work of an answer grows with this list, so it is bounded.
+MAX_CACHED_TILES = 65_536
+
+
+def check_cached_count(count: int) -> None:
+    """Raise InvalidArgument when a differential fetch names more cached tiles than allowed."""
+    if count > MAX_CACHED_TILES:
+        raise InvalidArgument(
+            "cached", f"{count} tiles; a differential fetch names at most {MAX_CACHED_TILES}"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class TileData:
+    """A whole tile as a caching client receives it: every committed layer with its columns."""
+
+    key: TileKey
+    version: str
+    layers: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
+
+
+@dataclass(frozen=True, eq=False)
+class TileDiff:
+    """Answer of a differential fetch (Autoware's semantics, plus versions)."""
+
+    tiles: tuple[TileData, ...]  # new or changed
+    remove: tuple[TileKey, ...]  # cached, but out of range or now empty
+    unchanged: tuple[TileKey, ...]  # cached and current
+    columns: tuple[str, ...]
+
+
+class MapReader:
+    """Patches and tiles of one catalog, through one byte cache and a pool of store readers."""
+
+    def __init__(
+        self,
+        catalog: Catalog,
+        cache: ByteLRU,
+        *,
+        exclude_window_s: float,
+        max_range_m: float,
+        read_threads: int,
+    ) -> None:
+        self.catalog = catalog
+        self.store = catalog.store
+        self.cache = cache
+        self.descriptor_dim = catalog.descriptor_dim
+        self.exclude_window_s = exclude_window_s
+        self.max_range_m = max_range_m
+        self._reader = ThreadPoolExecutor(max_workers=read_threads, thread_name_prefix="maptile-read")
+
+    def close(self) -> None:
+        """Stop the reader threads."""
+        self._reader.shutdown(wait=True)
+
+    def make_query(self, **kwargs: object) -> PatchQuery:
+        """A PatchQuery with this service's defaults (window, maximum range)."""
+        kwargs.setdefault("exclude_window_s", self.exclude_window_s)
+        return PatchQuery(max_range_m=self.max_range_m, **kwargs)  # type: ignore[arg-type]  # validated there
+
+    def get_patch(self, query: PatchQuery) -> Patch:
+        """The paper's query: prior points around the ego pose, excluding adjacent traversals."""
+        sources, excluded, considered = self._patch_sources(query)
+        return assemble_patch(sources, query, self.descriptor_dim, excluded, considered)
+
+    def plan_patch(self, query: PatchQuery) -> PatchPlan:
+        """The crops of a patch without copying points (streaming transports send layer by layer)."""
+        sources, excluded, considered = self._patch_sources(query)
+        return plan_patch(sources, query, self.descriptor_dim, excluded, considered)
+
+    def stream_patch(self, query: PatchQuery) -> Patch | PatchPlan:
+        """What a streaming transport sends: the plan of crops, or the patch when the query merges.
+
+        A merge needs every point first; otherwise the layers are cropped one by one as they are sent.
+        """
+        return self.get_patch(query) if query.merge_voxel_m > 0 else self.plan_patch(query)
+
+    def _patch_sources(
+        self, query: PatchQuery
+    ) -> tuple[list[tuple[LayerRecord, dict[str, NDArrayAny]]], list[str], int]:
+        for attempt in range(2):
+            tiles, merged = self.catalog.retrieval_index(query.city)
+            selected, excluded, considered = select_layers(tiles, query, merged)
+            try:
+                columns = self._read_columns([(layer, columns_to_read(layer, query)) for layer in selected])
+            except StoreCorrupt:
+                if attempt:
+                    raise
+                self.catalog.refresh()  # another replica replaced or deleted a layer meanwhile
+                continue
+            return [(layer, columns[layer.layer_id]) for layer in selected], excluded, considered
+        raise AssertionError("unreachable")
+
+    def _read_columns(
+        self, wanted: Sequence[tuple[LayerRecord, Sequence[str]]]
+    ) -> dict[str, dict[str, NDArrayAny]]:
+        """The named columns of each layer, from the cache or (in parallel) from the store."""
+        out: dict[str, dict[str, NDArrayAny]] = {}
+        missing: list[tuple[LayerRecord, tuple[str, ...]]] = []
+        for layer, names in wanted:
+            cols: dict[str, NDArrayAny] = {}
+            absent = []
+            for name in names:
+                value = self.cache.get((layer.layer_id, name))
+                if value is None:
+                    absent.append(name)
+                else:
+                    cols[name] = value
+            out[layer.layer_id] = cols
+            if absent:
+                missing.append((layer, tuple(absent)))
+        if missing:
+
+            def load(item: tuple[LayerRecord, tuple[str, ...]]) -> tuple[str, dict[str, NDArrayAny]]:
+                layer, absent = item
+                return layer.layer_id, self.store.read_layer_columns(
+                    layer.layer_id, layer.point_count, absent
+                )
+
+            for layer_id, loaded in self._reader.map(load, missing):
+                for name, value in loaded.items():
+                    self.cache.put((layer_id, name), value)
+                    out[layer_id][name] = value
+        return out
+
+    def get_tiles(
+        self,
+        city: str,
+        city_T_ego: SE3,
+        range_m: float,
+        cached: Mapping[TileKey, str],
+        columns: Sequence[str] = (),
+    ) -> TileDiff:
+        """Differential fetch: tiles in range that the client lacks or holds in an old version.
+
+        Args:
+            city: city code.
+            city_T_ego: the client's pose.
+            range_m: L-infinity half width of the area the client keeps.
+            cached: tile -> version the client holds.
+            columns: stored columns to send (default: all).
+
+        Returns:
+            New or changed tiles in full, cached tiles to remove, and cached tiles that are current.
+        """
+        names = tuple(columns) or STORED_COLUMNS
+        unknown = [c for c in names if c not in STORED_COLUMNS]
+        if unknown:
+            raise InvalidArgument(
+                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}"
+            )
+        if "xyz_city" not in names:
+            raise InvalidArgument("columns", "xyz_city is always sent; include it")
+        probe = self.make_query(city=city, city_T_ego=city_T_ego, range_m=range_m)
+        check_cached_count(len(cached))
+        for key in cached:
+            if key.city != city:
+                raise InvalidArgument("cached", f"tile {key} is not in city {city}")
+        cx, cy = probe.center_xy
+        for attempt in range(2):
+            tiles, all_versions = self.catalog.city_index(city)
+            in_range = {
+                k: sorted(tiles[k], key=lambda r: (r.traversal_id, r.layer_id))
+                for k in tiles_in_range(tiles, city, cx, cy, range_m)
+            }
+            versions = {k: all_versions[k] for k in in_range}
+            send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
+            try:
+                data = self._read_columns([(layer, names) for k in send for layer in in_range[k]])
+            except StoreCorrupt:
+                if attempt:
+                    raise
+                self.catalog.refresh()  # another replica replaced or deleted a layer meanwhile
+                continue
+            out = tuple(
+                TileData(k, versions[k], tuple((layer, data[layer.layer_id]) for layer in in_range[k]))
+                for k in send
+            )
+            unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
+            remove = tuple(sorted(k for k in cached if k not in versions))
+            return TileDiff(out, remove, unchanged, names)
+        raise AssertionError("unreachable")
