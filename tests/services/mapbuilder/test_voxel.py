@@ -54,3 +54,18 @@ def test_cells_on_the_map_grid_never_straddle_a_tile() -> None:
     cells, keys = cell_keys(xyz, 0.2)
     assert cells[:, 0].tolist() == [249, 250, -1]
     assert len(set(keys.tolist())) == 3
+
+
+def test_torch_sums_are_bitwise_those_of_a_sequential_sum_in_input_order() -> None:
+    # Each cell's points are added in input order, so the sums equal the numpy path's stable-sorted
+    # reduceat exactly, not only to tolerance.
+    from priormap_mapbuilder.voxel import voxel_sums_numpy, voxel_sums_torch
+
+    rng = np.random.default_rng(3)
+    xyz = rng.normal(0, 2, (20_000, 3)) * np.array([10.0, 10.0, 1.0])
+    attrs = rng.uniform(0, 255, (20_000, 4))
+    _, keys = cell_keys(xyz, 0.2)
+    fast, slow = voxel_sums_torch(keys, xyz, attrs), voxel_sums_numpy(keys, xyz, attrs)
+    assert np.array_equal(fast.keys, slow.keys) and np.array_equal(fast.count, slow.count)
+    assert fast.count.dtype == np.int64 and fast.count.sum() == len(xyz)
+    assert np.array_equal(fast.xyz_sum, slow.xyz_sum) and np.array_equal(fast.attr_sum, slow.attr_sum)
