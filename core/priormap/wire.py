@@ -172,6 +172,7 @@ def layer_info_to_proto(layer: LayerRecord) -> maptile_pb2.LayerInfo:
         point_count=layer.point_count,
         start_time_ns=layer.start_time_ns,
         end_time_ns=layer.end_time_ns,
+        covered_traversal_ids=list(layer.covers),
     )
 
 
@@ -189,6 +190,7 @@ def layer_info_from_proto(
         end_time_ns=int(message.end_time_ns),
         bbox=bbox,
         descriptor_dim=descriptor_dim,
+        covers=tuple(message.covered_traversal_ids),
     )
 
 

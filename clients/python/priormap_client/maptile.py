@@ -19,7 +19,7 @@ from priormap import wire
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
 from priormap.geometry import SE3
 from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalMeta
-from priormap.retrieval import Patch, PatchQuery, assemble_patch, select_layers
+from priormap.retrieval import MergedTile, Patch, PatchQuery, assemble_patch, select_layers
 from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
@@ -160,14 +160,19 @@ class MapTileClient:
         cached: Mapping[TileKey, str],
         columns: Sequence[str] = (),
         timeout_s: float | None = None,
+        merged: bool = False,
     ) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
-        """Differential fetch: the header and the columns of every layer of new or changed tiles."""
+        """Differential fetch: the header and the columns of every layer of new or changed tiles.
+
+        With `merged`, a compacted tile comes as its merged layer and the layers it does not cover.
+        """
         request = maptile_pb2.TilesRequest(
             city=city,
             city_T_ego=wire.se3_to_proto(city_T_ego),
             range_m=range_m,
             cached=[maptile_pb2.CachedTile(key=wire.tile_to_proto(k), version=v) for k, v in cached.items()],
             columns=list(columns),
+            merged=merged,
         )
 
         def call(t: float) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
@@ -268,18 +273,28 @@ class TileCache:
     """A vehicle's local copy of the tiles around it, kept current by differential fetches.
 
     `patch(query)` crops the cached tiles with the same library function the service uses, so the
-    result equals the service's patch for the same query and map version.
+    result equals the service's patch for the same query and map version. With `merged`, compacted
+    tiles are held as their merged layer (a few voxels instead of every traversal's points): a patch
+    is then exact for every query that keeps the traversals a merged layer stands for, as a vehicle's
+    does; one that excludes one of them is refused (`FailedPrecondition`), to be asked of the service.
     """
 
     def __init__(
-        self, client: MapTileClient, city: str, descriptor_dim: int, columns: Sequence[str] = ()
+        self,
+        client: MapTileClient,
+        city: str,
+        descriptor_dim: int,
+        columns: Sequence[str] = (),
+        merged: bool = False,
     ) -> None:
         self.client = client
         self.city = city
         self.descriptor_dim = descriptor_dim
         self.columns = tuple(columns)
+        self.merged = merged
         self._lock = threading.Lock()
         self._tiles: dict[TileKey, tuple[str, list[tuple[LayerRecord, dict[str, NDArrayAny]]]]] = {}
+        self._merged: dict[TileKey, MergedTile] = {}
 
     @property
     def versions(self) -> dict[TileKey, str]:
@@ -290,17 +305,17 @@ class TileCache:
     def invalidate(self, tile: TileKey) -> None:
         """Forget a tile (e.g. on a Zenoh `tile updated` event); the next update fetches it again."""
         with self._lock:
-            self._tiles.pop(tile, None)
+            self._forget(tile)
 
     def update(self, city_T_ego: SE3, range_m: float, timeout_s: float | None = None) -> CacheStats:
         """Fetch new or changed tiles around the pose and drop those out of range."""
         header, layers = self.client.get_tiles(
-            self.city, city_T_ego, range_m, self.versions, self.columns, timeout_s
+            self.city, city_T_ego, range_m, self.versions, self.columns, timeout_s, merged=self.merged
         )
         received = 0
         with self._lock:
-            for key in header.remove:
-                self._tiles.pop(wire.tile_from_proto(key), None)
+            for gone in header.remove:
+                self._forget(wire.tile_from_proto(gone))
             for tile in header.tiles:
                 entries = []
                 for info in tile.layers:
@@ -310,17 +325,51 @@ class TileCache:
                         info, wire.bbox_of(cols["xyz_city"]), self.descriptor_dim
                     )
                     entries.append((record, cols))
-                self._tiles[wire.tile_from_proto(tile.key)] = (tile.version, entries)
+                key = wire.tile_from_proto(tile.key)
+                self._forget(key)
+                self._tiles[key] = (tile.version, entries)
+                if tile.merged_voxel_m > 0:
+                    self._merged[key] = self._merged_tile(tile, entries)
         return CacheStats(len(header.tiles), len(header.remove), len(header.unchanged), received)
 
+    def _forget(self, tile: TileKey) -> None:
+        """Drop a tile (call with the lock held)."""
+        self._tiles.pop(tile, None)
+        self._merged.pop(tile, None)
+
+    def _merged_tile(
+        self, tile: maptile_pb2.TileInfo, entries: list[tuple[LayerRecord, dict[str, NDArrayAny]]]
+    ) -> MergedTile:
+        """A merged tile as retrieval reads it; the covered layers get the merged layer's bbox."""
+        layer = entries[0][0]
+        covered = tuple(wire.layer_info_from_proto(i, layer.bbox, self.descriptor_dim) for i in tile.covered)
+        uncovered = tuple(record for record, _ in entries[1:])
+        return MergedTile(layer, covered, uncovered, float(tile.merged_voxel_m))
+
     def patch(self, query: PatchQuery) -> Patch:
-        """The query answered from the cache alone."""
+        """The query answered from the cache alone.
+
+        Raises:
+            InvalidArgument: a query of another city.
+            FailedPrecondition: the query excludes a traversal that a merged tile holds only merged.
+        """
         if query.city != self.city:
             raise InvalidArgument("city", f"this cache holds {self.city}, not {query.city}")
         with self._lock:
-            by_tile = {k: [rec for rec, _ in entries] for k, (_, entries) in self._tiles.items()}
+            merged = dict(self._merged)
+            by_tile = {
+                k: [*merged[k].covered, *merged[k].uncovered] if k in merged else [rec for rec, _ in entries]
+                for k, (_, entries) in self._tiles.items()
+            }
             data = {rec.layer_id: cols for _, entries in self._tiles.values() for rec, cols in entries}
-        selected, excluded, considered = select_layers(by_tile, query)
+        selected, excluded, considered = select_layers(by_tile, query, merged)
+        absent = sorted({rec.tile for rec in selected if rec.layer_id not in data})
+        if absent:
+            raise FailedPrecondition(
+                "query",
+                f"it excludes a traversal that tiles {', '.join(str(t) for t in absent)} hold only merged "
+                "in this cache; ask the service for this patch (MapTileClient.get_patch)",
+            )
         return assemble_patch(
             [(rec, data[rec.layer_id]) for rec in selected], query, self.descriptor_dim, excluded, considered
         )

@@ -240,8 +240,14 @@ class TilesRequest(_message.Message):
     RANGE_M_FIELD_NUMBER: _builtins.int
     CACHED_FIELD_NUMBER: _builtins.int
     COLUMNS_FIELD_NUMBER: _builtins.int
+    MERGED_FIELD_NUMBER: _builtins.int
     city: _builtins.str
     range_m: _builtins.float
+    merged: _builtins.bool
+    """Send a compacted tile as its merged layer plus the layers it does not cover (and the covered
+    layers' descriptions, without their points), instead of every traversal's layer. Its version then
+    also names the merged layer, so a new compaction reaches the client.
+    """
     @_builtins.property
     def city_T_ego(self) -> _common_pb2.SE3: ...
     @_builtins.property
@@ -258,10 +264,11 @@ class TilesRequest(_message.Message):
         range_m: _builtins.float = ...,
         cached: _abc.Iterable[Global___CachedTile] | None = ...,
         columns: _abc.Iterable[_builtins.str] | None = ...,
+        merged: _builtins.bool = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["city_T_ego", b"city_T_ego"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cached", b"cached", "city", b"city", "city_T_ego", b"city_T_ego", "columns", b"columns", "range_m", b"range_m"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cached", b"cached", "city", b"city", "city_T_ego", b"city_T_ego", "columns", b"columns", "merged", b"merged", "range_m", b"range_m"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -278,6 +285,7 @@ class LayerInfo(_message.Message):
     POINT_COUNT_FIELD_NUMBER: _builtins.int
     START_TIME_NS_FIELD_NUMBER: _builtins.int
     END_TIME_NS_FIELD_NUMBER: _builtins.int
+    COVERED_TRAVERSAL_IDS_FIELD_NUMBER: _builtins.int
     layer_id: _builtins.str
     traversal_id: _builtins.str
     log_id: _builtins.str
@@ -286,6 +294,10 @@ class LayerInfo(_message.Message):
     end_time_ns: _builtins.int
     @_builtins.property
     def tile(self) -> _common_pb2.TileKey: ...
+    @_builtins.property
+    def covered_traversal_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """a merged layer: the traversals it stands for"""
+
     def __init__(
         self,
         *,
@@ -296,10 +308,11 @@ class LayerInfo(_message.Message):
         point_count: _builtins.int = ...,
         start_time_ns: _builtins.int = ...,
         end_time_ns: _builtins.int = ...,
+        covered_traversal_ids: _abc.Iterable[_builtins.str] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["tile", b"tile"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["end_time_ns", b"end_time_ns", "layer_id", b"layer_id", "log_id", b"log_id", "point_count", b"point_count", "start_time_ns", b"start_time_ns", "tile", b"tile", "traversal_id", b"traversal_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["covered_traversal_ids", b"covered_traversal_ids", "end_time_ns", b"end_time_ns", "layer_id", b"layer_id", "log_id", b"log_id", "point_count", b"point_count", "start_time_ns", b"start_time_ns", "tile", b"tile", "traversal_id", b"traversal_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -312,21 +325,33 @@ class TileInfo(_message.Message):
     KEY_FIELD_NUMBER: _builtins.int
     VERSION_FIELD_NUMBER: _builtins.int
     LAYERS_FIELD_NUMBER: _builtins.int
+    COVERED_FIELD_NUMBER: _builtins.int
+    MERGED_VOXEL_M_FIELD_NUMBER: _builtins.int
     version: _builtins.str
+    merged_voxel_m: _builtins.float
+    """merged requests: its voxel edge (0: tile not merged)"""
     @_builtins.property
     def key(self) -> _common_pb2.TileKey: ...
     @_builtins.property
-    def layers(self) -> _containers.RepeatedCompositeFieldContainer[Global___LayerInfo]: ...
+    def layers(self) -> _containers.RepeatedCompositeFieldContainer[Global___LayerInfo]:
+        """the layers sent, with their points"""
+
+    @_builtins.property
+    def covered(self) -> _containers.RepeatedCompositeFieldContainer[Global___LayerInfo]:
+        """merged requests: the layers the merged layer stands for"""
+
     def __init__(
         self,
         *,
         key: _common_pb2.TileKey | None = ...,
         version: _builtins.str = ...,
         layers: _abc.Iterable[Global___LayerInfo] | None = ...,
+        covered: _abc.Iterable[Global___LayerInfo] | None = ...,
+        merged_voxel_m: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["key", b"key"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["key", b"key", "layers", b"layers", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["covered", b"covered", "key", b"key", "layers", b"layers", "merged_voxel_m", b"merged_voxel_m", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

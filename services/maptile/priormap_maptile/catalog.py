@@ -224,6 +224,12 @@ class Catalog:
             self.check_city_readable(city)
             return self._by_tile.get(city, {}), self._versions
 
+    def tile_index(self, city: str) -> tuple[ByTile, Mapping[TileKey, str], Mapping[TileKey, MergedTile]]:
+        """One snapshot of a readable city's layers, tile versions and usable merged layers."""
+        with self.lock:
+            self.check_city_readable(city)
+            return self._by_tile.get(city, {}), self._versions, self._merged.get(city, {})
+
     def compaction_snapshot(self, city: str) -> tuple[ByTile, Mapping[TileKey, CompactionManifest]]:
         """Layers by tile and compactions, of one city ("" for all)."""
         with self.lock:

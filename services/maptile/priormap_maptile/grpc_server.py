@@ -126,7 +126,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             for item in request.cached:
                 cached[wire.tile_from_proto(item.key)] = item.version
             return self.service.get_tiles(
-                request.city, pose, float(request.range_m), cached, tuple(request.columns)
+                request.city, pose, float(request.range_m), cached, tuple(request.columns), request.merged
             )
 
         diff = await self._call(context, "GetTiles", False, run)
@@ -136,6 +136,8 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
                     key=wire.tile_to_proto(t.key),
                     version=t.version,
                     layers=[wire.layer_info_to_proto(layer) for layer, _ in t.layers],
+                    covered=[wire.layer_info_to_proto(layer) for layer in t.covered],
+                    merged_voxel_m=t.voxel_m,
                 )
                 for t in diff.tiles
             ],

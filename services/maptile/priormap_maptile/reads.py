@@ -25,7 +25,7 @@ from priormap.retrieval import (
 )
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
-from priormap_maptile.catalog import Catalog
+from priormap_maptile.catalog import Catalog, tile_version
 from priormap_maptile.store import StoreCorrupt
 
 # A differential fetch names the tiles a client holds: a vehicle keeps a few hundred (a 500 m range
@@ -43,11 +43,22 @@ def check_cached_count(count: int) -> None:
 
 @dataclass(frozen=True, eq=False)
 class TileData:
-    """A whole tile as a caching client receives it: every committed layer with its columns."""
+    """A whole tile as a caching client receives it: its layers with their columns.
+
+    Attributes:
+        key: the tile.
+        version: its version (for a merged tile, one that also names the merged layer).
+        layers: every committed layer, or for a merged tile its merged layer first, then the
+            layers the merged layer does not cover.
+        covered: a merged tile's layers that the merged layer stands for (described, not sent).
+        voxel_m: a merged tile's voxel edge (0: not merged).
+    """
 
     key: TileKey
     version: str
     layers: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
+    covered: tuple[LayerRecord, ...] = ()
+    voxel_m: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,6 +172,7 @@ class MapReader:
         range_m: float,
         cached: Mapping[TileKey, str],
         columns: Sequence[str] = (),
+        merged: bool = False,
     ) -> TileDiff:
         """Differential fetch: tiles in range that the client lacks or holds in an old version.
 
@@ -170,18 +182,13 @@ class MapReader:
             range_m: L-infinity half width of the area the client keeps.
             cached: tile -> version the client holds.
             columns: stored columns to send (default: all).
+            merged: send a compacted tile as its merged layer and the layers it does not cover (with
+                the covered layers described, not sent); its version then also names the merged layer.
 
         Returns:
             New or changed tiles in full, cached tiles to remove, and cached tiles that are current.
         """
-        names = tuple(columns) or STORED_COLUMNS
-        unknown = [c for c in names if c not in STORED_COLUMNS]
-        if unknown:
-            raise InvalidArgument(
-                "columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}"
-            )
-        if "xyz_city" not in names:
-            raise InvalidArgument("columns", "xyz_city is always sent; include it")
+        names = _tile_columns(columns)
         probe = self.make_query(city=city, city_T_ego=city_T_ego, range_m=range_m)
         check_cached_count(len(cached))
         for key in cached:
@@ -189,25 +196,69 @@ class MapReader:
                 raise InvalidArgument("cached", f"tile {key} is not in city {city}")
         cx, cy = probe.center_xy
         for attempt in range(2):
-            tiles, all_versions = self.catalog.city_index(city)
-            in_range = {
-                k: sorted(tiles[k], key=lambda r: (r.traversal_id, r.layer_id))
-                for k in tiles_in_range(tiles, city, cx, cy, range_m)
-            }
-            versions = {k: all_versions[k] for k in in_range}
-            send = [k for k, v in sorted(versions.items()) if cached.get(k) != v]
+            plan = self._tile_plan(city, cx, cy, range_m, merged)
+            send = [k for k, tile in sorted(plan.items()) if cached.get(k) != tile.version]
             try:
-                data = self._read_columns([(layer, names) for k in send for layer in in_range[k]])
+                data = self._read_columns([(layer, names) for k in send for layer in plan[k].layers])
             except StoreCorrupt:
                 if attempt:
                     raise
                 self.catalog.refresh()  # another replica replaced or deleted a layer meanwhile
                 continue
             out = tuple(
-                TileData(k, versions[k], tuple((layer, data[layer.layer_id]) for layer in in_range[k]))
+                TileData(
+                    k,
+                    plan[k].version,
+                    tuple((layer, data[layer.layer_id]) for layer in plan[k].layers),
+                    plan[k].covered,
+                    plan[k].voxel_m,
+                )
                 for k in send
             )
-            unchanged = tuple(sorted(k for k in versions if k in cached and cached[k] == versions[k]))
-            remove = tuple(sorted(k for k in cached if k not in versions))
+            unchanged = tuple(sorted(k for k, t in plan.items() if cached.get(k) == t.version))
+            remove = tuple(sorted(k for k in cached if k not in plan))
             return TileDiff(out, remove, unchanged, names)
         raise AssertionError("unreachable")
+
+    def _tile_plan(
+        self, city: str, cx: float, cy: float, range_m: float, merged: bool
+    ) -> dict[TileKey, _TileContent]:
+        """What each tile in range is made of for this request, from one catalog snapshot."""
+        tiles, versions, merged_tiles = self.catalog.tile_index(city)
+        plan = {}
+        for key in tiles_in_range(tiles, city, cx, cy, range_m):
+            entry = merged_tiles.get(key) if merged else None
+            if entry is None:
+                plan[key] = _TileContent(versions[key], tuple(sorted(tiles[key], key=_layer_order)))
+                continue
+            ids = [*(layer.layer_id for layer in tiles[key]), entry.layer.layer_id]
+            plan[key] = _TileContent(
+                tile_version(ids),
+                (entry.layer, *sorted(entry.uncovered, key=_layer_order)),
+                tuple(sorted(entry.covered, key=_layer_order)),
+                entry.voxel_m,
+            )
+        return plan
+
+
+@dataclass(frozen=True)
+class _TileContent:
+    version: str
+    layers: tuple[LayerRecord, ...]  # sent with their columns
+    covered: tuple[LayerRecord, ...] = ()  # described only: the merged layer (layers[0]) stands for them
+    voxel_m: float = 0.0
+
+
+def _layer_order(layer: LayerRecord) -> tuple[str, str]:
+    return layer.traversal_id, layer.layer_id
+
+
+def _tile_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    """The stored columns a differential fetch sends (default: all); xyz_city always among them."""
+    names = tuple(columns) or STORED_COLUMNS
+    unknown = [c for c in names if c not in STORED_COLUMNS]
+    if unknown:
+        raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}")
+    if "xyz_city" not in names:
+        raise InvalidArgument("columns", "xyz_city is always sent; include it")
+    return names

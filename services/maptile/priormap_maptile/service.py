@@ -251,6 +251,7 @@ class MapTileService:
         range_m: float,
         cached: Mapping[TileKey, str],
         columns: Sequence[str] = (),
+        merged: bool = False,
     ) -> TileDiff:
         """Differential fetch: tiles in range that the client lacks or holds in an old version."""
-        return self.reads.get_tiles(city, city_T_ego, range_m, cached, columns)
+        return self.reads.get_tiles(city, city_T_ego, range_m, cached, columns, merged)

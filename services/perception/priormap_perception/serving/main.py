@@ -91,6 +91,7 @@ async def serve(settings: PerceptionSettings) -> None:
         retry_s=settings.maptile_retry_s,
         range_m=settings.prior_range_m,
         margin_m=settings.cache_margin_m,
+        merged_tiles=settings.merged_tiles,
     )
     metrics = Metrics()
     service = PerceptionService(runner, priors, settings, metrics)

@@ -71,8 +71,10 @@ class PriorSource:
         refresh_s: float = 10.0,
         columns: tuple[str, ...] = ("xyz_ego", "confidence", "rgb", "descriptor"),
         tls: ClientTls | None = None,
+        merged_tiles: bool = False,
     ) -> None:
         self.target = target
+        self.merged_tiles = merged_tiles
         self.range_m = range_m
         self.margin_m = margin_m
         self.retry_s = retry_s
@@ -120,7 +122,8 @@ class PriorSource:
                 columns = ("xyz_city", "confidence", "rgb") + (
                     ("descriptor",) if "descriptor" in self.columns else ()
                 )
-                entry = _CityCache(TileCache(self._client, city, self._descriptor_dim, columns))
+                cache = TileCache(self._client, city, self._descriptor_dim, columns, merged=self.merged_tiles)
+                entry = _CityCache(cache)
                 self._cities[city] = entry
             return entry
 
@@ -142,7 +145,7 @@ class PriorSource:
                 if moved or entry.stale or due:
                     entry.cache.update(query.city_T_ego, self.range_m + self.margin_m)
                     entry.centre_xy, entry.updated_s, entry.stale = (x, y), time.monotonic(), False
-                patch = entry.cache.patch(query)
+                patch = self._local_patch(entry.cache, query)
         except NotFound as exc:
             return PriorResult(None, STATUS_NO_COVERAGE, str(exc), time.perf_counter() - start)
         except (InvalidArgument, FailedPrecondition) as exc:  # this query's fault: no one else's concern
@@ -157,6 +160,15 @@ class PriorSource:
         if patch.point_count == 0:
             return PriorResult(patch, STATUS_NO_COVERAGE, "no prior points around the ego pose", elapsed)
         return PriorResult(patch, STATUS_OK, "", elapsed)
+
+    def _local_patch(self, cache: TileCache, query: PatchQuery) -> Patch:
+        """The patch from the cache; from the service when it excludes a traversal held only merged."""
+        try:
+            return cache.patch(query)
+        except FailedPrecondition:
+            if not cache.merged:
+                raise
+            return self._client.get_patch(query)
 
     def _outage(self, exc: PriormapError, start: float) -> PriorResult:
         """The service is unreachable for everyone: pause, and rebuild the caches when it is back."""

@@ -27,6 +27,11 @@ class PerceptionSettings(BaseSettings):
     maptile_retry_s: float = Field(2.0, ge=0, description="pause after a failure before trying again")
     prior_range_m: float = Field(DEFAULT_PRIOR_RANGE_M, gt=0, le=500)
     cache_margin_m: float = Field(30.0, ge=0, description="tiles kept beyond the prior range")
+    merged_tiles: bool = Field(
+        False,
+        description="cache compacted tiles as their merged layer (far fewer points); a query that excludes "
+        "a traversal it merges (a replayed drive of the map) is asked of the map-tile service instead",
+    )
 
     grpc_host: str = "127.0.0.1"
     grpc_port: int = Field(50061, ge=0, le=65535)
