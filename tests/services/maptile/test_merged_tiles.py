@@ -107,3 +107,23 @@ def test_a_new_compaction_reaches_a_merged_cache_and_a_new_drive_every_cache(com
     local = merged.patch(query)
     assert all(len(p.layer.covers) == TRAVERSALS + 1 for p in local.layers)
     np.testing.assert_array_equal(local.columns["xyz_ego"], client.get_patch(query).columns["xyz_ego"])
+
+
+def test_the_perception_prior_source_asks_the_service_when_its_merged_cache_cannot_answer(compacting) -> None:
+    from priormap_perception.serving.priors import STATUS_OK, PriorSource
+
+    mp, client = compacting
+    source = PriorSource(mp.grpc_target, range_m=40.0, margin_m=10.0, merged_tiles=True)
+    try:
+        keeps = PatchQuery(city="PIT", city_T_ego=POSE, range_m=40.0, columns=COLUMNS)
+        drops = PatchQuery(
+            city="PIT", city_T_ego=POSE, range_m=40.0, columns=COLUMNS, current_log_id="log-0002"
+        )
+        for query in (keeps, drops):
+            result = source.fetch("PIT", query, use_prior=True)
+            assert result.status == STATUS_OK and result.patch is not None
+            served = client.get_patch(query)
+            np.testing.assert_array_equal(result.patch.columns["xyz_ego"], served.columns["xyz_ego"])
+        assert result.patch.excluded_traversal_ids == ("trav-0002",)
+    finally:
+        source.close()
