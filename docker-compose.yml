@@ -138,6 +138,10 @@ services:
       PRIORMAP_MAPTILE_GRPC_PORT: "50051"
       PRIORMAP_MAPTILE_HTTP_HOST: 0.0.0.0
       PRIORMAP_MAPTILE_HTTP_PORT: "8081"
+      # Arrow Flight: the bulk patch path beside gRPC (same TLS and read token)
+      PRIORMAP_MAPTILE_FLIGHT_ENABLED: "true"
+      PRIORMAP_MAPTILE_FLIGHT_HOST: 0.0.0.0
+      PRIORMAP_MAPTILE_FLIGHT_PORT: "50052"
       PRIORMAP_MAPTILE_ZENOH_ENABLED: "true"
       PRIORMAP_MAPTILE_ZENOH_MODE: client
       PRIORMAP_MAPTILE_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
@@ -151,6 +155,7 @@ services:
     ports:
       - "${MAPTILE_GRPC_PUBLISHED_PORT:-50051}:50051"
       - "${MAPTILE_HTTP_PUBLISHED_PORT:-8081}:8081"
+      - "${MAPTILE_FLIGHT_PUBLISHED_PORT:-50052}:50052"
     healthcheck:
       # gRPC health service (the standard grpc.health.v1 Check, no token needed)
       test:

@@ -37,6 +37,6 @@ COPY --from=build /opt/venv /opt/venv
 WORKDIR /home/priormap
 USER 10001:10001
 # gRPC (MapTileService, health, reflection) and HTTP (REST, /healthz, /metrics)
-EXPOSE 50051 8081
+EXPOSE 50051 50052 8081
 STOPSIGNAL SIGTERM
 CMD ["priormap", "serve", "maptile"]

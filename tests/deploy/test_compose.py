@@ -248,3 +248,14 @@ def test_grpc_healthchecks_pass_on_serving_and_fail_otherwise(name: str, health_
     finally:
         servicer.set("", health_pb2.HealthCheckResponse.SERVING)
     assert bad.returncode == 1, bad.stderr
+
+
+def test_maptile_publishes_its_arrow_flight_port() -> None:
+    resolved = interpolate_tree(compose(), dummy_environment())["services"]["maptile"]
+    env = compose_environment(resolved)
+    assert (
+        env["PRIORMAP_MAPTILE_FLIGHT_ENABLED"] == "true" and env["PRIORMAP_MAPTILE_FLIGHT_HOST"] == "0.0.0.0"
+    )
+    port = env["PRIORMAP_MAPTILE_FLIGHT_PORT"]
+    assert any(str(p).endswith(f":{port}") for p in resolved["ports"])
+    assert port not in {env["PRIORMAP_MAPTILE_GRPC_PORT"], env["PRIORMAP_MAPTILE_HTTP_PORT"]}

@@ -296,3 +296,18 @@ def test_maptile_store_is_object_storage() -> None:
             c for n, c in objects(overlay, "ConfigMap").items() if n.startswith("priormap-storage-")
         )
         assert storage["data"]["store-url"].startswith("s3://")
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_the_arrow_flight_path_is_served_on_a_declared_port(overlay: str) -> None:
+    maptile = container(overlay, "maptile")
+    env = {e["name"]: e.get("value") for e in maptile["env"]}
+    assert (
+        env["PRIORMAP_MAPTILE_FLIGHT_ENABLED"] == "true" and env["PRIORMAP_MAPTILE_FLIGHT_HOST"] == "0.0.0.0"
+    )
+    port = int(env["PRIORMAP_MAPTILE_FLIGHT_PORT"])
+    declared = {p["name"]: p["containerPort"] for p in maptile["ports"]}
+    assert declared["flight"] == port and port not in {v for k, v in declared.items() if k != "flight"}
+    service = objects(overlay, "Service")["maptile"]
+    exposed = {p["name"]: (p["port"], p["targetPort"]) for p in service["spec"]["ports"]}
+    assert exposed["flight"] == (port, "flight")

@@ -99,6 +99,13 @@ spec:
               value: 0.0.0.0
             - name: PRIORMAP_MAPTILE_HTTP_PORT
               value: "8081"
+            # Arrow Flight: the bulk patch path beside gRPC (same TLS and read token)
+            - name: PRIORMAP_MAPTILE_FLIGHT_ENABLED
+              value: "true"
+            - name: PRIORMAP_MAPTILE_FLIGHT_HOST
+              value: 0.0.0.0
+            - name: PRIORMAP_MAPTILE_FLIGHT_PORT
+              value: "50052"
             - name: PRIORMAP_MAPTILE_ZENOH_MODE
               value: client
             - name: PRIORMAP_MAPTILE_ZENOH_CONNECT
@@ -118,6 +125,9 @@ spec:
               protocol: TCP
             - name: http
               containerPort: 8081
+              protocol: TCP
+            - name: flight
+              containerPort: 50052
               protocol: TCP
           startupProbe:
             grpc:

@@ -16,6 +16,10 @@ spec:
       port: 8081
       targetPort: http
       appProtocol: http
+    - name: flight
+      port: 50052
+      targetPort: flight
+      appProtocol: kubernetes.io/h2c
 ---
 # Headless: one DNS record per ready replica, for gRPC clients that balance per call
 # (target dns:///maptile-headless:50051 with the round_robin policy); a ClusterIP balances connections.
