@@ -23,9 +23,14 @@ from priormap.data.av2_reader import AV2Reader
 from priormap_apps.ablation.config import AblationConfig, StoreSpec
 from priormap_apps.ablation.records import claim_directory
 from priormap_mapbuilder import BUILDER_VERSION
-from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, make_reconstruction, open_drive
+from priormap_mapbuilder.builder import (
+    BuilderEnvironment,
+    IngestOptions,
+    make_feature_backend,
+    make_reconstruction,
+    open_drive,
+)
 from priormap_mapbuilder.drive import Chunk
-from priormap_mapbuilder.features.base import make_feature_backend
 from priormap_mapbuilder.pca import PcaStore
 from priormap_mapbuilder.pipeline import BuiltTraversal, TraversalBuilder
 from priormap_mapbuilder.reconstruction.base import Reconstruction, ReconstructionBackend
@@ -159,6 +164,6 @@ def _build(
         reconstruction=spec.reconstruction, features=spec.features, frame_stride=config.ingest_frame_stride
     )
     drive = open_drive(log_dir, options, env)
-    features = make_feature_backend(options.features, env.dinov3_weights, env.device)
+    features = make_feature_backend(options, env)
     builder = TraversalBuilder(memo, features, env.build, PcaStore(env.pca_dir), options.pca_version)
     return builder.build(drive)

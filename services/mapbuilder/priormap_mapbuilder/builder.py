@@ -11,22 +11,21 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 from priormap.data import RING_CAMERAS
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.transport import ClientTls
+from priormap_mapbuilder.backends import FEATURE_BACKENDS, RECONSTRUCTION_BACKENDS, make_features
+from priormap_mapbuilder.backends import make_reconstruction as make_backend
 from priormap_mapbuilder.drive import Drive, DriveConfig, resolve_log_dir
-from priormap_mapbuilder.features.base import FEATURE_BACKENDS, make_feature_backend
+from priormap_mapbuilder.features.base import FeatureBackend
 from priormap_mapbuilder.pca import PcaStore
 from priormap_mapbuilder.pipeline import BuildConfig, BuiltTraversal, StageCounts, TraversalBuilder
 from priormap_mapbuilder.reconstruction.base import ReconstructionBackend
-from priormap_mapbuilder.reconstruction.oracle import OracleBackend, OracleConfig
-from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
-
-RECONSTRUCTION_BACKENDS = ("planesweep", "pi3x", "oracle")
+from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 
 
 @dataclass(frozen=True)
@@ -142,18 +141,19 @@ class BuilderEnvironment:
 
 
 def make_reconstruction(options: IngestOptions, env: BuilderEnvironment) -> ReconstructionBackend:
-    """The reconstruction backend an ingest asks for."""
-    if options.reconstruction == "oracle":
-        return OracleBackend(OracleConfig(depth_noise_rel=options.oracle_noise_rel))
-    if options.reconstruction == "pi3x":
-        from priormap_mapbuilder.reconstruction.pi3x import Pi3XBackend
+    """The reconstruction backend an ingest asks for, with the deployment's weights and device."""
+    return make_backend(
+        options.reconstruction,
+        device=env.device,
+        pi3x_weights=env.pi3x_weights,
+        planesweep=env.planesweep,
+        oracle_noise_rel=options.oracle_noise_rel,
+    )
 
-        if env.pi3x_weights is None:
-            raise InvalidArgument(
-                "pi3x_weights", "the pi3x backend needs a local weights path (nothing downloads)"
-            )
-        return Pi3XBackend.from_weights(env.pi3x_weights, device=env.device)
-    return PlaneSweepBackend(replace(env.planesweep, device=env.device))
+
+def make_feature_backend(options: IngestOptions, env: BuilderEnvironment) -> FeatureBackend:
+    """The feature backend an ingest asks for, with the deployment's weights and device."""
+    return make_features(options.features, device=env.device, dinov3_weights=env.dinov3_weights)
 
 
 def open_drive(log_dir: Path | str, options: IngestOptions, env: BuilderEnvironment) -> Drive:
@@ -171,7 +171,7 @@ def build_drive(
 ) -> BuiltTraversal:
     """Build a drive's layers (writes nothing but a newly fitted PCA basis)."""
     drive = open_drive(log_dir, options, env)
-    features = make_feature_backend(options.features, env.dinov3_weights, env.device)
+    features = make_feature_backend(options, env)
     builder = TraversalBuilder(
         make_reconstruction(options, env), features, env.build, PcaStore(env.pca_dir), options.pca_version
     )

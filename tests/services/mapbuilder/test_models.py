@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap_mapbuilder.backends import make_features
 from priormap_mapbuilder.drive import Drive, DriveConfig
-from priormap_mapbuilder.features.base import make_feature_backend
 from priormap_mapbuilder.features.dinov3 import Dinov3Config, Dinov3Features
 from priormap_mapbuilder.pca import PcaStore
 from priormap_mapbuilder.pipeline import BuildConfig, TraversalBuilder, chunk_scale
@@ -69,7 +69,7 @@ def test_pi3x_adapter_honours_the_contract_and_scale_is_recovered(
     for points, conf in zip(recon.local_points_m, recon.confidence, strict=True):
         np.testing.assert_allclose(points[..., 2] * alpha, 7.0, rtol=1e-5)
         np.testing.assert_allclose(conf, 1 / (1 + np.exp(-3.0)), rtol=1e-5)
-    built = TraversalBuilder(backend, make_feature_backend("none")).build(drive)
+    built = TraversalBuilder(backend, make_features("none")).build(drive)
     assert (
         built.counts.kept_confidence == built.counts.points_in and built.meta.reconstruction_backend == "pi3x"
     )
