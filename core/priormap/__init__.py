@@ -1,3 +1,8 @@
-"""priormap core library: geometry, the map format, tile keys and the wire codecs shared by all services."""
+"""The priormap kernel: what every layer may import.
+
+Geometry, the map format and tile keys, retrieval and compaction, the wire codecs and stubs, transport
+and REST helpers, errors, typing, and the data layer (`data/`). It imports no other priormap package
+(the import-linter contracts in `pyproject.toml` check it).
+"""
 
 __version__ = "0.1.0"

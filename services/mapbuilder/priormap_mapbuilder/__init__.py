@@ -1,4 +1,7 @@
-"""Map builder: camera drives in, prior-map layers out (reconstruction, masking, features, voxels, tiles)."""
+"""Map builder: camera drives in, prior-map layers out (reconstruction, masking, features, voxels, tiles).
+
+It may import the kernel and the vehicle SDK (layers are written through the map-tile gRPC API).
+"""
 
 BUILDER_VERSION = "priormap-mapbuilder/2"
 """Recorded in every traversal; /2 added the multi-view consistency check."""

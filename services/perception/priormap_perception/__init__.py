@@ -1,4 +1,8 @@
-"""priormap_perception package: the camera-map fusion model, its training and its serving."""
+"""The perception service: the camera-map fusion model (`model/`), its training (`train/`) and serving.
+
+It may import the kernel, the vehicle SDK (priors from the map-tile service) and, for training on a
+local store, the map-tile service in-process.
+"""
 
 MODEL_VERSION = "priormap-perception/4"
 """What one seed trains; bumped when a change alters it (initialisation, architecture, losses).

@@ -30,7 +30,7 @@ def test_weight_free_feature_backends_build(name: str, dim: int | None) -> None:
 def test_model_backends_need_local_weights_and_names_must_be_known() -> None:
     with pytest.raises(InvalidArgument, match="pi3x_weights"):
         make_reconstruction("pi3x")
-    with pytest.raises(InvalidArgument, match="features.weights"):
+    with pytest.raises(InvalidArgument, match=r"features\.weights"):
         make_features("dinov3")
     with pytest.raises(InvalidArgument, match="backend"):
         make_reconstruction("nerf")

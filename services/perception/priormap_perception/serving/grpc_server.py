@@ -36,13 +36,6 @@ def ndarray(array: NDArrayAny) -> common_pb2.NDArray:
     return common_pb2.NDArray(dtype=a.dtype.name, shape=list(a.shape), data=a.tobytes())
 
 
-def from_ndarray(message: common_pb2.NDArray) -> NDArrayAny:
-    """Inverse of `ndarray`."""
-    return np.frombuffer(message.data, dtype=np.dtype(message.dtype).newbyteorder("<")).reshape(
-        tuple(message.shape)
-    )
-
-
 def answer_to_proto(answer: Answer) -> perception_pb2.PerceiveResponse:
     """The response message of one frame."""
     r, p = answer.result, answer.prior
