@@ -90,6 +90,7 @@ class Catalog:
         self.use_merged_layers = use_merged_layers
         self.lock = threading.RLock()
         self._manifests: dict[str, TraversalManifest] = {}
+        self._stamped: dict[str, tuple[str, TraversalManifest]] = {}  # as last listed: (stamp, manifest)
         self._generation = 0  # bumped by every local commit, delete and compaction (see refresh)
         self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         self._versions: dict[TileKey, str] = {}
@@ -117,7 +118,23 @@ class Catalog:
         raise AssertionError("unreachable")
 
     def _list_store(self) -> tuple[dict[str, TraversalManifest], dict[TileKey, CompactionManifest]]:
-        manifests = {m.meta.traversal_id: m for m in self.store.list_manifests()}
+        """The store's manifests, reading only those whose stamp moved since the last listing.
+
+        A manifest replaced between the listing and its read is read new with the old stamp, so the
+        next refresh reads it once more: the catalog converges and never keeps a stale manifest.
+        """
+        known = self._stamped
+        stamped: dict[str, tuple[str, TraversalManifest]] = {}
+        for traversal_id, stamp in self.store.manifest_stamps().items():
+            held = known.get(traversal_id)
+            if held is not None and held[0] == stamp:
+                stamped[traversal_id] = held
+                continue
+            manifest = self.store.read_manifest(traversal_id)
+            if manifest is not None:  # None: deleted since the listing
+                stamped[traversal_id] = (stamp, manifest)
+        self._stamped = stamped
+        manifests = {m.meta.traversal_id: m for _, m in stamped.values()}
         return manifests, {c.tile: c for c in self.store.list_compactions()}
 
     def _apply_listing(

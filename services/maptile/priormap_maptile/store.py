@@ -36,7 +36,7 @@ import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zarr
@@ -378,6 +378,31 @@ class MapStore:
         if meta is None:
             return None
         return TraversalManifest.from_json(meta.get("attributes", {}))
+
+    def manifest_stamps(self) -> dict[str, str]:
+        """Traversal id -> a stamp of its committed manifest, from one listing (no manifest is read).
+
+        The stamp changes whenever the manifest object is replaced: its size and modification time in
+        a local store, its ETag on S3. A catalog re-reads only the manifests whose stamp moved.
+        """
+        if self._local_root is not None:
+            stamps = {}
+            for entry in os.scandir(self._local_root / "catalog"):
+                try:
+                    stat = os.stat(os.path.join(entry.path, "zarr.json"))
+                except (FileNotFoundError, NotADirectoryError):  # the group itself, or deleted meanwhile
+                    continue
+                stamps[entry.name] = f"{stat.st_mtime_ns}:{stat.st_size}"
+            return stamps
+        store = cast(FsspecStore, self._store)
+        root = f"{store.path.rstrip('/')}/catalog"
+        found = sync(store.fs._find(root, detail=True))  # one paged LIST of the catalog's keys
+        stamps = {}
+        for key, info in found.items():
+            parts = key[len(root) :].strip("/").split("/")
+            if len(parts) == 2 and parts[1] == "zarr.json":
+                stamps[parts[0]] = str(info.get("ETag") or info.get("etag") or info.get("LastModified"))
+        return stamps
 
     def list_manifests(self) -> list[TraversalManifest]:
         """Every committed traversal."""

@@ -172,7 +172,7 @@ def test_refresh_never_applies_a_listing_older_than_a_local_commit(tmp_path):
         meta_b, layers_b = synthetic_traversal(1, city="PIT", points_per_tile=50)
         session_b = service.begin_traversal(meta_b)
         ids_b = [service.put_layer(session_b, t, p).layer_id for t, p in layers_b.items()]
-        real_list = service.store.list_manifests
+        real_list = service.store.manifest_stamps  # the listing a refresh starts from
         calls = []
 
         def listing_then_commit():
@@ -182,7 +182,7 @@ def test_refresh_never_applies_a_listing_older_than_a_local_commit(tmp_path):
             calls.append(len(snapshot))
             return snapshot
 
-        service.store.list_manifests = listing_then_commit  # type: ignore[method-assign]
+        service.store.manifest_stamps = listing_then_commit  # type: ignore[method-assign]
         service.refresh()
         assert calls[0] == 1 and len(calls) >= 2  # the stale listing was discarded and taken again
         assert {m.meta.traversal_id for m in service.list_traversals()} == {"trav-0000", "trav-0001"}
