@@ -29,6 +29,8 @@ WITH_TOKEN = {
         ("delete", "/v1/traversals/{traversal_id}"),
         ("get", "/v1/coverage"),
         ("get", "/v1/patch"),
+        ("get", "/v1/tiles/{city}/{tx}/{ty}"),
+        ("get", "/v1/tiles/{city}/{tx}/{ty}/bev.png"),
     },
     "perception": {("post", "/v1/perceive")},
 }

@@ -7,110 +7,23 @@ document, and every request the page made must have gone to the service itself.
 
 from __future__ import annotations
 
-import contextlib
-import json
-import os
-import queue
-import shutil
-import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
 import torch
 
+from tests.support.browser import CHROMIUM, DevTools
 from tests.support.procs import start_maptile, start_perception, stop_process
 
-CHROMIUM = shutil.which("chromium")
 RENDER_TIMEOUT_S = 30.0
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)"
 )
 # Paths Swagger UI has rendered, one per operation block.
 RENDERED_PATHS_JS = "[...document.querySelectorAll('.opblock-summary-path')].map(e => e.dataset.path)"
-
-
-class DevTools:
-    """A headless Chromium driven over `--remote-debugging-pipe` (NUL-separated JSON on fds 3 and 4)."""
-
-    def __init__(self, profile: Path) -> None:
-        to_browser_r, self._to_browser = os.pipe()
-        self._from_browser, from_browser_w = os.pipe()
-        args = [
-            str(CHROMIUM),
-            "--headless",
-            "--remote-debugging-pipe",
-            f"--user-data-dir={profile}",
-            "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-gpu",
-            "about:blank",
-        ]
-        if os.geteuid() == 0:
-            args.insert(1, "--no-sandbox")  # Chromium refuses to sandbox as root
-
-        # The browser reads commands on fd 3 and writes answers on fd 4: bash puts the pipes there (dash
-        # takes no file descriptor over 9, and pytest's capture holds the low ones).
-        on_3_and_4 = f'exec "$0" "$@" 3<&{to_browser_r} 4>&{from_browser_w}'
-        self.proc = subprocess.Popen(
-            ["bash", "-c", on_3_and_4, *args],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            pass_fds=(to_browser_r, from_browser_w),
-        )
-        os.close(to_browser_r)
-        os.close(from_browser_w)
-        self._next_id = 0
-        self._replies: dict[int, dict[str, Any]] = {}
-        self.events: list[dict[str, Any]] = []
-        self._inbox: queue.Queue[dict[str, Any] | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        buffer = b""
-        while chunk := os.read(self._from_browser, 1 << 16):
-            buffer += chunk
-            *messages, buffer = buffer.split(b"\0")
-            for message in messages:
-                self._inbox.put(json.loads(message))
-        self._inbox.put(None)
-
-    def call(self, method: str, session: str = "", timeout_s: float = 10.0, **params: Any) -> dict[str, Any]:
-        """Send one command and wait for its answer (events that arrive meanwhile are kept)."""
-        self._next_id += 1
-        message: dict[str, Any] = {"id": self._next_id, "method": method, "params": params}
-        if session:
-            message["sessionId"] = session
-        os.write(self._to_browser, json.dumps(message).encode() + b"\0")
-        deadline = time.monotonic() + timeout_s
-        while self._next_id not in self._replies:
-            self._receive(deadline)
-        reply = self._replies.pop(self._next_id)
-        assert "error" not in reply, (method, reply["error"])
-        return dict(reply.get("result", {}))
-
-    def _receive(self, deadline: float) -> None:
-        message = self._inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-        if message is None:
-            raise RuntimeError("chromium closed its pipe")
-        if "id" in message:
-            self._replies[message["id"]] = message
-        else:
-            self.events.append(message)
-
-    def close(self) -> None:
-        """Ask the browser to quit, then make sure it has."""
-        with contextlib.suppress(AssertionError, RuntimeError, queue.Empty, OSError):
-            self.call("Browser.close", timeout_s=5)
-        stop_process(self.proc)
-        os.close(self._to_browser)
-        os.close(self._from_browser)
 
 
 @pytest.fixture(scope="module")

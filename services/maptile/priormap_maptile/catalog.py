@@ -50,6 +50,23 @@ class TileCoverage:
     version: str
 
 
+@dataclass(frozen=True)
+class TileDetail:
+    """One tile as the coverage viewer shows it.
+
+    Attributes:
+        key: the tile.
+        version: its version.
+        layers: its committed traversal layers, by traversal.
+        merged: its usable merged layer (tile compaction), or None.
+    """
+
+    key: TileKey
+    version: str
+    layers: tuple[LayerRecord, ...]
+    merged: MergedTile | None
+
+
 def covered_layers(
     manifest: CompactionManifest, layers: Sequence[LayerRecord]
 ) -> tuple[LayerRecord, ...] | None:
@@ -246,6 +263,19 @@ class Catalog:
         with self.lock:
             self.check_city_readable(city)
             return self._by_tile.get(city, {}), self._versions, self._merged.get(city, {})
+
+    def tile_detail(self, key: TileKey) -> TileDetail:
+        """A tile's layers, version and merged layer.
+
+        Raises:
+            NotFound: the city is not served, or the tile holds no layer.
+        """
+        tiles, versions, merged = self.tile_index(key.city)
+        layers = tiles.get(key)
+        if not layers:
+            raise NotFound("tile", f"tile {key} holds no layer")
+        ordered = tuple(sorted(layers, key=lambda r: (r.traversal_id, r.layer_id)))
+        return TileDetail(key, versions[key], ordered, merged.get(key))
 
     def compaction_snapshot(self, city: str) -> tuple[ByTile, Mapping[TileKey, CompactionManifest]]:
         """Layers by tile and compactions, of one city ("" for all)."""

@@ -9,15 +9,18 @@ from __future__ import annotations
 import asyncio
 import io
 import time
-from typing import Annotated, Any
+from pathlib import Path as FilePath
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, Path, Query, Request
-from fastapi.responses import Response
+from fastapi.responses import HTMLResponse, Response
 
 from priormap.geometry import SE3
+from priormap.mapformat import TileKey
 from priormap.rest import bearer_token, create_rest_app, error_responses
 from priormap.retrieval import Patch, PatchQuery
+from priormap_maptile.bev_image import render_tile
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.rest_models import (
     CoverageOut,
@@ -25,6 +28,7 @@ from priormap_maptile.rest_models import (
     HealthOut,
     PatchParams,
     StatusOut,
+    TileDetailOut,
     TileOut,
     TraversalOut,
 )
@@ -47,6 +51,8 @@ def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metr
     app.include_router(_service_router(service, metrics, read, open_reads=not settings.read_token))
     app.include_router(_catalog_router(service, read, write))
     app.include_router(_patch_router(service, read))
+    app.include_router(_tiles_router(service, read))
+    app.include_router(_viewer_router())
     _count_requests(app, metrics)
     return app
 
@@ -182,6 +188,77 @@ def _patch_router(service: MapTileService, read: Any) -> APIRouter:
                 "X-Priormap-Excluded": ",".join(result.excluded_traversal_ids),
             },
         )
+
+    return router
+
+
+TILE_INDEX_LIMIT = 1 << 31
+City = Annotated[str, Path(description="city code, e.g. `PIT`")]
+TileX = Annotated[
+    int, Path(description="tile column: floor(x / 50 m)", ge=-TILE_INDEX_LIMIT, lt=TILE_INDEX_LIMIT)
+]
+TileY = Annotated[
+    int, Path(description="tile row: floor(y / 50 m)", ge=-TILE_INDEX_LIMIT, lt=TILE_INDEX_LIMIT)
+]
+
+
+def _tiles_router(service: MapTileService, read: Any) -> APIRouter:
+    """One tile at a time, as the coverage viewer shows it: its traversals and a picture of its prior."""
+    router = APIRouter(tags=["tiles"], responses=error_responses(400, 401, 404, 422))
+
+    @router.get("/v1/tiles/{city}/{tx}/{ty}", response_model=TileDetailOut, dependencies=[read])
+    async def tile(city: City, tx: TileX, ty: TileY) -> TileDetailOut:
+        """A tile's traversals (id, time span, points), version, freshness and merged layer."""
+        return TileDetailOut.of(await asyncio.to_thread(service.tile_detail, TileKey(city, tx, ty)))
+
+    @router.get(
+        "/v1/tiles/{city}/{tx}/{ty}/bev.png",
+        response_class=Response,
+        dependencies=[read],
+        responses={200: {"content": {"image/png": {}}, "description": "the tile from above, north up"}},
+    )
+    async def tile_picture(
+        city: City,
+        tx: TileX,
+        ty: TileY,
+        color: Annotated[
+            Literal["height", "rgb", "descriptor"], Query(description="what colours a point")
+        ] = "height",
+        size: Annotated[
+            int, Query(ge=16, le=1024, description="edge of the square picture, in pixels")
+        ] = 256,
+    ) -> Response:
+        """The tile's prior seen from above (its merged layer where compacted), coloured as asked."""
+        key = TileKey(city, tx, ty)
+        await asyncio.to_thread(service.tile_detail, key)  # NotFound for a tile without layers
+        columns = ("xyz_ego",) + (
+            ("rgb",) if color == "rgb" else ("descriptor",) if color == "descriptor" else ()
+        )
+        patch = await asyncio.to_thread(service.tile_patch, key, columns)
+        image = await asyncio.to_thread(render_tile, patch.columns, color, size)
+        return Response(image, media_type="image/png")
+
+    return router
+
+
+VIEWER_DIR = FilePath(__file__).with_name("viewer")
+VIEWER_ASSETS = {"viewer.js": "text/javascript", "viewer.css": "text/css"}
+
+
+def _viewer_router() -> APIRouter:
+    """The coverage viewer: one page and its two assets, all from the package (no CDN)."""
+    router = APIRouter(include_in_schema=False)
+
+    @router.get("/map", response_class=HTMLResponse)
+    async def viewer() -> HTMLResponse:
+        return HTMLResponse((VIEWER_DIR / "index.html").read_text())
+
+    @router.get("/map/{asset}")
+    async def viewer_asset(asset: str) -> Response:
+        media = VIEWER_ASSETS.get(asset)
+        if media is None:
+            return Response(status_code=404)
+        return Response((VIEWER_DIR / asset).read_bytes(), media_type=media)
 
     return router
 

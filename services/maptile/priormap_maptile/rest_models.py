@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pydantic import BaseModel, Field
 
-from priormap.mapformat import TraversalManifest
+from priormap.mapformat import LayerRecord, TraversalManifest
 from priormap.retrieval import KNOWN_PATCH_COLUMNS, PATCH_COLUMNS
+from priormap_maptile.catalog import TileDetail
 
 
 class TileOut(BaseModel):
@@ -54,6 +55,75 @@ class TraversalOut(BaseModel):
             pca_basis_version=m.meta.pca_basis_version,
             committed_time_ns=m.committed_time_ns,
             version=m.version,
+        )
+
+
+class TileLayerOut(BaseModel):
+    """One traversal's layer of a tile."""
+
+    layer_id: str
+    traversal_id: str
+    log_id: str
+    start_time_ns: int
+    end_time_ns: int
+    point_count: int
+
+    @classmethod
+    def of(cls, r: LayerRecord) -> TileLayerOut:
+        """The entry of one layer record."""
+        return cls(
+            layer_id=r.layer_id,
+            traversal_id=r.traversal_id,
+            log_id=r.log_id,
+            start_time_ns=r.start_time_ns,
+            end_time_ns=r.end_time_ns,
+            point_count=r.point_count,
+        )
+
+
+class MergedLayerOut(BaseModel):
+    """A tile's merged layer (tile compaction): voxels over the traversals it covers."""
+
+    layer_id: str
+    covered_traversal_ids: list[str]
+    point_count: int
+    voxel_m: float
+
+
+class TileDetailOut(BaseModel):
+    """One tile: its traversals, how fresh it is, and its merged layer."""
+
+    city: str
+    tx: int
+    ty: int
+    version: str
+    traversal_count: int
+    point_count: int
+    last_seen_ns: int = Field(description="end time of the latest traversal over the tile")
+    layers: list[TileLayerOut]
+    merged: MergedLayerOut | None
+
+    @classmethod
+    def of(cls, detail: TileDetail) -> TileDetailOut:
+        """The body of one tile."""
+        m = detail.merged
+        return cls(
+            city=detail.key.city,
+            tx=detail.key.tx,
+            ty=detail.key.ty,
+            version=detail.version,
+            traversal_count=len({r.traversal_id for r in detail.layers}),
+            point_count=sum(r.point_count for r in detail.layers),
+            last_seen_ns=max(r.end_time_ns for r in detail.layers),
+            layers=[TileLayerOut.of(r) for r in detail.layers],
+            merged=None
+            if m is None
+            else MergedLayerOut(
+                layer_id=m.layer.layer_id,
+                covered_traversal_ids=list(m.layer.covers),
+                point_count=m.layer.point_count,
+                voxel_m=m.voxel_m,
+            ),
         )
 
 

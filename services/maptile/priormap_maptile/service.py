@@ -15,6 +15,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
+import numpy as np
+
 from priormap.geometry import SE3
 from priormap.mapformat import (
     CompactionManifest,
@@ -27,7 +29,14 @@ from priormap.mapformat import (
 )
 from priormap.retrieval import Patch, PatchPlan, PatchQuery
 from priormap_maptile.cache import ByteLRU
-from priormap_maptile.catalog import Catalog, TileCoverage, TileEvent, covered_layers, tile_version
+from priormap_maptile.catalog import (
+    Catalog,
+    TileCoverage,
+    TileDetail,
+    TileEvent,
+    covered_layers,
+    tile_version,
+)
 from priormap_maptile.compactor import CompactionResult, TileCompactor
 from priormap_maptile.layer_data import garbage_collect
 from priormap_maptile.reads import MAX_CACHED_TILES, MapReader, TileData, TileDiff, check_cached_count
@@ -41,6 +50,7 @@ __all__ = [
     "MapTileService",
     "TileCoverage",
     "TileData",
+    "TileDetail",
     "TileDiff",
     "TileEvent",
     "WriteSession",
@@ -225,6 +235,19 @@ class MapTileService:
     def tile_version(self, key: TileKey) -> str:
         """Current version of a tile ('' when empty)."""
         return self.catalog.tile_version(key)
+
+    def tile_detail(self, key: TileKey) -> TileDetail:
+        """A tile's layers, version and merged layer (NotFound for a tile without layers)."""
+        return self.catalog.tile_detail(key)
+
+    def tile_patch(self, key: TileKey, columns: Sequence[str] = ("xyz_ego", "rgb")) -> Patch:
+        """Every prior point of one tile (its merged layer where there is one), about the tile's centre."""
+        x0, y0, x1, y1 = key.bounds_m
+        centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
+        query = self.make_query(
+            city=key.city, city_T_ego=centre, range_m=(x1 - x0) / 2, columns=tuple(columns)
+        )
+        return self.get_patch(query)
 
     # ------------------------------------------------------------ retrieval
 
