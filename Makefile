@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.stamp-setup
-EXTRAS ?= maptile,data,model,dev
+EXTRAS ?= maptile,data,model,view,dev
 # torch is installed first and on its own, pinned, so that no other requirement can pull a CUDA build.
 # On a machine whose default index serves CUDA wheels, point TORCH_INDEX at a CPU wheel index.
 TORCH_SPEC ?= torch==2.13.0

@@ -8,6 +8,7 @@ model      the shipped `small:geometry` checkpoint, trained on that world's trai
 replay     warm the perception service up, then stream the held-out drive through it with and without the
            prior
 evaluate   AV2 detection metrics and vectorized-map mAP for both runs; BEV, prior and PR plots; HTML report
+record     a Rerun recording of the held-out drive with the prior it read and the predictions
 stop       stop every service; nothing is left running
 """
 
@@ -110,6 +111,8 @@ class Demo:
             self._timed("perception", lambda: self.start_perception(checkpoint))
             runs = self._timed("replay", self.replay)
             summary = self._timed("evaluate", lambda: self.evaluate(runs))
+            recording = self._timed("record", lambda: self.record(runs["prior"]))
+            summary["files"].append(str(recording.relative_to(self.report)))
         finally:
             self.stop()
             signal.signal(signal.SIGTERM, previous)
@@ -407,6 +410,40 @@ class Demo:
             "notes": list(report.notes),
         }
 
+    def record(self, predictions: Path) -> Path:
+        """A Rerun recording of the held-out drive: cameras, the prior it read, truth and predictions."""
+        from priormap.data.av2_reader import AV2Reader, ReaderConfig
+        from priormap.retrieval import PatchQuery
+        from priormap_apps.evaluation.predictions import read_predictions
+        from priormap_apps.recording import record_drive
+        from priormap_client import MapTileClient
+
+        reader = AV2Reader(self.world, "val", ReaderConfig(read_images=False, read_depth=False))
+        log_id = reader.log_ids()[0]
+        with MapTileClient(self.maptile_target) as client:
+
+            def prior(sample: Any) -> Any:
+                query = PatchQuery(
+                    city=sample.city_name,
+                    city_T_ego=sample.city_T_ego,
+                    range_m=51.2,
+                    query_time_ns=sample.timestamp_ns,
+                    current_log_id=sample.log_id,
+                    columns=("xyz_ego", "rgb"),
+                )
+                return client.get_patch(query)
+
+            done = record_drive(
+                reader,
+                log_id,
+                self.report / "drive.rrd",
+                prior=prior,
+                predictions=read_predictions(predictions),
+                interval=self.config.replay_interval,
+            )
+        _say(f"Rerun recording of {log_id[:8]}: {done.path} ({done.frames} sweeps; open it with `rerun`)")
+        return done.path
+
     def plot_prior(self, sample: tuple[str, int], truth: Any) -> Path:
         """The prior patch of one held-out sample, fetched from the map-tile service as perception does."""
         from priormap.data.av2_reader import AV2Reader, ReaderConfig
@@ -472,7 +509,9 @@ figure{{display:inline-block;margin:6px}}</style>
 synthetic world (models/README.md), on a drive of that world it never saw: once with its prior, once
 with the prior removed. docs/results.md has the ablation over seeds.</p>
 <h2>Held-out drive: the prior removed vs the vision-built prior</h2><table>{table}</table>
-<h2>Prior map</h2><ul>{jobs}</ul><h2>Timings</h2><ul>{timings}</ul><h2>Plots</h2>{images}</body></html>"""
+<h2>Prior map</h2><ul>{jobs}</ul><h2>Timings</h2><ul>{timings}</ul>
+<p>The held-out drive as a Rerun recording (cameras, the prior it read, truth and predictions on one
+timeline): <code>rerun drive.rrd</code> in this folder.</p><h2>Plots</h2>{images}</body></html>"""
         (self.report / "index.html").write_text(page)
 
 

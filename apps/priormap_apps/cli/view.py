@@ -1,0 +1,101 @@
+"""`priormap view`: a Rerun recording (`.rrd`) of a drive — cameras, prior, boxes and map, on one timeline."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from priormap_apps.cli.common import READ_TOKEN, add_token_argument
+
+PRIOR_RANGE_M = 51.2
+
+
+def register(subparsers: Any) -> None:
+    """Add the `view` command."""
+    p = subparsers.add_parser("view", help="write a Rerun recording of a drive (open it with `rerun FILE`)")
+    p.add_argument("--data", type=Path, required=True, help="dataset root holding split directories")
+    p.add_argument("--split", default="val", help="split directory under --data")
+    p.add_argument("--log", required=True, help="the drive (a log id of the split)")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--store", type=Path, default=None, help="local map store for the prior (omit: none)")
+    source.add_argument(
+        "--maptile", default=None, help="map-tile service host:port for the prior (omit: none)"
+    )
+    add_token_argument(p, READ_TOKEN, "map-tile read token for --maptile")
+    p.add_argument(
+        "--predictions", type=Path, default=None, help="a predictions directory to show (omit: none)"
+    )
+    p.add_argument("--interval", type=int, default=1, help="every n-th LiDAR sweep")
+    p.add_argument("--max-frames", type=int, default=0, help="at most this many sweeps (0: all)")
+    p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Check the inputs, then record."""
+    from priormap.data.av2_reader import AV2Reader, ReaderConfig
+    from priormap.errors import InvalidArgument, NotFound
+    from priormap_apps.recording import record_drive
+
+    if not (args.data / args.split).is_dir():
+        raise NotFound("data", f"no split directory {args.data / args.split}")
+    if args.interval <= 0 or args.max_frames < 0:
+        raise InvalidArgument("interval", "--interval must be > 0 and --max-frames >= 0")
+    reader = AV2Reader(args.data, args.split, ReaderConfig(read_images=False, read_depth=False))
+    if args.log not in reader.log_ids():
+        raise NotFound("log", f"{args.log} is not a log of {args.data / args.split}")
+    predictions = None
+    if args.predictions is not None:
+        from priormap_apps.evaluation.predictions import read_predictions
+
+        predictions = read_predictions(args.predictions)
+    prior, close = _prior_source(args)
+    try:
+        done = record_drive(
+            reader,
+            args.log,
+            args.out,
+            prior=prior,
+            predictions=predictions,
+            interval=args.interval,
+            max_frames=args.max_frames,
+        )
+    finally:
+        close()
+    print(
+        f"wrote {done.path}: {done.frames} sweeps, {done.images} images, {done.prior_points} prior points, "
+        f"{done.predicted_boxes} predicted boxes (open it with `rerun {done.path}`)"
+    )
+    return 0
+
+
+def _prior_source(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(sample -> patch, close) from --store or --maptile, or (None, no-op)."""
+    from priormap.errors import NotFound
+    from priormap.retrieval import PatchQuery
+
+    def query(sample: Any) -> PatchQuery:
+        return PatchQuery(
+            city=sample.city_name,
+            city_T_ego=sample.city_T_ego,
+            range_m=PRIOR_RANGE_M,
+            query_time_ns=sample.timestamp_ns,
+            current_log_id=sample.log_id,  # a drive never sees itself, as in training and evaluation
+            columns=("xyz_ego", "rgb"),
+        )
+
+    if args.store is not None:
+        from priormap_maptile.service import MapTileService
+        from priormap_maptile.store import MapStore
+
+        if not args.store.is_dir():
+            raise NotFound("store", f"no map store at {args.store}")
+        service = MapTileService(MapStore(str(args.store), create=False))
+        return (lambda s: service.get_patch(query(s))), service.close
+    if args.maptile is not None:
+        from priormap_client import MapTileClient
+
+        client = MapTileClient(args.maptile, token=args.token or "")
+        return (lambda s: client.get_patch(query(s))), client.close
+    return None, lambda: None

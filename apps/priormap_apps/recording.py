@@ -1,0 +1,215 @@
+"""Rerun recordings of a drive (`priormap view`): what the vehicle saw, the prior it read, what it found.
+
+One `.rrd` file, one timeline (`time`, the sweep timestamps), entities in the city frame:
+
+    world/ego                 the ego pose (a transform), with the ego path drawn in world/ego_path
+    world/ego/cam/<camera>    each ring camera: its pose, pinhole and JPEG image
+    world/ego/prior           the retrieved prior patch, coloured by RGB (or by descriptor)
+    world/ego/truth/boxes     ground-truth boxes; world/ego/truth/map the ground-truth map polylines
+    world/ego/pred/boxes      predicted boxes above a score; world/ego/pred/map predicted polylines
+
+A person opens it with `rerun drive.rrd` and scrubs through the drive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from priormap.data.av2_reader import AV2Reader
+from priormap.data.samples import MAP_CLASSES, Boxes3D, Sample
+from priormap.geometry import yaw_from_quaternions
+from priormap.retrieval import Patch
+from priormap.typing import NDArrayF64
+
+MAP_COLOURS = {"divider": (255, 200, 40), "boundary": (230, 60, 60), "ped_crossing": (60, 140, 255)}
+TRUTH_BOX_COLOUR = (80, 220, 120)
+PRED_BOX_COLOUR = (255, 120, 30)
+
+
+@dataclass(frozen=True)
+class DriveRecording:
+    """What a recording holds.
+
+    Attributes:
+        path: the `.rrd` file.
+        frames: sweeps recorded.
+        images: camera images logged.
+        prior_points: prior points logged over all frames.
+        predicted_boxes: predicted boxes logged over all frames.
+    """
+
+    path: Path
+    frames: int
+    images: int
+    prior_points: int
+    predicted_boxes: int
+
+
+PriorOf = Callable[[Sample], Patch | None]
+
+
+def record_drive(
+    reader: AV2Reader,
+    log_id: str,
+    out: Path,
+    *,
+    prior: PriorOf | None = None,
+    predictions: Any = None,
+    interval: int = 1,
+    max_frames: int = 0,
+    score_threshold: float = 0.3,
+) -> DriveRecording:
+    """Write a Rerun recording of one drive.
+
+    Args:
+        reader: the dataset, read with images off (the JPEG files are logged as they are).
+        log_id: the drive.
+        out: the `.rrd` file to write.
+        prior: the prior patch of a sample (e.g. from a map-tile service), or None for no prior.
+        predictions: a `priormap_apps.evaluation.predictions.Predictions`, or None.
+        interval: every n-th sweep.
+        max_frames: at most this many sweeps (0: all).
+        score_threshold: predictions below this score are left out.
+    """
+    import rerun as rr
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("priormap", recording_id=log_id)
+    rec.save(out)
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    timestamps = reader.lidar_timestamps(log_id)[::interval]
+    timestamps = timestamps[:max_frames] if max_frames else timestamps
+    path: list[NDArrayF64] = []
+    images = points = boxes = 0
+    for timestamp_ns in timestamps:
+        sample = reader.read_sample(log_id, timestamp_ns)
+        rec.set_time("time", timestamp=np.datetime64(timestamp_ns, "ns"))
+        path.append(sample.city_T_ego.translation)
+        _log_pose(rec, sample, path)
+        images += _log_cameras(rec, sample)
+        _log_truth(rec, sample)
+        patch = prior(sample) if prior is not None else None
+        points += _log_prior(rec, patch)
+        boxes += _log_predictions(rec, predictions, log_id, timestamp_ns, score_threshold)
+    rec.flush()
+    rec.disconnect()
+    return DriveRecording(out, len(timestamps), images, points, boxes)
+
+
+def _log_pose(rec: Any, sample: Sample, path: list[NDArrayF64]) -> None:
+    import rerun as rr
+
+    pose = sample.city_T_ego
+    rec.log("world/ego", rr.Transform3D(translation=pose.translation, mat3x3=pose.rotation))
+    rec.log("world/ego_path", rr.LineStrips3D([np.asarray(path)], colors=[(200, 200, 200)]))
+
+
+def _log_cameras(rec: Any, sample: Sample) -> int:
+    import rerun as rr
+
+    logged = 0
+    for camera in sample.cameras:
+        entity = f"world/ego/cam/{camera.name}"
+        k, pose = camera.intrinsics, camera.ego_T_cam
+        rec.log(entity, rr.Transform3D(translation=pose.translation, mat3x3=pose.rotation))
+        rec.log(entity, rr.Pinhole(image_from_camera=k.K, resolution=[k.width_px, k.height_px]))
+        if camera.image_path and Path(camera.image_path).is_file():
+            rec.log(entity, rr.EncodedImage(path=camera.image_path))
+            logged += 1
+    return logged
+
+
+def _boxes(
+    rec: Any,
+    entity: str,
+    center: NDArrayF64,
+    size: NDArrayF64,
+    yaw: NDArrayF64,
+    labels: Any,
+    colour: tuple[int, int, int],
+) -> None:
+    import rerun as rr
+
+    half = yaw / 2
+    quaternions = np.stack(
+        [np.zeros_like(half), np.zeros_like(half), np.sin(half), np.cos(half)], axis=1
+    )  # xyzw
+    rec.log(
+        entity,
+        rr.Boxes3D(
+            centers=center, half_sizes=size / 2, quaternions=quaternions, labels=list(labels), colors=[colour]
+        ),
+    )
+
+
+def _log_truth(rec: Any, sample: Sample) -> None:
+    import rerun as rr
+
+    truth: Boxes3D | None = sample.boxes
+    if truth is not None:
+        _boxes(
+            rec,
+            "world/ego/truth/boxes",
+            truth.center_m,
+            truth.size_lwh_m,
+            truth.yaw_rad,
+            truth.category,
+            TRUTH_BOX_COLOUR,
+        )
+    if sample.map_polylines is not None:
+        lines = sample.map_polylines
+        rec.log("world/ego/truth/map", _strips(rr, list(lines.points_m), lines.labels))
+
+
+def _strips(rr: Any, lines: list[Any], labels: Any) -> Any:
+    strips = [np.c_[np.asarray(line, np.float64), np.zeros(len(line))] for line in lines]
+    colours = [MAP_COLOURS[MAP_CLASSES[int(label)]] for label in labels]
+    return rr.LineStrips3D(strips, colors=colours, labels=[MAP_CLASSES[int(label)] for label in labels])
+
+
+def _log_prior(rec: Any, patch: Patch | None) -> int:
+    import rerun as rr
+
+    if patch is None or patch.point_count == 0:
+        rec.log("world/ego/prior", rr.Clear(recursive=False))
+        return 0
+    xyz = patch.columns["xyz_ego"]
+    colours = patch.columns.get("rgb")
+    rec.log("world/ego/prior", rr.Points3D(xyz, colors=colours, radii=0.05))
+    return len(xyz)
+
+
+def _log_predictions(rec: Any, predictions: Any, log_id: str, timestamp_ns: int, threshold: float) -> int:
+    import rerun as rr
+
+    if predictions is None:
+        return 0
+    logged = 0
+    frame = predictions.detections
+    if frame is not None:
+        rows = frame[
+            (frame["log_id"] == log_id)
+            & (frame["timestamp_ns"] == timestamp_ns)
+            & (frame["score"] >= threshold)
+        ]
+        yaw = yaw_from_quaternions(rows[["qw", "qx", "qy", "qz"]].to_numpy(np.float64))
+        center = rows[["tx_m", "ty_m", "tz_m"]].to_numpy(np.float64)
+        size = rows[["length_m", "width_m", "height_m"]].to_numpy(np.float64)
+        _boxes(rec, "world/ego/pred/boxes", center, size, yaw, rows["category"], PRED_BOX_COLOUR)
+        logged = len(rows)
+    elements = predictions.map_elements
+    if elements is not None:
+        keep = [
+            i
+            for i in range(len(elements))
+            if elements.log_id[i] == log_id
+            and elements.timestamp_ns[i] == timestamp_ns
+            and elements.score[i] >= threshold
+        ]
+        rec.log("world/ego/pred/map", _strips(rr, [elements.points_m[i] for i in keep], elements.label[keep]))
+    return logged

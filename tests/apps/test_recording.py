@@ -1,0 +1,109 @@
+"""`priormap view` writes a Rerun recording of a real AV2 log (a copy of the fixture with small images): the
+pose, the cameras with their images, the prior from a real local store, ground truth and predictions, all
+on one timeline; the file is read back with Rerun's own reader."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from priormap.data.av2_reader import AV2Reader, ReaderConfig
+from priormap.mapformat import TileKey
+from priormap_apps.cli.main import main
+from priormap_apps.evaluation.predictions import PredictionWriter
+from priormap_maptile.service import MapTileService
+from priormap_maptile.store import MapStore
+from priormap_maptile.synthetic import synthetic_traversal
+from tests.core.data.av2_fixture import LOG_ID, make_log_copy
+from tests.services.maptile.conftest import ingest
+
+SWEEPS = 3
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """(dataset root, local store with a prior around the drive, predictions directory)."""
+    root = make_log_copy(tmp_path_factory.mktemp("view"), split="val", extra_sweeps=SWEEPS - 1)
+    reader = AV2Reader(root, "val", ReaderConfig(read_images=False, read_depth=False))
+    timestamps = reader.lidar_timestamps(LOG_ID)
+    x, y, _ = reader.city_T_ego(LOG_ID, timestamps[0]).translation
+    centre = TileKey.of_point("PIT", float(x), float(y))
+    tiles = [TileKey("PIT", centre.tx + dx, centre.ty + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+    store = root / "map.zarr"
+    service = MapTileService(MapStore(str(store), descriptor_dim=8))
+    try:
+        ingest(
+            service, *synthetic_traversal(0, city="PIT", tiles=tiles, points_per_tile=500, descriptor_dim=8)
+        )
+    finally:
+        service.close()
+    predictions = root / "pred"
+    with PredictionWriter(predictions, model="test", prior="none", split="val") as writer:
+        for t in timestamps:
+            sample = reader.read_sample(LOG_ID, t)
+            boxes = sample.boxes
+            assert boxes is not None and sample.map_polylines is not None
+            writer.add_sample(LOG_ID, t)
+            writer.add_detections(
+                LOG_ID,
+                t,
+                boxes.center_m + 0.5,
+                boxes.size_lwh_m,
+                boxes.yaw_rad,
+                boxes.category,
+                np.full(len(boxes.yaw_rad), 0.9),
+            )
+            lines = sample.map_polylines
+            writer.add_map(
+                LOG_ID, t, lines.points_m.astype(np.float64), lines.labels, np.full(len(lines.labels), 0.8)
+            )
+    return root, store, predictions
+
+
+def _rows_by_entity(path: Path) -> Counter[str]:
+    from rerun.chunk import RrdReader
+
+    rows: Counter[str] = Counter()
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
+    return rows
+
+
+def test_a_drive_becomes_one_recording_on_one_timeline(drive, tmp_path: Path, capsys) -> None:
+    root, store, predictions = drive
+    out = tmp_path / "drive.rrd"
+    args = ["view", "--data", str(root), "--split", "val", "--log", LOG_ID, "--store", str(store)]
+    assert main([*args, "--predictions", str(predictions), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"{SWEEPS} sweeps, {SWEEPS * 7} images" in said
+    assert int(said.split(" images, ")[1].split(" prior")[0]) > 0  # the prior was read and logged
+    rows = _rows_by_entity(out)
+    for entity in (
+        "world/ego",
+        "world/ego_path",
+        "world/ego/prior",
+        "world/ego/truth/boxes",
+        "world/ego/truth/map",
+        "world/ego/pred/boxes",
+        "world/ego/pred/map",
+        "world/ego/cam/ring_front_center",
+    ):
+        assert rows[entity] >= SWEEPS, (entity, rows)
+    assert rows["world/ego"] == SWEEPS
+
+
+def test_bad_inputs_are_refused_before_anything_is_written(drive, tmp_path: Path) -> None:
+    root, store, _ = drive
+    out = tmp_path / "x.rrd"
+    base = ["view", "--data", str(root), "--split", "val", "--out", str(out)]
+    assert main([*base, "--log", "no-such-log"]) == 2
+    assert main([*base, "--log", LOG_ID, "--interval", "0"]) == 2
+    assert main([*base, "--log", LOG_ID, "--store", str(tmp_path / "none")]) == 2
+    with pytest.raises(SystemExit) as usage:  # one prior source at a time: a usage error
+        main([*base, "--log", LOG_ID, "--store", str(store), "--maptile", "127.0.0.1:1"])
+    assert usage.value.code == 2
+    assert not out.exists()
