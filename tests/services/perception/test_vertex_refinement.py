@@ -17,11 +17,11 @@ def _refinement() -> tuple[VertexRefinement, float]:
     return VertexRefinement(8, 3, grid), (grid.x_range_m[1] - grid.x_range_m[0]) / grid.size
 
 
-def test_it_starts_at_zero_so_the_head_starts_as_sparsedrives() -> None:
+def test_it_starts_near_zero_so_the_head_starts_as_sparsedrives() -> None:
     refine, _ = _refinement()
     bev = torch.randn(1, 8, 32, 32)
     out = refine(bev, torch.randn(1, 4, 3, 2) * 20, torch.randn(1, 4, 8))
-    assert out.shape == (1, 4, 3, 2) and torch.count_nonzero(out) == 0
+    assert out.shape == (1, 4, 3, 2) and out.abs().max() < 0.01  # metres
 
 
 def test_each_vertex_reads_the_bev_where_it_stands() -> None:
@@ -46,4 +46,6 @@ def test_the_config_switch_builds_one_per_decoder_layer() -> None:
     mapping = dataclasses.replace(config.mapping, vertex_refinement=True)
     model = PerceptionModel(dataclasses.replace(config, mapping=mapping))
     assert model.mapping.vertex is not None and len(model.mapping.vertex) == mapping.decoder.num_layers
-    assert PerceptionModel(config).mapping.vertex is None
+    off = dataclasses.replace(config.mapping, vertex_refinement=False)
+    assert PerceptionModel(dataclasses.replace(config, mapping=off)).mapping.vertex is None
+    assert preset("small").mapping.vertex_refinement and preset("small").mapping.decoder.num_layers == 6

@@ -416,10 +416,17 @@ class ModelConfig:
             raise InvalidArgument("image_hw", f"{self.image_hw} must be multiples of 32")
 
 
+MAP_DECODER_LAYERS = 6
+"""Map decoder layers of `small` and `paper`, as SparseDrive's map head: the map probe (an exact prior,
+camera blinded) learnt faster with each layer added (2, 4, 6), and faster again with per-vertex
+refinement (`docs/results.md`, gate 1). `tiny`, the test model, keeps 2."""
+
+
 def paper(stride: Literal[8, 16] = 8) -> ModelConfig:
     """The paper's configuration: 7 cameras, 480x704, VoVNet-99 (FCOS3D init), prior with descriptors."""
     name = "paper" if stride == 8 else "paper-16"
-    return ModelConfig(name=name, lss=LSSConfig(stride=stride))
+    mapping = MapHeadConfig(vertex_refinement=True)
+    return ModelConfig(name=name, lss=LSSConfig(stride=stride), mapping=mapping)
 
 
 def tiny() -> ModelConfig:
@@ -464,7 +471,8 @@ def tiny() -> ModelConfig:
             num_temp_dn_groups=0,
         ),
         mapping=MapHeadConfig(
-            decoder=decoder,
+            decoder=decoder,  # 2 layers keep the test model fast; the map probe uses 6 (`--set`)
+            vertex_refinement=True,
             num_anchors=32,
             num_points=20,
             num_learnable_points=1,
@@ -550,7 +558,8 @@ def small() -> ModelConfig:
             num_temp_dn_groups=0,
         ),
         mapping=MapHeadConfig(
-            decoder=decoder,
+            decoder=dataclasses.replace(decoder, num_layers=MAP_DECODER_LAYERS),
+            vertex_refinement=True,
             num_anchors=64,
             num_points=20,
             num_learnable_points=1,

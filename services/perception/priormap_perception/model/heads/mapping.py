@@ -88,7 +88,7 @@ class VertexRefinement(nn.Module):
     deformable aggregation has summed the samples of every vertex: what lies under vertex k reaches
     the regression only through that sum, so a layer can correct few vertices at once. Here each
     vertex also reads the BEV where it stands, and a shared MLP turns (that sample, the instance
-    feature, the vertex's index) into its offset in metres. The last layer starts at zero, so the
+    feature, the vertex's index) into its offset in metres. The last layer starts near zero, so the
     head starts as SparseDrive's.
     """
 
@@ -101,7 +101,7 @@ class VertexRefinement(nn.Module):
             *linear_relu_ln(embed_dims, 1, 1, in_dims=2 * embed_dims), nn.Linear(embed_dims, 2)
         )
         last = cast(nn.Linear, self.mlp[-1])
-        nn.init.zeros_(last.weight)
+        nn.init.normal_(last.weight, std=1e-4)  # near zero, yet every parameter gets a gradient at once
         nn.init.zeros_(last.bias)
 
     def forward(self, bev: Tensor, points_m: Tensor, feature: Tensor) -> Tensor:
