@@ -19,7 +19,6 @@ EXCEPTIONS: dict[str, str] = {
     # files
     "apps/priormap_apps/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
     "apps/priormap_apps/ablation/seeds.py": "pairing, bootstrap and the report; the report can move out",
-    "services/perception/priormap_perception/model/config.py": "module configs and presets; presets can move",
     "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
     "core/priormap/wire.py": "codecs of every message; patch and tile codecs can split",
     "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",

@@ -28,8 +28,8 @@ RENDERED_PATHS_JS = "[...document.querySelectorAll('.opblock-summary-path')].map
 
 @pytest.fixture(scope="module")
 def services(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     root = tmp_path_factory.mktemp("docs")

@@ -50,8 +50,8 @@ def world(tmp_path_factory):
 
 def test_replay_writes_predictions_for_every_frame(world, tmp_path):
     from priormap_apps.evaluation.predictions import read_predictions
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)

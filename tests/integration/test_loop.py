@@ -68,8 +68,8 @@ def stack(world):
 
 
 def _stack(world, nats: NatsServer):
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)

@@ -98,8 +98,8 @@ def _fuzz_operation(
 
 @pytest.fixture(scope="module")
 def services(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     root = tmp_path_factory.mktemp("fuzz")

@@ -160,8 +160,8 @@ class AblationConfig:
             raise InvalidArgument("steps", "steps and batch size must be positive, warm-up >= 0")
         if ":" in self.model:
             raise InvalidArgument("model", f"{self.model!r}: name the preset alone; rows add variants")
-        from priormap_perception.model.config import preset as model_preset
-        from priormap_perception.model.config import with_overrides
+        from priormap_perception.model.config_io import with_overrides
+        from priormap_perception.model.presets import preset as model_preset
 
         with_overrides(model_preset(self.model), self.model_settings)  # refuses bad presets and settings now
 

@@ -88,7 +88,8 @@ def _train_step(checkpoint: Path) -> int:
 def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     """Everything that decides a row's checkpoint and predictions (written to `rows/<row>/row.json`)."""
     from priormap_perception import MODEL_VERSION
-    from priormap_perception.model.config import config_to_dict, preset, with_overrides
+    from priormap_perception.model.config_io import config_to_dict, with_overrides
+    from priormap_perception.model.presets import preset
 
     model = with_overrides(preset(f"{config.model}:{row.variant}"), config.model_settings)
     return {

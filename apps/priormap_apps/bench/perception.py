@@ -31,9 +31,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark; returns 0."""
     import torch
 
-    from priormap_perception.model.config import preset
     from priormap_perception.model.heads.detection import FrameContext
     from priormap_perception.model.model import ModelInputs, PerceptionModel
+    from priormap_perception.model.presets import preset
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)

@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     from priormap.errors import InvalidArgument
     from priormap_apps.probes.boxes import ProbeConfig, ProbeReport, run_probe, summary_markdown
-    from priormap_perception.model.config import load_config, with_overrides
+    from priormap_perception.model.config_io import load_config, with_overrides
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.train.checkpoint import load_model
 

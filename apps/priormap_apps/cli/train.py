@@ -7,7 +7,7 @@ from typing import Any
 
 
 def add_settings_argument(p: argparse.ArgumentParser) -> None:
-    """`--set KEY=VALUE` (repeatable) into `args.overrides`, for `model.config.with_overrides`."""
+    """`--set KEY=VALUE` (repeatable) into `args.overrides`, for `model.config_io.with_overrides`."""
     p.add_argument(
         "--set",
         dest="overrides",

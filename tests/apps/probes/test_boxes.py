@@ -20,9 +20,9 @@ from priormap_apps.probes.boxes import (
     probe_batch,
     run_probe,
 )
-from priormap_perception.model.config import preset
 from priormap_perception.model.deform import Cameras, project_to_images
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.model.presets import preset
 from priormap_perception.train.checkpoint import load_model
 
 

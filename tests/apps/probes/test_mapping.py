@@ -21,9 +21,9 @@ from priormap_apps.probes.mapping import (
     run_map_probe,
 )
 from priormap_apps.world import scene
-from priormap_perception.model.config import preset
 from priormap_perception.model.decode import MapElements
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.model.presets import preset
 
 # The prior class that marks each map class on the ground (MAP_CLASSES order).
 MARKS = (scene.CLASS_ID["crosswalk"], scene.CLASS_ID["lane_marking"], scene.CLASS_ID["curb"])

@@ -12,10 +12,11 @@ import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812  # the usual alias
 
-from priormap_perception.model.config import ModelConfig, preset
+from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.deform import project_to_bev
 from priormap_perception.model.lss import LiftSplat
 from priormap_perception.model.map_encoder import MapEncoder
+from priormap_perception.model.presets import preset
 
 PRESETS = ("tiny", "tiny-fine", "small")
 

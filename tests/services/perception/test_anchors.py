@@ -24,8 +24,9 @@ from priormap_perception.model.anchors import (
     default_box_anchors,
     kmeans,
 )
-from priormap_perception.model.config import DetectionHeadConfig, preset
+from priormap_perception.model.config import DetectionHeadConfig
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.model.presets import preset
 from priormap_perception.train.anchors import training_box_anchors, training_box_centres
 from priormap_perception.train.checkpoint import load_model, read_checkpoint, save_checkpoint
 from tests.core.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, make_log_copy

@@ -10,9 +10,10 @@ from priormap_perception.model.bev_segmentation import (
     distance_to_polylines,
     segmentation_targets,
 )
-from priormap_perception.model.config import preset, with_overrides
+from priormap_perception.model.config_io import with_overrides
 from priormap_perception.model.losses import Targets, bev_segmentation_loss, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.model.presets import preset
 
 from .fixtures import make_batch
 

@@ -94,8 +94,8 @@ def test_the_service_runs_the_decoding_of_its_settings(monkeypatch: pytest.Monke
     from pydantic import ValidationError
 
     from priormap.geometry import SE3
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.serving.frames import FrameInput
     from priormap_perception.serving.runner import ModelRunner
     from priormap_perception.serving.settings import load_settings

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from priormap_perception.model.anchors import COS_YAW, SIN_YAW, VZ, X, Z
-from priormap_perception.model.config import DetectionHeadConfig, preset
+from priormap_perception.model.config import DetectionHeadConfig
 from priormap_perception.model.denoising import BACKGROUND, IGNORE, make_denoising
 from priormap_perception.model.heads.detection import DetectionLayerOutput, DetectionOutput
 from priormap_perception.model.losses import BOX_REG_WEIGHTS, Targets, denoising_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.model.presets import preset
 
 from .fixtures import make_batch
 

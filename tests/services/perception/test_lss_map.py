@@ -160,7 +160,7 @@ def test_map_encoder_is_exact_with_several_threads() -> None:
     With a few hundred voxels and two threads, unguarded calls differ from each other by 0.3 % to several
     per cent in the output and the gradients (`spconv_compat`).
     """
-    from priormap_perception.model.config import preset
+    from priormap_perception.model.presets import preset
 
     from .fixtures import make_batch
 

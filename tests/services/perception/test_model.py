@@ -10,11 +10,10 @@ import torch
 
 from priormap.errors import InvalidArgument
 from priormap_apps.cli.main import main
-from priormap_perception.model.config import (
+from priormap_perception.model.config_io import (
     config_from_dict,
     config_to_dict,
     load_config,
-    preset,
     with_overrides,
     write_config,
 )
@@ -23,6 +22,7 @@ from priormap_perception.model.denoising import make_denoising
 from priormap_perception.model.fpn import unit_scale
 from priormap_perception.model.losses import Targets, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.model.presets import preset
 from priormap_perception.train.checkpoint import load_model, read_checkpoint, save_checkpoint
 
 from .fixtures import make_batch

@@ -8,11 +8,13 @@ import pytest
 import torch
 
 from priormap.errors import InvalidArgument
-from priormap_perception.model.config import PerspectiveConfig, preset, with_overrides
+from priormap_perception.model.config import PerspectiveConfig
+from priormap_perception.model.config_io import with_overrides
 from priormap_perception.model.deform import Cameras, project_to_images
 from priormap_perception.model.losses import Targets, perspective_loss, total_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
 from priormap_perception.model.perspective import box_corners, heatmap_targets
+from priormap_perception.model.presets import preset
 
 from .fixtures import make_batch, ring_cameras
 

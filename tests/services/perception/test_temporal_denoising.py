@@ -9,7 +9,8 @@ import torch
 
 from priormap.data.dataset import Batch
 from priormap_perception.model.anchors import VZ, X
-from priormap_perception.model.config import DetectionHeadConfig, preset, with_overrides
+from priormap_perception.model.config import DetectionHeadConfig
+from priormap_perception.model.config_io import with_overrides
 from priormap_perception.model.denoising import (
     BACKGROUND,
     IGNORE,
@@ -22,6 +23,7 @@ from priormap_perception.model.denoising import (
 from priormap_perception.model.heads.detection import DetectionLayerOutput, DetectionOutput
 from priormap_perception.model.losses import Targets, denoising_loss
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.model.presets import preset
 
 from .fixtures import make_batch
 from .test_denoising import boxes_at

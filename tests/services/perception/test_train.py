@@ -14,9 +14,10 @@ import torch
 from priormap.data.splits import SampleKey
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
-from priormap_perception.model.config import preset, with_overrides
+from priormap_perception.model.config_io import with_overrides
 from priormap_perception.model.heads.detection import DetectionOutput, InstanceMemory
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.model.presets import preset
 from priormap_perception.train.gridmask import grid_mask_batch
 from priormap_perception.train.loop import TrainConfig, Trainer, lr_factor
 from priormap_perception.train.sampler import StreamBatchSampler

@@ -6,9 +6,9 @@ import dataclasses
 
 import torch
 
-from priormap_perception.model.config import preset
 from priormap_perception.model.heads.mapping import VertexRefinement
 from priormap_perception.model.model import PerceptionModel
+from priormap_perception.model.presets import preset
 
 
 def _refinement() -> tuple[VertexRefinement, float]:

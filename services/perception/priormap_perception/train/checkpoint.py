@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from priormap.errors import InvalidArgument, NotFound
-from priormap_perception.model.config import config_from_dict, config_to_dict, write_config
+from priormap_perception.model.config_io import config_from_dict, config_to_dict, write_config
 from priormap_perception.model.model import PerceptionModel
 
 FORMAT_VERSION = 1

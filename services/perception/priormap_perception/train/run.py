@@ -31,7 +31,7 @@ class TrainRun:
         out: directory of checkpoints and metrics.csv.
         config: model preset, optionally with a variant (`tiny:geometry`).
         image_hw: network input size instead of the preset's.
-        overrides: `KEY=VALUE` settings of the preset (`model.config.with_overrides`).
+        overrides: `KEY=VALUE` settings of the preset (`model.config_io.with_overrides`).
         split: split directory to train on.
         logs: train on these logs of the split only (None: all).
         store: local map store of the prior (None: train without a prior).
@@ -133,7 +133,7 @@ def train(run: TrainRun) -> Path:
 
 def model_config(run: TrainRun) -> ModelConfig:
     """The run's model configuration: the preset, its input size, overrides and backbone weights."""
-    from priormap_perception.model.config import load_config, with_overrides
+    from priormap_perception.model.config_io import load_config, with_overrides
 
     config = load_config(run.config)
     if run.image_hw is not None:

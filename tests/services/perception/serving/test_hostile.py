@@ -72,8 +72,8 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     root: Path = tmp_path_factory.mktemp("hostile-perception")

@@ -27,8 +27,8 @@ from tests.support.procs import free_port, start_maptile, stop_process, wait_grp
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     root = tmp_path_factory.mktemp("perception")

@@ -20,8 +20,8 @@ TOKEN = "inference-secret"
 
 @pytest.fixture(scope="module")
 def perception(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PerceptionProcess]:
-    from priormap_perception.model.config import preset
     from priormap_perception.model.model import PerceptionModel
+    from priormap_perception.model.presets import preset
     from priormap_perception.train.checkpoint import save_checkpoint
 
     root: Path = tmp_path_factory.mktemp("perception-tokens")
