@@ -18,7 +18,6 @@ MAX_FUNCTION_LINES = 80
 EXCEPTIONS: dict[str, str] = {
     # files
     "apps/priormap_apps/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
-    "apps/priormap_apps/ablation/seeds.py": "pairing, bootstrap and the report; the report can move out",
     "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
     "core/priormap/wire.py": "codecs of every message; patch and tile codecs can split",
     "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",
@@ -36,7 +35,7 @@ EXCEPTIONS: dict[str, str] = {
     "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
     "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
-    "apps/priormap_apps/ablation/seeds.py::summary_markdown": "the seeds report's tables; a helper each",
+    "apps/priormap_apps/ablation/seeds_report.py::summary_markdown": "the seeds report's tables; a helper each",
     "apps/priormap_apps/ablation/predict.py::predict_decodings": "every decoding variant's prediction; split",
     "apps/priormap_apps/bench/maptile.py::run": "the study's stages in order; to split",
     "apps/priormap_apps/bench/maptile.py::_grpc_measurements": "interleaved transport timings",

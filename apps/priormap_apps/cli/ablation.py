@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 
 def run_seeds(args: argparse.Namespace) -> int:
     """Summarise the runs over their seeds and print the tables."""
-    from priormap_apps.ablation.seeds import write_summary
+    from priormap_apps.ablation.seeds_report import write_summary
     from priormap_apps.evaluation.bootstrap import BootstrapSettings
 
     bootstrap = BootstrapSettings(resamples=args.bootstrap, block=args.block) if args.bootstrap else None

@@ -18,7 +18,7 @@ from priormap.data.av2_reader import AV2Reader
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap_apps.ablation.config import DEFAULT_ROWS, REMOVED, ROWS, WITHOUT_PRIOR, miniature, preset
 from priormap_apps.ablation.run import claim_row, run_ablation
-from priormap_apps.ablation.seeds import write_summary
+from priormap_apps.ablation.seeds_report import write_summary
 from priormap_apps.cli.main import main
 from priormap_apps.evaluation.predictions import read_predictions
 from priormap_perception.train.checkpoint import read_checkpoint
