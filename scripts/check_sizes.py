@@ -17,7 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "apps/priormap_apps/evaluation/detection.py": "av2 adapter and CDS terms; split with evaluate_detections",
     "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
     "core/priormap/wire.py": "codecs of every message; patch and tile codecs can split",
     "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import InvalidArgument
-from priormap_apps.evaluation.detection import PooledMatches
+from priormap_apps.evaluation.matches import PooledMatches
 from priormap_perception.model.decode import BoxDecoding
 
 Say = Callable[[str], None]

@@ -16,8 +16,8 @@ from priormap_apps.evaluation.detection import (
     DetectionEvalConfig,
     boxes_to_gt_frame,
     evaluate_detections,
-    score_separation,
 )
+from priormap_apps.evaluation.matches import score_separation
 from priormap_apps.evaluation.predictions import boxes_frame
 from tests.core.data.av2_fixture import FIXTURE_LOG, FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
 
