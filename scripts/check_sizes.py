@@ -34,7 +34,7 @@ EXCEPTIONS: dict[str, str] = {
     "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
     "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
-    "apps/priormap_apps/ablation/seeds_report.py::summary_markdown": "the seeds report's tables; a helper each",
+    "apps/priormap_apps/ablation/seeds_report.py::summary_markdown": "the report's tables; a helper each",
     "apps/priormap_apps/ablation/predict.py::predict_decodings": "every decoding variant's prediction; split",
     "apps/priormap_apps/bench/maptile.py::run": "the study's stages in order; to split",
     "apps/priormap_apps/bench/maptile.py::_grpc_measurements": "interleaved transport timings",
