@@ -3,7 +3,6 @@ unary and streaming inference, prior usage, bad input per frame, and degraded mo
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import os
 import subprocess
@@ -21,7 +20,7 @@ from priormap.mapformat import TileKey
 from priormap_client import MapTileClient
 from priormap_client.perception import FrameRequest, PerceptionClient
 from priormap_maptile.synthetic import synthetic_traversal
-from tests.services.perception.serving.frames import T0, _frame
+from tests.services.perception.serving.frames import T0, _frame, rest_body
 from tests.support.procs import free_port, start_maptile, stop_process, wait_grpc_healthy
 
 
@@ -158,35 +157,7 @@ def test_bad_frames_get_clear_errors_and_other_streams_are_unaffected(stack):
 
 def test_rest_perceive_health_and_metrics(stack):
     frame = _frame(8)
-    body = {
-        "vehicle_id": "rest",
-        "log_id": "x",
-        "city": "SYN",
-        "timestamp_ns": frame.timestamp_ns,
-        "city_T_ego": {
-            "rotation": frame.city_T_ego.rotation.ravel().tolist(),
-            "translation_m": frame.city_T_ego.translation.tolist(),
-        },
-        "cameras": [
-            {
-                "name": c.name,
-                "jpeg_base64": base64.b64encode(c.jpeg).decode(),
-                "intrinsics": {
-                    "fx_px": c.intrinsics.fx_px,
-                    "fy_px": c.intrinsics.fy_px,
-                    "cx_px": c.intrinsics.cx_px,
-                    "cy_px": c.intrinsics.cy_px,
-                    "width_px": c.intrinsics.width_px,
-                    "height_px": c.intrinsics.height_px,
-                },
-                "ego_T_cam": {
-                    "rotation": c.ego_T_cam.rotation.ravel().tolist(),
-                    "translation_m": c.ego_T_cam.translation.tolist(),
-                },
-            }
-            for c in frame.cameras
-        ],
-    }
+    body = {**rest_body(frame), "vehicle_id": "rest", "log_id": "x", "city": "SYN"}
     with httpx.Client(base_url=stack["http"], timeout=60) as http:
         out = http.post("/v1/perceive", json=body)
         assert out.status_code == 200, out.text
