@@ -1,0 +1,368 @@
+"""Change detection: compare a newly built traversal with the prior of the tiles it saw.
+
+Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
+
+- **removed** (free space): every prior point is projected into the new drive's views; where the view's
+  depth at that pixel lies well beyond the point, the view's ray passed through it. A point seen through
+  by several views and confirmed by none is contradicted; a cell whose prior points are contradicted in
+  number and share is removed. This is a visibility test against depth maps, equivalent to tracing the
+  views' rays through the prior's voxels but costing one projection per (prior point, view).
+- **added** (new occupied space): confident new points with no prior point within `clearance_m`, standing
+  above the ground that the prior observed in that cell (so new coverage is not mistaken for change).
+- **appearance**: cells whose ground both observed but whose brightness, relative to the rest of the
+  tile's ground in the same drive (lighting differs between drives), crosses the paint contrast: lane
+  paint repainted or removed.
+
+Isolated cells are reconstruction noise: only connected regions of `min_region_cells` cells count.
+
+Notation: N prior points, V views, P new points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from priormap.changes import (
+    CELLS_PER_TILE,
+    KIND_ADDED,
+    KIND_APPEARANCE,
+    KIND_REMOVED,
+    VOXELS_PER_TILE,
+    TileChange,
+    TraversalChanges,
+    cells_of,
+    voxels_of,
+)
+from priormap.errors import InvalidArgument
+from priormap.geometry import SE3, PinholeIntrinsics
+from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
+from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI64, NDArrayU8
+
+
+@dataclass(frozen=True)
+class ChangeConfig:
+    """Thresholds of the three tests and of the region filter.
+
+    Attributes:
+        max_depth_m: a view's depth counts as evidence up to this distance.
+        margin_m, rel_margin: a point is seen through when the view's depth exceeds its depth by
+            `margin_m + rel_margin * depth`; it is confirmed within the same tolerance.
+        min_through_views: views that must see through a prior point to contradict it.
+        min_cell_points: contradicted or added points a cell needs.
+        removed_share: and the share of the cell's prior points that are contradicted.
+        clearance_m: an added point has no prior point closer than this.
+        min_height_m: and stands this high above the prior's lowest point around its cell.
+        min_confidence: added points need this reconstruction confidence.
+        ground_band_m: the ground of a cell: points within this of its lowest point.
+        paint_contrast: relative brightness that counts as paint.
+        appearance_delta: relative brightness change that counts as repainting.
+        min_region_cells: connected changed cells (8-neighbourhood) a region needs.
+        evidence_width_px: the width a view's depth map is min-pooled to (memory per view).
+    """
+
+    max_depth_m: float = 30.0
+    margin_m: float = 0.5
+    rel_margin: float = 0.05
+    min_through_views: int = 2
+    min_cell_points: int = 3
+    removed_share: float = 0.3
+    clearance_m: float = 0.45
+    min_height_m: float = 0.25
+    min_confidence: float = 0.5
+    ground_band_m: float = 0.15
+    paint_contrast: float = 1.35
+    appearance_delta: float = 0.3
+    min_region_cells: int = 4
+    evidence_width_px: int = 96
+
+    def __post_init__(self) -> None:
+        if self.max_depth_m <= 0 or self.margin_m < 0 or self.rel_margin < 0 or self.clearance_m <= 0:
+            raise InvalidArgument("change_config", "depths, margins and clearance must be positive")
+        if self.min_through_views < 1 or self.min_cell_points < 1 or self.min_region_cells < 1:
+            raise InvalidArgument("change_config", "counts must be >= 1")
+        if not 0.0 < self.removed_share <= 1.0 or self.evidence_width_px < 8:
+            raise InvalidArgument("change_config", "removed_share in (0, 1], evidence width >= 8 px")
+
+
+@dataclass(frozen=True, eq=False)
+class ViewDepth:
+    """One view's depth map, min-pooled: the nearest surface the view kept in each block of pixels.
+
+    Attributes:
+        cam_T_city: the view's pose, inverted.
+        intrinsics: the full-resolution intrinsics.
+        pool: block edge in pixels.
+        depth_m: (ceil(H / pool), ceil(W / pool)) camera-z depth; inf where the view kept no pixel.
+    """
+
+    cam_T_city: SE3
+    intrinsics: PinholeIntrinsics
+    pool: int
+    depth_m: NDArrayF32
+
+
+def view_depth(
+    city_T_cam: SE3, intrinsics: PinholeIntrinsics, z_m: NDArrayF64, keep: NDArrayBool, width_px: int
+) -> ViewDepth:
+    """Pool a view's kept depths (H, W) to about `width_px` columns."""
+    h, w = z_m.shape
+    pool = max(1, -(-w // width_px))
+    depth = np.where(keep, z_m, np.inf).astype(np.float32)
+    ph, pw = -(-h // pool) * pool, -(-w // pool) * pool
+    padded = np.full((ph, pw), np.inf, np.float32)
+    padded[:h, :w] = depth
+    pooled = padded.reshape(ph // pool, pool, pw // pool, pool).min(axis=(1, 3))
+    return ViewDepth(city_T_cam.inverse(), intrinsics, pool, np.ascontiguousarray(pooled))
+
+
+@dataclass(frozen=True, eq=False)
+class PriorPoints:
+    """The prior of the tiles a traversal saw: every other traversal's points (N,)."""
+
+    xyz_city: NDArrayF64
+    rgb: NDArrayU8
+
+    @classmethod
+    def from_layers(cls, layers: Iterable[Mapping[str, np.ndarray]]) -> PriorPoints:
+        """Concatenate stored layer columns (`xyz_city`, `rgb`)."""
+        cols = list(layers)
+        if not cols:
+            return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+        xyz = np.concatenate([np.asarray(c["xyz_city"], np.float64) for c in cols])
+        rgb = np.concatenate([np.asarray(c["rgb"], np.uint8) for c in cols])
+        return cls(xyz, rgb)
+
+
+def seen_through(prior: NDArrayF64, views: Sequence[ViewDepth], cfg: ChangeConfig) -> NDArrayBool:
+    """(N,) prior points that at least `min_through_views` views see through and none confirms."""
+    through = np.zeros(len(prior), np.int32)
+    confirmed = np.zeros(len(prior), np.int32)
+    order = np.argsort(prior[:, 0], kind="stable")
+    xs = prior[order, 0]
+    for view in views:
+        centre = view.cam_T_city.inverse().translation
+        lo, hi = np.searchsorted(xs, [centre[0] - cfg.max_depth_m, centre[0] + cfg.max_depth_m])
+        idx = order[lo:hi]
+        idx = idx[np.abs(prior[idx, 1] - centre[1]) <= cfg.max_depth_m]
+        if not idx.size:
+            continue
+        hit, depth_at, z = _project(view, prior[idx], cfg.max_depth_m)
+        tol = cfg.margin_m + cfg.rel_margin * z
+        through[idx[hit]] += depth_at > z + tol
+        confirmed[idx[hit]] += np.abs(depth_at - z) <= tol
+    out: NDArrayBool = (through >= cfg.min_through_views) & (confirmed == 0)
+    return out
+
+
+def _project(
+    view: ViewDepth, xyz: NDArrayF64, max_depth_m: float
+) -> tuple[NDArrayI64, NDArrayF32, NDArrayF64]:
+    """Indices of the points inside the view with finite depth there, that depth, and the points' z."""
+    cam = view.cam_T_city.transform_points(xyz)
+    k = view.intrinsics
+    z = cam[:, 2]
+    front = (z > 0.5) & (z <= max_depth_m)
+    u = np.floor((k.fx_px * cam[:, 0] / np.where(front, z, 1.0) + k.cx_px) / view.pool).astype(np.int64)
+    v = np.floor((k.fy_px * cam[:, 1] / np.where(front, z, 1.0) + k.cy_px) / view.pool).astype(np.int64)
+    h, w = view.depth_m.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    hit = np.flatnonzero(inside)
+    depth_at = view.depth_m[v[hit], u[hit]]
+    finite = np.isfinite(depth_at)
+    return hit[finite], depth_at[finite], z[hit[finite]]
+
+
+def _cell_ids(cells: NDArrayI64) -> NDArrayI64:
+    """One int64 per 0.5 m cell (x, y within +-2^30 cells)."""
+    return (cells[:, 0] << 32) + (cells[:, 1] & 0xFFFFFFFF)
+
+
+def _cell_xy(ids: NDArrayI64) -> tuple[NDArrayI64, NDArrayI64]:
+    """The cells (x, y) of `_cell_ids`."""
+    y = (ids & 0xFFFFFFFF).astype(np.int64)
+    return ids >> 32, np.where(y >= 1 << 31, y - (1 << 32), y)
+
+
+def _per_cell(ids: NDArrayI64, values: NDArrayF64 | None = None) -> tuple[NDArrayI64, NDArrayF64]:
+    """Distinct cell ids and, per cell, the count (or sum of `values`)."""
+    uniq, inv = np.unique(ids, return_inverse=True)
+    weights = None if values is None else values
+    return uniq, np.bincount(inv, weights=weights, minlength=len(uniq)).astype(np.float64)
+
+
+def removed_cells(prior: PriorPoints, through: NDArrayBool, cfg: ChangeConfig) -> NDArrayI64:
+    """Cell ids whose prior points are contradicted in number and share."""
+    ids = _cell_ids(cells_of(prior.xyz_city))
+    all_ids, all_count = _per_cell(ids)
+    hit_ids, hit_count = _per_cell(ids[through])
+    total = all_count[np.searchsorted(all_ids, hit_ids)]
+    return hit_ids[(hit_count >= cfg.min_cell_points) & (hit_count >= cfg.removed_share * total)]
+
+
+def added_points(
+    prior: PriorPoints, new: LayerPoints, tree: cKDTree | None, cfg: ChangeConfig
+) -> NDArrayBool:
+    """(P,) confident new points clear of the prior and above the ground it saw around their cell."""
+    xyz = new.xyz_city.astype(np.float64)
+    if tree is None or not len(xyz):
+        return np.zeros(len(xyz), bool)
+    confident = new.confidence.astype(np.float32) >= cfg.min_confidence
+    dist, _ = tree.query(xyz, k=1, distance_upper_bound=cfg.clearance_m)
+    clear = confident & ~np.isfinite(dist)
+    floor_ids, floor_z = _cell_min_z(prior.xyz_city, dilate=True)
+    ids = _cell_ids(cells_of(xyz))
+    pos = np.clip(np.searchsorted(floor_ids, ids), 0, len(floor_ids) - 1)
+    seen = floor_ids[pos] == ids
+    out: NDArrayBool = clear & seen & (xyz[:, 2] >= floor_z[pos] + cfg.min_height_m)
+    return out
+
+
+def _cell_min_z(xyz: NDArrayF64, dilate: bool = False) -> tuple[NDArrayI64, NDArrayF64]:
+    """Per cell (with `dilate`, per cell and its 8 neighbours), the lowest z; sorted cell ids."""
+    cells = cells_of(xyz)
+    z = xyz[:, 2]
+    if dilate:
+        offsets = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+        cells = (cells[None, :, :] + offsets[:, None, :]).reshape(-1, 2)
+        z = np.tile(z, len(offsets))
+    ids = _cell_ids(cells)
+    order = np.lexsort((z, ids))
+    ids, z = ids[order], z[order]
+    first = np.r_[True, ids[1:] != ids[:-1]]
+    return ids[first], z[first]
+
+
+def _ground_brightness(
+    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float
+) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64, NDArrayF64]:
+    """Per cell: ids, ground height, mean ground brightness relative to the median ground, point count."""
+    ids = _cell_ids(cells_of(xyz))
+    floor_ids, floor_z = _cell_min_z(xyz)
+    ground = xyz[:, 2] <= floor_z[np.searchsorted(floor_ids, ids)] + band_m
+    luma = rgb[ground].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    if not luma.size:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0)
+    rel = luma / max(float(np.median(luma)), 1.0)
+    uniq, total = _per_cell(ids[ground], rel)
+    _, count = _per_cell(ids[ground])
+    return uniq, floor_z[np.searchsorted(floor_ids, uniq)], total / count, count
+
+
+def appearance_cells(prior: PriorPoints, new: LayerPoints, cfg: ChangeConfig) -> NDArrayI64:
+    """Cells whose ground, at the same height in both, crossed the paint contrast between the drives."""
+    a_ids, a_z, a_rel, a_n = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m)
+    b_ids, b_z, b_rel, b_n = _ground_brightness(new.xyz_city.astype(np.float64), new.rgb, cfg.ground_band_m)
+    common, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
+    a, b = a_rel[ia], b_rel[ib]
+    same_ground = np.abs(a_z[ia] - b_z[ib]) <= cfg.ground_band_m
+    enough = (a_n[ia] >= 2) & (b_n[ib] >= 2)
+    crossed = (np.maximum(a, b) >= cfg.paint_contrast) & (np.minimum(a, b) < cfg.paint_contrast)
+    return common[same_ground & enough & crossed & (np.abs(a - b) >= cfg.appearance_delta)]
+
+
+def keep_regions(ids: NDArrayI64, min_cells: int) -> NDArrayI64:
+    """The cells of connected regions (8-neighbourhood) of at least `min_cells` cells."""
+    if not ids.size or min_cells <= 1:
+        return ids
+    x, y = _cell_xy(ids)
+    x0, y0 = x.min(), y.min()
+    grid = np.zeros((int(x.max() - x0) + 1, int(y.max() - y0) + 1), bool)
+    grid[x - x0, y - y0] = True
+    labels, _ = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(labels.ravel())
+    kept: NDArrayI64 = ids[sizes[labels[x - x0, y - y0]] >= min_cells]
+    return kept
+
+
+def detect_changes(
+    meta: TraversalMeta,
+    prior: PriorPoints,
+    new_layers: Mapping[TileKey, LayerPoints],
+    views: Sequence[ViewDepth],
+    cfg: ChangeConfig | None = None,
+) -> TraversalChanges:
+    """What the new traversal found changed, per tile of its layers (tiles without change are left out)."""
+    cfg = cfg or ChangeConfig()
+    if not len(prior.xyz_city) or not new_layers:
+        return TraversalChanges(meta.traversal_id, meta.city, meta.start_time_ns, ())
+    through = seen_through(prior.xyz_city, views, cfg)
+    tree = cKDTree(prior.xyz_city)
+    merged = _concat(list(new_layers.values()))
+    found = {
+        KIND_REMOVED: removed_cells(prior, through, cfg),
+        KIND_ADDED: _count_cells(
+            merged.xyz_city[added_points(prior, merged, tree, cfg)], cfg.min_cell_points
+        ),
+        KIND_APPEARANCE: appearance_cells(prior, merged, cfg),
+    }
+    # An object's base that came or went also changes how the ground looks there: not a repaint.
+    solid = _dilate(np.concatenate([found[KIND_REMOVED], found[KIND_ADDED]]))
+    found[KIND_APPEARANCE] = found[KIND_APPEARANCE][~np.isin(found[KIND_APPEARANCE], solid)]
+    found = {kind: keep_regions(ids, cfg.min_region_cells) for kind, ids in found.items()}
+    observed = np.intersect1d(
+        np.unique(_cell_ids(cells_of(prior.xyz_city))), np.unique(_cell_ids(cells_of(merged.xyz_city)))
+    )
+    voxels = voxels_of(
+        prior.xyz_city[through & np.isin(_cell_ids(cells_of(prior.xyz_city)), found[KIND_REMOVED])]
+    )
+    tiles = [_tile_change(key, found, observed, voxels) for key in sorted(new_layers)]
+    return TraversalChanges(
+        meta.traversal_id, meta.city, meta.start_time_ns, tuple(t for t in tiles if t is not None)
+    )
+
+
+def _dilate(ids: NDArrayI64) -> NDArrayI64:
+    """The cells and their 8 neighbours."""
+    x, y = _cell_xy(ids)
+    offsets = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+    cells = np.concatenate([np.stack([x + dx, y + dy], axis=1) for dx, dy in offsets])
+    return np.unique(_cell_ids(cells))
+
+
+def _concat(layers: list[LayerPoints]) -> LayerPoints:
+    return LayerPoints(
+        np.concatenate([p.xyz_city for p in layers]),
+        np.concatenate([p.confidence for p in layers]),
+        np.concatenate([p.rgb for p in layers]),
+        np.concatenate([p.descriptor for p in layers]),
+    )
+
+
+def _count_cells(xyz: NDArrayF32 | NDArrayF64, min_points: int) -> NDArrayI64:
+    if not len(xyz):
+        return np.zeros(0, np.int64)
+    ids, count = _per_cell(_cell_ids(cells_of(xyz)))
+    return ids[count >= min_points]
+
+
+def _tile_change(
+    tile: TileKey, found: Mapping[int, NDArrayI64], observed: NDArrayI64, voxels: NDArrayI64
+) -> TileChange | None:
+    """The tile's share of the changed cells and contradicted voxels; None when it has none."""
+
+    def in_tile(ids: NDArrayI64) -> NDArrayI64:
+        x, y = _cell_xy(ids)
+        own: NDArrayI64 = ids[(x // CELLS_PER_TILE == tile.tx) & (y // CELLS_PER_TILE == tile.ty)]
+        return own
+
+    per_kind = {kind: in_tile(ids) for kind, ids in found.items()}
+    ids = np.unique(np.concatenate(list(per_kind.values())))
+    if not ids.size:
+        return None
+    kinds = np.zeros(len(ids), np.uint8)
+    for kind, kind_ids in per_kind.items():
+        kinds[np.isin(ids, kind_ids)] |= np.uint8(kind)
+    x, y = _cell_xy(ids)
+    own = (voxels[:, 0] // VOXELS_PER_TILE == tile.tx) & (voxels[:, 1] // VOXELS_PER_TILE == tile.ty)
+    return TileChange(
+        tile=tile,
+        cells=np.stack([x, y], axis=1),
+        kinds=kinds,
+        contradicted_voxels=np.unique(voxels[own], axis=0),
+        observed_cells=max(len(in_tile(observed)), len(ids)),
+    )

@@ -1,0 +1,198 @@
+"""Change detection on a scene whose geometry is known exactly: a street seen by a forward camera.
+
+The prior and the new drive differ by one thing per test: a box that left, a box that came, paint
+that went. Depth maps are ray-cast analytically (ground plane and boxes), so each test isolates the
+detector's logic from reconstruction noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, ContradictionIndex, cells_of
+from priormap.errors import InvalidArgument
+from priormap.geometry import SE3, PinholeIntrinsics
+from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
+from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, ViewDepth, detect_changes, view_depth
+
+CITY = "SYN"
+GREY, WHITE = 90, 230
+BOX = (10.0, 12.0, 1.0, 3.0, 1.5)  # x0, x1, y0, y1, height: a parked van's size, right of the road
+WALL = (26.0, 26.4, -6.0, 8.0, 6.0)  # a facade behind, in every scene: rays past the van end on it
+K = PinholeIntrinsics(fx_px=120.0, fy_px=120.0, cx_px=96.0, cy_px=72.0, width_px=192, height_px=144)
+
+
+def _camera(x_m: float, y_m: float = 2.0, pitch_rad: float = 0.15) -> SE3:
+    """city_T_cam of a camera at 1.6 m looking along +x, pitched down (OpenCV axes)."""
+    c, s = np.cos(pitch_rad), np.sin(pitch_rad)
+    forward = np.array([c, 0.0, -s])
+    right = np.array([0.0, -1.0, 0.0])
+    down = np.cross(forward, right)
+    return SE3(np.stack([right, down, forward], axis=1), np.array([x_m, y_m, 1.6]))
+
+
+def _raycast(city_T_cam: SE3, boxes: list[tuple[float, float, float, float, float]]) -> np.ndarray:
+    """(H, W) camera-z depth of the ground plane z = 0 and axis-aligned boxes standing on it."""
+    u, v = np.meshgrid(np.arange(K.width_px) + 0.5, np.arange(K.height_px) + 0.5)
+    rays_cam = np.stack([(u - K.cx_px) / K.fx_px, (v - K.cy_px) / K.fy_px, np.ones_like(u)], axis=-1)
+    dirs = rays_cam @ np.asarray(city_T_cam.rotation).T  # city frame, camera-z = 1 per ray
+    origin = np.asarray(city_T_cam.translation)
+    t = np.where(dirs[..., 2] < -1e-9, -origin[2] / np.minimum(dirs[..., 2], -1e-9), np.inf)
+    for x0, x1, y0, y1, h in boxes:
+        lo, hi = np.array([x0, y0, 0.0]), np.array([x1, y1, h])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (lo - origin) / dirs, (hi - origin) / dirs
+        near = np.nanmax(np.minimum(a, b), axis=-1)
+        far = np.nanmin(np.maximum(a, b), axis=-1)
+        t = np.where((near <= far) & (near > 0), np.minimum(t, near), t)
+    return np.where(t <= 60.0, t, np.inf)
+
+
+def _views(boxes: list[tuple[float, float, float, float, float]]) -> list[ViewDepth]:
+    out = []
+    for x in (0.0, 1.0, 2.0, 3.0):
+        pose = _camera(x)
+        z = _raycast(pose, [WALL, *boxes])
+        out.append(view_depth(pose, K, z, np.isfinite(z), width_px=96))
+    return out
+
+
+def _ground(
+    paint: bool, hole: tuple[float, float, float, float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ground points every 0.2 m over x 4..24, y -4..6; a 0.2 m wide lane line at y = 0 when `paint`."""
+    x, y = np.meshgrid(np.arange(4.0, 24.0, 0.2) + 0.1, np.arange(-4.0, 6.0, 0.2) + 0.1, indexing="ij")
+    xyz = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    if hole is not None:
+        x0, x1, y0, y1, _ = hole
+        xyz = xyz[~((xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1))]
+    rgb = np.full((len(xyz), 3), GREY, np.uint8)
+    if paint:
+        rgb[np.abs(xyz[:, 1] - 0.1) < 0.15] = WHITE
+    return xyz, rgb
+
+
+def _box_surface(box: tuple[float, float, float, float, float]) -> np.ndarray:
+    """Points every 0.2 m on a box's four sides and top."""
+    x0, x1, y0, y1, h = box
+    xs, ys, zs = np.arange(x0, x1 + 1e-6, 0.2), np.arange(y0, y1 + 1e-6, 0.2), np.arange(0.1, h, 0.2)
+    sides = [np.array([[x, y, z] for x in xs for z in zs for y in (y0, y1)])]
+    sides.append(np.array([[x, y, z] for y in ys for z in zs for x in (x0, x1)]))
+    sides.append(np.array([[x, y, h] for x in xs for y in ys]))
+    return np.concatenate(sides)
+
+
+def _layer(xyz: np.ndarray, rgb: np.ndarray) -> LayerPoints:
+    n = len(xyz)
+    return LayerPoints(
+        xyz.astype(np.float32), np.ones(n, np.float16), rgb.astype(np.uint8), np.zeros((n, 0), np.float16)
+    )
+
+
+def _meta() -> TraversalMeta:
+    return TraversalMeta("new-drive", "new-drive", CITY, start_time_ns=2_000, end_time_ns=3_000)
+
+
+def _scene(with_box: bool, paint: bool) -> tuple[np.ndarray, np.ndarray]:
+    xyz, rgb = _ground(paint, hole=BOX if with_box else None)
+    wall = _box_surface(WALL)
+    xyz = np.concatenate([xyz, wall])
+    rgb = np.concatenate([rgb, np.full((len(wall), 3), 120, np.uint8)])
+    if with_box:
+        surface = _box_surface(BOX)
+        xyz = np.concatenate([xyz, surface])
+        rgb = np.concatenate([rgb, np.full((len(surface), 3), 150, np.uint8)])
+    return xyz, rgb
+
+
+def _cells_xy(ids_cells: np.ndarray) -> set[tuple[int, int]]:
+    return {(int(a), int(b)) for a, b in ids_cells}
+
+
+def _box_cells() -> set[tuple[int, int]]:
+    x0, x1, y0, y1, _ = BOX
+    return {(i, j) for i in range(int(x0 / 0.5), int(x1 / 0.5)) for j in range(int(y0 / 0.5), int(y1 / 0.5))}
+
+
+def _tiles(xyz: np.ndarray, rgb: np.ndarray) -> dict[TileKey, LayerPoints]:
+    keys = np.floor(xyz[:, :2] / 50.0).astype(int)
+    return {
+        TileKey(CITY, int(tx), int(ty)): _layer(
+            xyz[(keys[:, 0] == tx) & (keys[:, 1] == ty)], rgb[(keys[:, 0] == tx) & (keys[:, 1] == ty)]
+        )
+        for tx, ty in {tuple(k) for k in keys}
+    }
+
+
+def _changes(prior_box: bool, new_box: bool, prior_paint: bool = True, new_paint: bool = True):
+    prior_xyz, prior_rgb = _scene(prior_box, prior_paint)
+    new_xyz, new_rgb = _scene(new_box, new_paint)
+    views = _views([BOX] if new_box else [])
+    return detect_changes(_meta(), PriorPoints(prior_xyz, prior_rgb), _tiles(new_xyz, new_rgb), views)
+
+
+def _found(doc, kind: int) -> set[tuple[int, int]]:
+    return (
+        set().union(*(_cells_xy(c.cells[(c.kinds & kind) != 0]) for c in doc.tiles)) if doc.tiles else set()
+    )
+
+
+def test_an_unchanged_scene_has_no_change() -> None:
+    doc = _changes(prior_box=True, new_box=True)
+    assert doc.tiles == ()
+
+
+def test_a_box_that_left_is_removed_where_it_stood() -> None:
+    doc = _changes(prior_box=True, new_box=False)
+    removed = _found(doc, KIND_REMOVED)
+    box = _box_cells()
+    assert len(removed & box) >= 0.5 * len(box)
+    assert removed <= {(i + di, j + dj) for i, j in box for di in (-1, 0, 1) for dj in (-1, 0, 1)}
+    assert _found(doc, KIND_ADDED) == set() and _found(doc, KIND_APPEARANCE) == set()
+    voxels = np.concatenate([c.contradicted_voxels for c in doc.tiles])
+    assert len(voxels) and np.all((voxels[:, 2] >= 0) & (voxels[:, 2] * 0.2 <= BOX[4] + 0.2))
+
+
+def test_a_box_that_came_is_added_where_it_stands() -> None:
+    doc = _changes(prior_box=False, new_box=True)
+    added = _found(doc, KIND_ADDED)
+    box = _box_cells()
+    assert len(added & box) >= 0.5 * len(box)
+    assert added <= {(i + di, j + dj) for i, j in box for di in (-1, 0, 1) for dj in (-1, 0, 1)}
+    assert _found(doc, KIND_REMOVED) == set()
+
+
+def test_removed_paint_is_an_appearance_change_along_the_line() -> None:
+    doc = _changes(prior_box=False, new_box=False, prior_paint=True, new_paint=False)
+    changed = _found(doc, KIND_APPEARANCE)
+    assert len(changed) >= 20
+    assert {j for _, j in changed} <= {-1, 0}  # the 0.5 m cells that hold the line at y = 0 .. 0.2
+    assert _found(doc, KIND_REMOVED) == set() and _found(doc, KIND_ADDED) == set()
+
+
+def test_brightness_is_relative_to_the_drive_so_lighting_is_no_change() -> None:
+    prior_xyz, prior_rgb = _scene(False, True)
+    darker = (prior_rgb.astype(np.float64) * 0.6).astype(np.uint8)
+    doc = detect_changes(_meta(), PriorPoints(prior_xyz, prior_rgb), _tiles(prior_xyz, darker), _views([]))
+    assert doc.tiles == ()
+
+
+def test_contradicted_points_of_older_layers_are_dropped_and_newer_ones_kept() -> None:
+    doc = _changes(prior_box=True, new_box=False)
+    index = ContradictionIndex([doc])
+    surface = _box_surface(BOX).astype(np.float32)
+    tile = TileKey(CITY, 0, 0)
+    older = index.dropped(tile, surface, layer_start_ns=1_000)
+    assert older is not None and older.mean() > 0.5
+    assert index.dropped(tile, surface, layer_start_ns=5_000) is None  # a later drive saw it again
+    ground, _ = _ground(paint=False)
+    dropped = index.dropped(tile, ground[cells_of(ground)[:, 1] >= 0].astype(np.float32), 1_000)
+    assert dropped is None or dropped.mean() < 0.01
+
+
+def test_bad_thresholds_are_refused() -> None:
+    with pytest.raises(InvalidArgument):
+        ChangeConfig(removed_share=0.0)
+    with pytest.raises(InvalidArgument):
+        ChangeConfig(min_through_views=0)
