@@ -75,7 +75,8 @@ def _inside_convex(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     edges = np.roll(polygon, -1, axis=0) - polygon
     rel = points[:, None, :] - polygon[None, :, :]
     cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
-    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+    inside: np.ndarray = np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+    return inside
 
 
 @dataclass(frozen=True)
