@@ -38,6 +38,12 @@ def register(subparsers: Any) -> None:
         metavar="I",
         help="write only these log indices (each byte for byte the log of the whole world)",
     )
+    gen.add_argument(
+        "--changes",
+        action="store_true",
+        help="schedule changes between drives (lane barrier, removed divider, new fence or building, "
+        "transient parked row), listed with their ground truth in world.json",
+    )
     gen.add_argument("--workers", type=int, default=2, help="rendering processes")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing world in --out")
     gen.set_defaults(run=run_generate)
@@ -70,6 +76,7 @@ def run_generate(args: argparse.Namespace) -> int:
         frame_rate_hz=args.frame_rate,
         density=args.density,
         city=CityConfig(num_x_streets=args.streets[0], num_y_streets=args.streets[1]),
+        changes=args.changes,
     )
     logs = cfg.num_logs if args.only_logs is None else len(args.only_logs)
     with tqdm(total=logs * cfg.num_frames, unit="frame", desc="world") as bar:

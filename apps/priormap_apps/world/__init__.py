@@ -19,6 +19,15 @@ On-disk contract (`priormap world generate --out DIR`), generator version 1.0.0:
   `city_long_name`, `city_bounds_m`, `classes` (id as a string -> name), `cameras`, `frame_rate_hz`,
   `depth_png`, `semantic_png`, `config` (the full `WorldConfig`), and `logs`: a list of `log_id`, `split`,
   `start_timestamp_ns`, `end_timestamp_ns`, `num_frames`, `route_nodes`, in time order.
+- With `--changes` (`WorldConfig.changes`, see `changes.py`) the city changes between logs and world.json
+  also holds `changes`: per change `change_id`, `kind` (`barrier`, `divider_removed`, `building`,
+  `parked_row`), `region_xy_m` (4 counter-clockwise city-frame corners), `from_time_ns` (the change exists in
+  the logs starting at or after it; null for `parked_row`), `present_in_logs` (`parked_row`: the log ids
+  where it is present; else null), `tile_keys` (the 50 m tiles [floor(x / 50), floor(y / 50)] the region
+  overlaps), and `logs_changed` / `logs_original`: the logs whose ego passes within 30 m of the region,
+  split by the state they see. Log ids are those of the logs written. The class table then also lists the
+  change classes (`scene.CHANGE_CLASS_NAMES`) and each log's vector map is the map at its start. Without
+  changes none of this appears, and the files are those of a world generated before changes existed.
 
 The same `WorldConfig` gives byte-identical files.
 """

@@ -214,7 +214,8 @@ _CATEGORY_SIZE = {
 }
 
 
-def _size(category: str, rng: np.random.Generator) -> tuple[float, float, float]:
+def random_size(category: str, rng: np.random.Generator) -> tuple[float, float, float]:
+    """A (length, width, height) drawn from the plausible range of an agent category."""
     lo_hi = _CATEGORY_SIZE[category]
     return (float(rng.uniform(*lo_hi[0])), float(rng.uniform(*lo_hi[1])), float(rng.uniform(*lo_hi[2])))
 
@@ -254,7 +255,7 @@ def make_agents(
             Agent(
                 f"parked-{k}",
                 cat,
-                _size(cat, rng),
+                random_size(cat, rng),
                 (float(x), float(y)),
                 float(yaw + (math.pi if rng.random() < 0.1 else 0.0)),
                 0.0,
@@ -337,7 +338,7 @@ def _add_mover(
         Agent(
             key,
             category,
-            _size(category, rng),
+            random_size(category, rng),
             (float(xy[0]), float(xy[1])),
             math.atan2(u[1], u[0]),
             speed,
@@ -477,5 +478,6 @@ __all__ = [
     "agent_boxes",
     "make_agents",
     "plan_route",
+    "random_size",
     "trajectory",
 ]

@@ -23,6 +23,7 @@ from priormap.geometry import SE3, transform_points_f32
 from priormap.typing import NDArrayF64, NDArrayI64
 from priormap_apps.world import av2io, scene
 from priormap_apps.world.agents import Agent, EgoTrajectory, agent_boxes, make_agents, plan_route, trajectory
+from priormap_apps.world.changes import WorldChange, city_views, clear_agents, describe_changes, plan_changes
 from priormap_apps.world.city import City, CityConfig, build_city
 from priormap_apps.world.noise import value_noise
 from priormap_apps.world.render import ImageCuller, Lighting, classify, raycast, shade, tile_order
@@ -45,8 +46,10 @@ ANNOTATION_RANGE_M = 100.0
 BASE_TIME_NS = 1_700_000_000 * 10**9  # 2023-11-14, an arbitrary fixed epoch for the first log
 _UUID_NAMESPACE = uuid.UUID("6f1c2a4e-3b1d-4e8a-9a57-2c7d1f0e9b31")
 
-# LiDAR intensity per semantic class (paint and signs are retro-reflective).
-_INTENSITY = np.array([0, 18, 180, 150, 35, 45, 25, 40, 70, 240, 90, 30, 60, 60, 30, 40], dtype=np.float64)
+# LiDAR intensity per semantic class (paint, signs and construction cones are retro-reflective).
+_INTENSITY = np.array(
+    [0, 18, 180, 150, 35, 45, 25, 40, 70, 240, 90, 30, 60, 60, 30, 40, 200, 45], dtype=np.float64
+)
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,7 @@ class WorldConfig:
         jpeg_quality: JPEG quality of the camera images.
         city: street-grid parameters.
         lidar: LiDAR pattern.
+        changes: schedule changes of the city between logs (`changes.plan_changes`), listed in world.json.
     """
 
     seed: int = 0
@@ -80,6 +84,7 @@ class WorldConfig:
     jpeg_quality: int = 90
     city: CityConfig = field(default_factory=CityConfig)
     lidar: LidarModel = field(default_factory=LidarModel)
+    changes: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.seed < 2**63:
@@ -195,6 +200,15 @@ def plan_logs(city: City, cfg: WorldConfig) -> list[LogPlan]:
     return plans
 
 
+def plan_world(city: City, cfg: WorldConfig) -> tuple[list[LogPlan], tuple[WorldChange, ...]]:
+    """Every log and, with `cfg.changes`, the scheduled changes (the agents they displace removed)."""
+    plans = plan_logs(city, cfg)
+    if not cfg.changes:
+        return plans, ()
+    changes = plan_changes(city, plans, cfg)
+    return [clear_agents(p, changes) for p in plans], changes
+
+
 def logs_sharing_streets(cfg: WorldConfig, target: int, count: int) -> list[int]:
     """The `count` train logs whose routes share the most street segments with log `target`.
 
@@ -226,7 +240,7 @@ def track_uuid(log_id: str, key: str) -> str:
 @dataclass(frozen=True, eq=False)
 class _Context:
     cfg: WorldConfig
-    city: City
+    cities: tuple[City, ...]  # the city as each plan's log sees it
     plans: tuple[LogPlan, ...]
     rig: tuple[CameraModel, ...]
     out_dir: Path
@@ -385,13 +399,13 @@ def _render_frame(task: tuple[int, int]) -> tuple[int, int, list[av2io.CuboidRow
     assert _CTX is not None, "worker context not initialised"
     ctx = _CTX
     li, frame = task
-    plan = ctx.plans[li]
+    plan, city = ctx.plans[li], ctx.cities[li]
     ldir = log_dir(ctx.out_dir, plan)
     ts = int(plan.timestamps_ns[frame])
     city_T_ego = plan.city_T_ego(frame)
-    boxes = _frame_boxes(ctx.city, plan, frame, city_T_ego.translation[:2])
+    boxes = _frame_boxes(city, plan, frame, city_T_ego.translation[:2])
     for cam in ctx.rig:
-        cf = render_camera(cam, city_T_ego, boxes, ctx.city, plan.lighting, ctx.cfg.seed)
+        cf = render_camera(cam, city_T_ego, boxes, city, plan.lighting, ctx.cfg.seed)
         depth_mm = np.where(
             np.isfinite(cf.depth_m) & (cf.depth_m < DEPTH_MAX_M), np.round(cf.depth_m * 1000.0), 0
         )
@@ -410,9 +424,9 @@ def _render_frame(task: tuple[int, int]) -> tuple[int, int, list[av2io.CuboidRow
             cf.semantic,
             [cv2.IMWRITE_PNG_COMPRESSION, 3],
         )
-    xyz, intensity, laser = render_lidar(ctx.cfg.lidar, city_T_ego, boxes, ctx.city, ctx.cfg.seed)
+    xyz, intensity, laser = render_lidar(ctx.cfg.lidar, city_T_ego, boxes, city, ctx.cfg.seed)
     av2io.write_sweep(ldir / "sensors" / "lidar" / f"{ts}.feather", xyz, intensity, laser)
-    return li, frame, _annotations(plan, ctx.city, frame, xyz)
+    return li, frame, _annotations(plan, city, frame, xyz)
 
 
 def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:
@@ -421,16 +435,22 @@ def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:
         raise OSError(f"could not write {path}")
 
 
-def world_description(cfg: WorldConfig, city: City, plans: list[LogPlan]) -> dict[str, Any]:
-    """Content of `world.json`."""
-    return {
+def world_description(
+    cfg: WorldConfig, city: City, plans: list[LogPlan], changes: Sequence[WorldChange] = ()
+) -> dict[str, Any]:
+    """Content of `world.json`; without `cfg.changes`, no `changes` list and no change classes."""
+    classes = {**scene.CLASS_NAMES, **(scene.CHANGE_CLASS_NAMES if cfg.changes else {})}
+    config = asdict(cfg)
+    if not cfg.changes:
+        del config["changes"]  # the world.json of a world without changes stays as it was
+    desc = {
         "generator": "priormap_apps.world",
         "generator_version": GENERATOR_VERSION,
         "seed": cfg.seed,
         "city_name": CITY_CODE,
         "city_long_name": CITY_LONG_NAME,
         "city_bounds_m": list(city.bounds_m),
-        "classes": {str(k): v for k, v in scene.CLASS_NAMES.items()},
+        "classes": {str(k): v for k, v in classes.items()},
         "cameras": {"landscape_width_px": cfg.width_px, "landscape_height_px": cfg.image_height_px},
         "frame_rate_hz": cfg.frame_rate_hz,
         "depth_png": {
@@ -441,7 +461,7 @@ def world_description(cfg: WorldConfig, city: City, plans: list[LogPlan]) -> dic
             "max_m": DEPTH_MAX_M,
         },
         "semantic_png": {"dtype": "uint8", "table": "classes"},
-        "config": asdict(cfg),
+        "config": config,
         "logs": [
             {
                 "log_id": p.log_id,
@@ -454,6 +474,9 @@ def world_description(cfg: WorldConfig, city: City, plans: list[LogPlan]) -> dic
             for p in plans
         ],
     }
+    if cfg.changes:
+        desc["changes"] = describe_changes(changes, plans)
+    return desc
 
 
 def generate_world(
@@ -500,16 +523,18 @@ def generate_world(
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     city = build_city(cfg.city, cfg.seed)
-    plans = plan_logs(city, cfg)
+    plans, changes = plan_world(city, cfg)
+    cities = city_views(city, changes, plans)
     if only_logs is not None:
         plans = [plans[i] for i in sorted(only_logs)]
+        cities = [cities[i] for i in sorted(only_logs)]
     rig = build_rig(cfg.width_px, cfg.image_height_px)
-    for plan in plans:
+    for plan, view in zip(plans, cities, strict=True):
         ldir = log_dir(out_dir, plan)
         av2io.write_calibration(ldir, rig)
         av2io.write_poses(ldir, plan.timestamps_ns, [plan.city_T_ego(k) for k in range(cfg.num_frames)])
-        av2io.write_map(ldir, plan.log_id, CITY_CODE, cfg.seed % 100_000, city.vector_map, city.bounds_m)
-    ctx = _Context(cfg, city, tuple(plans), rig, out_dir)
+        av2io.write_map(ldir, plan.log_id, CITY_CODE, cfg.seed % 100_000, view.vector_map, city.bounds_m)
+    ctx = _Context(cfg, tuple(cities), tuple(plans), rig, out_dir)
     tasks = [(li, k) for li in range(len(plans)) for k in range(cfg.num_frames)]
     rows: dict[tuple[int, int], list[av2io.CuboidRow]] = {}
     if workers == 1:
@@ -529,7 +554,7 @@ def generate_world(
     for li, plan in enumerate(plans):
         log_rows = [row for k in range(cfg.num_frames) for row in rows[(li, k)]]
         av2io.write_annotations(log_dir(out_dir, plan), log_rows)
-    desc = world_description(cfg, city, plans)
+    desc = world_description(cfg, city, plans, changes)
     desc["written_logs"] = sorted(only_logs) if only_logs is not None else list(range(cfg.num_logs))
     (out_dir / "world.json").write_text(json.dumps(desc, indent=2, sort_keys=True) + "\n")
     return desc

@@ -33,7 +33,10 @@ CLASS_NAMES: dict[int, str] = {
     14: "pedestrian",
     15: "cyclist",
 }
-CLASS_ID: dict[str, int] = {name: i for i, name in CLASS_NAMES.items()}
+# Classes only scheduled changes use (`WorldConfig.changes`): world.json lists them only then, so the table
+# of a world without changes stays as it was.
+CHANGE_CLASS_NAMES: dict[int, str] = {16: "construction", 17: "fence"}
+CLASS_ID: dict[str, int] = {name: i for i, name in {**CLASS_NAMES, **CHANGE_CLASS_NAMES}.items()}
 
 # Ground materials (values of the ground raster), each with its semantic class.
 GM_TERRAIN = 0

@@ -111,6 +111,10 @@ def show_world(world_dir: Path, out_png: Path, log: str | None = None, frame: in
     for pc in city.vector_map["pedestrian_crossings"].values():
         p = np.array([[q["x"], q["y"]] for q in pc["edge1"] + pc["edge2"][::-1] + pc["edge1"][:1]])
         ax.plot(p[:, 0], p[:, 1], color="tab:purple", lw=0.8)
+    for change in desc.get("changes", []):  # scheduled changes (`--changes`): outlined, with their id
+        p = np.array(change["region_xy_m"] + change["region_xy_m"][:1])
+        ax.plot(p[:, 0], p[:, 1], color="magenta", lw=1.2)
+        ax.annotate(change["change_id"], p[0], color="magenta", fontsize=6)
     colors = plt.get_cmap("tab10")
     for i, lg in enumerate(desc["logs"]):
         lp = pd.read_feather(world_dir / lg["split"] / lg["log_id"] / "city_SE3_egovehicle.feather")
