@@ -28,6 +28,7 @@ WITH_TOKEN = {
         ("get", "/v1/traversals/{traversal_id}"),
         ("delete", "/v1/traversals/{traversal_id}"),
         ("get", "/v1/coverage"),
+        ("get", "/v1/changes"),
         ("get", "/v1/patch"),
         ("get", "/v1/tiles/{city}/{tx}/{ty}"),
         ("get", "/v1/tiles/{city}/{tx}/{ty}/bev.png"),

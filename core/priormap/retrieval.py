@@ -68,6 +68,8 @@ class PatchQuery:
         k: layers per tile under "largest_k".
         merge_voxel_m: 0 for no merge, else the voxel edge of the merge.
         columns: output columns, a subset of KNOWN_PATCH_COLUMNS that includes xyz_ego.
+        keep_contradicted: keep the points a later traversal contradicted (`priormap.changes`); by
+            default the service leaves them out.
     """
 
     city: str
@@ -81,6 +83,7 @@ class PatchQuery:
     k: int = 0
     merge_voxel_m: float = 0.0
     columns: tuple[str, ...] = PATCH_COLUMNS
+    keep_contradicted: bool = False
     max_range_m: float = field(default=MAX_RANGE_M, repr=False)
 
     def __post_init__(self) -> None:

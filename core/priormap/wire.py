@@ -211,6 +211,7 @@ def query_to_proto(query: PatchQuery) -> maptile_pb2.PatchRequest:
         k=query.k,
         merge_voxel_m=query.merge_voxel_m,
         columns=list(query.columns),
+        keep_contradicted=query.keep_contradicted,
     )
 
 
@@ -234,6 +235,7 @@ def query_from_proto(
         k=int(message.k),
         merge_voxel_m=float(message.merge_voxel_m),
         columns=tuple(message.columns) if message.columns else ("xyz_ego", "confidence", "rgb", "descriptor"),
+        keep_contradicted=bool(message.keep_contradicted),
         max_range_m=max_range_m,
     )
 

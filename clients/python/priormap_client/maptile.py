@@ -15,11 +15,20 @@ from typing import Any, TypeVar
 
 import grpc
 
-from priormap import wire
+from priormap import wire, wire_changes
+from priormap.changes import TraversalChanges
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
 from priormap.geometry import SE3
 from priormap.mapformat import LayerPoints, LayerRecord, TileKey, TraversalMeta
-from priormap.retrieval import MergedTile, Patch, PatchQuery, assemble_patch, select_layers
+from priormap.retrieval import (
+    MergedTile,
+    Patch,
+    PatchQuery,
+    assemble_patch,
+    is_excluded,
+    select_layers,
+    tiles_in_range,
+)
 from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
@@ -211,10 +220,20 @@ class MapTileClient:
         return response.layer_id
 
     def commit_traversal(
-        self, session_id: str, layer_ids: Sequence[str], timeout_s: float | None = None
+        self,
+        session_id: str,
+        layer_ids: Sequence[str],
+        timeout_s: float | None = None,
+        changes: TraversalChanges | None = None,
     ) -> maptile_pb2.TraversalInfo:
-        """Make the session's layers visible at once."""
+        """Make the session's layers visible at once, with the map changes the traversal found.
+
+        The service refuses (InvalidArgument, nothing committed) changes of another traversal or
+        start time than the session's, or a malformed tile change.
+        """
         request = maptile_pb2.CommitTraversalRequest(session_id=session_id, layer_ids=list(layer_ids))
+        if changes is not None:
+            wire_changes.changes_to_request(request, changes)
         try:
             return self._stub.CommitTraversal(
                 request, timeout=timeout_s or self.timeout_s, metadata=self._metadata
@@ -246,13 +265,16 @@ class MapTileClient:
         return [wire.tile_from_proto(t) for t in response.tiles]
 
     def ingest_traversal(
-        self, meta: TraversalMeta, layers: Mapping[TileKey, LayerPoints]
+        self,
+        meta: TraversalMeta,
+        layers: Mapping[TileKey, LayerPoints],
+        changes: TraversalChanges | None = None,
     ) -> maptile_pb2.TraversalInfo:
-        """Write and commit a whole traversal; aborts the session if any layer fails."""
+        """Write and commit a whole traversal (with its changes); aborts the session if any step fails."""
         session = self.begin_traversal(meta)
         try:
             ids = [self.put_layer(session, tile, points) for tile, points in layers.items()]
-            return self.commit_traversal(session, ids)
+            return self.commit_traversal(session, ids, changes=changes)
         except BaseException:
             with contextlib.suppress(Exception):  # the server expires abandoned sessions anyway
                 self.abort_traversal(session)
@@ -277,6 +299,10 @@ class TileCache:
     tiles are held as their merged layer (a few voxels instead of every traversal's points): a patch
     is then exact for every query that keeps the traversals a merged layer stands for, as a vehicle's
     does; one that excludes one of them is refused (`FailedPrecondition`), to be asked of the service.
+    The service sends tiles without the points a later traversal contradicted, so a query that keeps
+    them (`keep_contradicted`), or that excludes a traversal whose contradictions shaped a tile, is
+    refused too. Under the largest-k policy, a tile's layers rank by the points they hold here, after
+    that filter (the service ranks by the points stored).
     """
 
     def __init__(
@@ -295,6 +321,7 @@ class TileCache:
         self._lock = threading.Lock()
         self._tiles: dict[TileKey, tuple[str, list[tuple[LayerRecord, dict[str, NDArrayAny]]]]] = {}
         self._merged: dict[TileKey, MergedTile] = {}
+        self._contradicted_by: dict[TileKey, tuple[LayerRecord, ...]] = {}
 
     @property
     def versions(self) -> dict[TileKey, str]:
@@ -330,12 +357,17 @@ class TileCache:
                 self._tiles[key] = (tile.version, entries)
                 if tile.merged_voxel_m > 0:
                     self._merged[key] = self._merged_tile(tile, entries)
+                if tile.contradicted_by:
+                    self._contradicted_by[key] = tuple(
+                        wire.layer_info_from_proto(i, (0.0, 0.0, 0.0, 0.0), 0) for i in tile.contradicted_by
+                    )
         return CacheStats(len(header.tiles), len(header.remove), len(header.unchanged), received)
 
     def _forget(self, tile: TileKey) -> None:
         """Drop a tile (call with the lock held)."""
         self._tiles.pop(tile, None)
         self._merged.pop(tile, None)
+        self._contradicted_by.pop(tile, None)
 
     def _merged_tile(
         self, tile: maptile_pb2.TileInfo, entries: list[tuple[LayerRecord, dict[str, NDArrayAny]]]
@@ -346,12 +378,45 @@ class TileCache:
         uncovered = tuple(record for record, _ in entries[1:])
         return MergedTile(layer, covered, uncovered, float(tile.merged_voxel_m))
 
+    @staticmethod
+    def _check_contradictions(
+        query: PatchQuery,
+        by_tile: Mapping[TileKey, object],
+        contradicted_by: Mapping[TileKey, tuple[LayerRecord, ...]],
+    ) -> None:
+        """Refuse a query that the filtered tiles cannot answer.
+
+        That is one that keeps contradicted points, or that excludes a traversal whose contradictions
+        left points out of a tile in its range.
+        """
+        if query.keep_contradicted:
+            raise FailedPrecondition(
+                "keep_contradicted",
+                "cached tiles hold no contradicted point; ask the service (MapTileClient.get_patch)",
+            )
+        cx, cy = query.center_xy
+        offending = sorted(
+            {
+                r.traversal_id
+                for tile in tiles_in_range(by_tile, query.city, cx, cy, query.range_m)
+                for r in contradicted_by.get(tile, ())
+                if is_excluded(r, query)
+            }
+        )
+        if offending:
+            raise FailedPrecondition(
+                "query",
+                f"it excludes {', '.join(offending)}, whose contradictions left points out of cached "
+                "tiles; ask the service for this patch (MapTileClient.get_patch)",
+            )
+
     def patch(self, query: PatchQuery) -> Patch:
         """The query answered from the cache alone.
 
         Raises:
             InvalidArgument: a query of another city.
-            FailedPrecondition: the query excludes a traversal that a merged tile holds only merged.
+            FailedPrecondition: the query excludes a traversal that a merged tile holds only merged
+                or whose contradictions shaped a tile, or keeps contradicted points.
         """
         if query.city != self.city:
             raise InvalidArgument("city", f"this cache holds {self.city}, not {query.city}")
@@ -362,6 +427,8 @@ class TileCache:
                 for k, (_, entries) in self._tiles.items()
             }
             data = {rec.layer_id: cols for _, entries in self._tiles.values() for rec, cols in entries}
+            contradicted_by = dict(self._contradicted_by)
+        self._check_contradictions(query, by_tile, contradicted_by)
         selected, excluded, considered = select_layers(by_tile, query, merged)
         absent = sorted({rec.tile for rec in selected if rec.layer_id not in data})
         if absent:

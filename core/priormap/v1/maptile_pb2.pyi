@@ -54,6 +54,7 @@ class PatchRequest(_message.Message):
     K_FIELD_NUMBER: _builtins.int
     MERGE_VOXEL_M_FIELD_NUMBER: _builtins.int
     COLUMNS_FIELD_NUMBER: _builtins.int
+    KEEP_CONTRADICTED_FIELD_NUMBER: _builtins.int
     city: _builtins.str
     range_m: _builtins.float
     """L-infinity half width in the city frame"""
@@ -65,6 +66,11 @@ class PatchRequest(_message.Message):
     k: _builtins.int
     merge_voxel_m: _builtins.float
     """0: no merge; else mean of every column per voxel"""
+    keep_contradicted: _builtins.bool
+    """traversal_count, first_seen_ns, last_seen_ns on request
+    Keep the points of a layer whose voxel a later traversal contradicted (saw through: the surface
+    is gone). Default false: they are left out, which is what a vehicle wants.
+    """
     @_builtins.property
     def city_T_ego(self) -> _common_pb2.SE3: ...
     @_builtins.property
@@ -87,10 +93,11 @@ class PatchRequest(_message.Message):
         k: _builtins.int = ...,
         merge_voxel_m: _builtins.float = ...,
         columns: _abc.Iterable[_builtins.str] | None = ...,
+        keep_contradicted: _builtins.bool = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["_exclude_window_s", b"_exclude_window_s", "city_T_ego", b"city_T_ego", "exclude_window_s", b"exclude_window_s"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_exclude_window_s", b"_exclude_window_s", "city", b"city", "city_T_ego", b"city_T_ego", "columns", b"columns", "current_log_id", b"current_log_id", "exclude_traversal_ids", b"exclude_traversal_ids", "exclude_window_s", b"exclude_window_s", "k", b"k", "layer_policy", b"layer_policy", "merge_voxel_m", b"merge_voxel_m", "query_time_ns", b"query_time_ns", "range_m", b"range_m"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_exclude_window_s", b"_exclude_window_s", "city", b"city", "city_T_ego", b"city_T_ego", "columns", b"columns", "current_log_id", b"current_log_id", "exclude_traversal_ids", b"exclude_traversal_ids", "exclude_window_s", b"exclude_window_s", "k", b"k", "keep_contradicted", b"keep_contradicted", "layer_policy", b"layer_policy", "merge_voxel_m", b"merge_voxel_m", "query_time_ns", b"query_time_ns", "range_m", b"range_m"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__exclude_window_s: _TypeAlias = _typing.Literal["exclude_window_s"]  # noqa: Y015
     _WhichOneofArgType__exclude_window_s: _TypeAlias = _typing.Literal["_exclude_window_s", b"_exclude_window_s"]  # noqa: Y015
@@ -327,6 +334,7 @@ class TileInfo(_message.Message):
     LAYERS_FIELD_NUMBER: _builtins.int
     COVERED_FIELD_NUMBER: _builtins.int
     MERGED_VOXEL_M_FIELD_NUMBER: _builtins.int
+    CONTRADICTED_BY_FIELD_NUMBER: _builtins.int
     version: _builtins.str
     merged_voxel_m: _builtins.float
     """merged requests: its voxel edge (0: tile not merged)"""
@@ -340,6 +348,12 @@ class TileInfo(_message.Message):
     def covered(self) -> _containers.RepeatedCompositeFieldContainer[Global___LayerInfo]:
         """merged requests: the layers the merged layer stands for"""
 
+    @_builtins.property
+    def contradicted_by(self) -> _containers.RepeatedCompositeFieldContainer[Global___LayerInfo]:
+        """The traversals whose contradictions (seen-through voxels) left points out of the layers sent,
+        described without layer id or points: a cache answers only queries that keep all of them.
+        """
+
     def __init__(
         self,
         *,
@@ -348,10 +362,11 @@ class TileInfo(_message.Message):
         layers: _abc.Iterable[Global___LayerInfo] | None = ...,
         covered: _abc.Iterable[Global___LayerInfo] | None = ...,
         merged_voxel_m: _builtins.float = ...,
+        contradicted_by: _abc.Iterable[Global___LayerInfo] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["key", b"key"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["covered", b"covered", "key", b"key", "layers", b"layers", "merged_voxel_m", b"merged_voxel_m", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["contradicted_by", b"contradicted_by", "covered", b"covered", "key", b"key", "layers", b"layers", "merged_voxel_m", b"merged_voxel_m", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -589,25 +604,82 @@ class PutLayerResponse(_message.Message):
 Global___PutLayerResponse: _TypeAlias = PutLayerResponse  # noqa: Y015
 
 @_typing.final
+class TileChange(_message.Message):
+    """What a traversal found changed in one tile of its prior (see priormap.changes). Cells are 0.5 m
+    cells of the city frame (floor(xy / 0.5)), voxels the map's 0.2 m voxels (floor(xyz / 0.2)).
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TILE_FIELD_NUMBER: _builtins.int
+    CELLS_FIELD_NUMBER: _builtins.int
+    KINDS_FIELD_NUMBER: _builtins.int
+    CONTRADICTED_VOXELS_FIELD_NUMBER: _builtins.int
+    OBSERVED_CELLS_FIELD_NUMBER: _builtins.int
+    cells: _builtins.bytes
+    """little-endian int32 (x, y) pairs, each inside the tile, distinct"""
+    kinds: _builtins.bytes
+    """one uint8 per cell: bit mask of 1 removed, 2 added, 4 appearance"""
+    contradicted_voxels: _builtins.bytes
+    """little-endian int32 (x, y, z) triples: prior voxels seen through"""
+    observed_cells: _builtins.int
+    """cells both the prior and the traversal observed"""
+    @_builtins.property
+    def tile(self) -> _common_pb2.TileKey: ...
+    def __init__(
+        self,
+        *,
+        tile: _common_pb2.TileKey | None = ...,
+        cells: _builtins.bytes = ...,
+        kinds: _builtins.bytes = ...,
+        contradicted_voxels: _builtins.bytes = ...,
+        observed_cells: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["tile", b"tile"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cells", b"cells", "contradicted_voxels", b"contradicted_voxels", "kinds", b"kinds", "observed_cells", b"observed_cells", "tile", b"tile"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___TileChange: _TypeAlias = TileChange  # noqa: Y015
+
+@_typing.final
 class CommitTraversalRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     SESSION_ID_FIELD_NUMBER: _builtins.int
     LAYER_IDS_FIELD_NUMBER: _builtins.int
+    TILE_CHANGES_FIELD_NUMBER: _builtins.int
+    CHANGES_TRAVERSAL_ID_FIELD_NUMBER: _builtins.int
+    CHANGES_OBSERVED_TIME_NS_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
+    changes_traversal_id: _builtins.str
+    """When set, the traversal and start time the changes were computed for: a commit whose session is
+    another traversal's is refused (INVALID_ARGUMENT).
+    """
+    changes_observed_time_ns: _builtins.int
     @_builtins.property
     def layer_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """every layer the writer put; checked against the session"""
+
+    @_builtins.property
+    def tile_changes(self) -> _containers.RepeatedCompositeFieldContainer[Global___TileChange]:
+        """The map changes the traversal found (at most one per tile), stored with the commit; they are
+        the session's traversal's, observed at its start time.
+        """
 
     def __init__(
         self,
         *,
         session_id: _builtins.str = ...,
         layer_ids: _abc.Iterable[_builtins.str] | None = ...,
+        tile_changes: _abc.Iterable[Global___TileChange] | None = ...,
+        changes_traversal_id: _builtins.str = ...,
+        changes_observed_time_ns: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["layer_ids", b"layer_ids", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["changes_observed_time_ns", b"changes_observed_time_ns", "changes_traversal_id", b"changes_traversal_id", "layer_ids", b"layer_ids", "session_id", b"session_id", "tile_changes", b"tile_changes"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -790,9 +862,15 @@ class TileCoverage(_message.Message):
     TRAVERSAL_COUNT_FIELD_NUMBER: _builtins.int
     POINT_COUNT_FIELD_NUMBER: _builtins.int
     VERSION_FIELD_NUMBER: _builtins.int
+    CHANGE_SCORE_FIELD_NUMBER: _builtins.int
+    LAST_CHANGED_NS_FIELD_NUMBER: _builtins.int
     traversal_count: _builtins.int
     point_count: _builtins.int
     version: _builtins.str
+    change_score: _builtins.float
+    """of the tile's latest change (0: none): changed share"""
+    last_changed_ns: _builtins.int
+    """when the latest change was observed (0: none)"""
     @_builtins.property
     def key(self) -> _common_pb2.TileKey: ...
     def __init__(
@@ -802,10 +880,12 @@ class TileCoverage(_message.Message):
         traversal_count: _builtins.int = ...,
         point_count: _builtins.int = ...,
         version: _builtins.str = ...,
+        change_score: _builtins.float = ...,
+        last_changed_ns: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["key", b"key"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["key", b"key", "point_count", b"point_count", "traversal_count", b"traversal_count", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["change_score", b"change_score", "key", b"key", "last_changed_ns", b"last_changed_ns", "point_count", b"point_count", "traversal_count", b"traversal_count", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

@@ -1,17 +1,24 @@
-"""The map-tile service's catalog: what is committed (traversals and compactions), indexed by tile.
+"""The map-tile service's catalog: what is committed (traversals, their changes, compactions), by tile.
 
 The index is replaced as a whole on every change, never mutated, so references taken under the lock
 stay consistent while a caller works on them without it.
+
+A traversal's changes (`priormap.changes`) are loaded with its manifest, and only when committed with
+it (the document names the manifest's version): an orphan left by a crashed commit is never read. A
+tile that a later traversal contradicted has a version that names the contradicting commits, so a
+caching client fetches it again when the points served of it change.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+from priormap.changes import TileChange, TraversalChanges
 from priormap.errors import NotFound
 from priormap.mapformat import (
     CompactionManifest,
@@ -23,14 +30,21 @@ from priormap.mapformat import (
     validate_id,
 )
 from priormap.retrieval import MergedTile
-from priormap_maptile.store import MapStore
+from priormap_maptile.change_index import EMPTY, CityChanges, check_change_filter, city_changes
+from priormap_maptile.store import MapStore, StoreCorrupt
 
 ByTile = Mapping[TileKey, Sequence[LayerRecord]]
+Listing = tuple[dict[str, TraversalManifest], dict[str, TraversalChanges], dict[TileKey, CompactionManifest]]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class TileEvent:
-    """Published on every commit and delete: which tiles changed and their new versions."""
+    """Published on every commit and delete: which tiles changed and their new versions.
+
+    A commit that came with map changes also carries them (`changes`): one `tile changed` event each.
+    """
 
     kind: str  # "commit" | "delete"
     city: str
@@ -38,16 +52,19 @@ class TileEvent:
     tiles: tuple[TileKey, ...]
     versions: Mapping[TileKey, str]  # "" for a tile that became empty
     time_ns: int
+    changes: TraversalChanges | None = None
 
 
 @dataclass(frozen=True)
 class TileCoverage:
-    """How many traversals cover a tile."""
+    """How many traversals cover a tile, and its latest change (score 0 and time 0: none)."""
 
     key: TileKey
     traversal_count: int
     point_count: int
     version: str
+    change_score: float = 0.0
+    last_changed_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -107,12 +124,18 @@ class Catalog:
         self.use_merged_layers = use_merged_layers
         self.lock = threading.RLock()
         self._manifests: dict[str, TraversalManifest] = {}
-        self._stamped: dict[str, tuple[str, TraversalManifest]] = {}  # as last listed: (stamp, manifest)
+        self._changes: dict[str, TraversalChanges] = {}  # of committed traversals, by traversal id
+        # As last listed: (stamp, manifest, its changes).
+        self._stamped: dict[str, tuple[str, TraversalManifest, TraversalChanges | None]] = {}
         self._generation = 0  # bumped by every local commit, delete and compaction (see refresh)
         self._by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         self._versions: dict[TileKey, str] = {}
         self._compactions: dict[TileKey, CompactionManifest] = {}  # committed, stale ones included
         self._merged: dict[str, dict[TileKey, MergedTile]] = {}  # the usable ones, by city
+        # The usable ones that no traversal contradicted after one they cover started (see
+        # `retrieval_index`), by city.
+        self._merged_clean: dict[str, dict[TileKey, MergedTile]] = {}
+        self._city_changes: dict[str, CityChanges] = {}
 
     # ------------------------------------------------------------ loading
 
@@ -134,14 +157,15 @@ class Catalog:
                     return self._apply_listing(*listing)
         raise AssertionError("unreachable")
 
-    def _list_store(self) -> tuple[dict[str, TraversalManifest], dict[TileKey, CompactionManifest]]:
-        """The store's manifests, reading only those whose stamp moved since the last listing.
+    def _list_store(self) -> Listing:
+        """The store's manifests and changes, reading only those whose manifest stamp moved since.
 
         A manifest replaced between the listing and its read is read new with the old stamp, so the
-        next refresh reads it once more: the catalog converges and never keeps a stale manifest.
+        next refresh reads it once more: the catalog converges and never keeps a stale manifest. Its
+        changes are read after it and were written before it, so they are those it was committed with.
         """
         known = self._stamped
-        stamped: dict[str, tuple[str, TraversalManifest]] = {}
+        stamped: dict[str, tuple[str, TraversalManifest, TraversalChanges | None]] = {}
         for traversal_id, stamp in self.store.manifest_stamps().items():
             held = known.get(traversal_id)
             if held is not None and held[0] == stamp:
@@ -149,37 +173,83 @@ class Catalog:
                 continue
             manifest = self.store.read_manifest(traversal_id)
             if manifest is not None:  # None: deleted since the listing
-                stamped[traversal_id] = (stamp, manifest)
+                stamped[traversal_id] = (stamp, manifest, self._read_changes(manifest))
         self._stamped = stamped
-        manifests = {m.meta.traversal_id: m for _, m in stamped.values()}
-        return manifests, {c.tile: c for c in self.store.list_compactions()}
+        manifests = {m.meta.traversal_id: m for _, m, _ in stamped.values()}
+        docs = {m.meta.traversal_id: c for _, m, c in stamped.values() if c is not None}
+        return manifests, docs, {c.tile: c for c in self.store.list_compactions()}
+
+    def _read_changes(self, manifest: TraversalManifest) -> TraversalChanges | None:
+        """The changes a manifest was committed with; a corrupt document is logged and left out."""
+        try:
+            return self.store.read_changes(manifest.meta.traversal_id, manifest.version)
+        except StoreCorrupt as exc:  # the layers stay served; only their evidence of change is lost
+            log.warning("changes of traversal %s ignored: %s", manifest.meta.traversal_id, exc)
+            return None
 
     def _apply_listing(
-        self, manifests: dict[str, TraversalManifest], compactions: dict[TileKey, CompactionManifest]
+        self,
+        manifests: dict[str, TraversalManifest],
+        docs: dict[str, TraversalChanges],
+        compactions: dict[TileKey, CompactionManifest],
     ) -> list[TileKey]:
         before = dict(self._versions)
+        moved = {t for t in set(docs) | set(self._changes) if docs.get(t) is not self._changes.get(t)}
+        cities = {d.city for t in moved for d in (docs.get(t), self._changes.get(t)) if d is not None}
         self._manifests = manifests
+        self._changes = docs
         self._compactions = compactions
-        self._rebuild_index()
+        self._rebuild_index(cities)
+        return self._moved_since(before)
+
+    def _moved_since(self, before: Mapping[TileKey, str]) -> list[TileKey]:
+        """Tiles whose version differs from `before`."""
         return sorted(k for k in set(before) | set(self._versions) if before.get(k) != self._versions.get(k))
 
-    def _rebuild_index(self) -> None:
+    def _rebuild_changes(self, cities: Iterable[str]) -> None:
+        """Index again the changes of these cities (their documents changed)."""
+        rebuilt = dict(self._city_changes)
+        for city in cities:
+            docs = [d for d in self._changes.values() if d.city == city]
+            if docs:
+                rebuilt[city] = city_changes(docs, self._manifests)
+            else:
+                rebuilt.pop(city, None)
+        self._city_changes = rebuilt
+
+    def _rebuild_index(self, changed_cities: Iterable[str] = ()) -> None:
         by_tile: dict[str, dict[TileKey, list[LayerRecord]]] = {}
         for manifest in self._manifests.values():
             for layer in manifest.layers:
                 by_tile.setdefault(layer.tile.city, {}).setdefault(layer.tile, []).append(layer)
         self._by_tile = by_tile
-        self._versions = {
-            key: tile_version(layer.layer_id for layer in layers)
-            for tiles in by_tile.values()
-            for key, layers in tiles.items()
-        }
+        self._rebuild_changes(changed_cities)
+        self._versions = {}
+        for city, tiles in by_tile.items():
+            stamps = self._city_changes.get(city, EMPTY).stamps
+            for key, layers in tiles.items():
+                ids = [layer.layer_id for layer in layers]
+                self._versions[key] = tile_version([*ids, f"~{stamps[key]}"] if key in stamps else ids)
         merged: dict[str, dict[TileKey, MergedTile]] = {}
         for tile in self._compactions:
             entry = self._merged_tile(tile)
             if entry is not None:
                 merged.setdefault(tile.city, {})[tile] = entry
         self._merged = merged
+        self._merged_clean = {city: self._clean(city, tiles) for city, tiles in merged.items()}
+
+    def _clean(self, city: str, merged: Mapping[TileKey, MergedTile]) -> dict[TileKey, MergedTile]:
+        """The merged layers of a city that hold no point a later traversal contradicted.
+
+        A merged layer mixes its traversals' points into voxels, so contradicted points cannot be told
+        apart in it: a tile contradicted after the start of a traversal it covers is read from its
+        traversal layers instead, where the contradicted points are left out, for as long as the
+        contradicting traversal stays committed (a new compaction covers it too, and stays unread).
+        """
+        changes = self._city_changes.get(city)
+        if changes is None:
+            return dict(merged)
+        return {k: m for k, m in merged.items() if not changes.contradicted_after(k, m.layer.start_time_ns)}
 
     def _merged_tile(self, tile: TileKey) -> MergedTile | None:
         """The tile's usable merged layer, from the catalog as it is now (call with the lock held)."""
@@ -208,14 +278,28 @@ class Catalog:
 
     # ------------------------------------------------------------ changes (local)
 
-    def apply_change(self, traversal_id: str, manifest: TraversalManifest | None) -> None:
-        """Record a local commit (a manifest) or delete (None); call with the lock held."""
+    def apply_change(
+        self,
+        traversal_id: str,
+        manifest: TraversalManifest | None,
+        changes: TraversalChanges | None = None,
+    ) -> list[TileKey]:
+        """Record a local commit (a manifest and its changes) or delete (None); call with the lock held.
+
+        Returns the tiles whose version moved.
+        """
         self._generation += 1
-        if manifest is None:
-            del self._manifests[traversal_id]
+        before = dict(self._versions)
+        previous = self._changes.pop(traversal_id, None)
+        if manifest is None:  # a refresh since the store's delete may have dropped it already
+            self._manifests.pop(traversal_id, None)
         else:
             self._manifests[traversal_id] = manifest
-        self._rebuild_index()
+            if changes is not None:
+                self._changes[traversal_id] = changes
+        cities = {d.city for d in (previous, changes) if d is not None}
+        self._rebuild_index(cities)
+        return self._moved_since(before)
 
     def set_compaction(self, tile: TileKey, manifest: CompactionManifest | None) -> None:
         """Record a committed (or withdrawn) compaction; the city's merged index is replaced."""
@@ -232,12 +316,19 @@ class Catalog:
             else:
                 city[tile] = entry
             self._merged = {**self._merged, tile.city: city}
+            self._merged_clean = {**self._merged_clean, tile.city: self._clean(tile.city, city)}
 
-    def event(self, kind: str, meta: TraversalMeta, tiles: set[TileKey]) -> TileEvent:
-        """The event of a change just applied, with the tiles' new versions (call with the lock held)."""
+    def event(
+        self, kind: str, meta: TraversalMeta, tiles: set[TileKey], changes: TraversalChanges | None = None
+    ) -> TileEvent:
+        """The event of a change just applied, with the tiles' new versions (call with the lock held).
+
+        The versions also cover the tiles the changes name (a change may name a tile it left as is).
+        """
         ordered = tuple(sorted(tiles))
-        versions = {t: self._versions.get(t, "") for t in ordered}
-        return TileEvent(kind, meta.city, meta.traversal_id, ordered, versions, time.time_ns())
+        named = [c.tile for c in changes.tiles] if changes is not None else []
+        versions = {t: self._versions.get(t, "") for t in (*ordered, *named)}
+        return TileEvent(kind, meta.city, meta.traversal_id, ordered, versions, time.time_ns(), changes)
 
     # ------------------------------------------------------------ snapshots
 
@@ -246,11 +337,35 @@ class Catalog:
         with self.lock:
             return self._manifests.get(traversal_id)
 
-    def retrieval_index(self, city: str) -> tuple[ByTile, Mapping[TileKey, MergedTile]]:
-        """A consistent snapshot of a readable city's layers and merged layers by tile."""
+    def traversal_changes(self, traversal_id: str) -> TraversalChanges | None:
+        """The changes a committed traversal was committed with, if any."""
+        with self.lock:
+            return self._changes.get(traversal_id)
+
+    def retrieval_index(
+        self, city: str, keep_contradicted: bool = False
+    ) -> tuple[ByTile, Mapping[TileKey, MergedTile], CityChanges | None]:
+        """A consistent snapshot of a readable city's layers, merged layers and changes, by tile.
+
+        Unless `keep_contradicted`, the merged layers are only those that hold no contradicted point
+        (see `_clean`) and the changes say which traversal layers' points to leave out; with it, every
+        usable merged layer and no changes (nothing is left out).
+        """
         with self.lock:
             self.check_city_readable(city)
-            return self._by_tile.get(city, {}), self._merged.get(city, {})
+            if keep_contradicted:
+                return self._by_tile.get(city, {}), self._merged.get(city, {}), None
+            changes = self._city_changes.get(city)
+            return self._by_tile.get(city, {}), self._merged_clean.get(city, {}), changes
+
+    def fetch_index(
+        self, city: str
+    ) -> tuple[ByTile, Mapping[TileKey, str], Mapping[TileKey, MergedTile], CityChanges | None]:
+        """What the differential fetch reads: layers, versions, clean merged layers, changes."""
+        with self.lock:
+            self.check_city_readable(city)
+            changes = self._city_changes.get(city)
+            return self._by_tile.get(city, {}), self._versions, self._merged_clean.get(city, {}), changes
 
     def city_index(self, city: str) -> tuple[ByTile, Mapping[TileKey, str]]:
         """A consistent snapshot of a readable city's layers by tile and of the tile versions."""
@@ -330,17 +445,39 @@ class Catalog:
         return sorted((c for c in found if not city or c.tile.city == city), key=lambda c: c.tile)
 
     def coverage(self, city: str) -> list[TileCoverage]:
-        """Per tile of a city: traversals covering it, points and version."""
-        tiles, versions = self.city_index(city)
-        return [
-            TileCoverage(
-                key,
-                len({r.traversal_id for r in layers}),
-                sum(r.point_count for r in layers),
-                versions[key],
+        """Per tile of a city: traversals covering it, points, version and latest change."""
+        with self.lock:
+            tiles, versions = self.city_index(city)
+            latest = self._city_changes.get(city, EMPTY).latest
+        rows = []
+        for key, layers in sorted(tiles.items()):
+            change = latest.get(key)
+            rows.append(
+                TileCoverage(
+                    key,
+                    len({r.traversal_id for r in layers}),
+                    sum(r.point_count for r in layers),
+                    versions[key],
+                    change.score if change else 0.0,
+                    change.last_changed_ns if change else 0,
+                )
             )
-            for key, layers in sorted(tiles.items())
-        ]
+        return rows
+
+    def changes(
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
+    ) -> list[tuple[TraversalChanges, TileChange]]:
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+        check_change_filter(since_ns, min_score)
+        with self.lock:
+            self.check_city_readable(city)
+            changes = self._city_changes.get(city, EMPTY)
+        return changes.changes(since_ns, min_score)
+
+    def committed_changes(self) -> set[str]:
+        """Traversals whose changes document a committed manifest names (kept from garbage collection)."""
+        with self.lock:
+            return set(self._changes)
 
     def cities_served(self) -> list[str]:
         """Cities with traversals (or configured)."""

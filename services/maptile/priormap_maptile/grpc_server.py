@@ -15,7 +15,7 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap import wire
+from priormap import wire, wire_changes
 from priormap.errors import InvalidArgument, PriormapError
 from priormap.mapformat import TileKey
 from priormap.retrieval import Patch
@@ -138,6 +138,7 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
                     layers=[wire.layer_info_to_proto(layer) for layer, _ in t.layers],
                     covered=[wire.layer_info_to_proto(layer) for layer in t.covered],
                     merged_voxel_m=t.voxel_m,
+                    contradicted_by=[wire.layer_info_to_proto(r) for r in t.contradicted_by],
                 )
                 for t in diff.tiles
             ],
@@ -232,13 +233,13 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
     async def CommitTraversal(  # noqa: N802
         self, request: maptile_pb2.CommitTraversalRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> maptile_pb2.TraversalInfo:
-        """Make the session's layers visible."""
-        manifest = await self._call(
-            context,
-            "CommitTraversal",
-            True,
-            lambda: self.service.commit_traversal(request.session_id, list(request.layer_ids)),
-        )
+        """Make the session's layers visible, with the map changes the traversal found."""
+
+        def run() -> Any:
+            changes = wire_changes.changes_from_request(request)  # InvalidArgument before any write
+            return self.service.commit_traversal(request.session_id, list(request.layer_ids), changes)
+
+        manifest = await self._call(context, "CommitTraversal", True, run)
         return wire.manifest_to_proto(manifest)
 
     async def AbortTraversal(  # noqa: N802
@@ -282,6 +283,8 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
                     traversal_count=r.traversal_count,
                     point_count=r.point_count,
                     version=r.version,
+                    change_score=r.change_score,
+                    last_changed_ns=r.last_changed_ns,
                 )
                 for r in rows
             ]

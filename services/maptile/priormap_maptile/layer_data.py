@@ -1,4 +1,7 @@
-"""The life of a layer's data after its last reference: retired, then deleted by garbage collection."""
+"""The life of a layer's data after its last reference: retired, then deleted by garbage collection.
+
+Orphaned changes documents (`MapStore.put_changes`) are collected the same way.
+"""
 
 from __future__ import annotations
 
@@ -52,4 +55,22 @@ def garbage_collect(store: MapStore, referenced: set[str], grace_s: float) -> li
         if now_ns - last_used >= grace_s * 1e9:
             store.delete_layer(layer_id)
             removed.append(layer_id)
+    return removed
+
+
+def collect_orphan_changes(store: MapStore, committed: set[str], grace_s: float) -> list[str]:
+    """Delete changes documents no committed manifest names, `grace_s` after they were written.
+
+    They are left by commits that failed after writing their changes, or by deletes that could not
+    remove them; a younger one may belong to a commit on another replica that is being written.
+    """
+    now_ns = time.time_ns()
+    removed = []
+    for traversal_id in store.list_changes():
+        if traversal_id in committed:
+            continue
+        written = store.changes_written_ns(traversal_id)
+        if written is not None and now_ns - written >= grace_s * 1e9:
+            store.delete_changes(traversal_id)
+            removed.append(traversal_id)
     return removed

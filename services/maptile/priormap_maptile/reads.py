@@ -2,13 +2,22 @@
 
 Layer columns come from a byte-bounded cache or, in parallel, from the store. Tile selection runs on
 a snapshot of the catalog, outside its lock.
+
+Contradicted points (`priormap.changes`) are left out here, right after a layer's columns are read and
+before anything is cropped: every column of the layer loses the same rows (the x order stays, its
+record's point count becomes the rows kept), so patches, plans and the differential fetch all see
+a smaller layer and nothing downstream changes. Only a patch query with `keep_contradicted` keeps
+them; the differential fetch never does (a caching vehicle never holds a contradicted point). A
+merged layer is never filtered: the catalog offers it only where no point of it was contradicted.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
@@ -26,6 +35,7 @@ from priormap.retrieval import (
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.catalog import Catalog, tile_version
+from priormap_maptile.change_index import CityChanges, kept_rows
 from priormap_maptile.store import StoreCorrupt
 
 # A differential fetch names the tiles a client holds: a vehicle keeps a few hundred (a 500 m range
@@ -52,6 +62,8 @@ class TileData:
             layers the merged layer does not cover.
         covered: a merged tile's layers that the merged layer stands for (described, not sent).
         voxel_m: a merged tile's voxel edge (0: not merged).
+        contradicted_by: the traversals whose contradictions left points out of `layers`, as
+            stand-in records without points (a cache must not answer a query that excludes one).
     """
 
     key: TileKey
@@ -59,6 +71,7 @@ class TileData:
     layers: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
     covered: tuple[LayerRecord, ...] = ()
     voxel_m: float = 0.0
+    contradicted_by: tuple[LayerRecord, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +134,7 @@ class MapReader:
         self, query: PatchQuery
     ) -> tuple[list[tuple[LayerRecord, dict[str, NDArrayAny]]], list[str], int]:
         for attempt in range(2):
-            tiles, merged = self.catalog.retrieval_index(query.city)
+            tiles, merged, changes = self.catalog.retrieval_index(query.city, query.keep_contradicted)
             selected, excluded, considered = select_layers(tiles, query, merged)
             try:
                 columns = self._read_columns([(layer, columns_to_read(layer, query)) for layer in selected])
@@ -130,8 +143,43 @@ class MapReader:
                     raise
                 self.catalog.refresh()  # another replica replaced or deleted a layer meanwhile
                 continue
-            return [(layer, columns[layer.layer_id]) for layer in selected], excluded, considered
+            read = [(layer, columns[layer.layer_id]) for layer in selected]
+            if changes is not None:  # only the contradictions of traversals the query keeps
+                changes = changes.seen_by(query, {layer.tile for layer in selected})
+            return self._without_contradicted(read, changes), excluded, considered
         raise AssertionError("unreachable")
+
+    def _without_contradicted(
+        self, sources: Iterable[tuple[LayerRecord, dict[str, NDArrayAny]]], changes: CityChanges | None
+    ) -> list[tuple[LayerRecord, dict[str, NDArrayAny]]]:
+        """The layers with the rows a later traversal contradicted left out (a layer left empty too).
+
+        A filtered layer's record says how many rows it kept; its bbox still bounds them.
+        """
+        out = []
+        for layer, cols in sources:
+            keep = None if changes is None else self._kept_rows(layer, cols["xyz_city"], changes)
+            if keep is None:
+                out.append((layer, cols))
+                continue
+            kept = int(np.count_nonzero(keep))
+            if kept:
+                filtered = {name: np.compress(keep, value, axis=0) for name, value in cols.items()}
+                out.append((replace(layer, point_count=kept), filtered))
+        return out
+
+    def _kept_rows(self, layer: LayerRecord, xyz_city: NDArrayAny, changes: CityChanges) -> NDArrayAny | None:
+        """The layer's rows to keep (None: all), cached per layer and state of its tile's contradictions."""
+        stamp = changes.stamps.get(layer.tile)
+        if stamp is None or layer.is_merged:
+            return None
+        key = (layer.layer_id, "~kept", stamp)
+        cached = self.cache.get(key)
+        if cached is None:
+            mask = kept_rows(changes, layer, xyz_city)
+            cached = np.zeros(0, bool) if mask is None else mask  # empty: every row is kept
+            self.cache.put(key, cached)
+        return cached if cached.size else None
 
     def _read_columns(
         self, wanted: Sequence[tuple[LayerRecord, Sequence[str]]]
@@ -196,7 +244,7 @@ class MapReader:
                 raise InvalidArgument("cached", f"tile {key} is not in city {city}")
         cx, cy = probe.center_xy
         for attempt in range(2):
-            plan = self._tile_plan(city, cx, cy, range_m, merged)
+            plan, changes = self._tile_plan(city, cx, cy, range_m, merged)
             send = [k for k, tile in sorted(plan.items()) if cached.get(k) != tile.version]
             try:
                 data = self._read_columns([(layer, names) for k in send for layer in plan[k].layers])
@@ -209,9 +257,14 @@ class MapReader:
                 TileData(
                     k,
                     plan[k].version,
-                    tuple((layer, data[layer.layer_id]) for layer in plan[k].layers),
+                    tuple(
+                        self._without_contradicted(
+                            ((layer, data[layer.layer_id]) for layer in plan[k].layers), changes
+                        )
+                    ),
                     plan[k].covered,
                     plan[k].voxel_m,
+                    () if changes is None else changes.contradicting.get(k, ()),
                 )
                 for k in send
             )
@@ -222,23 +275,26 @@ class MapReader:
 
     def _tile_plan(
         self, city: str, cx: float, cy: float, range_m: float, merged: bool
-    ) -> dict[TileKey, _TileContent]:
-        """What each tile in range is made of for this request, from one catalog snapshot."""
-        tiles, versions, merged_tiles = self.catalog.tile_index(city)
+    ) -> tuple[dict[TileKey, _TileContent], CityChanges | None]:
+        """What each tile in range is made of, and the changes to apply to it, from one snapshot.
+
+        A merged tile's version also names its merged layer; a tile's version names the commits that
+        contradict it, so it moves whenever the points served of it do.
+        """
+        tiles, versions, merged_tiles, changes = self.catalog.fetch_index(city)
         plan = {}
         for key in tiles_in_range(tiles, city, cx, cy, range_m):
             entry = merged_tiles.get(key) if merged else None
             if entry is None:
                 plan[key] = _TileContent(versions[key], tuple(sorted(tiles[key], key=_layer_order)))
                 continue
-            ids = [*(layer.layer_id for layer in tiles[key]), entry.layer.layer_id]
             plan[key] = _TileContent(
-                tile_version(ids),
+                tile_version([versions[key], entry.layer.layer_id]),
                 (entry.layer, *sorted(entry.uncovered, key=_layer_order)),
                 tuple(sorted(entry.covered, key=_layer_order)),
                 entry.voxel_m,
             )
-        return plan
+        return plan, changes
 
 
 @dataclass(frozen=True)

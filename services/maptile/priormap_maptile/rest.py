@@ -1,7 +1,7 @@
 """REST transport of the map-tile service (FastAPI): one router per resource over `MapTileService`.
 
-Service (health, status, metrics), catalog (traversals, coverage) and patch; each operation that needs a
-token says so with the one bearer dependency of `priormap.rest`.
+Service (health, status, metrics), catalog (traversals, coverage, changes) and patch; each operation that
+needs a token says so with the one bearer dependency of `priormap.rest`.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from priormap.retrieval import Patch, PatchQuery
 from priormap_maptile.bev_image import render_tile
 from priormap_maptile.metrics import Metrics
 from priormap_maptile.rest_models import (
+    ChangeOut,
     CoverageOut,
     DeletedOut,
     HealthOut,
@@ -39,6 +40,7 @@ NPZ_MEDIA_TYPE = "application/x-npz"
 PROMETHEUS_MEDIA_TYPE = "text/plain; version=0.0.4"
 
 TraversalId = Annotated[str, Path(description="id of a committed traversal")]
+MAX_LISTED_CELLS = 10_000  # a tile has 100 x 100 cells
 
 
 def create_app(service: MapTileService, settings: MapTileSettings, metrics: Metrics) -> FastAPI:
@@ -154,9 +156,22 @@ def _catalog_router(service: MapTileService, read: Any, write: Any) -> APIRouter
                 traversal_count=r.traversal_count,
                 point_count=r.point_count,
                 version=r.version,
+                change_score=r.change_score,
+                last_changed_ns=r.last_changed_ns,
             )
             for r in await asyncio.to_thread(service.coverage, city)
         ]
+
+    @router.get("/v1/changes", response_model=list[ChangeOut], dependencies=[read])
+    async def changes(
+        city: Annotated[str, Query(description="city code, e.g. `PIT`")],
+        since: Annotated[int, Query(ge=0, description="only changes observed at or after, ns")] = 0,
+        min_score: Annotated[float, Query(ge=0, le=1, description="only tiles changed this much")] = 0.0,
+        max_cells: Annotated[int, Query(ge=0, le=MAX_LISTED_CELLS, description="cells per item")] = 1000,
+    ) -> list[ChangeOut]:
+        """The map changes committed traversals found, per tile, oldest first."""
+        found = await asyncio.to_thread(service.changes, city, since, min_score)
+        return [ChangeOut.of(doc, change, max_cells) for doc, change in found]
 
     return router
 
@@ -278,6 +293,7 @@ def _patch_query(service: MapTileService, p: PatchParams) -> PatchQuery:
         k=p.k,
         merge_voxel_m=p.merge_voxel_m,
         columns=tuple(c for c in p.columns.split(",") if c),
+        keep_contradicted=p.keep_contradicted,
         **window,
     )
 

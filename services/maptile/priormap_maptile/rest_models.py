@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, Field
 
+from priormap.changes import CHANGE_CELL_M, KIND_NAMES, TileChange, TraversalChanges, kind_names
 from priormap.mapformat import LayerRecord, TraversalManifest
 from priormap.retrieval import KNOWN_PATCH_COLUMNS, PATCH_COLUMNS
 from priormap_maptile.catalog import TileDetail
@@ -135,7 +136,7 @@ class DeletedOut(BaseModel):
 
 
 class CoverageOut(BaseModel):
-    """Traversals covering a tile."""
+    """Traversals covering a tile, and its latest change."""
 
     city: str
     tx: int
@@ -143,6 +144,60 @@ class CoverageOut(BaseModel):
     traversal_count: int
     point_count: int
     version: str
+    change_score: float = Field(0.0, description="changed share of the tile at its latest change (0: none)")
+    last_changed_ns: int = Field(0, description="when its latest change was observed (0: none)")
+
+
+class ChangeOut(BaseModel):
+    """What one traversal found changed in one tile (`priormap.changes`)."""
+
+    city: str
+    tx: int
+    ty: int
+    traversal_id: str = Field(description="the traversal that found the change")
+    observed_time_ns: int = Field(description="when: the traversal's start")
+    score: float = Field(description="changed share of the area both the prior and the traversal saw")
+    changed_area_m2: float
+    area_m2: dict[str, float] = Field(description="changed area per kind: removed, added, appearance")
+    kinds: list[str] = Field(description="the kinds found in the tile")
+    contradicted_voxels: int = Field(description="prior voxels seen through (their points are dropped)")
+    bbox_m: list[float] | None = Field(
+        description="[x_min, y_min, x_max, y_max] of the changed cells, city frame (null: no cell)"
+    )
+    cell_size_m: float = CHANGE_CELL_M
+    cell_count: int
+    cells_m: list[list[float]] = Field(
+        description="the changed cells' lower corners [x_m, y_m], at most `max_cells` of them"
+    )
+    cell_kinds: list[list[str]] = Field(description="the kinds of each listed cell")
+    truncated: bool = Field(description="whether cells were left out of `cells_m`")
+
+    @classmethod
+    def of(cls, doc: TraversalChanges, change: TileChange, max_cells: int) -> ChangeOut:
+        """The item of one tile change, listing at most `max_cells` cells."""
+        corners = change.cells.astype(float) * CHANGE_CELL_M
+        bbox = None
+        if len(corners):
+            lo, hi = corners.min(axis=0), corners.max(axis=0) + CHANGE_CELL_M
+            bbox = [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]
+        listed = corners[:max_cells]
+        return cls(
+            city=change.tile.city,
+            tx=change.tile.tx,
+            ty=change.tile.ty,
+            traversal_id=doc.traversal_id,
+            observed_time_ns=doc.observed_time_ns,
+            score=change.score,
+            changed_area_m2=change.changed_area_m2,
+            area_m2={name: change.area_of(bit) for bit, name in KIND_NAMES.items()},
+            kinds=kind_names(change.kind_mask),
+            contradicted_voxels=len(change.contradicted_voxels),
+            bbox_m=bbox,
+            cell_count=len(corners),
+            cells_m=listed.tolist(),
+            cell_kinds=[kind_names(int(k)) for k in change.kinds[:max_cells]],
+            truncated=len(corners) > max_cells,
+        )
 
 
 class HealthOut(BaseModel):
@@ -189,4 +244,7 @@ class PatchParams(BaseModel):
     columns: str = Field(
         ",".join(PATCH_COLUMNS),
         description=f"comma-separated output columns, from {', '.join(KNOWN_PATCH_COLUMNS)}",
+    )
+    keep_contradicted: bool = Field(
+        False, description="keep the points a later traversal contradicted (left out by default)"
     )

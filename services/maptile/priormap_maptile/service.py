@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from priormap.changes import TileChange, TraversalChanges
 from priormap.geometry import SE3
 from priormap.mapformat import (
     CompactionManifest,
@@ -38,7 +39,7 @@ from priormap_maptile.catalog import (
     tile_version,
 )
 from priormap_maptile.compactor import CompactionResult, TileCompactor
-from priormap_maptile.layer_data import garbage_collect
+from priormap_maptile.layer_data import collect_orphan_changes, garbage_collect
 from priormap_maptile.reads import MAX_CACHED_TILES, MapReader, TileData, TileDiff, check_cached_count
 from priormap_maptile.store import MapStore
 from priormap_maptile.uploads import LayerUpload
@@ -166,9 +167,14 @@ class MapTileService:
         """In-process layer write (the gRPC path goes through open/finish_layer)."""
         return self.writes.put_layer(session_id, tile, points)
 
-    def commit_traversal(self, session_id: str, layer_ids: Sequence[str]) -> TraversalManifest:
-        """Make every layer of the session visible at once (see `TraversalWrites.commit_traversal`)."""
-        return self.writes.commit_traversal(session_id, layer_ids)
+    def commit_traversal(
+        self,
+        session_id: str,
+        layer_ids: Sequence[str],
+        changes: TraversalChanges | Sequence[TileChange] | None = None,
+    ) -> TraversalManifest:
+        """Make the session's layers visible, with its changes (`TraversalWrites.commit_traversal`)."""
+        return self.writes.commit_traversal(session_id, layer_ids, changes)
 
     def abort_traversal(self, session_id: str) -> None:
         """Drop an open session and the layers it wrote."""
@@ -191,6 +197,8 @@ class MapTileService:
                 | self.writes.session_layer_ids()
                 | self.compactor.in_progress()
             )
+            committed_changes = self.catalog.committed_changes()
+        collect_orphan_changes(self.store, committed_changes, grace_s)
         return garbage_collect(self.store, referenced, grace_s)
 
     # ------------------------------------------------------------ compaction
@@ -221,8 +229,18 @@ class MapTileService:
         return self.catalog.get_traversal(traversal_id)
 
     def coverage(self, city: str) -> list[TileCoverage]:
-        """Per tile of a city: traversals covering it, points and version."""
+        """Per tile of a city: traversals covering it, points, version and latest change."""
         return self.catalog.coverage(city)
+
+    def changes(
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
+    ) -> list[tuple[TraversalChanges, TileChange]]:
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+        return self.catalog.changes(city, since_ns, min_score)
+
+    def traversal_changes(self, traversal_id: str) -> TraversalChanges | None:
+        """The changes a committed traversal was committed with, if any."""
+        return self.catalog.traversal_changes(traversal_id)
 
     def cities_served(self) -> list[str]:
         """Cities with traversals (or configured)."""

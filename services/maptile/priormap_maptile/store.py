@@ -8,6 +8,8 @@ Layout (keys relative to the store root; every node is a standard zarr v3 group 
     layers/<layer_id>/<column>/c/...        a single uncompressed chunk each
     catalog/<traversal_id>/zarr.json        group; attributes: the traversal's commit manifest
     compactions/<city>_<tx>_<ty>/zarr.json  group; attributes: the tile's compaction manifest
+    changes/<traversal_id>.json             the map changes a traversal found (`priormap.changes`),
+                                            with the version of the manifest they were committed with
 
 Commit protocol. A writer first writes its layers under fresh ids; they are invisible because no
 manifest names them. Writing `catalog/<traversal_id>/zarr.json` (one object put, atomic on a local
@@ -17,6 +19,9 @@ Writers of different traversals never write the same key, so concurrent writers 
 replaced or abandoned layers are unreferenced and removed by `garbage_collect` after a grace period
 (counted, for a replaced layer, from the `retired_time_ns` its group records, so a read that chose
 it just before the commit still finds its data).
+A traversal's changes document is written before its manifest and names the manifest's version:
+a crash between the two leaves a document that no manifest names (a new traversal) or whose version
+is not the manifest's (a re-ingest), and the catalog ignores both.
 Compaction follows the same protocol: it writes a tile's merged layer under a fresh id (a layer group
 with the merged columns, see `priormap.mapformat`), then puts `compactions/<tile>/zarr.json`, which names
 it and the traversal layers it covers; that put is the commit, and it replaces the tile's previous
@@ -44,6 +49,7 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
+from priormap.changes import TraversalChanges
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap.mapformat import (
     DEFAULT_DESCRIPTOR_DIM,
@@ -414,6 +420,55 @@ class MapStore:
             if manifest is not None:
                 manifests.append(manifest)
         return manifests
+
+    # -------------------------------------------------------------- changes
+
+    @staticmethod
+    def _changes_key(traversal_id: str) -> str:
+        return f"changes/{validate_id(traversal_id, 'traversal_id')}.json"
+
+    def put_changes(self, changes: TraversalChanges, manifest_version: str) -> None:
+        """Store a traversal's changes for the manifest of `manifest_version` (written next)."""
+        body = dict(changes.to_json(), manifest_version=manifest_version, written_time_ns=time.time_ns())
+        payload = json.dumps(body, separators=(",", ":"), sort_keys=True).encode()
+        key = self._changes_key(changes.traversal_id)
+        sync(self._store.set(key, default_buffer_prototype().buffer.from_bytes(payload)))
+
+    def read_changes(self, traversal_id: str, manifest_version: str) -> TraversalChanges | None:
+        """The traversal's changes if they were committed with this manifest version, else None.
+
+        Raises:
+            StoreCorrupt: the document is not a valid changes document.
+        """
+        key = self._changes_key(traversal_id)
+        data = self._get_json(key)
+        if data is None or data.get("manifest_version") != manifest_version:
+            return None  # none, or an orphan of a commit that never wrote its manifest
+        try:
+            changes = TraversalChanges.from_json(data)
+        except InvalidArgument as exc:
+            raise StoreCorrupt(key, exc.message) from exc
+        if changes.traversal_id != traversal_id:
+            raise StoreCorrupt(key, f"names traversal {changes.traversal_id!r}")
+        return changes
+
+    def changes_written_ns(self, traversal_id: str) -> int | None:
+        """When the traversal's changes document was written, or None when there is none."""
+        data = self._get_json(self._changes_key(traversal_id))
+        return None if data is None else int(data.get("written_time_ns", 0))
+
+    def delete_changes(self, traversal_id: str) -> None:
+        """Remove a traversal's changes document (if any)."""
+        sync(self._store.delete(self._changes_key(traversal_id)))
+
+    def list_changes(self) -> list[str]:
+        """Traversal ids with a changes document, committed or orphaned."""
+
+        async def collect() -> list[str]:
+            return [key async for key in self._store.list_prefix("changes/")]
+
+        found = (k.removeprefix("changes/") for k in sync(collect()))
+        return sorted(k.removesuffix(".json") for k in found if k.endswith(".json") and "/" not in k)
 
     # ----------------------------------------------------------- compaction
 

@@ -2,11 +2,13 @@
 
 A traversal's layers are written invisibly inside a session and become visible together at its
 commit (`MapStore.put_manifest` is the commit point). Sessions share the catalog's lock, so that a
-commit moves them into the catalog in one step.
+commit moves them into the catalog in one step. The map changes a commit brings
+(`priormap.changes`) are checked before anything is written and stored just before the manifest.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 import uuid
@@ -14,6 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+from priormap.changes import TileChange, TraversalChanges
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
 from priormap.mapformat import (
     MAX_LAYER_POINTS,
@@ -29,6 +32,8 @@ from priormap_maptile.cache import ByteLRU
 from priormap_maptile.catalog import Catalog, TileEvent
 from priormap_maptile.layer_data import delete_layer_data, retire_layers
 from priormap_maptile.uploads import LayerUpload, UploadBudget, UploadState
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -320,40 +325,89 @@ class TraversalWrites:
             delete_layer_data(self.store, record.layer_id)
             raise FailedPrecondition("layer", "the upload was cancelled while its layer was written")
 
-    def commit_traversal(self, session_id: str, layer_ids: Sequence[str]) -> TraversalManifest:
+    def commit_traversal(
+        self,
+        session_id: str,
+        layer_ids: Sequence[str],
+        changes: TraversalChanges | Sequence[TileChange] | None = None,
+    ) -> TraversalManifest:
         """Make every layer of the session visible at once, replacing an earlier ingest of the traversal.
 
         The manifest is written without the service lock (reads go on meanwhile); commits and
-        deletes are serialised among themselves so that the store and the catalog agree.
+        deletes are serialised among themselves so that the store and the catalog agree. The changes
+        document is written just before the manifest and names its version, so that only this
+        manifest makes it count (a crash between the two leaves an orphan the catalog never reads).
 
         Args:
             session_id: from `begin_traversal`.
             layer_ids: the layers the writer put; must be exactly the session's layers.
+            changes: the map changes the traversal found: its document, or bare tile changes (then
+                the session's traversal's, observed at its start). A re-ingest without changes drops
+                the earlier ingest's.
 
         Returns:
             The committed manifest.
+
+        Raises:
+            InvalidArgument: changes of another traversal, city or start time (nothing is committed;
+                the session stays open).
         """
         with self._commit_lock:
             with self._lock:
+                doc = self._changes_of(self._session(session_id).meta, changes)
                 session = self._claim_for_commit(session_id, layer_ids)
                 # Taken now: a refresh between the put and the catalog update may already hold the new one.
                 previous = self.catalog.manifest(session.meta.traversal_id)
+                stale = self.catalog.traversal_changes(session.meta.traversal_id) is not None
             manifest = self._manifest_of(session)
             try:
+                if doc is not None:
+                    self.store.put_changes(doc, manifest.version)
                 self.store.put_manifest(manifest)  # the commit point
             except BaseException:
                 with self._lock:  # not committed: the writer may retry
                     self._sessions[session_id] = self._committing.pop(session_id)
                 raise
+            if stale and doc is None:  # the earlier ingest's document, which no manifest names now
+                self._delete_changes(manifest.meta.traversal_id)
             with self._lock:
                 del self._committing[session_id]
-                self.catalog.apply_change(session.meta.traversal_id, manifest)
-                touched = set(manifest.tiles) | (set(previous.tiles) if previous else set())
-                event = self.catalog.event("commit", manifest.meta, touched)
+                moved = self.catalog.apply_change(session.meta.traversal_id, manifest, doc)
+                touched = {*manifest.tiles, *(previous.tiles if previous else ()), *moved}
+                event = self.catalog.event("commit", manifest.meta, touched, doc)
         if previous is not None:
             retire_layers(self.store, self.cache, [layer.layer_id for layer in previous.layers])
         self._emit(event)
         return manifest
+
+    @staticmethod
+    def _changes_of(
+        meta: TraversalMeta, changes: TraversalChanges | Sequence[TileChange] | None
+    ) -> TraversalChanges | None:
+        """The changes document of a commit, checked to be the session's traversal's (None: none)."""
+        if changes is None:
+            return None
+        if not isinstance(changes, TraversalChanges):
+            if any(not isinstance(c, TileChange) for c in changes):
+                raise InvalidArgument("changes", "expected TileChange items")
+            changes = TraversalChanges(meta.traversal_id, meta.city, meta.start_time_ns, tuple(changes))
+        for name, theirs, ours in (
+            ("traversal_id", changes.traversal_id, meta.traversal_id),
+            ("city", changes.city, meta.city),
+            ("observed_time_ns", changes.observed_time_ns, meta.start_time_ns),
+        ):
+            if theirs != ours:
+                raise InvalidArgument(
+                    f"changes.{name}", f"{theirs!r} is not the session's traversal's {ours!r}"
+                )
+        return changes if changes.tiles else None
+
+    def _delete_changes(self, traversal_id: str) -> None:
+        """Remove a changes document no manifest names; what fails is left to garbage collection."""
+        try:
+            self.store.delete_changes(traversal_id)
+        except Exception:
+            log.warning("could not delete the changes of %s; garbage collection will", traversal_id)
 
     def _claim_for_commit(self, session_id: str, layer_ids: Sequence[str]) -> WriteSession:
         """Check that the session can commit exactly `layer_ids` and take it out of the open sessions.
@@ -411,10 +465,11 @@ class TraversalWrites:
                 manifest = self.catalog.manifest(traversal_id)
             if manifest is None:
                 raise NotFound("traversal_id", f"no committed traversal {traversal_id!r}")
-            self.store.delete_manifest(traversal_id)
+            self.store.delete_manifest(traversal_id)  # the commit point; its changes go with it
             with self._lock:
-                self.catalog.apply_change(traversal_id, None)
-                event = self.catalog.event("delete", manifest.meta, set(manifest.tiles))
+                moved = self.catalog.apply_change(traversal_id, None)
+                event = self.catalog.event("delete", manifest.meta, {*manifest.tiles, *moved})
+            self._delete_changes(traversal_id)  # an orphan now: under the commit lock, before a re-ingest
         retire_layers(self.store, self.cache, [layer.layer_id for layer in manifest.layers])
         self._emit(event)
         return manifest.tiles

@@ -1,6 +1,8 @@
-"""Zenoh transport of the map-tile service: `tile updated` events and a patch queryable.
+"""Zenoh transport of the map-tile service: `tile updated` and `tile changed` events, a patch queryable.
 
-One Zenoh session per process. Events are published from the service's commit/delete listener;
+One Zenoh session per process. Events are published from the service's commit/delete listener: a
+`tile updated` event per tile whose version moved (`keys.TILE_EVENTS`), then a `tile changed` event
+per tile the commit's map changes name (`keys.CHANGE_EVENTS`);
 queries are received on a channel and answered by a worker thread (Zenoh callbacks must not block).
 Events from other replicas sharing the store trigger a catalog refresh here, coalesced so that a
 flood costs one reload per `event_refresh_interval_s`.
@@ -22,6 +24,7 @@ from typing import Any
 import zenoh
 
 from priormap import keys, wire
+from priormap.changes import TileChange, kind_names
 from priormap.errors import PermissionDenied, PriormapError
 from priormap.tile_events import accept_tile_event, event_signature
 from priormap.transport import zenoh_authorized, zenoh_config
@@ -39,6 +42,26 @@ def event_payload(event: TileEvent, origin: str) -> dict[str, Any]:
         "kind": event.kind,
         "city": event.city,
         "traversal_id": event.traversal_id,
+        "time_ns": event.time_ns,
+        "origin": origin,
+    }
+
+
+def change_payload(event: TileEvent, change: TileChange, origin: str) -> dict[str, Any]:
+    """JSON body of one tile's `tile changed` event."""
+    observed = event.changes.observed_time_ns if event.changes is not None else 0
+    return {
+        "kind": "changed",
+        "city": event.city,
+        "tx": change.tile.tx,
+        "ty": change.tile.ty,
+        "traversal_id": event.traversal_id,
+        "observed_time_ns": observed,
+        "score": change.score,
+        "changed_area_m2": change.changed_area_m2,
+        "kinds": kind_names(change.kind_mask),
+        "contradicted_voxels": len(change.contradicted_voxels),
+        "version": event.versions.get(change.tile, ""),
         "time_ns": event.time_ns,
         "origin": origin,
     }
@@ -135,15 +158,23 @@ class ZenohAdapter:
         self._session = None
 
     def publish(self, event: TileEvent) -> None:
-        """One `tile updated` message per changed tile."""
+        """One `tile updated` message per changed tile, then one `tile changed` per tile changes name."""
         if self._session is None:
             return
         payload = event_payload(event, self.origin)
         for tile in event.tiles:
             body = dict(payload, tx=tile.tx, ty=tile.ty, version=event.versions.get(tile, ""))
-            key, data = keys.tile_event_key(tile), json.dumps(body).encode()
-            signature = event_signature(key, data, self._event_token) if self._event_token else None
-            self._session.put(key, data, attachment=signature)
+            self._put(keys.tile_event_key(tile), body)
+        for change in event.changes.tiles if event.changes is not None else ():
+            self._put(keys.change_event_key(change.tile), change_payload(event, change, self.origin))
+
+    def _put(self, key: str, body: dict[str, Any]) -> None:
+        """Publish one event, signed when an event token is set."""
+        if self._session is None:
+            return
+        data = json.dumps(body).encode()
+        signature = event_signature(key, data, self._event_token) if self._event_token else None
+        self._session.put(key, data, attachment=signature)
 
     def _on_event(self, sample: Any) -> None:
         # Thin callback: a commit by another replica of the same store means our catalog is stale.

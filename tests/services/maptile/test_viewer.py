@@ -13,6 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
+from priormap.changes import KIND_APPEARANCE, TileChange, TraversalChanges
 from priormap.mapformat import TileKey
 from priormap_client import MapTileClient
 from priormap_maptile.bev_image import BACKGROUND, png
@@ -37,7 +38,10 @@ def maptile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[MapTileProcess
                 client.ingest_traversal(
                     *synthetic_traversal(i, city="PIT", tiles=TILES, points_per_tile=3000)
                 )
-            client.ingest_traversal(*synthetic_traversal(2, city="PIT", tiles=[BUSY], points_per_tile=3000))
+            meta, layers = synthetic_traversal(2, city="PIT", tiles=[BUSY], points_per_tile=3000)
+            found = TileChange(BUSY, np.array([[150, 50]]), [KIND_APPEARANCE], observed_cells=10)
+            changes = TraversalChanges(meta.traversal_id, "PIT", meta.start_time_ns, (found,))
+            client.ingest_traversal(meta, layers, changes=changes)
         yield mp
 
 
@@ -102,6 +106,16 @@ def test_the_viewer_renders_tiles_and_a_clicked_tiles_traversals(
             ".map(t => [t.dataset.tx + ',' + t.dataset.ty, Number(t.dataset.value)]))"
         )
         assert counts == {"0,0": 2, "0,1": 2, "1,0": 3, "1,1": 2}
+        page.evaluate(
+            "(() => { const m = document.getElementById('mode'); m.value = 'changes';"
+            " m.dispatchEvent(new Event('change')); })()"
+        )
+        scores = page.evaluate(
+            "Object.fromEntries([...document.querySelectorAll('.tile')]"
+            ".map(t => [t.dataset.tx + ',' + t.dataset.ty, Number(t.dataset.value)]))"
+        )
+        assert scores == {"0,0": 0, "0,1": 0, "1,0": 0.1, "1,1": 0}
+        assert "10.0 %" in page.evaluate("document.getElementById('legend').textContent")
         page.evaluate('document.querySelector(\'.tile[data-tx="1"][data-ty="0"]\').click()')
         assert page.wait_for("document.querySelectorAll('#details tr.traversal').length") == 3
         assert (

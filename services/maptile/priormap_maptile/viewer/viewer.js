@@ -29,12 +29,23 @@ function colourOf(t) {
 }
 
 function valueOf(tile) {
-  return $("mode").value === "freshness" ? tile.last_seen_ns : tile.traversal_count;
+  const mode = $("mode").value;
+  if (mode === "freshness") return tile.last_seen_ns;
+  return mode === "changes" ? tile.change_score : tile.traversal_count;
 }
 
 function label(tile) {
-  const when = new Date(tile.last_seen_ns / 1e6).toISOString().slice(0, 16).replace("T", " ");
-  return `tile (${tile.tx}, ${tile.ty}): ${tile.traversal_count} traversals, ${tile.point_count} points, last ${when}`;
+  const day = (ns) => new Date(ns / 1e6).toISOString().slice(0, 16).replace("T", " ");
+  const changed = tile.last_changed_ns
+    ? `, changed ${(100 * tile.change_score).toFixed(1)} % on ${day(tile.last_changed_ns)}` : "";
+  return `tile (${tile.tx}, ${tile.ty}): ${tile.traversal_count} traversals, ${tile.point_count} points, ` +
+    `last ${day(tile.last_seen_ns)}${changed}`;
+}
+
+function legendOf(value) {
+  const mode = $("mode").value;
+  if (mode === "freshness") return new Date(value / 1e6).toISOString().slice(0, 10);
+  return mode === "changes" ? `${(100 * value).toFixed(1)} %` : value;
 }
 
 function drawTiles() {
@@ -46,7 +57,8 @@ function drawTiles() {
   box.style.width = `${(Math.max(...xs) - x0 + 1) * CELL_PX}px`;
   box.style.height = `${(y1 - Math.min(...ys) + 1) * CELL_PX}px`;
   const values = state.tiles.map(valueOf);
-  const lo = Math.min(...values), hi = Math.max(...values);
+  const changes = $("mode").value === "changes";  // from no change up: an unchanged map stays light
+  const lo = changes ? 0 : Math.min(...values), hi = Math.max(...values);
   for (const tile of state.tiles) {
     const cell = document.createElement("div");
     cell.className = "tile";
@@ -57,15 +69,14 @@ function drawTiles() {
     Object.assign(cell.style, {
       left: `${(tile.tx - x0) * CELL_PX}px`, top: `${(y1 - tile.ty) * CELL_PX}px`,
       width: `${CELL_PX}px`, height: `${CELL_PX}px`,
-      background: colourOf(hi > lo ? (valueOf(tile) - lo) / (hi - lo) : 1),
+      background: colourOf(hi > lo ? (valueOf(tile) - lo) / (hi - lo) : changes ? 0 : 1),
     });
     cell.addEventListener("click", () => showTile(tile.tx, tile.ty));
     box.appendChild(cell);
   }
-  const name = $("mode").value === "freshness" ? "last drive" : "traversals";
-  const fmt = (v) => ($("mode").value === "freshness" ? new Date(v / 1e6).toISOString().slice(0, 10) : v);
-  $("legend").innerHTML = `<span style="background:${colourOf(0)}"></span> ${fmt(lo)} &nbsp; ` +
-    `<span style="background:${colourOf(1)}"></span> ${fmt(hi)} ${name}`;
+  const name = { freshness: "last drive", changes: "changed" }[$("mode").value] || "traversals";
+  $("legend").innerHTML = `<span style="background:${colourOf(0)}"></span> ${legendOf(lo)} &nbsp; ` +
+    `<span style="background:${colourOf(1)}"></span> ${legendOf(hi)} ${name}`;
 }
 
 async function loadCities() {
