@@ -10,22 +10,32 @@ writing aborts the session, so a failed ingest leaves the map as it was.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
+import numpy as np
+
+from priormap.changes import KIND_NAMES, TraversalChanges
 from priormap.data import RING_CAMERAS
 from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap.geometry import SE3
+from priormap.mapformat import TileKey, TraversalMeta
 from priormap.transport import ClientTls
+from priormap.wire import tile_records_from_header
 from priormap_mapbuilder.backends import FEATURE_BACKENDS, RECONSTRUCTION_BACKENDS, make_features
 from priormap_mapbuilder.backends import make_reconstruction as make_backend
+from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, detect_changes
 from priormap_mapbuilder.drive import Drive, DriveConfig, resolve_log_dir
 from priormap_mapbuilder.features.base import FeatureBackend
 from priormap_mapbuilder.pca import PcaStore
 from priormap_mapbuilder.pipeline import BuildConfig, BuiltTraversal, StageCounts, TraversalBuilder
 from priormap_mapbuilder.reconstruction.base import ReconstructionBackend
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
+
+if TYPE_CHECKING:
+    from priormap_client.maptile import MapTileClient
 
 
 @dataclass(frozen=True)
@@ -184,21 +194,40 @@ def build_drive(
 
 
 class LayerWriter:
-    """Writes a built traversal through the map-tile gRPC API (the SDK), all or nothing."""
+    """Writes a built traversal through the map-tile gRPC API (the SDK), all or nothing.
+
+    Before writing, the traversal is compared with the prior of its tiles (`changes.py`) and what it
+    found changed is committed with its layers.
+    """
 
     def __init__(
-        self, target: str, token: str = "", timeout_s: float = 120.0, tls: ClientTls | None = None
+        self,
+        target: str,
+        token: str = "",
+        timeout_s: float = 120.0,
+        tls: ClientTls | None = None,
+        change_config: ChangeConfig | None = None,
+        detect: bool = True,
     ) -> None:
         self.target = target
         self.token = token
         self.timeout_s = timeout_s
         self.tls = tls
+        self.change_config = change_config or ChangeConfig()
+        self.detect = detect
 
     def write(self, built: BuiltTraversal, cancelled: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """Begin, put every layer, commit (abort on failure or cancellation); returns the commit summary."""
+        """Detect changes, begin, put every layer, commit (abort on failure or cancellation).
+
+        Returns the commit summary, with the changed tiles.
+        """
         from priormap_client.maptile import MapTileClient
 
         with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s, tls=self.tls) as client:
+            changes = None
+            if self.detect and built.views:
+                prior = fetch_prior(client, built.meta, built.layers)
+                changes = detect_changes(built.meta, prior, built.layers, built.views, self.change_config)
             session = client.begin_traversal(built.meta)
             try:
                 ids: list[str] = []
@@ -206,7 +235,7 @@ class LayerWriter:
                     if cancelled is not None and cancelled():
                         raise FailedPrecondition("job", "cancelled before commit")
                     ids.append(client.put_layer(session, tile, points))
-                info = client.commit_traversal(session, ids)
+                info = client.commit_traversal(session, ids, changes=changes)
             except BaseException:
                 with contextlib.suppress(Exception):  # the service expires abandoned sessions anyway
                     client.abort_traversal(session)
@@ -216,7 +245,32 @@ class LayerWriter:
             "version": info.version,
             "point_count": int(info.point_count),
             "tiles": len(info.tiles),
+            "changes": None if changes is None else change_summary(changes),
         }
+
+
+def fetch_prior(client: MapTileClient, meta: TraversalMeta, tiles: Iterable[TileKey]) -> PriorPoints:
+    """The other traversals' points in `tiles`, as a vehicle reads them (one differential fetch per tile)."""
+    columns: list[dict[str, Any]] = []
+    for tile in sorted(tiles):
+        x0, y0, x1, y1 = tile.bounds_m
+        centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
+        header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"))
+        owners = {lid: info.traversal_id for lid, info in tile_records_from_header(header).items()}
+        columns.extend(c for lid, c in layers.items() if owners.get(lid) != meta.traversal_id)
+    return PriorPoints.from_layers(columns)
+
+
+def change_summary(changes: TraversalChanges) -> dict[str, Any]:
+    """The job result's account of the changes: tiles, area per kind."""
+    kinds = {name: 0.0 for name in KIND_NAMES.values()}
+    for change in changes.tiles:
+        for bit, name in KIND_NAMES.items():
+            kinds[name] += change.area_of(bit)
+    return {
+        "tiles": [{"tx": c.tile.tx, "ty": c.tile.ty, "score": round(c.score, 4)} for c in changes.tiles],
+        "area_m2": kinds,
+    }
 
 
 def summary(built: BuiltTraversal, written: dict[str, Any] | None) -> dict[str, Any]:

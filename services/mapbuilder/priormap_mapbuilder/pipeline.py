@@ -33,6 +33,7 @@ from priormap.mapformat import (
 )
 from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64
 from priormap_mapbuilder import BUILDER_VERSION
+from priormap_mapbuilder.changes import ViewDepth, view_depth
 from priormap_mapbuilder.consistency import ConsistencyConfig, confirming_views
 from priormap_mapbuilder.drive import Chunk, Drive
 from priormap_mapbuilder.features.base import FeatureBackend
@@ -59,6 +60,8 @@ class BuildConfig:
         descriptor_dim: D of the map.
         pca_fit_points: feature samples a new PCA basis is fitted on.
         seed: seed of the PCA subsample.
+        evidence_width_px: keep each view's kept depths, min-pooled to this width, for change
+            detection (`changes.py`); 0 keeps none.
     """
 
     min_confidence: float = 0.5
@@ -70,6 +73,7 @@ class BuildConfig:
     descriptor_dim: int = DEFAULT_DESCRIPTOR_DIM
     pca_fit_points: int = 200_000
     seed: int = 0
+    evidence_width_px: int = 96
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_range_m < self.max_range_m:
@@ -129,6 +133,7 @@ class BuiltTraversal:
     meta: TraversalMeta
     layers: dict[TileKey, LayerPoints]
     counts: StageCounts
+    views: tuple[ViewDepth, ...] = ()  # each view's depths, the evidence of change detection
 
 
 def chunk_scale(recon: Reconstruction, chunk: Chunk) -> float | None:
@@ -203,6 +208,7 @@ class TraversalBuilder:
         counts = StageCounts()
         acc = VoxelAccumulator(cfg.voxel_size_m)
         pending = _Pending()
+        evidence: list[ViewDepth] = []
         for chunk in drive.chunks():
             recon = self.reconstruction.reconstruct(chunk)
             alpha = chunk_scale(recon, chunk)
@@ -210,7 +216,7 @@ class TraversalBuilder:
                 counts.chunks_without_scale += 1
                 alpha = 1.0
             counts.alpha_min, counts.alpha_max = min(counts.alpha_min, alpha), max(counts.alpha_max, alpha)
-            for xyz, base, desc in self._view_points(chunk, recon, alpha, counts):
+            for xyz, base, desc in self._view_points(chunk, recon, alpha, counts, evidence):
                 if self.needs_pca and self.basis is None:
                     pending.xyz.append(xyz)
                     pending.base.append(base)
@@ -239,12 +245,19 @@ class TraversalBuilder:
             descriptor_dim=cfg.descriptor_dim,
             reconstruction_backend=self.reconstruction.name,
         )
-        return BuiltTraversal(meta, layers, counts)
+        return BuiltTraversal(meta, layers, counts, tuple(evidence))
 
     def _view_points(
-        self, chunk: Chunk, recon: Reconstruction, alpha: float, counts: StageCounts
+        self,
+        chunk: Chunk,
+        recon: Reconstruction,
+        alpha: float,
+        counts: StageCounts,
+        evidence: list[ViewDepth],
     ) -> Iterator[tuple[NDArrayF64, NDArrayF64, NDArrayF32]]:
         """Per view, its filtered city-frame points: (N, 3) xyz, (N, 4) conf+rgb, (N, C) raw features.
+
+        Each view's kept depths are appended to `evidence` (when the config keeps them).
 
         One view at a time, so memory follows a view, not a chunk, at full AV2 resolution.
         """
@@ -278,6 +291,10 @@ class TraversalBuilder:
             if cfg.mask_dynamic and len(view.dynamic_corners_cam_m):
                 keep &= ~box_mask(view.dynamic_corners_cam_m, view.intrinsics)
             counts.kept_dynamic += int(keep.sum())
+            if cfg.evidence_width_px:
+                evidence.append(
+                    view_depth(view.city_T_cam, view.intrinsics, points[..., 2], keep, cfg.evidence_width_px)
+                )
             rows, cols = np.nonzero(keep)
             xyz = view.city_T_cam.transform_points(points[rows, cols])
             rgb = view.image[rows, cols].astype(np.float64)

@@ -7,6 +7,10 @@ detector's logic from reconstruction noise.
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import urllib.request
+
 import numpy as np
 import pytest
 
@@ -14,7 +18,12 @@ from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, Contradi
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
+from priormap.retrieval import PatchQuery
+from priormap_client.maptile import MapTileClient
+from priormap_mapbuilder.builder import LayerWriter
 from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, ViewDepth, detect_changes, view_depth
+from priormap_mapbuilder.pipeline import BuiltTraversal, StageCounts
+from tests.support.procs import MapTileProcess
 
 CITY = "SYN"
 GREY, WHITE = 90, 230
@@ -86,7 +95,7 @@ def _box_surface(box: tuple[float, float, float, float, float]) -> np.ndarray:
 def _layer(xyz: np.ndarray, rgb: np.ndarray) -> LayerPoints:
     n = len(xyz)
     return LayerPoints(
-        xyz.astype(np.float32), np.ones(n, np.float16), rgb.astype(np.uint8), np.zeros((n, 0), np.float16)
+        xyz.astype(np.float32), np.ones(n, np.float16), rgb.astype(np.uint8), np.zeros((n, 64), np.float16)
     )
 
 
@@ -196,3 +205,25 @@ def test_bad_thresholds_are_refused() -> None:
         ChangeConfig(removed_share=0.0)
     with pytest.raises(InvalidArgument):
         ChangeConfig(min_through_views=0)
+
+
+def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(maptile: MapTileProcess) -> None:
+    """Builder -> a real map-tile process: prior read over gRPC, changes committed with the layers."""
+    prior_xyz, prior_rgb = _scene(with_box=True, paint=True)
+    old = TraversalMeta("old-drive", "old-drive", CITY, start_time_ns=1_000, end_time_ns=1_500)
+    with MapTileClient(maptile.grpc_target) as client:
+        client.ingest_traversal(old, _tiles(prior_xyz, prior_rgb))
+    new_xyz, new_rgb = _scene(with_box=False, paint=True)
+    built = BuiltTraversal(_meta(), _tiles(new_xyz, new_rgb), StageCounts(), tuple(_views([])))
+    written = LayerWriter(maptile.grpc_target).write(built)
+    assert written["changes"]["area_m2"]["removed"] >= 2.0
+    with urllib.request.urlopen(f"{maptile.http_base}/v1/changes?city={CITY}", timeout=30) as response:
+        items = json.load(response)
+    assert {(i["traversal_id"], i["tx"], i["ty"]) for i in items} == {("new-drive", 0, 0)}
+    assert "removed" in items[0]["kinds"] and items[0]["contradicted_voxels"] > 0
+    query = PatchQuery(CITY, SE3.from_yaw(0.0, np.array([11.0, 2.0, 0.0])), range_m=3.0)
+    with MapTileClient(maptile.grpc_target) as client:
+        served = client.get_patch(query)
+        kept = client.get_patch(dataclasses.replace(query, keep_contradicted=True))
+    high = lambda p: int(np.count_nonzero(p.columns["xyz_ego"][:, 2] > 0.5))  # noqa: E731
+    assert high(kept) > 100 and high(served) < 0.2 * high(kept)  # the van left the prior
