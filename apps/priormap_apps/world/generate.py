@@ -23,7 +23,8 @@ from priormap.geometry import SE3, transform_points_f32
 from priormap.typing import NDArrayF64, NDArrayI64
 from priormap_apps.world import av2io, scene
 from priormap_apps.world.agents import Agent, EgoTrajectory, agent_boxes, make_agents, plan_route, trajectory
-from priormap_apps.world.changes import WorldChange, city_views, clear_agents, describe_changes, plan_changes
+from priormap_apps.world.change_views import city_views, clear_agents, describe_changes
+from priormap_apps.world.changes import WorldChange, plan_changes
 from priormap_apps.world.city import City, CityConfig, build_city
 from priormap_apps.world.noise import value_noise
 from priormap_apps.world.render import ImageCuller, Lighting, classify, raycast, shade, tile_order

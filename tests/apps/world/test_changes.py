@@ -18,7 +18,8 @@ from priormap.data.mapgt import extract_map_geometries, find_map_file, load_vect
 from priormap.geometry import SE3
 from priormap_apps.cli.main import main
 from priormap_apps.world import scene
-from priormap_apps.world.changes import KINDS, NEAR_M, RepaintedGround, WorldChange, city_views
+from priormap_apps.world.change_views import city_views
+from priormap_apps.world.changes import KINDS, NEAR_M, RepaintedGround, WorldChange
 from priormap_apps.world.city import City, build_city
 from priormap_apps.world.generate import (
     LogPlan,
