@@ -19,7 +19,7 @@ import numpy as np
 
 from priormap.changes import KIND_NAMES, TraversalChanges
 from priormap.data import RING_CAMERAS
-from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey, TraversalMeta
 from priormap.transport import ClientTls
@@ -255,7 +255,10 @@ def fetch_prior(client: MapTileClient, meta: TraversalMeta, tiles: Iterable[Tile
     for tile in sorted(tiles):
         x0, y0, x1, y1 = tile.bounds_m
         centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
-        header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"))
+        try:
+            header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"))
+        except NotFound:  # the city's first traversal: no prior to compare with
+            return PriorPoints.from_layers([])
         owners = {lid: info.traversal_id for lid, info in tile_records_from_header(header).items()}
         columns.extend(c for lid, c in layers.items() if owners.get(lid) != meta.traversal_id)
     return PriorPoints.from_layers(columns)

@@ -1,0 +1,48 @@
+"""`priormap eval-changes`: map change detection scored against a world's scheduled changes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add the `eval-changes` command."""
+    parser = subparsers.add_parser(
+        "eval-changes",
+        help="ingest a world with scheduled changes in time order and score the changes the map found",
+        description="Start a map-tile service on a fresh store under --out, ingest every log of --world in "
+        "time order through the map builder (each log compared with the prior of its tiles and committed "
+        "with the changes it found), read the changes back over REST and score them against world.json: "
+        "precision and recall of changed tiles and of changed area at 0.5 m per change kind, and the "
+        "latency from the first log that saw a change to its flag. Writes changes.json, changes.md and "
+        "changes.png. The world comes from `priormap world --changes`.",
+    )
+    parser.add_argument("--world", required=True, type=Path, help="world directory (with changes)")
+    parser.add_argument("--out", required=True, type=Path, help="store, logs and report directory")
+    parser.add_argument("--backend", default="planesweep", help="reconstruction backend (planesweep, oracle)")
+    parser.add_argument("--frame-stride", type=int, default=2, help="every n-th timestamp of each log")
+    parser.add_argument("--planes", type=int, default=32, help="plane-sweep depth hypotheses (as the demo)")
+    parser.add_argument("--max-frames", type=int, default=0, help="at most this many timestamps (0: all)")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the ingest and the scoring; print the tables; returns the exit code."""
+    from priormap.errors import InvalidArgument
+    from priormap_apps.evaluation.change_run import report_markdown, run_change_eval
+    from priormap_mapbuilder.builder import IngestOptions
+
+    if args.frame_stride < 1 or args.max_frames < 0:
+        raise InvalidArgument("frame_stride", "need --frame-stride >= 1 and --max-frames >= 0")
+    if not (args.world / "world.json").is_file():
+        raise InvalidArgument("world", f"{args.world} has no world.json")
+    options = IngestOptions(
+        reconstruction=args.backend, frame_stride=args.frame_stride, max_frames=args.max_frames
+    )
+    figures = run_change_eval(args.world, args.out, options, planes=args.planes)
+    print(report_markdown(figures))
+    print(json.dumps({"out": str(args.out)}))
+    return 0

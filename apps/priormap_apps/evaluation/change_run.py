@@ -1,0 +1,174 @@
+"""`priormap eval-changes`: ingest a world's logs in time order into a fresh map, then score its changes.
+
+Every log goes the production way: the map builder builds it, compares it with the prior it reads from a
+real map-tile process over gRPC, and commits its layers with the changes it found. The changes are then
+read back from the map-tile service's REST API (`GET /v1/changes`) and scored against `world.json`
+(`evaluation/changes.py`). Outputs: `changes.json` (figures), `changes.md` (tables), `changes.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.request
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from priormap.changes import CELLS_PER_TILE, CHANGE_CELL_M, KIND_NAMES, TileChange, TraversalChanges
+from priormap.errors import FailedPrecondition
+from priormap.mapformat import TileKey
+from priormap.processes import ServiceProcess, free_port
+from priormap_apps.evaluation.changes import ChangeTruth, plot_changes, score_changes
+from priormap_mapbuilder.builder import (
+    BuilderEnvironment,
+    IngestOptions,
+    LayerWriter,
+    build_drive,
+    open_drive,
+)
+from priormap_mapbuilder.pipeline import BuiltTraversal
+from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
+
+NEAR_M = 25.0  # a log "drives near" a change when a camera passed within this of the region
+
+
+def _log_dirs(world: Path) -> list[Path]:
+    return sorted(
+        p for split in ("train", "val") if (world / split).is_dir() for p in (world / split).iterdir()
+    )
+
+
+def _near_changes(built: BuiltTraversal, truths: list[ChangeTruth]) -> list[str]:
+    """The changes whose region a camera of the drive came within NEAR_M of."""
+    centres = np.stack([v.cam_T_city.inverse().translation[:2] for v in built.views]) if built.views else None
+    if centres is None:
+        return []
+    out = []
+    for truth in truths:
+        lo, hi = truth.region_xy_m.min(axis=0), truth.region_xy_m.max(axis=0)
+        gap = np.maximum(np.maximum(lo - centres, centres - hi), 0.0)
+        if float(np.min(np.linalg.norm(gap, axis=1))) <= NEAR_M:
+            out.append(truth.change_id)
+    return out
+
+
+def fetch_changes(http_base: str, city: str) -> list[TraversalChanges]:
+    """Every committed change of a city, read back through the service's REST API (`GET /v1/changes`)."""
+    url = f"{http_base}/v1/changes?city={city}&since=0&max_cells={CELLS_PER_TILE**2}"
+    with urllib.request.urlopen(url, timeout=60) as response:
+        items = json.load(response)
+    by_traversal: dict[str, list[dict[str, Any]]] = {}
+    for item in items:
+        if item["truncated"]:
+            raise FailedPrecondition("changes", f"tile {item['tx']},{item['ty']}: cells were left out")
+        by_traversal.setdefault(item["traversal_id"], []).append(item)
+    bits = {name: bit for bit, name in KIND_NAMES.items()}
+    docs = []
+    for traversal_id, entries in by_traversal.items():
+        tiles = tuple(
+            TileChange(
+                TileKey(city, e["tx"], e["ty"]),
+                np.floor(np.asarray(e["cells_m"], np.float64).reshape(-1, 2) / CHANGE_CELL_M + 0.5).astype(
+                    np.int64
+                ),
+                np.array([sum(bits[k] for k in ks) for ks in e["cell_kinds"]], np.uint8),
+            )
+            for e in entries
+        )
+        docs.append(TraversalChanges(traversal_id, city, entries[0]["observed_time_ns"], tiles))
+    return docs
+
+
+def run_change_eval(
+    world: Path,
+    out: Path,
+    options: IngestOptions,
+    planes: int = 32,
+    say: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Ingest every log of `world` in time order through a real map-tile process; score; write the report."""
+    description = json.loads((world / "world.json").read_text())
+    truths = [ChangeTruth.from_json(e) for e in description.get("changes", [])]
+    if not truths:
+        raise FailedPrecondition(
+            "world", "world.json lists no changes; generate it with `priormap world --changes`"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    env = BuilderEnvironment(
+        data_roots=(world,), pca_dir=out / "pca", planesweep=PlaneSweepConfig(num_planes=planes)
+    )
+    logs = sorted(_log_dirs(world), key=lambda p: open_drive(p, options, env).time_span_ns[0])
+    grpc_port, http_port = free_port(), free_port()
+    args = ["serve", "maptile", "--store", str(out / "map.zarr"), "--grpc-port", str(grpc_port)]
+    args += ["--http-port", str(http_port), "--no-zenoh"]
+    service = ServiceProcess("maptile", args, out / "maptile.log")
+    target = f"127.0.0.1:{grpc_port}"
+    near: dict[str, list[str]] = {t.change_id: [] for t in truths}
+    log_times: dict[str, int] = {}
+    try:
+        service.wait_healthy(target)
+        writer = LayerWriter(target)
+        for i, log in enumerate(logs):
+            t0 = time.monotonic()
+            built = build_drive(log, options, env)
+            log_times[built.meta.log_id] = built.meta.start_time_ns
+            for change_id in _near_changes(built, truths):
+                near[change_id].append(built.meta.log_id)
+            written = writer.write(built)
+            found = written["changes"] or {"tiles": []}
+            took = time.monotonic() - t0
+            say(
+                f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
+                f"{len(found['tiles'])} tiles changed ({took:.0f} s)"
+            )
+        docs = fetch_changes(f"http://127.0.0.1:{http_port}", str(description.get("city_name", "SYN")))
+    finally:
+        service.stop()
+    figures = score_changes(truths, docs, near, log_times)
+    figures["settings"] = {
+        "reconstruction": options.reconstruction,
+        "frame_stride": options.frame_stride,
+        "logs": len(logs),
+    }
+    (out / "changes.json").write_text(json.dumps(figures, indent=2))
+    (out / "changes.md").write_text(report_markdown(figures))
+    plot_changes(truths, docs, out / "changes.png")
+    return figures
+
+
+def report_markdown(figures: dict[str, Any]) -> str:
+    """The figures as tables."""
+    lines = [
+        "| kind | changes | detectable | flagged | area recall | right kind | median latency (logs / h) |"
+    ]
+    lines.append("| --- | ---: | ---: | ---: | ---: | ---: | --- |")
+    for kind, k in figures["kinds"].items():
+        latency = (
+            f"{k['median_latency_logs']} / {k['median_latency_h']}"
+            if k["median_latency_logs"] is not None
+            else "—"
+        )
+        lines.append(
+            f"| {kind} | {k['changes']} | {k['detectable']} | {k['flagged']} | {k['area_recall']} "
+            f"| {k['area_recall_right_kind']} | {latency} |"
+        )
+    t = figures["tiles"]
+    lines += [
+        "",
+        f"Tiles: {t['flagged']} flagged, {t['expected']} expected; "
+        f"precision {t['precision']}, recall {t['recall']}.",
+    ]
+    lines.append(
+        f"Area: {figures['flagged_area_m2']:.1f} m² flagged, "
+        f"{figures['false_area_m2']:.1f} m² of it outside every change "
+        f"(area precision {figures['area_precision']})."
+    )
+    lines += ["", "| change | kind | detectable at | flagged area (m²) |", "| --- | --- | --- | ---: |"]
+    lines += [
+        f"| {c['change_id']} | {c['kind']} | {c['detectable_at'] or '—'} | {c['flagged_area_m2']:.1f} |"
+        for c in figures["changes"]
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,49 @@
+"""`priormap eval-changes` end to end: a world with changes ingested through a real map-tile process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from priormap_apps.world.generate import WorldConfig, generate_world
+from priormap_apps.world.sensors import LidarModel
+
+# Four short drives 2 s a frame apart, tiny images: seconds to render and to ingest with true depth.
+WORLD = WorldConfig(
+    seed=3,
+    num_logs=4,
+    num_frames=4,
+    width_px=32,
+    frame_rate_hz=0.5,
+    changes=True,
+    lidar=LidarModel(num_beams=16, num_azimuths=256),
+)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "priormap_apps.cli.main", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+
+
+def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    generate_world(WORLD, world)
+    out = tmp_path / "eval"
+    done = _cli(
+        "eval-changes", "--world", str(world), "--out", str(out), "--backend", "oracle", "--frame-stride", "1"
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    figures = json.loads((out / "changes.json").read_text())
+    assert set(figures["kinds"]) == {"barrier", "divider_removed", "building", "parked_row"}
+    assert figures["settings"]["logs"] == 4 and figures["tiles"]["expected"] >= 0
+    assert "| kind |" in (out / "changes.md").read_text() and (out / "changes.png").stat().st_size > 5_000
+    assert "4/4" in done.stdout or "log 4/4" in done.stdout + done.stderr
+
+
+def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
+    world = tmp_path / "plain"
+    generate_world(WorldConfig(seed=3, num_logs=2, num_frames=2, width_px=32, lidar=WORLD.lidar), world)
+    done = _cli("eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle")
+    assert done.returncode == 2 and "priormap world --changes" in done.stderr
