@@ -6,7 +6,7 @@ metadata (`PATCH_HEADER_KEY`), then one record batch per layer (rows in patch or
 every other column is a fixed-size list of its width (`xyz_ego` float32[3], `rgb` uint8[3], `descriptor`
 float16[D]). Batches wrap the cropped numpy arrays without a copy; the receiver copies each column once,
 into arrays preallocated from the header, and checks what it received like the gRPC path does
-(`priormap.wire.ColumnAssembler`).
+(`priormap.frames.ColumnAssembler`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 import numpy as np
 import pyarrow as pa
 
-from priormap import wire
+from priormap import frames, wire
 from priormap.errors import FailedPrecondition
 from priormap.mapformat import FLAT_COLUMNS
 from priormap.retrieval import Patch, PatchPlan
@@ -86,8 +86,8 @@ def patch_from_batches(schema: pa.Schema, batches: Iterable[pa.RecordBatch]) -> 
     raw = (schema.metadata or {}).get(PATCH_HEADER_KEY)
     if raw is None:
         raise FailedPrecondition("stream", "a Flight patch stream without its header")
-    header = wire.parse_frame(maptile_pb2.PatchHeader, raw, "Flight patch stream")
-    assembler = wire.ColumnAssembler(header.columns, int(header.point_count), "patch")
+    header = frames.parse_frame(maptile_pb2.PatchHeader, raw, "Flight patch stream")
+    assembler = frames.ColumnAssembler(header.columns, int(header.point_count), "patch")
     expected = patch_schema(header)
     if not schema.remove_metadata().equals(expected.remove_metadata()):
         raise FailedPrecondition("stream", f"schema {schema.remove_metadata()} is not the one declared")
@@ -97,6 +97,6 @@ def patch_from_batches(schema: pa.Schema, batches: Iterable[pa.RecordBatch]) -> 
     for batch in batches:
         for index, spec in enumerate(specs):
             data = _column_bytes(batch.column(index), spec)
-            assembler.add(wire.FrameChunk(spec.name, rows * sizes[spec.name], data, ""))
+            assembler.add(frames.FrameChunk(spec.name, rows * sizes[spec.name], data, ""))
         rows += batch.num_rows
     return wire.patch_from_header(header, assembler.finish())

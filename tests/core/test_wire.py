@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from priormap import wire
+from priormap import frames, wire
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.retrieval import Patch
@@ -18,20 +18,22 @@ from priormap.v1 import common_pb2, maptile_pb2
 def test_frames_are_byte_identical_to_protobuf(offset, size, layer_id):
     payload = np.random.default_rng(size).bytes(size)
     for outer, cls in (
-        (wire.PATCH_DATA_FIELD, maptile_pb2.PatchChunk),
-        (wire.TILES_DATA_FIELD, maptile_pb2.TilesChunk),
+        (frames.PATCH_DATA_FIELD, maptile_pb2.PatchChunk),
+        (frames.TILES_DATA_FIELD, maptile_pb2.TilesChunk),
     ):
         expected = cls(
             data=common_pb2.ColumnChunk(
                 column="descriptor", byte_offset=offset, data=payload, layer_id=layer_id
             )
         ).SerializeToString()
-        assert wire.column_chunk_frame(outer, "descriptor", offset, memoryview(payload), layer_id) == expected
+        assert (
+            frames.column_chunk_frame(outer, "descriptor", offset, memoryview(payload), layer_id) == expected
+        )
 
 
 def test_assembler_rejects_overlaps_and_gaps():
     spec = [common_pb2.ColumnSpec(name="rgb", dtype="uint8", width=3)]
-    asm = wire.ColumnAssembler(spec, 4, "test")
+    asm = frames.ColumnAssembler(spec, 4, "test")
     asm.add(common_pb2.ColumnChunk(column="rgb", byte_offset=0, data=b"\x01" * 6))
     with pytest.raises(InvalidArgument):
         asm.add(common_pb2.ColumnChunk(column="rgb", byte_offset=3, data=b"\x02" * 3))
@@ -70,11 +72,11 @@ def test_intrinsics_round_trip_and_validation():
 def test_data_frames_decode_as_views_equal_to_protobuf(offset, size, layer_id):
     payload = np.random.default_rng(size).bytes(size)
     for outer, cls in (
-        (wire.PATCH_DATA_FIELD, maptile_pb2.PatchChunk),
-        (wire.TILES_DATA_FIELD, maptile_pb2.TilesChunk),
+        (frames.PATCH_DATA_FIELD, maptile_pb2.PatchChunk),
+        (frames.TILES_DATA_FIELD, maptile_pb2.TilesChunk),
     ):
-        frame = wire.column_chunk_frame(outer, "descriptor", offset, memoryview(payload), layer_id)
-        chunk = wire.decode_data_frame(frame, outer)
+        frame = frames.column_chunk_frame(outer, "descriptor", offset, memoryview(payload), layer_id)
+        chunk = frames.decode_data_frame(frame, outer)
         expected = cls.FromString(frame).data
         assert chunk is not None
         assert (chunk.column, chunk.byte_offset, chunk.layer_id) == (
@@ -90,14 +92,14 @@ def _encoded(fields):
     """A PatchChunk with `data` = the given (number, wire type, value) fields, in that order."""
     inner = b""
     for number, wire_type, value in fields:
-        inner += wire._varint(number << 3 | wire_type)
-        inner += wire._varint(value) if wire_type == 0 else wire._varint(len(value)) + value
-    return bytes([wire.PATCH_DATA_FIELD << 3 | 2]) + wire._varint(len(inner)) + inner
+        inner += frames._varint(number << 3 | wire_type)
+        inner += frames._varint(value) if wire_type == 0 else frames._varint(len(value)) + value
+    return bytes([frames.PATCH_DATA_FIELD << 3 | 2]) + frames._varint(len(inner)) + inner
 
 
 def test_other_valid_encodings_decode_as_protobuf_does():
     reordered = _encoded([(3, 2, b"\x01\x02"), (2, 0, 6), (1, 2, b"rgb")])
-    chunk = wire.decode_data_frame(reordered, wire.PATCH_DATA_FIELD)
+    chunk = frames.decode_data_frame(reordered, frames.PATCH_DATA_FIELD)
     assert chunk is not None
     assert (chunk.column, chunk.byte_offset, bytes(chunk.data)) == ("rgb", 6, b"\x01\x02")
     others = [
@@ -108,10 +110,10 @@ def test_other_valid_encodings_decode_as_protobuf_does():
         _encoded([(1, 2, b"rgb")]) * 2,  # two data fields: protobuf merges them
     ]
     for frame in others:
-        assert wire.decode_data_frame(frame, wire.PATCH_DATA_FIELD) is None
+        assert frames.decode_data_frame(frame, frames.PATCH_DATA_FIELD) is None
         maptile_pb2.PatchChunk.FromString(frame)  # valid protobuf all the same
     for broken in (b"", b"\x12", b"\x12\x05\x0a\x03rg", _encoded([(1, 2, b"\xff\xfe")])):
-        assert wire.decode_data_frame(broken, wire.PATCH_DATA_FIELD) is None
+        assert frames.decode_data_frame(broken, frames.PATCH_DATA_FIELD) is None
 
 
 def _patch(n=5, d=4):

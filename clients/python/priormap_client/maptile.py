@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import grpc
 
-from priormap import wire, wire_changes
+from priormap import frames, wire, wire_changes
 from priormap.changes import TraversalChanges
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied, PriormapError
 from priormap.geometry import SE3
@@ -187,7 +187,9 @@ class MapTileClient:
         def call(t: float) -> tuple[maptile_pb2.TilesHeader, dict[str, dict[str, NDArrayAny]]]:
             stream = iter(self._tile_frames(request, timeout=t, metadata=self._metadata))
             frame = next(stream, None)
-            first = None if frame is None else wire.parse_frame(maptile_pb2.TilesChunk, frame, "tiles stream")
+            first = (
+                None if frame is None else frames.parse_frame(maptile_pb2.TilesChunk, frame, "tiles stream")
+            )
             if first is None or first.WhichOneof("part") != "header":
                 raise FailedPrecondition("stream", "tiles stream did not start with a header")
             layers = wire.layers_from_tile_stream(first.header, wire.tile_chunks_of_frames(stream))

@@ -15,7 +15,7 @@ from grpc_health.v1 import _async as health_aio  # the asyncio servicer (grpc_he
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from priormap import wire, wire_changes
+from priormap import frames, wire, wire_changes
 from priormap.errors import InvalidArgument, PriormapError
 from priormap.mapformat import TileKey
 from priormap.retrieval import Patch
@@ -147,13 +147,13 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
         )
         first_cols = next((cols for t in diff.tiles for _, cols in t.layers), None)
         if first_cols is not None:
-            header.columns.extend(wire.column_spec(n, first_cols[n]) for n in diff.columns)
+            header.columns.extend(frames.column_spec(n, first_cols[n]) for n in diff.columns)
         yield maptile_pb2.TilesChunk(header=header).SerializeToString()
         for tile in diff.tiles:
             for layer, cols in tile.layers:
                 self._check_deadline(context)
-                for frame in wire.iter_column_frames(
-                    wire.TILES_DATA_FIELD,
+                for frame in frames.iter_column_frames(
+                    frames.TILES_DATA_FIELD,
                     {n: cols[n] for n in diff.columns},
                     {},
                     layer.layer_id,

@@ -39,7 +39,7 @@ def test_a_change_is_detectable_only_after_a_log_in_the_other_state() -> None:
 def test_found_area_right_kind_and_latency() -> None:
     barrier = _truth("b1", "barrier", 10, 20, changed={"b", "c"}, original={"a"})
     divider = _truth("d1", "divider_removed", 30, 40, changed={"c"}, original={"a", "b"})
-    docs = [_doc("c", _cells(10, 20) + [(90, 90)], KIND_ADDED)]  # found one log late, plus a false cell
+    docs = [_doc("c", [*_cells(10, 20), (90, 90)], KIND_ADDED)]  # found one log late, plus a false cell
     near = {"b1": ["a", "b", "c"], "d1": ["a", "b", "c"]}
     figures = score_changes([barrier, divider], docs, near, TIMES)
     b = figures["kinds"]["barrier"]

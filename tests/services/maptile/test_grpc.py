@@ -9,7 +9,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from priormap import wire
+from priormap import frames, wire
 from priormap.errors import FailedPrecondition, NotFound, PermissionDenied
 from priormap.geometry import SE3
 from priormap.retrieval import PatchQuery
@@ -139,10 +139,10 @@ def _raw_put(channel, session, cols, point_count=None, tile=(0, 0)):
         session_id=session,
         tile=common_pb2.TileKey(city="PIT", tx=tile[0], ty=tile[1]),
         point_count=n,
-        columns=[wire.column_spec(k, v) for k, v in cols.items()],
+        columns=[frames.column_spec(k, v) for k, v in cols.items()],
     )
     chunks = [maptile_pb2.PutLayerChunk(header=header)]
-    chunks += [maptile_pb2.PutLayerChunk(data=c) for c in wire.iter_column_chunks(cols)]
+    chunks += [maptile_pb2.PutLayerChunk(data=c) for c in frames.iter_column_chunks(cols)]
     return stub.PutLayer(iter(chunks), timeout=10, metadata=(("authorization", f"Bearer {TOKEN}"),))
 
 
@@ -187,7 +187,7 @@ def test_oversized_message_is_refused(server, client):
                 session_id=session,
                 tile=common_pb2.TileKey(city="PIT", tx=0, ty=0),
                 point_count=n,
-                columns=[wire.column_spec(k, v) for k, v in cols.items()],
+                columns=[frames.column_spec(k, v) for k, v in cols.items()],
             )
         )
     ]

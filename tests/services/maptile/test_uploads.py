@@ -14,7 +14,7 @@ import grpc
 import numpy as np
 import pytest
 
-from priormap import wire
+from priormap import frames, wire
 from priormap.mapformat import MAX_LAYER_POINTS, TileKey
 from priormap.v1 import common_pb2, maptile_pb2, maptile_pb2_grpc
 from priormap_client import MapTileClient, ServiceUnavailable
@@ -71,7 +71,7 @@ def _header(session, tile, point_count, descriptor_dim=64):
             session_id=session,
             tile=wire.tile_to_proto(tile),
             point_count=point_count,
-            columns=[wire.column_spec(k, v) for k, v in points.columns().items()],
+            columns=[frames.column_spec(k, v) for k, v in points.columns().items()],
         )
     )
 
