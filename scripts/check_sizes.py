@@ -17,7 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "core/priormap/retrieval.py": "planning, exclusion and the compacted merge; the merge can move",
     "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",
     "apps/priormap_apps/world/city.py": "streets, blocks and the vector map; the vector map can move",
     "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",

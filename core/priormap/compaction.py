@@ -19,8 +19,8 @@ import numpy as np
 
 from priormap.errors import InvalidArgument
 from priormap.mapformat import MERGED_COLUMNS, VOXEL_SIZE_M
-from priormap.retrieval import voxel_groups, voxel_keys
 from priormap.typing import NDArrayAny
+from priormap.voxel_merge import voxel_groups, voxel_keys
 
 # Rows merged in one step: bounds the float64 temporaries (rows x D x 8 bytes).
 DEFAULT_BATCH_ROWS = 1 << 19
