@@ -8,12 +8,14 @@ Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
   number and share is removed. This is a visibility test against depth maps, equivalent to tracing the
   views' rays through the prior's voxels but costing one projection per (prior point, view).
 - **added** (new occupied space): confident new points with no prior point within `clearance_m`, standing
-  above the ground that the prior observed in that cell (so new coverage is not mistaken for change).
-- **appearance**: cells whose ground both observed but whose brightness, relative to the rest of the
-  tile's ground in the same drive (lighting differs between drives), crosses the paint contrast: lane
-  paint repainted or removed.
+  above the ground that the prior observed in that cell, and in front of prior points in several views:
+  the prior saw through where the new surface stands (so new coverage, a facade's upper floors seen for
+  the first time, is not mistaken for change).
+- **appearance**: cells whose ground both observed, bright (lane paint, relative to the drive's median
+  ground: lighting differs between drives) in one drive and with nothing bright around in the other:
+  paint removed or added.
 
-Isolated cells are reconstruction noise: only connected regions of `min_region_cells` cells count.
+Isolated cells are reconstruction noise: only regions of `min_region_cells` cells count.
 
 Notation: N prior points, V views, P new points.
 """
@@ -29,6 +31,7 @@ from scipy.spatial import cKDTree
 
 from priormap.changes import (
     CELLS_PER_TILE,
+    CHANGE_CELL_M,
     KIND_ADDED,
     KIND_APPEARANCE,
     KIND_REMOVED,
@@ -50,22 +53,27 @@ class ChangeConfig:
 
     Attributes:
         max_depth_m: a view's depth counts as evidence up to this distance.
+        background_depth_m: a new point stands in front of prior points up to this far behind it.
         margin_m, rel_margin: a point is seen through when the view's depth exceeds its depth by
             `margin_m + rel_margin * depth`; it is confirmed within the same tolerance.
-        min_through_views: views that must see through a prior point to contradict it.
+        min_through_views: views that must see through a prior point to contradict it, and in which a
+            new point must stand in front of a prior point to count as added.
         min_cell_points: contradicted or added points a cell needs.
         removed_share: and the share of the cell's prior points that are contradicted.
         clearance_m: an added point has no prior point closer than this.
         min_height_m: and stands this high above the prior's lowest point around its cell.
         min_confidence: added points need this reconstruction confidence.
         ground_band_m: the ground of a cell: points within this of its lowest point.
-        paint_contrast: relative brightness that counts as paint.
-        appearance_delta: relative brightness change that counts as repainting.
-        min_region_cells: connected changed cells (8-neighbourhood) a region needs.
+        appearance_range_m: paint is judged only within this distance of the new drive's cameras (farther,
+            a voxel mixes paint and asphalt).
+        paint_contrast: relative brightness of a cell's brightest ground point that counts as paint.
+        appearance_delta: and the cell of the other drive and its neighbours stay this much darker.
+        min_region_cells: changed cells a region needs (cells up to 1 m apart join one region).
         evidence_width_px: the width a view's depth map is min-pooled to (memory per view).
     """
 
     max_depth_m: float = 30.0
+    background_depth_m: float = 60.0
     margin_m: float = 0.5
     rel_margin: float = 0.05
     min_through_views: int = 2
@@ -75,8 +83,9 @@ class ChangeConfig:
     min_height_m: float = 0.25
     min_confidence: float = 0.5
     ground_band_m: float = 0.15
+    appearance_range_m: float = 15.0
     paint_contrast: float = 1.35
-    appearance_delta: float = 0.3
+    appearance_delta: float = 0.2
     min_region_cells: int = 4
     evidence_width_px: int = 96
 
@@ -138,31 +147,60 @@ class PriorPoints:
         return cls(xyz, rgb)
 
 
-def seen_through(prior: NDArrayF64, views: Sequence[ViewDepth], cfg: ChangeConfig) -> NDArrayBool:
-    """(N,) prior points that at least `min_through_views` views see through and none confirms."""
+def _in_reach(order: NDArrayI64, xyz: NDArrayF64, xs: NDArrayF64, centre: NDArrayF64, r: float) -> NDArrayI64:
+    """Indices of the points within r of `centre` in x and y (`xs`: x of the points in `order`)."""
+    lo, hi = np.searchsorted(xs, [centre[0] - r, centre[0] + r])
+    idx = order[lo:hi]
+    near: NDArrayI64 = idx[np.abs(xyz[idx, 1] - centre[1]) <= r]
+    return near
+
+
+def visibility(
+    prior: NDArrayF64,
+    prior_ground: NDArrayBool,
+    candidates: NDArrayF64,
+    views: Sequence[ViewDepth],
+    cfg: ChangeConfig,
+) -> tuple[NDArrayBool, NDArrayI64]:
+    """Both tests against the new drive's views, one projection of the prior per view.
+
+    Returns:
+        (N,) prior points that at least `min_through_views` views see through and none confirms;
+        (P,) per candidate new point, the views in which it stands in front of prior *ground* at its
+        pixel: the prior saw that ground, so nothing stood where the new surface is. (Any prior point
+        would not do: a building's far facade, seen from another street, lies behind its near facade,
+        which the prior may simply never have seen.)
+    """
     through = np.zeros(len(prior), np.int32)
     confirmed = np.zeros(len(prior), np.int32)
+    occludes = np.zeros(len(candidates), np.int64)
     order = np.argsort(prior[:, 0], kind="stable")
-    xs = prior[order, 0]
+    c_order = np.argsort(candidates[:, 0], kind="stable")
+    xs, c_xs = prior[order, 0], candidates[c_order, 0]
     for view in views:
         centre = view.cam_T_city.inverse().translation
-        lo, hi = np.searchsorted(xs, [centre[0] - cfg.max_depth_m, centre[0] + cfg.max_depth_m])
-        idx = order[lo:hi]
-        idx = idx[np.abs(prior[idx, 1] - centre[1]) <= cfg.max_depth_m]
+        idx = _in_reach(order, prior, xs, centre, cfg.background_depth_m)
         if not idx.size:
             continue
-        hit, depth_at, z = _project(view, prior[idx], cfg.max_depth_m)
+        hit, pixel, depth_at, z = _project(view, prior[idx], cfg.background_depth_m)
         tol = cfg.margin_m + cfg.rel_margin * z
-        through[idx[hit]] += depth_at > z + tol
-        confirmed[idx[hit]] += np.abs(depth_at - z) <= tol
-    out: NDArrayBool = (through >= cfg.min_through_views) & (confirmed == 0)
-    return out
+        tested = z <= cfg.max_depth_m
+        through[idx[hit[tested]]] += (depth_at > z + tol)[tested]
+        confirmed[idx[hit[tested]]] += (np.abs(depth_at - z) <= tol)[tested]
+        c_idx = _in_reach(c_order, candidates, c_xs, centre, cfg.max_depth_m)
+        if c_idx.size and hit.size:
+            farthest = np.zeros(view.depth_m.size)
+            ground = prior_ground[idx[hit]]
+            np.maximum.at(farthest, pixel[ground], z[ground])
+            c_hit, c_pixel, _, c_z = _project(view, candidates[c_idx], cfg.max_depth_m)
+            occludes[c_idx[c_hit]] += farthest[c_pixel] > c_z + cfg.margin_m + cfg.rel_margin * c_z
+    return (through >= cfg.min_through_views) & (confirmed == 0), occludes
 
 
 def _project(
     view: ViewDepth, xyz: NDArrayF64, max_depth_m: float
-) -> tuple[NDArrayI64, NDArrayF32, NDArrayF64]:
-    """Indices of the points inside the view with finite depth there, that depth, and the points' z."""
+) -> tuple[NDArrayI64, NDArrayI64, NDArrayF32, NDArrayF64]:
+    """Points inside the view where it has a depth: their indices, pooled pixels, that depth, their z."""
     cam = view.cam_T_city.transform_points(xyz)
     k = view.intrinsics
     z = cam[:, 2]
@@ -174,7 +212,8 @@ def _project(
     hit = np.flatnonzero(inside)
     depth_at = view.depth_m[v[hit], u[hit]]
     finite = np.isfinite(depth_at)
-    return hit[finite], depth_at[finite], z[hit[finite]]
+    hit = hit[finite]
+    return hit, v[hit] * w + u[hit], depth_at[finite], z[hit]
 
 
 def _cell_ids(cells: NDArrayI64) -> NDArrayI64:
@@ -204,13 +243,11 @@ def removed_cells(prior: PriorPoints, through: NDArrayBool, cfg: ChangeConfig) -
     return hit_ids[(hit_count >= cfg.min_cell_points) & (hit_count >= cfg.removed_share * total)]
 
 
-def added_points(
-    prior: PriorPoints, new: LayerPoints, tree: cKDTree | None, cfg: ChangeConfig
-) -> NDArrayBool:
+def clear_points(prior: PriorPoints, new: LayerPoints, tree: cKDTree, cfg: ChangeConfig) -> NDArrayBool:
     """(P,) confident new points clear of the prior and above the ground it saw around their cell."""
     xyz = new.xyz_city.astype(np.float64)
-    if tree is None or not len(xyz):
-        return np.zeros(len(xyz), bool)
+    if not len(xyz):
+        return np.zeros(0, bool)
     confident = new.confidence.astype(np.float32) >= cfg.min_confidence
     dist, _ = tree.query(xyz, k=1, distance_upper_bound=cfg.clearance_m)
     clear = confident & ~np.isfinite(dist)
@@ -237,43 +274,78 @@ def _cell_min_z(xyz: NDArrayF64, dilate: bool = False) -> tuple[NDArrayI64, NDAr
     return ids[first], z[first]
 
 
-def _ground_brightness(
-    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float
-) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Per cell: ids, ground height, mean ground brightness relative to the median ground, point count."""
+def _ground_mask(xyz: NDArrayF64, band_m: float) -> NDArrayBool:
+    """(N,) points within `band_m` of their cell's lowest point."""
     ids = _cell_ids(cells_of(xyz))
     floor_ids, floor_z = _cell_min_z(xyz)
-    ground = xyz[:, 2] <= floor_z[np.searchsorted(floor_ids, ids)] + band_m
+    ground: NDArrayBool = xyz[:, 2] <= floor_z[np.searchsorted(floor_ids, ids)] + band_m
+    return ground
+
+
+def _ground_brightness(
+    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float
+) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64]:
+    """Per cell: ids, ground height, brightest ground point relative to the drive's median ground.
+
+    The brightest point, not the mean: a 15 cm line of paint is a few voxels of a 0.5 m cell.
+    """
+    ids = _cell_ids(cells_of(xyz))
+    floor_ids, floor_z = _cell_min_z(xyz)
+    ground = _ground_mask(xyz, band_m)
     luma = rgb[ground].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
     if not luma.size:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0)
-    rel = luma / max(float(np.median(luma)), 1.0)
-    uniq, total = _per_cell(ids[ground], rel)
-    _, count = _per_cell(ids[ground])
-    return uniq, floor_z[np.searchsorted(floor_ids, uniq)], total / count, count
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    uniq, inv = np.unique(ids[ground], return_inverse=True)
+    brightest = np.zeros(len(uniq))
+    np.maximum.at(brightest, inv, luma / max(float(np.median(luma)), 1.0))
+    return uniq, floor_z[np.searchsorted(floor_ids, uniq)], brightest
+
+
+def _around_max(ids: NDArrayI64, values: NDArrayF64, at: NDArrayI64) -> NDArrayF64:
+    """Per cell of `at`, the largest value of `ids` in its 3 x 3 neighbourhood (-inf where none)."""
+    x, y = _cell_xy(at)
+    best = np.full(len(at), -np.inf)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            near = _cell_ids(np.stack([x + dx, y + dy], axis=1))
+            pos = np.clip(np.searchsorted(ids, near), 0, len(ids) - 1)
+            best = np.maximum(best, np.where(ids[pos] == near, values[pos], -np.inf))
+    return best
 
 
 def appearance_cells(prior: PriorPoints, new: LayerPoints, cfg: ChangeConfig) -> NDArrayI64:
-    """Cells whose ground, at the same height in both, crossed the paint contrast between the drives."""
-    a_ids, a_z, a_rel, a_n = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m)
-    b_ids, b_z, b_rel, b_n = _ground_brightness(new.xyz_city.astype(np.float64), new.rgb, cfg.ground_band_m)
+    """Cells where paint went or came: bright in one drive, nothing bright around them in the other.
+
+    Comparing with the other drive's 3 x 3 neighbourhood, not its cell, keeps paint that merely falls
+    into the next cell (a different sampling of the same line) from counting.
+    """
+    a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m)
+    b_ids, b_z, b_rel = _ground_brightness(new.xyz_city.astype(np.float64), new.rgb, cfg.ground_band_m)
+    if not len(a_ids) or not len(b_ids):
+        return np.zeros(0, np.int64)
     common, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
-    a, b = a_rel[ia], b_rel[ib]
     same_ground = np.abs(a_z[ia] - b_z[ib]) <= cfg.ground_band_m
-    enough = (a_n[ia] >= 2) & (b_n[ib] >= 2)
-    crossed = (np.maximum(a, b) >= cfg.paint_contrast) & (np.minimum(a, b) < cfg.paint_contrast)
-    return common[same_ground & enough & crossed & (np.abs(a - b) >= cfg.appearance_delta)]
+    plain = cfg.paint_contrast - cfg.appearance_delta
+    went = (a_rel[ia] >= cfg.paint_contrast) & (_around_max(b_ids, b_rel, common) < plain)
+    came = (b_rel[ib] >= cfg.paint_contrast) & (_around_max(a_ids, a_rel, common) < plain)
+    found: NDArrayI64 = common[same_ground & (went | came)]
+    return found
 
 
 def keep_regions(ids: NDArrayI64, min_cells: int) -> NDArrayI64:
-    """The cells of connected regions (8-neighbourhood) of at least `min_cells` cells."""
+    """The cells of regions of at least `min_cells` cells; cells up to two apart (1 m) join one region.
+
+    A row of cones 1.5 m apart is one region; a lone cell with nothing within 1 m is noise.
+    """
     if not ids.size or min_cells <= 1:
         return ids
     x, y = _cell_xy(ids)
     x0, y0 = x.min(), y.min()
     grid = np.zeros((int(x.max() - x0) + 1, int(y.max() - y0) + 1), bool)
     grid[x - x0, y - y0] = True
-    labels, _ = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    labels, _ = ndimage.label(
+        ndimage.binary_dilation(grid, np.ones((3, 3), bool)), structure=np.ones((3, 3), bool)
+    )
     sizes = np.bincount(labels.ravel())
     kept: NDArrayI64 = ids[sizes[labels[x - x0, y - y0]] >= min_cells]
     return kept
@@ -290,15 +362,17 @@ def detect_changes(
     cfg = cfg or ChangeConfig()
     if not len(prior.xyz_city) or not new_layers:
         return TraversalChanges(meta.traversal_id, meta.city, meta.start_time_ns, ())
-    through = seen_through(prior.xyz_city, views, cfg)
-    tree = cKDTree(prior.xyz_city)
     merged = _concat(list(new_layers.values()))
+    clear = np.flatnonzero(clear_points(prior, merged, cKDTree(prior.xyz_city), cfg))
+    candidates = merged.xyz_city[clear].astype(np.float64)
+    through, occludes = visibility(
+        prior.xyz_city, _ground_mask(prior.xyz_city, cfg.ground_band_m), candidates, views, cfg
+    )
+    added = candidates[occludes >= cfg.min_through_views]  # new surface where the prior saw through
     found = {
         KIND_REMOVED: removed_cells(prior, through, cfg),
-        KIND_ADDED: _count_cells(
-            merged.xyz_city[added_points(prior, merged, tree, cfg)], cfg.min_cell_points
-        ),
-        KIND_APPEARANCE: appearance_cells(prior, merged, cfg),
+        KIND_ADDED: _count_cells(added, cfg.min_cell_points),
+        KIND_APPEARANCE: _within(appearance_cells(prior, merged, cfg), views, cfg.appearance_range_m),
     }
     # An object's base that came or went also changes how the ground looks there: not a repaint.
     solid = _dilate(np.concatenate([found[KIND_REMOVED], found[KIND_ADDED]]))
@@ -314,6 +388,18 @@ def detect_changes(
     return TraversalChanges(
         meta.traversal_id, meta.city, meta.start_time_ns, tuple(t for t in tiles if t is not None)
     )
+
+
+def _within(ids: NDArrayI64, views: Sequence[ViewDepth], range_m: float) -> NDArrayI64:
+    """The cells whose centre lies within `range_m` (in x, y) of a camera of `views`."""
+    if not ids.size or not views:
+        return ids[:0]
+    cams = np.stack([v.cam_T_city.inverse().translation[:2] for v in views])
+    x, y = _cell_xy(ids)
+    centres = (np.stack([x, y], axis=1) + 0.5) * CHANGE_CELL_M
+    dist, _ = cKDTree(cams).query(centres, k=1)
+    near: NDArrayI64 = ids[dist <= range_m]
+    return near
 
 
 def _dilate(ids: NDArrayI64) -> NDArrayI64:
