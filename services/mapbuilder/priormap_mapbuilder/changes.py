@@ -77,7 +77,7 @@ class ChangeConfig:
     margin_m: float = 0.5
     rel_margin: float = 0.05
     min_through_views: int = 2
-    min_cell_points: int = 3
+    min_cell_points: int = 2
     removed_share: float = 0.3
     clearance_m: float = 0.45
     min_height_m: float = 0.25
