@@ -59,6 +59,14 @@ def ensure_world(config: AblationConfig, world: Path, say: Say) -> None:
             raise FailedPrecondition(
                 "world", f"{world} was generated with other settings (found, wanted): {differs}"
             )
+        written = json.loads(meta_path.read_text()).get("written_logs")
+        if written is not None and len(written) != config.num_logs:
+            # e.g. the demo's world: the same settings, but only the few logs the demo needs
+            raise FailedPrecondition(
+                "world",
+                f"{world} holds {len(written)} of its {config.num_logs} logs ({written}); "
+                "an ablation needs all of them: give a new --world",
+            )
         say(f"world: reusing {world}")
         return
     from priormap_apps.world.generate import WorldConfig, generate_world

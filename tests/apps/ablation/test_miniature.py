@@ -17,7 +17,7 @@ import priormap_perception
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap_apps.ablation.config import DEFAULT_ROWS, REMOVED, ROWS, WITHOUT_PRIOR, miniature, preset
-from priormap_apps.ablation.run import claim_row, run_ablation
+from priormap_apps.ablation.run import claim_row, ensure_world, run_ablation
 from priormap_apps.ablation.seeds_report import write_summary
 from priormap_apps.cli.main import main
 from priormap_apps.evaluation.predictions import read_predictions
@@ -465,3 +465,22 @@ def test_sweep_settings_reach_the_store_record() -> None:
     assert larger.store_settings()["num_logs"] == 16 and larger.store_settings()["val_logs"] == 4
     with pytest.raises(InvalidArgument, match="val_logs"):
         preset("standard", num_logs=4, val_logs=4)
+
+
+def test_a_world_with_only_some_of_its_logs_is_refused(tmp_path: Path) -> None:
+    """The demo writes 4 logs of the 16-log `small` world: same settings, not an ablation's world."""
+    config = preset("small")
+    recorded = {
+        "seed": config.world_seed,
+        "num_logs": config.num_logs,
+        "num_frames": config.num_frames,
+        "width_px": config.width_px,
+        "val_logs": config.val_logs,
+    }
+    (tmp_path / "world.json").write_text(json.dumps({"config": recorded, "written_logs": [0, 2, 5, 13]}))
+    with pytest.raises(FailedPrecondition, match="holds 4 of its 16 logs"):
+        ensure_world(config, tmp_path, say=lambda _: None)
+    (tmp_path / "world.json").write_text(json.dumps({"config": recorded, "written_logs": list(range(16))}))
+    messages: list[str] = []
+    ensure_world(config, tmp_path, say=messages.append)
+    assert messages == [f"world: reusing {tmp_path}"]
