@@ -48,6 +48,9 @@ class MapBuilderSettings(BaseSettings):
     cities: list[str] = Field(default_factory=list, description="accepted city codes (empty: any)")
     pca_dir: str = Field("./data/pca", description="versioned PCA bases (<version>.npz)")
     maptile_target: str = "127.0.0.1:50051"
+    detect_changes: bool = Field(
+        True, description="compare each drive with the served prior and commit the changes it finds"
+    )
     maptile_token: SecretStr = SecretStr("")
     maptile_tls_ca_file: str = Field("", description="PEM CA of the map-tile service's TLS certificate")
     worker_id: str = Field("", description="name in job records and events (default: host-pid)")

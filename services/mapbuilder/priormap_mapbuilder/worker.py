@@ -76,7 +76,10 @@ class MapBuilderService:
         self.worker_id = settings.worker_id or f"{socket.gethostname()}-{os.getpid()}"
         maptile_tls = ClientTls(settings.maptile_tls_ca_file) if settings.maptile_tls_ca_file else None
         self.writer = LayerWriter(
-            settings.maptile_target, settings.maptile_token.get_secret_value(), tls=maptile_tls
+            settings.maptile_target,
+            settings.maptile_token.get_secret_value(),
+            tls=maptile_tls,
+            detect=settings.detect_changes,
         )
         self._listeners: list[Listener] = []
         self._stop = threading.Event()
