@@ -8,18 +8,9 @@ import sys
 from pathlib import Path
 
 from priormap_apps.world.generate import WorldConfig, generate_world
-from priormap_apps.world.sensors import LidarModel
+from tests.support.worlds import CHANGED_WORLD
 
-# Four short drives 2 s a frame apart, tiny images: seconds to render and to ingest with true depth.
-WORLD = WorldConfig(
-    seed=3,
-    num_logs=4,
-    num_frames=4,
-    width_px=32,
-    frame_rate_hz=0.5,
-    changes=True,
-    lidar=LidarModel(num_beams=16, num_azimuths=256),
-)
+WORLD = CHANGED_WORLD
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:

@@ -31,18 +31,9 @@ from priormap_apps.world.generate import (
     world_description,
 )
 from priormap_apps.world.scene import BoxSet
-from priormap_apps.world.sensors import LidarModel
+from tests.support.worlds import CHANGED_WORLD
 
-# Four short drives 2 s a frame apart (so each covers ~50 m), tiny images and LiDAR: about 2 s to render.
-CHANGED = WorldConfig(
-    seed=3,
-    num_logs=4,
-    num_frames=4,
-    width_px=32,
-    frame_rate_hz=0.5,
-    changes=True,
-    lidar=LidarModel(num_beams=16, num_azimuths=256),
-)
+CHANGED = CHANGED_WORLD
 Planned = tuple[City, list[LogPlan], tuple[WorldChange, ...], list[City]]
 
 
