@@ -147,3 +147,22 @@ def settings_message(error: Mapping[str, Any]) -> str:
         return "is not a setting"
     message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
     return message[:1].lower() + message[1:] + got
+
+
+def parse_tiles(city: str, specs: list[str]) -> list[Any]:
+    """TileKeys of `--tile TX,TY` values of `city` (InvalidArgument naming --tile otherwise)."""
+    from priormap.errors import InvalidArgument
+    from priormap.mapformat import TileKey, validate_city
+
+    if specs and not city:
+        raise InvalidArgument("tile", "--tile needs --city")
+    if specs:
+        validate_city(city)
+    tiles = []
+    for spec in specs:
+        try:
+            tx, ty = (int(p) for p in spec.split(","))
+        except ValueError as exc:
+            raise InvalidArgument("tile", f"--tile {spec!r} is not TX,TY (two integers)") from exc
+        tiles.append(TileKey(city, tx, ty))
+    return tiles

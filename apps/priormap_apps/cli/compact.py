@@ -7,7 +7,7 @@ import json
 import time
 from typing import Any
 
-from priormap_apps.cli.common import add_setting_argument, validated_settings
+from priormap_apps.cli.common import add_setting_argument, parse_tiles, validated_settings
 from priormap_apps.cli.serve import MAPTILE
 
 
@@ -41,32 +41,12 @@ def register(subparsers: Any) -> None:
     compact.set_defaults(run=_compact)
 
 
-def _tiles(city: str, specs: list[str]) -> list[Any] | None:
-    from priormap.errors import InvalidArgument
-    from priormap.mapformat import TileKey, validate_city
-
-    if not specs:
-        return None
-    if not city:
-        raise InvalidArgument("tile", "--tile needs --city")
-    validate_city(city)
-    tiles = []
-    for spec in specs:
-        parts = spec.split(",")
-        try:
-            tx, ty = (int(p) for p in parts)
-        except ValueError as exc:
-            raise InvalidArgument("tile", f"{spec!r} is not TX,TY (two integers)") from exc
-        tiles.append(TileKey(city, tx, ty))
-    return tiles
-
-
 def _compact(args: argparse.Namespace) -> int:
     from priormap_maptile.main import open_store
     from priormap_maptile.service import MapTileService
     from priormap_maptile.settings import load_settings
 
-    tiles = _tiles(args.city, args.tile)
+    tiles = parse_tiles(args.city, args.tile) or None
     settings = validated_settings(load_settings, "PRIORMAP_MAPTILE_", store=args.store)
     service = MapTileService(open_store(settings, create=False), cache_bytes=0, read_threads=1)
     try:

@@ -1,4 +1,4 @@
-"""`priormap patch`, `priormap catalog`, `priormap coverage`: query a running map-tile service."""
+"""`priormap patch`, `catalog`, `coverage` and `export`: query a running map-tile service."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from priormap_apps.cli.common import READ_TOKEN, add_token_argument
+from priormap_apps.cli.common import READ_TOKEN, add_token_argument, parse_tiles
 
 DEFAULT_TARGET = os.environ.get("PRIORMAP_MAPTILE_ADDR", "127.0.0.1:50051")
 
@@ -50,6 +50,33 @@ def register(subparsers: Any) -> None:
     _common(coverage)
     coverage.add_argument("--city", required=True, help="city code")
     coverage.set_defaults(run=_coverage)
+
+    export = subparsers.add_parser(
+        "export",
+        help="write tiles or a region of the map as PCD (Autoware's divided map) or PLY",
+        description=(
+            "Each tile as a vehicle is served it (every traversal merged into voxels, contradicted "
+            "points left out), in the city frame. PCD: one file per cell and pointcloud_map_metadata.yaml "
+            "for Autoware's map loader; PLY: one file for CloudCompare or Open3D."
+        ),
+    )
+    _common(export)
+    export.add_argument("--city", required=True, help="city code")
+    export.add_argument("--format", dest="fmt", choices=("pcd", "ply"), default="pcd", help="file format")
+    export.add_argument(
+        "--tile", action="append", default=[], help="tile TX,TY (repeatable; default: every tile)"
+    )
+    export.add_argument(
+        "--region",
+        type=float,
+        nargs=4,
+        metavar=("X_MIN", "Y_MIN", "X_MAX", "Y_MAX"),
+        help="only points in this rectangle of the city frame, m",
+    )
+    export.add_argument("--voxel", type=float, default=0.2, help="merge voxel edge, m (0: every point)")
+    export.add_argument("--cell", type=float, default=50.0, help="PCD cell edge, m; divides the 50 m tile")
+    export.add_argument("--out", required=True, help="output directory")
+    export.set_defaults(run=_export)
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -165,4 +192,46 @@ def _coverage(args: argparse.Namespace) -> int:
         return 0
     for r in rows:
         print(f"tile ({r.key.tx:>4}, {r.key.ty:>4}): {r.traversal_count} traversals, {r.point_count} points")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from priormap.errors import InvalidArgument
+    from priormap.mapformat import TileKey, validate_city
+    from priormap_apps.export import Region, check_cell, export_map
+    from priormap_client import MapTileClient
+
+    validate_city(args.city)
+    check_cell(args.cell)
+    region = Region(*args.region) if args.region else None
+    wanted = set(parse_tiles(args.city, args.tile))
+    with MapTileClient(args.maptile, token=args.token, timeout_s=args.timeout) as client:
+        stored = {TileKey(args.city, r.key.tx, r.key.ty) for r in client.coverage(args.city)}
+        tiles = stored if not wanted else stored & wanted
+        if region is not None:
+            tiles &= set(region.tiles(args.city))
+        if not tiles:
+            raise InvalidArgument("tile", f"no stored tile of {args.city} in the selection")
+        summary = export_map(
+            client,
+            args.city,
+            sorted(tiles),
+            Path(args.out),
+            args.fmt,
+            region=region,
+            voxel_m=args.voxel,
+            cell_m=args.cell,
+        )
+    if args.json:
+        print(
+            json.dumps(
+                {"files": [str(p) for p in summary.files], "points": summary.points, "tiles": summary.tiles}
+            )
+        )
+    else:
+        print(
+            f"{summary.points} points of {summary.tiles} tiles in {len(summary.files)} files under {args.out}"
+        )
     return 0
