@@ -17,7 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "services/mapbuilder/priormap_mapbuilder/jobs.py": "job store, Zenoh and NATS queues; NATS can move",
     "apps/priormap_apps/world/city.py": "streets, blocks and the vector map; the vector map can move",
     "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
     "apps/priormap_apps/bench/maptile.py": "the scaling and wire studies; one module each",

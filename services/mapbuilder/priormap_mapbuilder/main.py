@@ -9,7 +9,7 @@ import signal
 import threading
 
 from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
-from priormap_mapbuilder.jobs import JobQueue
+from priormap_mapbuilder.nats_queue import JobQueue
 from priormap_mapbuilder.settings import MapBuilderSettings
 from priormap_mapbuilder.worker import MapBuilderService, queue_config
 from priormap_mapbuilder.zenoh_adapter import ZenohAdapter

@@ -23,15 +23,8 @@ from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive, summary
 from priormap_mapbuilder.consistency import ConsistencyConfig
 from priormap_mapbuilder.drive import resolve_log_dir
-from priormap_mapbuilder.jobs import (
-    FINAL_STATES,
-    Claim,
-    JobQueue,
-    JobRecord,
-    LeaseLost,
-    QueueConfig,
-    QueueUnavailable,
-)
+from priormap_mapbuilder.jobs import FINAL_STATES, Claim, JobRecord, LeaseLost, QueueConfig, QueueUnavailable
+from priormap_mapbuilder.nats_queue import JobQueue
 from priormap_mapbuilder.pipeline import BuildConfig, StageCounts
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 from priormap_mapbuilder.settings import MapBuilderSettings

@@ -15,7 +15,8 @@ import pytest
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound
 from priormap.processes import NatsServer
-from priormap_mapbuilder.jobs import Claim, JobQueue, LeaseLost, QueueConfig, QueueUnavailable
+from priormap_mapbuilder.jobs import Claim, LeaseLost, QueueConfig, QueueUnavailable
+from priormap_mapbuilder.nats_queue import JobQueue
 
 pytestmark = pytest.mark.timeout(120)
 
