@@ -17,7 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "apps/priormap_apps/world/city.py": "streets, blocks and the vector map; the vector map can move",
     "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
     "apps/priormap_apps/bench/maptile.py": "the scaling and wire studies; one module each",
     # functions
@@ -26,8 +25,6 @@ EXCEPTIONS: dict[str, str] = {
     "apps/priormap_apps/world/render.py::raycast": "one vectorised ray-casting kernel; splitting costs speed",
     "apps/priormap_apps/world/agents.py::make_agents": "agent kinds drawn in one place; to split per kind",
     "apps/priormap_apps/world/agents.py::agent_boxes": "boxes of every agent kind; to split per kind",
-    "apps/priormap_apps/world/city.py::_build_vector_map": "lanes, dividers, boundaries, crossings; to split",
-    "apps/priormap_apps/world/city.py::_populate_blocks": "buildings, poles and parked cars; one helper each",
     "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
     "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",

@@ -9,8 +9,9 @@ import numpy as np
 
 from priormap.typing import NDArrayF64
 from priormap_apps.world import scene
-from priormap_apps.world.city import LANE_WIDTH_M, PARKING_WIDTH_M, SIDEWALK_WIDTH_M, City, Street
+from priormap_apps.world.city import City
 from priormap_apps.world.scene import BoxBuilder, BoxSet
+from priormap_apps.world.streets import LANE_WIDTH_M, PARKING_WIDTH_M, SIDEWALK_WIDTH_M, Street
 
 Node = tuple[int, int]
 

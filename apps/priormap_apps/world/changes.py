@@ -35,17 +35,16 @@ import numpy as np
 from priormap.typing import NDArrayF64, NDArrayU8
 from priormap_apps.world import scene
 from priormap_apps.world.agents import Agent, agent_boxes, random_size
-from priormap_apps.world.city import (
+from priormap_apps.world.blocks import StaticObject
+from priormap_apps.world.city import City, GroundRaster
+from priormap_apps.world.scene import BoxBuilder, BoxSet
+from priormap_apps.world.streets import (
     CROSSWALK_LENGTH_M,
     LANE_WIDTH_M,
     PARKING_WIDTH_M,
     SIDEWALK_WIDTH_M,
-    City,
-    GroundRaster,
-    StaticObject,
     Street,
 )
-from priormap_apps.world.scene import BoxBuilder, BoxSet
 
 if TYPE_CHECKING:
     from priormap_apps.world.generate import LogPlan, WorldConfig
