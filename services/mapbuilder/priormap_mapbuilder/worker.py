@@ -1,6 +1,6 @@
 """The map-builder service object: job submission and queries, and the worker loop that runs jobs.
 
-Jobs go through the JetStream queue of `jobs.py`. Transports (gRPC, Zenoh) are thin adapters over
+Jobs go through the JetStream queue of `nats_queue.py`. Transports (gRPC, Zenoh) are thin adapters over
 `MapBuilderService`; events (submitted, started, progress, retrying, succeeded, failed, cancelled,
 released) go to listeners, which the Zenoh adapter publishes.
 """
