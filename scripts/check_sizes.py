@@ -17,8 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
     # files
-    "apps/priormap_apps/evaluation/predictions.py": "both tasks' tables and their Arrow I/O; split by task",
-    "apps/priormap_apps/bench/maptile.py": "the scaling and wire studies; one module each",
     # functions
     "apps/priormap_apps/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; split",
     "apps/priormap_apps/evaluation/runner.py::evaluate_runs": "loads, scores, reports both tasks; split",
@@ -30,8 +28,6 @@ EXCEPTIONS: dict[str, str] = {
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
     "apps/priormap_apps/ablation/seeds_report.py::summary_markdown": "the report's tables; a helper each",
     "apps/priormap_apps/ablation/predict.py::predict_decodings": "every decoding variant's prediction; split",
-    "apps/priormap_apps/bench/maptile.py::run": "the study's stages in order; to split",
-    "apps/priormap_apps/bench/maptile.py::_grpc_measurements": "interleaved transport timings",
     "apps/priormap_apps/bench/perception.py::run": "the benchmark's stages in order; to split",
     "services/perception/priormap_perception/model/denoising.py::make_denoising": "denoising queries "
     "and their attention mask in the order of SparseDrive's",

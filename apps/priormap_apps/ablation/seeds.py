@@ -26,7 +26,8 @@ from priormap_apps.evaluation.bootstrap import (
     PooledBootstrap,
     pool_trainings,
 )
-from priormap_apps.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_map import MapPredictions
 from priormap_apps.evaluation.runner import ALL
 
 VARYING = ("seed", "rows")

@@ -14,7 +14,8 @@ from priormap_apps.cli.common import READ_TOKEN, add_token_argument
 if TYPE_CHECKING:
     from priormap_apps.evaluation.bootstrap import BootstrapSettings
     from priormap_apps.evaluation.groundtruth import GroundTruth
-    from priormap_apps.evaluation.predictions import Predictions, SampleId
+    from priormap_apps.evaluation.predictions import Predictions
+    from priormap_apps.evaluation.predictions_columns import SampleId
     from priormap_apps.evaluation.runner import EvalSettings
 
 

@@ -40,7 +40,8 @@ from priormap_apps.evaluation.mapping import (
     mean_ap,
     rank_and_score,
 )
-from priormap_apps.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_map import MapPredictions
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,8 @@ from priormap.errors import InvalidArgument
 from priormap.geometry import yaw_to_quaternions
 from priormap_apps.evaluation.curves import PRCurve
 from priormap_apps.evaluation.matches import PooledMatches, pooled_matches
-from priormap_apps.evaluation.predictions import CUBOID_COLUMNS, DETECTION_COLUMNS, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_detections import CUBOID_COLUMNS, DETECTION_COLUMNS
 
 COMPETITION_CATEGORIES: Final = (
     "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS", "CONSTRUCTION_BARREL",

@@ -19,7 +19,7 @@ from priormap.data.mapgt import MapGTConfig, extract_map_geometries
 from priormap.errors import NotFound
 from priormap_apps.evaluation.detection import boxes_to_gt_frame
 from priormap_apps.evaluation.mapping import MapEvalConfig, MapGroundTruth
-from priormap_apps.evaluation.predictions import SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
 
 
 @dataclass(frozen=True)

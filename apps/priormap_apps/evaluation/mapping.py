@@ -52,7 +52,8 @@ from priormap.data.samples import MAP_CLASSES
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayBool, NDArrayF64, NDArrayI64
 from priormap_apps.evaluation.curves import PRCurve
-from priormap_apps.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_map import MapPredictions
 
 INTERP_NUM: Final = 200
 """Points per polyline for evaluation (StreamMapNet `INTERP_NUM`)."""

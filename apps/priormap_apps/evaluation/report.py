@@ -19,7 +19,8 @@ import numpy as np
 from priormap.data.samples import MAP_CLASSES
 from priormap.geometry import yaw_from_quaternions
 from priormap_apps.evaluation.groundtruth import GroundTruth
-from priormap_apps.evaluation.predictions import Predictions, SampleId
+from priormap_apps.evaluation.predictions import Predictions
+from priormap_apps.evaluation.predictions_columns import SampleId
 from priormap_apps.evaluation.runner import ALL, EvaluationReport, SettingResult
 
 DETECTION_HEADERS = ("CDS", "mAP", "mATE", "mASE", "mAOE")

@@ -13,7 +13,8 @@ from priormap_apps.evaluation.coverage import LogTiles, coverage_subsets, tiles_
 from priormap_apps.evaluation.detection import DetectionEvalConfig, DetectionMetrics, evaluate_detections
 from priormap_apps.evaluation.groundtruth import GroundTruth, read_ground_truth
 from priormap_apps.evaluation.mapping import MapEvalConfig, MapMetrics, evaluate_map
-from priormap_apps.evaluation.predictions import PredictionMeta, Predictions, SampleId
+from priormap_apps.evaluation.predictions import PredictionMeta, Predictions
+from priormap_apps.evaluation.predictions_columns import SampleId
 
 ALL: str = "all"
 

@@ -41,7 +41,7 @@ from priormap_apps.evaluation.mapping import (
     evaluate_map,
     resample_polylines,
 )
-from priormap_apps.evaluation.predictions import MapPredictions
+from priormap_apps.evaluation.predictions_map import MapPredictions
 from priormap_apps.probes.boxes import ring_rig
 from priormap_apps.world import scene
 from priormap_apps.world.city import City, CityConfig, build_city

@@ -11,7 +11,10 @@ import pandas as pd
 from priormap.data.av2_reader import AV2Reader
 from priormap.data.mapgt import MapGTConfig, map_polylines
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
-from priormap_apps.evaluation.predictions import MapPredictions, PredictionWriter, SampleId, detections_frame
+from priormap_apps.evaluation.predictions import PredictionWriter
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_detections import detections_frame
+from priormap_apps.evaluation.predictions_map import MapPredictions
 from tests.core.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID, annotated_timestamps
 
 LOG = "log-a"

@@ -14,7 +14,8 @@ from priormap_apps.evaluation.bootstrap import (
     sample_blocks,
 )
 from priormap_apps.evaluation.mapping import MapGroundTruth, evaluate_map
-from priormap_apps.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_map import MapPredictions
 
 from .helpers import map_predictions
 

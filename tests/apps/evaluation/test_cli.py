@@ -19,7 +19,8 @@ from priormap.data.splits import protocol_index
 from priormap.mapformat import TileKey
 from priormap_apps.cli.main import main
 from priormap_apps.evaluation.coverage import trajectory_tiles
-from priormap_apps.evaluation.predictions import PredictionWriter, SampleId
+from priormap_apps.evaluation.predictions import PredictionWriter
+from priormap_apps.evaluation.predictions_columns import SampleId
 from priormap_apps.world.generate import WorldConfig, generate_world
 from priormap_maptile.service import MapTileService
 from priormap_maptile.store import MapStore

@@ -18,7 +18,7 @@ from priormap_apps.evaluation.detection import (
     evaluate_detections,
 )
 from priormap_apps.evaluation.matches import score_separation
-from priormap_apps.evaluation.predictions import boxes_frame
+from priormap_apps.evaluation.predictions_detections import boxes_frame
 from tests.core.data.av2_fixture import FIXTURE_LOG, FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
 
 from .helpers import FIXTURE_SAMPLES, boxes, fixture_reader

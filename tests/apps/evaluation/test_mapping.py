@@ -20,7 +20,8 @@ from priormap_apps.evaluation.mapping import (
     match_sample,
     resample_polylines,
 )
-from priormap_apps.evaluation.predictions import MapPredictions, SampleId
+from priormap_apps.evaluation.predictions_columns import SampleId
+from priormap_apps.evaluation.predictions_map import MapPredictions
 
 from .helpers import FIXTURE_SAMPLES, LOG, TS, fixture_reader, map_predictions
 

@@ -13,14 +13,14 @@ import pytest
 
 from priormap.errors import InvalidArgument, NotFound
 from priormap_apps.evaluation.predictions import (
-    DETECTION_COLUMNS,
     FORMAT,
-    MapPredictions,
     PredictionMeta,
     PredictionWriter,
     read_predictions,
     write_predictions,
 )
+from priormap_apps.evaluation.predictions_detections import DETECTION_COLUMNS
+from priormap_apps.evaluation.predictions_map import MapPredictions
 
 from .helpers import LOG, TS, boxes
 
