@@ -338,7 +338,7 @@ def _allocate(n: int, descriptor_dim: int, columns: tuple[str, ...]) -> dict[str
     return {c: np.empty((n, *layout[c][1]), dtype=layout[c][0]) for c in columns}
 
 
-def _default_value(layer: LayerRecord, name: str) -> int:
+def voxel_default(layer: LayerRecord, name: str) -> int:
     """A per-voxel column of a traversal's own point: one traversal, one point, its time span."""
     if layer.is_merged:
         raise InvalidArgument(name, f"merged layer {layer.layer_id} lacks the column")
@@ -472,7 +472,7 @@ def _fill_rows(
     """Write the cropped rows of a stored column (or of its per-voxel default) into `dst`."""
     stored = cols.get(name)
     if stored is None:
-        dst[...] = _default_value(layer, name)
+        dst[...] = voxel_default(layer, name)
         return
     src = stored[crop.start : crop.stop]
     if crop.mask is None:

@@ -28,15 +28,17 @@ from priormap_apps.evaluation.predictions import PredictionWriter
 from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
 from priormap_perception.model.heads.detection import InstanceMemory
 from priormap_perception.model.model import ModelInputs
-from priormap_perception.prior import ServicePriorProvider, pack_patch, prior_box_m
+from priormap_perception.prior import PriorLayout, ServicePriorProvider, pack_patch, prior_box_m
 from priormap_perception.train.checkpoint import load_model
 
 
 class RecordingProvider(ServicePriorProvider):
     """A `ServicePriorProvider` that remembers, per sample, the point count and the traversals it used."""
 
-    def __init__(self, service: Any, descriptor_dim: int, largest_k: int = 0) -> None:
-        super().__init__(service, descriptor_dim, largest_k=largest_k)
+    def __init__(self, service: Any, layout: PriorLayout, largest_k: int = 0) -> None:
+        super().__init__(
+            service, layout.descriptor_dim, largest_k=largest_k, traversal_count=layout.traversal_count
+        )
         self.sources: dict[tuple[str, int], dict[str, Any]] = {}
 
     def __call__(self, sample: Sample) -> NDArrayF32:
@@ -47,7 +49,7 @@ class RecordingProvider(ServicePriorProvider):
             "traversals": sorted({pl.layer.log_id for pl in patch.layers}),
             "excluded": sorted(patch.excluded_traversal_ids),
         }
-        return pack_patch(patch, self.descriptor_dim)
+        return pack_patch(patch, self.layout)
 
 
 @dataclass(frozen=True)
@@ -131,9 +133,9 @@ def predict_decodings(
     if store is not None:
         if config.map_encoder is None:
             raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
-        dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
+        layout = PriorLayout.of(config.map_encoder)
         service = MapTileService(MapStore(str(store), create=False))
-        provider = RecordingProvider(service, dim, largest_k)
+        provider = RecordingProvider(service, layout, largest_k)
     reader = AV2Reader(world, split)
     keys = build_index(reader, log_ids, interval=interval, with_images=True)
     h, w = config.image_hw

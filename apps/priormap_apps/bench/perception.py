@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from priormap_perception.model.heads.detection import FrameContext
     from priormap_perception.model.model import ModelInputs, PerceptionModel
     from priormap_perception.model.presets import preset
+    from priormap_perception.prior import PriorLayout
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         ego_T_cam[:, i, 2, 3] = 1.5
     prior = mask = None
     if config.map_encoder is not None:
-        width = 7 + config.map_encoder.descriptor_dim
+        width = PriorLayout.of(config.map_encoder).width
         prior = torch.rand(b, args.prior_points, width, device=device)
         prior[..., :2] = prior[..., :2] * 100 - 50
         prior[..., 2] = prior[..., 2] * 4 - 1

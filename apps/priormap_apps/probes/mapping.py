@@ -48,6 +48,7 @@ from priormap_apps.world.city import City, CityConfig, build_city
 from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.decode import MapElements, decode_map
 from priormap_perception.model.model import ModelInputs, PerceptionModel
+from priormap_perception.prior import PriorLayout
 from priormap_perception.train.loop import TrainConfig, Trainer
 
 CURB = scene.CLASS_ID["curb"]
@@ -260,12 +261,13 @@ def exact_prior(
     city_T_ego: SE3,
     half_range_m: float,
     spacing_m: float,
-    descriptor_dim: int,
+    layout: PriorLayout,
     rng: np.random.Generator,
 ) -> NDArrayF32:
-    """(N, 7 + D) prior points in the ego frame: ground and curb tops with true classes, jittered grid.
+    """(N, layout.width) prior points in the ego frame: ground and curb tops, true classes, jittered grid.
 
-    Columns as `priormap_perception.prior.pack_patch`: xyz, confidence, RGB in [0, 1], descriptor.
+    Columns as `priormap_perception.prior.pack_patch`: xyz, confidence, RGB in [0, 1], one traversal
+    (when the layout counts them), the class as a one-hot descriptor.
     """
     ticks = np.arange(-half_range_m + spacing_m / 2, half_range_m, spacing_m)
     gx, gy = np.meshgrid(ticks, ticks, indexing="xy")
@@ -280,14 +282,16 @@ def exact_prior(
     classes[on_curb] = CURB
     grey[on_curb] = CURB_GREY
     z[on_curb] = probe_city.curb_height_m
-    out = np.zeros((len(xy_ego), 7 + descriptor_dim), np.float32)
+    out = np.zeros((len(xy_ego), layout.width), np.float32)
     out[:, :2] = xy_ego
     out[:, 2] = z
     out[:, 3] = 1.0
     out[:, 4:7] = grey[:, None]
-    if descriptor_dim:
-        fits = classes < descriptor_dim
-        out[np.flatnonzero(fits), 7 + classes[fits]] = 1.0
+    if layout.traversal_count:
+        out[:, 7] = np.log1p(1.0)
+    if layout.descriptor_dim:
+        fits = classes < layout.descriptor_dim
+        out[np.flatnonzero(fits), layout.descriptor_start + classes[fits]] = 1.0
     return out
 
 
@@ -334,11 +338,10 @@ class ProbeScenes:
         self._cities: dict[int, ProbeCity] = {}
 
     @cached_property
-    def descriptor_dim(self) -> int:
-        """D of the prior points."""
-        encoder = self.config.map_encoder
-        assert encoder is not None  # checked in __init__
-        return encoder.descriptor_dim if encoder.use_descriptor else 0
+    def layout(self) -> PriorLayout:
+        """The columns of the prior points."""
+        assert self.config.map_encoder is not None  # checked in __init__
+        return PriorLayout.of(self.config.map_encoder)
 
     def city(self, seed: int) -> ProbeCity:
         """The city of `seed`, built once."""
@@ -351,7 +354,7 @@ class ProbeScenes:
         probe_city = self.city(self.city_seeds[int(self.rng.integers(len(self.city_seeds)))])
         pose = probe_city.random_pose(self.rng)
         half = self.config.grid.x_range_m[1]
-        prior = exact_prior(probe_city, pose, half, self.probe.point_spacing_m, self.descriptor_dim, self.rng)
+        prior = exact_prior(probe_city, pose, half, self.probe.point_spacing_m, self.layout, self.rng)
         return ProbeSample(probe_city, pose, prior)
 
     def batch(self, samples: list[ProbeSample]) -> Batch:

@@ -23,14 +23,17 @@ from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
 from priormap.mapformat import STORED_COLUMNS, LayerRecord, TileKey
 from priormap.retrieval import (
+    VOXEL_PATCH_COLUMNS,
     Patch,
     PatchPlan,
     PatchQuery,
     assemble_patch,
+    column_layout,
     columns_to_read,
     plan_patch,
     select_layers,
     tiles_in_range,
+    voxel_default,
 )
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
@@ -247,7 +250,9 @@ class MapReader:
             plan, changes = self._tile_plan(city, cx, cy, range_m, merged)
             send = [k for k, tile in sorted(plan.items()) if cached.get(k) != tile.version]
             try:
-                data = self._read_columns([(layer, names) for k in send for layer in plan[k].layers])
+                data = self._read_columns(
+                    [(layer, _stored_of(layer, names)) for k in send for layer in plan[k].layers]
+                )
             except StoreCorrupt:
                 if attempt:
                     raise
@@ -259,7 +264,11 @@ class MapReader:
                     plan[k].version,
                     tuple(
                         self._without_contradicted(
-                            ((layer, data[layer.layer_id]) for layer in plan[k].layers), changes
+                            (
+                                (layer, _with_voxel_defaults(layer, data[layer.layer_id], names))
+                                for layer in plan[k].layers
+                            ),
+                            changes,
                         )
                     ),
                     plan[k].covered,
@@ -310,11 +319,33 @@ def _layer_order(layer: LayerRecord) -> tuple[str, str]:
 
 
 def _tile_columns(columns: Sequence[str]) -> tuple[str, ...]:
-    """The stored columns a differential fetch sends (default: all); xyz_city always among them."""
+    """The columns a differential fetch sends (default: the stored ones); xyz_city always among them.
+
+    The per-voxel columns (`VOXEL_PATCH_COLUMNS`) come from a merged layer, and for a traversal's own
+    layer are filled in as retrieval does (one traversal, its time span).
+    """
     names = tuple(columns) or STORED_COLUMNS
-    unknown = [c for c in names if c not in STORED_COLUMNS]
+    known = STORED_COLUMNS + VOXEL_PATCH_COLUMNS
+    unknown = [c for c in names if c not in known]
     if unknown:
-        raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(STORED_COLUMNS)}")
+        raise InvalidArgument("columns", f"unknown column {unknown[0]!r}; known: {', '.join(known)}")
     if "xyz_city" not in names:
         raise InvalidArgument("columns", "xyz_city is always sent; include it")
     return names
+
+
+def _stored_of(layer: LayerRecord, names: tuple[str, ...]) -> tuple[str, ...]:
+    """The columns of `names` that `layer` stores (a traversal's own layer has no per-voxel ones)."""
+    return names if layer.is_merged else tuple(n for n in names if n not in VOXEL_PATCH_COLUMNS)
+
+
+def _with_voxel_defaults(
+    layer: LayerRecord, cols: dict[str, NDArrayAny], names: tuple[str, ...]
+) -> dict[str, NDArrayAny]:
+    """A layer's columns with the per-voxel columns of `names` that it does not store filled in."""
+    missing = [n for n in names if n not in cols]
+    if not missing:
+        return cols
+    rows = int(cols["xyz_city"].shape[0])
+    layout = column_layout(0)
+    return {**cols, **{n: np.full(rows, voxel_default(layer, n), layout[n][0]) for n in missing}}

@@ -1,14 +1,12 @@
-"""Prior patches for the model: packing a `Patch` into (N, 3 + F) points, and a no-leak provider.
+"""Prior patches for the model: the packed layout the map encoder reads, and a no-leak provider.
 
-The training-time provider that queries an in-process map-tile service without leakage.
-
-Column layout of a packed patch (what `MapEncoder` reads): xyz in the ego frame (3), confidence (1),
-RGB / 255 (3), descriptor (D). A model with a smaller descriptor width reads the first columns it needs.
+The training-time provider queries an in-process map-tile service without leakage.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,33 +16,69 @@ from priormap.data.samples import Sample
 from priormap.errors import InvalidArgument
 from priormap.retrieval import Patch
 from priormap.typing import NDArrayF32, NDArrayI64
-from priormap_perception.model.config import ModelConfig
+from priormap_perception.model.config import MapEncoderConfig, ModelConfig
 
 PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
 """L-infinity retrieval half width that covers the +-51.2 m BEV grid at any BEV-augmentation rotation."""
 
 
-def pack_patch(patch: Patch, descriptor_dim: int) -> NDArrayF32:
-    """(N, 3 + 1 + 3 + descriptor_dim) float32 points of a patch (missing columns become zeros).
+@dataclass(frozen=True)
+class PriorLayout:
+    """Columns of packed prior points, the map encoder's input (one row per point).
+
+    xyz in the ego frame (3), confidence (1), RGB / 255 (3), log(1 + traversal count) (1, only with
+    `traversal_count`), descriptor (D). A model with a smaller descriptor width reads the first columns
+    it needs.
+    """
+
+    descriptor_dim: int = 0
+    traversal_count: bool = False
+
+    @classmethod
+    def of(cls, encoder: MapEncoderConfig | None) -> PriorLayout:
+        """The layout a map encoder reads (no descriptor for the geometry-only variant)."""
+        if encoder is None:
+            return cls()
+        return cls(encoder.descriptor_dim if encoder.use_descriptor else 0, encoder.use_traversal_count)
+
+    @property
+    def descriptor_start(self) -> int:
+        """The first descriptor column."""
+        return 7 + int(self.traversal_count)
+
+    @property
+    def width(self) -> int:
+        """Columns in all."""
+        return self.descriptor_start + self.descriptor_dim
+
+    @property
+    def query_columns(self) -> tuple[str, ...]:
+        """The patch columns that fill the layout."""
+        count = ("traversal_count",) if self.traversal_count else ()
+        return ("xyz_ego", "confidence", "rgb", *count) + (("descriptor",) if self.descriptor_dim else ())
+
+
+def pack_patch(patch: Patch, layout: PriorLayout) -> NDArrayF32:
+    """(N, layout.width) float32 points of a patch (missing columns become zeros).
 
     Raises:
-        InvalidArgument: the patch's descriptors are narrower than `descriptor_dim`.
+        InvalidArgument: the patch's descriptors are narrower than the layout's.
     """
     xyz = np.asarray(patch.columns["xyz_ego"], np.float32)
-    n = xyz.shape[0]
-    out = np.zeros((n, 7 + descriptor_dim), np.float32)
+    out = np.zeros((xyz.shape[0], layout.width), np.float32)
     out[:, :3] = xyz
     if "confidence" in patch.columns:
         out[:, 3] = patch.columns["confidence"].astype(np.float32)
     if "rgb" in patch.columns:
         out[:, 4:7] = patch.columns["rgb"].astype(np.float32) / 255.0
-    if descriptor_dim and "descriptor" in patch.columns:
+    if layout.traversal_count and "traversal_count" in patch.columns:
+        out[:, 7] = np.log1p(patch.columns["traversal_count"].astype(np.float32))
+    dim, start = layout.descriptor_dim, layout.descriptor_start
+    if dim and "descriptor" in patch.columns:
         desc = patch.columns["descriptor"]
-        if desc.shape[1] < descriptor_dim:
-            raise InvalidArgument(
-                "descriptor", f"patch has {desc.shape[1]}-d descriptors, model needs {descriptor_dim}"
-            )
-        out[:, 7:] = desc[:, :descriptor_dim].astype(np.float32)
+        if desc.shape[1] < dim:
+            raise InvalidArgument("descriptor", f"patch has {desc.shape[1]}-d descriptors, model needs {dim}")
+        out[:, start:] = desc[:, :dim].astype(np.float32)
     return out
 
 
@@ -62,6 +96,7 @@ class ServicePriorProvider:
         range_m: float = PRIOR_RANGE_M,
         city: str | None = None,
         largest_k: int = 0,
+        traversal_count: bool = False,
     ) -> None:
         """Wrap a service.
 
@@ -71,10 +106,12 @@ class ServicePriorProvider:
             range_m: retrieval half width.
             city: override the samples' city code (e.g. a synthetic world's), or None.
             largest_k: keep only the k largest layers per tile (0: all layers, the default).
+            traversal_count: pack each point's traversal count (`PriorLayout`).
         """
         if largest_k < 0:
             raise InvalidArgument("largest_k", f"must be >= 0, got {largest_k}")
         self.service = service
+        self.layout = PriorLayout(descriptor_dim, traversal_count)
         self.descriptor_dim = descriptor_dim
         self.range_m = range_m
         self.city = city
@@ -82,14 +119,13 @@ class ServicePriorProvider:
 
     def patch(self, sample: Sample) -> Patch:
         """The retrieved patch of `sample` (its own log and adjacent traversals excluded)."""
-        columns = ("xyz_ego", "confidence", "rgb") + (("descriptor",) if self.descriptor_dim else ())
         query = self.service.make_query(
             city=self.city or sample.city_name,
             city_T_ego=sample.city_T_ego,
             range_m=self.range_m,
             query_time_ns=sample.timestamp_ns,
             current_log_id=sample.log_id,
-            columns=columns,
+            columns=self.layout.query_columns,
             layer_policy="largest_k" if self.largest_k else "all",
             k=self.largest_k,
         )
@@ -97,8 +133,8 @@ class ServicePriorProvider:
         return patch
 
     def __call__(self, sample: Sample) -> NDArrayF32:
-        """(N, 7 + D) prior points of `sample` in its unaugmented ego frame."""
-        return pack_patch(self.patch(sample), self.descriptor_dim)
+        """(N, layout.width) prior points of `sample` in its unaugmented ego frame."""
+        return pack_patch(self.patch(sample), self.layout)
 
     def by_drive(self, sample: Sample) -> tuple[NDArrayF32, NDArrayI64]:
         """The points of `__call__` and, per point, the index of the drive (traversal) it came from.
@@ -107,7 +143,7 @@ class ServicePriorProvider:
         records) counts as one drive.
         """
         patch = self.patch(sample)
-        points = pack_patch(patch, self.descriptor_dim)
+        points = pack_patch(patch, self.layout)
         drive = np.zeros(points.shape[0], np.int64)
         numbers: dict[str, int] = {}
         for part in patch.layers:
@@ -128,12 +164,17 @@ def prior_box_m(config: ModelConfig) -> tuple[tuple[float, float], tuple[float, 
 
 
 def open_store_provider(
-    store: str | Path, descriptor_dim: int, range_m: float = PRIOR_RANGE_M, largest_k: int = 0
+    store: str | Path,
+    descriptor_dim: int,
+    range_m: float = PRIOR_RANGE_M,
+    largest_k: int = 0,
+    traversal_count: bool = False,
 ) -> ServicePriorProvider:
-    """A provider over a local map store directory (read-only); `largest_k` as in `ServicePriorProvider`."""
+    """A provider over a local map store directory (read-only); the options as in `ServicePriorProvider`."""
     from priormap_maptile.service import MapTileService
     from priormap_maptile.store import MapStore
 
+    service = MapTileService(MapStore(str(store), create=False))
     return ServicePriorProvider(
-        MapTileService(MapStore(str(store), create=False)), descriptor_dim, range_m, largest_k=largest_k
+        service, descriptor_dim, range_m, largest_k=largest_k, traversal_count=traversal_count
     )

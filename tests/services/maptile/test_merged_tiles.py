@@ -74,6 +74,20 @@ def test_a_merged_cache_holds_voxels_and_answers_what_the_service_answers(compac
     assert merged.update(POSE, 60.0).unchanged_tiles == len(TILES)  # current: nothing sent again
 
 
+@pytest.mark.parametrize("merged", [True, False])
+def test_a_cache_serves_the_traversal_count_of_each_point(compacting, merged) -> None:
+    _, client = compacting
+    cache = TileCache(client, "PIT", D, ("xyz_city", "confidence", "rgb", "traversal_count"), merged=merged)
+    cache.update(POSE, 60.0)
+    query = PatchQuery(city="PIT", city_T_ego=POSE, range_m=40.0, columns=("xyz_ego", "traversal_count"))
+    local = cache.patch(query).columns["traversal_count"]
+    if merged:  # the voxels, as the service serves them; most seen by several of the 5 traversals
+        np.testing.assert_array_equal(local, client.get_patch(query).columns["traversal_count"])
+        assert local.max() == TRAVERSALS and np.median(local) > 1
+    else:  # every traversal's own points: one each
+        assert local.dtype == np.uint32 and (local == 1).all() and len(local) > 5000
+
+
 def test_a_query_that_excludes_a_merged_traversal_is_refused_by_the_cache_not_the_service(compacting) -> None:
     _, client = compacting
     merged = TileCache(client, "PIT", descriptor_dim=D, merged=True)

@@ -117,6 +117,9 @@ class MapEncoderConfig:
         z_range_m: heights kept.
         use_descriptor: feed the D-d descriptor (False: the geometry-only variant).
         descriptor_dim: D of the prior patch.
+        use_traversal_count: feed log(1 + the traversals that saw a point): a merged layer's voxel
+            count, 1 for a traversal's own point; a voxel seen by 50 drives then differs from one
+            seen once.
         input_channels: width of the per-voxel input MLP output.
         stage_channels: width of each sparse stage; every stage after the first starts with a stride-2
             sparse conv, so the BEV stride is 2 ** (len - 1).
@@ -128,6 +131,7 @@ class MapEncoderConfig:
     z_range_m: tuple[float, float] = (-3.0, 5.0)
     use_descriptor: bool = True
     descriptor_dim: int = 64
+    use_traversal_count: bool = False
     input_channels: int = 16
     stage_channels: tuple[int, ...] = (16, 32, 64)
     blocks_per_stage: int = 1
@@ -135,8 +139,8 @@ class MapEncoderConfig:
 
     @property
     def point_channels(self) -> int:
-        """Per-point features after xyz: confidence, RGB and (optionally) the descriptor."""
-        return 1 + 3 + (self.descriptor_dim if self.use_descriptor else 0)
+        """Per-point features after xyz: confidence, RGB, (optionally) the traversal count and descriptor."""
+        return 1 + 3 + int(self.use_traversal_count) + (self.descriptor_dim if self.use_descriptor else 0)
 
 
 @dataclass(frozen=True)

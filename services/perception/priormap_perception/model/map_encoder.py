@@ -4,10 +4,10 @@ Notation:
     B: batch size; N: prior points per sample (padded); F: point features after xyz;
     V: occupied voxels in the batch; Z, Y, X: voxel grid (z, rows = y, columns = x); S: BEV cells per side.
 
-Per-point features (the column layout of `priormap_perception.prior.pack_patch`): xyz (3), confidence (1),
-RGB in [0, 1] (3), descriptor (D). A voxel's input is the mean of its points plus the offset of that mean
-from the voxel centre. Voxels exist only where points are, and no layer adds a bias before the BEV, so an
-empty patch gives an exactly zero map BEV and the same model runs without a prior.
+Per-point features (`priormap_perception.prior.PriorLayout`): xyz (3), confidence (1), RGB in [0, 1] (3),
+optionally log(1 + traversal count) (1), descriptor (D). A voxel's input is the mean of its points plus
+the offset of that mean from the voxel centre. Voxels exist only where points are, and no layer adds a bias
+before the BEV, so an empty patch gives an exactly zero map BEV and the same model runs without a prior.
 """
 
 from __future__ import annotations

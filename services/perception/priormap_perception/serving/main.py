@@ -92,6 +92,7 @@ async def serve(settings: PerceptionSettings) -> None:
         range_m=settings.prior_range_m,
         margin_m=settings.cache_margin_m,
         merged_tiles=settings.merged_tiles,
+        columns=runner.layout.query_columns,
     )
     metrics = Metrics()
     service = PerceptionService(runner, priors, settings, metrics)

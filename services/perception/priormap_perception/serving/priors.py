@@ -119,9 +119,8 @@ class PriorSource:
             if entry is None:
                 if self._descriptor_dim is None:
                     self._descriptor_dim = int(self._client.map_info().descriptor_dim)
-                columns = ("xyz_city", "confidence", "rgb") + (
-                    ("descriptor",) if "descriptor" in self.columns else ()
-                )
+                extra = tuple(c for c in ("traversal_count", "descriptor") if c in self.columns)
+                columns = ("xyz_city", "confidence", "rgb", *extra)
                 cache = TileCache(self._client, city, self._descriptor_dim, columns, merged=self.merged_tiles)
                 entry = _CityCache(cache)
                 self._cities[city] = entry

@@ -19,7 +19,7 @@ from priormap.typing import NDArrayF32
 from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
 from priormap_perception.model.heads.detection import FrameContext, InstanceMemory
 from priormap_perception.model.model import ModelInputs, PerceptionModel
-from priormap_perception.prior import pack_patch
+from priormap_perception.prior import PriorLayout, pack_patch
 from priormap_perception.serving.frames import FrameInput
 
 log = logging.getLogger(__name__)
@@ -98,11 +98,7 @@ class ModelRunner:
         self.decoding = decoding
         self.config = model.config
         self.uses_prior = model.map_encoder is not None
-        self.descriptor_dim = (
-            0
-            if model.config.map_encoder is None
-            else (model.config.map_encoder.descriptor_dim if model.config.map_encoder.use_descriptor else 0)
-        )
+        self.layout = PriorLayout.of(model.config.map_encoder)
         self._lock = threading.Lock()
 
     @classmethod
@@ -203,8 +199,8 @@ class ModelRunner:
     def _priors(self, priors: list[Patch | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         if not self.uses_prior:
             return None, None
-        packed = [pack_patch(p, self.descriptor_dim) if p is not None else None for p in priors]
-        width = 7 + self.descriptor_dim
+        packed = [pack_patch(p, self.layout) if p is not None else None for p in priors]
+        width = self.layout.width
         count = max([0] + [len(p) for p in packed if p is not None])
         points = np.zeros((len(priors), max(1, count), width), np.float32)
         mask = np.zeros((len(priors), max(1, count)), bool)

@@ -115,8 +115,7 @@ class PerceptionService:
             range_m=self.settings.prior_range_m,
             query_time_ns=frame.timestamp_ns,
             current_log_id=frame.log_id,
-            columns=("xyz_ego", "confidence", "rgb")
-            + (("descriptor",) if self.runner.descriptor_dim else ()),
+            columns=self.runner.layout.query_columns,
         )
         return self.priors.fetch(frame.city, query, frame.use_prior)
 

@@ -158,10 +158,12 @@ def _prior_provider(run: TrainRun, config: ModelConfig) -> ServicePriorProvider 
         raise InvalidArgument("store", f"preset {config.name} has no map encoder; drop the store")
     if not run.store.is_dir():
         raise NotFound("store", f"no map store at {run.store}")
-    from priormap_perception.prior import open_store_provider
+    from priormap_perception.prior import PriorLayout, open_store_provider
 
-    dim = config.map_encoder.descriptor_dim if config.map_encoder.use_descriptor else 0
-    return open_store_provider(str(run.store), dim, largest_k=run.largest_k)
+    layout = PriorLayout.of(config.map_encoder)
+    return open_store_provider(
+        str(run.store), layout.descriptor_dim, largest_k=run.largest_k, traversal_count=layout.traversal_count
+    )
 
 
 def _train(run: TrainRun) -> None:
