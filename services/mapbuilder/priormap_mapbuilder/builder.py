@@ -250,18 +250,32 @@ class LayerWriter:
 
 
 def fetch_prior(client: MapTileClient, meta: TraversalMeta, tiles: Iterable[TileKey]) -> PriorPoints:
-    """The other traversals' points in `tiles`, as a vehicle reads them (one differential fetch per tile)."""
+    """The other traversals' points in `tiles`, as a vehicle reads them (one differential fetch per tile).
+
+    A compacted tile comes as its merged voxels and the layers they do not cover, so the cost stays flat
+    however many drives saw the tile; one whose merged layer holds this traversal (a re-ingest) comes as
+    its traversal layers, the old points of this traversal left out.
+    """
     columns: list[dict[str, Any]] = []
     for tile in sorted(tiles):
-        x0, y0, x1, y1 = tile.bounds_m
-        centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
         try:
-            header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"))
+            columns.extend(_other_layers(client, tile, meta.traversal_id, merged=True))
         except NotFound:  # the city's first traversal: no prior to compare with
             return PriorPoints.from_layers([])
-        owners = {lid: info.traversal_id for lid, info in tile_records_from_header(header).items()}
-        columns.extend(c for lid, c in layers.items() if owners.get(lid) != meta.traversal_id)
     return PriorPoints.from_layers(columns)
+
+
+def _other_layers(
+    client: MapTileClient, tile: TileKey, traversal_id: str, merged: bool
+) -> list[dict[str, Any]]:
+    """The columns of the layers of `tile` that are not `traversal_id`'s."""
+    x0, y0, x1, y1 = tile.bounds_m
+    centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
+    header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"), merged=merged)
+    infos = tile_records_from_header(header)
+    if merged and any(traversal_id in info.covered_traversal_ids for info in infos.values()):
+        return _other_layers(client, tile, traversal_id, merged=False)
+    return [cols for lid, cols in layers.items() if infos[lid].traversal_id != traversal_id]
 
 
 def change_summary(changes: TraversalChanges) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 import urllib.request
 
 import numpy as np
@@ -20,10 +21,11 @@ from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
 from priormap.retrieval import PatchQuery
 from priormap_client.maptile import MapTileClient
-from priormap_mapbuilder.builder import LayerWriter
+from priormap_mapbuilder.builder import LayerWriter, fetch_prior
 from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, ViewDepth, detect_changes, view_depth
 from priormap_mapbuilder.pipeline import BuiltTraversal, StageCounts
-from tests.support.procs import MapTileProcess
+from priormap_maptile.synthetic import synthetic_revisit, synthetic_scene
+from tests.support.procs import MapTileProcess, maptile_process
 
 CITY = "SYN"
 GREY, WHITE = 90, 230
@@ -228,3 +230,31 @@ def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(map
         kept = client.get_patch(dataclasses.replace(query, keep_contradicted=True))
     high = lambda p: int(np.count_nonzero(p.columns["xyz_ego"][:, 2] > 0.5))  # noqa: E731
     assert high(kept) > 100 and high(served) < 0.2 * high(kept)  # the van left the prior
+
+
+def test_the_prior_of_a_compacted_tile_is_its_merged_voxels(tmp_path) -> None:
+    """Change detection reads what a vehicle reads: a compacted tile's voxels, not every drive's points."""
+    tiles = [TileKey(CITY, 0, 0), TileKey(CITY, 1, 0)]
+    scenes = {t: synthetic_scene(t, 3000, 64) for t in tiles}
+    drives = [synthetic_revisit(i, scenes, city=CITY) for i in range(3)]
+    env = {"PRIORMAP_MAPTILE_COMPACT_INTERVAL_S": "0.3", "PRIORMAP_MAPTILE_COMPACT_MIN_NEW_LAYERS": "1"}
+    with (
+        maptile_process(tmp_path / "map.zarr", tmp_path / "logs", zenoh=False, env=env) as mp,
+        MapTileClient(mp.grpc_target) as client,
+    ):
+        for meta, layers in drives:
+            client.ingest_traversal(meta, layers)
+        deadline = time.monotonic() + 30
+        while any(
+            len(t.covered) < 3
+            for t in client.get_tiles(CITY, SE3.identity(), 100.0, {}, merged=True)[0].tiles
+        ):
+            assert time.monotonic() < deadline, mp.log()
+            time.sleep(0.2)
+        new = TraversalMeta("new-drive", "new-drive", CITY, start_time_ns=10**19, end_time_ns=10**19 + 1)
+        merged = fetch_prior(client, new, tiles)
+        again = fetch_prior(client, drives[0][0], tiles)  # a re-ingest: its own old points stay out
+    every = sum(p.point_count for _, layers in drives for p in layers.values())
+    others = sum(p.point_count for _, layers in drives[1:] for p in layers.values())
+    assert len(merged.xyz_city) <= 2 * 3000 < every  # one point per voxel of the scene
+    assert len(again.xyz_city) == others
