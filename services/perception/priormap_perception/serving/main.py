@@ -12,6 +12,7 @@ import torch
 import uvicorn
 
 from priormap import keys
+from priormap.cpus import compute_threads
 from priormap.tile_events import accept_tile_event
 from priormap.transport import ClientTls
 from priormap_perception.model.decode import BoxDecoding
@@ -73,8 +74,7 @@ class TileEventListener:
 
 async def serve(settings: PerceptionSettings) -> None:
     """Run until SIGINT/SIGTERM."""
-    if settings.threads:
-        torch.set_num_threads(settings.threads)
+    torch.set_num_threads(compute_threads(settings.threads))
     if not settings.checkpoint:
         from priormap.errors import InvalidArgument
 

@@ -18,7 +18,9 @@ class PerceptionSettings(BaseSettings):
 
     checkpoint: str = Field("", description="path of a trained checkpoint (priormap train)")
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
-    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default)")
+    threads: int = Field(
+        0, ge=0, description="torch intra-op threads (0: half the CPUs this process may use, at least 1)"
+    )
 
     maptile: str = Field("127.0.0.1:50051", description="gRPC address of the map-tile service")
     maptile_token: SecretStr = SecretStr("")
