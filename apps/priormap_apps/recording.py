@@ -8,7 +8,8 @@ One `.rrd` file, one timeline (`time`, the sweep timestamps), entities in the ci
     world/ego/truth/boxes     ground-truth boxes; world/ego/truth/map the ground-truth map polylines
     world/ego/pred/boxes      predicted boxes above a score; world/ego/pred/map predicted polylines
 
-A person opens it with `rerun drive.rrd` and scrubs through the drive.
+A person opens it with `rerun drive.rrd` and scrubs through the drive; it opens on a 3D
+view that follows the ego, beside the seven cameras (`layout`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from priormap.data.av2_reader import AV2Reader
-from priormap.data.samples import MAP_CLASSES, Boxes3D, Sample
+from priormap.data.samples import MAP_CLASSES, RING_CAMERAS, Boxes3D, Sample
 from priormap.geometry import yaw_from_quaternions
 from priormap.retrieval import Patch
 from priormap.typing import NDArrayF64
@@ -80,7 +81,7 @@ def record_drive(
 
     out.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("priormap", recording_id=log_id)
-    rec.save(out)
+    rec.save(out, default_blueprint=layout())
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     timestamps = reader.lidar_timestamps(log_id)[::interval]
     timestamps = timestamps[:max_frames] if max_frames else timestamps
@@ -99,6 +100,20 @@ def record_drive(
     rec.flush()
     rec.disconnect()
     return DriveRecording(out, len(timestamps), images, points, boxes)
+
+
+def layout() -> Any:
+    """The viewer's opening layout: the 3D scene following the ego, and a grid of the ring cameras."""
+    import rerun.blueprint as rrb
+
+    cameras = [rrb.Spatial2DView(origin=f"world/ego/cam/{name}", name=name) for name in RING_CAMERAS]
+    eye = rrb.EyeControls3D(position=(-28.0, -14.0, 22.0), look_target=(12.0, 0.0, 0.0), eye_up=(0, 0, 1))
+    scene = rrb.Spatial3DView(
+        origin="world/ego", contents="/world/**", name="around the ego: prior, boxes, map", eye_controls=eye
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(scene, rrb.Grid(*cameras), column_shares=[3, 2]), collapse_panels=True
+    )
 
 
 def _log_pose(rec: Any, sample: Sample, path: list[NDArrayF64]) -> None:

@@ -94,6 +94,9 @@ def test_a_drive_becomes_one_recording_on_one_timeline(drive, tmp_path: Path, ca
     ):
         assert rows[entity] >= SWEEPS, (entity, rows)
     assert rows["world/ego"] == SWEEPS
+    from rerun.chunk import RrdReader
+
+    assert len(RrdReader(out).blueprints()) == 1  # it opens on its layout: the 3D scene and the cameras
 
 
 def test_bad_inputs_are_refused_before_anything_is_written(drive, tmp_path: Path) -> None:
