@@ -231,7 +231,7 @@ def plot_changes(truths: Sequence[ChangeTruth], docs: Sequence[TraversalChanges]
 
     colours = {1: "tab:red", 2: "tab:blue", 4: "tab:orange"}
     flagged = flagged_cells(docs)
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    fig, ax = plt.subplots(figsize=_figure_size(truths, flagged), dpi=110)
     for bit, name in KIND_NAMES.items():
         xy = np.array([c for c, (m, _) in flagged.items() if m & bit], dtype=np.float64).reshape(-1, 2)
         ax.scatter(
@@ -249,7 +249,16 @@ def plot_changes(truths: Sequence[ChangeTruth], docs: Sequence[TraversalChanges]
     ax.set_xlabel("x (m, city frame)")
     ax.set_ylabel("y (m)")
     ax.set_title("changes found (dots, by kind) against the world's changes (outlines)")
-    ax.legend(loc="upper right", markerscale=4)
-    fig.tight_layout()
-    fig.savefig(path)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, markerscale=4, frameon=False)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
+
+
+def _figure_size(truths: Sequence[ChangeTruth], flagged: Mapping[Any, Any]) -> tuple[float, float]:
+    """A 10-inch-wide figure whose height follows the extent of what it shows (a street is long)."""
+    cells = np.array(list(flagged), dtype=np.float64).reshape(-1, 2) * CHANGE_CELL_M
+    corners = np.vstack([cells, *[t.region_xy_m for t in truths]]) if truths or len(cells) else cells
+    if not len(corners):
+        return 10.0, 6.0
+    dx, dy = np.ptp(corners[:, 0]) + 10.0, np.ptp(corners[:, 1]) + 10.0
+    return 10.0, float(np.clip(10.0 * dy / dx, 3.0, 10.0)) + 1.0
