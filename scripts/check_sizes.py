@@ -16,22 +16,11 @@ MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 80
 
 EXCEPTIONS: dict[str, str] = {
-    # files
     # functions
-    "apps/priormap_apps/evaluation/detection.py::evaluate_detections": "one pass of the av2 protocol; split",
-    "apps/priormap_apps/evaluation/runner.py::evaluate_runs": "loads, scores, reports both tasks; split",
     "apps/priormap_apps/world/render.py::raycast": "one vectorised ray-casting kernel; splitting costs speed",
-    "apps/priormap_apps/world/agents.py::make_agents": "agent kinds drawn in one place; to split per kind",
-    "apps/priormap_apps/world/agents.py::agent_boxes": "boxes of every agent kind; to split per kind",
-    "apps/priormap_apps/world/show.py::show_world": "one figure of many panels; one helper per panel",
-    "apps/priormap_apps/cli/train.py::register": "the train command's flags, one call each",
     "core/priormap/data/dataset.py::collate": "every Batch field in one place, each padded its own way",
-    "apps/priormap_apps/ablation/seeds_report.py::summary_markdown": "the report's tables; a helper each",
-    "apps/priormap_apps/ablation/predict.py::predict_decodings": "every decoding variant's prediction; split",
-    "apps/priormap_apps/bench/perception.py::run": "the benchmark's stages in order; to split",
     "services/perception/priormap_perception/model/denoising.py::make_denoising": "denoising queries "
     "and their attention mask in the order of SparseDrive's",
-    "apps/priormap_apps/replay.py::replay": "replay loop with warm-up, timing and results",
 }
 
 

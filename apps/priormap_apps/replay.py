@@ -137,52 +137,74 @@ def replay(
         raise InvalidArgument("duration_s", "a looping replay needs a duration")
     start = time.perf_counter()
     stop_at = start + duration_s if duration_s > 0 else float("inf")
-
-    def drive(run: VehicleRun) -> None:
-        with (
-            PerceptionClient(target, token=token, timeout_s=timeout_s) as client,
-            client.open_stream(timeout_s=None) as stream,
-        ):
-            period = 1.0 / rate_hz if rate_hz > 0 else 0.0
-            lap, next_send = 0, time.perf_counter()
-            while True:
-                span = (run.frames[-1].timestamp_ns - run.frames[0].timestamp_ns + 10**9) if run.frames else 0
-                for frame in run.frames:
-                    if time.perf_counter() >= stop_at:
-                        return
-                    wait = next_send - time.perf_counter()
-                    if wait > 0:
-                        time.sleep(wait)
-                    next_send += period
-                    sent = FrameRequest(
-                        run.vehicle_id,
-                        frame.log_id,
-                        frame.city,
-                        frame.timestamp_ns + lap * span,
-                        frame.city_T_ego,
-                        frame.cameras,
-                        use_prior,
-                    )
-                    t = time.perf_counter()
-                    try:
-                        result = stream.send(sent)
-                    except Exception as exc:  # a broken stream ends this vehicle; counted as an error
-                        run.errors.append(f"{type(exc).__name__}: {exc}")
-                        return
-                    run.latencies_s.append(time.perf_counter() - t)
-                    if result.error_code:
-                        run.errors.append(f"{result.error_code}: {result.error_message}")
-                    run.results.append(result)
-                if not loop:
-                    return
-                lap += 1
-
-    threads = [threading.Thread(target=drive, args=(run,), name=f"vehicle-{run.vehicle_id}") for run in runs]
+    stream_settings = _StreamSettings(target, token, timeout_s, rate_hz, use_prior, loop, stop_at)
+    threads = [
+        threading.Thread(target=_drive, args=(run, stream_settings), name=f"vehicle-{run.vehicle_id}")
+        for run in runs
+    ]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    seconds = time.perf_counter() - start
+    return _report(runs, time.perf_counter() - start)
+
+
+@dataclass(frozen=True)
+class _StreamSettings:
+    """How every vehicle of a replay streams (the arguments of `replay`)."""
+
+    target: str
+    token: str
+    timeout_s: float
+    rate_hz: float
+    use_prior: bool
+    loop: bool
+    stop_at: float
+
+
+def _drive(run: VehicleRun, settings: _StreamSettings) -> None:
+    """One vehicle's stream: send its frames at the rate, in laps when looping, until done or stopped."""
+    with (
+        PerceptionClient(settings.target, token=settings.token, timeout_s=settings.timeout_s) as client,
+        client.open_stream(timeout_s=None) as stream,
+    ):
+        period = 1.0 / settings.rate_hz if settings.rate_hz > 0 else 0.0
+        lap, next_send = 0, time.perf_counter()
+        while True:
+            span = (run.frames[-1].timestamp_ns - run.frames[0].timestamp_ns + 10**9) if run.frames else 0
+            for frame in run.frames:
+                if time.perf_counter() >= settings.stop_at:
+                    return
+                wait = next_send - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                next_send += period
+                sent = FrameRequest(
+                    run.vehicle_id,
+                    frame.log_id,
+                    frame.city,
+                    frame.timestamp_ns + lap * span,
+                    frame.city_T_ego,
+                    frame.cameras,
+                    settings.use_prior,
+                )
+                t = time.perf_counter()
+                try:
+                    result = stream.send(sent)
+                except Exception as exc:  # a broken stream ends this vehicle; counted as an error
+                    run.errors.append(f"{type(exc).__name__}: {exc}")
+                    return
+                run.latencies_s.append(time.perf_counter() - t)
+                if result.error_code:
+                    run.errors.append(f"{result.error_code}: {result.error_message}")
+                run.results.append(result)
+            if not settings.loop:
+                return
+            lap += 1
+
+
+def _report(runs: Sequence[VehicleRun], seconds: float) -> ReplayReport:
+    """The totals of the finished vehicles, `seconds` after the replay began."""
     results = [r for run in runs for r in run.results if not r.error_code]
     latencies = [x for run in runs for x in run.latencies_s]
     mean = statistics.fmean

@@ -12,7 +12,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -25,11 +25,22 @@ from priormap.data.splits import build_index
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayF32
 from priormap_apps.evaluation.predictions import PredictionWriter
-from priormap_perception.model.decode import SPARSEDRIVE, BoxDecoding, decode_detections, decode_map
+from priormap_perception.model.config import ModelConfig
+from priormap_perception.model.decode import (
+    SPARSEDRIVE,
+    BoxDecoding,
+    Detections,
+    MapElements,
+    decode_detections,
+    decode_map,
+)
 from priormap_perception.model.heads.detection import InstanceMemory
-from priormap_perception.model.model import ModelInputs
+from priormap_perception.model.model import ModelInputs, PerceptionModel
 from priormap_perception.prior import PriorLayout, ServicePriorProvider, pack_patch, prior_box_m
 from priormap_perception.train.checkpoint import load_model
+
+if TYPE_CHECKING:
+    from priormap_maptile.service import MapTileService
 
 
 class RecordingProvider(ServicePriorProvider):
@@ -122,20 +133,10 @@ def predict_decodings(
     """
     import time
 
-    from priormap_maptile.service import MapTileService
-    from priormap_maptile.store import MapStore
-
     started = time.perf_counter()
     model = load_model(checkpoint, "cpu")
     config = model.config
-    service = None
-    provider: RecordingProvider | None = None
-    if store is not None:
-        if config.map_encoder is None:
-            raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
-        layout = PriorLayout.of(config.map_encoder)
-        service = MapTileService(MapStore(str(store), create=False))
-        provider = RecordingProvider(service, layout, largest_k)
+    service, provider = _prior_source(config, store, largest_k)
     reader = AV2Reader(world, split)
     keys = build_index(reader, log_ids, interval=interval, with_images=True)
     h, w = config.image_hw
@@ -150,7 +151,46 @@ def predict_decodings(
         ),
         prior_provider=provider,
     )
-    writers = {
+    writers = _writers(outputs, config, checkpoint, prior, largest_k, split)
+    try:
+        map_bev_channels = _predict_samples(model, dataset, outputs, writers)
+    finally:
+        if service is not None:
+            service.close()
+    samples = [
+        {"log_id": log, "timestamp_ns": ts, **(provider.sources[(log, ts)] if provider else {})}
+        for log, ts in ((k.log_id, k.timestamp_ns) for k in keys)
+    ]
+    _finish_outputs(outputs, writers, map_bev_channels, samples)
+    return PredictSummary(len(keys), map_bev_channels, time.perf_counter() - started)
+
+
+def _prior_source(
+    config: ModelConfig, store: Path | None, largest_k: int
+) -> tuple[MapTileService | None, RecordingProvider | None]:
+    """The map-tile service on the row's store and the provider reading it (both None without a store)."""
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    if store is None:
+        return None, None
+    if config.map_encoder is None:
+        raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
+    layout = PriorLayout.of(config.map_encoder)
+    service = MapTileService(MapStore(str(store), create=False))
+    return service, RecordingProvider(service, layout, largest_k)
+
+
+def _writers(
+    outputs: Mapping[Path, tuple[str, BoxDecoding]],
+    config: ModelConfig,
+    checkpoint: Path,
+    prior: str,
+    largest_k: int,
+    split: str,
+) -> dict[Path, PredictionWriter]:
+    """A writer per output directory, into `<out>.partial` until the run is done."""
+    return {
         out: PredictionWriter(
             out.parent / (out.name + ".partial"),
             model=f"{config.name} ({row})",
@@ -165,50 +205,66 @@ def predict_decodings(
         )
         for out, (row, decoding) in outputs.items()
     }
+
+
+def _predict_samples(
+    model: PerceptionModel,
+    dataset: AV2Dataset,
+    outputs: Mapping[Path, tuple[str, BoxDecoding]],
+    writers: Mapping[Path, PredictionWriter],
+) -> int:
+    """Run the model on every sample, memory carried within a log; returns the map BEV's channels."""
+    config = model.config
     memory: InstanceMemory | None = None
     previous: tuple[str, int] | None = None
     map_bev_channels = 0
-    try:
-        with torch.no_grad():
-            for index in range(len(dataset)):
-                batch = collate([dataset[index]])
-                log_id, timestamp_ns = batch.log_ids[0], int(batch.timestamps_ns[0])
-                continues = previous is not None and previous[0] == log_id and previous[1] < timestamp_ns
-                inputs = ModelInputs.from_batch(batch, "cpu", torch.tensor([continues]))
-                output = model(inputs, memory if continues else None)
-                memory, previous = output.memory, (log_id, timestamp_ns)
-                map_bev_channels = 0 if output.map_bev is None else int(output.map_bev.shape[1])
-                elements = decode_map(output.mapping, config.mapping.num_output)[0]
-                f64 = np.float64
-                for out, (_, decoding) in outputs.items():
-                    det = decode_detections(output.detection, config.detection.num_output, decoding=decoding)[
-                        0
-                    ]
-                    writer = writers[out]
-                    writer.add_detections(
-                        log_id,
-                        timestamp_ns,
-                        det.center_m.numpy().astype(f64),
-                        det.size_lwh_m.numpy().astype(f64),
-                        det.yaw_rad.numpy().astype(f64),
-                        [DETECTION_CLASSES[int(c)] for c in det.label],
-                        det.score.numpy().astype(f64),
-                        det.velocity_mps.numpy().astype(f64),
-                    )
-                    writer.add_map(
-                        log_id,
-                        timestamp_ns,
-                        elements.points_m.numpy().astype(f64),
-                        elements.label.numpy().astype(np.int64),
-                        elements.score.numpy().astype(f64),
-                    )
-    finally:
-        if service is not None:
-            service.close()
-    samples = [
-        {"log_id": log, "timestamp_ns": ts, **(provider.sources[(log, ts)] if provider else {})}
-        for log, ts in ((k.log_id, k.timestamp_ns) for k in keys)
-    ]
+    with torch.no_grad():
+        for index in range(len(dataset)):
+            batch = collate([dataset[index]])
+            log_id, timestamp_ns = batch.log_ids[0], int(batch.timestamps_ns[0])
+            continues = previous is not None and previous[0] == log_id and previous[1] < timestamp_ns
+            inputs = ModelInputs.from_batch(batch, "cpu", torch.tensor([continues]))
+            output = model(inputs, memory if continues else None)
+            memory, previous = output.memory, (log_id, timestamp_ns)
+            map_bev_channels = 0 if output.map_bev is None else int(output.map_bev.shape[1])
+            elements = decode_map(output.mapping, config.mapping.num_output)[0]
+            for out, (_, decoding) in outputs.items():
+                det = decode_detections(output.detection, config.detection.num_output, decoding=decoding)[0]
+                _add_sample(writers[out], log_id, timestamp_ns, det, elements)
+    return map_bev_channels
+
+
+def _add_sample(
+    writer: PredictionWriter, log_id: str, timestamp_ns: int, det: Detections, elements: MapElements
+) -> None:
+    """One sample's boxes and polylines, in float64."""
+    f64 = np.float64
+    writer.add_detections(
+        log_id,
+        timestamp_ns,
+        det.center_m.numpy().astype(f64),
+        det.size_lwh_m.numpy().astype(f64),
+        det.yaw_rad.numpy().astype(f64),
+        [DETECTION_CLASSES[int(c)] for c in det.label],
+        det.score.numpy().astype(f64),
+        det.velocity_mps.numpy().astype(f64),
+    )
+    writer.add_map(
+        log_id,
+        timestamp_ns,
+        elements.points_m.numpy().astype(f64),
+        elements.label.numpy().astype(np.int64),
+        elements.score.numpy().astype(f64),
+    )
+
+
+def _finish_outputs(
+    outputs: Mapping[Path, tuple[str, BoxDecoding]],
+    writers: Mapping[Path, PredictionWriter],
+    map_bev_channels: int,
+    samples: list[dict[str, Any]],
+) -> None:
+    """Close each writer, add its `provenance.json` and move it in place of an earlier output."""
     for out, (row, _) in outputs.items():
         partial = writers[out].close()
         provenance = {"row": row, "map_bev_channels": map_bev_channels, "samples": samples}
@@ -218,4 +274,3 @@ def predict_decodings(
 
             shutil.rmtree(out)
         partial.rename(out)
-    return PredictSummary(len(keys), map_bev_channels, time.perf_counter() - started)

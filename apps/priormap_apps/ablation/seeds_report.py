@@ -109,8 +109,20 @@ def summary_markdown(
     how far the paired rows trained apart (`twins_markdown`).
     """
     seeds = ", ".join(str(r.seed) for r in summary.runs)
+    out = [f"# The ablation over seeds {seeds}", *_means_table(summary)]
+    out += _paired_table(summary, baseline)
+    out += _class_table(summary)
+    if boot:
+        out.append(bootstrap_markdown(summary, boot).rstrip("\n"))
+    if twins:
+        out.append(twins_markdown(summary, twins).rstrip("\n"))
+    out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
+    return "\n".join(out) + "\n"
+
+
+def _means_table(summary: SeedSummary) -> list[str]:
+    """The lines of the table of every row's values per seed and their means."""
     out = [
-        f"# The ablation over seeds {seeds}",
         "",
         "All held-out samples. Per-seed values in seed order, then their mean (sample standard "
         "deviation in brackets). *Without* is the same checkpoint with its prior removed at inference.",
@@ -132,58 +144,65 @@ def summary_markdown(
             _fmt(_mean(dets)),
         ]
         out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _paired_table(summary: SeedSummary, baseline: str) -> list[str]:
+    """The lines of the table of differences to the baseline row (none without one)."""
     others = [r for r in summary.rows if r != baseline]
-    if baseline in summary.rows and others:
-        out += [
-            "",
-            f"Paired differences to the {summary.labels[baseline]} row of the same seed (positive: better "
-            "than the camera-only row); *seeds ahead* counts the seeds with a positive difference.",
-            "",
-            "| Setting | Δ map mAP | mean | seeds ahead | Δ without the prior | mean | Δ det mAP | mean |",
-            "|:---|---:|---:|---:|---:|---:|---:|---:|",
+    if baseline not in summary.rows or not others:
+        return []
+    out = [
+        "",
+        f"Paired differences to the {summary.labels[baseline]} row of the same seed (positive: better "
+        "than the camera-only row); *seeds ahead* counts the seeds with a positive difference.",
+        "",
+        "| Setting | Δ map mAP | mean | seeds ahead | Δ without the prior | mean | Δ det mAP | mean |",
+        "|:---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in others:
+        dmap = summary.paired(row, "map_map", baseline)
+        dwithout = summary.paired(row, "map_without", baseline)
+        ddet = summary.paired(row, "det_map", baseline)
+        ahead = f"{sum(d > 0 for d in dmap)} of {len(dmap)}"
+        cells = [
+            summary.labels[row],
+            _per_seed(dmap, True),
+            _fmt(_mean(dmap), True),
+            ahead,
+            _per_seed(dwithout, True),
+            _fmt(_mean(dwithout), True),
+            _per_seed(ddet, True),
+            _fmt(_mean(ddet), True),
         ]
-        for row in others:
-            dmap = summary.paired(row, "map_map", baseline)
-            dwithout = summary.paired(row, "map_without", baseline)
-            ddet = summary.paired(row, "det_map", baseline)
-            ahead = f"{sum(d > 0 for d in dmap)} of {len(dmap)}"
-            cells = [
-                summary.labels[row],
-                _per_seed(dmap, True),
-                _fmt(_mean(dmap), True),
-                ahead,
-                _per_seed(dwithout, True),
-                _fmt(_mean(dwithout), True),
-                _per_seed(ddet, True),
-                _fmt(_mean(ddet), True),
-            ]
-            out.append("| " + " | ".join(cells) + " |")
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _class_table(summary: SeedSummary) -> list[str]:
+    """The lines of the table of map AP per class (none without classes)."""
     classes = list(
         dict.fromkeys(c for run in summary.runs for r in summary.rows for c in run.scores[r].map_ap)
     )
-    if classes:
-        out += [
-            "",
-            "Map AP per class, mean over the seeds (with the prior removed after the slash):",
-            "",
-            "| Setting | " + " | ".join(f"AP {c}" for c in classes) + " |",
-            "|:---|" + "---:|" * len(classes),
-        ]
-        for row in summary.rows:
-            cells = []
-            for c in classes:
-                cell = _fmt(_mean([run.scores[row].map_ap.get(c, math.nan) for run in summary.runs]))
-                removed = [run.scores[row].map_ap_without.get(c, math.nan) for run in summary.runs]
-                if not math.isnan(_mean(removed)):
-                    cell += " / " + _fmt(_mean(removed))
-                cells.append(cell)
-            out.append("| " + " | ".join([summary.labels[row], *cells]) + " |")
-    if boot:
-        out.append(bootstrap_markdown(summary, boot).rstrip("\n"))
-    if twins:
-        out.append(twins_markdown(summary, twins).rstrip("\n"))
-    out += ["", "Runs:", *(f"- seed {r.seed}: `{r.path}`" for r in summary.runs)]
-    return "\n".join(out) + "\n"
+    if not classes:
+        return []
+    out = [
+        "",
+        "Map AP per class, mean over the seeds (with the prior removed after the slash):",
+        "",
+        "| Setting | " + " | ".join(f"AP {c}" for c in classes) + " |",
+        "|:---|" + "---:|" * len(classes),
+    ]
+    for row in summary.rows:
+        cells = []
+        for c in classes:
+            cell = _fmt(_mean([run.scores[row].map_ap.get(c, math.nan) for run in summary.runs]))
+            removed = [run.scores[row].map_ap_without.get(c, math.nan) for run in summary.runs]
+            if not math.isnan(_mean(removed)):
+                cell += " / " + _fmt(_mean(removed))
+            cells.append(cell)
+        out.append("| " + " | ".join([summary.labels[row], *cells]) + " |")
+    return out
 
 
 def _pooled_cell(pooled: PooledBootstrap) -> str:

@@ -10,7 +10,13 @@ import argparse
 import json
 import resource
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import torch
+
+    from priormap_perception.model.config import ModelConfig
+    from priormap_perception.model.model import ModelInputs, PerceptionModel
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,10 +37,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark; returns 0."""
     import torch
 
-    from priormap_perception.model.heads.detection import FrameContext
-    from priormap_perception.model.model import ModelInputs, PerceptionModel
+    from priormap_perception.model.model import PerceptionModel
     from priormap_perception.model.presets import preset
-    from priormap_perception.prior import PriorLayout
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -42,63 +46,10 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(0)
     model = PerceptionModel(config).to(device).eval()
     b, n = args.batch_size, config.num_cameras
-    h, w = config.image_hw
-    k = torch.tensor([[w / 2, 0.0, w / 2], [0.0, w / 2, h / 2], [0.0, 0.0, 1.0]], device=device)
-    ego_T_cam = torch.eye(4, device=device).repeat(b, n, 1, 1)  # frame name
-    optical = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], device=device)
-    for i in range(n):
-        a = torch.tensor(2 * torch.pi * i / n)
-        rz = torch.tensor([[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]], device=device)
-        ego_T_cam[:, i, :3, :3] = rz @ optical
-        ego_T_cam[:, i, 2, 3] = 1.5
-    prior = mask = None
-    if config.map_encoder is not None:
-        width = PriorLayout.of(config.map_encoder).width
-        prior = torch.rand(b, args.prior_points, width, device=device)
-        prior[..., :2] = prior[..., :2] * 100 - 50
-        prior[..., 2] = prior[..., 2] * 4 - 1
-        mask = torch.ones(b, args.prior_points, dtype=torch.bool, device=device)
-    frame = FrameContext(
-        torch.zeros(b, dtype=torch.int64, device=device),
-        torch.eye(4, dtype=torch.float64, device=device).repeat(b, 1, 1),
-        torch.eye(4, device=device).repeat(b, 1, 1),
-        torch.zeros(b, dtype=torch.bool, device=device),
-    )
-    inputs = ModelInputs(
-        torch.randint(0, 256, (b, n, 3, h, w), dtype=torch.uint8, device=device),
-        k.expand(b, n, 3, 3),
-        ego_T_cam,
-        prior,
-        mask,
-        frame,
-    )
+    inputs = _random_inputs(config, b, args.prior_points, device)
     dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
-
-    def once() -> None:
-        with (
-            torch.no_grad(),
-            torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None),
-        ):
-            model(inputs)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    for _ in range(args.warmup):
-        once()
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    times = []
-    for _ in range(args.iterations):
-        start = time.perf_counter()
-        once()
-        times.append(time.perf_counter() - start)
-    times.sort()
+    times, peak_mb, rss_before = _time_model(model, inputs, device, dtype, args.warmup, args.iterations)
     median = times[len(times) // 2]
-    if device.type == "cuda":
-        peak_mb = torch.cuda.max_memory_allocated() / 2**20
-    else:
-        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is in KiB on Linux
     result: dict[str, Any] = {
         "config": config.name,
         "device": str(device),
@@ -106,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         "batch_size": b,
         "image_hw": list(config.image_hw),
         "cameras": n,
-        "prior_points": args.prior_points if prior is not None else 0,
+        "prior_points": args.prior_points if inputs.prior_points is not None else 0,
         "parameters": sum(p.numel() for p in model.parameters()),
         "latency_ms_median": round(median * 1e3, 2),
         "latency_ms_min": round(times[0] * 1e3, 2),
@@ -118,6 +69,85 @@ def run(args: argparse.Namespace) -> int:
     for key, value in result.items():
         print(f"{key:<20} {value}")  # the command's output
     return 0
+
+
+def _random_inputs(config: ModelConfig, b: int, prior_points: int, device: torch.device) -> ModelInputs:
+    """A batch of random images from a ring of cameras, with a random prior patch if the model takes one."""
+    import torch
+
+    from priormap_perception.model.heads.detection import FrameContext
+    from priormap_perception.model.model import ModelInputs
+    from priormap_perception.prior import PriorLayout
+
+    n = config.num_cameras
+    h, w = config.image_hw
+    k = torch.tensor([[w / 2, 0.0, w / 2], [0.0, w / 2, h / 2], [0.0, 0.0, 1.0]], device=device)
+    ego_T_cam = torch.eye(4, device=device).repeat(b, n, 1, 1)  # frame name
+    optical = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], device=device)
+    for i in range(n):
+        a = torch.tensor(2 * torch.pi * i / n)
+        rz = torch.tensor([[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]], device=device)
+        ego_T_cam[:, i, :3, :3] = rz @ optical
+        ego_T_cam[:, i, 2, 3] = 1.5
+    prior = mask = None
+    if config.map_encoder is not None:  # drawn before the images: the seeded draws keep their order
+        width = PriorLayout.of(config.map_encoder).width
+        prior = torch.rand(b, prior_points, width, device=device)
+        prior[..., :2] = prior[..., :2] * 100 - 50
+        prior[..., 2] = prior[..., 2] * 4 - 1
+        mask = torch.ones(b, prior_points, dtype=torch.bool, device=device)
+    frame = FrameContext(
+        torch.zeros(b, dtype=torch.int64, device=device),
+        torch.eye(4, dtype=torch.float64, device=device).repeat(b, 1, 1),
+        torch.eye(4, device=device).repeat(b, 1, 1),
+        torch.zeros(b, dtype=torch.bool, device=device),
+    )
+    return ModelInputs(
+        torch.randint(0, 256, (b, n, 3, h, w), dtype=torch.uint8, device=device),
+        k.expand(b, n, 3, 3),
+        ego_T_cam,
+        prior,
+        mask,
+        frame,
+    )
+
+
+def _time_model(
+    model: PerceptionModel,
+    inputs: ModelInputs,
+    device: torch.device,
+    dtype: torch.dtype | None,
+    warmup: int,
+    iterations: int,
+) -> tuple[list[float], float, int]:
+    """Sorted seconds of each timed pass, the peak memory in MiB, and the peak RSS (KiB) before warm-up."""
+    import torch
+
+    def once() -> None:
+        with (
+            torch.no_grad(),
+            torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None),
+        ):
+            model(inputs)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(warmup):
+        once()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    times = []
+    for _ in range(iterations):
+        start = time.perf_counter()
+        once()
+        times.append(time.perf_counter() - start)
+    times.sort()
+    if device.type == "cuda":
+        peak_mb = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is in KiB on Linux
+    return times, peak_mb, rss_before
 
 
 def main() -> int:

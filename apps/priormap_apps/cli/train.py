@@ -21,6 +21,26 @@ def add_settings_argument(p: argparse.ArgumentParser) -> None:
 def register(subparsers: Any) -> None:
     """Add the `train` command."""
     p = subparsers.add_parser("train", help="train the perception model (camera + prior map BEV fusion)")
+    # The groups in the order of `--help`.
+    _add_model_flags(p)
+    _add_data_flags(p)
+    _add_schedule_flags(p)
+    _add_initialisation_flags(p)
+    _add_checkpoint_flags(p)
+    _add_runtime_flags(p)
+    p.set_defaults(run=run)
+
+    e = subparsers.add_parser(
+        "export-weights", help="write an inference-only copy of a checkpoint (no optimizer; float16 weights)"
+    )
+    e.add_argument("--checkpoint", required=True, help="a `priormap train` checkpoint (last.pt)")
+    e.add_argument("--out", required=True, help="file to write")
+    e.add_argument("--float32", action="store_true", help="keep float32 weights (default: float16)")
+    e.set_defaults(run=run_export)
+
+
+def _add_model_flags(p: argparse.ArgumentParser) -> None:
+    """The model: preset or configuration file, input size, single settings."""
     p.add_argument(
         "--config",
         default="tiny",
@@ -36,6 +56,10 @@ def register(subparsers: Any) -> None:
         help="network input size instead of the preset's (multiples of 32; recorded in the checkpoint)",
     )
     add_settings_argument(p)
+
+
+def _add_data_flags(p: argparse.ArgumentParser) -> None:
+    """The training data: dataset, split, logs, the prior's store and the depth cache."""
     p.add_argument("--data", required=True, help="AV2-layout dataset root (holds split directories)")
     p.add_argument("--split", default="train", help="split directory to train on")
     p.add_argument(
@@ -54,6 +78,10 @@ def register(subparsers: Any) -> None:
         default=0,
         help="query only the k largest layers per tile (0: all layers)",
     )
+
+
+def _add_schedule_flags(p: argparse.ArgumentParser) -> None:
+    """The output directory and the optimisation schedule: steps, batch, learning rate, precision."""
     p.add_argument("--out", default="runs/train", help="directory for checkpoints and metrics.csv")
     p.add_argument(
         "--steps", type=int, default=1000, help="optimizer steps in total (cosine schedule length)"
@@ -65,6 +93,10 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--amp", choices=("auto", "off", "bf16", "fp16"), default="auto", help="auto: bf16 on CUDA"
     )
+
+
+def _add_initialisation_flags(p: argparse.ArgumentParser) -> None:
+    """The sweep interval, and how the model starts: backbone weights, their learning rate, anchors."""
     p.add_argument("--interval", type=int, default=5, help="keep every n-th LiDAR sweep (5: 2 Hz)")
     p.add_argument("--backbone-checkpoint", default="", help="local path of pretrained backbone weights")
     p.add_argument(
@@ -79,6 +111,10 @@ def register(subparsers: Any) -> None:
         default="kmeans",
         help="box anchors: k-means of the training box centres, or a fixed spiral over the range",
     )
+
+
+def _add_checkpoint_flags(p: argparse.ArgumentParser) -> None:
+    """Resuming, checkpoints and the rows of metrics.csv."""
     p.add_argument(
         "--resume", default="", help="checkpoint to resume from ('auto': <out>/last.pt if present)"
     )
@@ -86,6 +122,10 @@ def register(subparsers: Any) -> None:
         "--checkpoint-every", type=int, default=500, help="steps between checkpoints (0: only at the end)"
     )
     p.add_argument("--log-every", type=int, default=10, help="steps between rows of metrics.csv")
+
+
+def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
+    """Seed, augmentation, threads, workers, device and progress bar."""
     p.add_argument("--seed", type=int, default=0, help="seed of the run (plus the process rank)")
     p.add_argument("--deterministic", action="store_true", help="deterministic kernels (slower)")
     p.add_argument(
@@ -106,15 +146,6 @@ def register(subparsers: Any) -> None:
         "--device", default="", help="cpu or cuda (default: cuda if available; LOCAL_RANK under torchrun)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(run=run)
-
-    e = subparsers.add_parser(
-        "export-weights", help="write an inference-only copy of a checkpoint (no optimizer; float16 weights)"
-    )
-    e.add_argument("--checkpoint", required=True, help="a `priormap train` checkpoint (last.pt)")
-    e.add_argument("--out", required=True, help="file to write")
-    e.add_argument("--float32", action="store_true", help="keep float32 weights (default: float16)")
-    e.set_defaults(run=run_export)
 
 
 def run_export(args: argparse.Namespace) -> int:

@@ -396,57 +396,16 @@ def evaluate_detections(
         )
     dts = _canonical(detections, DETECTION_COLUMNS, "detections")
     gts = _canonical(ground_truth, GT_COLUMNS, "ground_truth")
-    if samples is not None:
-        sample_set = {(str(a), int(b)) for a, b in samples}
-        dts, gts = _restrict(dts, sample_set), _restrict(gts, sample_set)
-        num_samples = len(sample_set)
-    else:
-        num_samples = len(
-            set(zip(dts["log_id"], dts["timestamp_ns"], strict=True))
-            | set(zip(gts["log_id"], gts["timestamp_ns"], strict=True))
-        )
+    dts, gts, num_samples = _evaluated_samples(dts, gts, samples)
     if len(gts) == 0:
         return _nan_metrics(config, num_samples)
-
-    # av2 loads ROI maps only for logs with ground truth; give the others an unevaluated placeholder.
     if config.roi:
-        orphan = dts.loc[~dts["log_id"].isin(set(gts["log_id"]))].drop_duplicates("log_id")
-        if len(orphan):
-            filler = orphan.loc[:, list(GT_COLUMNS[:-1])].copy()
-            filler["num_interior_pts"] = 0
-            gts = pd.concat([gts, filler], ignore_index=True)
+        gts = _with_orphan_placeholders(dts, gts)
 
     cfg = config.av2_config(Path(dataset_dir) if dataset_dir is not None else None)
     dts_out, gts_out, official = _run_av2(dts, gts, cfg, config.n_jobs)
-
-    from av2.evaluation.detection.eval import summarize_metrics
-
-    summary = summarize_metrics(dts_out, gts_out, cfg)  # unrounded, unlike `official`
     evaluated_gts = gts_out.loc[gts_out["is_evaluated"].astype(bool)]
-    evaluated_dts = dts_out.loc[dts_out["is_evaluated"].astype(bool)]
-    gt_counts = evaluated_gts["category"].value_counts()
-    dt_counts = evaluated_dts["category"].value_counts()
-
-    per_class: dict[str, ClassDetectionMetrics] = {}
-    curves: dict[str, PRCurve] = {}
-    for category in config.categories:
-        num_gt = int(gt_counts.get(category, 0))
-        aps, class_curves = _class_curves(
-            dts_out, category, config.affinity_thresholds_m, num_gt, cfg.num_recall_samples
-        )
-        row = summary.loc[category]
-        per_class[category] = ClassDetectionMetrics(
-            ap=float(row["AP"]),
-            ate=float(row["ATE"]),
-            ase=float(row["ASE"]),
-            aoe=float(row["AOE"]),
-            cds=float(row["CDS"]),
-            ap_per_threshold=tuple(aps),
-            num_gt=num_gt,
-            num_dt=int(dt_counts.get(category, 0)),
-        )
-        if num_gt:
-            curves[category] = class_curves[config.tp_threshold_m]
+    per_class, curves = _per_class_metrics(dts_out, gts_out, evaluated_gts, config, cfg)
     averaged = tuple(c for c in config.categories if per_class[c].num_gt > 0)
     if not averaged:
         return _nan_metrics(config, num_samples)
@@ -473,3 +432,65 @@ def evaluate_detections(
             evaluated_gts.loc[evaluated_gts["category"].isin(config.categories)],
         ),
     )
+
+
+def _evaluated_samples(
+    dts: pd.DataFrame, gts: pd.DataFrame, samples: Iterable[SampleId] | None
+) -> tuple[pd.DataFrame, pd.DataFrame, int]:
+    """Both tables restricted to `samples`, and the number of samples (None: those in either table)."""
+    if samples is not None:
+        sample_set = {(str(a), int(b)) for a, b in samples}
+        return _restrict(dts, sample_set), _restrict(gts, sample_set), len(sample_set)
+    num_samples = len(
+        set(zip(dts["log_id"], dts["timestamp_ns"], strict=True))
+        | set(zip(gts["log_id"], gts["timestamp_ns"], strict=True))
+    )
+    return dts, gts, num_samples
+
+
+def _with_orphan_placeholders(dts: pd.DataFrame, gts: pd.DataFrame) -> pd.DataFrame:
+    """Ground truth plus an unevaluated row per log with detections only (av2 loads ROI maps by gt log)."""
+    orphan = dts.loc[~dts["log_id"].isin(set(gts["log_id"]))].drop_duplicates("log_id")
+    if not len(orphan):
+        return gts
+    filler = orphan.loc[:, list(GT_COLUMNS[:-1])].copy()
+    filler["num_interior_pts"] = 0
+    return pd.concat([gts, filler], ignore_index=True)
+
+
+def _per_class_metrics(
+    dts_out: pd.DataFrame,
+    gts_out: pd.DataFrame,
+    evaluated_gts: pd.DataFrame,
+    config: DetectionEvalConfig,
+    cfg: Any,
+) -> tuple[dict[str, ClassDetectionMetrics], dict[str, PRCurve]]:
+    """Every category's metrics, and the PR curve at `tp_threshold_m` of those with ground truth."""
+    from av2.evaluation.detection.eval import summarize_metrics
+
+    summary = summarize_metrics(dts_out, gts_out, cfg)  # unrounded, unlike av2's `evaluate`
+    evaluated_dts = dts_out.loc[dts_out["is_evaluated"].astype(bool)]
+    gt_counts = evaluated_gts["category"].value_counts()
+    dt_counts = evaluated_dts["category"].value_counts()
+
+    per_class: dict[str, ClassDetectionMetrics] = {}
+    curves: dict[str, PRCurve] = {}
+    for category in config.categories:
+        num_gt = int(gt_counts.get(category, 0))
+        aps, class_curves = _class_curves(
+            dts_out, category, config.affinity_thresholds_m, num_gt, cfg.num_recall_samples
+        )
+        row = summary.loc[category]
+        per_class[category] = ClassDetectionMetrics(
+            ap=float(row["AP"]),
+            ate=float(row["ATE"]),
+            ase=float(row["ASE"]),
+            aoe=float(row["AOE"]),
+            cds=float(row["CDS"]),
+            ap_per_threshold=tuple(aps),
+            num_gt=num_gt,
+            num_dt=int(dt_counts.get(category, 0)),
+        )
+        if num_gt:
+            curves[category] = class_curves[config.tp_threshold_m]
+    return per_class, curves

@@ -142,20 +142,52 @@ def evaluate_runs(
     logs = sorted({log for log, _ in chosen})
     subsets: dict[str, tuple[str, ...]] = {ALL: tuple(logs)}
     if catalog is not None:
-        known = tiles_by_log(catalog)
-        extra = {}
-        for log in logs:
-            if log not in known:
-                xy = np.stack([reader.city_T_ego(log, ts).translation for lg, ts in chosen if lg == log])
-                extra[log] = trajectory_tiles(reader.city_name(log), xy)
-        if extra:
-            notes.append(
-                f"{len(extra)} evaluated logs are not in the map catalog; their tiles are those of their "
-                "ego trajectory"
-            )
-        for k, qualified in coverage_subsets(catalog, logs, settings.overlap_ks, extra).items():
-            subsets[overlap_name(k)] = tuple(sorted(qualified))
+        subsets.update(_coverage_subsets(catalog, reader, chosen, logs, settings.overlap_ks, notes))
+    report = EvaluationReport(
+        results=tuple(_score_subsets(runs, truth, reader, settings, subsets, chosen)),
+        runs={name: p.meta for name, p in runs},
+        subsets=subsets,
+        samples=chosen,
+        notes=tuple(notes),
+    )
+    return report, truth
 
+
+def _coverage_subsets(
+    catalog: Sequence[LogTiles],
+    reader: AV2Reader,
+    chosen: Sequence[SampleId],
+    logs: list[str],
+    overlap_ks: Sequence[int],
+    notes: list[str],
+) -> dict[str, tuple[str, ...]]:
+    """The "overlap k" subsets of `logs`; a log not in the catalog gets its trajectory's tiles (noted)."""
+    known = tiles_by_log(catalog)
+    extra = {}
+    for log in logs:
+        if log not in known:
+            xy = np.stack([reader.city_T_ego(log, ts).translation for lg, ts in chosen if lg == log])
+            extra[log] = trajectory_tiles(reader.city_name(log), xy)
+    if extra:
+        notes.append(
+            f"{len(extra)} evaluated logs are not in the map catalog; their tiles are those of their "
+            "ego trajectory"
+        )
+    return {
+        overlap_name(k): tuple(sorted(qualified))
+        for k, qualified in coverage_subsets(catalog, logs, overlap_ks, extra).items()
+    }
+
+
+def _score_subsets(
+    runs: Sequence[tuple[str, Predictions]],
+    truth: GroundTruth,
+    reader: AV2Reader,
+    settings: EvalSettings,
+    subsets: Mapping[str, tuple[str, ...]],
+    chosen: Sequence[SampleId],
+) -> list[SettingResult]:
+    """Every run's metrics on every subset, subset by subset."""
     results = []
     for subset, members in subsets.items():
         member_set = set(members)
@@ -171,11 +203,4 @@ def evaluate_runs(
                     predictions.map_elements, truth.map_elements, settings.mapping, subset_samples
                 )
             results.append(SettingResult(name, subset, len(members), len(subset_samples), detection, mapping))
-    report = EvaluationReport(
-        results=tuple(results),
-        runs={name: p.meta for name, p in runs},
-        subsets=subsets,
-        samples=chosen,
-        notes=tuple(notes),
-    )
-    return report, truth
+    return results

@@ -238,16 +238,27 @@ def make_agents(
     Returns:
         The agents.
     """
-    agents: list[Agent] = []
     n_frames = ego.xy_m.shape[0]
     times: NDArrayF64 = np.arange(n_frames, dtype=np.float64) * dt_s
     duration = float(times[-1]) if n_frames else 0.0
+    # The kinds are drawn in this order: the generator's draws define the world's bytes.
+    agents = _parked_agents(city, rng, density)
+    agents += _moving_agents(city, rng, density, duration)
+    agents += _pedestrians(city, rng, density, duration)
+    return _clear_of_ego(agents, ego, times)
 
-    def color(palette: tuple[tuple[float, float, float], ...]) -> tuple[float, float, float]:
-        c = np.array(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1)
-        return (float(c[0]), float(min(c[1], 1.0)), float(min(c[2], 1.0)))
 
-    # Parked vehicles in kerbside slots: each log sees a different occupancy.
+def _random_color(
+    rng: np.random.Generator, palette: tuple[tuple[float, float, float], ...]
+) -> tuple[float, float, float]:
+    """A colour of `palette`, its brightness varied."""
+    c = np.array(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1)
+    return (float(c[0]), float(min(c[1], 1.0)), float(min(c[2], 1.0)))
+
+
+def _parked_agents(city: City, rng: np.random.Generator, density: float) -> list[Agent]:
+    """Parked vehicles in kerbside slots: each log sees a different occupancy."""
+    agents: list[Agent] = []
     occupied = rng.random(city.parking_slots.shape[0]) < 0.35 * min(density, 2.5)
     for k in np.flatnonzero(occupied):
         x, y, yaw = city.parking_slots[k]
@@ -260,12 +271,17 @@ def make_agents(
                 (float(x), float(y)),
                 float(yaw + (math.pi if rng.random() < 0.1 else 0.0)),
                 0.0,
-                color(_CAR_COLORS),
+                _random_color(rng, _CAR_COLORS),
                 int(rng.integers(1 << 30)),
             )
         )
+    return agents
+
+
+def _moving_agents(city: City, rng: np.random.Generator, density: float, duration: float) -> list[Agent]:
+    """Moving traffic along lanes: cars and buses, and cyclists near the kerb."""
+    agents: list[Agent] = []
     streets = city.streets
-    # Moving traffic along lanes, cyclists near the kerb, pedestrians on sidewalks.
     for idx in range(round(28 * density)):
         st = streets[int(rng.integers(len(streets)))]
         direction = 1 if rng.random() < 0.5 else -1
@@ -287,8 +303,15 @@ def make_agents(
             f"mover-{idx}",
             duration,
             rng,
-            color(_CLOTH_COLORS if cat == "BICYCLIST" else _CAR_COLORS),
+            _random_color(rng, _CLOTH_COLORS if cat == "BICYCLIST" else _CAR_COLORS),
         )
+    return agents
+
+
+def _pedestrians(city: City, rng: np.random.Generator, density: float, duration: float) -> list[Agent]:
+    """Pedestrians on the sidewalks, a quarter of them standing."""
+    agents: list[Agent] = []
+    streets = city.streets
     for idx in range(round(45 * density)):
         st = streets[int(rng.integers(len(streets)))]
         direction = 1 if rng.random() < 0.5 else -1
@@ -305,8 +328,13 @@ def make_agents(
             f"pedestrian-{idx}",
             duration,
             rng,
-            color(_CLOTH_COLORS),
+            _random_color(rng, _CLOTH_COLORS),
         )
+    return agents
+
+
+def _clear_of_ego(agents: list[Agent], ego: EgoTrajectory, times: NDArrayF64) -> list[Agent]:
+    """The agents that never come within half their length plus 4 m of the ego."""
     kept = []
     for ag in agents:
         gap = np.linalg.norm(ag.positions(times) - ego.xy_m, axis=1).min()
@@ -352,123 +380,149 @@ def _add_mover(
 def agent_boxes(agents: list[Agent], time_s: float, id_base: int = 5_000_000) -> BoxSet:
     """Boxes of every agent at `time_s`: vehicles as body + cabin, people as legs, torso and head."""
     b = BoxBuilder()
-    sem = scene.CLASS_ID
     t = np.array([time_s], dtype=np.float64)
     for k, ag in enumerate(agents):
         ((x, y),) = ag.positions(t)
-        length, width, height = ag.size_m
-        yaw = ag.heading_rad
-        c, s = math.cos(yaw), math.sin(yaw)
         oid = id_base + k
-        if ag.category in ("REGULAR_VEHICLE", "BOX_TRUCK", "BUS"):
-            cls = sem["bus"] if ag.category == "BUS" else sem["vehicle"]
-            if ag.category == "REGULAR_VEHICLE":
-                body_h = 0.58 * height
-                b.add(
-                    (x, y, 0.15 + (body_h - 0.15) / 2),
-                    (length, width, body_h - 0.15),
-                    yaw,
-                    scene.MAT_CAR_BODY,
-                    cls,
-                    ag.color,
-                    ag.seed,
-                    oid,
-                )
-                cab_l = 0.55 * length
-                off = -0.05 * length
-                b.add(
-                    (x + off * c, y + off * s, body_h + (height - body_h) / 2),
-                    (cab_l, 0.9 * width, height - body_h),
-                    yaw,
-                    scene.MAT_CAR_CABIN,
-                    cls,
-                    ag.color,
-                    ag.seed + 1,
-                    oid,
-                )
-            elif ag.category == "BOX_TRUCK":
-                cab_l = 2.0
-                fx = 0.5 * length - cab_l / 2
-                b.add(
-                    (x + fx * c, y + fx * s, 0.2 + (0.75 * height - 0.2) / 2),
-                    (cab_l, width, 0.75 * height - 0.2),
-                    yaw,
-                    scene.MAT_CAR_CABIN,
-                    cls,
-                    ag.color,
-                    ag.seed,
-                    oid,
-                )
-                bx = -cab_l / 2
-                b.add(
-                    (x + bx * c, y + bx * s, 0.3 + (height - 0.3) / 2),
-                    (length - cab_l, width, height - 0.3),
-                    yaw,
-                    scene.MAT_CONCRETE,
-                    cls,
-                    (0.85, 0.85, 0.82),
-                    ag.seed + 1,
-                    oid,
-                )
-            else:
-                b.add(
-                    (x, y, 0.25 + (height - 0.25) / 2),
-                    (length, width, height - 0.25),
-                    yaw,
-                    scene.MAT_BUS,
-                    cls,
-                    ag.color,
-                    ag.seed,
-                    oid,
-                )
+        if ag.category == "REGULAR_VEHICLE":
+            _add_car(b, ag, x, y, oid)
+        elif ag.category == "BOX_TRUCK":
+            _add_box_truck(b, ag, x, y, oid)
+        elif ag.category == "BUS":
+            _add_bus(b, ag, x, y, oid)
         elif ag.category == "PEDESTRIAN":
-            cls = sem["pedestrian"]
-            legs = 0.48 * height
-            torso = 0.36 * height
-            b.add(
-                (x, y, legs / 2), (0.3, 0.4, legs), yaw, scene.MAT_CLOTH, cls, (0.15, 0.15, 0.2), ag.seed, oid
-            )
-            b.add(
-                (x, y, legs + torso / 2),
-                (0.32, 0.5, torso),
-                yaw,
-                scene.MAT_CLOTH,
-                cls,
-                ag.color,
-                ag.seed + 1,
-                oid,
-            )
-            head = height - legs - torso
-            b.add(
-                (x, y, legs + torso + head / 2),
-                (0.22, 0.2, head),
-                yaw,
-                scene.MAT_SKIN,
-                cls,
-                (0.78, 0.6, 0.48),
-                ag.seed + 2,
-                oid,
-            )
-        else:  # BICYCLIST: bicycle, rider torso and head
-            cls = sem["cyclist"]
-            b.add(
-                (x, y, 0.5), (length, 0.12, 1.0), yaw, scene.MAT_METAL, cls, (0.15, 0.15, 0.17), ag.seed, oid
-            )
-            b.add(
-                (x, y, 1.0 + 0.28), (0.45, 0.5, 0.56), yaw, scene.MAT_CLOTH, cls, ag.color, ag.seed + 1, oid
-            )
-            head = max(0.15, height - 1.56)
-            b.add(
-                (x, y, 1.56 + head / 2),
-                (0.22, 0.2, head),
-                yaw,
-                scene.MAT_SKIN,
-                cls,
-                (0.78, 0.6, 0.48),
-                ag.seed + 2,
-                oid,
-            )
+            _add_pedestrian(b, ag, x, y, oid)
+        else:
+            _add_cyclist(b, ag, x, y, oid)
     return b.build()
+
+
+def _add_car(b: BoxBuilder, ag: Agent, x: float, y: float, oid: int) -> None:
+    """A car at (x, y): its body, and the cabin on it a little behind the middle."""
+    length, width, height = ag.size_m
+    yaw = ag.heading_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    cls = scene.CLASS_ID["vehicle"]
+    body_h = 0.58 * height
+    b.add(
+        (x, y, 0.15 + (body_h - 0.15) / 2),
+        (length, width, body_h - 0.15),
+        yaw,
+        scene.MAT_CAR_BODY,
+        cls,
+        ag.color,
+        ag.seed,
+        oid,
+    )
+    cab_l = 0.55 * length
+    off = -0.05 * length
+    b.add(
+        (x + off * c, y + off * s, body_h + (height - body_h) / 2),
+        (cab_l, 0.9 * width, height - body_h),
+        yaw,
+        scene.MAT_CAR_CABIN,
+        cls,
+        ag.color,
+        ag.seed + 1,
+        oid,
+    )
+
+
+def _add_box_truck(b: BoxBuilder, ag: Agent, x: float, y: float, oid: int) -> None:
+    """A box truck at (x, y): the cab in front, the cargo box behind it."""
+    length, width, height = ag.size_m
+    yaw = ag.heading_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    cls = scene.CLASS_ID["vehicle"]
+    cab_l = 2.0
+    fx = 0.5 * length - cab_l / 2
+    b.add(
+        (x + fx * c, y + fx * s, 0.2 + (0.75 * height - 0.2) / 2),
+        (cab_l, width, 0.75 * height - 0.2),
+        yaw,
+        scene.MAT_CAR_CABIN,
+        cls,
+        ag.color,
+        ag.seed,
+        oid,
+    )
+    bx = -cab_l / 2
+    b.add(
+        (x + bx * c, y + bx * s, 0.3 + (height - 0.3) / 2),
+        (length - cab_l, width, height - 0.3),
+        yaw,
+        scene.MAT_CONCRETE,
+        cls,
+        (0.85, 0.85, 0.82),
+        ag.seed + 1,
+        oid,
+    )
+
+
+def _add_bus(b: BoxBuilder, ag: Agent, x: float, y: float, oid: int) -> None:
+    """A bus at (x, y): one box above the wheels."""
+    length, width, height = ag.size_m
+    b.add(
+        (x, y, 0.25 + (height - 0.25) / 2),
+        (length, width, height - 0.25),
+        ag.heading_rad,
+        scene.MAT_BUS,
+        scene.CLASS_ID["bus"],
+        ag.color,
+        ag.seed,
+        oid,
+    )
+
+
+def _add_pedestrian(b: BoxBuilder, ag: Agent, x: float, y: float, oid: int) -> None:
+    """A pedestrian at (x, y): legs, torso and head."""
+    height = ag.size_m[2]
+    yaw = ag.heading_rad
+    cls = scene.CLASS_ID["pedestrian"]
+    legs = 0.48 * height
+    torso = 0.36 * height
+    b.add((x, y, legs / 2), (0.3, 0.4, legs), yaw, scene.MAT_CLOTH, cls, (0.15, 0.15, 0.2), ag.seed, oid)
+    b.add(
+        (x, y, legs + torso / 2),
+        (0.32, 0.5, torso),
+        yaw,
+        scene.MAT_CLOTH,
+        cls,
+        ag.color,
+        ag.seed + 1,
+        oid,
+    )
+    head = height - legs - torso
+    b.add(
+        (x, y, legs + torso + head / 2),
+        (0.22, 0.2, head),
+        yaw,
+        scene.MAT_SKIN,
+        cls,
+        (0.78, 0.6, 0.48),
+        ag.seed + 2,
+        oid,
+    )
+
+
+def _add_cyclist(b: BoxBuilder, ag: Agent, x: float, y: float, oid: int) -> None:
+    """A cyclist at (x, y): the bicycle, the rider's torso and head."""
+    length, _, height = ag.size_m
+    yaw = ag.heading_rad
+    cls = scene.CLASS_ID["cyclist"]
+    b.add((x, y, 0.5), (length, 0.12, 1.0), yaw, scene.MAT_METAL, cls, (0.15, 0.15, 0.17), ag.seed, oid)
+    b.add((x, y, 1.0 + 0.28), (0.45, 0.5, 0.56), yaw, scene.MAT_CLOTH, cls, ag.color, ag.seed + 1, oid)
+    head = max(0.15, height - 1.56)
+    b.add(
+        (x, y, 1.56 + head / 2),
+        (0.22, 0.2, head),
+        yaw,
+        scene.MAT_SKIN,
+        cls,
+        (0.78, 0.6, 0.48),
+        ag.seed + 2,
+        oid,
+    )
 
 
 __all__ = [
