@@ -30,17 +30,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--prior-points", type=int, default=50_000, help="points in the random prior patch")
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads")
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch intra-op threads (0: half the CPUs this process has)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; returns 0."""
     import torch
 
+    from priormap.cpus import compute_threads
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.model.presets import preset
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(compute_threads(args.threads))
     device = torch.device(args.device)
     config = preset(args.config)
     torch.manual_seed(0)
