@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,19 +13,10 @@ from pypcd4 import PointCloud
 from priormap.geometry import SE3
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
+from tests.support.cli import run_priormap
 from tests.support.procs import maptile_process
 
 CITY = "PIT"
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "priormap_apps.cli.main", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +43,7 @@ def stored(server):
 
 
 def _export(server, out, *args: str) -> dict:
-    done = _cli("export", "--maptile", server.grpc_target, "--token", "reader", "--city", CITY,
+    done = run_priormap("export", "--maptile", server.grpc_target, "--token", "reader", "--city", CITY,
                 "--out", str(out), "--json", *args)  # fmt: skip
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
@@ -125,13 +114,13 @@ def test_voxel_export_keeps_one_point_per_voxel(server, stored, tmp_path):
 )
 def test_bad_input_is_a_usage_error_and_writes_nothing(server, tmp_path, args, needle):
     out = tmp_path / "out"
-    done = _cli("export", "--maptile", server.grpc_target, "--token", "reader", "--city", CITY,
+    done = run_priormap("export", "--maptile", server.grpc_target, "--token", "reader", "--city", CITY,
                 "--out", str(out), *args)  # fmt: skip
     assert done.returncode == 2 and needle in done.stderr
     assert not out.exists()
 
 
 def test_a_refused_token_is_a_usage_error(server, tmp_path):
-    done = _cli("export", "--maptile", server.grpc_target, "--token", "wrong", "--city", CITY,
+    done = run_priormap("export", "--maptile", server.grpc_target, "--token", "wrong", "--city", CITY,
                 "--out", str(tmp_path / "out"))  # fmt: skip
     assert done.returncode == 2 and not (tmp_path / "out").exists()

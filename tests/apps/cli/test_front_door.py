@@ -7,9 +7,6 @@ refuses the connection.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
-import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -24,6 +21,7 @@ from priormap_apps.cli.common import (
     validated_settings,
 )
 from priormap_apps.cli.main import build_parser
+from tests.support.cli import run_priormap
 from tests.support.procs import free_port
 
 
@@ -38,17 +36,6 @@ def _commands(parser: argparse.ArgumentParser, path: str = "priormap") -> Iterat
 
 def _flags(parser: argparse.ArgumentParser) -> list[argparse.Action]:
     return [a for a in parser._actions if a.option_strings and not isinstance(a, argparse._HelpAction)]
-
-
-def _priormap(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "priormap_apps.cli.main", *args],
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=dict(os.environ, **(env or {})),
-    )
 
 
 def test_every_flag_has_help_and_its_default_shows() -> None:
@@ -106,22 +93,22 @@ def test_settings_errors_name_the_flag_or_the_variable(monkeypatch: pytest.Monke
 
 
 def test_help_documents_the_exit_codes() -> None:
-    done = _priormap("--help")
+    done = run_priormap("--help")
     assert done.returncode == 0
     assert "exit codes:" in done.stdout and "  1  " in done.stdout and "  2  " in done.stdout
 
 
 def test_a_bad_flag_value_exits_2_naming_the_flag() -> None:
-    done = _priormap("serve", "maptile", "--grpc-port", "70000")
+    done = run_priormap("serve", "maptile", "--grpc-port", "70000")
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == ["priormap: error: --grpc-port: must be ≤ 65535, got 70000"]
-    done = _priormap("patch", "--city", "SYN", "--x", "zero", "--y", "0")
+    done = run_priormap("patch", "--city", "SYN", "--x", "zero", "--y", "0")
     assert done.returncode == 2 and "--x" in done.stderr
 
 
 def test_a_refused_connection_exits_1() -> None:
     port = free_port()  # nothing listens on it
-    done = _priormap(
+    done = run_priormap(
         "patch", "--city", "SYN", "--x", "0", "--y", "0", "--maptile", f"127.0.0.1:{port}", "--timeout", "5"
     )
     assert done.returncode == 1, done.stderr

@@ -3,27 +3,30 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 from priormap_apps.world.generate import WorldConfig, generate_world
+from tests.support.cli import run_priormap
 from tests.support.worlds import CHANGED_WORLD
 
 WORLD = CHANGED_WORLD
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "priormap_apps.cli.main", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
 
 
 def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path) -> None:
     world = tmp_path / "world"
     generate_world(WORLD, world)
     out = tmp_path / "eval"
-    done = _cli(
-        "eval-changes", "--world", str(world), "--out", str(out), "--backend", "oracle", "--frame-stride", "1"
+    done = run_priormap(
+        "eval-changes",
+        "--world",
+        str(world),
+        "--out",
+        str(out),
+        "--backend",
+        "oracle",
+        "--frame-stride",
+        "1",
+        timeout=600,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     figures = json.loads((out / "changes.json").read_text())
@@ -36,5 +39,7 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
 def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
     world = tmp_path / "plain"
     generate_world(WorldConfig(seed=3, num_logs=2, num_frames=2, width_px=32, lidar=WORLD.lidar), world)
-    done = _cli("eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle")
+    done = run_priormap(
+        "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle"
+    )
     assert done.returncode == 2 and "priormap world --changes" in done.stderr

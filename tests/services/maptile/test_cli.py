@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import grpc
 import httpx
@@ -13,17 +11,8 @@ import pytest
 
 from priormap_client import MapTileClient
 from priormap_maptile.synthetic import synthetic_traversal
+from tests.support.cli import run_priormap
 from tests.support.procs import maptile_process
-
-
-def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "priormap_apps.cli.main", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +30,7 @@ def server(tmp_path_factory):
 
 def test_patch_catalog_coverage(server, tmp_path):
     out = tmp_path / "patch.npz"
-    done = _cli(
+    done = run_priormap(
         "patch",
         "--maptile",
         server.grpc_target,
@@ -67,9 +56,9 @@ def test_patch_catalog_coverage(server, tmp_path):
     summary = json.loads(done.stdout)
     assert summary["traversals"] == ["trav-0000"] and summary["excluded"] == ["trav-0001"]
     assert np.load(out)["xyz_ego"].shape == (summary["points"], 3)
-    catalog = _cli("catalog", "--maptile", server.grpc_target, "--token", "reader", "--json")
+    catalog = run_priormap("catalog", "--maptile", server.grpc_target, "--token", "reader", "--json")
     assert [t["traversal_id"] for t in json.loads(catalog.stdout)] == ["trav-0000", "trav-0001"]
-    coverage = _cli(
+    coverage = run_priormap(
         "coverage", "--maptile", server.grpc_target, "--token", "reader", "--city", "PIT", "--json"
     )
     assert all(row["traversals"] == 2 for row in json.loads(coverage.stdout))
@@ -85,15 +74,15 @@ def test_patch_catalog_coverage(server, tmp_path):
     ],
 )
 def test_bad_input_exits_2_with_one_line(server, args, needle):
-    done = _cli("patch", "--maptile", server.grpc_target, "--token", "reader", *args)
+    done = run_priormap("patch", "--maptile", server.grpc_target, "--token", "reader", *args)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], done.stderr
 
 
 def test_usage_errors_exit_2():
-    assert _cli("patch", "--city").returncode == 2
-    assert _cli("no-such-command").returncode == 2
+    assert run_priormap("patch", "--city").returncode == 2
+    assert run_priormap("no-such-command").returncode == 2
 
 
 def test_read_token_when_configured(server):
@@ -102,7 +91,7 @@ def test_read_token_when_configured(server):
 
         with pytest.raises(PermissionDenied):
             anonymous.list_traversals()
-    done = _cli("catalog", "--maptile", server.grpc_target)
+    done = run_priormap("catalog", "--maptile", server.grpc_target)
     assert done.returncode == 2 and "authorization" in done.stderr
     with grpc.insecure_channel(server.grpc_target) as channel:  # health stays open for probes
         from grpc_health.v1 import health_pb2, health_pb2_grpc
