@@ -207,6 +207,10 @@ class DetectionHeadConfig:
             temporal denoising; at most `num_dn_groups` are).
         dn_noise_scale: noise scale of the 10 encoded box dims (x, y, z in metres; log sizes, sin, cos,
             vx, vy).
+        num_proposals: of the `num_anchors` queries, this many are placed each frame at the peaks of a BEV
+            centre heatmap (`proposals`); the rest keep learnt anchors. 0: all anchors are learnt.
+        proposal_weight: weight of the heatmap's Gaussian focal loss.
+        proposal_min_sigma_cells: the heatmap targets' smallest Gaussian sigma, in BEV cells.
     """
 
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -228,8 +232,15 @@ class DetectionHeadConfig:
     max_dn_gt: int = 32
     num_temp_dn_groups: int = 3
     dn_noise_scale: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
+    num_proposals: int = 0
+    proposal_weight: float = 1.0
+    proposal_min_sigma_cells: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.num_proposals <= self.num_anchors:
+            raise InvalidArgument("num_proposals", f"must be in [0, num_anchors], got {self.num_proposals}")
+        if self.proposal_weight < 0 or self.proposal_min_sigma_cells <= 0:
+            raise InvalidArgument("proposal_weight", "the weight must be >= 0 and the sigma > 0")
         if len(self.dn_noise_scale) != 10:
             raise InvalidArgument("dn_noise_scale", f"needs 10 values, got {len(self.dn_noise_scale)}")
         if self.num_dn_groups < 0 or self.max_dn_gt < 0:

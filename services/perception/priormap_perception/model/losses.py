@@ -29,6 +29,7 @@ from priormap_perception.model.matching import (
 )
 from priormap_perception.model.model import ModelOutput
 from priormap_perception.model.perspective import heatmap_targets
+from priormap_perception.model.proposals import heatmap_targets as centre_heatmap_targets
 
 BOX_REG_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
@@ -296,6 +297,16 @@ def perspective_loss(logits: Tensor, targets: Tensor, weight: float) -> Tensor:
     return weight * gaussian_focal(logits.float(), targets).sum() / num_peaks
 
 
+def proposal_loss(logits: Tensor, targets: Targets, config: ModelConfig) -> Tensor:
+    """Weighted Gaussian focal loss of the BEV centre heatmap (`proposals`), per box centre."""
+    det = config.detection
+    heat = centre_heatmap_targets(
+        targets.boxes, targets.box_labels, config.grid, det.num_classes, det.proposal_min_sigma_cells
+    ).to(logits.device)
+    num_peaks = _mean_count(int(heat.eq(1.0).sum()), logits.device)
+    return det.proposal_weight * gaussian_focal(logits.float(), heat).sum() / num_peaks
+
+
 def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> LossBreakdown:
     """All losses of a forward pass; the map encoder learns only through these task losses.
 
@@ -314,6 +325,10 @@ def total_loss(output: ModelOutput, targets: Targets, config: ModelConfig) -> Lo
         parts["perspective"] = perspective_loss(
             output.heatmap_logits, targets.heatmap, config.perspective.weight
         )
+    if config.detection.num_proposals > 0:
+        if output.detection.proposal_logits is None:
+            raise ValueError("the config places box proposals; the output needs their heatmap")
+        parts["det_proposal"] = proposal_loss(output.detection.proposal_logits, targets, config)
     if config.bev_segmentation.weight > 0:
         if output.segmentation_logits is None:
             raise ValueError("the config has a BEV segmentation head; the output needs its logits")

@@ -29,6 +29,7 @@ from priormap_perception.model.denoising import (
     remember_denoising,
 )
 from priormap_perception.model.heads.common import DecoderLayer, linear_relu_ln
+from priormap_perception.model.proposals import BoxProposals
 
 PRIOR_PROB = 0.01
 
@@ -65,12 +66,14 @@ class DetectionOutput:
         dn: the denoising queries the first layer's output answers, or None.
         dn_carried: the queries the later layers answer where carried groups came in after the first
             layer (temporal denoising), else None (then `dn` holds for every layer).
+        proposal_logits: (B, K, S, S) centre heatmap logits where the head places proposals, else None.
     """
 
     layers: tuple[DetectionLayerOutput, ...]
     denoising: tuple[DetectionLayerOutput, ...] = ()
     dn: DenoisingQueries | None = None
     dn_carried: DenoisingQueries | None = None
+    proposal_logits: Tensor | None = None
 
     def dn_of_layer(self, index: int) -> DenoisingQueries | None:
         """The denoising queries (with targets) that layer `index` answers."""
@@ -263,7 +266,11 @@ class DetectionHead(nn.Module):
             raise ValueError(
                 f"expected ({config.num_anchors}, {BOX_DIMS}) anchors, got {tuple(anchors.shape)}"
             )
-        self.anchors = nn.Parameter(anchors.clone().float())
+        learnt = config.num_anchors - config.num_proposals  # the other slots are placed per frame
+        self.anchors = nn.Parameter(anchors[:learnt].clone().float())
+        self.proposals = None
+        if config.num_proposals > 0:
+            self.proposals = BoxProposals(e, config.num_classes, grid, config.num_proposals, config.range_m)
         self.anchor_encoder = BoxEncoder(e)
         self.key_points = BoxKeyPoints(e, config.num_learnable_points, config.fixed_point_scale)
         p = self.key_points.num_points
@@ -309,12 +316,18 @@ class DetectionHead(nn.Module):
         """
         B = bev.shape[0]
         A, T, E = self.config.num_anchors, self.config.num_temporal, self.config.decoder.embed_dims
-        anchors = self.anchors[None].expand(B, -1, -1)  # (B, A, 11)
+        anchors = self.anchors[None].expand(B, -1, -1)  # (B, A - P, 11)
+        x = bev.new_zeros(B, anchors.shape[1], E)
+        proposal_logits = None
+        if self.proposals is not None:
+            proposal_logits, placed, placed_x = self.proposals(bev)
+            anchors = torch.cat([anchors, placed.to(anchors.dtype)], dim=1)  # (B, A, 11)
+            x = torch.cat([x, placed_x.to(x.dtype)], dim=1)
         attn_mask = key_padding = None
         if dn is not None:
             anchors = torch.cat([anchors, dn.anchors.to(anchors.dtype)], dim=1)  # (B, A + Q, 11)
+            x = torch.cat([x, x.new_zeros(B, dn.anchors.shape[1], E)], dim=1)
             attn_mask, key_padding = dn.attention_mask(A), dn.key_padding(A)
-        x = bev.new_zeros(B, anchors.shape[1], E)
         mem: tuple[Tensor, Tensor, Tensor] | None = None
         mem_anchors = mem_valid = None
         if memory is not None and T > 0:
@@ -344,7 +357,9 @@ class DetectionHead(nn.Module):
                 anchors = torch.cat([anchors[:, :A], dn_a], dim=1)
                 key_padding = dn_carried.key_padding(A)
         final = outputs[-1]
-        result = DetectionOutput(tuple(outputs), tuple(dn_outputs) if dn is not None else (), dn, dn_carried)
+        result = DetectionOutput(
+            tuple(outputs), tuple(dn_outputs) if dn is not None else (), dn, dn_carried, proposal_logits
+        )
         cache = self._cache(x[:, :A], final, memory, mem_valid, frame)
         if dn is not None:
             last = dn_carried if dn_carried is not None else dn
