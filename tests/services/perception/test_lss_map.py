@@ -7,6 +7,7 @@ import warnings
 import pytest
 import torch
 
+from priormap_perception.model import map_encoder
 from priormap_perception.model.config import BevGridConfig, LSSConfig, MapEncoderConfig
 from priormap_perception.model.lss import LiftSplat, depth_loss, depth_targets
 from priormap_perception.model.map_encoder import MapEncoder, Voxelizer, densify, spconv
@@ -72,6 +73,39 @@ def test_voxelizer_means_points_per_voxel() -> None:
     first = (voxels.coords[:, 3] == 64).nonzero()[0, 0]  # x cell of 0.1 m: (0.1 + 51.2) / 0.8 = 64
     assert voxels.coords[first].tolist() == [0, 3, 64, 64]  # z (0.1 + 3) / 0.8 = 3
     torch.testing.assert_close(voxels.features[first, 6], torch.tensor(0.4))  # mean confidence
+
+
+def _sorted_voxel_means(points: torch.Tensor, mask: torch.Tensor, vox: Voxelizer) -> torch.Tensor:
+    """The means the voxeliser replaced: sort the keys (`torch.unique`), `index_add_` the points."""
+    points = points[..., : vox.feature_channels].float()
+    cell = torch.floor((points[..., :3] - vox.lower_m) / vox.voxel_m).long()
+    size = torch.tensor(vox.shape_xyz)
+    b, n = torch.nonzero(mask & ((cell >= 0) & (cell < size)).all(dim=-1), as_tuple=True)
+    cell = cell[b, n]
+    key = ((b * size[2] + cell[:, 2]) * size[1] + cell[:, 1]) * size[0] + cell[:, 0]
+    unique, inverse = torch.unique(key, return_inverse=True)
+    count = torch.zeros(unique.numel()).index_add_(0, inverse, torch.ones(key.numel()))
+    return torch.zeros(unique.numel(), points.shape[-1]).index_add_(0, inverse, points[b, n]) / count[:, None]
+
+
+@pytest.mark.parametrize("dense_keys", [True, False])
+def test_voxelizer_equals_sorting_and_index_add_bit_for_bit(
+    dense_keys: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not dense_keys:  # the fallback for key spaces too large for the occupancy grid
+        monkeypatch.setattr(map_encoder, "DENSE_KEYS_MAX", 0)
+    cfg = MapEncoderConfig(voxel_m=(0.8, 0.8, 0.8), descriptor_dim=2, stage_channels=(8, 8, 8), channels=4)
+    vox = Voxelizer(cfg, BevGridConfig(size=32))
+    g = torch.Generator().manual_seed(3)
+    points = torch.rand(2, 20_000, 9, generator=g)
+    points[..., :2] = points[..., :2] * 120.0 - 60.0  # some beyond the +-51.2 m grid
+    points[..., 2] = points[..., 2] * 10.0 - 4.0  # some beyond the z range
+    mask = torch.rand(2, 20_000, generator=g) > 0.2
+    voxels = vox(points, mask)
+    means = _sorted_voxel_means(points, mask, vox)
+    assert voxels.features.shape[0] == means.shape[0] > 1000
+    assert torch.equal(voxels.features[:, 6:], means[:, 3:])  # the per-point features, bit for bit
+    assert int(voxels.coords[:, 0].max()) == 1  # both samples
 
 
 def _dense_conv_check(conv: torch.nn.Module, subm: bool) -> None:

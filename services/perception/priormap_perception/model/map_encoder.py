@@ -70,22 +70,24 @@ class Voxelizer(nn.Module):
 
     @torch.no_grad()
     def forward(self, points: Tensor, mask: Tensor) -> Voxels:
-        """(B, N, 3 + F) points with a (B, N) mask (F >= the configured feature width) -> voxels."""
-        B = points.shape[0]
-        points = points[..., : self.feature_channels].float()
-        cell = torch.floor((points[..., :3] - self.lower_m) / self.voxel_m).long()  # (B, N, 3) x, y, z
+        """(B, N, 3 + F) points with a (B, N) mask (F >= the configured feature width) -> voxels.
+
+        Linear in the points: voxel keys are deduplicated on a dense occupancy grid (`unique_keys`) and
+        the means summed per feature column (`column_sums`), in point order, so the result is the same,
+        bit for bit, as sorting the keys and `index_add_`.
+        """
+        B, N = points.shape[:2]
+        flat = points[..., : self.feature_channels].float().reshape(B * N, -1)  # (B N, 3 + F)
         size = torch.tensor(self.shape_xyz, device=points.device)
-        inside = mask & ((cell >= 0) & (cell < size)).all(dim=-1)  # (B, N)
-        b, n = torch.nonzero(inside, as_tuple=True)
-        cell = cell[b, n]  # (K, 3)
+        cell = torch.floor((flat[:, :3] - self.lower_m) / self.voxel_m)  # (B N, 3) x, y, z
+        inside = mask.reshape(-1) & ((cell >= 0) & (cell < size)).all(dim=-1)
+        rows = torch.nonzero(inside)[:, 0]  # (K,) in (batch, point) order
+        cell = cell[rows].long()
+        b = rows // N
         key = ((b * size[2] + cell[:, 2]) * size[1] + cell[:, 1]) * size[0] + cell[:, 0]  # (K,)
-        unique, inverse = torch.unique(key, return_inverse=True)  # (V,), (K,)
-        count = torch.zeros(unique.numel(), device=points.device).index_add_(
-            0, inverse, torch.ones_like(key, dtype=torch.float32)
-        )
-        feats = points[b, n]  # (K, 3 + F)
-        mean = torch.zeros(unique.numel(), feats.shape[1], device=points.device).index_add_(0, inverse, feats)
-        mean = mean / count[:, None]  # (V, 3 + F)
+        unique, inverse = unique_keys(key, B * int(size.prod()))  # (V,), (K,)
+        count = torch.bincount(inverse, minlength=unique.numel()).float()
+        mean = column_sums(inverse, flat[rows], unique.numel()) / count[:, None]  # (V, 3 + F)
         x = unique % size[0]
         y = (unique // size[0]) % size[1]
         z = (unique // (size[0] * size[1])) % size[2]
@@ -96,6 +98,31 @@ class Voxelizer(nn.Module):
         features = torch.cat([xyz, offset, mean[:, 3:]], dim=-1)  # (V, 6 + F)
         coords = torch.stack([vb, z, y, x], dim=-1).int()  # (V, 4)
         return Voxels(features, coords, B)
+
+
+DENSE_KEYS_MAX = 1 << 26
+"""Key spaces up to this size are deduplicated on a dense occupancy grid (8 MB of flags per 2^26 keys);
+larger ones (an unusually fine grid) sort."""
+
+
+def unique_keys(key: Tensor, num_keys: int) -> tuple[Tensor, Tensor]:
+    """`torch.unique(key, return_inverse=True)` for keys in [0, num_keys), in time linear in both."""
+    if num_keys > DENSE_KEYS_MAX:
+        unique, inverse = torch.unique(key, return_inverse=True)
+        return unique, inverse
+    occupied = torch.zeros(num_keys, dtype=torch.bool, device=key.device)
+    occupied[key] = True
+    unique = torch.nonzero(occupied)[:, 0]  # ascending, as torch.unique
+    rank = torch.empty(num_keys, dtype=torch.long, device=key.device)
+    rank[unique] = torch.arange(unique.numel(), device=key.device)
+    return unique, rank[key]
+
+
+def column_sums(index: Tensor, values: Tensor, size: int) -> Tensor:
+    """(K,) indices, (K, C) values -> (size, C) per-index sums, one `bincount` per column (in order)."""
+    columns = values.t().contiguous()  # (C, K): each column a contiguous weight vector
+    sums = [torch.bincount(index, weights=column, minlength=size) for column in columns]
+    return torch.stack(sums, dim=1) if sums else values.new_zeros(size, 0)
 
 
 def _bn_relu(channels: int) -> nn.Sequential:
