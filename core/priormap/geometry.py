@@ -166,13 +166,19 @@ class SE3:
         return out
 
 
+TRANSFORM_BLOCK_ROWS = 1 << 16
+"""`transform_points_f32` works in blocks of this many rows, so its float64 scratch stays in cache and is
+allocated once per call, not once per coordinate."""
+
+
 def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | None = None) -> NDArrayF32:
     """Apply a transform to float32 (N, 3) points with a fixed, documented arithmetic.
 
     Each output coordinate is computed in float64 as `((R[i,0]*x + R[i,1]*y) + R[i,2]*z) + t[i]` with
     elementwise operations only, then rounded to float32. Unlike a BLAS matmul, whose summation order
     depends on the kernel and the array shape, this gives bit-identical results on every machine and for
-    every batch size, so a client cropping locally gets exactly what the service returns.
+    every batch size, so a client cropping locally gets exactly what the service returns. Blocks of
+    `TRANSFORM_BLOCK_ROWS` rows change the memory traffic, not the arithmetic.
 
     Args:
         dst_T_src: the transform.
@@ -186,12 +192,22 @@ def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | N
         out = np.empty(points.shape, dtype=np.float32)
     elif out.shape != points.shape or out.dtype != np.float32:
         raise InvalidArgument("out", f"expected {points.shape} float32, got {out.shape} {out.dtype}")
-    x = points[:, 0].astype(np.float64)
-    y = points[:, 1].astype(np.float64)
-    z = points[:, 2].astype(np.float64)
     r, t = dst_T_src.rotation, dst_T_src.translation
-    for i in range(3):
-        out[:, i] = ((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i]
+    block = max(1, min(len(points), TRANSFORM_BLOCK_ROWS))
+    src, acc, term = np.empty((3, block)), np.empty(block), np.empty(block)  # float64 scratch, reused
+    for start in range(0, len(points), block):
+        rows = slice(start, min(start + block, len(points)))
+        m = rows.stop - start
+        xyz, a, b = src[:, :m], acc[:m], term[:m]
+        xyz[...] = points[rows].T
+        for i in range(3):
+            np.multiply(xyz[0], r[i, 0], out=a)
+            np.multiply(xyz[1], r[i, 1], out=b)
+            a += b
+            np.multiply(xyz[2], r[i, 2], out=b)
+            a += b
+            a += t[i]
+            out[rows, i] = a
     return out
 
 

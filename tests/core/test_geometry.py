@@ -11,6 +11,7 @@ import pytest
 from priormap.errors import InvalidArgument
 from priormap.geometry import (
     SE3,
+    TRANSFORM_BLOCK_ROWS,
     PinholeIntrinsics,
     transform_points_f32,
     yaw_from_quaternions,
@@ -109,6 +110,17 @@ def test_float32_points_are_the_same_for_any_batch_and_close_to_float64() -> Non
     np.testing.assert_allclose(whole, pose.transform_points(points), rtol=0, atol=1e-4)
     with pytest.raises(InvalidArgument):
         pose.transform_points(points[:, :2])
+
+
+def test_float32_points_follow_the_documented_arithmetic_across_blocks() -> None:
+    rng = np.random.default_rng(5)
+    pose = _random_pose(rng)
+    points = rng.uniform(-600, 600, (2 * TRANSFORM_BLOCK_ROWS + 17, 3)).astype(np.float32)
+    x, y, z = (points[:, i].astype(np.float64) for i in range(3))
+    r, t = pose.rotation, pose.translation
+    expected = np.stack([((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i] for i in range(3)], axis=1)
+    np.testing.assert_array_equal(transform_points_f32(pose, points), expected.astype(np.float32))
+    assert transform_points_f32(pose, points[:0]).shape == (0, 3)
 
 
 def test_yaw_quaternion_round_trip() -> None:
