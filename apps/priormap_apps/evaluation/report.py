@@ -140,15 +140,18 @@ def report_markdown(report: EvaluationReport) -> str:
         if det:
             detection_classes += [c for c in det.averaged_categories if c not in detection_classes]
     if detection_classes:
-        lines = ["| Class | " + " | ".join(f"{r} AP | {r} CDS" for r in runs) + " | #GT |"]
-        lines.append("|" + "|".join([":---"] + ["---:"] * (2 * len(runs) + 1)) + "|")
+        # ATE and AOE per class: a class without a true positive enters the means at 2 m and pi rad.
+        lines = [
+            "| Class | " + " | ".join(f"{r} AP | {r} CDS | {r} ATE | {r} AOE" for r in runs) + " | #GT |"
+        ]
+        lines.append("|" + "|".join([":---"] + ["---:"] * (4 * len(runs) + 1)) + "|")
         for c in detection_classes:
             cells = [c]
             num_gt = 0
             for r in runs:
                 det = report.result(r, ALL).detection
                 per = det.per_class.get(c) if det else None
-                cells += [_cell(per.ap), _cell(per.cds)] if per else [MISSING, MISSING]
+                cells += [_cell(x) for x in (per.ap, per.cds, per.ate, per.aoe)] if per else [MISSING] * 4
                 num_gt = max(num_gt, per.num_gt if per else 0)
             lines.append("| " + " | ".join([*cells, str(num_gt)]) + " |")
         out += ["", "### Detection per class", "", *lines]

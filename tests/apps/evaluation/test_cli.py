@@ -90,6 +90,11 @@ def test_eval_with_baseline_and_coverage_subsets(
     markdown = (out / "metrics.md").read_text()
     assert "| Setting | CDS | mAP | mATE | mASE | mAOE | AP_ped | AP_div | AP_bound | mAP |" in markdown
     assert "### Coverage subsets" in markdown
+    per_class = markdown.split("### Detection per class")[1].split("###")[0].strip().splitlines()
+    header = "| Class | baseline AP | baseline CDS | baseline ATE | baseline AOE | predictions AP | "
+    assert per_class[0] == header + "predictions CDS | predictions ATE | predictions AOE | #GT |"
+    oracle_rows = [line.split(" | ")[5:9] for line in per_class[2:]]
+    assert oracle_rows and all(cells == ["1.000", "1.000", "0.000", "0.000"] for cells in oracle_rows)
     assert "### Detection, all classes pooled" in markdown and "| baseline | 4 m |" in markdown
     names = sorted(p.name for p in out.glob("*.png"))
     assert "pr_predictions_all.png" in names and "pr_baseline_overlap_1.png" in names
