@@ -1,7 +1,10 @@
 """`priormap bench model`: inference latency and peak memory of a model preset on random inputs.
 
-Prints one JSON object, then a table. CPU peak memory is the growth of the process's peak RSS during the
-run (includes weights); CUDA peak memory is `torch.cuda.max_memory_allocated`.
+For each prior size (`--prior-points`, ascending) prints one JSON object, then a table of all: the whole
+frame, and the map encoder's voxeliser and sparse net alone, so that the prior's share of a frame is
+seen as it grows. CPU peak memory is the process's peak RSS after that size's passes (weights included;
+the sizes run in ascending order, so each row is the peak up to it); CUDA peak memory is
+`torch.cuda.max_memory_allocated` of that size's passes.
 """
 
 from __future__ import annotations
@@ -29,7 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--prior-points", type=int, default=50_000, help="points in the random prior patch")
+    parser.add_argument(
+        "--prior-points",
+        type=int,
+        nargs="+",
+        default=[50_000],
+        help="points in the random prior patch; several sizes run one after another",
+    )
     parser.add_argument(
         "--threads", type=int, default=0, help="torch intra-op threads (0: half the CPUs this process has)"
     )
@@ -40,38 +49,100 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from priormap.cpus import compute_threads
+    from priormap.errors import InvalidArgument
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.model.presets import preset
 
+    if any(n < 0 for n in args.prior_points):
+        raise InvalidArgument("prior_points", "sizes must be >= 0")
     torch.set_num_threads(compute_threads(args.threads))
     device = torch.device(args.device)
     config = preset(args.config)
     torch.manual_seed(0)
     model = PerceptionModel(config).to(device).eval()
-    b, n = args.batch_size, config.num_cameras
-    inputs = _random_inputs(config, b, args.prior_points, device)
     dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
+    sizes = sorted(set(args.prior_points)) if config.map_encoder is not None else [0]
+    rows = [_one_size(model, config, args, device, dtype, n) for n in sizes]
+    for row in rows:
+        print(json.dumps(row))  # the command's output
+    columns = (
+        "prior_points",
+        "voxels",
+        "voxelise_ms",
+        "map_encoder_ms",
+        "latency_ms_median",
+        "peak_memory_mb",
+    )
+    params = rows[0]["parameters"]
+    print(f"{config.name} on {device} ({args.dtype}, batch {args.batch_size}, {params} parameters)")
+    print(" | ".join(columns))  # the command's output
+    for row in rows:
+        print(" | ".join(str(row[c]) for c in columns))
+    return 0
+
+
+def _one_size(
+    model: PerceptionModel,
+    config: ModelConfig,
+    args: argparse.Namespace,
+    device: torch.device,
+    dtype: torch.dtype | None,
+    prior_points: int,
+) -> dict[str, Any]:
+    """Time the model, and its map encoder alone, on a random frame with `prior_points` prior points."""
+    b = args.batch_size
+    inputs = _random_inputs(config, b, prior_points, device)
     times, peak_mb, rss_before = _time_model(model, inputs, device, dtype, args.warmup, args.iterations)
+    voxelise_ms = encoder_ms = 0.0
+    voxels = 0
+    if model.map_encoder is not None and inputs.prior_points is not None and inputs.prior_mask is not None:
+        voxelise_ms, encoder_ms, voxels = _time_map_encoder(model, inputs, device, args.iterations)
     median = times[len(times) // 2]
-    result: dict[str, Any] = {
+    return {
         "config": config.name,
         "device": str(device),
         "dtype": args.dtype,
         "batch_size": b,
         "image_hw": list(config.image_hw),
-        "cameras": n,
-        "prior_points": args.prior_points if inputs.prior_points is not None else 0,
+        "cameras": config.num_cameras,
+        "prior_points": prior_points if inputs.prior_points is not None else 0,
+        "voxels": voxels,
         "parameters": sum(p.numel() for p in model.parameters()),
         "latency_ms_median": round(median * 1e3, 2),
         "latency_ms_min": round(times[0] * 1e3, 2),
+        "voxelise_ms": round(voxelise_ms, 2),
+        "map_encoder_ms": round(encoder_ms, 2),
         "frames_per_s": round(b / median, 3),
         "peak_memory_mb": round(peak_mb, 1),
         "rss_growth_mb": round((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024, 1),
     }
-    print(json.dumps(result))  # the command's output
-    for key, value in result.items():
-        print(f"{key:<20} {value}")  # the command's output
-    return 0
+
+
+def _time_map_encoder(
+    model: PerceptionModel, inputs: ModelInputs, device: torch.device, iterations: int
+) -> tuple[float, float, int]:
+    """Median ms of the voxeliser and of the whole map encoder (voxeliser included), and the voxels."""
+    import torch
+
+    encoder = model.map_encoder
+    assert encoder is not None and inputs.prior_points is not None and inputs.prior_mask is not None
+    b = inputs.images.shape[0]
+
+    def timed(fn: Any) -> float:
+        runs = []
+        for _ in range(max(1, iterations)):
+            start = time.perf_counter()
+            with torch.no_grad():
+                fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            runs.append(time.perf_counter() - start)
+        return sorted(runs)[len(runs) // 2] * 1e3
+
+    voxels = encoder.voxelizer(inputs.prior_points, inputs.prior_mask)
+    voxelise = timed(lambda: encoder.voxelizer(inputs.prior_points, inputs.prior_mask))
+    whole = timed(lambda: encoder(inputs.prior_points, inputs.prior_mask, b))
+    return voxelise, whole, int(voxels.coords.shape[0])
 
 
 def _random_inputs(config: ModelConfig, b: int, prior_points: int, device: torch.device) -> ModelInputs:

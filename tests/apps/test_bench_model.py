@@ -1,0 +1,42 @@
+"""`priormap bench model`: one row per prior size, with the map encoder's share measured beside the frame."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from priormap.errors import InvalidArgument
+from priormap_apps.bench import perception
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    perception.add_arguments(parser)
+    return parser.parse_args(
+        ["--config", "tiny", "--iterations", "1", "--warmup", "0", "--threads", "1", *argv]
+    )
+
+
+def test_each_prior_size_gets_a_row_in_ascending_order(capsys: pytest.CaptureFixture[str]) -> None:
+    assert perception.run(_args("--prior-points", "20000", "500")) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [json.loads(line) for line in lines if line.startswith("{")]
+    assert [r["prior_points"] for r in rows] == [500, 20000]
+    assert 0 < rows[0]["voxels"] <= 500 < rows[1]["voxels"] <= 20000
+    for row in rows:
+        assert 0 < row["voxelise_ms"] < row["map_encoder_ms"]  # the encoder's time includes its voxeliser
+        assert row["latency_ms_median"] > 0 and row["peak_memory_mb"] > 0
+    assert lines[-3].startswith("prior_points | voxels | voxelise_ms") and lines[-1].startswith("20000 | ")
+
+
+def test_a_camera_only_model_runs_once_without_a_prior(capsys: pytest.CaptureFixture[str]) -> None:
+    perception.run(_args("--config", "tiny:no-prior", "--prior-points", "100", "1000"))
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [(r["prior_points"], r["voxels"], r["voxelise_ms"]) for r in rows] == [(0, 0, 0.0)]
+
+
+def test_a_negative_size_is_refused() -> None:
+    with pytest.raises(InvalidArgument, match="prior_points"):
+        perception.run(_args("--prior-points", "-1"))
