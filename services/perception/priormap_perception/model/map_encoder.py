@@ -72,9 +72,8 @@ class Voxelizer(nn.Module):
     def forward(self, points: Tensor, mask: Tensor) -> Voxels:
         """(B, N, 3 + F) points with a (B, N) mask (F >= the configured feature width) -> voxels.
 
-        Linear in the points: voxel keys are deduplicated on a dense occupancy grid (`unique_keys`) and
-        the means summed per feature column (`column_sums`), in point order, so the result is the same,
-        bit for bit, as sorting the keys and `index_add_`.
+        Linear in the points: voxel keys are deduplicated on a dense occupancy grid (`unique_keys`)
+        instead of sorted; the result is the same, bit for bit, as with `torch.unique`.
         """
         B, N = points.shape[:2]
         flat = points[..., : self.feature_channels].float().reshape(B * N, -1)  # (B N, 3 + F)
@@ -87,7 +86,9 @@ class Voxelizer(nn.Module):
         key = ((b * size[2] + cell[:, 2]) * size[1] + cell[:, 1]) * size[0] + cell[:, 0]  # (K,)
         unique, inverse = unique_keys(key, B * int(size.prod()))  # (V,), (K,)
         count = torch.bincount(inverse, minlength=unique.numel()).float()
-        mean = column_sums(inverse, flat[rows], unique.numel()) / count[:, None]  # (V, 3 + F)
+        feats = flat[rows]  # (K, 3 + F)
+        sums = feats.new_zeros(unique.numel(), feats.shape[1]).index_add_(0, inverse, feats)
+        mean = sums / count[:, None]  # (V, 3 + F)
         x = unique % size[0]
         y = (unique // size[0]) % size[1]
         z = (unique // (size[0] * size[1])) % size[2]
@@ -116,13 +117,6 @@ def unique_keys(key: Tensor, num_keys: int) -> tuple[Tensor, Tensor]:
     rank = torch.empty(num_keys, dtype=torch.long, device=key.device)
     rank[unique] = torch.arange(unique.numel(), device=key.device)
     return unique, rank[key]
-
-
-def column_sums(index: Tensor, values: Tensor, size: int) -> Tensor:
-    """(K,) indices, (K, C) values -> (size, C) per-index sums, one `bincount` per column (in order)."""
-    columns = values.t().contiguous()  # (C, K): each column a contiguous weight vector
-    sums = [torch.bincount(index, weights=column, minlength=size) for column in columns]
-    return torch.stack(sums, dim=1) if sums else values.new_zeros(size, 0)
 
 
 def _bn_relu(channels: int) -> nn.Sequential:
