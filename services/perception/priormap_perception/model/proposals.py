@@ -8,7 +8,8 @@ step: a 3x3 conv, ReLU and 1x1 conv predict per class and BEV cell whether a box
 `num_proposals` highest local maxima (over classes and cells, within the detection range) become
 anchors at the cell centre with their class's learnt template (z, size, yaw), and their features start
 from the fused BEV at the cell plus a class embedding. Trained with the Gaussian focal loss on
-CenterNet-style targets (`heatmap_targets`).
+CenterNet-style targets (`heatmap_targets`). Off in every preset: on the `small` world it raised car and
+sign AP but lost bollards and map mAP, no net gain (`docs/results.md`, gate 3).
 
 Notation:
     B: batch size; E: BEV channels (= embed dims); K: classes; S: BEV cells per side; P: proposals;
