@@ -29,19 +29,25 @@ from priormap_perception.model.deform import Cameras
 PRIOR_PROB = 0.01
 
 
+def heatmap_convs(channels: int, num_classes: int) -> nn.Sequential:
+    """3x3 conv, ReLU, 1x1 conv to class logits, whose bias starts every class at `PRIOR_PROB`."""
+    layers = nn.Sequential(
+        nn.Conv2d(channels, channels, 3, padding=1),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(channels, num_classes, 1),
+    )
+    last = layers[-1]
+    assert isinstance(last, nn.Conv2d) and last.bias is not None
+    nn.init.constant_(last.bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
+    return layers
+
+
 class PerspectiveHead(nn.Module):
-    """3x3 conv, ReLU, 1x1 conv to class logits on one FPN level (shared across cameras)."""
+    """`heatmap_convs` on one FPN level (shared across cameras)."""
 
     def __init__(self, channels: int, num_classes: int) -> None:
         super().__init__()
-        self.layers = nn.Sequential(
-            nn.Conv2d(channels, channels, 3, padding=1),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(channels, num_classes, 1),
-        )
-        last = self.layers[-1]
-        assert isinstance(last, nn.Conv2d) and last.bias is not None
-        nn.init.constant_(last.bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
+        self.layers = heatmap_convs(channels, num_classes)
 
     def forward(self, level: Tensor) -> Tensor:
         """(B, N, E, h, w) -> (B, N, K, h, w) logits."""

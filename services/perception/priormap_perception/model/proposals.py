@@ -18,7 +18,6 @@ Notation:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -28,8 +27,7 @@ from torch import Tensor, nn
 from priormap_perception.model.anchors import BOX_DIMS, COS_YAW, SIN_YAW, W, X, Y
 from priormap_perception.model.bev_segmentation import cell_centres
 from priormap_perception.model.config import BevGridConfig
-
-PRIOR_PROB = 0.01
+from priormap_perception.model.perspective import heatmap_convs
 
 
 class BoxProposals(nn.Module):
@@ -40,14 +38,7 @@ class BoxProposals(nn.Module):
     ) -> None:
         super().__init__()
         self.num_proposals = num_proposals
-        self.heatmap = nn.Sequential(
-            nn.Conv2d(channels, channels, 3, padding=1),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(channels, num_classes, 1),
-        )
-        last = self.heatmap[-1]
-        assert isinstance(last, nn.Conv2d) and last.bias is not None
-        nn.init.constant_(last.bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
+        self.heatmap = heatmap_convs(channels, num_classes)
         template = torch.zeros(num_classes, BOX_DIMS)
         template[:, W : W + 3] = 1.0  # the default anchor's log sizes and heading (`anchors`)
         template[:, SIN_YAW] = 1.0
