@@ -37,6 +37,11 @@ def test_a_camera_only_model_runs_once_without_a_prior(capsys: pytest.CaptureFix
     assert [(r["prior_points"], r["voxels"], r["voxelise_ms"]) for r in rows] == [(0, 0, 0.0)]
 
 
-def test_a_negative_size_is_refused() -> None:
+def test_absurd_sizes_and_counts_are_refused() -> None:
     with pytest.raises(InvalidArgument, match="prior_points"):
         perception.run(_args("--prior-points", "-1"))
+    with pytest.raises(InvalidArgument, match="prior_points"):
+        perception.run(_args("--prior-points", str(10**12)))
+    for flag in ("--iterations", "--batch-size"):
+        with pytest.raises(InvalidArgument, match="iterations"):
+            perception.run(_args(flag, "0"))

@@ -22,6 +22,10 @@ if TYPE_CHECKING:
     from priormap_perception.model.model import ModelInputs, PerceptionModel
 
 
+MAX_PRIOR_POINTS = 20_000_000
+"""More prior points than a 50 m patch of the map holds at 0.2 m voxels with room to spare."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of the benchmark."""
     parser.add_argument(
@@ -53,8 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.model.presets import preset
 
-    if any(n < 0 for n in args.prior_points):
-        raise InvalidArgument("prior_points", "sizes must be >= 0")
+    if any(n < 0 or n > MAX_PRIOR_POINTS for n in args.prior_points):
+        raise InvalidArgument("prior_points", f"sizes must be in [0, {MAX_PRIOR_POINTS}]")
+    if args.iterations < 1 or args.warmup < 0 or args.batch_size < 1:
+        raise InvalidArgument("iterations", "needs --iterations >= 1, --warmup >= 0 and --batch-size >= 1")
     torch.set_num_threads(compute_threads(args.threads))
     device = torch.device(args.device)
     config = preset(args.config)
