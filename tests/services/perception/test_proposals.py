@@ -112,3 +112,6 @@ def test_the_head_places_proposals_trains_their_heatmap_and_keeps_its_query_coun
     assert all(g.abs().sum() > 0 for g in grad)
     with pytest.raises(InvalidArgument, match="num_proposals"):
         with_overrides(preset("tiny"), ["detection.num_proposals=97"])
+    for bad in ("proposal_weight=-1", "proposal_min_sigma_cells=0"):
+        with pytest.raises(InvalidArgument, match=bad.split("=")[0]):
+            with_overrides(preset("tiny"), [f"detection.{bad}"])

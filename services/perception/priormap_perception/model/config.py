@@ -239,8 +239,12 @@ class DetectionHeadConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.num_proposals <= self.num_anchors:
             raise InvalidArgument("num_proposals", f"must be in [0, num_anchors], got {self.num_proposals}")
-        if self.proposal_weight < 0 or self.proposal_min_sigma_cells <= 0:
-            raise InvalidArgument("proposal_weight", "the weight must be >= 0 and the sigma > 0")
+        if self.proposal_weight < 0:
+            raise InvalidArgument("proposal_weight", f"must be >= 0, got {self.proposal_weight}")
+        if self.proposal_min_sigma_cells <= 0:
+            raise InvalidArgument(
+                "proposal_min_sigma_cells", f"must be > 0, got {self.proposal_min_sigma_cells}"
+            )
         if len(self.dn_noise_scale) != 10:
             raise InvalidArgument("dn_noise_scale", f"needs 10 values, got {len(self.dn_noise_scale)}")
         if self.num_dn_groups < 0 or self.max_dn_gt < 0:
