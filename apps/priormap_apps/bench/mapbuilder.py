@@ -1,7 +1,7 @@
 """`priormap bench mapbuilder`: frames/s per backend, plane-sweep depth error, voxel pooling vs Open3D.
 
 The depth error is measured against the synthetic world's ground truth; the voxel pooling is compared with
-Open3D's `voxel_down_sample` on the same points (time and largest difference of the voxel means).
+Open3D's `voxel_down_sample` on three inputs (`voxel_pooling`: time, ratio to the goal, error of the means).
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import numpy as np
 
 from priormap.data import RING_CAMERAS
 from priormap.typing import NDArrayF64
+from priormap_apps.bench import voxel_pooling
 from priormap_mapbuilder.consistency import ConsistencyConfig, confirming_views
 from priormap_mapbuilder.drive import Chunk, Drive, DriveConfig
 from priormap_mapbuilder.reconstruction.base import Reconstruction, ReconstructionBackend
 from priormap_mapbuilder.reconstruction.oracle import OracleBackend, read_synthetic_depth
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
-from priormap_mapbuilder.voxel import voxel_mean
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frame-stride", type=int, default=1, help="every n-th timestamp of the drive")
     parser.add_argument("--max-depth-eval", type=float, default=30.0, help="depth error within this range, m")
-    parser.add_argument("--voxel-points", type=int, default=2_000_000, help="points of the voxel benchmark")
+    parser.add_argument("--voxel-points", type=int, default=2_000_000, help="points of each voxel input")
+    parser.add_argument(
+        "--voxel-only", action="store_true", help="only the voxel pooling (no world, no reconstruction)"
+    )
     parser.add_argument("--pi3x-weights", type=Path, default=None, help="also time pi3x (local weights)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
 
@@ -87,39 +90,24 @@ def depth_error(
     return out
 
 
-def voxel_benchmark(n: int, seed: int = 0) -> dict[str, Any]:
-    """Our torch and numpy pooling vs Open3D (if installed) on the same points: time and max difference."""
-    rng = np.random.default_rng(seed)
-    xyz = rng.uniform(0, 100, (n, 3)) * np.array([1.0, 1.0, 0.1])
-    rgb = rng.uniform(0, 1, (n, 3))
-    origin = xyz.min(axis=0) - 0.1  # Open3D's grid: half a voxel below the minimum bound
-    out: dict[str, Any] = {"points": n, "voxel_m": 0.2}
-    for backend in ("torch", "numpy"):
-        start = time.perf_counter()
-        mx, ma = voxel_mean(xyz, rgb, 0.2, origin, backend=backend)
-        out[f"{backend}_s"] = time.perf_counter() - start
-    out["voxels"] = int(mx.shape[0])
-    try:
-        import open3d as o3d
-    except ImportError:
-        out["open3d"] = "not installed"
-        return out
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    cloud.colors = o3d.utility.Vector3dVector(rgb)
-    start = time.perf_counter()
-    down = cloud.voxel_down_sample(0.2)
-    out["open3d_s"] = time.perf_counter() - start
-    ox, oc = np.asarray(down.points), np.asarray(down.colors)
-    a, b = np.lexsort(mx.T[::-1]), np.lexsort(ox.T[::-1])
-    out["open3d_voxels"] = int(ox.shape[0])
-    if ox.shape == mx.shape:
-        out["max_abs_diff_xyz"] = float(np.abs(mx[a] - ox[b]).max())
-        out["max_abs_diff_rgb"] = float(np.abs(ma[a] - oc[b]).max())
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print (and optionally write) the results."""
+    results: dict[str, Any] = {} if args.voxel_only else reconstruction_benchmark(args)
+    if args.voxel_points < 1:
+        raise SystemExit("priormap bench mapbuilder: --voxel-points must be at least 1")
+    results["voxel_pooling"] = [
+        voxel_pooling.measure(kind, args.voxel_points) for kind in voxel_pooling.INPUTS
+    ]
+    text = json.dumps(results, indent=2)
+    if args.json is not None:
+        args.json.write_text(text + "\n")
+    print(text if not args.voxel_only else "")
+    print("\n".join(voxel_pooling.table(results["voxel_pooling"])))
+    return 0
+
+
+def reconstruction_benchmark(args: argparse.Namespace) -> dict[str, Any]:
+    """Frames/s of each reconstruction backend and the plane sweep's depth error on one chunk."""
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="pm-bench-") as tmp:
         world = args.world
@@ -172,12 +160,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 entry["note"] = "oracle = ground-truth depth, an upper bound"
             results[backend.name] = entry
-    results["voxel_pooling"] = voxel_benchmark(args.voxel_points)
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.write_text(text + "\n")
-    return 0
+    return results
 
 
 def main() -> int:

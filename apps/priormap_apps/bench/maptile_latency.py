@@ -227,11 +227,16 @@ def _npy_baseline(
     return stats
 
 
+WARM_GOAL_X_MEMCPY = 2.0
+"""A warm in-process patch may take at most this many memcpys of its bytes."""
+
+
 def _goals(result: dict[str, Any]) -> dict[str, bool]:
     """Whether each figure meets its goal (only the goals of the measurements that ran)."""
     goals = {
         "cold_beats_npy": result["inprocess_cold"]["p50_ms"] < result["npy_baseline"]["p50_ms"],
-        "warm_within_3x_memcpy": result["inprocess_warm"]["p50_ms"] <= 3 * result["memcpy_ms"],
+        "warm_within_2x_memcpy": result["inprocess_warm"]["p50_ms"]
+        <= WARM_GOAL_X_MEMCPY * result["memcpy_ms"],
     }
     if "grpc_warm" in result:
         goals["grpc_within_1.5x_inprocess"] = (
@@ -373,6 +378,8 @@ def _table(result: dict[str, Any]) -> str:
     lines += [f"{name:<34} {r['p50_ms']:>9.1f} {r['p99_ms']:>9.1f}" for name, r in rows]
     lines.append(f"{'memcpy of the returned bytes':<34} {result['memcpy_ms']:>9.1f}")
     lines.append(f"{'  (into a pre-touched buffer)':<34} {result['memcpy_hot_ms']:>9.1f}")
+    ratio = result["inprocess_warm"]["p50_ms"] / max(result["memcpy_ms"], 1e-9)
+    lines.append(f"warm in-process / memcpy: {ratio:.2f}x (goal <= {WARM_GOAL_X_MEMCPY:g}x)")
     lines.append(
         f"bytes per patch: {result['bytes_per_patch'] / 1e6:.1f} MB "
         f"({result['points_per_patch']} points); baseline "

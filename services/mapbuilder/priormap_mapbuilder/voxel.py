@@ -1,7 +1,9 @@
-"""Vectorised average pooling of points into voxels (0.2 m in the map), in torch and in numpy.
+"""Average pooling of points into voxels (0.2 m in the map): on a dense grid, in torch and in numpy.
 
-Cells are `floor((p - origin) / size)`; the map uses origin 0, so 50 m tiles hold whole voxels. Both paths
-return voxels ordered by their linearised cell key, with the mean of every attribute column.
+Cells are `floor((p - origin) / size)`; the map uses origin 0, so 50 m tiles hold whole voxels. Every path
+returns voxels ordered by their linearised cell key, with the mean of every attribute column, and adds
+each voxel's points in input order (the sums are bitwise equal across paths). The grid path
+(`voxel_grid`, compiled) is the map builder's; torch is its fallback for boxes too wide for a grid.
 `VoxelAccumulator` pools a drive chunk by chunk and keeps per-cell sums and counts, so the result equals
 pooling all points at once.
 
@@ -20,6 +22,7 @@ import torch
 
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayF64, NDArrayI64
+from priormap_mapbuilder import voxel_grid
 
 _BITS = 21  # cells per axis in a key: +-2^20 voxels = +-209 km at 0.2 m
 
@@ -30,12 +33,16 @@ def cell_keys(
     """(N, 3) integer cells and (N,) int64 linearised keys (order: x, then y, then z)."""
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
     cells = np.floor((xyz - origin) / size_m).astype(np.int64)  # (N, 3)
+    return cells, linear_keys(cells, size_m)
+
+
+def linear_keys(cells: NDArrayI64, size_m: float) -> NDArrayI64:
+    """(N,) int64 keys of (N, 3) cells; `InvalidArgument` for a cell out of the keys' range."""
     half = 1 << (_BITS - 1)
     if cells.size and (cells.min() < -half or cells.max() >= half):
         raise InvalidArgument("xyz", f"points span more than {half * size_m:g} m from the grid origin")
     shifted = cells + half
-    keys = (shifted[:, 0] << (2 * _BITS)) | (shifted[:, 1] << _BITS) | shifted[:, 2]
-    return cells, keys
+    return (shifted[:, 0] << (2 * _BITS)) | (shifted[:, 1] << _BITS) | shifted[:, 2]
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,6 +58,24 @@ class VoxelSums:
         """(M, 3) voxel-mean positions and (M, A) attribute means."""
         n = self.count[:, None].astype(np.float64)
         return self.xyz_sum / n, self.attr_sum / n
+
+
+def voxel_sums(
+    xyz: NDArrayF64, attrs: NDArrayF64, size_m: float, origin_m: NDArrayF64 | None = None
+) -> VoxelSums:
+    """Per-cell sums on the dense grid (`voxel_grid`), by sorting where the box is too wide for one."""
+    origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    attrs = np.ascontiguousarray(attrs, dtype=np.float64)
+    if len(xyz) == 0:
+        return VoxelSums(
+            np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, attrs.shape[1])), np.zeros(0, np.int64)
+        )
+    cells, lo, shape = voxel_grid.point_cells(xyz, size_m, origin, 1 << (_BITS - 1))
+    if not voxel_grid.fits(shape):
+        return voxel_sums_torch(linear_keys(cells.astype(np.int64), size_m), xyz, attrs)
+    voxel_cells, sums, count = voxel_grid.grid_sums(xyz, attrs, cells, lo, shape)
+    return VoxelSums(linear_keys(voxel_cells, size_m), sums[:, :3], sums[:, 3:], count)
 
 
 def voxel_sums_torch(keys: NDArrayI64, xyz: NDArrayF64, attrs: NDArrayF64) -> VoxelSums:
@@ -95,9 +120,14 @@ def voxel_mean(
     attrs: NDArrayF64,
     size_m: float,
     origin_m: NDArrayF64 | None = None,
-    backend: str = "torch",
+    backend: str = "grid",
 ) -> tuple[NDArrayF64, NDArrayF64]:
-    """Average-pool points and attributes into voxels; returns (M, 3) and (M, A) means."""
+    """Average-pool points and attributes into voxels; returns (M, 3) and (M, A) means.
+
+    `backend`: "grid" (the dense-grid kernel), "torch" (unique + index_add_) or "numpy" (sort + reduceat).
+    """
+    if backend == "grid":
+        return voxel_sums(xyz, attrs, size_m, origin_m).means()
     _, keys = cell_keys(xyz, size_m, origin_m)
     fn = voxel_sums_torch if backend == "torch" else voxel_sums_numpy
     return fn(keys, xyz, attrs).means()
@@ -117,8 +147,7 @@ class VoxelAccumulator:
         """Add (N, 3) city-frame points with (N, A) attributes."""
         if xyz.shape[0] == 0:
             return
-        _, keys = cell_keys(xyz, self.size_m)
-        self._parts.append(voxel_sums_torch(keys, xyz, attrs))
+        self._parts.append(voxel_sums(xyz, attrs, self.size_m))
         self.points_in += int(xyz.shape[0])
         if len(self._parts) >= 8:
             self._parts = [merge_sums(self._parts)]

@@ -5,7 +5,16 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from priormap_mapbuilder.voxel import VoxelAccumulator, cell_keys, voxel_mean
+from priormap.errors import InvalidArgument
+from priormap_mapbuilder import voxel_grid
+from priormap_mapbuilder.voxel import (
+    VoxelAccumulator,
+    VoxelSums,
+    cell_keys,
+    voxel_mean,
+    voxel_sums,
+    voxel_sums_torch,
+)
 
 
 def _reference(
@@ -18,7 +27,7 @@ def _reference(
     return {k: np.mean(v, axis=0) for k, v in groups.items()}
 
 
-@pytest.mark.parametrize("backend", ["torch", "numpy"])
+@pytest.mark.parametrize("backend", ["grid", "torch", "numpy"])
 def test_voxel_mean_matches_a_naive_reference(backend: str) -> None:
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-3, 3, (3000, 3)) + np.array([120.0, -40.0, 1.0])
@@ -69,3 +78,57 @@ def test_torch_sums_are_bitwise_those_of_a_sequential_sum_in_input_order() -> No
     assert np.array_equal(fast.keys, slow.keys) and np.array_equal(fast.count, slow.count)
     assert fast.count.dtype == np.int64 and fast.count.sum() == len(xyz)
     assert np.array_equal(fast.xyz_sum, slow.xyz_sum) and np.array_equal(fast.attr_sum, slow.attr_sum)
+
+
+def _assert_bitwise(a: VoxelSums, b: VoxelSums) -> None:
+    assert np.array_equal(a.keys, b.keys) and np.array_equal(a.count, b.count)
+    assert np.array_equal(a.xyz_sum, b.xyz_sum) and np.array_equal(a.attr_sum, b.attr_sum)
+
+
+@pytest.mark.parametrize("slab_cells", [voxel_grid.SLAB_CELLS, 64])
+def test_grid_sums_are_bitwise_the_torch_sums_in_one_slab_and_in_many(
+    slab_cells: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # 64 cells per slab cuts the box into ~250 slabs of one x-slice each: exercises the copy by slab.
+    monkeypatch.setattr(voxel_grid, "SLAB_CELLS", slab_cells)
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-5, 5, (30_000, 3)) * np.array([10.0, 1.0, 0.3]) + np.array([1e3, -2e3, 0.0])
+    attrs = rng.uniform(0, 1, (30_000, 6))
+    grid = voxel_sums(xyz, attrs, 0.2)
+    assert grid.count.sum() == len(xyz) and np.all(np.diff(grid.keys) > 0)
+    _assert_bitwise(grid, voxel_sums_torch(cell_keys(xyz, 0.2)[1], xyz, attrs))
+
+
+def test_grid_keeps_the_origin_float32_input_and_no_attributes() -> None:
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(0, 3, (4000, 3)).astype(np.float32)
+    origin = np.array([0.05, -0.1, 0.03])
+    grid = voxel_sums(xyz, np.zeros((4000, 0)), 0.25, origin)
+    as64 = xyz.astype(np.float64)
+    _assert_bitwise(grid, voxel_sums_torch(cell_keys(as64, 0.25, origin)[1], as64, np.zeros((4000, 0))))
+    empty = voxel_sums(np.zeros((0, 3)), np.zeros((0, 2)), 0.2)
+    assert empty.keys.shape == (0,) and empty.attr_sum.shape == (0, 2)
+
+
+def test_a_box_too_wide_for_a_grid_is_pooled_by_sorting_with_the_same_result(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rng = np.random.default_rng(6)
+    xyz = rng.uniform(0, 20, (5000, 3))
+    attrs = rng.uniform(0, 1, (5000, 2))
+    expected = voxel_sums(xyz, attrs, 0.2)
+    called: list[int] = []
+    monkeypatch.setattr(voxel_grid, "MAX_PLANE_CELLS", 10)
+    monkeypatch.setattr(voxel_grid, "grid_sums", lambda *a: called.append(1))
+    _assert_bitwise(voxel_sums(xyz, attrs, 0.2), expected)
+    assert not called
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"), [(np.nan, "not finite"), (np.inf, "not finite"), (3e5, "span more than")]
+)
+def test_grid_refuses_a_point_it_cannot_key(bad: float, message: str) -> None:
+    xyz = np.zeros((10, 3))
+    xyz[7, 1] = bad
+    with pytest.raises(InvalidArgument, match=message):
+        voxel_sums(xyz, np.zeros((10, 1)), 0.2)
