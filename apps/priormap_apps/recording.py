@@ -14,7 +14,7 @@ view that follows the ego, beside the seven cameras (`layout`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,6 +54,53 @@ class DriveRecording:
 PriorOf = Callable[[Sample], Patch | None]
 
 
+@dataclass(frozen=True)
+class BoxSet:
+    """K boxes in the ego frame: (K, 3) centres, (K, 3) sizes l, w, h, (K,) yaws and K labels."""
+
+    center_m: NDArrayF64
+    size_lwh_m: NDArrayF64
+    yaw_rad: NDArrayF64
+    labels: list[str]
+
+
+@dataclass(frozen=True)
+class LineSet:
+    """Map polylines in the ego frame ((P, 2) metres each) and their class indices."""
+
+    points_m: list[NDArrayF64]
+    labels: list[int]
+
+
+@dataclass(frozen=True)
+class DriveFrame:
+    """What one sweep of a recording shows, whatever the file format."""
+
+    sample: Sample
+    patch: Patch | None
+    predicted_boxes: BoxSet | None
+    predicted_lines: LineSet | None
+
+
+def drive_frames(
+    reader: AV2Reader,
+    log_id: str,
+    *,
+    prior: PriorOf | None = None,
+    predictions: Any = None,
+    interval: int = 1,
+    max_frames: int = 0,
+    score_threshold: float = 0.3,
+) -> Iterator[DriveFrame]:
+    """The sweeps of a drive with their prior and their predictions above `score_threshold`."""
+    timestamps = reader.lidar_timestamps(log_id)[::interval]
+    for timestamp_ns in timestamps[:max_frames] if max_frames else timestamps:
+        sample = reader.read_sample(log_id, timestamp_ns)
+        patch = prior(sample) if prior is not None else None
+        boxes, lines = _predictions_of(predictions, log_id, timestamp_ns, score_threshold)
+        yield DriveFrame(sample, patch, boxes, lines)
+
+
 def record_drive(
     reader: AV2Reader,
     log_id: str,
@@ -83,23 +130,29 @@ def record_drive(
     rec = rr.RecordingStream("priormap", recording_id=log_id)
     rec.save(out, default_blueprint=layout())
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    timestamps = reader.lidar_timestamps(log_id)[::interval]
-    timestamps = timestamps[:max_frames] if max_frames else timestamps
     path: list[NDArrayF64] = []
-    images = points = boxes = 0
-    for timestamp_ns in timestamps:
-        sample = reader.read_sample(log_id, timestamp_ns)
-        rec.set_time("time", timestamp=np.datetime64(timestamp_ns, "ns"))
+    frames = images = points = boxes = 0
+    for frame in drive_frames(
+        reader,
+        log_id,
+        prior=prior,
+        predictions=predictions,
+        interval=interval,
+        max_frames=max_frames,
+        score_threshold=score_threshold,
+    ):
+        sample = frame.sample
+        rec.set_time("time", timestamp=np.datetime64(sample.timestamp_ns, "ns"))
         path.append(sample.city_T_ego.translation)
         _log_pose(rec, sample, path)
         images += _log_cameras(rec, sample)
         _log_truth(rec, sample)
-        patch = prior(sample) if prior is not None else None
-        points += _log_prior(rec, patch)
-        boxes += _log_predictions(rec, predictions, log_id, timestamp_ns, score_threshold)
+        points += _log_prior(rec, frame.patch)
+        boxes += _log_predictions(rec, frame)
+        frames += 1
     rec.flush()
     rec.disconnect()
-    return DriveRecording(out, len(timestamps), images, points, boxes)
+    return DriveRecording(out, frames, images, points, boxes)
 
 
 def layout() -> Any:
@@ -199,12 +252,13 @@ def _log_prior(rec: Any, patch: Patch | None) -> int:
     return len(xyz)
 
 
-def _log_predictions(rec: Any, predictions: Any, log_id: str, timestamp_ns: int, threshold: float) -> int:
-    import rerun as rr
-
+def _predictions_of(
+    predictions: Any, log_id: str, timestamp_ns: int, threshold: float
+) -> tuple[BoxSet | None, LineSet | None]:
+    """The predicted boxes and polylines of one sweep scoring at least `threshold` (None: no such table)."""
     if predictions is None:
-        return 0
-    logged = 0
+        return None, None
+    boxes = lines = None
     frame = predictions.detections
     if frame is not None:
         rows = frame[
@@ -212,11 +266,12 @@ def _log_predictions(rec: Any, predictions: Any, log_id: str, timestamp_ns: int,
             & (frame["timestamp_ns"] == timestamp_ns)
             & (frame["score"] >= threshold)
         ]
-        yaw = yaw_from_quaternions(rows[["qw", "qx", "qy", "qz"]].to_numpy(np.float64))
-        center = rows[["tx_m", "ty_m", "tz_m"]].to_numpy(np.float64)
-        size = rows[["length_m", "width_m", "height_m"]].to_numpy(np.float64)
-        _boxes(rec, "world/ego/pred/boxes", center, size, yaw, rows["category"], PRED_BOX_COLOUR)
-        logged = len(rows)
+        boxes = BoxSet(
+            rows[["tx_m", "ty_m", "tz_m"]].to_numpy(np.float64),
+            rows[["length_m", "width_m", "height_m"]].to_numpy(np.float64),
+            yaw_from_quaternions(rows[["qw", "qx", "qy", "qz"]].to_numpy(np.float64)),
+            [str(c) for c in rows["category"]],
+        )
     elements = predictions.map_elements
     if elements is not None:
         keep = [
@@ -226,5 +281,24 @@ def _log_predictions(rec: Any, predictions: Any, log_id: str, timestamp_ns: int,
             and elements.timestamp_ns[i] == timestamp_ns
             and elements.score[i] >= threshold
         ]
-        rec.log("world/ego/pred/map", _strips(rr, [elements.points_m[i] for i in keep], elements.label[keep]))
-    return logged
+        lines = LineSet([elements.points_m[i] for i in keep], [int(elements.label[i]) for i in keep])
+    return boxes, lines
+
+
+def _log_predictions(rec: Any, frame: DriveFrame) -> int:
+    import rerun as rr
+
+    boxes, lines = frame.predicted_boxes, frame.predicted_lines
+    if boxes is not None:
+        _boxes(
+            rec,
+            "world/ego/pred/boxes",
+            boxes.center_m,
+            boxes.size_lwh_m,
+            boxes.yaw_rad,
+            boxes.labels,
+            PRED_BOX_COLOUR,
+        )
+    if lines is not None:
+        rec.log("world/ego/pred/map", _strips(rr, lines.points_m, lines.labels))
+    return 0 if boxes is None else len(boxes.labels)

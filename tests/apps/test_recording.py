@@ -110,3 +110,55 @@ def test_bad_inputs_are_refused_before_anything_is_written(drive, tmp_path: Path
         main([*base, "--log", LOG_ID, "--store", str(store), "--maptile", "127.0.0.1:1"])
     assert usage.value.code == 2
     assert not out.exists()
+
+
+def test_the_same_drive_becomes_an_mcap_file_of_foxglove_messages(drive, tmp_path: Path, capsys) -> None:
+    import base64
+    import json
+
+    from mcap.reader import make_reader
+
+    from priormap_apps.recording_mcap import POINT_STRIDE
+
+    root, store, predictions = drive
+    out = tmp_path / "drive.mcap"
+    args = ["view", "--data", str(root), "--split", "val", "--log", LOG_ID, "--store", str(store)]
+    assert main([*args, "--predictions", str(predictions), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    prior_points = int(said.split(" images, ")[1].split(" prior")[0])
+    assert f"{SWEEPS} sweeps, {SWEEPS * 7} images" in said and prior_points > 0
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        messages = [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in reader.iter_messages()]
+    assert schemas["/prior"] == "foxglove.PointCloud" and schemas["/tf"] == "foxglove.FrameTransform"
+    assert schemas["/cam/ring_front_center/image"] == "foxglove.CompressedImage"
+    assert schemas["/pred/boxes"] == schemas["/truth/map"] == "foxglove.SceneUpdate"
+    per_topic = Counter(topic for topic, _, _ in messages)
+    for topic in ("/prior", "/truth/boxes", "/truth/map", "/pred/boxes", "/pred/map", "/ego_path"):
+        assert per_topic[topic] == SWEEPS, (topic, per_topic)
+    assert per_topic["/tf"] == SWEEPS * 8  # city -> ego and ego -> each of the 7 cameras
+    assert per_topic["/cam/ring_front_center/image"] == SWEEPS
+    times = [t for _, t, _ in messages]
+    assert times == sorted(times) and len(set(times)) == SWEEPS
+    clouds = [m for topic, _, m in messages if topic == "/prior"]
+    assert sum(len(base64.b64decode(c["data"])) for c in clouds) == prior_points * POINT_STRIDE
+    assert all(c["point_stride"] == POINT_STRIDE and c["frame_id"] == "ego" for c in clouds)
+    first = AV2Reader(root, "val", ReaderConfig(read_images=False, read_depth=False)).read_sample(
+        LOG_ID, times[0]
+    )
+    assert first.boxes is not None
+    truth = next(m for topic, _, m in messages if topic == "/truth/boxes")["entities"][0]["cubes"]
+    pred = next(m for topic, _, m in messages if topic == "/pred/boxes")["entities"][0]["cubes"]
+    assert len(truth) == len(pred) == len(first.boxes.yaw_rad)
+    shift = [pred[0]["pose"]["position"][k] - truth[0]["pose"]["position"][k] for k in "xyz"]
+    np.testing.assert_allclose(shift, 0.5, atol=1e-9)  # the predictions were written 0.5 m off the truth
+
+
+def test_an_output_that_is_neither_rrd_nor_mcap_is_refused(drive, tmp_path: Path) -> None:
+    root, _, _ = drive
+    out = tmp_path / "drive.bag"
+    assert main(["view", "--data", str(root), "--split", "val", "--log", LOG_ID, "--out", str(out)]) == 2
+    assert not out.exists()

@@ -1,4 +1,7 @@
-"""`priormap view`: a Rerun recording (`.rrd`) of a drive — cameras, prior, boxes and map, on one timeline."""
+"""`priormap view`: a recording of a drive — cameras, prior, boxes and map, on one timeline.
+
+`--out X.rrd` writes a Rerun recording, `--out X.mcap` an MCAP file of Foxglove messages.
+"""
 
 from __future__ import annotations
 
@@ -9,11 +12,12 @@ from typing import Any
 from priormap_apps.cli.common import READ_TOKEN, add_token_argument
 
 PRIOR_RANGE_M = 51.2
+OPEN_WITH = {".rrd": "open it with `rerun {}`", ".mcap": "open {} in Foxglove"}
 
 
 def register(subparsers: Any) -> None:
     """Add the `view` command."""
-    p = subparsers.add_parser("view", help="write a Rerun recording of a drive (open it with `rerun FILE`)")
+    p = subparsers.add_parser("view", help="write a Rerun (.rrd) or Foxglove (.mcap) recording of a drive")
     p.add_argument("--data", type=Path, required=True, help="dataset root holding split directories")
     p.add_argument("--split", default="val", help="split directory under --data")
     p.add_argument("--log", required=True, help="the drive (a log id of the split)")
@@ -28,7 +32,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--interval", type=int, default=1, help="every n-th LiDAR sweep")
     p.add_argument("--max-frames", type=int, default=0, help="at most this many sweeps (0: all)")
-    p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
+    p.add_argument(
+        "--out", type=Path, required=True, help="the file to write: .rrd (Rerun) or .mcap (Foxglove)"
+    )
     p.set_defaults(run=run)
 
 
@@ -37,7 +43,13 @@ def run(args: argparse.Namespace) -> int:
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
     from priormap.errors import InvalidArgument, NotFound
     from priormap_apps.recording import record_drive
+    from priormap_apps.recording_mcap import record_drive_mcap
 
+    writers = {".rrd": record_drive, ".mcap": record_drive_mcap}
+    if args.out.suffix not in writers:
+        raise InvalidArgument(
+            "out", f"{args.out.name}: the file must end in .rrd (Rerun) or .mcap (Foxglove)"
+        )
     if not (args.data / args.split).is_dir():
         raise NotFound("data", f"no split directory {args.data / args.split}")
     if args.interval <= 0 or args.max_frames < 0:
@@ -52,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         predictions = read_predictions(args.predictions)
     prior, close = _prior_source(args)
     try:
-        done = record_drive(
+        done = writers[args.out.suffix](
             reader,
             args.log,
             args.out,
@@ -65,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         close()
     print(
         f"wrote {done.path}: {done.frames} sweeps, {done.images} images, {done.prior_points} prior points, "
-        f"{done.predicted_boxes} predicted boxes (open it with `rerun {done.path}`)"
+        f"{done.predicted_boxes} predicted boxes ({OPEN_WITH[args.out.suffix].format(done.path)})"
     )
     return 0
 
