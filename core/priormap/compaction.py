@@ -19,6 +19,7 @@ import numpy as np
 
 from priormap.errors import InvalidArgument
 from priormap.mapformat import MERGED_COLUMNS, VOXEL_SIZE_M
+from priormap.row_bands import stored_order
 from priormap.typing import NDArrayAny
 from priormap.voxel_merge import voxel_groups, voxel_keys
 
@@ -103,14 +104,14 @@ class VoxelState:
             last_seen_ns=columns["last_seen_ns"].astype(np.int64),
         )
 
-    def to_columns(self) -> dict[str, NDArrayAny]:
-        """The stored columns of a merged layer (`priormap.mapformat.MERGED_COLUMNS`), sorted by x.
+    def to_columns(self, ty: int) -> dict[str, NDArrayAny]:
+        """The stored columns of a merged layer of tile row `ty` (`MERGED_COLUMNS`), in stored order.
 
         xyz_city, confidence, rgb and descriptor are rounded from the means as a traversal's layer
         stores them, so that retrieval reads a merged layer like any other.
         """
         xyz = self.xyz_city.astype(np.float32)
-        order = np.argsort(xyz[:, 0], kind="stable")
+        order = stored_order(xyz, ty)  # 5 m bands of y, x inside (`priormap.row_bands`)
         columns: dict[str, NDArrayAny] = {
             "xyz_city": xyz,
             "confidence": self.confidence.astype(np.float16),

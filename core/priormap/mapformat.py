@@ -12,8 +12,10 @@ rgb            uint8      3      mean colour
 descriptor     float16    D      PCA-compressed semantic feature (D = 64; 0 for geometry-only)
 =============  =========  =====  ==========================================================
 
-Within a layer, points are sorted by `xyz_city[:, 0]` (stable), so that a crop in x is a contiguous
-row range. Every point of a layer lies in its tile: `floor(x / 50) == tx` and `floor(y / 50) == ty`,
+Within a layer, points are stored in 5 m bands of y and sorted by x inside each band
+(`priormap.row_bands`), so that a crop to a square is a few contiguous row ranges; the manifest entry
+records where each band starts. Layers without band starts (written before bands) are sorted by x alone.
+Every point of a layer lies in its tile: `floor(x / 50) == tx` and `floor(y / 50) == ty`,
 computed in float64 from the stored float32 values.
 
 A **merged layer** (written by compaction) stands for the layers of several traversals of one tile:
@@ -38,6 +40,7 @@ Its **compaction manifest** names the tile, the merged layer and the (traversal,
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from collections.abc import Mapping
@@ -46,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from priormap.errors import InvalidArgument
+from priormap.row_bands import BANDS, stored_order
 from priormap.typing import NDArrayAny, NDArrayF16, NDArrayF32, NDArrayU8
 
 FORMAT_VERSION = "priormap-map/1"
@@ -199,6 +203,18 @@ def merged_column_specs(descriptor_dim: int) -> dict[str, tuple[np.dtype[np.gene
     return specs
 
 
+def parse_bands(raw: object, point_count: int) -> tuple[int, ...]:
+    """Band starts of a manifest entry: absent, or 11 non-decreasing rows from 0 to `point_count`."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, list) or len(raw) != BANDS + 1:
+        raise InvalidArgument("bands", f"want {BANDS + 1} band starts, got {raw!r}")
+    bands = tuple(int(v) for v in raw)
+    if bands[0] != 0 or bands[-1] != point_count or any(b < a for a, b in itertools.pairwise(bands)):
+        raise InvalidArgument("bands", f"{bands} are not rising row starts of {point_count} rows")
+    return bands
+
+
 def column_shape(name: str, point_count: int, width: int) -> tuple[int, ...]:
     """The array shape of a stored column with `point_count` rows."""
     return (point_count,) if name in FLAT_COLUMNS else (point_count, width)
@@ -206,7 +222,7 @@ def column_shape(name: str, point_count: int, width: int) -> tuple[int, ...]:
 
 @dataclass(frozen=True, eq=False)
 class LayerPoints:
-    """The points of one layer, validated and sorted by x.
+    """The points of one layer, validated (`in_stored_order` puts them in the stored order).
 
     Notation: N points, D descriptor width.
 
@@ -284,9 +300,9 @@ class LayerPoints:
                 "xyz_city", f"{int(np.count_nonzero(outside))} points lie outside tile ({tile.tx}, {tile.ty})"
             )
 
-    def sorted_by_x(self) -> LayerPoints:
-        """The same points, stably sorted by x (the stored order)."""
-        order = np.argsort(self.xyz_city[:, 0], kind="stable")
+    def in_stored_order(self, tile: TileKey) -> LayerPoints:
+        """The same points in the stored order of a layer of `tile`: by 5 m band of y, then by x."""
+        order = stored_order(self.xyz_city, tile.ty)
         if np.all(order[1:] > order[:-1]):
             return self
         return LayerPoints(
@@ -369,6 +385,7 @@ class LayerRecord:
     bbox: tuple[float, float, float, float]  # (x_min, y_min, x_max, y_max) of the stored points
     descriptor_dim: int
     covers: tuple[str, ...] = ()  # a merged layer: the traversals it stands for, sorted
+    bands: tuple[int, ...] = ()  # row start of each 5 m band of y and the end; () sorted by x alone
 
     @property
     def is_merged(self) -> bool:
@@ -377,13 +394,16 @@ class LayerRecord:
 
     def to_json(self) -> dict[str, object]:
         """Manifest entry (traversal fields live in the traversal manifest)."""
-        return {
+        entry: dict[str, object] = {
             "layer_id": self.layer_id,
             "tx": self.tile.tx,
             "ty": self.tile.ty,
             "point_count": self.point_count,
             "bbox": list(self.bbox),
         }
+        if self.bands:
+            entry["bands"] = list(self.bands)
+        return entry
 
 
 @dataclass(frozen=True)
@@ -455,6 +475,7 @@ class TraversalManifest:
                     end_time_ns=meta.end_time_ns,
                     bbox=(bbox[0], bbox[1], bbox[2], bbox[3]),
                     descriptor_dim=meta.descriptor_dim,
+                    bands=parse_bands(entry.get("bands"), int(entry["point_count"])),
                 )
             )
         return cls(
@@ -486,6 +507,7 @@ class CompactionManifest:
         voxel_size_m: edge of its voxels.
         committed_time_ns: when it was written.
         version: a fresh id per compaction.
+        bands: its band starts (`LayerRecord.bands`); () for one sorted by x alone.
     """
 
     tile: TileKey
@@ -496,6 +518,7 @@ class CompactionManifest:
     voxel_size_m: float
     committed_time_ns: int
     version: str
+    bands: tuple[int, ...] = ()
 
     @property
     def covered_traversal_ids(self) -> tuple[str, ...]:
@@ -521,6 +544,7 @@ class CompactionManifest:
             "voxel_size_m": self.voxel_size_m,
             "committed_time_ns": self.committed_time_ns,
             "version": self.version,
+            **({"bands": list(self.bands)} if self.bands else {}),
         }
 
     @classmethod
@@ -547,6 +571,7 @@ class CompactionManifest:
                 voxel_size_m=float(str(data["voxel_size_m"])),
                 committed_time_ns=int(str(data["committed_time_ns"])),
                 version=str(data["version"]),
+                bands=parse_bands(data.get("bands"), int(str(data["point_count"]))),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidArgument("compaction", f"malformed manifest ({exc})") from exc

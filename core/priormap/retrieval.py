@@ -36,7 +36,8 @@ import numpy as np
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, transform_points_f32
 from priormap.mapformat import MAX_ABS_COORD_M, LayerRecord, TileKey, tile_span, validate_city
-from priormap.typing import NDArrayAny, NDArrayBool, NDArrayF32, NDArrayI64
+from priormap.row_bands import Crop, crop_rows
+from priormap.typing import NDArrayAny, NDArrayF32, NDArrayI64
 from priormap.voxel_merge import merge_voxels
 
 PATCH_COLUMNS = ("xyz_ego", "confidence", "rgb", "descriptor")
@@ -351,51 +352,13 @@ def voxel_default(layer: LayerRecord, name: str) -> int:
     raise InvalidArgument(name, f"layer {layer.layer_id} lacks the column")
 
 
-@dataclass(frozen=True)
-class _Crop:
-    start: int
-    stop: int
-    mask: NDArrayBool | None  # over rows [start, stop); None: all of them
-    count: int
-
-
-def crop_rows(
-    xyz_city: NDArrayF32, bbox: tuple[float, float, float, float], cx: float, cy: float, r: float
-) -> _Crop:
-    """Rows of an x-sorted layer inside the L-infinity square, as a row range and an optional mask."""
-    n = int(xyz_city.shape[0])
-    x0, y0, x1, y1 = bbox
-    x_inside = abs(x0 - cx) <= r and abs(x1 - cx) <= r
-    y_inside = abs(y0 - cy) <= r and abs(y1 - cy) <= r
-    start, stop = 0, n
-    if not x_inside:
-        x = xyz_city[:, 0]
-        # A coarse window by binary search, then the exact float64 test inside it. The test is
-        # monotone in x (rounding is monotone), so the rows that pass form one contiguous run.
-        # The margin exceeds the float32 rounding of the bounds at any coordinate of the map.
-        margin = 1e-3 * max(1.0, r) + 4.0 * float(np.spacing(np.float32(abs(cx) + r)))
-        lo = int(np.searchsorted(x, np.float32(cx - r - margin), side="left"))
-        hi = int(np.searchsorted(x, np.float32(cx + r + margin), side="right"))
-        passing = np.flatnonzero(np.abs(x[lo:hi].astype(np.float64) - cx) <= r)
-        if passing.size == 0:
-            return _Crop(0, 0, None, 0)
-        start, stop = lo + int(passing[0]), lo + int(passing[-1]) + 1
-    if y_inside:
-        return _Crop(start, stop, None, stop - start)
-    mask = np.abs(xyz_city[start:stop, 1].astype(np.float64) - cy) <= r
-    count = int(np.count_nonzero(mask))
-    if count == stop - start:
-        return _Crop(start, stop, None, count)
-    return _Crop(start, stop, mask, count)
-
-
 @dataclass(frozen=True, eq=False)
 class PatchPlan:
     """The crops of a patch, computed before any point is copied (so a stream can send a header first)."""
 
     query: PatchQuery
     sources: tuple[tuple[LayerRecord, Mapping[str, NDArrayAny]], ...]
-    crops: tuple[_Crop, ...]
+    crops: tuple[Crop, ...]
     descriptor_dim: int
     excluded_traversal_ids: tuple[str, ...]
     tiles_considered: int
@@ -467,18 +430,21 @@ class ScratchColumns:
 
 
 def _fill_rows(
-    dst: NDArrayAny, layer: LayerRecord, cols: Mapping[str, NDArrayAny], name: str, crop: _Crop
+    dst: NDArrayAny, layer: LayerRecord, cols: Mapping[str, NDArrayAny], name: str, crop: Crop
 ) -> None:
     """Write the cropped rows of a stored column (or of its per-voxel default) into `dst`."""
     stored = cols.get(name)
     if stored is None:
         dst[...] = voxel_default(layer, name)
         return
-    src = stored[crop.start : crop.stop]
-    if crop.mask is None:
-        dst[...] = src
-    else:
-        np.compress(crop.mask, src, axis=0, out=dst)
+    row = 0
+    for start, stop, mask in crop.segments:
+        count = stop - start if mask is None else int(np.count_nonzero(mask))
+        if mask is None:
+            dst[row : row + count] = stored[start:stop]
+        else:
+            np.compress(mask, stored[start:stop], axis=0, out=dst[row : row + count])
+        row += count
 
 
 def plan_patch(
@@ -494,7 +460,8 @@ def plan_patch(
     for layer, cols in sources:
         if "descriptor" in query.columns and cols["descriptor"].shape[1] != descriptor_dim:
             raise InvalidArgument("descriptor", f"layer {layer.layer_id} has D={cols['descriptor'].shape[1]}")
-        crops.append(crop_rows(cols["xyz_city"], layer.bbox, cx, cy, query.range_m))
+        xyz = cols["xyz_city"]
+        crops.append(crop_rows(xyz, layer.bbox, layer.bands, layer.tile.ty, cx, cy, query.range_m))
     return PatchPlan(
         query, tuple(sources), tuple(crops), descriptor_dim, tuple(excluded_traversal_ids), tiles_considered
     )

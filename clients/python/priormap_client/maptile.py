@@ -10,7 +10,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import grpc
@@ -29,6 +29,7 @@ from priormap.retrieval import (
     select_layers,
     tiles_in_range,
 )
+from priormap.row_bands import band_starts, is_stored_order
 from priormap.transport import ClientTls, grpc_channel
 from priormap.typing import NDArrayAny
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
@@ -293,6 +294,14 @@ class CacheStats:
     received_bytes: int
 
 
+def with_bands(record: LayerRecord, xyz_city: NDArrayAny) -> LayerRecord:
+    """The record with the band starts of its received rows, when they are in banded stored order."""
+    ty = record.tile.ty
+    if len(xyz_city) == 0 or not is_stored_order(xyz_city, ty):
+        return record  # rows sorted by x alone (a layer written before bands)
+    return replace(record, bands=band_starts(xyz_city, ty))
+
+
 class TileCache:
     """A vehicle's local copy of the tiles around it, kept current by differential fetches.
 
@@ -353,7 +362,7 @@ class TileCache:
                     record = wire.layer_info_from_proto(
                         info, wire.bbox_of(cols["xyz_city"]), self.descriptor_dim
                     )
-                    entries.append((record, cols))
+                    entries.append((with_bands(record, cols["xyz_city"]), cols))
                 key = wire.tile_from_proto(tile.key)
                 self._forget(key)
                 self._tiles[key] = (tile.version, entries)

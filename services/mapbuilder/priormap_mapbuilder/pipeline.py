@@ -363,6 +363,6 @@ class TraversalBuilder:
                 np.clip(attrs[idx, 0], 0.0, 1.0).astype(np.float16),
                 np.clip(np.rint(attrs[idx, 1:4]), 0, 255).astype(np.uint8),
                 np.ascontiguousarray(attrs[idx, 4:].astype(np.float16)),
-            ).sorted_by_x()
+            ).in_stored_order(tile)
         counts.layers = len(layers)
         return layers

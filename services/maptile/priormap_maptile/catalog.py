@@ -271,6 +271,7 @@ class Catalog:
             bbox=manifest.bbox,
             descriptor_dim=self.descriptor_dim,
             covers=manifest.covered_traversal_ids,
+            bands=manifest.bands,
         )
         ids = manifest.covered_layer_ids
         uncovered = tuple(r for r in layers if r.layer_id not in ids)

@@ -26,6 +26,7 @@ from priormap.mapformat import (
     TileKey,
     validate_city,
 )
+from priormap.row_bands import band_starts
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.catalog import Catalog, covered_layers
@@ -162,7 +163,7 @@ class TileCompactor:
                 retire_layers(self.store, self.cache, [job.previous.layer_id])
             return CompactionResult(job.tile, "withdrawn", 0, 0, 0, time.perf_counter() - start)
         state = merge_layers(self._base_state(job.base), self._layer_inputs(job.new_layers))
-        columns = state.to_columns()
+        columns = state.to_columns(job.tile.ty)
         covers = tuple(sorted({*(job.base.covers if job.base else ()), *self._pairs(job.new_layers)}))
         layer_id = self.store.new_layer_id()
         with self._lock:
@@ -180,6 +181,7 @@ class TileCompactor:
                 voxel_size_m=VOXEL_SIZE_M,
                 committed_time_ns=time.time_ns(),
                 version=uuid.uuid4().hex,
+                bands=band_starts(xyz, job.tile.ty),
             )
             self.store.put_compaction(manifest)  # the commit point
         except BaseException:

@@ -35,6 +35,7 @@ from priormap.retrieval import (
     tiles_in_range,
     voxel_default,
 )
+from priormap.row_bands import kept_band_starts
 from priormap.typing import NDArrayAny
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.catalog import Catalog, tile_version
@@ -168,7 +169,8 @@ class MapReader:
             kept = int(np.count_nonzero(keep))
             if kept:
                 filtered = {name: np.compress(keep, value, axis=0) for name, value in cols.items()}
-                out.append((replace(layer, point_count=kept), filtered))
+                bands = kept_band_starts(layer.bands, keep)
+                out.append((replace(layer, point_count=kept, bands=bands), filtered))
         return out
 
     def _kept_rows(self, layer: LayerRecord, xyz_city: NDArrayAny, changes: CityChanges) -> NDArrayAny | None:

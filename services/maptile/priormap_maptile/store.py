@@ -207,7 +207,7 @@ class MapStore:
             layer_id: from `new_layer_id`.
             tile: the tile all points lie in.
             traversal_id: owner, recorded for garbage collection and inspection.
-            points: validated, x-sorted points.
+            points: validated points in stored order (`LayerPoints.in_stored_order`).
         """
         if points.descriptor_dim != self.descriptor_dim:
             raise InvalidArgument(
@@ -236,7 +236,7 @@ class MapStore:
         Args:
             layer_id: from `new_layer_id`.
             tile: the tile all points lie in.
-            columns: every column of `MERGED_COLUMNS`, x-sorted, with the map's D.
+            columns: every column of `MERGED_COLUMNS` in stored order, with the map's D.
             traversal_count: traversals it covers (recorded for inspection).
         """
         specs = merged_column_specs(self.descriptor_dim)

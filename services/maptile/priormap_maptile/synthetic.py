@@ -108,7 +108,7 @@ def synthetic_scene(tile: TileKey, points: int, descriptor_dim: int, seed: int =
         (0.5 + 0.5 * rng.random(n)).astype(np.float16),
         rng.integers(0, 256, (n, 3), dtype=np.uint8),
         descriptor.astype(np.float16),
-    ).sorted_by_x()
+    ).in_stored_order(tile)
 
 
 def observe_scene(scene: LayerPoints, seen_fraction: float, rng: np.random.Generator) -> LayerPoints:

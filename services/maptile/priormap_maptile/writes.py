@@ -28,6 +28,7 @@ from priormap.mapformat import (
     column_specs,
     validate_id,
 )
+from priormap.row_bands import band_starts
 from priormap_maptile.cache import ByteLRU
 from priormap_maptile.catalog import Catalog, TileEvent
 from priormap_maptile.layer_data import delete_layer_data, retire_layers
@@ -279,7 +280,7 @@ class TraversalWrites:
                 "descriptor", f"width {points.descriptor_dim} differs from the map's D={self.descriptor_dim}"
             )
         points.check_in_tile(tile)
-        points = points.sorted_by_x()
+        points = points.in_stored_order(tile)
         with self._lock:
             meta = self._session(session_id).meta
         layer_id = self.store.new_layer_id()
@@ -293,6 +294,7 @@ class TraversalWrites:
             start_time_ns=meta.start_time_ns,
             end_time_ns=meta.end_time_ns,
             bbox=points.bbox(),
+            bands=band_starts(points.xyz_city, tile.ty),
             descriptor_dim=points.descriptor_dim,
         )
         self._add_to_session(session_id, record, upload)

@@ -455,7 +455,7 @@ def test_voxel_state_round_trips_through_its_columns(traversals):
     meta, layers = traversals[0]
     tile = TILES[4]
     state = VoxelState.of_layer(layers[tile].columns(), meta.start_time_ns, meta.end_time_ns)
-    again = VoxelState.of_merged_layer(state.to_columns())
+    again = VoxelState.of_merged_layer(state.to_columns(tile.ty))
     for name in ("voxel", "merged_points", "traversal_count", "first_seen_ns", "last_seen_ns"):
         a, b = getattr(state, name), getattr(again, name)
         order_a = np.lexsort(state.voxel.T[::-1])

@@ -17,7 +17,7 @@ from priormap_maptile.synthetic import synthetic_tile_layer
 def test_layers_are_plain_zarr_arrays(tmp_path):
     store = MapStore(str(tmp_path / "m.zarr"), descriptor_dim=16)
     tile = TileKey("PIT", -2, 3)
-    points = synthetic_tile_layer(tile, 777, 16, np.random.default_rng(0)).sorted_by_x()
+    points = synthetic_tile_layer(tile, 777, 16, np.random.default_rng(0)).in_stored_order(tile)
     layer_id = store.new_layer_id()
     store.write_layer(layer_id, tile, "t", points)
     fast = store.read_layer_columns(layer_id, 777)
