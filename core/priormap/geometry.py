@@ -183,7 +183,7 @@ def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | N
     Args:
         dst_T_src: the transform.
         points: (N, 3) float32 points in the source frame.
-        out: where to write the result ((N, 3) float32); a new array when None.
+        out: where to write the result ((N, 3) float32; may be `points` itself); a new array when None.
 
     Returns:
         (N, 3) float32 points in the destination frame (`out` when given).

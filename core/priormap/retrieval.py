@@ -516,7 +516,8 @@ def assemble_patch(
         weights = out.pop(WEIGHT_COLUMN) if weighted else None
         merged = merge_voxels(xyz_city, out, query.merge_voxel_m, weights=weights, sources=sources_of_rows)
         return _merged_patch(merged.pop("xyz_city"), merged, query, excluded_traversal_ids, tiles_considered)
-    columns: dict[str, NDArrayAny] = {"xyz_ego": transform_points_f32(query.city_T_ego.inverse(), xyz_city)}
+    ego = transform_points_f32(query.city_T_ego.inverse(), xyz_city, out=xyz_city)  # in place: ours
+    columns: dict[str, NDArrayAny] = {"xyz_ego": ego}
     columns.update(out)
     return Patch(
         {c: columns[c] for c in query.columns},

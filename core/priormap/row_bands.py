@@ -122,23 +122,39 @@ def crop_rows(
     return Crop(tuple(segments), count)
 
 
+def _x_run(x: NDArrayF32, cx: float, r: float) -> tuple[int, int] | None:
+    """[start, stop) of the sorted x that pass the exact float64 test |x - cx| <= r (None: none pass).
+
+    The test is monotone in x (rounding is monotone), so the passing rows form one run. Binary search
+    finds the rows surely in (within the square by more than a margin) and surely out; only the rows in
+    the two margins are tested exactly. The margin exceeds the float32 rounding of the bounds at any
+    coordinate of the map.
+    """
+    margin = 1e-3 * max(1.0, r) + 4.0 * float(np.spacing(np.float32(abs(cx) + r)))
+    bounds = np.array([cx - r - margin, cx - r + margin, cx + r - margin, cx + r + margin], np.float32)
+    bounds[3] = np.nextafter(bounds[3], np.float32(np.inf))  # x < next float above: x <= the bound
+    lo_out, lo_in, hi_in, hi_out = (int(v) for v in np.searchsorted(x, bounds, side="left"))
+    if lo_in >= hi_in:  # no row surely inside: test the whole window
+        passing = np.flatnonzero(np.abs(x[lo_out:hi_out].astype(np.float64) - cx) <= r)
+        return None if passing.size == 0 else (lo_out + int(passing[0]), lo_out + int(passing[-1]) + 1)
+    # The margins hold a few rows: Python floats are the same float64 test, without numpy's call cost.
+    head = x[lo_out:lo_in].tolist()
+    start = next((lo_out + k for k, v in enumerate(head) if abs(v - cx) <= r), lo_in)
+    tail = x[hi_in:hi_out].tolist()
+    stop = next((hi_in + k + 1 for k in range(len(tail) - 1, -1, -1) if abs(tail[k] - cx) <= r), hi_in)
+    return start, stop
+
+
 def _crop_run(
     xyz_city: NDArrayF32, begin: int, end: int, x_inside: bool, y_inside: bool, cx: float, cy: float, r: float
 ) -> Crop:
     """The rows of [begin, end), sorted by x, inside the square: one segment and an optional mask."""
     start, stop = begin, end
     if not x_inside:
-        x = xyz_city[begin:end, 0]
-        # A coarse window by binary search, then the exact float64 test inside it. The test is
-        # monotone in x (rounding is monotone), so the rows that pass form one contiguous run.
-        # The margin exceeds the float32 rounding of the bounds at any coordinate of the map.
-        margin = 1e-3 * max(1.0, r) + 4.0 * float(np.spacing(np.float32(abs(cx) + r)))
-        lo = int(np.searchsorted(x, np.float32(cx - r - margin), side="left"))
-        hi = int(np.searchsorted(x, np.float32(cx + r + margin), side="right"))
-        passing = np.flatnonzero(np.abs(x[lo:hi].astype(np.float64) - cx) <= r)
-        if passing.size == 0:
+        run = _x_run(xyz_city[begin:end, 0], cx, r)
+        if run is None:
             return EMPTY
-        start, stop = begin + lo + int(passing[0]), begin + lo + int(passing[-1]) + 1
+        start, stop = begin + run[0], begin + run[1]
     if y_inside:
         return Crop(((start, stop, None),), stop - start)
     mask = np.abs(xyz_city[start:stop, 1].astype(np.float64) - cy) <= r

@@ -65,7 +65,7 @@ def test_band_order_sorts_by_band_then_x_and_records_where_bands_start() -> None
     assert not is_stored_order(xyz[np.argsort(xyz[:, 0], kind="stable")], TILE.ty)
 
 
-@pytest.mark.parametrize("r", [0.7, 3.0, 12.5, 40.0, 80.0])
+@pytest.mark.parametrize("r", [0.7, 3.0, 5.0, 12.5, 40.0, 80.0])  # 5: edges on rows and bands
 def test_a_banded_crop_keeps_exactly_the_rows_of_the_x_sorted_crop(r: float) -> None:
     xyz = _layer(20_000, 1)
     by_x = xyz[np.argsort(xyz[:, 0], kind="stable")]
