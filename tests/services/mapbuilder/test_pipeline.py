@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from priormap.mapformat import TILE_SIZE_M
+from priormap.row_bands import is_stored_order
 from priormap_client.maptile import MapTileClient
 from priormap_mapbuilder.builder import BuilderEnvironment, IngestOptions, LayerWriter, build_drive
 from priormap_mapbuilder.drive import Drive, DriveConfig
@@ -38,7 +39,7 @@ def test_oracle_with_unknown_scale_is_aligned_to_metres(log_dirs: list[Path]) ->
     assert sum(p.point_count for p in built.layers.values()) == c.voxels_out
     for tile, points in built.layers.items():
         points.check_in_tile(tile)
-        assert np.all(np.diff(points.xyz_city[:, 0]) >= 0)
+        assert is_stored_order(points.xyz_city, tile.ty)  # 5 m bands of y, x-sorted inside
         assert points.descriptor_dim == 64 and not points.descriptor.any()
         assert tile.city == "SYN"
     assert built.meta.traversal_id == log_dirs[0].name and built.meta.reconstruction_backend == "oracle"
