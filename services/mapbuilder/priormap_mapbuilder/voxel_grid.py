@@ -1,5 +1,8 @@
 """Voxel pooling on a dense grid, slab by slab (compiled with numba): linear in the points, sorted output.
 
+The large arrays are numpy's (allocated here, filled by the kernels): numpy backs them with huge pages,
+where arrays allocated inside a kernel fault in 4 KiB at a time (half the run time on 2 M points).
+
 The points' bounding box is cut along x into slabs of whole x-cells whose grid of cell indices fits in
 the cache (`SLAB_CELLS`). Points are copied, in input order, slab after slab (not when the whole box is
 one slab); each slab then marks its
@@ -32,60 +35,59 @@ NOT_FINITE, OUT_OF_RANGE = 1, 2
 
 @numba.njit(cache=True, nogil=True)
 def _cells(
-    xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int
-) -> tuple[NDArrayI32, NDArrayI64, NDArrayI64, int]:
-    """(N, 3) cells, lowest and highest cell per axis, and 0 or why a point cannot be pooled.
+    xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, cells: NDArrayI32
+) -> tuple[NDArrayI64, NDArrayI64, int]:
+    """Fills (N, 3) `cells`; returns the lowest and highest cell per axis, and 0 or why a point is unfit.
 
     A cell must lie in [-limit, limit): `NOT_FINITE` or `OUT_OF_RANGE` stops at the first that does not.
     """
-    cells = np.empty((xyz.shape[0], 3), np.int32)
     lo = np.full(3, limit, np.int64)
     hi = np.full(3, -limit, np.int64)
     for i in range(xyz.shape[0]):
         for d in range(3):
             v = np.floor((xyz[i, d] - origin_m[d]) / size_m)
             if not np.isfinite(v):
-                return cells, lo, hi, NOT_FINITE
+                return lo, hi, NOT_FINITE
             if v < -limit or v >= limit:
-                return cells, lo, hi, OUT_OF_RANGE
+                return lo, hi, OUT_OF_RANGE
             c = np.int64(v)
             cells[i, d] = c
             lo[d] = min(lo[d], c)
             hi[d] = max(hi[d], c)
-    return cells, lo, hi, 0
+    return lo, hi, 0
 
 
 @numba.njit(cache=True, nogil=True)
 def _slab_cells(
-    cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, width: int
-) -> tuple[NDArrayI64, NDArrayI64]:
-    """(N,) slab and (N,) cell index inside its slab of every point."""
+    cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, width: int, slab: NDArrayI32, local: NDArrayI64
+) -> None:
+    """Fills (N,) `slab` and (N,) `local`, the cell index inside its slab, of every point."""
     ny, nz = shape[1], shape[2]
-    slab = np.empty(cells.shape[0], np.int64)
-    local = np.empty(cells.shape[0], np.int64)
     for i in range(cells.shape[0]):
         cx, cy, cz = cells[i, 0] - lo[0], cells[i, 1] - lo[1], cells[i, 2] - lo[2]
         s = cx // width
         slab[i] = s
         local[i] = ((cx - s * width) * ny + cy) * nz + cz
-    return slab, local
 
 
 @numba.njit(cache=True, nogil=True)
 def _group_by_slab(
-    xyz: NDArrayF64, attrs: NDArrayF64, slab: NDArrayI64, local: NDArrayI64, slabs: int
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayI64, NDArrayI64]:
-    """Points, attributes and cells copied slab after slab (input order inside), and (S + 1,) starts."""
+    xyz: NDArrayF64,
+    attrs: NDArrayF64,
+    slab: NDArrayI32,
+    local: NDArrayI64,
+    starts: NDArrayI64,
+    out_xyz: NDArrayF64,
+    out_attrs: NDArrayF64,
+    cells: NDArrayI64,
+) -> None:
+    """Copies points, attributes and cells slab after slab (input order inside); fills (S + 1,) starts."""
     n, a = xyz.shape[0], attrs.shape[1]
-    starts = np.zeros(slabs + 1, np.int64)
     for i in range(n):
         starts[slab[i] + 1] += 1
-    for s in range(slabs):
+    for s in range(starts.shape[0] - 1):
         starts[s + 1] += starts[s]
     fill = starts[:-1].copy()
-    out_xyz = np.empty((n, 3), np.float64)
-    out_attrs = np.empty((n, a), np.float64)
-    cells = np.empty(n, np.int64)
     for i in range(n):
         j = fill[slab[i]]
         fill[slab[i]] = j + 1
@@ -94,15 +96,17 @@ def _group_by_slab(
             out_xyz[j, k] = xyz[i, k]
         for k in range(a):
             out_attrs[j, k] = attrs[i, k]
-    return out_xyz, out_attrs, cells, starts
 
 
 @numba.njit(cache=True, nogil=True)
-def _number_voxels(cells: NDArrayI64, starts: NDArrayI64, slab_cells: int) -> tuple[NDArrayI64, NDArrayI64]:
-    """(N,) voxel of every point and (M,) box cell of every voxel, numbered in cell order."""
+def _number_voxels(
+    cells: NDArrayI64, starts: NDArrayI64, slab_cells: int, voxel: NDArrayI64, voxel_cell: NDArrayI64
+) -> int:
+    """Numbers the voxels in cell order; returns M.
+
+    Fills (N,) `voxel`, the voxel of every point, and `voxel_cell[v]`, the box cell of voxel v.
+    """
     grid = np.zeros(slab_cells, np.int32)
-    voxel = np.empty(cells.shape[0], np.int64)
-    voxel_cell = np.empty(cells.shape[0], np.int64)
     m = 0
     for s in range(starts.shape[0] - 1):
         b, e = starts[s], starts[s + 1]
@@ -118,15 +122,13 @@ def _number_voxels(cells: NDArrayI64, starts: NDArrayI64, slab_cells: int) -> tu
             voxel[j] = first + grid[cells[j]] - 1
         for v in range(first, m):
             grid[voxel_cell[v] - s * slab_cells] = 0
-    return voxel, voxel_cell[:m].copy()
+    return m
 
 
 @numba.njit(cache=True, nogil=True)
-def _sum(xyz: NDArrayF64, attrs: NDArrayF64, voxel: NDArrayI64, m: int) -> tuple[NDArrayF64, NDArrayI64]:
-    """(M, W) sums of xyz and attributes and (M,) counts, each voxel's points added in order."""
+def _sum(xyz: NDArrayF64, attrs: NDArrayF64, voxel: NDArrayI64, sums: NDArrayF64, count: NDArrayI64) -> None:
+    """Adds into zeroed (M, W) `sums` of xyz and attributes and (M,) `count`, each voxel's points in order."""
     a = attrs.shape[1]
-    sums = np.zeros((m, 3 + a), np.float64)
-    count = np.zeros(m, np.int64)
     for j in range(xyz.shape[0]):
         v = voxel[j]
         for k in range(3):
@@ -134,7 +136,6 @@ def _sum(xyz: NDArrayF64, attrs: NDArrayF64, voxel: NDArrayI64, m: int) -> tuple
         for k in range(a):
             sums[v, 3 + k] += attrs[j, k]
         count[v] += 1
-    return sums, count
 
 
 def slab_width(shape: NDArrayI64) -> int:
@@ -146,7 +147,8 @@ def point_cells(
     xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int
 ) -> tuple[NDArrayI32, NDArrayI64, NDArrayI64]:
     """(N, 3) cells of N > 0 points, the lowest cell and the box shape; `InvalidArgument` if one is unfit."""
-    cells, lo, hi, status = _cells(xyz, size_m, origin_m, limit)
+    cells = np.empty((len(xyz), 3), np.int32)
+    lo, hi, status = _cells(xyz, size_m, origin_m, limit, cells)
     if status == NOT_FINITE:
         raise InvalidArgument("xyz", "a point coordinate is not finite")
     if status == OUT_OF_RANGE:
@@ -165,14 +167,22 @@ def grid_sums(
     """(M, 3) cells sorted x, y, z, (M, W) sums of xyz and attributes, (M,) counts (N > 0 points)."""
     width = slab_width(shape)
     slabs = -(-int(shape[0]) // width)
-    slab, local = _slab_cells(cells, lo, shape, width)
+    n = len(xyz)
+    slab, local = np.empty(n, np.int32), np.empty(n, np.int64)
+    _slab_cells(cells, lo, shape, width, slab, local)
     if slabs == 1:  # the whole box in one cache-sized grid: no copy
-        starts = np.array([0, len(xyz)], np.int64)
+        starts = np.array([0, n], np.int64)
     else:
-        xyz, attrs, local, starts = _group_by_slab(xyz, attrs, slab, local, slabs)
+        starts, grouped = np.zeros(slabs + 1, np.int64), np.empty(n, np.int64)
+        out_xyz, out_attrs = np.empty_like(xyz), np.empty_like(attrs)
+        _group_by_slab(xyz, attrs, slab, local, starts, out_xyz, out_attrs, grouped)
+        xyz, attrs, local = out_xyz, out_attrs, grouped
     slab_cells = width * int(shape[1] * shape[2])
-    voxel, voxel_cell = _number_voxels(local, starts, slab_cells)
-    sums, count = _sum(xyz, attrs, voxel, voxel_cell.shape[0])
+    voxel, voxel_cell = np.empty(n, np.int64), np.empty(n, np.int64)
+    m = _number_voxels(local, starts, slab_cells, voxel, voxel_cell)
+    voxel_cell = voxel_cell[:m]
+    sums, count = np.zeros((m, 3 + attrs.shape[1])), np.zeros(m, np.int64)
+    _sum(xyz, attrs, voxel, sums, count)
     voxel_slab, inside = np.divmod(voxel_cell, slab_cells)
     plane = int(shape[1] * shape[2])
     cx = voxel_slab * width + inside // plane
