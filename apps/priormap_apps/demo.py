@@ -414,7 +414,7 @@ class Demo:
         from priormap.data.av2_reader import AV2Reader, ReaderConfig
         from priormap.retrieval import PatchQuery
         from priormap_apps.evaluation.predictions import read_predictions
-        from priormap_apps.recording import record_drive
+        from priormap_apps.recording import DriveSource, record_drive
         from priormap_client import MapTileClient
 
         reader = AV2Reader(self.world, "val", ReaderConfig(read_images=False, read_depth=False))
@@ -432,14 +432,14 @@ class Demo:
                 )
                 return client.get_patch(query)
 
-            done = record_drive(
+            source = DriveSource(
                 reader,
                 log_id,
-                self.report / "drive.rrd",
                 prior=prior,
                 predictions=read_predictions(predictions),
                 interval=self.config.replay_interval,
             )
+            done = record_drive(source, self.report / "drive.rrd")
         _say(f"Rerun recording of {log_id[:8]}: {done.path} ({done.frames} sweeps; open it with `rerun`)")
         return done.path
 

@@ -82,65 +82,49 @@ class DriveFrame:
     predicted_lines: LineSet | None
 
 
-def drive_frames(
-    reader: AV2Reader,
-    log_id: str,
-    *,
-    prior: PriorOf | None = None,
-    predictions: Any = None,
-    interval: int = 1,
-    max_frames: int = 0,
-    score_threshold: float = 0.3,
-) -> Iterator[DriveFrame]:
-    """The sweeps of a drive with their prior and their predictions above `score_threshold`."""
-    timestamps = reader.lidar_timestamps(log_id)[::interval]
-    for timestamp_ns in timestamps[:max_frames] if max_frames else timestamps:
-        sample = reader.read_sample(log_id, timestamp_ns)
-        patch = prior(sample) if prior is not None else None
-        boxes, lines = _predictions_of(predictions, log_id, timestamp_ns, score_threshold)
-        yield DriveFrame(sample, patch, boxes, lines)
+@dataclass(frozen=True)
+class DriveSource:
+    """What a recording shows: one drive of a dataset, the prior it read, predictions, which sweeps.
 
-
-def record_drive(
-    reader: AV2Reader,
-    log_id: str,
-    out: Path,
-    *,
-    prior: PriorOf | None = None,
-    predictions: Any = None,
-    interval: int = 1,
-    max_frames: int = 0,
-    score_threshold: float = 0.3,
-) -> DriveRecording:
-    """Write a Rerun recording of one drive.
-
-    Args:
+    Attributes:
         reader: the dataset, read with images off (the JPEG files are logged as they are).
         log_id: the drive.
-        out: the `.rrd` file to write.
         prior: the prior patch of a sample (e.g. from a map-tile service), or None for no prior.
         predictions: a `priormap_apps.evaluation.predictions.Predictions`, or None.
         interval: every n-th sweep.
         max_frames: at most this many sweeps (0: all).
         score_threshold: predictions below this score are left out.
     """
+
+    reader: AV2Reader
+    log_id: str
+    prior: PriorOf | None = None
+    predictions: Any = None
+    interval: int = 1
+    max_frames: int = 0
+    score_threshold: float = 0.3
+
+    def frames(self) -> Iterator[DriveFrame]:
+        """The chosen sweeps with their prior and their predictions above the score threshold."""
+        timestamps = self.reader.lidar_timestamps(self.log_id)[:: self.interval]
+        for timestamp_ns in timestamps[: self.max_frames] if self.max_frames else timestamps:
+            sample = self.reader.read_sample(self.log_id, timestamp_ns)
+            patch = self.prior(sample) if self.prior is not None else None
+            boxes, lines = _predictions_of(self.predictions, self.log_id, timestamp_ns, self.score_threshold)
+            yield DriveFrame(sample, patch, boxes, lines)
+
+
+def record_drive(source: DriveSource, out: Path) -> DriveRecording:
+    """Write a Rerun recording (`out`, an `.rrd` file) of one drive."""
     import rerun as rr
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("priormap", recording_id=log_id)
+    rec = rr.RecordingStream("priormap", recording_id=source.log_id)
     rec.save(out, default_blueprint=layout())
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     path: list[NDArrayF64] = []
     frames = images = points = boxes = 0
-    for frame in drive_frames(
-        reader,
-        log_id,
-        prior=prior,
-        predictions=predictions,
-        interval=interval,
-        max_frames=max_frames,
-        score_threshold=score_threshold,
-    ):
+    for frame in source.frames():
         sample = frame.sample
         rec.set_time("time", timestamp=np.datetime64(sample.timestamp_ns, "ns"))
         path.append(sample.city_T_ego.translation)

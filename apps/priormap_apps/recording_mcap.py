@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from priormap.data.av2_reader import AV2Reader
 from priormap.data.samples import MAP_CLASSES
 from priormap.geometry import SE3
 from priormap.retrieval import Patch
@@ -37,9 +36,8 @@ from priormap_apps.recording import (
     BoxSet,
     DriveFrame,
     DriveRecording,
+    DriveSource,
     LineSet,
-    PriorOf,
-    drive_frames,
 )
 
 UINT8, FLOAT32 = 1, 7  # foxglove.NumericType
@@ -165,32 +163,14 @@ class _Topics:
         self.messages += 1
 
 
-def record_drive_mcap(
-    reader: AV2Reader,
-    log_id: str,
-    out: Path,
-    *,
-    prior: PriorOf | None = None,
-    predictions: Any = None,
-    interval: int = 1,
-    max_frames: int = 0,
-    score_threshold: float = 0.3,
-) -> DriveRecording:
-    """Write an MCAP recording of one drive (arguments as `recording.record_drive`)."""
+def record_drive_mcap(source: DriveSource, out: Path) -> DriveRecording:
+    """Write an MCAP recording (`out`, an `.mcap` file) of one drive."""
     out.parent.mkdir(parents=True, exist_ok=True)
     frames = images = points = boxes = 0
     path: list[NDArrayF64] = []
     with out.open("wb") as stream:
         topics = _Topics(stream)
-        for frame in drive_frames(
-            reader,
-            log_id,
-            prior=prior,
-            predictions=predictions,
-            interval=interval,
-            max_frames=max_frames,
-            score_threshold=score_threshold,
-        ):
+        for frame in source.frames():
             path.append(frame.sample.city_T_ego.translation)
             images += _write_frame(topics, frame, path)
             points += 0 if frame.patch is None else frame.patch.point_count

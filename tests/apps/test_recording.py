@@ -73,14 +73,21 @@ def _rows_by_entity(path: Path) -> Counter[str]:
     return rows
 
 
-def test_a_drive_becomes_one_recording_on_one_timeline(drive, tmp_path: Path, capsys) -> None:
+def _view(drive: tuple[Path, Path, Path], out: Path, capsys) -> int:
+    """`priormap view` of the drive with its prior and predictions into `out`; the prior points logged."""
     root, store, predictions = drive
-    out = tmp_path / "drive.rrd"
     args = ["view", "--data", str(root), "--split", "val", "--log", LOG_ID, "--store", str(store)]
     assert main([*args, "--predictions", str(predictions), "--out", str(out)]) == 0
     said = capsys.readouterr().out
     assert f"{SWEEPS} sweeps, {SWEEPS * 7} images" in said
-    assert int(said.split(" images, ")[1].split(" prior")[0]) > 0  # the prior was read and logged
+    prior_points = int(said.split(" images, ")[1].split(" prior")[0])
+    assert prior_points > 0  # the prior was read and logged
+    return prior_points
+
+
+def test_a_drive_becomes_one_recording_on_one_timeline(drive, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "drive.rrd"
+    _view(drive, out, capsys)
     rows = _rows_by_entity(out)
     for entity in (
         "world/ego",
@@ -120,13 +127,8 @@ def test_the_same_drive_becomes_an_mcap_file_of_foxglove_messages(drive, tmp_pat
 
     from priormap_apps.recording_mcap import POINT_STRIDE
 
-    root, store, predictions = drive
     out = tmp_path / "drive.mcap"
-    args = ["view", "--data", str(root), "--split", "val", "--log", LOG_ID, "--store", str(store)]
-    assert main([*args, "--predictions", str(predictions), "--out", str(out)]) == 0
-    said = capsys.readouterr().out
-    prior_points = int(said.split(" images, ")[1].split(" prior")[0])
-    assert f"{SWEEPS} sweeps, {SWEEPS * 7} images" in said and prior_points > 0
+    prior_points = _view(drive, out, capsys)
     with out.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -146,7 +148,7 @@ def test_the_same_drive_becomes_an_mcap_file_of_foxglove_messages(drive, tmp_pat
     clouds = [m for topic, _, m in messages if topic == "/prior"]
     assert sum(len(base64.b64decode(c["data"])) for c in clouds) == prior_points * POINT_STRIDE
     assert all(c["point_stride"] == POINT_STRIDE and c["frame_id"] == "ego" for c in clouds)
-    first = AV2Reader(root, "val", ReaderConfig(read_images=False, read_depth=False)).read_sample(
+    first = AV2Reader(drive[0], "val", ReaderConfig(read_images=False, read_depth=False)).read_sample(
         LOG_ID, times[0]
     )
     assert first.boxes is not None

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     """Check the inputs, then record."""
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
     from priormap.errors import InvalidArgument, NotFound
-    from priormap_apps.recording import record_drive
+    from priormap_apps.recording import DriveSource, record_drive
     from priormap_apps.recording_mcap import record_drive_mcap
 
     writers = {".rrd": record_drive, ".mcap": record_drive_mcap}
@@ -64,15 +64,15 @@ def run(args: argparse.Namespace) -> int:
         predictions = read_predictions(args.predictions)
     prior, close = _prior_source(args)
     try:
-        done = writers[args.out.suffix](
+        source = DriveSource(
             reader,
             args.log,
-            args.out,
             prior=prior,
             predictions=predictions,
             interval=args.interval,
             max_frames=args.max_frames,
         )
+        done = writers[args.out.suffix](source, args.out)
     finally:
         close()
     print(
