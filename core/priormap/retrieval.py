@@ -51,6 +51,8 @@ WEIGHT_COLUMN = "merged_points"
 DEFAULT_EXCLUDE_WINDOW_S = 120.0
 MAX_RANGE_M = 500.0
 
+MIN_MERGE_VOXEL_M = 0.01  # the smallest voxel a patch may be merged into
+
 LayerPolicy = Literal["all", "largest_k"]
 
 
@@ -110,8 +112,10 @@ class PatchQuery:
             raise InvalidArgument("k", "must be >= 1 with the largest_k policy")
         if not math.isfinite(self.merge_voxel_m) or self.merge_voxel_m < 0 or self.merge_voxel_m > 10:
             raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} is outside [0, 10] m")
-        if 0 < self.merge_voxel_m < 0.01:
-            raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} m voxels are too small (>= 0.01)")
+        if 0 < self.merge_voxel_m < MIN_MERGE_VOXEL_M:
+            raise InvalidArgument(
+                "merge_voxel_m", f"{self.merge_voxel_m} m voxels are too small (>= {MIN_MERGE_VOXEL_M})"
+            )
         unknown = [c for c in self.columns if c not in KNOWN_PATCH_COLUMNS]
         if unknown:
             raise InvalidArgument(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -141,3 +142,22 @@ def test_the_perception_prior_source_asks_the_service_when_its_merged_cache_cann
         assert result.patch.excluded_traversal_ids == ("trav-0002",)
     finally:
         source.close()
+
+
+def test_the_perception_prior_source_merges_each_patch_at_the_voxel_it_is_given(compacting) -> None:
+    from priormap_perception.serving.priors import STATUS_OK, PriorSource
+    from priormap_perception.serving.settings import PerceptionSettings
+
+    mp, client = compacting
+    query = PatchQuery(city="PIT", city_T_ego=POSE, range_m=40.0, columns=COLUMNS)
+    source = PriorSource(mp.grpc_target, range_m=40.0, margin_m=10.0, merged_tiles=True, merge_voxel_m=0.4)
+    try:
+        result = source.fetch("PIT", query, use_prior=True)
+    finally:
+        source.close()
+    assert result.status == STATUS_OK and result.patch is not None and result.patch.merged
+    merged = client.get_patch(replace(query, merge_voxel_m=0.4))
+    np.testing.assert_array_equal(result.patch.columns["xyz_ego"], merged.columns["xyz_ego"])
+    assert 0 < result.patch.point_count < client.get_patch(query).point_count
+    with pytest.raises(ValueError, match="0 \\(no merge\\) or at least"):
+        PerceptionSettings(prior_merge_voxel_m=0.001)

@@ -92,6 +92,7 @@ async def serve(settings: PerceptionSettings) -> None:
         range_m=settings.prior_range_m,
         margin_m=settings.cache_margin_m,
         merged_tiles=settings.merged_tiles,
+        merge_voxel_m=settings.prior_merge_voxel_m,
         columns=runner.layout.query_columns,
     )
     metrics = Metrics()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PriormapError
 from priormap.mapformat import TileKey
@@ -57,6 +57,10 @@ class PriorSource:
     `maptile_unavailable`) and the next attempt waits `retry_s`; it recovers by itself. A query that the
     service refuses (status `refused`) or that alone runs out of time while the service answers a probe
     costs only its own frame: no pause, no cache dropped, so one vehicle's bad input degrades no other.
+
+    With `merge_voxel_m`, every patch is merged into voxels of that edge (weighted by the points each
+    merged layer stands for) before the model reads it: the model then voxelises one point per voxel,
+    whatever the number of traversals, and compacted tiles (`merged_tiles`) are read as they are stored.
     """
 
     def __init__(
@@ -72,9 +76,11 @@ class PriorSource:
         columns: tuple[str, ...] = ("xyz_ego", "confidence", "rgb", "descriptor"),
         tls: ClientTls | None = None,
         merged_tiles: bool = False,
+        merge_voxel_m: float = 0.0,
     ) -> None:
         self.target = target
         self.merged_tiles = merged_tiles
+        self.merge_voxel_m = merge_voxel_m
         self.range_m = range_m
         self.margin_m = margin_m
         self.retry_s = retry_s
@@ -132,6 +138,8 @@ class PriorSource:
             return PriorResult(None, STATUS_DISABLED, "prior disabled by the request")
         if not self.available:
             return PriorResult(None, STATUS_UNAVAILABLE, f"retrying after: {self.last_error}")
+        if self.merge_voxel_m > 0:
+            query = replace(query, merge_voxel_m=self.merge_voxel_m)
         start = time.perf_counter()
         try:
             entry = self._entry(city)

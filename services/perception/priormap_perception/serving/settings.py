@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from priormap.retrieval import MIN_MERGE_VOXEL_M
 
 # L-infinity half width that covers the +-51.2 m BEV grid at any heading.
 DEFAULT_PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
@@ -33,6 +35,14 @@ class PerceptionSettings(BaseSettings):
         False,
         description="cache compacted tiles as their merged layer (far fewer points); a query that excludes "
         "a traversal it merges (a replayed drive of the map) is asked of the map-tile service instead",
+    )
+    prior_merge_voxel_m: float = Field(
+        0.0,
+        ge=0,
+        le=10,
+        description="merge each prior patch into voxels of this edge before the model reads it (0: the "
+        "points as stored); the model's map-encoder voxel (0.2 m) makes the prior cost the same at any "
+        "number of traversals",
     )
 
     grpc_host: str = "127.0.0.1"
@@ -85,6 +95,13 @@ class PerceptionSettings(BaseSettings):
     )
     stream_gap_s: float = Field(2.0, gt=0, description="a longer gap restarts a stream's temporal state")
     grace_s: float = Field(5.0, ge=0)
+
+    @field_validator("prior_merge_voxel_m")
+    @classmethod
+    def _merge_voxel(cls, value: float) -> float:
+        if 0 < value < MIN_MERGE_VOXEL_M:  # the map-tile service refuses such a query
+            raise ValueError(f"0 (no merge) or at least {MIN_MERGE_VOXEL_M} m")
+        return value
 
 
 def load_settings(**overrides: object) -> PerceptionSettings:
