@@ -24,6 +24,8 @@ from priormap_mapbuilder.reconstruction.base import Reconstruction, Reconstructi
 from priormap_mapbuilder.reconstruction.oracle import OracleBackend, read_synthetic_depth
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepBackend, PlaneSweepConfig
 
+MAX_VOXEL_POINTS = 50_000_000  # about 10 GB of inputs and copies
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the benchmark."""
@@ -92,9 +94,9 @@ def depth_error(
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print (and optionally write) the results."""
+    if not 1 <= args.voxel_points <= MAX_VOXEL_POINTS:  # before minutes of reconstruction
+        raise SystemExit(f"priormap bench mapbuilder: --voxel-points must be in [1, {MAX_VOXEL_POINTS}]")
     results: dict[str, Any] = {} if args.voxel_only else reconstruction_benchmark(args)
-    if args.voxel_points < 1:
-        raise SystemExit("priormap bench mapbuilder: --voxel-points must be at least 1")
     results["voxel_pooling"] = [
         voxel_pooling.measure(kind, args.voxel_points) for kind in voxel_pooling.INPUTS
     ]
