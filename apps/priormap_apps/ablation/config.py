@@ -158,6 +158,8 @@ class AblationConfig:
             raise InvalidArgument("logs", "need at least 2 train logs (a train log's prior is the others)")
         if self.steps <= 0 or self.batch_size <= 0 or self.warmup_steps < 0:
             raise InvalidArgument("steps", "steps and batch size must be positive, warm-up >= 0")
+        if not 0.0 < self.lr <= 1.0:
+            raise InvalidArgument("lr", f"need a peak learning rate in (0, 1], got {self.lr}")
         if ":" in self.model:
             raise InvalidArgument("model", f"{self.model!r}: name the preset alone; rows add variants")
         from priormap_perception.model.config_io import with_overrides
@@ -276,6 +278,7 @@ def preset(
     sweep_cross_camera: bool | None = None,
     num_logs: int | None = None,
     val_logs: int | None = None,
+    lr: float | None = None,
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -298,6 +301,7 @@ def preset(
         ("sweep_cross_camera", sweep_cross_camera),
         ("num_logs", num_logs),
         ("val_logs", val_logs),
+        ("lr", lr),
     ):
         if value is not None:
             changes[key] = value

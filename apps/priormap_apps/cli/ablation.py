@@ -25,6 +25,7 @@ def register(subparsers: Any) -> None:
         help="perception preset of every row, without a variant (default tiny; tiny-fine: a 64x64 BEV)",
     )
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps per row")
+    p.add_argument("--lr", type=float, default=None, help="override the preset's peak learning rate")
     p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="rows to run (table order)")
     p.add_argument("--seed", type=int, default=None, help="training seed of all rows (default: the preset's)")
     p.add_argument(
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         sweep_cross_camera=args.sweep_cross_camera,
         num_logs=args.num_logs,
         val_logs=args.num_val_logs,
+        lr=args.lr,
     )
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output

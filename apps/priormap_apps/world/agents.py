@@ -77,7 +77,13 @@ def _edge_street(city: City, a: Node, b: Node) -> Street:
     return city.x_streets[a[0]] if a[0] == b[0] else city.y_streets[a[1]]
 
 
-def plan_route(city: City, rng: np.random.Generator, start: tuple[Node, Node], length_m: float) -> list[Node]:
+def plan_route(
+    city: City,
+    rng: np.random.Generator,
+    start: tuple[Node, Node],
+    length_m: float,
+    known: frozenset[frozenset[Node]] = frozenset(),
+) -> list[Node]:
     """A random walk over the street grid (no U-turns) that starts with the edge `start`.
 
     Args:
@@ -85,6 +91,7 @@ def plan_route(city: City, rng: np.random.Generator, start: tuple[Node, Node], l
         rng: random source.
         start: first edge (from, to).
         length_m: minimum length of the route.
+        known: street segments (pairs of crossings) the walk keeps to wherever one continues it.
 
     Returns:
         The crossings passed, in order.
@@ -94,6 +101,7 @@ def plan_route(city: City, rng: np.random.Generator, start: tuple[Node, Node], l
     while total < length_m:
         prev, cur = nodes[-2], nodes[-1]
         options = [n for n in _neighbours(city, cur) if n != prev]
+        options = [n for n in options if frozenset((cur, n)) in known] or options
         straight = (2 * cur[0] - prev[0], 2 * cur[1] - prev[1])
         if straight in options and rng.random() < 0.5:
             nxt = straight

@@ -22,7 +22,15 @@ from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, transform_points_f32
 from priormap.typing import NDArrayF64, NDArrayI64
 from priormap_apps.world import av2io, scene
-from priormap_apps.world.agents import Agent, EgoTrajectory, agent_boxes, make_agents, plan_route, trajectory
+from priormap_apps.world.agents import (
+    Agent,
+    EgoTrajectory,
+    Node,
+    agent_boxes,
+    make_agents,
+    plan_route,
+    trajectory,
+)
 from priormap_apps.world.change_views import city_views, clear_agents, describe_changes
 from priormap_apps.world.changes import WorldChange, plan_changes
 from priormap_apps.world.city import City, CityConfig, build_city
@@ -166,6 +174,10 @@ def _lighting(rng: np.random.Generator, start_ns: int) -> Lighting:
 def plan_logs(city: City, cfg: WorldConfig) -> list[LogPlan]:
     """Plan every traversal; each log after the first starts on a street an earlier log drove.
 
+    A held-out (`val`) log drives again the streets of a train log, from where that log started: the prior
+    map, built from the train logs, covers it as it covers a fleet vehicle on its daily route (lanes,
+    speed, traffic and light differ). Train logs draw exactly as before.
+
     Args:
         city: the city.
         cfg: world config.
@@ -180,7 +192,14 @@ def plan_logs(city: City, cfg: WorldConfig) -> list[LogPlan]:
         rng = np.random.default_rng([cfg.seed, 2, i])
         if i > 0:
             start_ns += int(rng.uniform(3.0, 40.0) * 3600) * 10**9  # 3 h .. 40 h after the previous log
-        if plans:
+        split = "val" if i >= cfg.num_logs - cfg.val_logs else "train"
+        known: frozenset[frozenset[Node]] = frozenset()
+        train = [p for p in plans if p.split == "train"]
+        if split == "val" and train:
+            segments = _driven_segments(city, train[int(rng.integers(len(train)))])
+            known = frozenset(frozenset(pair) for pair in segments)
+            first = segments[0]
+        elif plans:
             prev = plans[int(rng.integers(len(plans)))].ego.nodes
             k = int(rng.integers(len(prev) - 1))
             first = (prev[k], prev[k + 1]) if rng.random() < 0.5 else (prev[k + 1], prev[k])
@@ -191,14 +210,25 @@ def plan_logs(city: City, cfg: WorldConfig) -> list[LogPlan]:
             first = (a, nbs[int(rng.integers(len(nbs)))])
         speed = cfg.speed_mps * float(rng.uniform(0.85, 1.15))
         length = speed * cfg.num_frames * dt_s + 80.0
-        nodes = plan_route(city, rng, first, length)
+        nodes = plan_route(city, rng, first, length, known)
         ego = trajectory(city, nodes, rng, cfg.num_frames, dt_s, speed)
         agents = make_agents(city, ego, rng, dt_s, cfg.density)
         log_id = str(uuid.UUID(bytes=rng.bytes(16), version=4))
-        split = "val" if i >= cfg.num_logs - cfg.val_logs else "train"
         ts = start_ns + np.arange(cfg.num_frames, dtype=np.int64) * cfg.frame_period_ns
         plans.append(LogPlan(i, log_id, split, ts, ego, tuple(agents), _lighting(rng, start_ns)))
     return plans
+
+
+def _driven_segments(city: City, plan: LogPlan) -> list[tuple[Node, Node]]:
+    """The segments of a log's route (pairs of crossings, in order) its ego reaches during the log."""
+    driven_m = float(np.linalg.norm(np.diff(plan.ego.xy_m, axis=0), axis=1).sum())
+    segments, start_m = [], 0.0
+    for a, b in itertools.pairwise(plan.ego.nodes):
+        if start_m > driven_m:
+            break
+        segments.append((a, b))
+        start_m += float(np.linalg.norm(city.node_xy(*b) - city.node_xy(*a)))
+    return segments
 
 
 def plan_world(city: City, cfg: WorldConfig) -> tuple[list[LogPlan], tuple[WorldChange, ...]]:

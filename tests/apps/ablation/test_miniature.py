@@ -223,6 +223,13 @@ def test_resume_with_other_settings_is_refused(
     assert spec_path.read_bytes() == before
     with pytest.raises(InvalidArgument, match="bogus"):
         preset("miniature", model_settings=("bogus.field=1",))
+    # another learning rate too; one outside (0, 1] is refused
+    with pytest.raises(FailedPrecondition, match="lr"):
+        run_ablation(preset("miniature", lr=5e-3), world, out)
+    for lr in (0.0, -1e-3, 2.0):
+        with pytest.raises(InvalidArgument, match="lr"):
+            preset("miniature", lr=lr)
+    assert spec_path.read_bytes() == before
     # and so is a row trained by a model version that trains differently from one seed
     assert json.loads(before)["model_version"] == priormap_perception.MODEL_VERSION
     with monkeypatch.context() as patch:

@@ -13,7 +13,8 @@ from PIL import Image
 
 from priormap.errors import InvalidArgument
 from priormap_apps.cli.main import main
-from priormap_apps.world.generate import WorldConfig, generate_world, logs_sharing_streets
+from priormap_apps.world.city import build_city
+from priormap_apps.world.generate import WorldConfig, generate_world, logs_sharing_streets, plan_logs
 from priormap_apps.world.scene import CLASS_NAMES
 
 
@@ -56,6 +57,28 @@ def test_the_logs_sharing_a_drive_s_streets_are_train_logs_that_drove_them(tiny_
     assert logs_sharing_streets(cfg, 3, 1) == chosen[:1]
     with pytest.raises(InvalidArgument):
         logs_sharing_streets(cfg, 4, 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 11])
+def test_every_held_out_drive_runs_where_train_drives_ran(seed: int) -> None:
+    # the ablation's 16-log world: before, log 12 of seed 0 drove 72 m (median) from any train pose, on
+    # streets the prior map (built from the train logs) never saw
+    cfg = WorldConfig(seed=seed, num_logs=16, num_frames=60, width_px=64, val_logs=4)
+    plans = plan_logs(build_city(cfg.city, cfg.seed), cfg)
+    train_xy = np.concatenate([p.ego.xy_m for p in plans if p.split == "train"])
+    for plan in (p for p in plans if p.split == "val"):
+        gap_m = np.linalg.norm(plan.ego.xy_m[:, None] - train_xy[None], axis=-1).min(axis=1)
+        # a lane or two to the side (3.5 m each); a faster drive runs on a few metres past the train drive
+        assert np.median(gap_m) < 4.0 and gap_m.max() < 15.0, (plan.index, float(gap_m.max()))
+
+
+def test_held_out_drives_leave_the_train_drives_as_they_were(tiny_config: WorldConfig) -> None:
+    cfg = dataclasses.replace(tiny_config, num_logs=6, val_logs=2)
+    city = build_city(cfg.city, cfg.seed)
+    with_val = plan_logs(city, cfg)
+    all_train = plan_logs(city, dataclasses.replace(cfg, val_logs=0))
+    for a, b in zip(with_val[:4], all_train[:4], strict=True):
+        assert a.log_id == b.log_id and np.array_equal(a.ego.xy_m, b.ego.xy_m)
 
 
 def test_different_seed_gives_a_different_world(
