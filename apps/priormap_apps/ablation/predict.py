@@ -25,6 +25,7 @@ from priormap.data.splits import build_index
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayF32
 from priormap_apps.evaluation.predictions import PredictionWriter
+from priormap_apps.evaluation.prior_coverage import map_coverage
 from priormap_perception.model.config import ModelConfig
 from priormap_perception.model.decode import (
     SPARSEDRIVE,
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
 
 
 class RecordingProvider(ServicePriorProvider):
-    """A `ServicePriorProvider` that remembers, per sample, the point count and the traversals it used."""
+    """A `ServicePriorProvider` that remembers, per sample, its point count, traversals and map coverage."""
 
     def __init__(self, service: Any, layout: PriorLayout, largest_k: int = 0) -> None:
         super().__init__(
@@ -53,14 +54,17 @@ class RecordingProvider(ServicePriorProvider):
         self.sources: dict[tuple[str, int], dict[str, Any]] = {}
 
     def __call__(self, sample: Sample) -> NDArrayF32:
-        """Packed points of the sample's patch, after recording where they came from."""
+        """Packed points of the sample's patch, after recording where they came from and what they cover."""
         patch = self.patch(sample)
+        packed = pack_patch(patch, self.layout)
+        lines = sample.map_polylines
         self.sources[(sample.log_id, sample.timestamp_ns)] = {
             "prior_points": patch.point_count,
             "traversals": sorted({pl.layer.log_id for pl in patch.layers}),
             "excluded": sorted(patch.excluded_traversal_ids),
+            "map_coverage": None if lines is None else map_coverage(packed[:, :2], lines.points_m),
         }
-        return pack_patch(patch, self.layout)
+        return packed
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from priormap_apps.ablation.config import WITHOUT_PRIOR, AblationConfig, RowSpec
 from priormap_apps.ablation.stores import store_dir
 from priormap_apps.evaluation.coverage import catalog_from_store
 from priormap_apps.evaluation.predictions import Predictions, read_predictions
+from priormap_apps.evaluation.prior_coverage import COVERAGE_RADIUS_M, coverage_by_log
 from priormap_apps.evaluation.report import (
     markdown_table,
     result_to_json,
@@ -80,9 +81,16 @@ def _cells(values: list[float], signed: tuple[int, ...] = ()) -> list[str]:
 
 
 def results_markdown(
-    config: AblationConfig, report: EvaluationReport, rows: tuple[RowSpec, ...], wall_s: float
+    config: AblationConfig,
+    report: EvaluationReport,
+    rows: tuple[RowSpec, ...],
+    wall_s: float,
+    coverage: Mapping[str, Mapping[str, float]] | None = None,
 ) -> str:
-    """`results.md`: the main table, Δ against the camera-only row, the coverage subsets, notes."""
+    """`results.md`: the main table, Δ against the camera-only row, the coverage subsets, notes.
+
+    `coverage`: row label -> log -> mean share of the true map vertices its prior covers.
+    """
     main = [(r.label, report.result(r.name, ALL)) for r in rows]
     out = [
         f"# Ablation ({config.preset})",
@@ -126,6 +134,8 @@ def results_markdown(
             "",
             *lines,
         ]
+    if coverage:
+        out += ["", *_coverage_lines(coverage)]
     if len(report.subsets) > 1:
         subset_rows = [
             (f"{subset}: {r.label}", report.result(r.name, subset)) for subset in report.subsets for r in rows
@@ -135,6 +145,23 @@ def results_markdown(
         out += ["", "Notes:", *(f"- {n}" for n in report.notes)]
     out += ["", f"Wall time of this invocation: {wall_s:.0f} s."]
     return "\n".join(out) + "\n"
+
+
+def _coverage_lines(coverage: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """The prior-coverage table: per row, the mean and the lowest log's share of covered map vertices."""
+    lines = [
+        "Prior coverage: the share of the true map vertices with a prior point within "
+        f"{COVERAGE_RADIUS_M:g} m (a log its prior does not cover cannot show what the prior does).",
+        "",
+        "| Setting | mean | lowest log | logs below 50 % |",
+        "|:---|---:|---:|---:|",
+    ]
+    for label, by_log in coverage.items():
+        worst = min(by_log, key=lambda log: by_log[log])
+        low = sum(v < 0.5 for v in by_log.values())
+        mean = statistics.fmean(by_log.values())
+        lines.append(f"| {label} | {mean:.1%} | {by_log[worst]:.1%} ({worst[:8]}) | {low} of {len(by_log)} |")
+    return lines
 
 
 def plot_bars(report: EvaluationReport, rows: tuple[RowSpec, ...], path: Path) -> Path:
@@ -252,6 +279,7 @@ def write_results(
                 "prior": report.runs[r.name].prior,
                 "map_bev_channels": provenance["map_bev_channels"],
                 "mean_prior_points": statistics.fmean(counts) if counts else 0.0,
+                "map_coverage_by_log": coverage_by_log(provenance["samples"]) if r.store else None,
                 "prior_sources": {
                     f"{s['log_id']}@{s['timestamp_ns']}": s.get("traversals", [])
                     for s in provenance["samples"]
@@ -278,7 +306,8 @@ def write_results(
         "notes": list(report.notes),
     }
     (out / "results.json").write_text(json.dumps(results, indent=1, allow_nan=False))
-    (out / "results.md").write_text(results_markdown(config, report, rows, wall_s))
+    coverage = {o["label"]: o["map_coverage_by_log"] for o in row_objects if o["map_coverage_by_log"]}
+    (out / "results.md").write_text(results_markdown(config, report, rows, wall_s, coverage))
     plot_bars(report, rows, out / "bars.png")
     plot_map_pr(report, rows, out / "pr_map.png")
     plot_training(out, rows, out / "training.png")

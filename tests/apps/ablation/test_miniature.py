@@ -89,6 +89,21 @@ def test_no_prior_row_has_no_map_bev(ablation: tuple[Path, Path, dict[str, Any],
         assert rows[name]["mean_prior_points"] > 0
 
 
+def test_prior_rows_report_how_much_of_the_map_their_prior_covers(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]],
+) -> None:
+    _, out, results, _ = ablation
+    rows = {r["name"]: r for r in results["rows"]}
+    assert rows["no-prior"]["map_coverage_by_log"] is None
+    val_logs = set(results["subsets"]["all"])
+    for name in ("geometry", "semantic", "semantic-top2", "oracle"):
+        by_log = rows[name]["map_coverage_by_log"]
+        assert set(by_log) == val_logs and all(0.0 <= v <= 1.0 for v in by_log.values())
+    # the held-out drive revisits a train drive's streets: the true-depth prior covers most of its map
+    assert min(rows["oracle"]["map_coverage_by_log"].values()) > 0.5
+    assert "Prior coverage" in (out / "results.md").read_text()
+
+
 def test_prior_rows_also_run_with_the_prior_removed(
     ablation: tuple[Path, Path, dict[str, Any], list[str]],
 ) -> None:
