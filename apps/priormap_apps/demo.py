@@ -144,13 +144,13 @@ class Demo:
 
     def make_world(self) -> None:
         """Render the held-out drive and the earlier drives of its streets, unless already there."""
-        from priormap_apps.world.generate import logs_sharing_streets
+        from priormap_apps.world.generate import GENERATOR_VERSION, logs_sharing_streets
 
         c, world = self.config, self.world_config()
         if world.num_logs - world.val_logs > c.val_log or c.val_log >= world.num_logs:
             raise RuntimeError(f"log {c.val_log} is not a held-out drive of the checkpoint's world")
         logs = sorted([*logs_sharing_streets(world, c.val_log, c.prior_logs), c.val_log])
-        wanted = {"world": asdict(world), "logs": logs}
+        wanted = {"world": asdict(world), "logs": logs, "generator_version": GENERATOR_VERSION}
         marker = self.root / "world.params.json"
         if c.fresh and self.root.exists():
             shutil.rmtree(self.root)

@@ -1,6 +1,6 @@
 """Synthetic multi-traversal world generator that writes Argoverse 2 sensor-dataset logs.
 
-On-disk contract (`priormap world generate --out DIR`), generator version 1.0.0:
+On-disk contract (`priormap world generate --out DIR`), generator version 1.1.0:
 
 - `DIR/<split>/<log_id>/` is an AV2 sensor log (`split` is `train` or `val`, `log_id` a UUID):
   `sensors/cameras/<ring_cam>/<timestamp_ns>.jpg` for the 7 ring cameras,

@@ -46,7 +46,8 @@ from priormap_apps.world.sensors import (
     landscape_height_px,
 )
 
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
+"""1.1: a held-out drive drives again a train drive's streets (1.0 could start where no train drive ran)."""
 CITY_CODE = "SYN"
 CITY_LONG_NAME = "Synthetic Grid City"
 DEPTH_MAX_M = 65.535
