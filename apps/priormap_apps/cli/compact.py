@@ -39,6 +39,44 @@ def register(subparsers: Any) -> None:
     )
     compact.add_argument("--json", action="store_true", help="machine-readable output")
     compact.set_defaults(run=_compact)
+    migrate = subparsers.add_parser(
+        "migrate",
+        help="rewrite traversal layers an older map format stored (before row bands) in today's row order",
+        description=(
+            "Each layer stored by x alone is written again by 5 m band of y, and its traversal's manifest "
+            "switched atomically; a traversal committed again meanwhile is left for the next run. Works on "
+            "the store beside running services, like compact."
+        ),
+    )
+    add_setting_argument(
+        migrate, "--store", MAPTILE, "store", "map store: a local directory or s3://bucket/prefix"
+    )
+    migrate.add_argument("--city", default="", help="only this city (default: every city)")
+    migrate.add_argument("--json", action="store_true", help="machine-readable output")
+    migrate.set_defaults(run=_migrate)
+
+
+def _migrate(args: argparse.Namespace) -> int:
+    from priormap_maptile.main import open_store
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.settings import load_settings
+
+    settings = validated_settings(load_settings, "PRIORMAP_MAPTILE_", store=args.store)
+    service = MapTileService(open_store(settings, create=False), cache_bytes=0, read_threads=1)
+    try:
+        results = service.rewrite_unbanded(args.city)
+    finally:
+        service.close()
+    if args.json:
+        fields = ("traversal_id", "layers", "points", "skipped", "seconds")
+        print(json.dumps([{f: getattr(r, f) for f in fields} for r in results]))
+        return 0
+    for r in results:
+        state = "skipped: committed again meanwhile" if r.skipped else f"{r.layers} layers, {r.points} points"
+        print(f"traversal {r.traversal_id}: {state}, {r.seconds:.2f} s")
+    if not results:
+        print("nothing to rewrite: every layer is stored in bands")
+    return 0
 
 
 def _compact(args: argparse.Namespace) -> int:

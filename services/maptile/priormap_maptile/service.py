@@ -41,6 +41,7 @@ from priormap_maptile.catalog import (
 from priormap_maptile.compactor import CompactionResult, TileCompactor
 from priormap_maptile.layer_data import collect_orphan_changes, garbage_collect
 from priormap_maptile.reads import MAX_CACHED_TILES, MapReader, TileData, TileDiff, check_cached_count
+from priormap_maptile.rebanding import RebandResult, rewrite_unbanded
 from priormap_maptile.store import MapStore
 from priormap_maptile.uploads import LayerUpload
 from priormap_maptile.writes import TraversalWrites, WriteLimits, WriteSession
@@ -200,6 +201,15 @@ class MapTileService:
             committed_changes = self.catalog.committed_changes()
         collect_orphan_changes(self.store, committed_changes, grace_s)
         return garbage_collect(self.store, referenced, grace_s)
+
+    def rewrite_unbanded(self, city: str = "") -> list[RebandResult]:
+        """Rewrite the layers stored before row bands in banded order (`rebanding`); reload the catalog."""
+        results = rewrite_unbanded(self.store, city)
+        for result in results:
+            for old_id in result.renamed:
+                self.cache.discard_prefix(old_id)
+        self.refresh()
+        return results
 
     # ------------------------------------------------------------ compaction
 

@@ -34,6 +34,9 @@ def test_differential_fetch_sends_only_new_or_changed_tiles(server):
         first = cache.update(at_origin, 60.0)
         # x in [-60, 60] touches tiles tx = -2..1; the map has ty = -1..1: 12 tiles.
         assert (first.received_tiles, first.removed_tiles, first.unchanged_tiles) == (12, 0, 0)
+        # received rows keep the service's banded order, so the cache crops by band as the service does
+        records = [record for _, entries in cache._tiles.values() for record, _ in entries]
+        assert records and all(len(r.bands) == 11 for r in records)
         again = cache.update(at_origin, 60.0)
         assert (again.received_tiles, again.removed_tiles, again.unchanged_tiles) == (0, 0, 12)
         # Drive 100 m east (x in [40, 160]): tx = -2, -1 leave, tx = 2, 3 come in, tx = 0, 1 stay.
