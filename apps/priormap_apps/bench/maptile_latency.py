@@ -229,6 +229,8 @@ def _npy_baseline(
 
 WARM_GOAL_X_MEMCPY = 2.0
 """A warm in-process patch may take at most this many memcpys of its bytes."""
+TILE_CACHE_GOAL_X_INPROCESS = 1.1
+"""The vehicle tile cache's local patch runs the service's code: the same speed, within 10 %."""
 
 
 def _goals(result: dict[str, Any]) -> dict[str, bool]:
@@ -241,6 +243,10 @@ def _goals(result: dict[str, Any]) -> dict[str, bool]:
     if "grpc_warm" in result:
         goals["grpc_within_1.5x_inprocess"] = (
             result["grpc_warm"]["p50_ms"] <= 1.5 * result["inprocess_warm"]["p50_ms"]
+        )
+    if "tile_cache_x_inprocess" in result:
+        goals[f"tile_cache_within_{TILE_CACHE_GOAL_X_INPROCESS:g}x_inprocess"] = (
+            result["tile_cache_x_inprocess"] <= TILE_CACHE_GOAL_X_INPROCESS
         )
     if "wire" in result:
         for path, ratio in result["wire"]["ratio_to_inprocess"].items():
@@ -265,7 +271,7 @@ def _grpc_measurements(
     try:
         out["grpc_warm"] = _grpc_warm(target, poses, query)
         log(f"gRPC warm p50 {out['grpc_warm']['p50_ms']:.0f} ms")
-        out.update(_tile_cache(args, target, poses, query))
+        out.update(_tile_cache(args, store_path, target, poses, query))
         out["grpc_throughput"] = _grpc_throughput(args, target, poses, query)
     finally:
         stop_process(proc)
@@ -301,26 +307,50 @@ def _grpc_warm(target: str, poses: list[SE3], query: Query) -> dict[str, float]:
     return latency_stats(warm)
 
 
-def _tile_cache(args: argparse.Namespace, target: str, poses: list[SE3], query: Query) -> dict[str, Any]:
-    """The vehicle-side path: tiles fetched once by differential fetch, every patch cropped locally."""
-    from priormap_client import MapTileClient, TileCache
+def _tile_cache(
+    args: argparse.Namespace, store_path: Path, target: str, poses: list[SE3], query: Query
+) -> dict[str, Any]:
+    """The vehicle-side path: tiles fetched by differential fetch, every patch cropped locally.
 
-    with MapTileClient(target, timeout_s=120) as client:
-        cache = TileCache(client, "SYN", descriptor_dim=args.descriptor_dim)
-        fetch, local = [], []
+    Each local patch is timed beside the in-process read of the same query in the same process
+    (alternating), so their ratio compares the two at the same moment of a busy machine.
+    """
+    from priormap_client import MapTileClient, TileCache
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
+    try:
         for pose in poses:
-            start = time.perf_counter()
-            cache.update(pose, args.range_m)
-            fetch.append(time.perf_counter() - start)
-        for pose in poses:
-            cache.update(pose, args.range_m)  # differential: nothing new to send
-            start = time.perf_counter()
-            cache.patch(query(pose))
-            local.append(time.perf_counter() - start)
-    out = {"tile_fetch_differential": latency_stats(fetch), "tile_cache_patch_warm": latency_stats(local)}
+            service.get_patch(query(pose))
+        with MapTileClient(target, timeout_s=120) as client:
+            cache = TileCache(client, "SYN", descriptor_dim=args.descriptor_dim)
+            fetch, local, inprocess = [], [], []
+            for pose in poses:
+                start = time.perf_counter()
+                cache.update(pose, args.range_m)
+                fetch.append(time.perf_counter() - start)
+            for pose in poses:
+                cache.update(pose, args.range_m)  # differential: nothing new to send
+                start = time.perf_counter()
+                cache.patch(query(pose))
+                local.append(time.perf_counter() - start)
+                start = time.perf_counter()
+                service.get_patch(query(pose))
+                inprocess.append(time.perf_counter() - start)
+    finally:
+        service.close()
+    out = {
+        "tile_fetch_differential": latency_stats(fetch),
+        "tile_cache_patch_warm": latency_stats(local),
+        "tile_cache_inprocess_alongside": latency_stats(inprocess),
+    }
+    ratio = out["tile_cache_patch_warm"]["p50_ms"] / out["tile_cache_inprocess_alongside"]["p50_ms"]
+    out["tile_cache_x_inprocess"] = ratio
     log(
         f"client tile cache: fetch p50 {out['tile_fetch_differential']['p50_ms']:.0f} ms, "
-        f"local patch p50 {out['tile_cache_patch_warm']['p50_ms']:.0f} ms"
+        f"local patch p50 {out['tile_cache_patch_warm']['p50_ms']:.0f} ms = {ratio:.2f}x the in-process "
+        f"read alongside ({out['tile_cache_inprocess_alongside']['p50_ms']:.0f} ms)"
     )
     return out
 
@@ -371,6 +401,7 @@ def _table(result: dict[str, Any]) -> str:
         ("grpc_warm", "gRPC, warm"),
         ("tile_fetch_differential", "tile fetch over gRPC (changed tiles)"),
         ("tile_cache_patch_warm", "vehicle tile cache, local patch"),
+        ("tile_cache_inprocess_alongside", "  in-process, alongside it"),
     ):
         if key in result:
             rows.append((label, result[key]))
@@ -380,6 +411,11 @@ def _table(result: dict[str, Any]) -> str:
     lines.append(f"{'  (into a pre-touched buffer)':<34} {result['memcpy_hot_ms']:>9.1f}")
     ratio = result["inprocess_warm"]["p50_ms"] / max(result["memcpy_ms"], 1e-9)
     lines.append(f"warm in-process / memcpy: {ratio:.2f}x (goal <= {WARM_GOAL_X_MEMCPY:g}x)")
+    if "tile_cache_x_inprocess" in result:
+        lines.append(
+            f"tile cache local patch / in-process alongside: {result['tile_cache_x_inprocess']:.2f}x "
+            f"(goal <= {TILE_CACHE_GOAL_X_INPROCESS:g}x)"
+        )
     lines.append(
         f"bytes per patch: {result['bytes_per_patch'] / 1e6:.1f} MB "
         f"({result['points_per_patch']} points); baseline "
