@@ -47,9 +47,15 @@ if TYPE_CHECKING:
 class RecordingProvider(ServicePriorProvider):
     """A `ServicePriorProvider` that remembers, per sample, its point count, traversals and map coverage."""
 
-    def __init__(self, service: Any, layout: PriorLayout, largest_k: int = 0) -> None:
+    def __init__(
+        self, service: Any, layout: PriorLayout, largest_k: int = 0, merge_voxel_m: float = 0.0
+    ) -> None:
         super().__init__(
-            service, layout.descriptor_dim, largest_k=largest_k, traversal_count=layout.traversal_count
+            service,
+            layout.descriptor_dim,
+            largest_k=largest_k,
+            traversal_count=layout.traversal_count,
+            merge_voxel_m=merge_voxel_m,
         )
         self.sources: dict[tuple[str, int], dict[str, Any]] = {}
 
@@ -89,6 +95,7 @@ def predict_row(
     split: str = "val",
     log_ids: list[str] | None = None,
     decoding: BoxDecoding = SPARSEDRIVE,
+    merge_voxel_m: float = 0.0,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -104,6 +111,7 @@ def predict_row(
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
+        merge_voxel_m: merge every prior patch into voxels of this edge before the model reads it (0: no).
     """
     return predict_decodings(
         checkpoint,
@@ -115,6 +123,7 @@ def predict_row(
         interval=interval,
         split=split,
         log_ids=log_ids,
+        merge_voxel_m=merge_voxel_m,
     )
 
 
@@ -129,6 +138,7 @@ def predict_decodings(
     interval: int,
     split: str = "val",
     log_ids: list[str] | None = None,
+    merge_voxel_m: float = 0.0,
 ) -> PredictSummary:
     """`predict_row` for several box decodings in one pass of the model.
 
@@ -140,7 +150,7 @@ def predict_decodings(
     started = time.perf_counter()
     model = load_model(checkpoint, "cpu")
     config = model.config
-    service, provider = _prior_source(config, store, largest_k)
+    service, provider = _prior_source(config, store, largest_k, merge_voxel_m)
     reader = AV2Reader(world, split)
     keys = build_index(reader, log_ids, interval=interval, with_images=True)
     h, w = config.image_hw
@@ -170,7 +180,7 @@ def predict_decodings(
 
 
 def _prior_source(
-    config: ModelConfig, store: Path | None, largest_k: int
+    config: ModelConfig, store: Path | None, largest_k: int, merge_voxel_m: float = 0.0
 ) -> tuple[MapTileService | None, RecordingProvider | None]:
     """The map-tile service on the row's store and the provider reading it (both None without a store)."""
     from priormap_maptile.service import MapTileService
@@ -182,7 +192,7 @@ def _prior_source(
         raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
     layout = PriorLayout.of(config.map_encoder)
     service = MapTileService(MapStore(str(store), create=False))
-    return service, RecordingProvider(service, layout, largest_k)
+    return service, RecordingProvider(service, layout, largest_k, merge_voxel_m)
 
 
 def _writers(

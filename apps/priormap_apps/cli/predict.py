@@ -35,6 +35,12 @@ def register(subparsers: Any) -> None:
     )
     _inputs(p)
     p.add_argument("--out", type=Path, required=True, help="predictions directory to create")
+    p.add_argument(
+        "--merge-voxel-m",
+        type=float,
+        default=0.0,
+        help="merge every prior patch into voxels of this edge before the model reads it (0: as stored)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--quality-power", type=float, default=1.0, help=POWER_HELP)
     p.add_argument("--nms-radius", type=float, default=0.0, help=RADIUS_HELP)
@@ -56,6 +62,7 @@ def register(subparsers: Any) -> None:
 def _check_inputs(args: argparse.Namespace) -> str:
     """Refuse missing inputs before loading anything; returns the prior's description."""
     from priormap.errors import InvalidArgument, NotFound
+    from priormap.retrieval import MIN_MERGE_VOXEL_M
 
     if not args.checkpoint.is_file():
         raise NotFound("checkpoint", f"no checkpoint at {args.checkpoint}")
@@ -65,10 +72,14 @@ def _check_inputs(args: argparse.Namespace) -> str:
         raise NotFound("store", f"no map store at {args.store}")
     if args.largest_k < 0 or args.interval <= 0:
         raise InvalidArgument("interval", "--largest-k must be >= 0 and --interval > 0")
+    merge = getattr(args, "merge_voxel_m", 0.0)  # predict only: decode-sweep reads patches as stored
+    if merge != 0 and not (MIN_MERGE_VOXEL_M <= merge <= 10.0 and args.store is not None):
+        raise InvalidArgument("merge_voxel_m", f"need 0, or [{MIN_MERGE_VOXEL_M}, 10] m with --store")
     if args.store is None:
         return "none"
     policy = f"largest {args.largest_k} per tile" if args.largest_k else "all layers"
-    return f"store {args.store.name}, {policy}"
+    merged = f", merged into {merge:g} m voxels" if merge else ""
+    return f"store {args.store.name}, {policy}{merged}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         split=args.split,
         log_ids=args.logs,
         decoding=decoding,
+        merge_voxel_m=args.merge_voxel_m,
     )
     print(f"{summary.samples} samples in {summary.seconds:.1f} s -> {args.out}")  # CLI output
     return 0

@@ -14,7 +14,7 @@ import numpy as np
 
 from priormap.data.samples import Sample
 from priormap.errors import InvalidArgument
-from priormap.retrieval import Patch
+from priormap.retrieval import MIN_MERGE_VOXEL_M, Patch
 from priormap.typing import NDArrayF32, NDArrayI64
 from priormap_perception.model.config import MapEncoderConfig, ModelConfig
 
@@ -97,6 +97,7 @@ class ServicePriorProvider:
         city: str | None = None,
         largest_k: int = 0,
         traversal_count: bool = False,
+        merge_voxel_m: float = 0.0,
     ) -> None:
         """Wrap a service.
 
@@ -107,9 +108,16 @@ class ServicePriorProvider:
             city: override the samples' city code (e.g. a synthetic world's), or None.
             largest_k: keep only the k largest layers per tile (0: all layers, the default).
             traversal_count: pack each point's traversal count (`PriorLayout`).
+            merge_voxel_m: merge every patch into voxels of this edge (0: as stored), as the perception
+                service does with `PRIORMAP_PERCEPTION_PRIOR_MERGE_VOXEL_M`.
         """
         if largest_k < 0:
             raise InvalidArgument("largest_k", f"must be >= 0, got {largest_k}")
+        if merge_voxel_m != 0 and not MIN_MERGE_VOXEL_M <= merge_voxel_m <= 10.0:
+            raise InvalidArgument(
+                "merge_voxel_m", f"need 0 or [{MIN_MERGE_VOXEL_M}, 10] m, got {merge_voxel_m}"
+            )
+        self.merge_voxel_m = merge_voxel_m
         self.service = service
         self.layout = PriorLayout(descriptor_dim, traversal_count)
         self.descriptor_dim = descriptor_dim
@@ -128,6 +136,7 @@ class ServicePriorProvider:
             columns=self.layout.query_columns,
             layer_policy="largest_k" if self.largest_k else "all",
             k=self.largest_k,
+            merge_voxel_m=self.merge_voxel_m,
         )
         patch: Patch = self.service.get_patch(query)
         return patch
