@@ -340,7 +340,7 @@ def _tile_cache(
                 inprocess.append(time.perf_counter() - start)
     finally:
         service.close()
-    out = {
+    out: dict[str, Any] = {
         "tile_fetch_differential": latency_stats(fetch),
         "tile_cache_patch_warm": latency_stats(local),
         "tile_cache_inprocess_alongside": latency_stats(inprocess),
