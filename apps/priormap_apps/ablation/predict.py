@@ -37,7 +37,14 @@ from priormap_perception.model.decode import (
 )
 from priormap_perception.model.heads.detection import InstanceMemory
 from priormap_perception.model.model import ModelInputs, PerceptionModel
-from priormap_perception.prior import PriorLayout, ServicePriorProvider, pack_patch, prior_box_m
+from priormap_perception.prior import (
+    PLAIN_PATCH,
+    PatchOptions,
+    PriorLayout,
+    ServicePriorProvider,
+    pack_patch,
+    prior_box_m,
+)
 from priormap_perception.train.checkpoint import load_model
 
 if TYPE_CHECKING:
@@ -48,14 +55,14 @@ class RecordingProvider(ServicePriorProvider):
     """A `ServicePriorProvider` that remembers, per sample, its point count, traversals and map coverage."""
 
     def __init__(
-        self, service: Any, layout: PriorLayout, largest_k: int = 0, merge_voxel_m: float = 0.0
+        self, service: Any, layout: PriorLayout, largest_k: int = 0, options: PatchOptions = PLAIN_PATCH
     ) -> None:
         super().__init__(
             service,
             layout.descriptor_dim,
             largest_k=largest_k,
             traversal_count=layout.traversal_count,
-            merge_voxel_m=merge_voxel_m,
+            options=options,
         )
         self.sources: dict[tuple[str, int], dict[str, Any]] = {}
 
@@ -95,7 +102,7 @@ def predict_row(
     split: str = "val",
     log_ids: list[str] | None = None,
     decoding: BoxDecoding = SPARSEDRIVE,
-    merge_voxel_m: float = 0.0,
+    patch_options: PatchOptions = PLAIN_PATCH,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -111,7 +118,7 @@ def predict_row(
         split: the held-out split.
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
-        merge_voxel_m: merge every prior patch into voxels of this edge before the model reads it (0: no).
+        patch_options: how each prior patch is asked for (merged, with contradicted points).
     """
     return predict_decodings(
         checkpoint,
@@ -123,7 +130,7 @@ def predict_row(
         interval=interval,
         split=split,
         log_ids=log_ids,
-        merge_voxel_m=merge_voxel_m,
+        patch_options=patch_options,
     )
 
 
@@ -138,7 +145,7 @@ def predict_decodings(
     interval: int,
     split: str = "val",
     log_ids: list[str] | None = None,
-    merge_voxel_m: float = 0.0,
+    patch_options: PatchOptions = PLAIN_PATCH,
 ) -> PredictSummary:
     """`predict_row` for several box decodings in one pass of the model.
 
@@ -150,7 +157,7 @@ def predict_decodings(
     started = time.perf_counter()
     model = load_model(checkpoint, "cpu")
     config = model.config
-    service, provider = _prior_source(config, store, largest_k, merge_voxel_m)
+    service, provider = _prior_source(config, store, largest_k, patch_options)
     reader = AV2Reader(world, split)
     keys = build_index(reader, log_ids, interval=interval, with_images=True)
     h, w = config.image_hw
@@ -180,7 +187,7 @@ def predict_decodings(
 
 
 def _prior_source(
-    config: ModelConfig, store: Path | None, largest_k: int, merge_voxel_m: float = 0.0
+    config: ModelConfig, store: Path | None, largest_k: int, options: PatchOptions = PLAIN_PATCH
 ) -> tuple[MapTileService | None, RecordingProvider | None]:
     """The map-tile service on the row's store and the provider reading it (both None without a store)."""
     from priormap_maptile.service import MapTileService
@@ -192,7 +199,7 @@ def _prior_source(
         raise InvalidArgument("store", f"{config.name} has no map encoder; a store cannot be its prior")
     layout = PriorLayout.of(config.map_encoder)
     service = MapTileService(MapStore(str(store), create=False))
-    return service, RecordingProvider(service, layout, largest_k, merge_voxel_m)
+    return service, RecordingProvider(service, layout, largest_k, options)
 
 
 def _writers(

@@ -23,6 +23,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--world", required=True, type=Path, help="world directory (with changes)")
     parser.add_argument("--out", required=True, type=Path, help="store, logs and report directory")
     parser.add_argument("--backend", default="planesweep", help="reconstruction backend (planesweep, oracle)")
+    parser.add_argument(
+        "--features",
+        default="none",
+        choices=("none", "oracle-semantic"),
+        help="per-point features of the layers (oracle-semantic: what an oracle-prior model reads)",
+    )
     parser.add_argument("--frame-stride", type=int, default=2, help="every n-th timestamp of each log")
     parser.add_argument("--planes", type=int, default=32, help="plane-sweep depth hypotheses (as the demo)")
     parser.add_argument("--max-frames", type=int, default=0, help="at most this many timestamps (0: all)")
@@ -40,7 +46,10 @@ def run(args: argparse.Namespace) -> int:
     if not (args.world / "world.json").is_file():
         raise InvalidArgument("world", f"{args.world} has no world.json")
     options = IngestOptions(
-        reconstruction=args.backend, frame_stride=args.frame_stride, max_frames=args.max_frames
+        reconstruction=args.backend,
+        features=args.features,
+        frame_stride=args.frame_stride,
+        max_frames=args.max_frames,
     )
     figures = run_change_eval(args.world, args.out, options, planes=args.planes)
     print(report_markdown(figures))

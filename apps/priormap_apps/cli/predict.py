@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from priormap_perception.prior import PatchOptions
 
 
 def _inputs(p: argparse.ArgumentParser) -> None:
@@ -41,6 +44,11 @@ def register(subparsers: Any) -> None:
         default=0.0,
         help="merge every prior patch into voxels of this edge before the model reads it (0: as stored)",
     )
+    p.add_argument(
+        "--keep-contradicted",
+        action="store_true",
+        help="also read prior points a later drive contradicted (the stale prior; default: dropped)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--quality-power", type=float, default=1.0, help=POWER_HELP)
     p.add_argument("--nms-radius", type=float, default=0.0, help=RADIUS_HELP)
@@ -62,7 +70,7 @@ def register(subparsers: Any) -> None:
 def _check_inputs(args: argparse.Namespace) -> str:
     """Refuse missing inputs before loading anything; returns the prior's description."""
     from priormap.errors import InvalidArgument, NotFound
-    from priormap.retrieval import MIN_MERGE_VOXEL_M
+    from priormap_perception.prior import PLAIN_PATCH
 
     if not args.checkpoint.is_file():
         raise NotFound("checkpoint", f"no checkpoint at {args.checkpoint}")
@@ -72,14 +80,21 @@ def _check_inputs(args: argparse.Namespace) -> str:
         raise NotFound("store", f"no map store at {args.store}")
     if args.largest_k < 0 or args.interval <= 0:
         raise InvalidArgument("interval", "--largest-k must be >= 0 and --interval > 0")
-    merge = getattr(args, "merge_voxel_m", 0.0)  # predict only: decode-sweep reads patches as stored
-    if merge != 0 and not (MIN_MERGE_VOXEL_M <= merge <= 10.0 and args.store is not None):
-        raise InvalidArgument("merge_voxel_m", f"need 0, or [{MIN_MERGE_VOXEL_M}, 10] m with --store")
+    options = patch_options(args)
+    if options != PLAIN_PATCH and args.store is None:
+        raise InvalidArgument("merge_voxel_m", "--merge-voxel-m and --keep-contradicted need --store")
     if args.store is None:
         return "none"
     policy = f"largest {args.largest_k} per tile" if args.largest_k else "all layers"
-    merged = f", merged into {merge:g} m voxels" if merge else ""
-    return f"store {args.store.name}, {policy}{merged}"
+    described = options.describe()
+    return f"store {args.store.name}, {policy}" + (f", {described}" if described else "")
+
+
+def patch_options(args: argparse.Namespace) -> PatchOptions:
+    """The patch options of `predict` (decode-sweep reads patches as stored)."""
+    from priormap_perception.prior import PatchOptions
+
+    return PatchOptions(getattr(args, "merge_voxel_m", 0.0), getattr(args, "keep_contradicted", False))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         split=args.split,
         log_ids=args.logs,
         decoding=decoding,
-        merge_voxel_m=args.merge_voxel_m,
+        patch_options=patch_options(args),
     )
     print(f"{summary.samples} samples in {summary.seconds:.1f} s -> {args.out}")  # CLI output
     return 0

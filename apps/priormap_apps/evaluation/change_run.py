@@ -130,6 +130,7 @@ def run_change_eval(
     figures = score_changes(truths, docs, near, log_times)
     figures["settings"] = {
         "reconstruction": options.reconstruction,
+        "features": options.features,
         "frame_stride": options.frame_stride,
         "logs": len(logs),
     }

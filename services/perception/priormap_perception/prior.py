@@ -82,6 +82,35 @@ def pack_patch(patch: Patch, layout: PriorLayout) -> NDArrayF32:
     return out
 
 
+@dataclass(frozen=True)
+class PatchOptions:
+    """How each prior patch is asked for, beyond the sample's pose and exclusions.
+
+    Attributes:
+        merge_voxel_m: merge the patch into voxels of this edge (0: as stored), as the perception
+            service does with `PRIORMAP_PERCEPTION_PRIOR_MERGE_VOXEL_M`.
+        keep_contradicted: also return points a later drive contradicted (the stale prior; a vehicle's
+            default drops them).
+    """
+
+    merge_voxel_m: float = 0.0
+    keep_contradicted: bool = False
+
+    def __post_init__(self) -> None:
+        if self.merge_voxel_m != 0 and not MIN_MERGE_VOXEL_M <= self.merge_voxel_m <= 10.0:
+            bounds = f"0 or [{MIN_MERGE_VOXEL_M}, 10] m"
+            raise InvalidArgument("merge_voxel_m", f"need {bounds}, got {self.merge_voxel_m}")
+
+    def describe(self) -> str:
+        """What differs from a plain query, for provenance ("" when nothing does)."""
+        parts = [f"merged into {self.merge_voxel_m:g} m voxels"] if self.merge_voxel_m else []
+        return ", ".join(parts + (["contradicted points kept"] if self.keep_contradicted else []))
+
+
+PLAIN_PATCH = PatchOptions()
+"""A patch as stored: not merged, contradicted points dropped."""
+
+
 class ServicePriorProvider:
     """`PriorProvider` for `AV2Dataset`: the patch of a sample from an in-process `MapTileService`.
 
@@ -97,7 +126,7 @@ class ServicePriorProvider:
         city: str | None = None,
         largest_k: int = 0,
         traversal_count: bool = False,
-        merge_voxel_m: float = 0.0,
+        options: PatchOptions = PLAIN_PATCH,
     ) -> None:
         """Wrap a service.
 
@@ -108,16 +137,11 @@ class ServicePriorProvider:
             city: override the samples' city code (e.g. a synthetic world's), or None.
             largest_k: keep only the k largest layers per tile (0: all layers, the default).
             traversal_count: pack each point's traversal count (`PriorLayout`).
-            merge_voxel_m: merge every patch into voxels of this edge (0: as stored), as the perception
-                service does with `PRIORMAP_PERCEPTION_PRIOR_MERGE_VOXEL_M`.
+            options: merging and contradicted points of every query (`PatchOptions`).
         """
         if largest_k < 0:
             raise InvalidArgument("largest_k", f"must be >= 0, got {largest_k}")
-        if merge_voxel_m != 0 and not MIN_MERGE_VOXEL_M <= merge_voxel_m <= 10.0:
-            raise InvalidArgument(
-                "merge_voxel_m", f"need 0 or [{MIN_MERGE_VOXEL_M}, 10] m, got {merge_voxel_m}"
-            )
-        self.merge_voxel_m = merge_voxel_m
+        self.options = options
         self.service = service
         self.layout = PriorLayout(descriptor_dim, traversal_count)
         self.descriptor_dim = descriptor_dim
@@ -136,7 +160,8 @@ class ServicePriorProvider:
             columns=self.layout.query_columns,
             layer_policy="largest_k" if self.largest_k else "all",
             k=self.largest_k,
-            merge_voxel_m=self.merge_voxel_m,
+            merge_voxel_m=self.options.merge_voxel_m,
+            keep_contradicted=self.options.keep_contradicted,
         )
         patch: Patch = self.service.get_patch(query)
         return patch

@@ -173,7 +173,7 @@ def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
     from priormap_maptile.service import MapTileService
     from priormap_maptile.store import MapStore
     from priormap_maptile.synthetic import synthetic_traversal
-    from priormap_perception.prior import ServicePriorProvider
+    from priormap_perception.prior import PatchOptions, ServicePriorProvider
 
     service = MapTileService(MapStore(str(tmp_path / "store"), descriptor_dim=8), cache_bytes=1 << 24)
     tiles = [TileKey("PIT", tx, ty) for tx in (-1, 0) for ty in (-1, 0)]
@@ -207,12 +207,12 @@ def test_service_prior_provider_excludes_the_own_log(tmp_path: Path) -> None:
     np.testing.assert_array_equal(same, points)
     assert drive.tolist() == [0] * len(points)  # one other drive
     # merged into 2 m voxels as the perception service can ask: one point per occupied voxel
-    merged = ServicePriorProvider(service, descriptor_dim=4, merge_voxel_m=2.0)(FakeSample())  # type: ignore[arg-type]
+    merged = ServicePriorProvider(service, 4, options=PatchOptions(merge_voxel_m=2.0))(FakeSample())  # type: ignore[arg-type]
     cells = np.unique(np.floor((points[:, :3] + np.array([10.0, 0.0, 0.0], np.float32)) / 2.0), axis=0)
     assert merged.shape == (len(cells), 7 + 4) and len(merged) < len(points)
     for bad in (-1.0, 0.001, 11.0):
         with pytest.raises(InvalidArgument, match="merge_voxel_m"):
-            ServicePriorProvider(service, descriptor_dim=4, merge_voxel_m=bad)
+            PatchOptions(merge_voxel_m=bad)
     service.close()
 
 
