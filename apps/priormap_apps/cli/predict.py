@@ -82,7 +82,7 @@ def _check_inputs(args: argparse.Namespace) -> str:
         raise InvalidArgument("interval", "--largest-k must be >= 0 and --interval > 0")
     options = patch_options(args)
     if options != PLAIN_PATCH and args.store is None:
-        raise InvalidArgument("merge_voxel_m", "--merge-voxel-m and --keep-contradicted need --store")
+        raise InvalidArgument("store", "--merge-voxel-m and --keep-contradicted need --store")
     if args.store is None:
         return "none"
     policy = f"largest {args.largest_k} per tile" if args.largest_k else "all layers"

@@ -80,6 +80,8 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     assert main([*predict, "--force", "--nms-radius", "-1"]) == 2
     assert main([*predict, "--force", "--quality-power", "nan"]) == 2
     assert main([*predict, "--force", "--merge-voxel-m", "0.5"]) == 2  # merging needs a prior store
+    assert main([*predict, "--force", "--keep-contradicted"]) == 2  # and so does a stale prior
+    assert main([*predict, "--force", "--merge-voxel-m", "nan", "--store", str(tmp_path)]) == 2
     assert main([*predict, "--force", "--merge-voxel-m", "0.001", "--store", str(tmp_path)]) == 2
     assert sorted(p.name for p in predictions.iterdir()) == written
     # the decoding settings are recorded with the predictions, and suppression only removes boxes
