@@ -6,15 +6,16 @@ traversals' layers) and commits, with its layers, one `TileChange` per tile wher
 - **removed**: prior voxels the new drive saw *through* (its depth at the voxel's pixel lies well
   beyond the voxel): the surface is gone. These voxels are listed (`contradicted_voxels`);
 - **added**: new occupied space, confident new points where the prior, which saw that ground, had none;
-- **appearance**: the ground is where it was but looks different (repainted or removed paint).
+- **appearance**: the ground is where it was but looks different (repainted or removed paint); its
+  prior ground voxels are listed with the removed ones: their look is out of date.
 
 Changed places are 0.5 m cells of the city frame (`cell = floor(xy / CHANGE_CELL_M)`); each cell carries
 a bit mask of the kinds found in it. A tile's change score is the changed share of the area both the
 prior and the new traversal observed.
 
 Retrieval drops a stored point when a traversal that started *after* the point's layer contradicted
-its voxel (`ContradictionIndex`): newer evidence overrides older points, and a later drive that sees
-the object again brings it back with its own layer.
+its voxel (saw through it, or saw its ground painted differently; `ContradictionIndex`): newer evidence
+overrides older points, and a later drive that sees the object again brings it back with its own layer.
 """
 
 from __future__ import annotations
@@ -90,7 +91,8 @@ class TileChange:
         tile: the tile.
         cells: (M, 2) int64 changed 0.5 m cells, each inside the tile, distinct.
         kinds: (M,) uint8 bit mask of `KIND_*` per cell.
-        contradicted_voxels: (V, 3) int64 prior voxels seen through (removed surfaces), inside the tile.
+        contradicted_voxels: (V, 3) int64 prior voxels a newer drive contradicted, inside the tile: seen
+            through (removed surfaces) or ground whose paint went or came.
         observed_cells: cells of the tile that both the prior and the traversal observed.
     """
 

@@ -13,7 +13,8 @@ Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
   the first time, is not mistaken for change).
 - **appearance**: cells whose ground both observed, bright (lane paint, relative to the drive's median
   ground: lighting differs between drives) in one drive and with nothing bright around in the other:
-  paint removed or added.
+  paint removed or added. The prior's ground points there are contradicted like seen-through ones, so
+  retrieval stops serving the old paint.
 
 Isolated cells are reconstruction noise: only regions of `min_region_cells` cells count.
 
@@ -381,13 +382,23 @@ def detect_changes(
     observed = np.intersect1d(
         np.unique(_cell_ids(cells_of(prior.xyz_city))), np.unique(_cell_ids(cells_of(merged.xyz_city)))
     )
-    voxels = voxels_of(
-        prior.xyz_city[through & np.isin(_cell_ids(cells_of(prior.xyz_city)), found[KIND_REMOVED])]
-    )
+    voxels = voxels_of(prior.xyz_city[stale_points(prior, through, found, cfg)])
     tiles = [_tile_change(key, found, observed, voxels) for key in sorted(new_layers)]
     return TraversalChanges(
         meta.traversal_id, meta.city, meta.start_time_ns, tuple(t for t in tiles if t is not None)
     )
+
+
+def stale_points(
+    prior: PriorPoints, through: NDArrayBool, found: Mapping[int, NDArrayI64], cfg: ChangeConfig
+) -> NDArrayBool:
+    """(N,) prior points a newer drive contradicted: seen through in a removed cell, or ground in a
+    cell whose paint went or came (the old look; the newer drive's own points show the new one)."""
+    ids = _cell_ids(cells_of(prior.xyz_city))
+    removed = through & np.isin(ids, found[KIND_REMOVED])
+    restyled = _ground_mask(prior.xyz_city, cfg.ground_band_m) & np.isin(ids, found[KIND_APPEARANCE])
+    stale: NDArrayBool = removed | restyled
+    return stale
 
 
 def _within(ids: NDArrayI64, views: Sequence[ViewDepth], range_m: float) -> NDArrayI64:

@@ -160,7 +160,9 @@ class ChangeOut(BaseModel):
     changed_area_m2: float
     area_m2: dict[str, float] = Field(description="changed area per kind: removed, added, appearance")
     kinds: list[str] = Field(description="the kinds found in the tile")
-    contradicted_voxels: int = Field(description="prior voxels seen through (their points are dropped)")
+    contradicted_voxels: int = Field(
+        description="prior voxels seen through or repainted (their older points are dropped)"
+    )
     bbox_m: list[float] | None = Field(
         description="[x_min, y_min, x_max, y_max] of the changed cells, city frame (null: no cell)"
     )

@@ -203,6 +203,22 @@ def test_contradicted_points_of_older_layers_are_dropped_and_newer_ones_kept() -
     assert dropped is None or dropped.mean() < 0.01
 
 
+def test_old_paint_is_dropped_where_a_newer_drive_saw_it_gone() -> None:
+    """A removed line: the older layer's paint along it is contradicted, asphalt off the line is not."""
+    doc = _changes(prior_box=False, new_box=False, prior_paint=True, new_paint=False)
+    index = ContradictionIndex([doc])
+    ground, rgb = _ground(paint=True)
+    in_tile = ground[:, 1] >= 0  # tile (0, 0); the line's lower half lies in tile (0, -1)
+    ground, rgb = ground[in_tile].astype(np.float32), rgb[in_tile]
+    dropped = index.dropped(TileKey(CITY, 0, 0), ground, layer_start_ns=1_000)
+    assert dropped is not None
+    paint = rgb[:, 0] == WHITE
+    near = (ground[:, 0] > 6.0) & (ground[:, 0] < 16.0)  # within the cameras' appearance range
+    assert dropped[paint & near].mean() > 0.8
+    assert not dropped[np.abs(ground[:, 1] - 0.1) > 1.0].any()  # a metre off the line nothing goes
+    assert index.dropped(TileKey(CITY, 0, 0), ground, layer_start_ns=5_000) is None
+
+
 def test_bad_thresholds_are_refused() -> None:
     with pytest.raises(InvalidArgument):
         ChangeConfig(removed_share=0.0)
