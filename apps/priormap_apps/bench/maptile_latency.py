@@ -312,8 +312,9 @@ def _tile_cache(
 ) -> dict[str, Any]:
     """The vehicle-side path: tiles fetched by differential fetch, every patch cropped locally.
 
-    Each local patch is timed beside the in-process read of the same query in the same process
-    (alternating), so their ratio compares the two at the same moment of a busy machine.
+    Each local patch is timed beside the in-process read of the same query in the same process, so
+    their ratio compares the two at the same moment of a busy machine. Which of the two goes first
+    alternates: the first read after an update runs slower (by up to ~20 % here), whichever it is.
     """
     from priormap_client import MapTileClient, TileCache
     from priormap_maptile.service import MapTileService
@@ -330,14 +331,13 @@ def _tile_cache(
                 start = time.perf_counter()
                 cache.update(pose, args.range_m)
                 fetch.append(time.perf_counter() - start)
-            for pose in poses:
+            for i, pose in enumerate(poses):
                 cache.update(pose, args.range_m)  # differential: nothing new to send
-                start = time.perf_counter()
-                cache.patch(query(pose))
-                local.append(time.perf_counter() - start)
-                start = time.perf_counter()
-                service.get_patch(query(pose))
-                inprocess.append(time.perf_counter() - start)
+                pair = [(cache.patch, local), (service.get_patch, inprocess)]
+                for read, times in pair if i % 2 == 0 else pair[::-1]:
+                    start = time.perf_counter()
+                    read(query(pose))
+                    times.append(time.perf_counter() - start)
     finally:
         service.close()
     out: dict[str, Any] = {
