@@ -52,6 +52,21 @@ DEFAULT_EXCLUDE_WINDOW_S = 120.0
 MAX_RANGE_M = 500.0
 
 MIN_MERGE_VOXEL_M = 0.01  # the smallest voxel a patch may be merged into
+MAX_MERGE_VOXEL_M = 10.0
+
+
+def check_merge_voxel_m(value: float) -> float:
+    """A patch's merge edge: 0 (as stored) or within [MIN_MERGE_VOXEL_M, MAX_MERGE_VOXEL_M] metres.
+
+    Raises:
+        InvalidArgument: anything else (NaN included).
+    """
+    if not math.isfinite(value) or value < 0 or value > MAX_MERGE_VOXEL_M:
+        raise InvalidArgument("merge_voxel_m", f"{value} is outside [0, {MAX_MERGE_VOXEL_M:g}] m")
+    if 0 < value < MIN_MERGE_VOXEL_M:
+        raise InvalidArgument("merge_voxel_m", f"{value} m voxels are too small (>= {MIN_MERGE_VOXEL_M})")
+    return value
+
 
 LayerPolicy = Literal["all", "largest_k"]
 
@@ -110,12 +125,7 @@ class PatchQuery:
             raise InvalidArgument("layer_policy", f"unknown policy {self.layer_policy!r}")
         if self.layer_policy == "largest_k" and self.k <= 0:
             raise InvalidArgument("k", "must be >= 1 with the largest_k policy")
-        if not math.isfinite(self.merge_voxel_m) or self.merge_voxel_m < 0 or self.merge_voxel_m > 10:
-            raise InvalidArgument("merge_voxel_m", f"{self.merge_voxel_m} is outside [0, 10] m")
-        if 0 < self.merge_voxel_m < MIN_MERGE_VOXEL_M:
-            raise InvalidArgument(
-                "merge_voxel_m", f"{self.merge_voxel_m} m voxels are too small (>= {MIN_MERGE_VOXEL_M})"
-            )
+        check_merge_voxel_m(self.merge_voxel_m)
         unknown = [c for c in self.columns if c not in KNOWN_PATCH_COLUMNS]
         if unknown:
             raise InvalidArgument(

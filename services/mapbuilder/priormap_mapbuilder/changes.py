@@ -392,8 +392,11 @@ def detect_changes(
 def stale_points(
     prior: PriorPoints, through: NDArrayBool, found: Mapping[int, NDArrayI64], cfg: ChangeConfig
 ) -> NDArrayBool:
-    """(N,) prior points a newer drive contradicted: seen through in a removed cell, or ground in a
-    cell whose paint went or came (the old look; the newer drive's own points show the new one)."""
+    """(N,) prior points the new drive contradicted.
+
+    Those seen through in a removed cell, and the ground of a cell whose paint went or came (its old
+    look; the new drive's own points show the new one).
+    """
     ids = _cell_ids(cells_of(prior.xyz_city))
     removed = through & np.isin(ids, found[KIND_REMOVED])
     restyled = _ground_mask(prior.xyz_city, cfg.ground_band_m) & np.isin(ids, found[KIND_APPEARANCE])

@@ -14,7 +14,7 @@ import numpy as np
 
 from priormap.data.samples import Sample
 from priormap.errors import InvalidArgument
-from priormap.retrieval import MIN_MERGE_VOXEL_M, Patch
+from priormap.retrieval import Patch, check_merge_voxel_m
 from priormap.typing import NDArrayF32, NDArrayI64
 from priormap_perception.model.config import MapEncoderConfig, ModelConfig
 
@@ -97,9 +97,7 @@ class PatchOptions:
     keep_contradicted: bool = False
 
     def __post_init__(self) -> None:
-        if self.merge_voxel_m != 0 and not MIN_MERGE_VOXEL_M <= self.merge_voxel_m <= 10.0:
-            bounds = f"0 or [{MIN_MERGE_VOXEL_M}, 10] m"
-            raise InvalidArgument("merge_voxel_m", f"need {bounds}, got {self.merge_voxel_m}")
+        check_merge_voxel_m(self.merge_voxel_m)
 
     def describe(self) -> str:
         """What differs from a plain query, for provenance ("" when nothing does)."""

@@ -7,7 +7,7 @@ import math
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from priormap.retrieval import MIN_MERGE_VOXEL_M
+from priormap.retrieval import check_merge_voxel_m
 
 # L-infinity half width that covers the +-51.2 m BEV grid at any heading.
 DEFAULT_PRIOR_RANGE_M = 51.2 * math.sqrt(2.0) + 0.1
@@ -99,9 +99,7 @@ class PerceptionSettings(BaseSettings):
     @field_validator("prior_merge_voxel_m")
     @classmethod
     def _merge_voxel(cls, value: float) -> float:
-        if 0 < value < MIN_MERGE_VOXEL_M:  # the map-tile service refuses such a query
-            raise ValueError(f"0 (no merge) or at least {MIN_MERGE_VOXEL_M} m")
-        return value
+        return check_merge_voxel_m(value)  # as the map-tile service checks a query
 
 
 def load_settings(**overrides: object) -> PerceptionSettings:
