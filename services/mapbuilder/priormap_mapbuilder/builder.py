@@ -257,25 +257,32 @@ def fetch_prior(client: MapTileClient, meta: TraversalMeta, tiles: Iterable[Tile
     its traversal layers, the old points of this traversal left out.
     """
     columns: list[dict[str, Any]] = []
+    sources: list[str] = []
     for tile in sorted(tiles):
         try:
-            columns.extend(_other_layers(client, tile, meta.traversal_id, merged=True))
+            for source, cols in _other_layers(client, tile, meta.traversal_id, merged=True):
+                sources.append(source)
+                columns.append(cols)
         except NotFound:  # the city's first traversal: no prior to compare with
             return PriorPoints.from_layers([])
-    return PriorPoints.from_layers(columns)
+    return PriorPoints.from_layers(columns, sources)
 
 
 def _other_layers(
     client: MapTileClient, tile: TileKey, traversal_id: str, merged: bool
-) -> list[dict[str, Any]]:
-    """The columns of the layers of `tile` that are not `traversal_id`'s."""
+) -> list[tuple[str, dict[str, Any]]]:
+    """(drive, columns) of `tile`'s layers not `traversal_id`'s (a merged layer is a drive of its own)."""
     x0, y0, x1, y1 = tile.bounds_m
     centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
     header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"), merged=merged)
     infos = tile_records_from_header(header)
     if merged and any(traversal_id in info.covered_traversal_ids for info in infos.values()):
         return _other_layers(client, tile, traversal_id, merged=False)
-    return [cols for lid, cols in layers.items() if infos[lid].traversal_id != traversal_id]
+    return [
+        (lid if infos[lid].covered_traversal_ids else infos[lid].traversal_id, cols)
+        for lid, cols in layers.items()
+        if infos[lid].traversal_id != traversal_id
+    ]
 
 
 def change_summary(changes: TraversalChanges) -> dict[str, Any]:

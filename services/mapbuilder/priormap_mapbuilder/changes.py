@@ -67,6 +67,7 @@ class ChangeConfig:
         ground_band_m: the ground of a cell: points within this of its lowest point.
         appearance_range_m: paint is judged only within this distance of the new drive's cameras (farther,
             a voxel mixes paint and asphalt).
+        min_camera_height_m: and only on ground this far below the nearest camera (not a roof).
         paint_contrast: relative brightness of a cell's brightest ground point that counts as paint.
         appearance_delta: and the cell of the other drive and its neighbours stay this much darker.
         min_region_cells: changed cells a region needs (cells up to 1 m apart join one region).
@@ -85,6 +86,7 @@ class ChangeConfig:
     min_confidence: float = 0.5
     ground_band_m: float = 0.15
     appearance_range_m: float = 15.0
+    min_camera_height_m: float = 0.5
     paint_contrast: float = 1.35
     appearance_delta: float = 0.2
     min_region_cells: int = 4
@@ -132,20 +134,36 @@ def view_depth(
 
 @dataclass(frozen=True, eq=False)
 class PriorPoints:
-    """The prior of the tiles a traversal saw: every other traversal's points (N,)."""
+    """The prior of the tiles a traversal saw: every other traversal's points (N,).
+
+    Attributes:
+        xyz_city: (N, 3) points.
+        rgb: (N, 3) their colours.
+        source: (N,) which drive each point came from (a merged layer counts as one): brightness is
+            judged against the median ground of the point's own drive, whose lighting it shares.
+    """
 
     xyz_city: NDArrayF64
     rgb: NDArrayU8
+    source: NDArrayI64 | None = None
 
     @classmethod
-    def from_layers(cls, layers: Iterable[Mapping[str, np.ndarray]]) -> PriorPoints:
-        """Concatenate stored layer columns (`xyz_city`, `rgb`)."""
+    def from_layers(
+        cls, layers: Iterable[Mapping[str, np.ndarray]], sources: Sequence[str] = ()
+    ) -> PriorPoints:
+        """Concatenate stored layer columns (`xyz_city`, `rgb`); `sources` names each layer's drive."""
         cols = list(layers)
         if not cols:
             return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
         xyz = np.concatenate([np.asarray(c["xyz_city"], np.float64) for c in cols])
         rgb = np.concatenate([np.asarray(c["rgb"], np.uint8) for c in cols])
-        return cls(xyz, rgb)
+        if not sources:
+            return cls(xyz, rgb)
+        if len(sources) != len(cols):
+            raise InvalidArgument("sources", f"{len(sources)} names for {len(cols)} layers")
+        _, index = np.unique(np.asarray(sources), return_inverse=True)
+        source = np.repeat(index.astype(np.int64), [len(c["xyz_city"]) for c in cols])
+        return cls(xyz, rgb, source)
 
 
 def _in_reach(order: NDArrayI64, xyz: NDArrayF64, xs: NDArrayF64, centre: NDArrayF64, r: float) -> NDArrayI64:
@@ -283,22 +301,33 @@ def _ground_mask(xyz: NDArrayF64, band_m: float) -> NDArrayBool:
     return ground
 
 
+def _relative_luma(rgb: NDArrayU8, source: NDArrayI64 | None) -> NDArrayF64:
+    """(N,) luma over the median luma of the same source (each drive has its own lighting)."""
+    luma: NDArrayF64 = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    if source is None:
+        source = np.zeros(len(luma), np.int64)
+    names, index = np.unique(source, return_inverse=True)
+    medians = np.array([np.median(luma[index == i]) for i in range(len(names))])
+    rel: NDArrayF64 = luma / np.maximum(medians[index], 1.0)
+    return rel
+
+
 def _ground_brightness(
-    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float
+    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float, source: NDArrayI64 | None = None
 ) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64]:
-    """Per cell: ids, ground height, brightest ground point relative to the drive's median ground.
+    """Per cell: ids, ground height, brightest ground point relative to its drive's median ground.
 
     The brightest point, not the mean: a 15 cm line of paint is a few voxels of a 0.5 m cell.
     """
     ids = _cell_ids(cells_of(xyz))
     floor_ids, floor_z = _cell_min_z(xyz)
     ground = _ground_mask(xyz, band_m)
-    luma = rgb[ground].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
-    if not luma.size:
+    if not ground.any():
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    rel = _relative_luma(rgb[ground], None if source is None else source[ground])
     uniq, inv = np.unique(ids[ground], return_inverse=True)
     brightest = np.zeros(len(uniq))
-    np.maximum.at(brightest, inv, luma / max(float(np.median(luma)), 1.0))
+    np.maximum.at(brightest, inv, rel)
     return uniq, floor_z[np.searchsorted(floor_ids, uniq)], brightest
 
 
@@ -314,22 +343,26 @@ def _around_max(ids: NDArrayI64, values: NDArrayF64, at: NDArrayI64) -> NDArrayF
     return best
 
 
-def appearance_cells(prior: PriorPoints, new: LayerPoints, cfg: ChangeConfig) -> NDArrayI64:
+def appearance_cells(
+    prior: PriorPoints, new: LayerPoints, views: Sequence[ViewDepth], cfg: ChangeConfig
+) -> NDArrayI64:
     """Cells where paint went or came: bright in one drive, nothing bright around them in the other.
 
     Comparing with the other drive's 3 x 3 neighbourhood, not its cell, keeps paint that merely falls
-    into the next cell (a different sampling of the same line) from counting.
+    into the next cell (a different sampling of the same line) from counting. Only road-level cells near
+    the new drive's cameras count: a cell whose lowest point is a tree top or a roof is no painted ground.
     """
-    a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m)
+    a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m, prior.source)
     b_ids, b_z, b_rel = _ground_brightness(new.xyz_city.astype(np.float64), new.rgb, cfg.ground_band_m)
-    if not len(a_ids) or not len(b_ids):
+    if not len(a_ids) or not len(b_ids) or not views:
         return np.zeros(0, np.int64)
     common, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
     same_ground = np.abs(a_z[ia] - b_z[ib]) <= cfg.ground_band_m
     plain = cfg.paint_contrast - cfg.appearance_delta
     went = (a_rel[ia] >= cfg.paint_contrast) & (_around_max(b_ids, b_rel, common) < plain)
     came = (b_rel[ib] >= cfg.paint_contrast) & (_around_max(a_ids, a_rel, common) < plain)
-    found: NDArrayI64 = common[same_ground & (went | came)]
+    changed = same_ground & (went | came)
+    found: NDArrayI64 = common[changed][_road_level(common[changed], b_z[ib][changed], views, cfg)]
     return found
 
 
@@ -373,7 +406,7 @@ def detect_changes(
     found = {
         KIND_REMOVED: removed_cells(prior, through, cfg),
         KIND_ADDED: _count_cells(added, cfg.min_cell_points),
-        KIND_APPEARANCE: _within(appearance_cells(prior, merged, cfg), views, cfg.appearance_range_m),
+        KIND_APPEARANCE: appearance_cells(prior, merged, views, cfg),
     }
     # An object's base that came or went also changes how the ground looks there: not a repaint.
     solid = _dilate(np.concatenate([found[KIND_REMOVED], found[KIND_ADDED]]))
@@ -404,16 +437,20 @@ def stale_points(
     return stale
 
 
-def _within(ids: NDArrayI64, views: Sequence[ViewDepth], range_m: float) -> NDArrayI64:
-    """The cells whose centre lies within `range_m` (in x, y) of a camera of `views`."""
-    if not ids.size or not views:
-        return ids[:0]
-    cams = np.stack([v.cam_T_city.inverse().translation[:2] for v in views])
+def _road_level(
+    ids: NDArrayI64, ground_z: NDArrayF64, views: Sequence[ViewDepth], cfg: ChangeConfig
+) -> NDArrayBool:
+    """(M,) cells within `appearance_range_m` (in x, y) of a camera and below it by `min_camera_height_m`."""
+    if not ids.size:
+        return np.zeros(0, bool)
+    cams = np.stack([v.cam_T_city.inverse().translation for v in views])
     x, y = _cell_xy(ids)
     centres = (np.stack([x, y], axis=1) + 0.5) * CHANGE_CELL_M
-    dist, _ = cKDTree(cams).query(centres, k=1)
-    near: NDArrayI64 = ids[dist <= range_m]
-    return near
+    dist, nearest = cKDTree(cams[:, :2]).query(centres, k=1)
+    road: NDArrayBool = (dist <= cfg.appearance_range_m) & (
+        ground_z <= cams[nearest, 2] - cfg.min_camera_height_m
+    )
+    return road
 
 
 def _dilate(ids: NDArrayI64) -> NDArrayI64:

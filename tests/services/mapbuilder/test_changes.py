@@ -190,6 +190,41 @@ def test_brightness_is_relative_to_the_drive_so_lighting_is_no_change() -> None:
     assert doc.tiles == ()
 
 
+def test_each_prior_drive_is_judged_against_its_own_lighting() -> None:
+    """Two dim drives and a bright one make the prior: the bright one's asphalt is no paint that went."""
+    xyz, rgb = _scene(False, True)
+    dim = (rgb.astype(np.float64) * 0.4).astype(np.uint8)
+    layers = [{"xyz_city": xyz, "rgb": dim}] * 2 + [{"xyz_city": xyz, "rgb": rgb}]
+    prior = PriorPoints.from_layers(layers, sources=["dim-1", "dim-2", "bright"])
+    assert detect_changes(_meta(), prior, _tiles(xyz, rgb), _views([])).tiles == ()
+    pooled = PriorPoints(prior.xyz_city, prior.rgb)  # one median over both: the bright asphalt stands out
+    assert _found(detect_changes(_meta(), pooled, _tiles(xyz, rgb), _views([])), KIND_APPEARANCE)
+
+
+def test_a_canopy_that_looks_different_is_no_repaint() -> None:
+    """Cells whose lowest point is a tree crown above the cameras are not painted ground."""
+    crown = (12.0, 15.0, -3.0, -1.0, 3.5)  # x0, x1, y0, y1, top; nothing seen below it
+    x0, x1, y0, y1, top = crown
+    xs, ys = np.meshgrid(np.arange(x0, x1, 0.2) + 0.1, np.arange(y0, y1, 0.2) + 0.1, indexing="ij")
+    canopy = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, top)], axis=1)
+    ground, grey = _ground(paint=True, hole=(*crown[:4], 0.0))
+    xyz = np.concatenate([ground, canopy])
+    shaded = np.concatenate([grey, np.full((len(canopy), 3), GREY, np.uint8)])
+    sunlit = np.concatenate([grey, np.full((len(canopy), 3), WHITE, np.uint8)])
+    views = _views([(*crown[:4], top)])  # seen from below, the crown is a block
+    doc = detect_changes(_meta(), PriorPoints(xyz, shaded), _tiles(xyz, sunlit), views)
+    assert doc.tiles == ()
+    low = dataclasses.replace(ChangeConfig(), min_camera_height_m=-10.0)  # the rule off: it is found
+    doc = detect_changes(_meta(), PriorPoints(xyz, shaded), _tiles(xyz, sunlit), views, low)
+    assert _found(doc, KIND_APPEARANCE)
+
+
+def test_prior_sources_must_name_every_layer() -> None:
+    xyz, rgb = _scene(False, True)
+    with pytest.raises(InvalidArgument, match="sources"):
+        PriorPoints.from_layers([{"xyz_city": xyz, "rgb": rgb}] * 2, sources=["only-one"])
+
+
 def test_contradicted_points_of_older_layers_are_dropped_and_newer_ones_kept() -> None:
     doc = _changes(prior_box=True, new_box=False)
     index = ContradictionIndex([doc])
@@ -274,3 +309,6 @@ def test_the_prior_of_a_compacted_tile_is_its_merged_voxels(tmp_path) -> None:
     others = sum(p.point_count for _, layers in drives[1:] for p in layers.values())
     assert len(merged.xyz_city) <= 2 * 3000 < every  # one point per voxel of the scene
     assert len(again.xyz_city) == others
+    # brightness is judged per drive: a merged tile is one source, the two other drives one each
+    assert merged.source is not None and len(np.unique(merged.source)) == len(tiles)
+    assert again.source is not None and len(np.unique(again.source)) == 2
