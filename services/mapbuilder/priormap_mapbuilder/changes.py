@@ -67,7 +67,8 @@ class ChangeConfig:
         ground_band_m: the ground of a cell: points within this of its lowest point.
         appearance_range_m: paint is judged only within this distance of the new drive's cameras (farther,
             a voxel mixes paint and asphalt).
-        min_camera_height_m: and only on ground this far below the nearest camera (not a roof).
+        min_camera_height_m: ground (for paint and for what the prior saw behind a new surface) lies
+            at least this far below the nearest camera: a roof or a tree crown is not ground.
         paint_contrast: relative brightness of a cell's brightest ground point that counts as paint.
         appearance_delta: and the cell of the other drive and its neighbours stay this much darker.
         min_region_cells: changed cells a region needs (cells up to 1 m apart join one region).
@@ -262,15 +263,23 @@ def removed_cells(prior: PriorPoints, through: NDArrayBool, cfg: ChangeConfig) -
     return hit_ids[(hit_count >= cfg.min_cell_points) & (hit_count >= cfg.removed_share * total)]
 
 
-def clear_points(prior: PriorPoints, new: LayerPoints, tree: cKDTree, cfg: ChangeConfig) -> NDArrayBool:
-    """(P,) confident new points clear of the prior and above the ground it saw around their cell."""
+def clear_points(
+    prior: PriorPoints, prior_ground: NDArrayBool, new: LayerPoints, tree: cKDTree, cfg: ChangeConfig
+) -> NDArrayBool:
+    """(P,) confident new points clear of the prior and above the ground it saw in their cell.
+
+    The cell's own ground: where the prior saw none (a facade's foot, first seen now), a new surface
+    is new coverage, not a change.
+    """
     xyz = new.xyz_city.astype(np.float64)
     if not len(xyz):
         return np.zeros(0, bool)
     confident = new.confidence.astype(np.float32) >= cfg.min_confidence
     dist, _ = tree.query(xyz, k=1, distance_upper_bound=cfg.clearance_m)
     clear = confident & ~np.isfinite(dist)
-    floor_ids, floor_z = _cell_min_z(prior.xyz_city, dilate=True)
+    floor_ids, floor_z = _cell_min_z(prior.xyz_city[prior_ground])
+    if not len(floor_ids):
+        return np.zeros(len(xyz), bool)
     ids = _cell_ids(cells_of(xyz))
     pos = np.clip(np.searchsorted(floor_ids, ids), 0, len(floor_ids) - 1)
     seen = floor_ids[pos] == ids
@@ -278,15 +287,10 @@ def clear_points(prior: PriorPoints, new: LayerPoints, tree: cKDTree, cfg: Chang
     return out
 
 
-def _cell_min_z(xyz: NDArrayF64, dilate: bool = False) -> tuple[NDArrayI64, NDArrayF64]:
-    """Per cell (with `dilate`, per cell and its 8 neighbours), the lowest z; sorted cell ids."""
-    cells = cells_of(xyz)
+def _cell_min_z(xyz: NDArrayF64) -> tuple[NDArrayI64, NDArrayF64]:
+    """Per cell, the lowest z; sorted cell ids."""
+    ids = _cell_ids(cells_of(xyz))
     z = xyz[:, 2]
-    if dilate:
-        offsets = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
-        cells = (cells[None, :, :] + offsets[:, None, :]).reshape(-1, 2)
-        z = np.tile(z, len(offsets))
-    ids = _cell_ids(cells)
     order = np.lexsort((z, ids))
     ids, z = ids[order], z[order]
     first = np.r_[True, ids[1:] != ids[:-1]]
@@ -312,8 +316,21 @@ def _relative_luma(rgb: NDArrayU8, source: NDArrayI64 | None) -> NDArrayF64:
     return rel
 
 
+def _road_ground(xyz: NDArrayF64, cams: NDArrayF64, cfg: ChangeConfig) -> NDArrayBool:
+    """(N,) ground points (`_ground_mask`) lying `min_camera_height_m` below the nearest camera.
+
+    A cell whose lowest point is a roof or a tree crown (its ground never seen) has no ground.
+    """
+    ground = _ground_mask(xyz, cfg.ground_band_m)
+    if not len(cams) or not ground.any():
+        return np.zeros(len(xyz), bool)
+    _, nearest = cKDTree(cams[:, :2]).query(xyz[ground, :2], k=1)
+    ground[ground] = xyz[ground, 2] <= cams[nearest, 2] - cfg.min_camera_height_m
+    return ground
+
+
 def _ground_brightness(
-    xyz: NDArrayF64, rgb: NDArrayU8, band_m: float, source: NDArrayI64 | None = None
+    xyz: NDArrayF64, rgb: NDArrayU8, ground: NDArrayBool, source: NDArrayI64 | None = None
 ) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64]:
     """Per cell: ids, ground height, brightest ground point relative to its drive's median ground.
 
@@ -321,7 +338,6 @@ def _ground_brightness(
     """
     ids = _cell_ids(cells_of(xyz))
     floor_ids, floor_z = _cell_min_z(xyz)
-    ground = _ground_mask(xyz, band_m)
     if not ground.any():
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
     rel = _relative_luma(rgb[ground], None if source is None else source[ground])
@@ -343,27 +359,25 @@ def _around_max(ids: NDArrayI64, values: NDArrayF64, at: NDArrayI64) -> NDArrayF
     return best
 
 
-def appearance_cells(
-    prior: PriorPoints, new: LayerPoints, views: Sequence[ViewDepth], cfg: ChangeConfig
-) -> NDArrayI64:
+def appearance_cells(prior: PriorPoints, new: LayerPoints, cams: NDArrayF64, cfg: ChangeConfig) -> NDArrayI64:
     """Cells where paint went or came: bright in one drive, nothing bright around them in the other.
 
     Comparing with the other drive's 3 x 3 neighbourhood, not its cell, keeps paint that merely falls
-    into the next cell (a different sampling of the same line) from counting. Only road-level cells near
-    the new drive's cameras count: a cell whose lowest point is a tree top or a roof is no painted ground.
+    into the next cell (a different sampling of the same line) from counting. Only road-level ground
+    (`_road_ground`) within `appearance_range_m` of the new drive's cameras `cams` is judged.
     """
-    a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, cfg.ground_band_m, prior.source)
-    b_ids, b_z, b_rel = _ground_brightness(new.xyz_city.astype(np.float64), new.rgb, cfg.ground_band_m)
-    if not len(a_ids) or not len(b_ids) or not views:
+    new_xyz = new.xyz_city.astype(np.float64)
+    prior_ground = _road_ground(prior.xyz_city, cams, cfg)
+    a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, prior_ground, prior.source)
+    b_ids, b_z, b_rel = _ground_brightness(new_xyz, new.rgb, _road_ground(new_xyz, cams, cfg))
+    if not len(a_ids) or not len(b_ids):
         return np.zeros(0, np.int64)
     common, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
     same_ground = np.abs(a_z[ia] - b_z[ib]) <= cfg.ground_band_m
     plain = cfg.paint_contrast - cfg.appearance_delta
     went = (a_rel[ia] >= cfg.paint_contrast) & (_around_max(b_ids, b_rel, common) < plain)
     came = (b_rel[ib] >= cfg.paint_contrast) & (_around_max(a_ids, a_rel, common) < plain)
-    changed = same_ground & (went | came)
-    found: NDArrayI64 = common[changed][_road_level(common[changed], b_z[ib][changed], views, cfg)]
-    return found
+    return _within(common[same_ground & (went | came)], cams, cfg.appearance_range_m)
 
 
 def keep_regions(ids: NDArrayI64, min_cells: int) -> NDArrayI64:
@@ -397,16 +411,16 @@ def detect_changes(
     if not len(prior.xyz_city) or not new_layers:
         return TraversalChanges(meta.traversal_id, meta.city, meta.start_time_ns, ())
     merged = _concat(list(new_layers.values()))
-    clear = np.flatnonzero(clear_points(prior, merged, cKDTree(prior.xyz_city), cfg))
+    cams = np.stack([v.cam_T_city.inverse().translation for v in views]) if views else np.zeros((0, 3))
+    prior_ground = _road_ground(prior.xyz_city, cams, cfg)
+    clear = np.flatnonzero(clear_points(prior, prior_ground, merged, cKDTree(prior.xyz_city), cfg))
     candidates = merged.xyz_city[clear].astype(np.float64)
-    through, occludes = visibility(
-        prior.xyz_city, _ground_mask(prior.xyz_city, cfg.ground_band_m), candidates, views, cfg
-    )
+    through, occludes = visibility(prior.xyz_city, prior_ground, candidates, views, cfg)
     added = candidates[occludes >= cfg.min_through_views]  # new surface where the prior saw through
     found = {
         KIND_REMOVED: removed_cells(prior, through, cfg),
         KIND_ADDED: _count_cells(added, cfg.min_cell_points),
-        KIND_APPEARANCE: appearance_cells(prior, merged, views, cfg),
+        KIND_APPEARANCE: appearance_cells(prior, merged, cams, cfg),
     }
     # An object's base that came or went also changes how the ground looks there: not a repaint.
     solid = _dilate(np.concatenate([found[KIND_REMOVED], found[KIND_ADDED]]))
@@ -415,7 +429,7 @@ def detect_changes(
     observed = np.intersect1d(
         np.unique(_cell_ids(cells_of(prior.xyz_city))), np.unique(_cell_ids(cells_of(merged.xyz_city)))
     )
-    voxels = voxels_of(prior.xyz_city[stale_points(prior, through, found, cfg)])
+    voxels = voxels_of(prior.xyz_city[stale_points(prior, prior_ground, through, found)])
     tiles = [_tile_change(key, found, observed, voxels) for key in sorted(new_layers)]
     return TraversalChanges(
         meta.traversal_id, meta.city, meta.start_time_ns, tuple(t for t in tiles if t is not None)
@@ -423,7 +437,7 @@ def detect_changes(
 
 
 def stale_points(
-    prior: PriorPoints, through: NDArrayBool, found: Mapping[int, NDArrayI64], cfg: ChangeConfig
+    prior: PriorPoints, ground: NDArrayBool, through: NDArrayBool, found: Mapping[int, NDArrayI64]
 ) -> NDArrayBool:
     """(N,) prior points the new drive contradicted.
 
@@ -432,25 +446,20 @@ def stale_points(
     """
     ids = _cell_ids(cells_of(prior.xyz_city))
     removed = through & np.isin(ids, found[KIND_REMOVED])
-    restyled = _ground_mask(prior.xyz_city, cfg.ground_band_m) & np.isin(ids, found[KIND_APPEARANCE])
+    restyled = ground & np.isin(ids, found[KIND_APPEARANCE])
     stale: NDArrayBool = removed | restyled
     return stale
 
 
-def _road_level(
-    ids: NDArrayI64, ground_z: NDArrayF64, views: Sequence[ViewDepth], cfg: ChangeConfig
-) -> NDArrayBool:
-    """(M,) cells within `appearance_range_m` (in x, y) of a camera and below it by `min_camera_height_m`."""
-    if not ids.size:
-        return np.zeros(0, bool)
-    cams = np.stack([v.cam_T_city.inverse().translation for v in views])
+def _within(ids: NDArrayI64, cams: NDArrayF64, range_m: float) -> NDArrayI64:
+    """The cells whose centre lies within `range_m` (in x, y) of a camera centre of `cams`."""
+    if not ids.size or not len(cams):
+        return ids[:0]
     x, y = _cell_xy(ids)
     centres = (np.stack([x, y], axis=1) + 0.5) * CHANGE_CELL_M
-    dist, nearest = cKDTree(cams[:, :2]).query(centres, k=1)
-    road: NDArrayBool = (dist <= cfg.appearance_range_m) & (
-        ground_z <= cams[nearest, 2] - cfg.min_camera_height_m
-    )
-    return road
+    dist, _ = cKDTree(cams[:, :2]).query(centres, k=1)
+    near: NDArrayI64 = ids[dist <= range_m]
+    return near
 
 
 def _dilate(ids: NDArrayI64) -> NDArrayI64:

@@ -219,6 +219,26 @@ def test_a_canopy_that_looks_different_is_no_repaint() -> None:
     assert _found(doc, KIND_APPEARANCE)
 
 
+def test_a_facade_first_seen_in_front_of_a_roof_is_no_new_building() -> None:
+    """The prior saw a building's roof from afar, never its front: seeing the front is new coverage.
+
+    The roof lies behind the facade in the new views, but it is no ground the prior saw through.
+    """
+    house = (16.0, 20.0, 3.0, 6.0, 8.0)
+    x0, x1, y0, y1, h = house
+    ground, _ = _ground(paint=False, hole=house)
+    rx, ry = np.meshgrid(np.arange(x0, x1, 0.2) + 0.1, np.arange(y0, y1, 0.2) + 0.1, indexing="ij")
+    roof = np.stack([rx.ravel(), ry.ravel(), np.full(rx.size, h)], axis=1)
+    fy, fz = np.meshgrid(np.arange(y0, y1, 0.2) + 0.1, np.arange(0.0, h, 0.2) + 0.1, indexing="ij")
+    front = np.stack([np.full(fy.size, x0), fy.ravel(), fz.ravel()], axis=1)
+    prior = PriorPoints(np.concatenate([ground, roof]), np.full((len(ground) + len(roof), 3), GREY, np.uint8))
+    new_xyz = np.concatenate([ground, roof, front, _box_surface(BOX)])  # and a van that came
+    new = _tiles(new_xyz, np.full((len(new_xyz), 3), GREY, np.uint8))
+    added = _found(detect_changes(_meta(), prior, new, _views([house, BOX])), KIND_ADDED)
+    assert len(added & _box_cells()) >= 0.25 * len(_box_cells())  # the van is found
+    assert not {(i, j) for i, j in added if i >= 2 * x0}  # the facade is not
+
+
 def test_prior_sources_must_name_every_layer() -> None:
     xyz, rgb = _scene(False, True)
     with pytest.raises(InvalidArgument, match="sources"):
