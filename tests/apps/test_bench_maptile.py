@@ -6,7 +6,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from priormap_apps.bench.maptile_latency import timed_pair
 from priormap_apps.cli.main import main
+
+
+def test_a_timed_pair_alternates_which_call_goes_first() -> None:
+    calls: list[str] = []
+    for i in range(4):
+        a, b = timed_pair(i, lambda: calls.append("a"), lambda: calls.append("b"))
+        assert a >= 0 and b >= 0
+    assert calls == ["a", "b", "b", "a", "a", "b", "b", "a"]
 
 
 def test_a_tiny_run_reports_every_measurement_and_goal(tmp_path: Path) -> None:
@@ -20,6 +29,10 @@ def test_a_tiny_run_reports_every_measurement_and_goal(tmp_path: Path) -> None:
     # the tile cache is timed beside the in-process read, and its ratio is that of the two medians
     alongside = result["tile_cache_inprocess_alongside"]["p50_ms"]
     assert result["tile_cache_x_inprocess"] == result["tile_cache_patch_warm"]["p50_ms"] / alongside
+    # and the warm read beside a memcpy of its own bytes
+    warm = result["inprocess_warm"]
+    assert warm["memcpy_alongside"]["n"] == 3
+    assert warm["x_memcpy"] == warm["p50_ms"] / warm["memcpy_alongside"]["p50_ms"]
     assert set(result["goals"]) >= {"warm_within_2x_memcpy", "tile_cache_within_1.1x_inprocess"}
     assert all(isinstance(v, bool) for v in result["goals"].values())
     assert result["wire"]["equal_to_inprocess"] == {"grpc": True, "flight": True}

@@ -15,6 +15,7 @@ import statistics
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +107,21 @@ def _baseline_patch(npy_dir: Path, pose: SE3, range_m: float, traversals: list[s
     return {"xyz_ego": transform_points_f32(pose.inverse(), xyz), "features": table[:, 3:]}
 
 
+def timed_pair(index: int, first: Callable[[], object], second: Callable[[], object]) -> tuple[float, float]:
+    """Seconds each of two calls takes, run one after the other; the order alternates with `index`.
+
+    Timing two things side by side this way leaves neither the one that pays for what ran before.
+    """
+    order = (0, 1) if index % 2 == 0 else (1, 0)
+    calls = (first, second)
+    seconds = [0.0, 0.0]
+    for k in order:
+        start = time.perf_counter()
+        calls[k]()
+        seconds[k] = time.perf_counter() - start
+    return seconds[0], seconds[1]
+
+
 def _memcpy_s(nbytes: int, repeats: int = 5) -> tuple[float, float]:
     """Seconds to copy `nbytes` into a new buffer and into an already-touched one.
 
@@ -191,22 +207,30 @@ def _inprocess_cold(
     return out
 
 
-def _inprocess_warm(store_path: Path, poses: list[SE3], query: Query) -> dict[str, float]:
-    """In-process patches of one service, every pose served once to fill the cache, then measured."""
+def _inprocess_warm(store_path: Path, poses: list[SE3], query: Query) -> dict[str, Any]:
+    """In-process patches of one service, every pose served once to fill the cache, then measured.
+
+    Each patch is timed beside a memcpy of its own bytes into a new buffer, the two in alternating
+    order, so their ratio compares them at the same moment of a busy machine.
+    """
     from priormap_maptile.service import MapTileService
     from priormap_maptile.store import MapStore
 
     service = MapTileService(MapStore(str(store_path), create=False), cache_bytes=8 << 30)
-    for pose in poses:
-        service.get_patch(query(pose))
-    warm = []
-    for pose in poses:
-        start = time.perf_counter()
-        service.get_patch(query(pose))
-        warm.append(time.perf_counter() - start)
+    sizes = [sum(int(a.nbytes) for a in service.get_patch(query(pose)).columns.values()) for pose in poses]
+    warm: list[float] = []
+    copies: list[float] = []
+    for i, (pose, nbytes) in enumerate(zip(poses, sizes, strict=True)):
+        src = np.ones(nbytes, dtype=np.uint8)
+        t_patch, t_copy = timed_pair(i, partial(service.get_patch, query(pose)), src.copy)
+        warm.append(t_patch)
+        copies.append(t_copy)
+        del src
     service.close()
-    stats = latency_stats(warm)
-    log(f"in-process warm p50 {stats['p50_ms']:.0f} ms")
+    stats: dict[str, Any] = latency_stats(warm)
+    stats["memcpy_alongside"] = latency_stats(copies)
+    stats["x_memcpy"] = stats["p50_ms"] / stats["memcpy_alongside"]["p50_ms"]
+    log(f"in-process warm p50 {stats['p50_ms']:.0f} ms = {stats['x_memcpy']:.2f}x a memcpy alongside")
     return stats
 
 
@@ -237,8 +261,7 @@ def _goals(result: dict[str, Any]) -> dict[str, bool]:
     """Whether each figure meets its goal (only the goals of the measurements that ran)."""
     goals = {
         "cold_beats_npy": result["inprocess_cold"]["p50_ms"] < result["npy_baseline"]["p50_ms"],
-        "warm_within_2x_memcpy": result["inprocess_warm"]["p50_ms"]
-        <= WARM_GOAL_X_MEMCPY * result["memcpy_ms"],
+        "warm_within_2x_memcpy": result["inprocess_warm"]["x_memcpy"] <= WARM_GOAL_X_MEMCPY,
     }
     if "grpc_warm" in result:
         goals["grpc_within_1.5x_inprocess"] = (
@@ -326,18 +349,20 @@ def _tile_cache(
             service.get_patch(query(pose))
         with MapTileClient(target, timeout_s=120) as client:
             cache = TileCache(client, "SYN", descriptor_dim=args.descriptor_dim)
-            fetch, local, inprocess = [], [], []
+            fetch: list[float] = []
+            local: list[float] = []
+            inprocess: list[float] = []
             for pose in poses:
                 start = time.perf_counter()
                 cache.update(pose, args.range_m)
                 fetch.append(time.perf_counter() - start)
             for i, pose in enumerate(poses):
                 cache.update(pose, args.range_m)  # differential: nothing new to send
-                pair = [(cache.patch, local), (service.get_patch, inprocess)]
-                for read, times in pair if i % 2 == 0 else pair[::-1]:
-                    start = time.perf_counter()
-                    read(query(pose))
-                    times.append(time.perf_counter() - start)
+                t_local, t_service = timed_pair(
+                    i, partial(cache.patch, query(pose)), partial(service.get_patch, query(pose))
+                )
+                local.append(t_local)
+                inprocess.append(t_service)
     finally:
         service.close()
     out: dict[str, Any] = {
@@ -409,8 +434,12 @@ def _table(result: dict[str, Any]) -> str:
     lines += [f"{name:<34} {r['p50_ms']:>9.1f} {r['p99_ms']:>9.1f}" for name, r in rows]
     lines.append(f"{'memcpy of the returned bytes':<34} {result['memcpy_ms']:>9.1f}")
     lines.append(f"{'  (into a pre-touched buffer)':<34} {result['memcpy_hot_ms']:>9.1f}")
-    ratio = result["inprocess_warm"]["p50_ms"] / max(result["memcpy_ms"], 1e-9)
-    lines.append(f"warm in-process / memcpy: {ratio:.2f}x (goal <= {WARM_GOAL_X_MEMCPY:g}x)")
+    ratio = result["inprocess_warm"]["x_memcpy"]
+    alongside = result["inprocess_warm"]["memcpy_alongside"]["p50_ms"]
+    lines.append(
+        f"warm in-process / memcpy timed alongside ({alongside:.1f} ms): {ratio:.2f}x "
+        f"(goal <= {WARM_GOAL_X_MEMCPY:g}x)"
+    )
     if "tile_cache_x_inprocess" in result:
         lines.append(
             f"tile cache local patch / in-process alongside: {result['tile_cache_x_inprocess']:.2f}x "
