@@ -8,13 +8,13 @@ Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
   number and share is removed. This is a visibility test against depth maps, equivalent to tracing the
   views' rays through the prior's voxels but costing one projection per (prior point, view).
 - **added** (new occupied space): confident new points with no prior point within `clearance_m`, standing
-  above the ground that the prior observed in that cell, and in front of prior points in several views:
-  the prior saw through where the new surface stands (so new coverage, a facade's upper floors seen for
-  the first time, is not mistaken for change).
-- **appearance**: cells whose ground both observed, bright (lane paint, relative to the drive's median
-  ground: lighting differs between drives) in one drive and with nothing bright around in the other:
-  paint removed or added. The prior's ground points there are contradicted like seen-through ones, so
-  retrieval stops serving the old paint.
+  above the ground that the prior observed in that very cell, and in front of prior ground in several
+  views: the prior saw through where the new surface stands (so new coverage, a facade seen for the
+  first time, is not mistaken for change). Ground lies below the cameras: a roof or a tree crown is none.
+- **appearance**: cells whose ground both observed, bright (lane paint, relative to the median ground of
+  the drive the point came from: lighting differs between drives) in one drive and with nothing bright
+  around in the other: paint removed or added. The prior's ground points there are contradicted like
+  seen-through ones, so retrieval stops serving the old paint.
 
 Isolated cells are reconstruction noise: only regions of `min_region_cells` cells count.
 
@@ -359,7 +359,9 @@ def _around_max(ids: NDArrayI64, values: NDArrayF64, at: NDArrayI64) -> NDArrayF
     return best
 
 
-def appearance_cells(prior: PriorPoints, new: LayerPoints, cams: NDArrayF64, cfg: ChangeConfig) -> NDArrayI64:
+def appearance_cells(
+    prior: PriorPoints, prior_ground: NDArrayBool, new: LayerPoints, cams: NDArrayF64, cfg: ChangeConfig
+) -> NDArrayI64:
     """Cells where paint went or came: bright in one drive, nothing bright around them in the other.
 
     Comparing with the other drive's 3 x 3 neighbourhood, not its cell, keeps paint that merely falls
@@ -367,7 +369,6 @@ def appearance_cells(prior: PriorPoints, new: LayerPoints, cams: NDArrayF64, cfg
     (`_road_ground`) within `appearance_range_m` of the new drive's cameras `cams` is judged.
     """
     new_xyz = new.xyz_city.astype(np.float64)
-    prior_ground = _road_ground(prior.xyz_city, cams, cfg)
     a_ids, a_z, a_rel = _ground_brightness(prior.xyz_city, prior.rgb, prior_ground, prior.source)
     b_ids, b_z, b_rel = _ground_brightness(new_xyz, new.rgb, _road_ground(new_xyz, cams, cfg))
     if not len(a_ids) or not len(b_ids):
@@ -420,7 +421,7 @@ def detect_changes(
     found = {
         KIND_REMOVED: removed_cells(prior, through, cfg),
         KIND_ADDED: _count_cells(added, cfg.min_cell_points),
-        KIND_APPEARANCE: appearance_cells(prior, merged, cams, cfg),
+        KIND_APPEARANCE: appearance_cells(prior, prior_ground, merged, cams, cfg),
     }
     # An object's base that came or went also changes how the ground looks there: not a repaint.
     solid = _dilate(np.concatenate([found[KIND_REMOVED], found[KIND_ADDED]]))
