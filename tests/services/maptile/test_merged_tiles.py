@@ -159,5 +159,5 @@ def test_the_perception_prior_source_merges_each_patch_at_the_voxel_it_is_given(
     merged = client.get_patch(replace(query, merge_voxel_m=0.4))
     np.testing.assert_array_equal(result.patch.columns["xyz_ego"], merged.columns["xyz_ego"])
     assert 0 < result.patch.point_count < client.get_patch(query).point_count
-    with pytest.raises(ValueError, match="0 \\(no merge\\) or at least"):
+    with pytest.raises(ValueError, match=r"(?s)prior_merge_voxel_m.*too small"):  # as the service refuses it
         PerceptionSettings(prior_merge_voxel_m=0.001)
