@@ -41,6 +41,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "priormap_apps.cli.evaluate",
     "priormap_apps.cli.evalprior",
     "priormap_apps.cli.evalchanges",
+    "priormap_apps.cli.ceiling",
     "priormap_apps.cli.view",
     "priormap_apps.cli.fleet",
     "priormap_apps.cli.demo",
