@@ -103,9 +103,11 @@ def crop_rows(
     x0, y0, x1, y1 = bbox
     x_inside = abs(x0 - cx) <= r and abs(x1 - cx) <= r
     y_inside = abs(y0 - cy) <= r and abs(y1 - cy) <= r
+    bounds = None if x_inside else _x_bounds(cx, r)
     if not starts:
-        return _crop_run(xyz_city, 0, len(xyz_city), x_inside, y_inside, cx, cy, r)
-    edges = band_edges(ty)
+        run = _crop_run(xyz_city, 0, len(xyz_city), bounds, y_inside, cx, cy, r)
+        return EMPTY if run is None else Crop((run[:3],), run[3])
+    edges = band_edges(ty).tolist()  # Python floats: the same float64 tests without numpy's call cost
     segments: list[tuple[int, int, NDArrayBool | None]] = []
     count = 0
     for band in range(BANDS):
@@ -116,24 +118,32 @@ def crop_rows(
         if begin == end or hi_y - cy < -r or lo_y - cy > r:
             continue
         band_inside = y_inside or (abs(lo_y - cy) <= r and abs(hi_y - cy) <= r)
-        part = _crop_run(xyz_city, begin, end, x_inside, band_inside, cx, cy, r)
-        segments.extend(part.segments)
-        count += part.count
+        run = _crop_run(xyz_city, begin, end, bounds, band_inside, cx, cy, r)
+        if run is not None:
+            segments.append(run[:3])
+            count += run[3]
     return Crop(tuple(segments), count)
 
 
-def _x_run(x: NDArrayF32, cx: float, r: float) -> tuple[int, int] | None:
-    """[start, stop) of the sorted x that pass the exact float64 test |x - cx| <= r (None: none pass).
+def _x_bounds(cx: float, r: float) -> NDArrayF32:
+    """(4,) float32 x beyond which rows are surely out, surely in, surely in, surely out of |x - cx| <= r.
 
-    The test is monotone in x (rounding is monotone), so the passing rows form one run. Binary search
-    finds the rows surely in (within the square by more than a margin) and surely out; only the rows in
-    the two margins are tested exactly. The margin exceeds the float32 rounding of the bounds at any
-    coordinate of the map.
+    The margin exceeds the float32 rounding of the bounds at any coordinate of the map.
     """
     margin = 1e-3 * max(1.0, r) + 4.0 * float(np.spacing(np.float32(abs(cx) + r)))
     bounds = np.array([cx - r - margin, cx - r + margin, cx + r - margin, cx + r + margin], np.float32)
     bounds[3] = np.nextafter(bounds[3], np.float32(np.inf))  # x < next float above: x <= the bound
-    lo_out, lo_in, hi_in, hi_out = (int(v) for v in np.searchsorted(x, bounds, side="left"))
+    return bounds
+
+
+def _x_run(x: NDArrayF32, bounds: NDArrayF32, cx: float, r: float) -> tuple[int, int] | None:
+    """[start, stop) of the sorted x that pass the exact float64 test |x - cx| <= r (None: none pass).
+
+    The test is monotone in x (rounding is monotone), so the passing rows form one run. Binary search
+    against `_x_bounds` finds the rows surely in and surely out; only the rows in the two margins are
+    tested exactly.
+    """
+    lo_out, lo_in, hi_in, hi_out = np.searchsorted(x, bounds, side="left").tolist()
     if lo_in >= hi_in:  # no row surely inside: test the whole window
         passing = np.flatnonzero(np.abs(x[lo_out:hi_out].astype(np.float64) - cx) <= r)
         return None if passing.size == 0 else (lo_out + int(passing[0]), lo_out + int(passing[-1]) + 1)
@@ -146,19 +156,29 @@ def _x_run(x: NDArrayF32, cx: float, r: float) -> tuple[int, int] | None:
 
 
 def _crop_run(
-    xyz_city: NDArrayF32, begin: int, end: int, x_inside: bool, y_inside: bool, cx: float, cy: float, r: float
-) -> Crop:
-    """The rows of [begin, end), sorted by x, inside the square: one segment and an optional mask."""
+    xyz_city: NDArrayF32,
+    begin: int,
+    end: int,
+    bounds: NDArrayF32 | None,
+    y_inside: bool,
+    cx: float,
+    cy: float,
+    r: float,
+) -> tuple[int, int, NDArrayBool | None, int] | None:
+    """The rows of [begin, end), sorted by x, inside the square: (start, stop, mask, count), None if none.
+
+    `bounds` are the square's `_x_bounds`, or None where every row lies inside it in x.
+    """
     start, stop = begin, end
-    if not x_inside:
-        run = _x_run(xyz_city[begin:end, 0], cx, r)
+    if bounds is not None:
+        run = _x_run(xyz_city[begin:end, 0], bounds, cx, r)
         if run is None:
-            return EMPTY
+            return None
         start, stop = begin + run[0], begin + run[1]
     if y_inside:
-        return Crop(((start, stop, None),), stop - start)
+        return start, stop, None, stop - start
     mask = np.abs(xyz_city[start:stop, 1].astype(np.float64) - cy) <= r
     count = int(np.count_nonzero(mask))
     if count == 0:
-        return EMPTY
-    return Crop(((start, stop, None if count == stop - start else mask),), count)
+        return None
+    return start, stop, None if count == stop - start else mask, count

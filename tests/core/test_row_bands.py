@@ -153,3 +153,30 @@ def test_a_patch_of_banded_layers_equals_the_patch_of_the_same_layers_sorted_by_
         np.float64
     )
     assert np.array_equal(rows_a[np.lexsort(rows_a.T)], rows_b[np.lexsort(rows_b.T)])
+
+
+@pytest.mark.parametrize("banded", [True, False])
+def test_a_crop_keeps_exactly_the_rows_of_the_float64_square_test_in_stored_order(banded: bool) -> None:
+    xyz = _layer(20_000, 3)
+    rows = xyz[stored_order(xyz, TILE.ty)] if banded else xyz[np.argsort(xyz[:, 0], kind="stable")]
+    starts = band_starts(rows, TILE.ty) if banded else ()
+    x0, y0, _, _ = TILE.bounds_m
+    rng = np.random.default_rng(4)
+    centres = rng.uniform([x0 - 60, y0 - 60], [x0 + 110, y0 + 110], (30, 2))
+    # squares whose edges fall on rows and on band edges
+    edges = [
+        (x0 + 5.0, y0 + 25.0, 5.0),
+        (x0 + 20.0, y0 + 10.0, 5.0),
+        (float(rows[7, 0]), float(rows[7, 1]), 3.0),
+    ]
+    cases = [(float(cx), float(cy), r) for cx, cy in centres for r in (0.7, 12.5, 51.2)] + edges
+    for cx, cy, r in cases:
+        crop = crop_rows(rows, _bbox(rows), starts, TILE.ty, cx, cy, r)
+        want = np.flatnonzero(
+            (np.abs(rows[:, 0].astype(np.float64) - cx) <= r)
+            & (np.abs(rows[:, 1].astype(np.float64) - cy) <= r)
+        )
+        picked = [np.arange(a, b)[m] if m is not None else np.arange(a, b) for a, b, m in crop.segments]
+        got = np.concatenate(picked) if picked else np.zeros(0, np.int64)
+        assert np.array_equal(got, want), (cx, cy, r)
+        assert crop.count == len(want)
