@@ -32,6 +32,13 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--frame-stride", type=int, default=2, help="every n-th timestamp of each log")
     parser.add_argument("--planes", type=int, default=32, help="plane-sweep depth hypotheses (as the demo)")
     parser.add_argument("--max-frames", type=int, default=0, help="at most this many timestamps (0: all)")
+    parser.add_argument(
+        "--compact-every",
+        type=int,
+        default=0,
+        help="compact the map after every k-th log, so a drive's cost does not grow with those before it "
+        "(0: never)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -43,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.frame_stride < 1 or args.max_frames < 0:
         raise InvalidArgument("frame_stride", "need --frame-stride >= 1 and --max-frames >= 0")
+    if args.compact_every < 0:
+        raise InvalidArgument("compact_every", f"must be >= 0, got {args.compact_every}")
     if not (args.world / "world.json").is_file():
         raise InvalidArgument("world", f"{args.world} has no world.json")
     options = IngestOptions(
@@ -51,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
         frame_stride=args.frame_stride,
         max_frames=args.max_frames,
     )
-    figures = run_change_eval(args.world, args.out, options, planes=args.planes)
+    figures = run_change_eval(
+        args.world, args.out, options, planes=args.planes, compact_every=args.compact_every
+    )
     print(report_markdown(figures))
     print(json.dumps({"out": str(args.out)}))
     return 0

@@ -4,6 +4,10 @@ Every log goes the production way: the map builder builds it, compares it with t
 real map-tile process over gRPC, and commits its layers with the changes it found. The changes are then
 read back from the map-tile service's REST API (`GET /v1/changes`) and scored against `world.json`
 (`evaluation/changes.py`). Outputs: `changes.json` (figures), `changes.md` (tables), `changes.png`.
+
+With `compact_every` = k, every k-th log is followed by a tile compaction of the store (as `priormap
+compact` beside a running service), so the next drives compare against each tile's merged voxels and
+the layers since: the cost of a drive stays flat however many came before it, as in a fleet's map.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from priormap.changes import CELLS_PER_TILE, CHANGE_CELL_M, KIND_NAMES, TileChange, TraversalChanges
-from priormap.errors import FailedPrecondition
+from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.mapformat import TileKey
 from priormap.processes import ServiceProcess, free_port
 from priormap_apps.evaluation.changes import ChangeTruth, plot_changes, score_changes
@@ -31,8 +35,10 @@ from priormap_mapbuilder.builder import (
 )
 from priormap_mapbuilder.pipeline import BuiltTraversal
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
+from priormap_maptile.compactor import CompactionResult
 
 NEAR_M = 25.0  # a log "drives near" a change when a camera passed within this of the region
+CATALOG_REFRESH_S = 0.5  # the map-tile process's catalog reload period in a run that compacts
 
 
 def _log_dirs(world: Path) -> list[Path]:
@@ -88,14 +94,21 @@ def run_change_eval(
     options: IngestOptions,
     planes: int = 32,
     say: Callable[[str], None] = print,
+    compact_every: int = 0,
 ) -> dict[str, Any]:
-    """Ingest every log of `world` in time order through a real map-tile process; score; write the report."""
+    """Ingest every log of `world` in time order through a real map-tile process; score; write the report.
+
+    `compact_every` > 0 compacts the store after every that many logs (0: never).
+    """
+    if compact_every < 0:
+        raise InvalidArgument("compact_every", f"must be >= 0, got {compact_every}")
     description = json.loads((world / "world.json").read_text())
     truths = [ChangeTruth.from_json(e) for e in description.get("changes", [])]
     if not truths:
         raise FailedPrecondition(
             "world", "world.json lists no changes; generate it with `priormap world --changes`"
         )
+    city = str(description.get("city_name", "SYN"))
     out.mkdir(parents=True, exist_ok=True)
     env = BuilderEnvironment(
         data_roots=(world,), pca_dir=out / "pca", planesweep=PlaneSweepConfig(num_planes=planes)
@@ -104,8 +117,9 @@ def run_change_eval(
     grpc_port, http_port = free_port(), free_port()
     args = ["serve", "maptile", "--store", str(out / "map.zarr"), "--grpc-port", str(grpc_port)]
     args += ["--http-port", str(http_port), "--no-zenoh"]
-    service = ServiceProcess("maptile", args, out / "maptile.log")
-    target = f"127.0.0.1:{grpc_port}"
+    refresh = {"PRIORMAP_MAPTILE_REFRESH_INTERVAL_S": str(CATALOG_REFRESH_S)} if compact_every else None
+    service = ServiceProcess("maptile", args, out / "maptile.log", refresh)
+    target, http_base = f"127.0.0.1:{grpc_port}", f"http://127.0.0.1:{http_port}"
     near: dict[str, list[str]] = {t.change_id: [] for t in truths}
     log_times: dict[str, int] = {}
     try:
@@ -117,14 +131,17 @@ def run_change_eval(
             log_times[built.meta.log_id] = built.meta.start_time_ns
             for change_id in _near_changes(built, truths):
                 near[change_id].append(built.meta.log_id)
-            written = writer.write(built)
-            found = written["changes"] or {"tiles": []}
-            took = time.monotonic() - t0
+            found = writer.write(built)["changes"] or {"tiles": []}
+            compacted = ""
+            if compact_every and (i + 1) % compact_every == 0:
+                done = compact_store(out / "map.zarr", city)
+                await_merged(http_base, done)
+                compacted = f", {len(done)} tiles compacted"
             say(
                 f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
-                f"{len(found['tiles'])} tiles changed ({took:.0f} s)"
+                f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s)"
             )
-        docs = fetch_changes(f"http://127.0.0.1:{http_port}", str(description.get("city_name", "SYN")))
+        docs = fetch_changes(http_base, city)
     finally:
         service.stop()
     figures = score_changes(truths, docs, near, log_times)
@@ -133,11 +150,49 @@ def run_change_eval(
         "features": options.features,
         "frame_stride": options.frame_stride,
         "logs": len(logs),
+        "compact_every": compact_every,
     }
     (out / "changes.json").write_text(json.dumps(figures, indent=2))
     (out / "changes.md").write_text(report_markdown(figures))
     plot_changes(truths, docs, out / "changes.png")
     return figures
+
+
+def compact_store(store: Path, city: str) -> list[CompactionResult]:
+    """Merge every tile's uncovered layers into its merged layer, on the store beside the running service."""
+    from priormap_maptile.main import open_store
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.settings import load_settings
+
+    settings = load_settings(store=str(store))
+    service = MapTileService(open_store(settings, create=False), cache_bytes=0, read_threads=1)
+    try:
+        return service.compact(city, min_new_layers=1)
+    finally:
+        service.close()
+
+
+def await_merged(http_base: str, results: list[CompactionResult], timeout_s: float = 120.0) -> None:
+    """Wait until the service reads each compacted tile's new merged layer (its catalog reloads on a period).
+
+    Raises:
+        FailedPrecondition: a tile's merged layer did not appear within `timeout_s`.
+    """
+    deadline = time.monotonic() + timeout_s
+    for result in results:
+        if result.action == "withdrawn":
+            continue
+        tile = result.tile
+        while True:
+            with urllib.request.urlopen(
+                f"{http_base}/v1/tiles/{tile.city}/{tile.tx}/{tile.ty}", timeout=30
+            ) as r:
+                merged = json.load(r)["merged"]
+            if merged is not None and len(merged["covered_traversal_ids"]) == result.traversal_count:
+                break
+            if time.monotonic() > deadline:
+                raise FailedPrecondition("compaction", f"tile {tile.tx},{tile.ty}: merged layer not served")
+            time.sleep(0.05)
 
 
 def report_markdown(figures: dict[str, Any]) -> str:

@@ -43,3 +43,33 @@ def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
         "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle"
     )
     assert done.returncode == 2 and "priormap world --changes" in done.stderr
+
+
+def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:
+    from priormap_maptile.service import MapTileService
+    from priormap_maptile.store import MapStore
+
+    world = tmp_path / "world"
+    generate_world(WORLD, world)
+    out = tmp_path / "eval"
+    argv = ["eval-changes", "--world", str(world), "--out", str(out), "--backend", "oracle"]
+    done = run_priormap(*argv, "--frame-stride", "2", "--compact-every", "2", timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    printed = done.stdout + done.stderr
+    assert "log 2/4" in printed and "tiles compacted" in printed
+    figures = json.loads((out / "changes.json").read_text())
+    assert figures["settings"]["compact_every"] == 2
+    service = MapTileService(MapStore(str(out / "map.zarr")), cache_bytes=0)
+    try:
+        traversals = {m.meta.traversal_id for m in service.list_traversals()}
+        details = [service.tile_detail(tile) for tile in {c.tile for c in service.compactions()}]
+    finally:
+        service.close()
+    # the last compaction followed the fourth log: each tile's merged layer stands for every drive over it
+    assert len(traversals) == 4 and details
+    for detail in details:
+        assert detail.merged is not None and not detail.merged.uncovered
+        assert {r.traversal_id for r in detail.merged.covered} == {r.traversal_id for r in detail.layers}
+    assert {r.traversal_id for d in details for r in d.layers} == traversals
+    bad = run_priormap(*argv, "--compact-every", "-1")
+    assert bad.returncode == 2 and "compact_every" in bad.stderr
