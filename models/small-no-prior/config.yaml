@@ -106,6 +106,9 @@ detection:
   - 0.5
   - 0.5
   - 0.5
+  num_proposals: 0
+  proposal_weight: 1.0
+  proposal_min_sigma_cells: 1.0
 mapping:
   decoder:
     embed_dims: 64
