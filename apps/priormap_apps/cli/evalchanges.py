@@ -36,8 +36,8 @@ def register(subparsers: Any) -> None:
         "--compact-every",
         type=int,
         default=0,
-        help="compact the map after every k-th log, so a drive's cost does not grow with those before it "
-        "(0: never)",
+        help="compact the map after every k-th log, so a drive reads its tiles' merged voxels and the "
+        "layers since, not every earlier drive's layers (0: never)",
     )
     parser.set_defaults(run=run)
 

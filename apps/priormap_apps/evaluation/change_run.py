@@ -7,7 +7,7 @@ read back from the map-tile service's REST API (`GET /v1/changes`) and scored ag
 
 With `compact_every` = k, every k-th log is followed by a tile compaction of the store (as `priormap
 compact` beside a running service), so the next drives compare against each tile's merged voxels and
-the layers since: the cost of a drive stays flat however many came before it, as in a fleet's map.
+the layers since, not every earlier drive's layers, as in a fleet's map.
 """
 
 from __future__ import annotations
