@@ -6,7 +6,11 @@ JSON on `priormap/v1/mapbuilder/jobs/events/<job_id>` with `kind` (submitted, st
 succeeded, failed, cancelled, released, rejected), the job's state and progress, the worker id and, for
 `rejected` (a refused submission), the `request_id`, the gRPC code name and the error. Callbacks only
 check the token and the size and hand the work to a bounded queue that a worker thread drains (Zenoh
-callbacks must not block).
+callbacks must not block). Events leave through a second bounded queue and their own thread, which puts
+with congestion control `BLOCK`: Zenoh's default (`DROP`) loses a message whenever the link's batch queue
+stays full for a millisecond, which a loaded machine reaches, and a lost `rejected` or `accepted` event
+is an answer the submitter never gets. A peer that stops reading stalls only that thread; its queue then
+fills and further events are dropped and logged, while submissions and jobs go on.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ log = logging.getLogger(__name__)
 JOB_EVENTS_ALL = f"{keys.JOB_EVENTS}/**"
 SUBMISSION_KEYS = frozenset({"log_dir", "options", "request_id"})
 MAX_REQUEST_ID_CHARS = 128
+EVENT_QUEUE_SIZE = 1024
 
 
 def job_event_key(job_id: str) -> str:
@@ -72,12 +77,16 @@ class ZenohAdapter:
         self._token = settings.submit_token.get_secret_value()
         self._max_bytes = settings.zenoh_max_submission_bytes
         self._inbox: queue.Queue[_Submission | None] = queue.Queue(maxsize=settings.zenoh_inbox_size)
+        self._outbox: queue.Queue[_Event | None] = queue.Queue(maxsize=EVENT_QUEUE_SIZE)
         self._thread: threading.Thread | None = None
+        self._sender: threading.Thread | None = None
+        self.events_dropped = 0
 
     @property
     def alive(self) -> bool:
-        """Whether the submission thread is running."""
-        return self._thread is not None and self._thread.is_alive()
+        """Whether the submission and event threads are running."""
+        threads = (self._thread, self._sender)
+        return all(t is not None and t.is_alive() for t in threads)
 
     def start(self) -> None:
         """Open the session, subscribe, and start the submission thread."""
@@ -89,15 +98,15 @@ class ZenohAdapter:
         )
         self._subscriber = self._session.declare_subscriber(keys.JOB_SUBMIT, self._on_sample)
         self.service.add_listener(self.publish)
+        self._sender = threading.Thread(target=self._send, name="zenoh-events", daemon=True)
+        self._sender.start()
         self._thread = threading.Thread(target=self._drain, name="zenoh-submit", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
-        """Stop the thread, undeclare and close the session."""
-        with contextlib.suppress(queue.Full):
-            self._inbox.put(None, timeout=5.0)
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+        """Stop the threads (queued events are sent first), undeclare and close the session."""
+        _stop(self._inbox, self._thread)
+        _stop(self._outbox, self._sender)
         if self._subscriber is not None:
             self._subscriber.undeclare()
         if self._session is not None:
@@ -105,9 +114,25 @@ class ZenohAdapter:
             self._session = None
 
     def publish(self, kind: str, record: JobRecord, extra: dict[str, Any]) -> None:
-        """Put one job event."""
-        if self._session is not None:
-            self._session.put(job_event_key(record.job_id), json.dumps(event_payload(kind, record, extra)))
+        """Queue one job event (never blocks)."""
+        self._emit(job_event_key(record.job_id), event_payload(kind, record, extra))
+
+    def _emit(self, key: str, body: dict[str, Any]) -> None:
+        try:
+            self._outbox.put_nowait(_Event(key, json.dumps(body)))
+        except queue.Full:
+            self.events_dropped += 1
+            log.warning("Zenoh event queue full: dropped %s (%d dropped)", key, self.events_dropped)
+
+    def _send(self) -> None:
+        while True:
+            event = self._outbox.get()
+            if event is None or self._session is None:
+                return
+            try:
+                self._session.put(event.key, event.body, congestion_control=zenoh.CongestionControl.BLOCK)
+            except Exception:  # a closed session or a bad key must not end the loop
+                log.exception("Zenoh event put failed")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: check the size and the token, queue the rest (never blocks)."""
@@ -145,11 +170,9 @@ class ZenohAdapter:
             request_id = str(body.get("request_id", ""))[:MAX_REQUEST_ID_CHARS]
             log_dir, options = _parse_submission(body)
             record = self.service.submit(log_dir, options)
-            if self._session is not None:
-                self._session.put(
-                    job_event_key(record.job_id),
-                    json.dumps(event_payload("accepted", record, {"request_id": request_id})),
-                )
+            self._emit(
+                job_event_key(record.job_id), event_payload("accepted", record, {"request_id": request_id})
+            )
         except PriormapError as exc:
             self._reject(request_id, exc)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -158,25 +181,28 @@ class ZenohAdapter:
     def _reject(self, request_id: str, exc: PriormapError) -> None:
         """Publish a `rejected` event (the code is the gRPC status name the same error gets over gRPC)."""
         log.warning("rejected Zenoh submission %r: %s", request_id, exc)
-        if self._session is None:
-            return
-        code = grpc_status(exc).name
-        self._session.put(
-            f"{keys.JOB_EVENTS}/rejected",
-            json.dumps(
-                {
-                    "kind": "rejected",
-                    "request_id": request_id,
-                    "code": code,
-                    "error": {"field": exc.field, "message": exc.message},
-                }
-            ),
-        )
+        error = {"field": exc.field, "message": exc.message}
+        body = {"kind": "rejected", "request_id": request_id, "code": grpc_status(exc).name, "error": error}
+        self._emit(f"{keys.JOB_EVENTS}/rejected", body)
 
 
 @dataclass(frozen=True)
 class _Submission:
     payload: bytes
+
+
+@dataclass(frozen=True)
+class _Event:
+    key: str
+    body: str
+
+
+def _stop(box: queue.Queue[Any], thread: threading.Thread | None) -> None:
+    """End a queue's thread after what is queued, waiting at most a few seconds."""
+    with contextlib.suppress(queue.Full):
+        box.put(None, timeout=5.0)
+    if thread is not None:
+        thread.join(timeout=5.0)
 
 
 def _request_id(payload: bytes) -> str:

@@ -62,6 +62,11 @@ class Node:
         with MapTileClient(self.maptile_target) as client:
             return {t.meta.traversal_id for t in client.list_traversals()}
 
+    def submit(self, payload: bytes | str, attachment: bytes | None = None) -> None:
+        """A submission as a client should send a command: congestion control BLOCK, never dropped."""
+        block = zenoh.CongestionControl.BLOCK
+        self.session.put(keys.JOB_SUBMIT, payload, attachment=attachment, congestion_control=block)
+
     def serving(self) -> bool:
         reply = health_pb2_grpc.HealthStub(self.channel).Check(
             health_pb2.HealthCheckRequest(service=""), timeout=10
@@ -167,11 +172,9 @@ def _jobs(node: Node) -> list[mapbuilder_pb2.Job]:
 
 def test_every_submission_path_needs_the_submit_token(node: Node, log_dirs: list[Path]) -> None:
     before = node.traversals()
-    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[0], "no-token"))
-    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[0], "wrong"), attachment=b"Bearer guess")
-    node.session.put(
-        keys.JOB_SUBMIT, _submission(log_dirs[0], "read-token"), attachment=f"Bearer {READ_TOKEN}".encode()
-    )
+    node.submit(_submission(log_dirs[0], "no-token"))
+    node.submit(_submission(log_dirs[0], "wrong"), attachment=b"Bearer guess")
+    node.submit(_submission(log_dirs[0], "read-token"), attachment=f"Bearer {READ_TOKEN}".encode())
     for request_id in ("no-token", "wrong", "read-token"):
         event = _rejected(node, request_id)
         assert event["code"] == "UNAUTHENTICATED" and event["error"]["field"] == "authorization", event
@@ -179,9 +182,7 @@ def test_every_submission_path_needs_the_submit_token(node: Node, log_dirs: list
     code, _ = _code(node.stub.SubmitTraversal, request, timeout=10, metadata=READ_AUTH)
     assert code == grpc.StatusCode.UNAUTHENTICATED
     assert not _jobs(node)
-    node.session.put(
-        keys.JOB_SUBMIT, _submission(log_dirs[0], "signed"), attachment=f"Bearer {SUBMIT_TOKEN}".encode()
-    )
+    node.submit(_submission(log_dirs[0], "signed"), attachment=f"Bearer {SUBMIT_TOKEN}".encode())
     job_id = _accepted(node, "signed")["job_id"]
     assert [j.job_id for j in _jobs(node)] == [job_id]
     code, _ = _code(node.stub.CancelJob, mapbuilder_pb2.CancelJobRequest(job_id=job_id), timeout=10)
@@ -210,7 +211,7 @@ def test_a_malformed_zenoh_submission_is_rejected_by_field(
     node: Node, log_dirs: list[Path], request_id: str, payload: dict[str, Any], field_name: str
 ) -> None:
     body = {"log_dir": str(log_dirs[1]), "request_id": request_id, **payload}
-    node.session.put(keys.JOB_SUBMIT, json.dumps(body), attachment=f"Bearer {SUBMIT_TOKEN}".encode())
+    node.submit(json.dumps(body), attachment=f"Bearer {SUBMIT_TOKEN}".encode())
     event = _rejected(node, request_id)
     assert event["code"] == "INVALID_ARGUMENT" and event["error"]["field"] == field_name, event
 
@@ -219,11 +220,11 @@ def test_the_submission_loop_outlives_any_message(node: Node, log_dirs: list[Pat
     auth = f"Bearer {SUBMIT_TOKEN}".encode()
     oversized = b'{"request_id": "big", "x": "' + b"a" * 70_000 + b'"}'
     for payload in (b"\xff\xfe", b"[1, 2]", b"null", b"{", oversized):
-        node.session.put(keys.JOB_SUBMIT, payload, attachment=auth)
+        node.submit(payload, attachment=auth)
     broken = _submission(log_dirs[1], "still-alive", options={"colour": 1})
-    node.session.put(keys.JOB_SUBMIT, broken, attachment=auth)
+    node.submit(broken, attachment=auth)
     assert _rejected(node, "still-alive")["error"]["field"] == "colour"
-    node.session.put(keys.JOB_SUBMIT, _submission(log_dirs[1], "after"), attachment=auth)
+    node.submit(_submission(log_dirs[1], "after"), attachment=auth)
     job_id = _accepted(node, "after")["job_id"]
     assert job_id in {j.job_id for j in _jobs(node)}
     big = node.event(lambda e: e.get("kind") == "rejected" and "bytes" in e["error"]["message"])
@@ -277,3 +278,69 @@ def test_health_says_not_serving_when_the_submission_thread_is_gone(tmp_path: Pa
     seen = asyncio.run(scenario())
     assert seen[0] == health_pb2.HealthCheckResponse.SERVING
     assert seen[-1] == health_pb2.HealthCheckResponse.NOT_SERVING
+
+
+class _StalledLink:
+    """A session whose puts hang until `release` is set, as towards a peer that stopped reading."""
+
+    def __init__(self, session: Any, release: threading.Event) -> None:
+        self._session, self._release = session, release
+
+    def put(self, *args: Any, **kwargs: Any) -> None:
+        self._release.wait(30)
+        self._session.put(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
+
+
+def test_a_stalled_event_link_stalls_neither_callbacks_nor_submissions(
+    world: Path, log_dirs: list[Path], nats: NatsServer
+) -> None:
+    from priormap_mapbuilder.settings import MapBuilderSettings
+    from priormap_mapbuilder.worker import MapBuilderService
+    from priormap_mapbuilder.zenoh_adapter import ZenohAdapter
+    from tests.support.procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = MapBuilderSettings(
+        nats_url=nats.url, data_roots=[str(world)], grpc_port=0, zenoh_listen=[endpoint]
+    )
+    service = MapBuilderService(settings)
+    adapter = ZenohAdapter(service)
+    adapter.start()
+    release = threading.Event()
+    adapter._session = _StalledLink(adapter._session, release)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    events: list[dict[str, Any]] = []
+    try:
+        with zenoh.open(conf) as session:
+            session.declare_subscriber(
+                f"{keys.JOB_EVENTS}/**", lambda s: events.append(json.loads(s.payload.to_bytes()))
+            )
+            time.sleep(1.0)
+            block = zenoh.CongestionControl.BLOCK
+            for i, log_dir in enumerate(log_dirs[:2]):
+                session.put(keys.JOB_SUBMIT, _submission(log_dir, f"r{i}"), congestion_control=block)
+            session.put(keys.JOB_SUBMIT, b"{", congestion_control=block)
+            deadline = time.monotonic() + 20
+            while len(service.list_jobs()) < 2 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert len(service.list_jobs()) == 2  # queued while no event could leave
+            assert adapter.alive and not events
+            release.set()
+            deadline = time.monotonic() + 20
+            while (
+                not {"r0", "r1", ""} <= {e.get("request_id") for e in events} and time.monotonic() < deadline
+            ):
+                time.sleep(0.1)
+            answers = {
+                e.get("request_id"): e["kind"] for e in events if e.get("kind") in ("accepted", "rejected")
+            }
+            assert answers == {"r0": "accepted", "r1": "accepted", "": "rejected"}, events
+    finally:
+        release.set()
+        adapter.close()
+        service.close()

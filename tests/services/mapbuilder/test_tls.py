@@ -22,6 +22,8 @@ from tests.support.nats import nats_server
 from tests.support.procs import free_port, stop_process
 from tests.support.tls import TlsFiles, make_tls
 
+BLOCK = zenoh.CongestionControl.BLOCK  # a submission is a command: never dropped under load
+
 
 @pytest.fixture(scope="module")
 def tls_worker(world: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Worker, TlsFiles]]:
@@ -104,9 +106,9 @@ def test_zenoh_submissions_arrive_over_tls_only(
         plain_endpoint = worker.zenoh_endpoint.replace("tls/", "tcp/")
         with _session(plain_endpoint, None) as plain:
             time.sleep(1.0)
-            plain.put(keys.JOB_SUBMIT, json.dumps({**body, "request_id": "plain"}))
+            plain.put(keys.JOB_SUBMIT, json.dumps({**body, "request_id": "plain"}), congestion_control=BLOCK)
         time.sleep(0.5)
-        session.put(keys.JOB_SUBMIT, json.dumps({**body, "request_id": "tls"}))
+        session.put(keys.JOB_SUBMIT, json.dumps({**body, "request_id": "tls"}), congestion_control=BLOCK)
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             with lock:

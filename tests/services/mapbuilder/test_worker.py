@@ -30,6 +30,8 @@ from tests.services.mapbuilder.workers import Worker, start_worker
 from tests.support.nats import nats_server
 from tests.support.procs import maptile_process, stop_process
 
+BLOCK = zenoh.CongestionControl.BLOCK  # a submission is a command: never dropped under load
+
 OPTIONS = mapbuilder_pb2.IngestOptions(reconstruction="oracle", cameras=list(CAMS), frames_per_chunk=3)
 FINAL = (
     mapbuilder_pb2.JOB_STATE_SUCCEEDED,
@@ -156,6 +158,7 @@ def test_jobs_by_grpc_and_zenoh_run_once_and_reingest_replaces(cluster: Cluster,
                 "options": {"reconstruction": "oracle", "cameras": list(CAMS), "frames_per_chunk": 3},
             }
         ),
+        congestion_control=BLOCK,
     )
     deadline = time.monotonic() + 20
     b_id = ""
@@ -232,7 +235,8 @@ def test_bad_jobs_fail_with_a_reason_and_write_nothing(
     with MapTileClient(cluster.maptile_target) as client:
         assert {t.meta.traversal_id: t.version for t in client.list_traversals()} == before
 
-    cluster.session.put(keys.JOB_SUBMIT, json.dumps({"log_dir": str(outside), "request_id": "bad"}))
+    bad = {"log_dir": str(outside), "request_id": "bad"}
+    cluster.session.put(keys.JOB_SUBMIT, json.dumps(bad), congestion_control=BLOCK)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         with cluster.lock:
