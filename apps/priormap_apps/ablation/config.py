@@ -244,6 +244,9 @@ def small() -> AblationConfig:
     """The `small` model on a world of its image size: 16 logs of 60 frames at 192 px, 4 held out.
 
     The budget keeps a row under two hours on a 2-core CPU (docs/results.md has the measured times).
+    Training streams walk shuffled pieces of 4 samples: whole logs gave each batch slot 30 steps of
+    near-identical frames, and pieces raised held-out map mAP from 0.33 to 0.46 (docs/results.md, gate 3;
+    not paired by world); `--segment 0` trains on whole logs again.
     """
     return AblationConfig(
         preset="small",
@@ -262,6 +265,7 @@ def small() -> AblationConfig:
         planes=32,
         ingest_frame_stride=2,
         num_workers=1,
+        segment=4,
     )
 
 

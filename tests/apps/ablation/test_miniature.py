@@ -495,6 +495,12 @@ def test_sweep_settings_reach_the_store_record() -> None:
         preset("standard", num_logs=4, val_logs=4)
 
 
+def test_small_trains_on_pieces_of_logs_unless_told_otherwise() -> None:
+    assert preset("small").segment == 4
+    assert preset("small", segment=0).segment == 0
+    assert preset("standard").segment == 0 and preset("miniature").segment == 0
+
+
 def test_a_world_with_only_some_of_its_logs_is_refused(tmp_path: Path) -> None:
     """The demo writes 4 logs of the 16-log `small` world: same settings, not an ablation's world."""
     config = preset("small")
