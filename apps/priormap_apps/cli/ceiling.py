@@ -29,6 +29,12 @@ def register(subparsers: Any) -> None:
         default=[0.25, 0.5, 1.0, 2.0],
         help="ground-contact errors E, px",
     )
+    parser.add_argument(
+        "--rerank",
+        action="store_true",
+        help="also score the run's own boxes ranked by their distance to the nearest truth of their class "
+        "(what a perfect ranking of them would reach)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the drawn errors")
     parser.add_argument("--range", dest="range_m", type=float, default=50.0, help="detection range, m")
     parser.add_argument("--out", required=True, type=Path, help="report directory")
@@ -39,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     """Score the ceilings and the run; write the report, print the table; returns the exit code."""
     from priormap.data.av2_reader import AV2Reader, ReaderConfig
     from priormap.errors import InvalidArgument
-    from priormap_apps.evaluation.ceiling import ceiling_detections
+    from priormap_apps.evaluation.ceiling import ceiling_detections, ranked_by_truth
     from priormap_apps.evaluation.detection import DetectionEvalConfig
     from priormap_apps.evaluation.predictions import PredictionMeta, Predictions, read_predictions
     from priormap_apps.evaluation.report import markdown_table, write_report
@@ -57,6 +63,10 @@ def run(args: argparse.Namespace) -> int:
         ReaderConfig(read_images=False, read_depth=False, read_map=False, read_boxes=True),
     )
     runs = [("predictions", Predictions(own.directory, own.meta, own.detections, None))]
+    if args.rerank:
+        truth_boxes = ceiling_detections(reader, samples, image_hw, 0.0)
+        ranked = ranked_by_truth(own.detections, truth_boxes)
+        runs.append(("its boxes, ranked by the truth", Predictions(own.directory, own.meta, ranked, None)))
     for error in args.pixel_error:
         boxes = ceiling_detections(reader, samples, image_hw, error, args.seed)
         meta = PredictionMeta(

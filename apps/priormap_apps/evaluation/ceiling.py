@@ -11,6 +11,10 @@ Each box is seen by the ring camera whose optical axis points nearest to it in t
 that camera's intrinsics as the model sees them (resized and cropped to the model's input size, as in
 evaluation) and its mounting height.
 
+`ranked_by_truth` asks the other half of the question of a run: its own boxes, each scored by how close
+it lies to a true box of its class, show what a perfect ranking of what it already places would reach,
+so that what is lost to the scores and what is lost to the boxes can be told apart.
+
 Notation: M boxes of a sample, C ring cameras.
 """
 
@@ -128,4 +132,27 @@ def _moved(frame: pd.DataFrame, rig: Rig, pixel_error: float, rng: np.random.Gen
     out = frame.reset_index(drop=True)
     out["tx_m"], out["ty_m"] = moved[:, 0], moved[:, 1]
     out["score"] = 1.0 / (1.0 + ranges)
+    return out
+
+
+def ranked_by_truth(detections: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+    """`detections` rescored 1 / (1 + d), d the BEV distance to the nearest truth box of its sample and class.
+
+    A box with no truth of its class in its sample scores 0. Nothing else of a box changes.
+
+    Args:
+        detections: a detections table (`predictions_detections`).
+        truth: the evaluated truth of the same samples (`ceiling_detections` at 0 px).
+    """
+    distance = np.full(len(detections), np.inf)
+    keys = ["log_id", "timestamp_ns", "category"]
+    true_xy = {k: g[["tx_m", "ty_m"]].to_numpy(np.float64) for k, g in truth.groupby(keys)}
+    positions = detections.reset_index(drop=True)
+    for key, rows in positions.groupby(keys).indices.items():
+        xy = true_xy.get(key)
+        if xy is not None:
+            own = positions.loc[rows, ["tx_m", "ty_m"]].to_numpy(np.float64)
+            distance[rows] = np.linalg.norm(own[:, None, :] - xy[None, :, :], axis=-1).min(axis=1)
+    out = positions.copy()
+    out["score"] = 1.0 / (1.0 + distance)
     return out

@@ -6,11 +6,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from priormap.errors import InvalidArgument
 from priormap_apps.cli.main import main
-from priormap_apps.evaluation.ceiling import ceiling_detections, range_sigma_m, rig_of
+from priormap_apps.evaluation.ceiling import ceiling_detections, range_sigma_m, ranked_by_truth, rig_of
 from tests.core.data.av2_fixture import FIXTURE_ROOT, FIXTURE_SPLIT, LOG_ID
 
 from .helpers import FIXTURE_SAMPLES, fixture_reader, write_oracle_predictions
@@ -57,3 +58,39 @@ def test_cli_scores_the_truth_perfectly_and_less_with_each_pixel_of_error(
     assert results["ceiling 0 px"]["mAP"] == pytest.approx(1.0)
     assert results["ceiling 0 px"]["mAP"] > results["ceiling 1 px"]["mAP"] > results["ceiling 4 px"]["mAP"]
     assert results["predictions"]["mATE"] > 0.5  # the run's own boxes, 1 m off, are scored beside them
+
+
+def test_reranking_scores_each_box_by_its_distance_to_the_truth_of_its_class() -> None:
+    reader = fixture_reader()
+    truth = ceiling_detections(reader, FIXTURE_SAMPLES[:1], (128, 192), 0.0)
+    first = truth.iloc[[0]]
+    near, far = first.copy(), first.copy()
+    near["tx_m"] += 0.5
+    far["tx_m"] += 3.0
+    other = first.copy()
+    other["category"] = "NO_SUCH_CLASS"
+    boxes = pd.concat([far.assign(score=0.9), near.assign(score=0.1), other.assign(score=0.8)])
+    ranked = ranked_by_truth(boxes, truth)
+    best = np.linalg.norm(
+        truth[truth.category == first.category.iloc[0]][["tx_m", "ty_m"]].to_numpy()
+        - near[["tx_m", "ty_m"]].to_numpy(),
+        axis=1,
+    ).min()
+    assert ranked.score.iloc[1] == pytest.approx(1 / (1 + best))
+    assert ranked.score.iloc[1] > ranked.score.iloc[0] > 0  # the near box now ranks first
+    assert ranked.score.iloc[2] == 0.0  # no truth of its class in the sample
+    assert (ranked.tx_m.to_numpy() == boxes.tx_m.to_numpy()).all()
+
+
+def test_cli_rerank_puts_a_runs_true_boxes_above_its_confident_false_ones(tmp_path: Path) -> None:
+    run = write_oracle_predictions(tmp_path / "P", FIXTURE_SAMPLES, box_shift_m=(0.3, 0.0, 0.0))
+    predictions = run / "detections.feather"
+    boxes = pd.read_feather(predictions)
+    decoys = boxes.assign(tx_m=boxes.tx_m + 8.0, score=0.9)  # confident boxes where nothing is
+    pd.concat([boxes.assign(score=0.1), decoys], ignore_index=True).to_feather(predictions)
+    out = tmp_path / "ceiling"
+    argv = ["eval-ceiling", "--predictions", str(run), "--data", str(FIXTURE_ROOT), "--split", FIXTURE_SPLIT]
+    assert main([*argv, "--pixel-error", "0", "--rerank", "--out", str(out)]) == 0
+    results = {r["run"]: r["detection"] for r in json.loads((out / "metrics.json").read_text())["results"]}
+    assert results["predictions"]["mAP"] < 0.8
+    assert results["its boxes, ranked by the truth"]["mAP"] > 0.95  # (a decoy may land near another object)
