@@ -201,6 +201,9 @@ class DetectionHeadConfig:
         cls_weight, box_weight: loss weights (focal, L1).
         match_cls_weight, match_box_weight: Hungarian cost weights.
         cls_threshold_to_reg: matched predictions regress only above this max class probability.
+        cls_target: what a matched query's class is trained towards: `one` (SparseDrive: 1, focal loss)
+            or `centerness` (its box's exp(-|dxyz|), varifocal loss), so that the class score itself
+            ranks the boxes near an object by how well they are placed.
         num_dn_groups: query-denoising groups in training (0: none; `denoising` explains them).
         max_dn_gt: boxes per sample and group that get denoising copies.
         num_temp_dn_groups: denoising groups carried to the next frame in sequential training (Sparse4Dv3's
@@ -228,6 +231,7 @@ class DetectionHeadConfig:
     match_cls_weight: float = 2.0
     match_box_weight: float = 0.25
     cls_threshold_to_reg: float = 0.05
+    cls_target: Literal["one", "centerness"] = "one"
     num_dn_groups: int = 5
     max_dn_gt: int = 32
     num_temp_dn_groups: int = 3
@@ -237,6 +241,8 @@ class DetectionHeadConfig:
     proposal_min_sigma_cells: float = 1.0
 
     def __post_init__(self) -> None:
+        if self.cls_target not in ("one", "centerness"):
+            raise InvalidArgument("cls_target", f"must be 'one' or 'centerness', got {self.cls_target!r}")
         if not 0 <= self.num_proposals <= self.num_anchors:
             raise InvalidArgument("num_proposals", f"must be in [0, num_anchors], got {self.num_proposals}")
         if self.proposal_weight < 0:

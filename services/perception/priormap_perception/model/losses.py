@@ -128,6 +128,18 @@ def sigmoid_focal(logits: Tensor, target: Tensor) -> Tensor:
     return alpha * (1 - p_t).pow(FOCAL_GAMMA) * ce
 
 
+def varifocal(logits: Tensor, target: Tensor, alpha: float = 0.75, gamma: float = 2.0) -> Tensor:
+    """Elementwise varifocal loss (VarifocalNet) of sigmoid `logits` against soft targets q in [0, 1].
+
+    Positives (q > 0) cost q times the cross-entropy against q, so better-placed boxes weigh more;
+    negatives cost the focal term alpha p^gamma (-log(1 - p)).
+    """
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    weight = torch.where(target > 0, target, alpha * p.detach().pow(gamma))
+    return weight * ce
+
+
 def gaussian_focal(logits: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0) -> Tensor:
     """Elementwise Gaussian focal loss (CornerNet's; SparseDrive's yawness loss) of sigmoid `logits`.
 
@@ -154,7 +166,7 @@ def _mean_count(count: int, device: torch.device) -> float:
 def detection_loss(
     output: DetectionOutput, targets: Targets, config: DetectionHeadConfig
 ) -> dict[str, Tensor]:
-    """Focal classification, weighted L1 regression and quality losses over all layers.
+    """Focal (varifocal: `cls_target`) classification, weighted L1 regression and quality losses, all layers.
 
     Quality as SparseDrive: centerness by sigmoid cross-entropy against exp(-|dxyz|), yawness by the
     Gaussian focal loss against 1[cos(pred yaw, gt yaw) > 0].
@@ -174,12 +186,15 @@ def detection_loss(
                 config.match_cls_weight,
                 config.match_box_weight,
             )
-            cls_target[b, rows, targets.box_labels[b][cols]] = 1.0
+            cls_target[b, rows, targets.box_labels[b][cols]] = _class_target(
+                boxes[b, rows].detach(), targets.boxes[b][cols], config
+            )
             pred_sel.append(boxes[b, rows])
             gt_sel.append(targets.boxes[b][cols])
             batch_sel.append((b, rows))
         num_pos = _mean_count(sum(len(r) for _, r in batch_sel), logits.device)
-        cls_sum = cls_sum + config.cls_weight * sigmoid_focal(logits, cls_target).sum() / num_pos
+        cls_loss = varifocal if config.cls_target == "centerness" else sigmoid_focal
+        cls_sum = cls_sum + config.cls_weight * cls_loss(logits, cls_target).sum() / num_pos
         pred = torch.cat(pred_sel)  # (Mt, 11)
         gt = torch.cat(gt_sel)  # (Mt, 10)
         if pred.shape[0] == 0:
@@ -203,6 +218,13 @@ def detection_loss(
         )
     parts = {"det_cls": cls_sum, "det_box": box_sum, "det_quality": quality_sum}
     return parts | denoising_loss(output, config)
+
+
+def _class_target(pred: Tensor, gt: Tensor, config: DetectionHeadConfig) -> Tensor | float:
+    """Class target of matched queries: 1, or the centerness exp(-|dxyz|) of their boxes (`cls_target`)."""
+    if config.cls_target == "one":
+        return 1.0
+    return torch.exp(-(pred[:, :3] - gt[:, :3]).norm(dim=-1)).clamp(min=1e-4)
 
 
 def denoising_loss(output: DetectionOutput, config: DetectionHeadConfig) -> dict[str, Tensor]:
