@@ -131,15 +131,18 @@ def run_change_eval(
             log_times[built.meta.log_id] = built.meta.start_time_ns
             for change_id in _near_changes(built, truths):
                 near[change_id].append(built.meta.log_id)
+            t1 = time.monotonic()
             found = writer.write(built)["changes"] or {"tiles": []}
+            t2 = time.monotonic()
             compacted = ""
             if compact_every and (i + 1) % compact_every == 0:
                 done = compact_store(out / "map.zarr", city)
                 await_merged(http_base, done)
-                compacted = f", {len(done)} tiles compacted"
+                compacted = f", {len(done)} tiles compacted in {time.monotonic() - t2:.0f} s"
             say(
                 f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
-                f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s)"
+                f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s: "
+                f"build {t1 - t0:.0f} s, write and compare {t2 - t1:.0f} s)"
             )
         docs = fetch_changes(http_base, city)
     finally:
