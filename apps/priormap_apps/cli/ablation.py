@@ -32,8 +32,8 @@ def register(subparsers: Any) -> None:
         "--segment",
         type=int,
         default=None,
-        help="training streams walk shuffled pieces of this many samples of a log (0: whole logs; default: the "
-        "preset's, 4 for small, 0 for the others)",
+        help="training streams walk shuffled pieces of this many samples of a log (0: whole logs; "
+        "default: the preset's, 4 for small, 0 for the others)",
     )
     p.add_argument(
         "--stores",
