@@ -3,10 +3,10 @@
 The large arrays are numpy's (allocated here, filled by the kernels): numpy backs them with huge pages,
 where arrays allocated inside a kernel fault in 4 KiB at a time (half the run time on 2 M points).
 
-The points' bounding box is cut along x into slabs of whole x-cells whose grid of cell indices fits in
-the cache (`SLAB_CELLS`). Points are copied, in input order, slab after slab (not when the whole box is
-one slab); each slab then marks its
-occupied cells, numbers them in cell order (x, then y, then z: the order of the linearised keys) and
+Every coordinate's cell is computed in one pass over the flat input (it vectorises) and the box from
+the cells. The box is cut along x into slabs of whole x-cells whose grid of cell indices fits in the
+cache (`SLAB_CELLS`). Points are copied, in input order, slab after slab (not when the whole box is one
+slab); each slab then marks its occupied cells, numbers them in cell order (x, then y, then z: the order of the linearised keys) and
 adds every point to its voxel. Each voxel's points are summed in input order, so the sums are bitwise
 those of `voxel.voxel_sums_torch` (and of a sequential sum). A box whose y-z plane alone exceeds
 `MAX_PLANE_CELLS` is refused (`fits`), and the caller pools it by sorting instead.
@@ -30,36 +30,44 @@ MAX_PLANE_CELLS = 1 << 24
 """Largest y-z plane (cells) pooled on a grid; wider boxes are sorted instead."""
 
 
-NOT_FINITE, OUT_OF_RANGE = 1, 2
+BLOCK_VALUES = 3 * 1024
+"""Coordinates per block of `_cells`: whole points, the origin repeated beside them (contiguous, so the
+division vectorises; reading (N, 3) by point does not)."""
 
 
 @numba.njit(cache=True, nogil=True)
-def _cells(
-    xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, cells: NDArrayI32
-) -> tuple[NDArrayI64, NDArrayI64, int]:
-    """Fills (N, 3) `cells`; returns the lowest and highest cell per axis, and 0 or why a point is unfit.
+def _cells(flat: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, out: NDArrayI32) -> None:
+    """Fills (3N,) `out` with the cells of (3N,) point coordinates; `limit` where one is unfit.
 
-    A cell must lie in [-limit, limit): `NOT_FINITE` or `OUT_OF_RANGE` stops at the first that does not.
+    A cell must lie in [-limit, limit); a coordinate that is not finite or lands outside gets `limit`.
     """
-    lo = np.full(3, limit, np.int64)
-    hi = np.full(3, -limit, np.int64)
-    for i in range(xyz.shape[0]):
-        for d in range(3):
-            v = np.floor((xyz[i, d] - origin_m[d]) / size_m)
-            if not np.isfinite(v):
-                return lo, hi, NOT_FINITE
-            if v < -limit or v >= limit:
-                return lo, hi, OUT_OF_RANGE
-            c = np.int64(v)
-            cells[i, d] = c
-            lo[d] = min(lo[d], c)
-            hi[d] = max(hi[d], c)
-    return lo, hi, 0
+    bound, unfit = float(limit), np.int32(limit)
+    origins = np.empty(BLOCK_VALUES)
+    for k in range(BLOCK_VALUES):
+        origins[k] = origin_m[k % 3]
+    blocks = flat.shape[0] // BLOCK_VALUES
+    for b in range(blocks + 1):
+        base = b * BLOCK_VALUES
+        for k in range(min(BLOCK_VALUES, flat.shape[0] - base)):
+            v = np.floor((flat[base + k] - origins[k]) / size_m)
+            out[base + k] = np.int32(v) if (v >= -bound) & (v < bound) else unfit
+
+
+@numba.njit(cache=True, nogil=True)
+def _bounds(cells: NDArrayI32) -> tuple[NDArrayI64, NDArrayI64]:
+    """The lowest and highest of (N, 3) `cells` per axis."""
+    lo0 = lo1 = lo2 = np.int32(np.iinfo(np.int32).max)
+    hi0 = hi1 = hi2 = np.int32(np.iinfo(np.int32).min)
+    for i in range(cells.shape[0]):
+        lo0, hi0 = min(lo0, cells[i, 0]), max(hi0, cells[i, 0])
+        lo1, hi1 = min(lo1, cells[i, 1]), max(hi1, cells[i, 1])
+        lo2, hi2 = min(lo2, cells[i, 2]), max(hi2, cells[i, 2])
+    return np.array([lo0, lo1, lo2], np.int64), np.array([hi0, hi1, hi2], np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
 def _slab_cells(
-    cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, width: int, slab: NDArrayI32, local: NDArrayI64
+    cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, width: int, slab: NDArrayI32, local: NDArrayI32
 ) -> None:
     """Fills (N,) `slab` and (N,) `local`, the cell index inside its slab, of every point."""
     ny, nz = shape[1], shape[2]
@@ -71,15 +79,24 @@ def _slab_cells(
 
 
 @numba.njit(cache=True, nogil=True)
+def _box_cells(cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, local: NDArrayI32) -> None:
+    """Fills (N,) `local`, the cell index inside a box of one slab, in int32 arithmetic (it vectorises)."""
+    ny, nz = np.int32(shape[1]), np.int32(shape[2])
+    first = np.int32((lo[0] * shape[1] + lo[1]) * shape[2] + lo[2])
+    for i in range(cells.shape[0]):
+        local[i] = (cells[i, 0] * ny + cells[i, 1]) * nz + cells[i, 2] - first
+
+
+@numba.njit(cache=True, nogil=True)
 def _group_by_slab(
     xyz: NDArrayF64,
     attrs: NDArrayF64,
     slab: NDArrayI32,
-    local: NDArrayI64,
+    local: NDArrayI32,
     starts: NDArrayI64,
     out_xyz: NDArrayF64,
     out_attrs: NDArrayF64,
-    cells: NDArrayI64,
+    cells: NDArrayI32,
 ) -> None:
     """Copies points, attributes and cells slab after slab (input order inside); fills (S + 1,) starts."""
     n, a = xyz.shape[0], attrs.shape[1]
@@ -100,7 +117,7 @@ def _group_by_slab(
 
 @numba.njit(cache=True, nogil=True)
 def _number_voxels(
-    cells: NDArrayI64, starts: NDArrayI64, slab_cells: int, voxel: NDArrayI64, voxel_cell: NDArrayI64
+    cells: NDArrayI32, starts: NDArrayI64, slab_cells: int, voxel: NDArrayI64, voxel_cell: NDArrayI64
 ) -> int:
     """Numbers the voxels in cell order; returns M.
 
@@ -170,10 +187,11 @@ def point_cells(
 ) -> tuple[NDArrayI32, NDArrayI64, NDArrayI64]:
     """(N, 3) cells of N > 0 points, the lowest cell and the box shape; `InvalidArgument` if one is unfit."""
     cells = np.empty((len(xyz), 3), np.int32)
-    lo, hi, status = _cells(xyz, size_m, origin_m, limit, cells)
-    if status == NOT_FINITE:
-        raise InvalidArgument("xyz", "a point coordinate is not finite")
-    if status == OUT_OF_RANGE:
+    _cells(np.ascontiguousarray(xyz).ravel(), size_m, origin_m, limit, cells.ravel())
+    lo, hi = _bounds(cells)
+    if hi.max() >= limit:
+        if not np.isfinite(xyz).all():
+            raise InvalidArgument("xyz", "a point coordinate is not finite")
         raise InvalidArgument("xyz", f"points span more than {limit * size_m:g} m from the grid origin")
     return cells, lo, hi - lo + 1
 
@@ -194,12 +212,14 @@ def grid_sums(
     width = slab_width(shape)
     slabs = -(-int(shape[0]) // width)
     n = len(xyz)
-    slab, local = np.empty(n, np.int32), np.empty(n, np.int64)
-    _slab_cells(cells, lo, shape, width, slab, local)
+    local = np.empty(n, np.int32)
     if slabs == 1:  # the whole box in one cache-sized grid: no copy
+        _box_cells(cells, lo, shape, local)
         starts = np.array([0, n], np.int64)
     else:
-        starts, grouped = np.zeros(slabs + 1, np.int64), np.empty(n, np.int64)
+        slab = np.empty(n, np.int32)
+        _slab_cells(cells, lo, shape, width, slab, local)
+        starts, grouped = np.zeros(slabs + 1, np.int64), np.empty(n, np.int32)
         out_xyz, out_attrs = np.empty_like(xyz), np.empty_like(attrs)
         _group_by_slab(xyz, attrs, slab, local, starts, out_xyz, out_attrs, grouped)
         xyz, attrs, local = out_xyz, out_attrs, grouped

@@ -132,3 +132,25 @@ def test_grid_refuses_a_point_it_cannot_key(bad: float, message: str) -> None:
     xyz[7, 1] = bad
     with pytest.raises(InvalidArgument, match=message):
         voxel_sums(xyz, np.zeros((10, 1)), 0.2)
+
+
+@pytest.mark.parametrize("n", [1, 1023, 1024, 1025, 3001])
+def test_point_cells_are_the_floor_of_the_offset_over_the_size_at_any_length(n: int) -> None:
+    # Blocks of 1024 points: a tail shorter than a block, exactly one, one past it; points on cell edges.
+    rng = np.random.default_rng(n)
+    xyz = np.round(rng.uniform(-3, 3, (n, 3)), 1)
+    origin = np.array([0.1, -0.2, 0.05])
+    cells, lo, shape = voxel_grid.point_cells(xyz, 0.2, origin, 1 << 20)
+    expected = np.floor((xyz - origin) / 0.2).astype(np.int64)
+    assert np.array_equal(cells, expected)
+    assert np.array_equal(lo, expected.min(axis=0)) and np.array_equal(shape, np.ptp(expected, axis=0) + 1)
+
+
+def test_one_slab_far_from_the_origin_keys_every_point_as_sorting_does() -> None:
+    # Cells near 5e5 on x times a 5000-cell y axis overflow 32 bits before the box corner is subtracted.
+    rng = np.random.default_rng(7)
+    xyz = rng.uniform(0, 1, (20_000, 3)) * np.array([0.9, 1000.0, 2.0]) + np.array([1e5, -1e5, 5e3])
+    attrs = rng.uniform(0, 1, (20_000, 2))
+    _cells, _lo, shape = voxel_grid.point_cells(xyz, 0.2, np.zeros(3), 1 << 20)
+    assert -(-int(shape[0]) // voxel_grid.slab_width(shape)) == 1  # one slab
+    _assert_bitwise(voxel_sums(xyz, attrs, 0.2), voxel_sums_torch(cell_keys(xyz, 0.2)[1], xyz, attrs))
