@@ -243,13 +243,32 @@ class StageClock:
             self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - begun
 
 
+def stores_summary(config: AblationConfig, stores: Path, say: Say) -> dict[str, Any]:
+    """The traversals of each store the rows read (what `--stores-only` leaves behind)."""
+    from priormap_maptile.store import MapStore
+
+    traversals = {
+        spec.name: len(MapStore(str(store_dir(stores, spec.name)), create=False).list_manifests())
+        for spec in config.store_specs
+    }
+    say(f"stores ready in {stores}: " + ", ".join(f"{k} {v} traversals" for k, v in traversals.items()))
+    return {"stores": str(stores), "traversals": traversals}
+
+
 def run_ablation(
-    config: AblationConfig, world: Path, out: Path, say: Say = say_stdout, stores: Path | None = None
+    config: AblationConfig,
+    world: Path,
+    out: Path,
+    say: Say = say_stdout,
+    stores: Path | None = None,
+    stores_only: bool = False,
 ) -> dict[str, Any]:
     """Run (or resume) every stage; returns the results object also written to `out/results.json`.
 
     `stores` (default `out/stores`) is where the prior stores are read and, where missing, built: another
     run's stores of the same world serve a run with another training seed without rebuilding them.
+    `stores_only` stops once the world and the rows' stores exist (hours of CPU, before any training);
+    it returns the stores' directory and their traversals instead of results.
     """
     from priormap_apps.ablation.predict import predict_row
     from priormap_apps.ablation.report import evaluate_rows, write_results
@@ -260,10 +279,14 @@ def run_ablation(
     say(f"preset {config.preset}: rows {', '.join(config.rows)}; world {world}; out {out}")
     with clock("world"):
         ensure_world(config, world, say)
+    stores = stores or out / "stores"
+    if stores_only:  # no row is claimed: the stores serve runs of any model settings
+        with clock("stores"):
+            build_stores(config, world, stores, say)
+        return stores_summary(config, stores, say)
     for row in config.row_specs:  # before hours of stores and training, not after
         claim_row(config, row, out)
     config = with_finished_rows(config, out, say)
-    stores = stores or out / "stores"
     with clock("stores"):
         build_stores(config, world, stores, say)
     predictions: dict[str, Path] = {}

@@ -60,6 +60,11 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--num-val-logs", type=int, default=None, help="the last logs, held out (default: the preset's)"
     )
+    p.add_argument(
+        "--stores-only",
+        action="store_true",
+        help="stop once the world and the rows' prior stores are built (before any training)",
+    )
     add_settings_argument(p)
     p.set_defaults(run=run)
     seeds = subparsers.add_parser(
@@ -107,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr,
         segment=args.segment,
     )
+    if args.stores_only:
+        run_ablation(config, args.world, args.out, stores=args.stores, stores_only=True)
+        return 0
     run_ablation(config, args.world, args.out, stores=args.stores)
     print((args.out / "results.md").read_text())  # CLI output
     return 0

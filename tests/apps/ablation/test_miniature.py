@@ -518,3 +518,17 @@ def test_a_world_with_only_some_of_its_logs_is_refused(tmp_path: Path) -> None:
     messages: list[str] = []
     ensure_world(config, tmp_path, say=messages.append)
     assert messages == [f"world: reusing {tmp_path}"]
+
+
+def test_stores_only_builds_the_rows_stores_and_trains_nothing(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    world, _, _, _ = ablation
+    out = tmp_path / "stores-first"
+    args = ["ablation", "--world", str(world), "--out", str(out), "--rows", "no-prior", "geometry"]
+    assert main([*args, "--stores-only"]) == 0
+    printed = capsys.readouterr().out
+    train_logs = len(AV2Reader(world, "train").log_ids())
+    assert f"stores ready in {out / 'stores'}: geometry {train_logs} traversals" in printed
+    assert (out / "stores" / "geometry").is_dir() and not (out / "stores" / "semantic").exists()
+    assert not (out / "rows").exists() and not (out / "results.json").exists()
