@@ -6,6 +6,7 @@ looks at (`write_summary`: `seeds.md`, `seeds.json`, `seeds.png`, `paired.png`, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import statistics
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from priormap.errors import InvalidArgument
+from priormap_apps.ablation.gate import GAINS, gate_markdown, prior_checks
 from priormap_apps.ablation.seeds import (
     BASELINE,
     FIELDS,
@@ -111,6 +113,8 @@ def summary_markdown(
     seeds = ", ".join(str(r.seed) for r in summary.runs)
     out = [f"# The ablation over seeds {seeds}", *_means_table(summary)]
     out += _paired_table(summary, baseline)
+    if baseline == BASELINE and any(row in summary.rows for row in GAINS):
+        out += ["", gate_markdown(prior_checks(summary, boot)).rstrip("\n")]
     out += _class_table(summary)
     if boot:
         out.append(bootstrap_markdown(summary, boot).rstrip("\n"))
@@ -364,6 +368,7 @@ def write_summary(
         "format": "priormap-ablation-seeds/1",
         "seeds": [r.seed for r in summary.runs],
         "runs": [str(r.path) for r in summary.runs],
+        "prior_checks": [dataclasses.asdict(c) for c in prior_checks(summary, boot)],
         "rows": {
             row: {
                 "label": summary.labels[row],
