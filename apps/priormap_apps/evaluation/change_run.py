@@ -132,7 +132,8 @@ def run_change_eval(
             for change_id in _near_changes(built, truths):
                 near[change_id].append(built.meta.log_id)
             t1 = time.monotonic()
-            found = writer.write(built)["changes"] or {"tiles": []}
+            summary = writer.write(built)
+            found, parts = summary["changes"] or {"tiles": []}, summary["seconds"]
             t2 = time.monotonic()
             compacted = ""
             if compact_every and (i + 1) % compact_every == 0:
@@ -142,7 +143,8 @@ def run_change_eval(
             say(
                 f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
                 f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s: "
-                f"build {t1 - t0:.0f} s, write and compare {t2 - t1:.0f} s)"
+                f"build {t1 - t0:.0f} s, prior read {parts['prior']:.1f} s, "
+                f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s)"
             )
         docs = fetch_changes(http_base, city)
     finally:

@@ -10,6 +10,7 @@ writing aborts the session, so a failed ingest leaves the map as it was.
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -223,11 +224,16 @@ class LayerWriter:
         """
         from priormap_client.maptile import MapTileClient
 
+        seconds = {"prior": 0.0, "compare": 0.0}
         with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s, tls=self.tls) as client:
             changes = None
             if self.detect and built.views:
+                started = time.monotonic()
                 prior = fetch_prior(client, built.meta, built.layers)
+                seconds["prior"] = time.monotonic() - started
                 changes = detect_changes(built.meta, prior, built.layers, built.views, self.change_config)
+                seconds["compare"] = time.monotonic() - started - seconds["prior"]
+            started = time.monotonic()
             session = client.begin_traversal(built.meta)
             try:
                 ids: list[str] = []
@@ -246,6 +252,7 @@ class LayerWriter:
             "point_count": int(info.point_count),
             "tiles": len(info.tiles),
             "changes": None if changes is None else change_summary(changes),
+            "seconds": {**seconds, "commit": time.monotonic() - started},
         }
 
 

@@ -6,10 +6,11 @@ where arrays allocated inside a kernel fault in 4 KiB at a time (half the run ti
 Every coordinate's cell is computed in one pass over the flat input (it vectorises) and the box from
 the cells. The box is cut along x into slabs of whole x-cells whose grid of cell indices fits in the
 cache (`SLAB_CELLS`). Points are copied, in input order, slab after slab (not when the whole box is one
-slab); each slab then marks its occupied cells, numbers them in cell order (x, then y, then z: the order of the linearised keys) and
-adds every point to its voxel. Each voxel's points are summed in input order, so the sums are bitwise
-those of `voxel.voxel_sums_torch` (and of a sequential sum). A box whose y-z plane alone exceeds
-`MAX_PLANE_CELLS` is refused (`fits`), and the caller pools it by sorting instead.
+slab); each slab then marks its occupied cells, numbers them in cell order (x, then y, then z: the
+order of the linearised keys) and adds every point to its voxel. Each voxel's points are summed in
+input order, so the sums are bitwise those of `voxel.voxel_sums_torch` (and of a sequential sum). A box
+whose y-z plane alone exceeds `MAX_PLANE_CELLS` is refused (`fits`), and the caller pools it by sorting
+instead.
 
 Notation:
     N: input points.  M: occupied voxels.  W: summed columns (3 + attributes).

@@ -33,7 +33,10 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     assert set(figures["kinds"]) == {"barrier", "divider_removed", "building", "parked_row"}
     assert figures["settings"]["logs"] == 4 and figures["tiles"]["expected"] >= 0
     assert "| kind |" in (out / "changes.md").read_text() and (out / "changes.png").stat().st_size > 5_000
-    assert "4/4" in done.stdout or "log 4/4" in done.stdout + done.stderr
+    printed = done.stdout + done.stderr
+    assert "log 4/4" in printed
+    for part in ("build", "prior read", "compare", "write"):  # each drive's time, split
+        assert f"{part} " in printed.split("log 4/4")[1].splitlines()[0]
 
 
 def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
