@@ -30,12 +30,16 @@ Say = Callable[[str], None]
 
 
 def decoding_name(decoding: BoxDecoding) -> str:
-    """A directory-safe name, e.g. `power1-radius2-scale0`."""
-    return f"power{decoding.quality_power:g}-radius{decoding.nms_radius_m:g}-scale{decoding.nms_size_scale:g}"
+    """A directory-safe name, e.g. `power1-radius2-scale0` (`-boxes300` when it sets `max_boxes`)."""
+    name = f"power{decoding.quality_power:g}-radius{decoding.nms_radius_m:g}-scale{decoding.nms_size_scale:g}"
+    return name + (f"-boxes{decoding.max_boxes}" if decoding.max_boxes else "")
 
 
 def decoding_grid(
-    quality_powers: Sequence[float], nms_radii_m: Sequence[float], nms_size_scales: Sequence[float]
+    quality_powers: Sequence[float],
+    nms_radii_m: Sequence[float],
+    nms_size_scales: Sequence[float],
+    max_boxes: Sequence[int] = (0,),
 ) -> tuple[BoxDecoding, ...]:
     """Every combination, SparseDrive's own decoding first when the grid holds it.
 
@@ -46,12 +50,12 @@ def decoding_grid(
         ("quality_power", quality_powers),
         ("nms_radius_m", nms_radii_m),
         ("nms_size_scale", nms_size_scales),
+        ("max_boxes", max_boxes),
     ):
         if not values or len(set(values)) != len(values):
             raise InvalidArgument(name, f"needs distinct values, got {list(values)}")
-    grid = [
-        BoxDecoding(p, r, s) for p, r, s in itertools.product(quality_powers, nms_radii_m, nms_size_scales)
-    ]
+    combinations = itertools.product(quality_powers, nms_radii_m, nms_size_scales, max_boxes)
+    grid = [BoxDecoding(p, r, s, k) for p, r, s, k in combinations]
     return tuple(sorted(grid, key=lambda d: d != BoxDecoding()))
 
 
@@ -174,13 +178,14 @@ def decoding_markdown(rows: Sequence[DecodingRow], samples: int, split: str) -> 
         f"better box's larger extent. Recall per threshold ({thresholds} m); precision and P(TP > FP) "
         f"at {thresholds_m[tp]:g} m.",
         "",
-        "| power | radius m | scale | det mAP | ΔmAP | CDS | mATE | boxes | recall | precision "
+        "| power | radius m | scale | top-k | det mAP | ΔmAP | CDS | mATE | boxes | recall | precision "
         "| P(TP > FP) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|:---|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---|---:|---:|",
     ]
     for r in rows:
         d = r.decoding
-        cells = [f"{d.quality_power:g}", f"{d.nms_radius_m:g}", f"{d.nms_size_scale:g}", _cell(r.map)]
+        cells = [f"{d.quality_power:g}", f"{d.nms_radius_m:g}", f"{d.nms_size_scale:g}"]
+        cells += [str(d.max_boxes or "model"), _cell(r.map)]
         p = r.pooled
         cells += [_cell(r.map - base.map, "+.3f"), _cell(r.cds), _cell(r.mate, ".2f"), str(p.num_dt)]
         cells += [" / ".join(_cell(v, ".2f") for v in p.recall), _cell(p.precision[tp])]
@@ -198,6 +203,7 @@ def plot_decodings(rows: Sequence[DecodingRow], path: Path) -> Path:
 
     labels = [
         f"p{r.decoding.quality_power:g} r{r.decoding.nms_radius_m:g} s{r.decoding.nms_size_scale:g}"
+        + (f" k{r.decoding.max_boxes}" if r.decoding.max_boxes else "")
         for r in rows
     ]
     x = range(len(rows))

@@ -28,6 +28,7 @@ def _inputs(p: argparse.ArgumentParser) -> None:
 POWER_HELP = "box score = class probability x centerness ** power (1: SparseDrive, 0: class only)"
 RADIUS_HELP = "drop a box within this BEV distance (m) of a better box of its class (0: off, as SparseDrive)"
 SCALE_HELP = "widen a box's suppression radius to this x half its larger BEV extent (0: off)"
+BOXES_HELP = "(anchor, class) pairs kept per sample before suppression (0: the model's num_output)"
 
 
 def register(subparsers: Any) -> None:
@@ -53,6 +54,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--quality-power", type=float, default=1.0, help=POWER_HELP)
     p.add_argument("--nms-radius", type=float, default=0.0, help=RADIUS_HELP)
     p.add_argument("--nms-size-scale", type=float, default=0.0, help=SCALE_HELP)
+    p.add_argument("--max-boxes", type=int, default=0, help=BOXES_HELP)
     p.set_defaults(run=run)
 
     s = subparsers.add_parser(
@@ -64,6 +66,7 @@ def register(subparsers: Any) -> None:
     s.add_argument("--quality-power", type=float, nargs="+", default=[1.0], help=POWER_HELP)
     s.add_argument("--nms-radius", type=float, nargs="+", default=[0.0, 1.0, 2.0, 4.0], help=RADIUS_HELP)
     s.add_argument("--nms-size-scale", type=float, nargs="+", default=[0.0], help=SCALE_HELP)
+    s.add_argument("--max-boxes", type=int, nargs="+", default=[0], help=BOXES_HELP)
     s.set_defaults(run=run_sweep)
 
 
@@ -103,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     from priormap_perception.model.decode import BoxDecoding
 
     prior = _check_inputs(args)
-    decoding = BoxDecoding(args.quality_power, args.nms_radius, args.nms_size_scale)  # checked here
+    decoding = BoxDecoding(args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes)
     if args.out.exists() and not args.force:
         raise FailedPrecondition("out", f"{args.out} exists (pass --force to replace it)")
 
@@ -132,7 +135,7 @@ def run_sweep(args: argparse.Namespace) -> int:
     from priormap_apps.ablation.decoding import decoding_grid, sweep_decodings
 
     _check_inputs(args)
-    grid = decoding_grid(args.quality_power, args.nms_radius, args.nms_size_scale)
+    grid = decoding_grid(args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes)
     rows = sweep_decodings(
         args.checkpoint,
         args.data,

@@ -79,6 +79,7 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     assert main([*predict, "--force", "--store", str(tmp_path)]) == 2
     assert main([*predict, "--force", "--nms-radius", "-1"]) == 2
     assert main([*predict, "--force", "--quality-power", "nan"]) == 2
+    assert main([*predict, "--force", "--max-boxes", "-1"]) == 2
     assert main([*predict, "--force", "--merge-voxel-m", "0.5"]) == 2  # merging needs a prior store
     assert main([*predict, "--force", "--keep-contradicted"]) == 2  # and so does a stale prior
     assert main([*predict, "--force", "--merge-voxel-m", "nan", "--store", str(tmp_path)]) == 2
@@ -89,7 +90,7 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     argv = ["predict", "--checkpoint", str(out / "last.pt"), *common, "--out", str(thinned), "--logs", log_id]
     assert main([*argv, "--nms-radius", "2", "--quality-power", "2"]) == 0
     decoding = json.loads((thinned / "meta.json").read_text())["config"]["box_decoding"]
-    assert decoding == {"quality_power": 2.0, "nms_radius_m": 2.0, "nms_size_scale": 0.0}
+    assert decoding == {"quality_power": 2.0, "nms_radius_m": 2.0, "nms_size_scale": 0.0, "max_boxes": 0}
     assert json.loads(meta)["config"]["box_decoding"]["nms_radius_m"] == 0.0
     full, fewer = read_predictions(predictions), read_predictions(thinned)
     assert fewer.sample_ids() == full.sample_ids()
@@ -113,12 +114,15 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     ]
     assert main([*argv, "--nms-radius", "2", "2"]) == 2  # a repeated value: refused, nothing written
     assert not sweep.exists()
-    assert main([*argv, "--nms-radius", "30", "0", "--quality-power", "1", "0"]) == 0
+    assert (
+        main([*argv, "--nms-radius", "30", "0", "--quality-power", "1", "0", "--max-boxes", "0", "150"]) == 0
+    )
     rows = json.loads((sweep / "decoding.json").read_text())["rows"]
-    assert rows[0]["name"] == "power1-radius0-scale0" and len(rows) == 4
+    assert rows[0]["name"] == "power1-radius0-scale0" and len(rows) == 8
+    more = next(r for r in rows if r["name"] == "power1-radius0-scale0-boxes150")
     plain = next(r for r in rows if r["name"] == "power1-radius0-scale0")
     thinned = next(r for r in rows if r["name"] == "power1-radius30-scale0")
-    assert 0 < thinned["boxes"] < plain["boxes"]
+    assert 0 < thinned["boxes"] < plain["boxes"] < more["boxes"]
     # the plain row is `predict`'s own scoring of the same checkpoint
     eval_plain = json.loads((tmp_path / "ev" / "metrics.json").read_text())["results"][0]["detection"]
     assert plain["mAP"] == eval_plain["mAP"] and plain["CDS"] == eval_plain["CDS"]

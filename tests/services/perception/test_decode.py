@@ -64,6 +64,21 @@ def test_power_one_is_sparsedrive_and_other_powers_reorder() -> None:
             BoxDecoding(**bad)
 
 
+def test_more_pairs_score_a_second_class_of_an_anchor_and_leave_the_first_ranking_alone() -> None:
+    # two cars the model is sure of; the first is also, less likely, a box truck (class 1)
+    output = _output([(0.0, 0.0), (10.0, 0.0)], [[0.9, 0.3], [0.8, 0.01]], [1.0, 1.0])
+    (two,) = decode_detections(output, 2)
+    (three,) = decode_detections(output, 2, decoding=BoxDecoding(max_boxes=3))
+    assert two.label.tolist() == [0, 0] and three.label.tolist() == [0, 0, 1]
+    torch.testing.assert_close(three.score[:2], two.score)  # class 0's boxes, scores and order unchanged
+    assert three.center_m[2, 0].item() == 0.0  # the truck is the first anchor's box
+    (every,) = decode_detections(output, 2, decoding=BoxDecoding(max_boxes=100))
+    assert len(every.score) == 4  # at most every (anchor, class) pair
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InvalidArgument, match="max_boxes"):
+            BoxDecoding(max_boxes=bad)  # type: ignore[arg-type]
+
+
 def test_suppression_keeps_the_best_box_per_class_and_radius() -> None:
     centres = [(0.0, 0.0), (0.5, 0.0), (0.25, 0.0), (5.0, 0.0)]
     cls = [[0.9, 0.0], [0.8, 0.0], [0.0, 0.7], [0.6, 0.0]]  # anchor 2 is the other class

@@ -96,17 +96,24 @@ class BoxDecoding:
         nms_radius_m: > 0 drops, best first, a box within this BEV distance of a better box of its class.
         nms_size_scale: > 0 widens each box's radius to this times half its larger BEV extent (length or
             width), so that it scales with the object: about 2 m for a car at 1, 0.4 m for a person.
+        max_boxes: (anchor, class) pairs kept by the top-k before suppression (0: the model's
+            `num_output`). A pair only enters its own class's ranking, so more pairs let a less likely
+            class of an anchor (a box truck the model calls a car first) be scored without moving
+            any other class's boxes.
     """
 
     quality_power: float = 1.0
     nms_radius_m: float = 0.0
     nms_size_scale: float = 0.0
+    max_boxes: int = 0
 
     def __post_init__(self) -> None:
         for name in ("quality_power", "nms_radius_m", "nms_size_scale"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0 <= value < math.inf):  # also refuses NaN
                 raise InvalidArgument(name, f"must be a finite number >= 0, got {value!r}")
+        if isinstance(self.max_boxes, bool) or not isinstance(self.max_boxes, int) or self.max_boxes < 0:
+            raise InvalidArgument("max_boxes", f"must be a whole number >= 0, got {self.max_boxes!r}")
 
     @property
     def suppresses(self) -> bool:
@@ -132,7 +139,8 @@ def decode_detections(
 
     Args:
         output: the detection head's output.
-        num_output: pairs kept by the class-probability top-k (before any suppression).
+        num_output: pairs kept by the class-probability top-k (before any suppression), unless
+            `decoding.max_boxes` says otherwise.
         score_threshold: boxes scoring below it are dropped.
         decoding: the score's power on the centerness and the optional suppression.
     """
@@ -141,7 +149,7 @@ def decode_detections(
     B, A, K = scores.shape  # notation letters
     out = []
     for b in range(B):
-        top_scores, flat = scores[b].flatten().topk(min(num_output, A * K))
+        top_scores, flat = scores[b].flatten().topk(min(decoding.max_boxes or num_output, A * K))
         anchor, label = flat // K, flat % K
         quality = final.quality[b, anchor, 0].float().sigmoid()
         power = decoding.quality_power

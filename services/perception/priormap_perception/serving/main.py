@@ -79,7 +79,12 @@ async def serve(settings: PerceptionSettings) -> None:
         from priormap.errors import InvalidArgument
 
         raise InvalidArgument("checkpoint", "a checkpoint path is required (train one with `priormap train`)")
-    decoding = BoxDecoding(settings.box_quality_power, settings.box_nms_radius_m, settings.box_nms_size_scale)
+    decoding = BoxDecoding(
+        settings.box_quality_power,
+        settings.box_nms_radius_m,
+        settings.box_nms_size_scale,
+        settings.box_max_boxes,
+    )
     runner = await asyncio.to_thread(
         ModelRunner.from_checkpoint, settings.checkpoint, settings.device, decoding
     )

@@ -81,6 +81,9 @@ class PerceptionSettings(BaseSettings):
     box_nms_size_scale: float = Field(
         0.0, ge=0, le=10, description="widen that radius to this x half of the better box's larger extent"
     )
+    box_max_boxes: int = Field(
+        0, ge=0, le=10_000, description="(anchor, class) pairs kept before suppression (0: the model's)"
+    )
     max_message_bytes: int = Field(
         64 << 20, ge=1 << 20, description="largest gRPC message and REST body (REST answers 413 above)"
     )
