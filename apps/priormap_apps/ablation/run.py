@@ -100,8 +100,12 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     from priormap_perception.model.presets import preset
 
     model = with_overrides(preset(f"{config.model}:{row.variant}"), config.model_settings)
-    # Rows trained on whole-log streams keep the spec they were made with.
+    # Rows trained on whole-log streams, or with SparseDrive's class target, keep the spec they were
+    # made with before those settings existed.
     streams = {"segment": config.segment} if config.segment else {}
+    model_dict = config_to_dict(model)
+    if model.detection.cls_target == "one":
+        del model_dict["detection"]["cls_target"]
     return {
         "model_version": MODEL_VERSION,
         "row": row.name,
@@ -114,7 +118,7 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
         "seed": config.seed,
         "deterministic": True,
         "interval": config.interval,
-        "model": config_to_dict(model),
+        "model": model_dict,
         **streams,
     }
 

@@ -532,3 +532,18 @@ def test_stores_only_builds_the_rows_stores_and_trains_nothing(
     assert f"stores ready in {out / 'stores'}: geometry {train_logs} traversals" in printed
     assert (out / "stores" / "geometry").is_dir() and not (out / "stores" / "semantic").exists()
     assert not (out / "rows").exists() and not (out / "results.json").exists()
+
+
+def test_a_row_recorded_before_the_class_target_existed_is_the_same_row(tmp_path: Path) -> None:
+    from priormap_apps.ablation.run import row_spec
+
+    config, row = miniature(), ROWS["no-prior"]
+    spec = row_spec(config, row)
+    assert "cls_target" not in spec["model"]["detection"]  # SparseDrive's target: the record of before
+    (tmp_path / "rows" / "no-prior").mkdir(parents=True)
+    (tmp_path / "rows" / "no-prior" / "row.json").write_text(json.dumps(spec))
+    claim_row(config, row, tmp_path)  # accepted as it is
+    other = preset("miniature", model_settings=("detection.cls_target=centerness",))
+    assert row_spec(other, row)["model"]["detection"]["cls_target"] == "centerness"
+    with pytest.raises(FailedPrecondition, match="model"):
+        claim_row(other, row, tmp_path)
