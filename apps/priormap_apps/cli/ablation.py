@@ -67,6 +67,11 @@ def register(subparsers: Any) -> None:
     )
     add_settings_argument(p)
     p.set_defaults(run=run)
+    _register_seeds(subparsers)
+
+
+def _register_seeds(subparsers: Any) -> None:
+    """Add the `ablation-seeds` command."""
     seeds = subparsers.add_parser(
         "ablation-seeds",
         help="read finished ablation runs that differ only in their seed: per-seed and paired differences",

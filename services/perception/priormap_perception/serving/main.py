@@ -72,6 +72,16 @@ class TileEventListener:
             self._session = None
 
 
+def box_decoding(settings: PerceptionSettings) -> BoxDecoding:
+    """The service's box decoding, from its `box_*` settings."""
+    return BoxDecoding(
+        settings.box_quality_power,
+        settings.box_nms_radius_m,
+        settings.box_nms_size_scale,
+        settings.box_max_boxes,
+    )
+
+
 async def serve(settings: PerceptionSettings) -> None:
     """Run until SIGINT/SIGTERM."""
     torch.set_num_threads(compute_threads(settings.threads))
@@ -79,14 +89,8 @@ async def serve(settings: PerceptionSettings) -> None:
         from priormap.errors import InvalidArgument
 
         raise InvalidArgument("checkpoint", "a checkpoint path is required (train one with `priormap train`)")
-    decoding = BoxDecoding(
-        settings.box_quality_power,
-        settings.box_nms_radius_m,
-        settings.box_nms_size_scale,
-        settings.box_max_boxes,
-    )
     runner = await asyncio.to_thread(
-        ModelRunner.from_checkpoint, settings.checkpoint, settings.device, decoding
+        ModelRunner.from_checkpoint, settings.checkpoint, settings.device, box_decoding(settings)
     )
     priors = PriorSource(
         settings.maptile,
