@@ -105,7 +105,9 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     streams = {"segment": config.segment} if config.segment else {}
     model_dict = config_to_dict(model)
     if model.detection.cls_target == "one":
-        del model_dict["detection"]["cls_target"]
+        detection = dataclasses.asdict(model.detection)
+        del detection["cls_target"]
+        model_dict["detection"] = detection
     return {
         "model_version": MODEL_VERSION,
         "row": row.name,
