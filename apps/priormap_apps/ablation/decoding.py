@@ -30,9 +30,11 @@ Say = Callable[[str], None]
 
 
 def decoding_name(decoding: BoxDecoding) -> str:
-    """A directory-safe name, e.g. `power1-radius2-scale0` (`-boxes300` when it sets `max_boxes`)."""
+    """A directory-safe name, e.g. `power1-radius2-scale0` (`-boxes300`, `-fuse1`, `-vote0.5` when set)."""
     name = f"power{decoding.quality_power:g}-radius{decoding.nms_radius_m:g}-scale{decoding.nms_size_scale:g}"
-    return name + (f"-boxes{decoding.max_boxes}" if decoding.max_boxes else "")
+    name += f"-boxes{decoding.max_boxes}" if decoding.max_boxes else ""
+    name += f"-fuse{decoding.fuse_centers:g}" if decoding.fuse_centers else ""
+    return name + (f"-vote{decoding.vote:g}" if decoding.vote else "")
 
 
 def decoding_grid(
@@ -40,6 +42,8 @@ def decoding_grid(
     nms_radii_m: Sequence[float],
     nms_size_scales: Sequence[float],
     max_boxes: Sequence[int] = (0,),
+    fuse_centers: Sequence[float] = (0.0,),
+    votes: Sequence[float] = (0.0,),
 ) -> tuple[BoxDecoding, ...]:
     """Every combination, SparseDrive's own decoding first when the grid holds it.
 
@@ -51,11 +55,13 @@ def decoding_grid(
         ("nms_radius_m", nms_radii_m),
         ("nms_size_scale", nms_size_scales),
         ("max_boxes", max_boxes),
+        ("fuse_centers", fuse_centers),
+        ("vote", votes),
     ):
         if not values or len(set(values)) != len(values):
             raise InvalidArgument(name, f"needs distinct values, got {list(values)}")
-    combinations = itertools.product(quality_powers, nms_radii_m, nms_size_scales, max_boxes)
-    grid = [BoxDecoding(p, r, s, k) for p, r, s, k in combinations]
+    axes = (quality_powers, nms_radii_m, nms_size_scales, max_boxes, fuse_centers, votes)
+    grid = [BoxDecoding(*values) for values in itertools.product(*axes)]
     return tuple(sorted(grid, key=lambda d: d != BoxDecoding()))
 
 
@@ -178,14 +184,14 @@ def decoding_markdown(rows: Sequence[DecodingRow], samples: int, split: str) -> 
         f"better box's larger extent. Recall per threshold ({thresholds} m); precision and P(TP > FP) "
         f"at {thresholds_m[tp]:g} m.",
         "",
-        "| power | radius m | scale | top-k | det mAP | ΔmAP | CDS | mATE | boxes | recall | precision "
-        "| P(TP > FP) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---|---:|---:|",
+        "| power | radius m | scale | top-k | fuse | vote | det mAP | ΔmAP | CDS | mATE | boxes | recall "
+        "| precision | P(TP > FP) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---|---:|---:|",
     ]
     for r in rows:
         d = r.decoding
         cells = [f"{d.quality_power:g}", f"{d.nms_radius_m:g}", f"{d.nms_size_scale:g}"]
-        cells += [str(d.max_boxes or "model"), _cell(r.map)]
+        cells += [str(d.max_boxes or "model"), f"{d.fuse_centers:g}", f"{d.vote:g}", _cell(r.map)]
         p = r.pooled
         cells += [_cell(r.map - base.map, "+.3f"), _cell(r.cds), _cell(r.mate, ".2f"), str(p.num_dt)]
         cells += [" / ".join(_cell(v, ".2f") for v in p.recall), _cell(p.precision[tp])]
@@ -204,6 +210,8 @@ def plot_decodings(rows: Sequence[DecodingRow], path: Path) -> Path:
     labels = [
         f"p{r.decoding.quality_power:g} r{r.decoding.nms_radius_m:g} s{r.decoding.nms_size_scale:g}"
         + (f" k{r.decoding.max_boxes}" if r.decoding.max_boxes else "")
+        + (f" f{r.decoding.fuse_centers:g}" if r.decoding.fuse_centers else "")
+        + (f" v{r.decoding.vote:g}" if r.decoding.vote else "")
         for r in rows
     ]
     x = range(len(rows))

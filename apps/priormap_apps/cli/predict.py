@@ -29,6 +29,8 @@ POWER_HELP = "box score = class probability x centerness ** power (1: SparseDriv
 RADIUS_HELP = "drop a box within this BEV distance (m) of a better box of its class (0: off, as SparseDrive)"
 SCALE_HELP = "widen a box's suppression radius to this x half its larger BEV extent (0: off)"
 BOXES_HELP = "(anchor, class) pairs kept per sample before suppression (0: the model's num_output)"
+FUSE_HELP = "with suppression, move a kept box this far (0-1) to the mean centre of the boxes it suppressed"
+VOTE_HELP = "with suppression, let the boxes a kept box suppressed raise its score (0-1; 1: a noisy-or)"
 
 
 def register(subparsers: Any) -> None:
@@ -55,6 +57,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--nms-radius", type=float, default=0.0, help=RADIUS_HELP)
     p.add_argument("--nms-size-scale", type=float, default=0.0, help=SCALE_HELP)
     p.add_argument("--max-boxes", type=int, default=0, help=BOXES_HELP)
+    p.add_argument("--fuse-centers", type=float, default=0.0, help=FUSE_HELP)
+    p.add_argument("--vote", type=float, default=0.0, help=VOTE_HELP)
     p.set_defaults(run=run)
 
     s = subparsers.add_parser(
@@ -67,6 +71,8 @@ def register(subparsers: Any) -> None:
     s.add_argument("--nms-radius", type=float, nargs="+", default=[0.0, 1.0, 2.0, 4.0], help=RADIUS_HELP)
     s.add_argument("--nms-size-scale", type=float, nargs="+", default=[0.0], help=SCALE_HELP)
     s.add_argument("--max-boxes", type=int, nargs="+", default=[0], help=BOXES_HELP)
+    s.add_argument("--fuse-centers", type=float, nargs="+", default=[0.0], help=FUSE_HELP)
+    s.add_argument("--vote", type=float, nargs="+", default=[0.0], help=VOTE_HELP)
     s.set_defaults(run=run_sweep)
 
 
@@ -106,7 +112,9 @@ def run(args: argparse.Namespace) -> int:
     from priormap_perception.model.decode import BoxDecoding
 
     prior = _check_inputs(args)
-    decoding = BoxDecoding(args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes)
+    decoding = BoxDecoding(
+        args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes, args.fuse_centers, args.vote
+    )
     if args.out.exists() and not args.force:
         raise FailedPrecondition("out", f"{args.out} exists (pass --force to replace it)")
 
@@ -135,7 +143,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     from priormap_apps.ablation.decoding import decoding_grid, sweep_decodings
 
     _check_inputs(args)
-    grid = decoding_grid(args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes)
+    axes = (args.quality_power, args.nms_radius, args.nms_size_scale, args.max_boxes, args.fuse_centers)
+    grid = decoding_grid(*axes, args.vote)
     rows = sweep_decodings(
         args.checkpoint,
         args.data,

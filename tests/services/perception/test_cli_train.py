@@ -88,9 +88,12 @@ def test_train_on_chosen_logs_then_predict_and_evaluate(tmp_path: Path) -> None:
     # the decoding settings are recorded with the predictions, and suppression only removes boxes
     thinned = tmp_path / "pred-nms"
     argv = ["predict", "--checkpoint", str(out / "last.pt"), *common, "--out", str(thinned), "--logs", log_id]
-    assert main([*argv, "--nms-radius", "2", "--quality-power", "2"]) == 0
+    assert main([*argv, "--nms-radius", "2", "--quality-power", "2", "--vote", "1"]) == 0
     decoding = json.loads((thinned / "meta.json").read_text())["config"]["box_decoding"]
-    assert decoding == {"quality_power": 2.0, "nms_radius_m": 2.0, "nms_size_scale": 0.0, "max_boxes": 0}
+    assert decoding == {
+        **{"quality_power": 2.0, "nms_radius_m": 2.0, "nms_size_scale": 0.0, "max_boxes": 0},
+        **{"fuse_centers": 0.0, "vote": 1.0},
+    }
     assert json.loads(meta)["config"]["box_decoding"]["nms_radius_m"] == 0.0
     full, fewer = read_predictions(predictions), read_predictions(thinned)
     assert fewer.sample_ids() == full.sample_ids()

@@ -1,4 +1,4 @@
-"""Box decoding at inference: the centerness power and the per-class circle suppression."""
+"""Box decoding at inference: the centerness power, the per-class circle suppression and its clusters."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from priormap.errors import InvalidArgument
-from priormap_perception.model.decode import BoxDecoding, decode_detections, suppress_near
+from priormap_perception.model.decode import BoxDecoding, cluster_near, decode_detections, suppress_near
 from priormap_perception.model.heads.detection import DetectionLayerOutput, DetectionOutput
 
 
@@ -79,6 +79,39 @@ def test_more_pairs_score_a_second_class_of_an_anchor_and_leave_the_first_rankin
             BoxDecoding(max_boxes=bad)  # type: ignore[arg-type]
 
 
+def test_each_box_joins_the_first_better_kept_box_of_its_class() -> None:
+    xy = torch.tensor([[0.0, 0.0], [0.8, 0.0], [1.6, 0.0], [0.4, 0.0], [0.2, 0.0]])
+    label = torch.tensor([0, 0, 0, 0, 1])
+    # box 1 joins 0; box 2 is 1.6 m from 0 and 0.8 m from 1, which is not kept: box 2 stays
+    assert cluster_near(xy, label, 1.0).tolist() == [0, 0, 2, 0, 4]
+
+
+def test_fused_centres_and_votes_follow_the_suppressed_boxes() -> None:
+    # two boxes of one car, 0.6 m apart, and a lone box of another car 10 m off
+    centres = [(0.0, 0.0), (0.6, 0.0), (10.0, 0.0)]
+    output = _output(centres, [[0.6], [0.3], [0.5]], [1.0, 1.0, 1.0])
+    (plain,) = decode_detections(output, 3, decoding=BoxDecoding(nms_radius_m=1))
+    assert plain.center_m[:, 0].tolist() == [0.0, 10.0]
+    (fused,) = decode_detections(output, 3, decoding=BoxDecoding(nms_radius_m=1, fuse_centers=1))
+    torch.testing.assert_close(fused.center_m[:, 0], torch.tensor([0.2, 10.0]))  # (0.6*0 + 0.3*0.6) / 0.9
+    torch.testing.assert_close(fused.score, plain.score)
+    (half,) = decode_detections(output, 3, decoding=BoxDecoding(nms_radius_m=1, fuse_centers=0.5))
+    torch.testing.assert_close(half.center_m[0, 0], torch.tensor(0.1))
+    (voted,) = decode_detections(output, 3, decoding=BoxDecoding(nms_radius_m=1, vote=1))
+    # a noisy-or of the pair; the lone box unchanged
+    torch.testing.assert_close(voted.score, torch.tensor([1 - 0.4 * 0.7, 0.5]))
+    assert voted.center_m[:, 0].tolist() == [0.0, 10.0]
+    # a vote can reorder: the lone box outranks a pair once the pair is weak
+    weak = _output(centres, [[0.45], [0.1], [0.5]], [1.0, 1.0, 1.0])
+    (reordered,) = decode_detections(weak, 3, decoding=BoxDecoding(nms_radius_m=1, vote=1))
+    assert reordered.center_m[:, 0].tolist() == [0.0, 10.0]  # 1 - 0.55 * 0.9 = 0.505 > 0.5
+    (half_vote,) = decode_detections(weak, 3, decoding=BoxDecoding(nms_radius_m=1, vote=0.5))
+    assert half_vote.center_m[:, 0].tolist() == [10.0, 0.0]  # 1 - 0.55 * 0.95 = 0.4775 < 0.5
+    for bad in ({"fuse_centers": 1.5}, {"vote": -0.1}, {"vote": math.nan}):
+        with pytest.raises(InvalidArgument, match=next(iter(bad))):
+            BoxDecoding(**bad)
+
+
 def test_suppression_keeps_the_best_box_per_class_and_radius() -> None:
     centres = [(0.0, 0.0), (0.5, 0.0), (0.25, 0.0), (5.0, 0.0)]
     cls = [[0.9, 0.0], [0.8, 0.0], [0.0, 0.7], [0.6, 0.0]]  # anchor 2 is the other class
@@ -112,12 +145,19 @@ def test_the_service_runs_the_decoding_of_its_settings(monkeypatch: pytest.Monke
     from priormap_perception.model.model import PerceptionModel
     from priormap_perception.model.presets import preset
     from priormap_perception.serving.frames import FrameInput
+    from priormap_perception.serving.main import box_decoding
     from priormap_perception.serving.runner import ModelRunner
     from priormap_perception.serving.settings import load_settings
 
     monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_NMS_RADIUS_M", "4")
     settings = load_settings()
     assert (settings.box_nms_radius_m, settings.box_quality_power, settings.box_nms_size_scale) == (4, 1, 0)
+    monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_VOTE", "0.5")
+    assert box_decoding(load_settings()) == BoxDecoding(nms_radius_m=4, vote=0.5)
+    monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_VOTE", "2")
+    with pytest.raises(ValidationError, match="box_vote"):
+        load_settings()
+    monkeypatch.delenv("PRIORMAP_PERCEPTION_BOX_VOTE")
     monkeypatch.setenv("PRIORMAP_PERCEPTION_BOX_NMS_RADIUS_M", "-1")
     with pytest.raises(ValidationError, match="box_nms_radius_m"):
         load_settings()

@@ -5,7 +5,8 @@ its centerness, without NMS: one-to-one matching teaches a trained head one box 
 inference-time options, both off by default, serve a head that has not got there: a power on the
 centerness (how far the score trusts the predicted localisation over the class) and a greedy per-class
 suppression by BEV centre distance (CenterPoint's circle NMS), since the AV2 evaluator counts every
-further box near an object as a false positive.
+further box near an object as a false positive. The suppression's clusters can also vote: the boxes a
+kept box suppressed raise its score (several queries agreeing on an object), or pull its centre.
 
 Outputs live in the model's ego frame (the physical ego frame at inference, where no augmentation is applied).
 """
@@ -61,10 +62,11 @@ class MapElements:
     label: Tensor
 
 
-def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float | Tensor) -> Tensor:
-    """Greedy circle NMS: the boxes to keep, dropping a box within `radius_m` of a kept box of its class.
+def cluster_near(center_xy: Tensor, label: Tensor, radius_m: float | Tensor) -> Tensor:
+    """Greedy circle NMS as clusters: for each box, the kept box it belongs to (itself when kept).
 
-    Boxes are taken best first, so a box is only ever dropped for a better one.
+    Boxes are taken best first; a box within `radius_m` of a kept box of its class joins the first
+    such box instead of being kept, so a box only ever joins a better one.
 
     Args:
         center_xy: (M, 2) centres, sorted best first.
@@ -73,18 +75,57 @@ def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float | Tensor) ->
             suppresses within).
 
     Returns:
-        (M,) bool mask of the kept boxes.
+        (M,) long: the index of each box's kept box.
     """
     m = center_xy.shape[0]
     xy = center_xy.double()
     radius = torch.as_tensor(radius_m, dtype=torch.float64, device=xy.device).reshape(-1, 1)
     close = (torch.cdist(xy, xy) < radius) & (label[:, None] == label[None, :])
     close = close.triu(diagonal=1).cpu()  # row i: the worse boxes that box i suppresses
-    keep = torch.ones(m, dtype=torch.bool)
+    free = torch.ones(m, dtype=torch.bool)
+    owner = torch.arange(m)
     for i in range(m):
-        if keep[i]:
-            keep &= ~close[i]
-    return keep.to(center_xy.device)
+        if free[i]:
+            joined = free & close[i]
+            owner[joined] = i
+            free &= ~joined
+    return owner.to(center_xy.device)
+
+
+def suppress_near(center_xy: Tensor, label: Tensor, radius_m: float | Tensor) -> Tensor:
+    """Greedy circle NMS: the (M,) bool mask of the boxes kept (arguments as `cluster_near`)."""
+    owner = cluster_near(center_xy, label, radius_m)
+    return owner == torch.arange(owner.shape[0], device=owner.device)
+
+
+def fuse_clusters(
+    box: Tensor, score: Tensor, owner: Tensor, fuse_centers: float, vote: float
+) -> tuple[Tensor, Tensor]:
+    """Each kept box's centre and score from its cluster (the kept box and the boxes that joined it).
+
+    The centre moves `fuse_centers` of the way to the cluster's score-weighted mean centre; the score
+    becomes 1 - (1 - s_kept) * prod(1 - vote * s_joined), so several boxes agreeing on an object raise it
+    (0: unchanged; 1: a noisy-or). Rows of boxes that joined another are returned unchanged.
+    """
+    box, score = box.clone(), score.clone()
+    m = score.shape[0]
+    weight = score.double()
+    if fuse_centers > 0:
+        centre = box[:, X : Z + 1].double()
+        total = torch.zeros(m, dtype=torch.float64, device=box.device).index_add_(0, owner, weight)
+        summed = torch.zeros(m, 3, dtype=torch.float64, device=box.device)
+        summed.index_add_(0, owner, centre * weight[:, None])
+        mean = summed / total.clamp(min=1e-12)[:, None]
+        kept = owner == torch.arange(m, device=box.device)
+        moved = centre + fuse_centers * (mean - centre)
+        box[kept, X : Z + 1] = moved[kept].to(box.dtype)
+    if vote > 0:
+        joined = owner != torch.arange(m, device=box.device)
+        log_miss = torch.zeros(m, dtype=torch.float64, device=box.device)
+        log_miss.index_add_(0, owner[joined], torch.log1p(-vote * weight[joined].clamp(max=1 - 1e-12)))
+        miss = (1 - weight) * log_miss.exp()
+        score = torch.where(joined, score, (1 - miss).to(score.dtype))
+    return box, score
 
 
 @dataclass(frozen=True)
@@ -100,12 +141,18 @@ class BoxDecoding:
             `num_output`). A pair only enters its own class's ranking, so more pairs let a less likely
             class of an anchor (a box truck the model calls a car first) be scored without moving
             any other class's boxes.
+        fuse_centers: with suppression, how far (0 to 1) a kept box's centre moves to the score-weighted
+            mean centre of the boxes it suppressed and its own.
+        vote: with suppression, how much (0 to 1) the boxes a kept box suppressed raise its score
+            (`fuse_clusters`).
     """
 
     quality_power: float = 1.0
     nms_radius_m: float = 0.0
     nms_size_scale: float = 0.0
     max_boxes: int = 0
+    fuse_centers: float = 0.0
+    vote: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("quality_power", "nms_radius_m", "nms_size_scale"):
@@ -114,6 +161,10 @@ class BoxDecoding:
                 raise InvalidArgument(name, f"must be a finite number >= 0, got {value!r}")
         if isinstance(self.max_boxes, bool) or not isinstance(self.max_boxes, int) or self.max_boxes < 0:
             raise InvalidArgument("max_boxes", f"must be a whole number >= 0, got {self.max_boxes!r}")
+        for name in ("fuse_centers", "vote"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0 <= value <= 1):
+                raise InvalidArgument(name, f"must be a number in [0, 1], got {value!r}")
 
     @property
     def suppresses(self) -> bool:
@@ -162,7 +213,11 @@ def decode_detections(
         if decoding.suppresses:
             half_extent = box[:, W : L + 1].exp().amax(-1) / 2
             radius = (decoding.nms_size_scale * half_extent).clamp(min=decoding.nms_radius_m)
-            kept = suppress_near(box[:, X : X + 2], label, radius)
+            owner = cluster_near(box[:, X : X + 2], label, radius)
+            if decoding.fuse_centers > 0 or decoding.vote > 0:
+                box, top_scores = fuse_clusters(box, top_scores, owner, decoding.fuse_centers, decoding.vote)
+            kept = (owner == torch.arange(owner.shape[0], device=owner.device)).nonzero()[:, 0]
+            kept = kept[top_scores[kept].argsort(descending=True, stable=True)]
             anchor, label, top_scores, box = anchor[kept], label[kept], top_scores[kept], box[kept]
         size_wlh = box[:, W : H + 1].exp()
         out.append(

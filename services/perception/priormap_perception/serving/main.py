@@ -79,6 +79,8 @@ def box_decoding(settings: PerceptionSettings) -> BoxDecoding:
         settings.box_nms_radius_m,
         settings.box_nms_size_scale,
         settings.box_max_boxes,
+        settings.box_fuse_centers,
+        settings.box_vote,
     )
 
 

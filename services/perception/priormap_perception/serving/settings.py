@@ -84,6 +84,12 @@ class PerceptionSettings(BaseSettings):
     box_max_boxes: int = Field(
         0, ge=0, le=10_000, description="(anchor, class) pairs kept before suppression (0: the model's)"
     )
+    box_fuse_centers: float = Field(
+        0.0, ge=0, le=1, description="move a kept box this far to the mean centre of the boxes it suppressed"
+    )
+    box_vote: float = Field(
+        0.0, ge=0, le=1, description="let the boxes a kept box suppressed raise its score (1: a noisy-or)"
+    )
     max_message_bytes: int = Field(
         64 << 20, ge=1 << 20, description="largest gRPC message and REST body (REST answers 413 above)"
     )
