@@ -225,7 +225,9 @@ def report_markdown(figures: dict[str, Any]) -> str:
     lines.append(
         f"Area: {figures['flagged_area_m2']:.1f} m² flagged, "
         f"{figures['false_area_m2']:.1f} m² of it outside every change "
-        f"(area precision {figures['area_precision']})."
+        f"(area precision {figures['area_precision']}); of the false area, "
+        + ", ".join(f"{k} {v:.1f} m²" for k, v in figures["false_area_by_kind_m2"].items())
+        + "."
     )
     lines += ["", "| change | kind | detectable at | flagged area (m²) |", "| --- | --- | --- | ---: |"]
     lines += [

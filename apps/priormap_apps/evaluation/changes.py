@@ -196,7 +196,18 @@ def score_changes(
         "area_precision": round(1 - len(false_cells) / len(flagged_set), 3) if flagged_set else None,
         "flagged_area_m2": len(flagged_set) * CHANGE_CELL_M**2,
         "false_area_m2": len(false_cells) * CHANGE_CELL_M**2,
+        "false_area_by_kind_m2": _area_by_kind(false_cells, flagged),
         "changes": per_change,
+    }
+
+
+def _area_by_kind(
+    cells: set[tuple[int, int]], flagged: Mapping[tuple[int, int], tuple[int, int]]
+) -> dict[str, float]:
+    """The area of `cells` per detector kind that flagged them (a cell flagged as two counts twice)."""
+    return {
+        name: sum(1 for c in cells if flagged[c][0] & bit) * CHANGE_CELL_M**2
+        for bit, name in sorted(KIND_NAMES.items())
     }
 
 

@@ -48,6 +48,7 @@ def test_found_area_right_kind_and_latency() -> None:
     d = figures["kinds"]["divider_removed"]
     assert (d["detectable"], d["flagged"], d["area_recall"]) == (1, 0, 0.0)
     assert figures["false_area_m2"] == 0.25 and 0.97 < figures["area_precision"] < 1.0
+    assert figures["false_area_by_kind_m2"] == {"removed": 0.0, "added": 0.25, "appearance": 0.0}
     assert figures["tiles"] == {"flagged": 1, "expected": 1, "precision": 1.0, "recall": 1.0}
 
 
