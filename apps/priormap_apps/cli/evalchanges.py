@@ -39,6 +39,13 @@ def register(subparsers: Any) -> None:
         help="compact the map after every k-th log, so a drive reads its tiles' merged voxels and the "
         "layers since, not every earlier drive's layers (0: never)",
     )
+    parser.add_argument(
+        "--build-cache",
+        type=Path,
+        default=None,
+        help="keep each drive's build here and reuse it in a later run with the same world, options and "
+        "builder, so a detector change is re-scored without reconstructing again (default: none)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -61,7 +68,12 @@ def run(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
     )
     figures = run_change_eval(
-        args.world, args.out, options, planes=args.planes, compact_every=args.compact_every
+        args.world,
+        args.out,
+        options,
+        planes=args.planes,
+        compact_every=args.compact_every,
+        build_cache=args.build_cache,
     )
     print(report_markdown(figures))
     print(json.dumps({"out": str(args.out)}))

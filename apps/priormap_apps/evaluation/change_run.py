@@ -12,7 +12,9 @@ the layers since, not every earlier drive's layers, as in a fleet's map.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import pickle
 import time
 import urllib.request
 from collections.abc import Callable
@@ -26,6 +28,7 @@ from priormap.errors import FailedPrecondition, InvalidArgument
 from priormap.mapformat import TileKey
 from priormap.processes import ServiceProcess, free_port
 from priormap_apps.evaluation.changes import ChangeTruth, plot_changes, score_changes
+from priormap_mapbuilder import BUILDER_VERSION
 from priormap_mapbuilder.builder import (
     BuilderEnvironment,
     IngestOptions,
@@ -95,10 +98,12 @@ def run_change_eval(
     planes: int = 32,
     say: Callable[[str], None] = print,
     compact_every: int = 0,
+    build_cache: Path | None = None,
 ) -> dict[str, Any]:
     """Ingest every log of `world` in time order through a real map-tile process; score; write the report.
 
-    `compact_every` > 0 compacts the store after every that many logs (0: never).
+    `compact_every` > 0 compacts the store after every that many logs (0: never); `build_cache` keeps
+    and reuses each drive's build (see the module docstring).
     """
     if compact_every < 0:
         raise InvalidArgument("compact_every", f"must be >= 0, got {compact_every}")
@@ -127,7 +132,7 @@ def run_change_eval(
         writer = LayerWriter(target)
         for i, log in enumerate(logs):
             t0 = time.monotonic()
-            built = build_drive(log, options, env)
+            built, cached = _build(log, options, env, planes, build_cache)
             log_times[built.meta.log_id] = built.meta.start_time_ns
             for change_id in _near_changes(built, truths):
                 near[change_id].append(built.meta.log_id)
@@ -143,7 +148,7 @@ def run_change_eval(
             say(
                 f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
                 f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s: "
-                f"build {t1 - t0:.0f} s, prior read {parts['prior']:.1f} s, "
+                f"build {t1 - t0:.0f} s{' (cached)' if cached else ''}, prior read {parts['prior']:.1f} s, "
                 f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s)"
             )
         docs = fetch_changes(http_base, city)
@@ -161,6 +166,31 @@ def run_change_eval(
     (out / "changes.md").write_text(report_markdown(figures))
     plot_changes(truths, docs, out / "changes.png")
     return figures
+
+
+def _build(
+    log: Path, options: IngestOptions, env: BuilderEnvironment, planes: int, cache: Path | None
+) -> tuple[BuiltTraversal, bool]:
+    """The drive's build, and whether it came from `cache` (a build by the same world, options, builder)."""
+    if cache is None:
+        return build_drive(log, options, env), False
+    key = {
+        "world": hashlib.sha256((log.parent.parent / "world.json").read_bytes()).hexdigest(),
+        "log": log.name,
+        "options": options.to_json(),
+        "planes": planes,
+        "builder": BUILDER_VERSION,
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = cache / f"{log.name}-{digest}.pkl"
+    if path.is_file():
+        return pickle.loads(path.read_bytes()), True  # a cache this command wrote
+    built = build_drive(log, options, env)
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial")
+    partial.write_bytes(pickle.dumps(built, protocol=pickle.HIGHEST_PROTOCOL))
+    partial.replace(path)
+    return built, False
 
 
 def compact_store(store: Path, city: str) -> list[CompactionResult]:

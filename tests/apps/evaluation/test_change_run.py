@@ -16,18 +16,9 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     world = tmp_path / "world"
     generate_world(WORLD, world)
     out = tmp_path / "eval"
-    done = run_priormap(
-        "eval-changes",
-        "--world",
-        str(world),
-        "--out",
-        str(out),
-        "--backend",
-        "oracle",
-        "--frame-stride",
-        "1",
-        timeout=600,
-    )
+    argv = ["eval-changes", "--world", str(world), "--backend", "oracle", "--frame-stride", "1"]
+    argv += ["--build-cache", str(tmp_path / "builds")]
+    done = run_priormap(*argv, "--out", str(out), timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     figures = json.loads((out / "changes.json").read_text())
     assert set(figures["kinds"]) == {"barrier", "divider_removed", "building", "parked_row"}
@@ -37,6 +28,11 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     assert "log 4/4" in printed
     for part in ("build", "prior read", "compare", "write"):  # each drive's time, split
         assert f"{part} " in printed.split("log 4/4")[1].splitlines()[0]
+    # a second run reads every drive's build from the cache and finds the same changes
+    again = run_priormap(*argv, "--out", str(tmp_path / "again"), timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (again.stdout + again.stderr).count("(cached)") == 4 and "(cached)" not in printed
+    assert json.loads((tmp_path / "again" / "changes.json").read_text()) == figures
 
 
 def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
