@@ -46,7 +46,43 @@ def register(subparsers: Any) -> None:
         help="keep each drive's build here and reuse it in a later run with the same world, options and "
         "builder, so a detector change is re-scored without reconstructing again (default: none)",
     )
+    parser.add_argument(
+        "--detector",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change detector thresholds (fields of ChangeConfig, e.g. min_through_views=3); default: "
+        "the map builder's",
+    )
     parser.set_defaults(run=run)
+
+
+def detector_config(pairs: list[str]) -> Any:
+    """A `ChangeConfig` with the KEY=VALUE fields set (None when there are none).
+
+    Raises:
+        InvalidArgument: a pair is malformed, names no field, or its value is not of the field's type.
+    """
+    import dataclasses
+
+    from priormap.errors import InvalidArgument
+    from priormap_mapbuilder.changes import ChangeConfig
+
+    if not pairs:
+        return None
+    defaults = ChangeConfig()
+    fields = {f.name for f in dataclasses.fields(ChangeConfig)}
+    values: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or key not in fields:
+            raise InvalidArgument("detector", f"{pair!r}: want KEY=VALUE with KEY one of {sorted(fields)}")
+        kind = type(getattr(defaults, key))
+        try:
+            values[key] = kind(text) if kind is not int else int(text, 10)
+        except ValueError as err:
+            raise InvalidArgument("detector", f"{pair!r}: {key} takes a {kind.__name__}") from err
+    return dataclasses.replace(defaults, **values)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         planes=args.planes,
         compact_every=args.compact_every,
         build_cache=args.build_cache,
+        detector=detector_config(args.detector),
     )
     print(report_markdown(figures))
     print(json.dumps({"out": str(args.out)}))

@@ -12,6 +12,7 @@ the layers since, not every earlier drive's layers, as in a fleet's map.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import pickle
@@ -36,6 +37,7 @@ from priormap_mapbuilder.builder import (
     build_drive,
     open_drive,
 )
+from priormap_mapbuilder.changes import ChangeConfig
 from priormap_mapbuilder.pipeline import BuiltTraversal
 from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 from priormap_maptile.compactor import CompactionResult
@@ -99,11 +101,13 @@ def run_change_eval(
     say: Callable[[str], None] = print,
     compact_every: int = 0,
     build_cache: Path | None = None,
+    detector: ChangeConfig | None = None,
 ) -> dict[str, Any]:
     """Ingest every log of `world` in time order through a real map-tile process; score; write the report.
 
     `compact_every` > 0 compacts the store after every that many logs (0: never); `build_cache` keeps
-    and reuses each drive's build (see the module docstring).
+    and reuses each drive's build (see the module docstring); `detector` sets the change
+    detector's thresholds (default: the builder's).
     """
     if compact_every < 0:
         raise InvalidArgument("compact_every", f"must be >= 0, got {compact_every}")
@@ -129,7 +133,7 @@ def run_change_eval(
     log_times: dict[str, int] = {}
     try:
         service.wait_healthy(target)
-        writer = LayerWriter(target)
+        writer = LayerWriter(target, change_config=detector)
         for i, log in enumerate(logs):
             t0 = time.monotonic()
             built, cached = _build(log, options, env, planes, build_cache)
@@ -161,6 +165,7 @@ def run_change_eval(
         "frame_stride": options.frame_stride,
         "logs": len(logs),
         "compact_every": compact_every,
+        "detector": dataclasses.asdict(detector or ChangeConfig()),
     }
     (out / "changes.json").write_text(json.dumps(figures, indent=2))
     (out / "changes.md").write_text(report_markdown(figures))

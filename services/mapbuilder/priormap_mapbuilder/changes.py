@@ -11,6 +11,8 @@ Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
   above the ground that the prior observed in that very cell, and in front of prior ground in several
   views: the prior saw through where the new surface stands (so new coverage, a facade seen for the
   first time, is not mistaken for change). Ground lies below the cameras: a roof or a tree crown is none.
+  The new drive must agree with itself: a point that more of its own views see through than confirm is
+  a depth error of one view (stereo noise floating in free space), not a new surface.
 - **appearance**: cells whose ground both observed, bright (lane paint, relative to the median ground of
   the drive the point came from: lighting differs between drives) in one drive and with nothing bright
   around in the other: paint removed or added. The prior's ground points there are contradicted like
@@ -59,6 +61,8 @@ class ChangeConfig:
             `margin_m + rel_margin * depth`; it is confirmed within the same tolerance.
         min_through_views: views that must see through a prior point to contradict it, and in which a
             new point must stand in front of a prior point to count as added.
+        max_self_through_share: an added point's own drive sees through it in at most this share of the
+            views that see through or confirm it (1: no self-check).
         min_cell_points: contradicted or added points a cell needs.
         removed_share: and the share of the cell's prior points that are contradicted.
         clearance_m: an added point has no prior point closer than this.
@@ -80,6 +84,7 @@ class ChangeConfig:
     margin_m: float = 0.5
     rel_margin: float = 0.05
     min_through_views: int = 2
+    max_self_through_share: float = 0.5
     min_cell_points: int = 2
     removed_share: float = 0.3
     clearance_m: float = 0.45
@@ -98,6 +103,8 @@ class ChangeConfig:
             raise InvalidArgument("change_config", "depths, margins and clearance must be positive")
         if self.min_through_views < 1 or self.min_cell_points < 1 or self.min_region_cells < 1:
             raise InvalidArgument("change_config", "counts must be >= 1")
+        if not 0.0 <= self.max_self_through_share <= 1.0:
+            raise InvalidArgument("change_config", "max_self_through_share in [0, 1]")
         if not 0.0 < self.removed_share <= 1.0 or self.evidence_width_px < 8:
             raise InvalidArgument("change_config", "removed_share in (0, 1], evidence width >= 8 px")
 
@@ -175,25 +182,47 @@ def _in_reach(order: NDArrayI64, xyz: NDArrayF64, xs: NDArrayF64, centre: NDArra
     return near
 
 
+@dataclass(frozen=True, eq=False)
+class CandidateViews:
+    """Per candidate new point (P,), counts of the new drive's views.
+
+    Attributes:
+        occludes: views in which it stands in front of prior *ground* at its pixel: the prior saw that
+            ground, so nothing stood where the new surface is. (Any prior point would not do: a
+            building's far facade, seen from another street, lies behind its near facade, which the
+            prior may simply never have seen.)
+        through: views whose depth at its pixel lies beyond it (the drive saw through it itself);
+        confirmed: views whose depth there is its own.
+    """
+
+    occludes: NDArrayI64
+    through: NDArrayI64
+    confirmed: NDArrayI64
+
+    def added(self, cfg: ChangeConfig) -> NDArrayBool:
+        """(P,) candidates that stand where the prior saw through, and that their own drive agrees with."""
+        seen = self.through + self.confirmed
+        agreed = self.through <= cfg.max_self_through_share * seen
+        return (self.occludes >= cfg.min_through_views) & agreed
+
+
 def visibility(
     prior: NDArrayF64,
     prior_ground: NDArrayBool,
     candidates: NDArrayF64,
     views: Sequence[ViewDepth],
     cfg: ChangeConfig,
-) -> tuple[NDArrayBool, NDArrayI64]:
+) -> tuple[NDArrayBool, CandidateViews]:
     """Both tests against the new drive's views, one projection of the prior per view.
 
     Returns:
         (N,) prior points that at least `min_through_views` views see through and none confirms;
-        (P,) per candidate new point, the views in which it stands in front of prior *ground* at its
-        pixel: the prior saw that ground, so nothing stood where the new surface is. (Any prior point
-        would not do: a building's far facade, seen from another street, lies behind its near facade,
-        which the prior may simply never have seen.)
+        the candidates' view counts (`CandidateViews`).
     """
     through = np.zeros(len(prior), np.int32)
     confirmed = np.zeros(len(prior), np.int32)
     occludes = np.zeros(len(candidates), np.int64)
+    c_through, c_confirmed = np.zeros_like(occludes), np.zeros_like(occludes)
     order = np.argsort(prior[:, 0], kind="stable")
     c_order = np.argsort(candidates[:, 0], kind="stable")
     xs, c_xs = prior[order, 0], candidates[c_order, 0]
@@ -212,9 +241,13 @@ def visibility(
             farthest = np.zeros(view.depth_m.size)
             ground = prior_ground[idx[hit]]
             np.maximum.at(farthest, pixel[ground], z[ground])
-            c_hit, c_pixel, _, c_z = _project(view, candidates[c_idx], cfg.max_depth_m)
-            occludes[c_idx[c_hit]] += farthest[c_pixel] > c_z + cfg.margin_m + cfg.rel_margin * c_z
-    return (through >= cfg.min_through_views) & (confirmed == 0), occludes
+            c_hit, c_pixel, c_depth_at, c_z = _project(view, candidates[c_idx], cfg.max_depth_m)
+            c_tol = cfg.margin_m + cfg.rel_margin * c_z
+            occludes[c_idx[c_hit]] += farthest[c_pixel] > c_z + c_tol
+            c_through[c_idx[c_hit]] += c_depth_at > c_z + c_tol
+            c_confirmed[c_idx[c_hit]] += np.abs(c_depth_at - c_z) <= c_tol
+    seen_through = (through >= cfg.min_through_views) & (confirmed == 0)
+    return seen_through, CandidateViews(occludes, c_through, c_confirmed)
 
 
 def _project(
@@ -416,8 +449,8 @@ def detect_changes(
     prior_ground = _road_ground(prior.xyz_city, cams, cfg)
     clear = np.flatnonzero(clear_points(prior, prior_ground, merged, cKDTree(prior.xyz_city), cfg))
     candidates = merged.xyz_city[clear].astype(np.float64)
-    through, occludes = visibility(prior.xyz_city, prior_ground, candidates, views, cfg)
-    added = candidates[occludes >= cfg.min_through_views]  # new surface where the prior saw through
+    through, seen = visibility(prior.xyz_city, prior_ground, candidates, views, cfg)
+    added = candidates[seen.added(cfg)]
     found = {
         KIND_REMOVED: removed_cells(prior, through, cfg),
         KIND_ADDED: _count_cells(added, cfg.min_cell_points),

@@ -42,6 +42,13 @@ def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
         "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle"
     )
     assert done.returncode == 2 and "priormap world --changes" in done.stderr
+    for bad in ("no_such_field=1", "min_through_views=two", "removed_share=0"):
+        refused = run_priormap(
+            "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--detector", bad
+        )
+        assert refused.returncode == 2, refused.stderr
+        assert "detector" in refused.stderr or "change_config" in refused.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:
@@ -52,12 +59,14 @@ def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:
     generate_world(WORLD, world)
     out = tmp_path / "eval"
     argv = ["eval-changes", "--world", str(world), "--out", str(out), "--backend", "oracle"]
-    done = run_priormap(*argv, "--frame-stride", "2", "--compact-every", "2", timeout=600)
+    detector = ["--detector", "min_region_cells=3"]
+    done = run_priormap(*argv, "--frame-stride", "2", "--compact-every", "2", *detector, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     printed = done.stdout + done.stderr
     assert "log 2/4" in printed and "tiles compacted" in printed
     figures = json.loads((out / "changes.json").read_text())
     assert figures["settings"]["compact_every"] == 2
+    assert figures["settings"]["detector"]["min_region_cells"] == 3
     service = MapTileService(MapStore(str(out / "map.zarr")), cache_bytes=0)
     try:
         traversals = {m.meta.traversal_id for m in service.list_traversals()}

@@ -239,6 +239,28 @@ def test_a_facade_first_seen_in_front_of_a_roof_is_no_new_building() -> None:
     assert not {(i, j) for i, j in added if i >= 2 * x0}  # the facade is not
 
 
+def test_stereo_noise_its_own_drive_sees_through_is_no_new_object() -> None:
+    """Points floating over the road in the new layers, where the new drive's own views see the road.
+
+    A depth error of one view lands in free space the prior saw through, as a new object would; the
+    drive's other views see through it, so it is noise. The same points in the views' depths are found.
+    """
+    blob = (14.0, 16.0, -2.0, -0.5, 1.2)  # x0, x1, y0, y1, top; a van-sized cloud over the lane
+    x0, x1, y0, y1, top = blob
+    gx, gy, gz = np.meshgrid(np.arange(x0, x1, 0.2), np.arange(y0, y1, 0.2), np.arange(0.6, top, 0.2))
+    cloud = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1) + 0.05
+    prior_xyz, prior_rgb = _scene(False, True)
+    new_xyz = np.concatenate([prior_xyz, cloud])
+    new = _tiles(new_xyz, np.concatenate([prior_rgb, np.full((len(cloud), 3), GREY, np.uint8)]))
+    noise = detect_changes(_meta(), PriorPoints(prior_xyz, prior_rgb), new, _views([]))
+    assert _found(noise, KIND_ADDED) == set()
+    unchecked = dataclasses.replace(ChangeConfig(), max_self_through_share=1.0)  # the self-check off
+    doc = detect_changes(_meta(), PriorPoints(prior_xyz, prior_rgb), new, _views([]), unchecked)
+    assert len(_found(doc, KIND_ADDED)) >= 4
+    solid = detect_changes(_meta(), PriorPoints(prior_xyz, prior_rgb), new, _views([(x0, x1, y0, y1, top)]))
+    assert len(_found(solid, KIND_ADDED)) >= 4  # seen by its drive's views, it stands
+
+
 def test_prior_sources_must_name_every_layer() -> None:
     xyz, rgb = _scene(False, True)
     with pytest.raises(InvalidArgument, match="sources"):
@@ -279,6 +301,8 @@ def test_bad_thresholds_are_refused() -> None:
         ChangeConfig(removed_share=0.0)
     with pytest.raises(InvalidArgument):
         ChangeConfig(min_through_views=0)
+    with pytest.raises(InvalidArgument):
+        ChangeConfig(max_self_through_share=1.5)
 
 
 def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(maptile: MapTileProcess) -> None:
