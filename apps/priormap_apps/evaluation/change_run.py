@@ -152,7 +152,8 @@ def run_change_eval(
             say(
                 f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
                 f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s: "
-                f"build {t1 - t0:.0f} s{' (cached)' if cached else ''}, prior read {parts['prior']:.1f} s, "
+                f"build {t1 - t0:.0f} s{' (cached)' if cached else ''}, prior read {parts['prior']:.1f} s "
+                f"({summary['prior_points'] / 1e6:.2f} M points), "
                 f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s)"
             )
         docs = fetch_changes(http_base, city)

@@ -225,11 +225,13 @@ class LayerWriter:
         from priormap_client.maptile import MapTileClient
 
         seconds = {"prior": 0.0, "compare": 0.0}
+        prior_points = 0
         with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s, tls=self.tls) as client:
             changes = None
             if self.detect and built.views:
                 started = time.monotonic()
                 prior = fetch_prior(client, built.meta, built.layers)
+                prior_points = len(prior.xyz_city)
                 seconds["prior"] = time.monotonic() - started
                 changes = detect_changes(built.meta, prior, built.layers, built.views, self.change_config)
                 seconds["compare"] = time.monotonic() - started - seconds["prior"]
@@ -252,6 +254,7 @@ class LayerWriter:
             "point_count": int(info.point_count),
             "tiles": len(info.tiles),
             "changes": None if changes is None else change_summary(changes),
+            "prior_points": prior_points,
             "seconds": {**seconds, "commit": time.monotonic() - started},
         }
 

@@ -317,6 +317,7 @@ def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(map
     assert written["changes"]["area_m2"]["removed"] >= 2.0
     assert set(written["seconds"]) == {"prior", "compare", "commit"}  # where an ingest's time goes
     assert all(s >= 0 for s in written["seconds"].values()) and written["seconds"]["compare"] > 0
+    assert written["prior_points"] == len(prior_xyz)  # what it compared against
     with urllib.request.urlopen(f"{maptile.http_base}/v1/changes?city={CITY}", timeout=30) as response:
         items = json.load(response)
     assert {(i["traversal_id"], i["tx"], i["ty"]) for i in items} == {("new-drive", 0, 0)}
