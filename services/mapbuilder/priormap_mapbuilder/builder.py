@@ -38,6 +38,9 @@ from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 if TYPE_CHECKING:
     from priormap_client.maptile import MapTileClient
 
+# What change detection reads of the prior: where, its colour, and how many drives each voxel stands for.
+PRIOR_COLUMNS = ("xyz_city", "rgb", "traversal_count")
+
 
 @dataclass(frozen=True)
 class IngestOptions:
@@ -284,7 +287,7 @@ def _other_layers(
     """(drive, columns) of `tile`'s layers not `traversal_id`'s (a merged layer is a drive of its own)."""
     x0, y0, x1, y1 = tile.bounds_m
     centre = SE3.from_yaw(0.0, np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]))
-    header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=("xyz_city", "rgb"), merged=merged)
+    header, layers = client.get_tiles(tile.city, centre, 1.0, {}, columns=PRIOR_COLUMNS, merged=merged)
     infos = tile_records_from_header(header)
     if merged and any(traversal_id in info.covered_traversal_ids for info in infos.values()):
         return _other_layers(client, tile, traversal_id, merged=False)

@@ -6,7 +6,9 @@ Three kinds of evidence, each aggregated into 0.5 m cells (`priormap.changes`):
   depth at that pixel lies well beyond the point, the view's ray passed through it. A point seen through
   by several views and confirmed by none is contradicted; a cell whose prior points are contradicted in
   number and share is removed. This is a visibility test against depth maps, equivalent to tracing the
-  views' rays through the prior's voxels but costing one projection per (prior point, view).
+  views' rays through the prior's voxels but costing one projection per (prior point, view). Only
+  voxels that several earlier drives saw count: what one drive alone put there and a later drive sees
+  through is that drive's stereo error, not a surface that went.
 - **added** (new occupied space): confident new points with no prior point within `clearance_m`, standing
   above the ground that the prior observed in that very cell, and in front of prior ground in several
   views: the prior saw through where the new surface stands (so new coverage, a facade seen for the
@@ -63,6 +65,8 @@ class ChangeConfig:
             new point must stand in front of a prior point to count as added.
         max_self_through_share: an added point's own drive sees through it in at most this share of the
             views that see through or confirm it (1: no self-check).
+        min_removed_support: drives that must have seen a prior voxel for its removal to count (a
+            merged voxel counts its traversals; 1: any prior point).
         min_cell_points: contradicted or added points a cell needs.
         removed_share: and the share of the cell's prior points that are contradicted.
         clearance_m: an added point has no prior point closer than this.
@@ -85,6 +89,7 @@ class ChangeConfig:
     rel_margin: float = 0.05
     min_through_views: int = 2
     max_self_through_share: float = 0.5
+    min_removed_support: int = 2
     min_cell_points: int = 2
     removed_share: float = 0.3
     clearance_m: float = 0.45
@@ -101,7 +106,13 @@ class ChangeConfig:
     def __post_init__(self) -> None:
         if self.max_depth_m <= 0 or self.margin_m < 0 or self.rel_margin < 0 or self.clearance_m <= 0:
             raise InvalidArgument("change_config", "depths, margins and clearance must be positive")
-        if self.min_through_views < 1 or self.min_cell_points < 1 or self.min_region_cells < 1:
+        counts = (
+            self.min_through_views,
+            self.min_cell_points,
+            self.min_region_cells,
+            self.min_removed_support,
+        )
+        if min(counts) < 1:
             raise InvalidArgument("change_config", "counts must be >= 1")
         if not 0.0 <= self.max_self_through_share <= 1.0:
             raise InvalidArgument("change_config", "max_self_through_share in [0, 1]")
@@ -149,29 +160,64 @@ class PriorPoints:
         rgb: (N, 3) their colours.
         source: (N,) which drive each point came from (a merged layer counts as one): brightness is
             judged against the median ground of the point's own drive, whose lighting it shares.
+        traversals: (N,) the drives each point stands for (a merged voxel's traversal count, 1 for a
+            traversal's own layer); None: unknown, every voxel counts as seen by enough drives.
     """
 
     xyz_city: NDArrayF64
     rgb: NDArrayU8
     source: NDArrayI64 | None = None
+    traversals: NDArrayI64 | None = None
 
     @classmethod
     def from_layers(
         cls, layers: Iterable[Mapping[str, np.ndarray]], sources: Sequence[str] = ()
     ) -> PriorPoints:
-        """Concatenate stored layer columns (`xyz_city`, `rgb`); `sources` names each layer's drive."""
+        """Concatenate stored layer columns (`xyz_city`, `rgb`, optionally `traversal_count`).
+
+        `sources` names each layer's drive.
+        """
         cols = list(layers)
         if not cols:
             return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
         xyz = np.concatenate([np.asarray(c["xyz_city"], np.float64) for c in cols])
         rgb = np.concatenate([np.asarray(c["rgb"], np.uint8) for c in cols])
+        counted = all("traversal_count" in c for c in cols)
+        traversals = (
+            np.concatenate([np.asarray(c["traversal_count"], np.int64) for c in cols]) if counted else None
+        )
         if not sources:
-            return cls(xyz, rgb)
+            return cls(xyz, rgb, None, traversals)
         if len(sources) != len(cols):
             raise InvalidArgument("sources", f"{len(sources)} names for {len(cols)} layers")
         _, index = np.unique(np.asarray(sources), return_inverse=True)
         source = np.repeat(index.astype(np.int64), [len(c["xyz_city"]) for c in cols])
-        return cls(xyz, rgb, source)
+        return cls(xyz, rgb, source, traversals)
+
+    def voxel_support(self) -> NDArrayI64 | None:
+        """(N,) per point, the drives that saw its 0.2 m voxel (None when traversal counts are unknown).
+
+        Summed over the sources, each one's largest traversal count in the voxel.
+        """
+        if self.traversals is None:
+            return None
+        keys = _voxel_keys(voxels_of(self.xyz_city))
+        source = np.zeros(len(keys), np.int64) if self.source is None else self.source
+        pairs, inverse = np.unique(np.stack([keys, source], axis=1), axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        best = np.zeros(len(pairs), np.int64)
+        np.maximum.at(best, inverse, self.traversals)
+        voxel, of_pair = np.unique(pairs[:, 0], return_inverse=True)
+        total = np.bincount(of_pair.ravel(), weights=best, minlength=len(voxel)).astype(np.int64)
+        support: NDArrayI64 = total[of_pair.ravel()][inverse]
+        return support
+
+
+def _voxel_keys(voxels: NDArrayI64) -> NDArrayI64:
+    """One int64 per 0.2 m voxel (x, y within +-2^20 voxels, 210 km; z within +-2^20)."""
+    v = voxels + (1 << 20)
+    keys: NDArrayI64 = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+    return keys
 
 
 def _in_reach(order: NDArrayI64, xyz: NDArrayF64, xs: NDArrayF64, centre: NDArrayF64, r: float) -> NDArrayI64:
@@ -288,10 +334,12 @@ def _per_cell(ids: NDArrayI64, values: NDArrayF64 | None = None) -> tuple[NDArra
 
 
 def removed_cells(prior: PriorPoints, through: NDArrayBool, cfg: ChangeConfig) -> NDArrayI64:
-    """Cell ids whose prior points are contradicted in number and share."""
+    """Cell ids whose prior points, of voxels enough drives saw, are contradicted in number and share."""
     ids = _cell_ids(cells_of(prior.xyz_city))
     all_ids, all_count = _per_cell(ids)
-    hit_ids, hit_count = _per_cell(ids[through])
+    support = prior.voxel_support()
+    persistent = through if support is None else through & (support >= cfg.min_removed_support)
+    hit_ids, hit_count = _per_cell(ids[persistent])
     total = all_count[np.searchsorted(all_ids, hit_ids)]
     return hit_ids[(hit_count >= cfg.min_cell_points) & (hit_count >= cfg.removed_share * total)]
 

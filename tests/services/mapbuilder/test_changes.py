@@ -261,6 +261,27 @@ def test_stereo_noise_its_own_drive_sees_through_is_no_new_object() -> None:
     assert len(_found(solid, KIND_ADDED)) >= 4  # seen by its drive's views, it stands
 
 
+def test_a_removal_counts_where_several_drives_saw_the_surface() -> None:
+    """A van one earlier drive alone put there is its stereo error; seen by two, or merged, it went."""
+    prior_xyz, prior_rgb = _scene(with_box=True, paint=True)
+    new_xyz, new_rgb = _scene(with_box=False, paint=True)
+    new, views = _tiles(new_xyz, new_rgb), _views([])
+    ones = np.ones(len(prior_xyz), np.int64)
+
+    def removed(layers: list[dict[str, np.ndarray]], sources: list[str]) -> set[tuple[int, int]]:
+        return _found(
+            detect_changes(_meta(), PriorPoints.from_layers(layers, sources), new, views), KIND_REMOVED
+        )
+
+    layer = {"xyz_city": prior_xyz, "rgb": prior_rgb, "traversal_count": ones}
+    assert removed([layer], ["one"]) == set()
+    assert len(removed([layer, layer], ["one", "two"]) & _box_cells()) >= 0.5 * len(_box_cells())
+    merged = {**layer, "traversal_count": 3 * ones}  # one compacted layer that stands for three drives
+    assert len(removed([merged], ["merged"]) & _box_cells()) >= 0.5 * len(_box_cells())
+    support = PriorPoints.from_layers([merged, layer], ["merged", "one"]).voxel_support()
+    assert support is not None and set(support.tolist()) == {4}
+
+
 def test_prior_sources_must_name_every_layer() -> None:
     xyz, rgb = _scene(False, True)
     with pytest.raises(InvalidArgument, match="sources"):
@@ -308,16 +329,17 @@ def test_bad_thresholds_are_refused() -> None:
 def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(maptile: MapTileProcess) -> None:
     """Builder -> a real map-tile process: prior read over gRPC, changes committed with the layers."""
     prior_xyz, prior_rgb = _scene(with_box=True, paint=True)
-    old = TraversalMeta("old-drive", "old-drive", CITY, start_time_ns=1_000, end_time_ns=1_500)
     with MapTileClient(maptile.grpc_target) as client:
-        client.ingest_traversal(old, _tiles(prior_xyz, prior_rgb))
+        for i in (1, 2):  # two drives saw the van: its leaving counts
+            old = TraversalMeta(f"old-{i}", f"old-{i}", CITY, start_time_ns=1_000 + i, end_time_ns=1_500)
+            client.ingest_traversal(old, _tiles(prior_xyz, prior_rgb))
     new_xyz, new_rgb = _scene(with_box=False, paint=True)
     built = BuiltTraversal(_meta(), _tiles(new_xyz, new_rgb), StageCounts(), tuple(_views([])))
     written = LayerWriter(maptile.grpc_target).write(built)
     assert written["changes"]["area_m2"]["removed"] >= 2.0
     assert set(written["seconds"]) == {"prior", "compare", "commit"}  # where an ingest's time goes
     assert all(s >= 0 for s in written["seconds"].values()) and written["seconds"]["compare"] > 0
-    assert written["prior_points"] == len(prior_xyz)  # what it compared against
+    assert written["prior_points"] == 2 * len(prior_xyz)  # what it compared against
     with urllib.request.urlopen(f"{maptile.http_base}/v1/changes?city={CITY}", timeout=30) as response:
         items = json.load(response)
     assert {(i["traversal_id"], i["tx"], i["ty"]) for i in items} == {("new-drive", 0, 0)}
