@@ -203,13 +203,15 @@ class PriorPoints:
             return None
         keys = _voxel_keys(voxels_of(self.xyz_city))
         source = np.zeros(len(keys), np.int64) if self.source is None else self.source
-        pairs, inverse = np.unique(np.stack([keys, source], axis=1), axis=0, return_inverse=True)
-        inverse = inverse.ravel()
-        best = np.zeros(len(pairs), np.int64)
-        np.maximum.at(best, inverse, self.traversals)
-        voxel, of_pair = np.unique(pairs[:, 0], return_inverse=True)
-        total = np.bincount(of_pair.ravel(), weights=best, minlength=len(voxel)).astype(np.int64)
-        support: NDArrayI64 = total[of_pair.ravel()][inverse]
+        order = np.lexsort((source, keys))
+        k, src = keys[order], source[order]
+        new_pair = np.r_[True, (k[1:] != k[:-1]) | (src[1:] != src[:-1])]
+        pair_start = np.flatnonzero(new_pair)
+        best = np.maximum.reduceat(self.traversals[order], pair_start)  # per (voxel, source)
+        new_voxel = np.r_[True, k[pair_start[1:]] != k[pair_start[:-1]]]
+        total = np.add.reduceat(best, np.flatnonzero(new_voxel))  # per voxel, over its sources
+        support = np.empty(len(keys), np.int64)
+        support[order] = total[(np.cumsum(new_voxel) - 1)[np.cumsum(new_pair) - 1]]
         return support
 
 
