@@ -282,6 +282,22 @@ def test_a_removal_counts_where_several_drives_saw_the_surface() -> None:
     assert support is not None and set(support.tolist()) == {4}
 
 
+def test_voxel_support_sums_each_sources_largest_count_per_voxel() -> None:
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(0.0, 2.0, (3000, 3))  # 1000 voxels of 0.2 m, three points each on average
+    source, counts = rng.integers(0, 3, len(xyz)), rng.integers(1, 5, len(xyz))
+    support = PriorPoints(xyz, np.zeros((len(xyz), 3), np.uint8), source, counts).voxel_support()
+    voxel = [tuple(v) for v in np.floor(xyz / 0.2).astype(int).tolist()]
+    best: dict[tuple[tuple[int, ...], int], int] = {}
+    for v, s, c in zip(voxel, source.tolist(), counts.tolist(), strict=True):
+        best[(v, s)] = max(best.get((v, s), 0), c)
+    total: dict[tuple[int, ...], int] = {}
+    for (v, _), c in best.items():
+        total[v] = total.get(v, 0) + c
+    assert support is not None and support.tolist() == [total[v] for v in voxel]
+    assert PriorPoints(xyz, np.zeros((len(xyz), 3), np.uint8)).voxel_support() is None
+
+
 def test_prior_sources_must_name_every_layer() -> None:
     xyz, rgb = _scene(False, True)
     with pytest.raises(InvalidArgument, match="sources"):
