@@ -118,6 +118,8 @@ def run_change_eval(
             "world", "world.json lists no changes; generate it with `priormap world --changes`"
         )
     city = str(description.get("city_name", "SYN"))
+    if (out / "map.zarr").exists():
+        raise FailedPrecondition("out", f"{out} holds a map from an earlier run; choose a new --out")
     out.mkdir(parents=True, exist_ok=True)
     env = BuilderEnvironment(
         data_roots=(world,), pca_dir=out / "pca", planesweep=PlaneSweepConfig(num_planes=planes)

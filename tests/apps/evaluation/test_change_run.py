@@ -67,6 +67,8 @@ def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:
     figures = json.loads((out / "changes.json").read_text())
     assert figures["settings"]["compact_every"] == 2
     assert figures["settings"]["detector"]["min_region_cells"] == 3
+    again = run_priormap(*argv, timeout=120)  # into the same map: it would ingest every drive twice
+    assert again.returncode != 0 and "earlier run" in again.stderr
     service = MapTileService(MapStore(str(out / "map.zarr")), cache_bytes=0)
     try:
         traversals = {m.meta.traversal_id for m in service.list_traversals()}
