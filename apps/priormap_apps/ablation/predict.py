@@ -9,6 +9,7 @@ can check that no held-out log saw its own drive.
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from priormap.data.augment import ImageAugConfig
 from priormap.data.av2_reader import AV2Reader
@@ -240,7 +242,7 @@ def _predict_samples(
     previous: tuple[str, int] | None = None
     map_bev_channels = 0
     with torch.no_grad():
-        for index in range(len(dataset)):
+        for index in tqdm(range(len(dataset)), desc="predict", unit="sample", file=sys.stderr):
             batch = collate([dataset[index]])
             log_id, timestamp_ns = batch.log_ids[0], int(batch.timestamps_ns[0])
             continues = previous is not None and previous[0] == log_id and previous[1] < timestamp_ns
