@@ -144,19 +144,17 @@ def run_change_eval(
                 near[change_id].append(built.meta.log_id)
             t1 = time.monotonic()
             summary = writer.write(built)
-            found, parts = summary["changes"] or {"tiles": []}, summary["seconds"]
+            found = summary["changes"] or {"tiles": []}
             t2 = time.monotonic()
             compacted = ""
             if compact_every and (i + 1) % compact_every == 0:
                 done = compact_store(out / "map.zarr", city)
                 await_merged(http_base, done)
                 compacted = f", {len(done)} tiles compacted in {time.monotonic() - t2:.0f} s"
+            build_s = f"{t1 - t0:.0f} s{' (cached)' if cached else ''}"
             say(
-                f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: "
-                f"{len(found['tiles'])} tiles changed{compacted} ({time.monotonic() - t0:.0f} s: "
-                f"build {t1 - t0:.0f} s{' (cached)' if cached else ''}, prior read {parts['prior']:.1f} s "
-                f"({summary['prior_points'] / 1e6:.2f} M points), "
-                f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s)"
+                f"[eval-changes] log {i + 1}/{len(logs)} {log.name}: {len(found['tiles'])} tiles changed"
+                f"{compacted} ({time.monotonic() - t0:.0f} s: {_parts_line(build_s, summary)})"
             )
         docs = fetch_changes(http_base, city)
     finally:
@@ -174,6 +172,15 @@ def run_change_eval(
     (out / "changes.md").write_text(report_markdown(figures))
     plot_changes(truths, docs, out / "changes.png")
     return figures
+
+
+def _parts_line(build: str, summary: dict[str, Any]) -> str:
+    """Where a drive's time went: its build, and the writer's prior read, compare and write."""
+    parts = summary["seconds"]
+    return (
+        f"build {build}, prior read {parts['prior']:.1f} s ({summary['prior_points'] / 1e6:.2f} M points), "
+        f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s"
+    )
 
 
 def _build(
