@@ -95,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidArgument("frame_stride", "need --frame-stride >= 1 and --max-frames >= 0")
     if args.compact_every < 0:
         raise InvalidArgument("compact_every", f"must be >= 0, got {args.compact_every}")
+    if args.build_cache is not None and args.build_cache.exists() and not args.build_cache.is_dir():
+        raise InvalidArgument("build_cache", f"{args.build_cache} is not a directory")
     if not (args.world / "world.json").is_file():
         raise InvalidArgument("world", f"{args.world} has no world.json")
     options = IngestOptions(

@@ -339,7 +339,7 @@ def removed_cells(prior: PriorPoints, through: NDArrayBool, cfg: ChangeConfig) -
     """Cell ids whose prior points, of voxels enough drives saw, are contradicted in number and share."""
     ids = _cell_ids(cells_of(prior.xyz_city))
     all_ids, all_count = _per_cell(ids)
-    support = prior.voxel_support()
+    support = prior.voxel_support() if cfg.min_removed_support > 1 else None  # 1: every voxel counts
     persistent = through if support is None else through & (support >= cfg.min_removed_support)
     hit_ids, hit_count = _per_cell(ids[persistent])
     total = all_count[np.searchsorted(all_ids, hit_ids)]

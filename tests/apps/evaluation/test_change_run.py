@@ -49,6 +49,10 @@ def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
         assert refused.returncode == 2, refused.stderr
         assert "detector" in refused.stderr or "change_config" in refused.stderr
     assert not (tmp_path / "o").exists()
+    (tmp_path / "a-file").write_text("")
+    cache = ["--build-cache", str(tmp_path / "a-file")]
+    refused = run_priormap("eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), *cache)
+    assert refused.returncode == 2 and "build_cache" in refused.stderr
 
 
 def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:
