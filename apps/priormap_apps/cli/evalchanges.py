@@ -82,7 +82,10 @@ def detector_config(pairs: list[str]) -> Any:
             values[key] = kind(text) if kind is not int else int(text, 10)
         except ValueError as err:
             raise InvalidArgument("detector", f"{pair!r}: {key} takes a {kind.__name__}") from err
-    return dataclasses.replace(defaults, **values)
+    try:
+        return dataclasses.replace(defaults, **values)
+    except InvalidArgument as err:  # a value out of the field's range: say which flag it came from
+        raise InvalidArgument("detector", f"{' '.join(pairs)}: {err.message}") from err
 
 
 def run(args: argparse.Namespace) -> int:

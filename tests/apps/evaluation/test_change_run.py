@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
+from priormap_apps.cli.main import main
 from priormap_apps.world.generate import WorldConfig, generate_world
 from tests.support.cli import run_priormap
 from tests.support.worlds import CHANGED_WORLD
@@ -35,24 +38,23 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     assert json.loads((tmp_path / "again" / "changes.json").read_text()) == figures
 
 
-def test_eval_changes_refuses_a_world_without_changes(tmp_path: Path) -> None:
+def test_eval_changes_refuses_a_world_without_changes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     world = tmp_path / "plain"
     generate_world(WorldConfig(seed=3, num_logs=2, num_frames=2, width_px=32, lidar=WORLD.lidar), world)
     done = run_priormap(
         "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--backend", "oracle"
     )
     assert done.returncode == 2 and "priormap world --changes" in done.stderr
-    for bad in ("no_such_field=1", "min_through_views=two", "removed_share=0"):
-        refused = run_priormap(
-            "eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), "--detector", bad
-        )
-        assert refused.returncode == 2, refused.stderr
-        assert "detector" in refused.stderr or "change_config" in refused.stderr
+    argv = ["eval-changes", "--world", str(world), "--out", str(tmp_path / "o")]
+    for bad in ("no_such_field=1", "min_through_views=two", "removed_share=0"):  # in this process: faster
+        assert main([*argv, "--detector", bad]) == 2
+        assert "detector" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     (tmp_path / "a-file").write_text("")
-    cache = ["--build-cache", str(tmp_path / "a-file")]
-    refused = run_priormap("eval-changes", "--world", str(world), "--out", str(tmp_path / "o"), *cache)
-    assert refused.returncode == 2 and "build_cache" in refused.stderr
+    assert main([*argv, "--build-cache", str(tmp_path / "a-file")]) == 2
+    assert "build_cache" in capsys.readouterr().err
 
 
 def test_eval_changes_compacts_the_map_between_drives(tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ from priormap_apps.cli.main import main
 from priormap_apps.world.generate import WorldConfig, generate_world
 
 WORLD = WorldConfig(seed=7, num_logs=3, num_frames=6, width_px=96, val_logs=1)
-STEPS = 300
+STEPS = 150
 
 
 @pytest.mark.timeout(1500)  # minutes of CPU training; the suite's default is tight on a loaded machine
@@ -25,8 +25,8 @@ def test_the_camera_only_model_memorises_four_samples(tmp_path: Path) -> None:
     world = tmp_path / "world"
     generate_world(WORLD, world)
     common = ["--data", str(world), "--split", "train", "--interval", "3"]
-    train = ["train", "--config", "tiny:no-prior", *common, "--steps", str(STEPS), "--warmup-steps", "30"]
-    train += ["--lr", "2e-3", "--batch-size", "2", "--num-workers", "0", "--no-augment", "--no-grid-mask"]
+    train = ["train", "--config", "tiny:no-prior", *common, "--steps", str(STEPS), "--warmup-steps", "15"]
+    train += ["--lr", "2e-3", "--batch-size", "2", "--num-workers", "1", "--no-augment", "--no-grid-mask"]
     assert main([*train, "--no-progress", "--log-every", "50", "--out", str(tmp_path / "run")]) == 0
     predictions = tmp_path / "pred"
     checkpoint = tmp_path / "run" / "last.pt"
@@ -43,6 +43,7 @@ def test_the_camera_only_model_memorises_four_samples(tmp_path: Path) -> None:
     assert result["mapping"]["mAP"] >= MAP_FLOOR, result["mapping"]
 
 
-# Measured: det mAP 0.79 (CDS 0.69), map mAP 0.82 after these 300 steps; an untrained model scores 0.
+# Measured: det mAP 0.80 (CDS 0.56), map mAP 0.70 after these 150 steps (0.39 / 0.41 after 100; 0.79 / 0.82
+# after 300); an untrained model scores 0.
 DET_FLOOR = 0.5
 MAP_FLOOR = 0.5
