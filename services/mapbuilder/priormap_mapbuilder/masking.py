@@ -2,6 +2,9 @@
 
 Each box is clipped against the near plane (z = 0.1 m), its corners and edge intersections are projected,
 and the convex hull is filled: this removes the object's pixels whatever depth the reconstruction gave them.
+A margin of a few pixels around each hull goes too: stereo matches a window, so the background pixels
+next to an object take its depth (with a 5 px window, up to 2 px out), which left a fringe of the object
+standing in the map.
 
 Notation:
     M: boxes.
@@ -11,6 +14,7 @@ Notation:
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 from priormap.geometry import PinholeIntrinsics
 from priormap.typing import NDArrayBool, NDArrayF64
@@ -41,8 +45,11 @@ def _hull(points: NDArrayF64) -> NDArrayF64:
     return np.array(lower[:-1] + upper[:-1])
 
 
-def box_mask(corners_cam_m: NDArrayF64, intrinsics: PinholeIntrinsics) -> NDArrayBool:
-    """(H, W) mask of pixels whose centre lies in the projection of any of the (M, 8, 3) boxes."""
+def box_mask(corners_cam_m: NDArrayF64, intrinsics: PinholeIntrinsics, margin_px: int = 0) -> NDArrayBool:
+    """(H, W) mask of pixels whose centre lies in the projection of any of the (M, 8, 3) boxes.
+
+    `margin_px` grows the mask by that many pixels on every side (a square neighbourhood).
+    """
     h, w = intrinsics.height_px, intrinsics.width_px
     mask = np.zeros((h, w), dtype=bool)
     uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
@@ -72,4 +79,6 @@ def box_mask(corners_cam_m: NDArrayF64, intrinsics: PinholeIntrinsics) -> NDArra
             (x0, y0), (x1, y1) = hull[i], hull[(i + 1) % len(hull)]
             inside &= (x1 - x0) * (sv - y0) - (y1 - y0) * (su - x0) >= 0
         mask[r0:r1, c0:c1] |= inside
+    if margin_px > 0 and mask.any():
+        mask = ndimage.binary_dilation(mask, np.ones((2 * margin_px + 1,) * 2, bool))
     return mask

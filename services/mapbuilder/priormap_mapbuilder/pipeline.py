@@ -56,6 +56,8 @@ class BuildConfig:
         min_range_m: keep points at least this far from their camera.
         max_range_m: and at most this far.
         mask_dynamic: drop pixels inside the projected boxes of dynamic objects.
+        dynamic_margin_px: and this many pixels around them (the stereo window's half width and one
+            more: nearer, the background takes the object's depth).
         voxel_size_m: pooling cell.
         descriptor_dim: D of the map.
         pca_fit_points: feature samples a new PCA basis is fitted on.
@@ -69,6 +71,7 @@ class BuildConfig:
     min_range_m: float = 0.6
     max_range_m: float = 60.0
     mask_dynamic: bool = True
+    dynamic_margin_px: int = 3
     voxel_size_m: float = VOXEL_SIZE_M
     descriptor_dim: int = DEFAULT_DESCRIPTOR_DIM
     pca_fit_points: int = 200_000
@@ -78,6 +81,8 @@ class BuildConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.min_range_m < self.max_range_m:
             raise InvalidArgument("min_range_m", "need 0 <= min_range_m < max_range_m")
+        if self.dynamic_margin_px < 0:
+            raise InvalidArgument("dynamic_margin_px", f"must be >= 0, got {self.dynamic_margin_px}")
         if (TILE_SIZE_M / self.voxel_size_m) % 1 > 1e-9:
             raise InvalidArgument("voxel_size_m", f"must divide the {TILE_SIZE_M:g} m tile")
 
@@ -289,7 +294,7 @@ class TraversalBuilder:
             keep &= (dist >= cfg.min_range_m) & (dist <= cfg.max_range_m) & (points[..., 2] > 0)
             counts.kept_range += int(keep.sum())
             if cfg.mask_dynamic and len(view.dynamic_corners_cam_m):
-                keep &= ~box_mask(view.dynamic_corners_cam_m, view.intrinsics)
+                keep &= ~box_mask(view.dynamic_corners_cam_m, view.intrinsics, cfg.dynamic_margin_px)
             counts.kept_dynamic += int(keep.sum())
             if cfg.evidence_width_px:
                 evidence.append(

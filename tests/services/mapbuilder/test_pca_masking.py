@@ -2,10 +2,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from priormap.errors import InvalidArgument, NotFound
 from priormap.geometry import PinholeIntrinsics
 from priormap_mapbuilder.masking import box_mask
+from priormap_mapbuilder.pipeline import BuildConfig
 from priormap_mapbuilder.pca import PcaStore, fit_pca
 
 K = PinholeIntrinsics(fx_px=50.0, fy_px=50.0, cx_px=32.0, cy_px=24.0, width_px=64, height_px=48)
@@ -27,6 +29,20 @@ def test_box_behind_camera_masks_nothing_and_straddling_box_is_clipped() -> None
     assert not box_mask(_box((0.0, 0.0, -5.0), 2.0), K).any()
     straddle = box_mask(_box((0.0, 0.0, 0.5), 4.0), K)  # camera inside the box: everything is covered
     assert straddle.all()
+
+
+def test_a_margin_grows_the_mask_by_as_many_pixels_on_every_side() -> None:
+    """Stereo windows straddling an object's edge take its depth: the pixels next to it go too."""
+    box = _box((0.0, 0.0, 10.0), 2.0)
+    bare, grown = box_mask(box, K), box_mask(box, K, margin_px=3)
+    assert np.array_equal(box_mask(box, K, margin_px=0), bare)
+    rows, cols = np.nonzero(bare)
+    for r, c in ((rows.min(), cols.min()), (rows.max(), cols.max())):  # corners of the bare mask
+        assert grown[r - 3 if r == rows.min() else r + 3, c - 3 if c == cols.min() else c + 3]
+    chessboard = ndimage.distance_transform_cdt(~bare, metric="chessboard")  # pixels from the bare mask
+    assert np.array_equal(grown, chessboard <= 3) and not grown.all()
+    with pytest.raises(InvalidArgument, match="dynamic_margin_px"):
+        BuildConfig(dynamic_margin_px=-1)
 
 
 def test_pca_recovers_the_dominant_subspace_and_round_trips(tmp_path) -> None:  # type: ignore[no-untyped-def]
