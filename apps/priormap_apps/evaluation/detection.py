@@ -311,6 +311,36 @@ def _in_process_pool(module: types.ModuleType) -> Iterator[None]:
             setattr(module, "mp", original)  # noqa: B010  # see above
 
 
+_MAPS_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def maps_loaded_once() -> Iterator[None]:
+    """Within the block, av2's `evaluate` loads a set of logs' maps and poses once, not at every call.
+
+    It loads them (ROI rasters built) at each call; scoring several runs on the same samples, as a
+    report does, repeats the same load per run. One set is kept at a time, for the block only.
+    """
+    from av2.evaluation.detection import eval as av2_eval
+
+    original = getattr(av2_eval, "load_mapped_avm_and_egoposes")  # noqa: B009  # av2 is untyped
+    kept: dict[tuple[str, tuple[str, ...]], Any] = {}
+
+    def load(log_ids: list[str], dataset_dir: Path) -> Any:
+        key = (str(dataset_dir), tuple(log_ids))
+        if key not in kept:
+            kept.clear()
+            kept[key] = original(log_ids, dataset_dir)
+        return kept[key]
+
+    with _MAPS_LOCK:
+        setattr(av2_eval, "load_mapped_avm_and_egoposes", load)  # noqa: B010  # see above
+        try:
+            yield
+        finally:
+            setattr(av2_eval, "load_mapped_avm_and_egoposes", original)  # noqa: B010  # see above
+
+
 def _run_av2(
     dts: pd.DataFrame, gts: pd.DataFrame, cfg: Any, n_jobs: int
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:

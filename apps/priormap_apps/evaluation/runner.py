@@ -10,7 +10,12 @@ import numpy as np
 from priormap.data.av2_reader import AV2Reader
 from priormap.errors import InvalidArgument
 from priormap_apps.evaluation.coverage import LogTiles, coverage_subsets, tiles_by_log, trajectory_tiles
-from priormap_apps.evaluation.detection import DetectionEvalConfig, DetectionMetrics, evaluate_detections
+from priormap_apps.evaluation.detection import (
+    DetectionEvalConfig,
+    DetectionMetrics,
+    evaluate_detections,
+    maps_loaded_once,
+)
 from priormap_apps.evaluation.groundtruth import GroundTruth, read_ground_truth
 from priormap_apps.evaluation.mapping import MapEvalConfig, MapMetrics, evaluate_map
 from priormap_apps.evaluation.predictions import PredictionMeta, Predictions
@@ -189,18 +194,25 @@ def _score_subsets(
 ) -> list[SettingResult]:
     """Every run's metrics on every subset, subset by subset."""
     results = []
-    for subset, members in subsets.items():
-        member_set = set(members)
-        subset_samples = [s for s in chosen if s[0] in member_set]
-        for name, predictions in runs:
-            detection = mapping = None
-            if subset_samples and predictions.detections is not None and truth.boxes is not None:
-                detection = evaluate_detections(
-                    predictions.detections, truth.boxes, settings.detection, reader.split_dir, subset_samples
+    with maps_loaded_once():  # each subset's maps once for all runs
+        for subset, members in subsets.items():
+            member_set = set(members)
+            subset_samples = [s for s in chosen if s[0] in member_set]
+            for name, predictions in runs:
+                detection = mapping = None
+                if subset_samples and predictions.detections is not None and truth.boxes is not None:
+                    detection = evaluate_detections(
+                        predictions.detections,
+                        truth.boxes,
+                        settings.detection,
+                        reader.split_dir,
+                        subset_samples,
+                    )
+                if subset_samples and predictions.map_elements is not None and truth.map_elements is not None:
+                    mapping = evaluate_map(
+                        predictions.map_elements, truth.map_elements, settings.mapping, subset_samples
+                    )
+                results.append(
+                    SettingResult(name, subset, len(members), len(subset_samples), detection, mapping)
                 )
-            if subset_samples and predictions.map_elements is not None and truth.map_elements is not None:
-                mapping = evaluate_map(
-                    predictions.map_elements, truth.map_elements, settings.mapping, subset_samples
-                )
-            results.append(SettingResult(name, subset, len(members), len(subset_samples), detection, mapping))
     return results

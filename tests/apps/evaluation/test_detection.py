@@ -16,6 +16,7 @@ from priormap_apps.evaluation.detection import (
     DetectionEvalConfig,
     boxes_to_gt_frame,
     evaluate_detections,
+    maps_loaded_once,
 )
 from priormap_apps.evaluation.matches import score_separation
 from priormap_apps.evaluation.predictions_detections import boxes_frame
@@ -182,6 +183,35 @@ def test_fixture_ground_truth_against_itself_with_roi(fixture_gt: pd.DataFrame) 
     gts_roi = sum(c.num_gt for c in with_roi.per_class.values())
     gts_all = sum(c.num_gt for c in without.per_class.values())
     assert 0 < gts_roi < gts_all
+
+
+def test_maps_loaded_once_scores_the_same_and_loads_each_log_set_once(
+    fixture_gt: pd.DataFrame, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from av2.evaluation.detection import eval as av2_eval
+
+    split_dir = FIXTURE_ROOT / FIXTURE_SPLIT
+    dts = _identity(fixture_gt)
+    dts["tx_m"] = dts["tx_m"] + 0.7  # not a perfect score: the ROI and the matching both matter
+    alone = evaluate_detections(dts, fixture_gt, DetectionEvalConfig(), split_dir)
+    loads: list[tuple[str, ...]] = []
+    real = av2_eval.load_mapped_avm_and_egoposes
+
+    def counting(ids: list[str], dataset_dir: Path) -> object:
+        loads.append(tuple(ids))
+        return real(ids, dataset_dir)
+
+    monkeypatch.setattr(av2_eval, "load_mapped_avm_and_egoposes", counting)
+    with maps_loaded_once():
+        twice = [evaluate_detections(dts, fixture_gt, DetectionEvalConfig(), split_dir) for _ in range(2)]
+    assert len(loads) == 1 and av2_eval.load_mapped_avm_and_egoposes is counting  # and put back
+    for m in twice:
+        assert (m.cds, m.map, m.mate, m.maoe) == (alone.cds, alone.map, alone.mate, alone.maoe)
+        assert {c: (v.ap, v.num_gt) for c, v in m.per_class.items()} == {
+            c: (v.ap, v.num_gt) for c, v in alone.per_class.items()
+        }
+    evaluate_detections(dts, fixture_gt, DetectionEvalConfig(), split_dir)
+    assert len(loads) == 2  # outside the block, every call loads again
 
 
 def test_fixture_translation_by_one_metre(fixture_gt: pd.DataFrame) -> None:

@@ -7,8 +7,8 @@ from scipy import ndimage
 from priormap.errors import InvalidArgument, NotFound
 from priormap.geometry import PinholeIntrinsics
 from priormap_mapbuilder.masking import box_mask
-from priormap_mapbuilder.pipeline import BuildConfig
 from priormap_mapbuilder.pca import PcaStore, fit_pca
+from priormap_mapbuilder.pipeline import BuildConfig
 
 K = PinholeIntrinsics(fx_px=50.0, fy_px=50.0, cx_px=32.0, cy_px=24.0, width_px=64, height_px=48)
 
