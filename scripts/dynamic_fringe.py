@@ -63,7 +63,8 @@ def main(argv: list[str]) -> int:
         xyz = np.concatenate([layer.xyz_city for layer in built.layers.values()]).astype(np.float64)
         boxes = dynamic_boxes(reader, log)
         inside, near = in_boxes(xyz, boxes, 0.0).sum(), in_boxes(xyz, boxes, PAD_M).sum()
-        print(f"{log}: {len(xyz)} voxels; in dynamic boxes {inside}, within {PAD_M} m of one {near}")
+        version = built.meta.builder_version
+        print(f"{log} ({version}): {len(xyz)} voxels; in dynamic boxes {inside}, within {PAD_M} m {near}")
     return 0
 
 
