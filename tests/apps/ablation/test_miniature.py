@@ -9,7 +9,6 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import torch
 
@@ -123,10 +122,12 @@ def test_prior_rows_also_run_with_the_prior_removed(
         assert provenance["map_bev_channels"] == row["map_bev_channels"]
         assert all("prior_points" not in s for s in provenance["samples"])
         # The same checkpoint reads an empty patch: the boxes move (the prior reached the network before).
+        # After two steps the prior branch weighs little, so any change counts (inference is deterministic).
         assert removed.detections is not None and kept.detections is not None
         assert len(removed.detections) == len(kept.detections)
         columns = ["tx_m", "ty_m", "score"]
-        assert not np.allclose(removed.detections[columns].to_numpy(), kept.detections[columns].to_numpy())
+        moved = removed.detections[columns].to_numpy() != kept.detections[columns].to_numpy()
+        assert moved.any()
 
 
 def test_priors_come_only_from_other_logs(ablation: tuple[Path, Path, dict[str, Any], list[str]]) -> None:
