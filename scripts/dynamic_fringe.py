@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from _boxes import city_boxes  # scripts/ is the import root of a script
 
 from priormap.data.av2_reader import AV2Reader
 from priormap_mapbuilder.drive import DYNAMIC_CATEGORIES
@@ -24,18 +25,7 @@ PAD_M = 0.5
 
 def dynamic_boxes(reader: AV2Reader, log: str) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """(centre, size lwh, yaw) in the city frame of every dynamic object in every frame of the log."""
-    out = []
-    for ts in reader.lidar_timestamps(log):
-        boxes = reader.boxes(log, ts)
-        if boxes is None:
-            continue
-        city_T_ego = reader.city_T_ego(log, ts)
-        heading = float(np.arctan2(city_T_ego.rotation[1, 0], city_T_ego.rotation[0, 0]))
-        centres = city_T_ego.transform_points(boxes.center_m)
-        for i, category in enumerate(boxes.category):
-            if category in DYNAMIC_CATEGORIES:
-                out.append((centres[i], boxes.size_lwh_m[i], float(boxes.yaw_rad[i]) + heading))
-    return out
+    return [(c, size, yaw) for c, size, yaw, name in city_boxes(reader, log) if name in DYNAMIC_CATEGORIES]
 
 
 def in_boxes(xyz: np.ndarray, boxes: list[tuple[np.ndarray, np.ndarray, float]], pad: float) -> np.ndarray:

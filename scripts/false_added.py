@@ -16,6 +16,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _boxes import city_boxes  # scripts/ is the import root of a script
 from scipy.spatial import cKDTree
 
 from priormap.changes import CHANGE_CELL_M, KIND_ADDED
@@ -32,19 +33,10 @@ def footprints(reader: AV2Reader, log: str) -> tuple[np.ndarray, list[str]]:
     """(P, 2) points on every annotated object's footprint in every frame (city x, y), and their classes."""
     points, names = [], []
     grid = [(a, b) for a in np.linspace(-0.5, 0.5, 5) for b in np.linspace(-0.5, 0.5, 3)]
-    for ts in reader.lidar_timestamps(log):
-        boxes = reader.boxes(log, ts)
-        if boxes is None:
-            continue
-        city_T_ego = reader.city_T_ego(log, ts)
-        heading = float(np.arctan2(city_T_ego.rotation[1, 0], city_T_ego.rotation[0, 0]))
-        centres = city_T_ego.transform_points(boxes.center_m)[:, :2]
-        for i, name in enumerate(boxes.category):
-            yaw = float(boxes.yaw_rad[i]) + heading
-            along, across = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
-            length, width = boxes.size_lwh_m[i, 0], boxes.size_lwh_m[i, 1]
-            points += [centres[i] + a * length * along + b * width * across for a, b in grid]
-            names += [name] * len(grid)
+    for centre, (length, width, _), yaw, name in city_boxes(reader, log):
+        along, across = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        points += [centre[:2] + a * length * along + b * width * across for a, b in grid]
+        names += [name] * len(grid)
     return np.asarray(points).reshape(-1, 2), names
 
 
