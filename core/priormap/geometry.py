@@ -166,48 +166,36 @@ class SE3:
         return out
 
 
-TRANSFORM_BLOCK_ROWS = 1 << 16
-"""`transform_points_f32` works in blocks of this many rows, so its float64 scratch stays in cache and is
-allocated once per call, not once per coordinate."""
-
-
 def transform_points_f32(dst_T_src: SE3, points: NDArrayF32, out: NDArrayF32 | None = None) -> NDArrayF32:
     """Apply a transform to float32 (N, 3) points with a fixed, documented arithmetic.
 
-    Each output coordinate is computed in float64 as `((R[i,0]*x + R[i,1]*y) + R[i,2]*z) + t[i]` with
-    elementwise operations only, then rounded to float32. Unlike a BLAS matmul, whose summation order
-    depends on the kernel and the array shape, this gives bit-identical results on every machine and for
-    every batch size, so a client cropping locally gets exactly what the service returns. Blocks of
-    `TRANSFORM_BLOCK_ROWS` rows change the memory traffic, not the arithmetic.
+    Each output coordinate is computed in float64 as `((R[i,0]*x + R[i,1]*y) + R[i,2]*z) + t[i]`, one
+    operation at a time, then rounded to float32. Unlike a BLAS matmul, whose summation order depends on
+    the kernel and the array shape, this gives bit-identical results on every machine and for every
+    batch size, so a client cropping locally gets exactly what the service returns. The loop is compiled
+    (`priormap.point_kernels`): one pass over the points.
 
     Args:
         dst_T_src: the transform.
         points: (N, 3) float32 points in the source frame.
-        out: where to write the result ((N, 3) float32; may be `points` itself); a new array when None.
+        out: where to write the result ((N, 3) float32, C-contiguous; may be `points` itself); a new array
+            when None.
 
     Returns:
         (N, 3) float32 points in the destination frame (`out` when given).
     """
+    from priormap.point_kernels import NO_MASK, gather_transform  # numba loads on the first transform
+
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype != np.float32:
+        raise InvalidArgument("points", f"expected (N, 3) float32, got {points.shape} {points.dtype}")
     if out is None:
         out = np.empty(points.shape, dtype=np.float32)
-    elif out.shape != points.shape or out.dtype != np.float32:
-        raise InvalidArgument("out", f"expected {points.shape} float32, got {out.shape} {out.dtype}")
+    elif out.shape != points.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        got = f"{out.shape} {out.dtype}"
+        raise InvalidArgument("out", f"expected {points.shape} float32 C-contiguous, got {got}")
+    flat = np.ascontiguousarray(points).reshape(-1)
     r, t = dst_T_src.rotation, dst_T_src.translation
-    block = max(1, min(len(points), TRANSFORM_BLOCK_ROWS))
-    src, acc, term = np.empty((3, block)), np.empty(block), np.empty(block)  # float64 scratch, reused
-    for start in range(0, len(points), block):
-        rows = slice(start, min(start + block, len(points)))
-        m = rows.stop - start
-        xyz, a, b = src[:, :m], acc[:m], term[:m]
-        xyz[...] = points[rows].T
-        for i in range(3):
-            np.multiply(xyz[0], r[i, 0], out=a)
-            np.multiply(xyz[1], r[i, 1], out=b)
-            a += b
-            np.multiply(xyz[2], r[i, 2], out=b)
-            a += b
-            a += t[i]
-            out[rows, i] = a
+    gather_transform(flat, 0, len(points), NO_MASK, r, t, out.reshape(-1), 0)
     return out
 
 

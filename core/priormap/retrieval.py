@@ -412,14 +412,13 @@ class PatchPlan:
                 continue
             out: dict[str, NDArrayAny] = {}
             for name in self.query.columns:
-                stored_name = "xyz_city" if name == "xyz_ego" else name
-                dtype, tail = layout[stored_name]
+                dtype, tail = layout[name]
                 shape = (crop.count, *tail)
-                part = np.empty(shape, dtype) if scratch is None else scratch.get(stored_name, dtype, shape)
-                _fill_rows(part, layer, cols, stored_name, crop)
+                part = np.empty(shape, dtype) if scratch is None else scratch.get(name, dtype, shape)
                 if name == "xyz_ego":
-                    ego = None if scratch is None else scratch.get(name, np.float32, shape)
-                    part = transform_points_f32(ego_T_city, part, ego)
+                    _fill_ego_rows(part, cols["xyz_city"], crop, ego_T_city)
+                else:
+                    _fill_rows(part, layer, cols, name, crop)
                 out[name] = part
             yield next(placed), out
 
@@ -459,6 +458,17 @@ def _fill_rows(
         else:
             np.compress(mask, stored[start:stop], axis=0, out=dst[row : row + count])
         row += count
+
+
+def _fill_ego_rows(dst: NDArrayF32, xyz_city: NDArrayF32, crop: Crop, ego_T_city: SE3) -> None:
+    """Write the cropped rows of a layer's city positions into `dst`, moved to the ego frame (one pass)."""
+    from priormap.point_kernels import NO_MASK, gather_transform  # numba loads on the first patch
+
+    src, out = np.ascontiguousarray(xyz_city).reshape(-1), dst.reshape(-1)
+    r, t = ego_T_city.rotation, ego_T_city.translation
+    row = 0
+    for start, stop, mask in crop.segments:
+        row = gather_transform(src, start, stop, NO_MASK if mask is None else mask, r, t, out, row)
 
 
 def plan_patch(
@@ -502,16 +512,35 @@ def assemble_patch(
         The patch (merged into voxels when the query asks for it).
     """
     plan = plan_patch(sources, query, descriptor_dim, excluded_traversal_ids, tiles_considered)
-    merging = query.merge_voxel_m > 0
+    if query.merge_voxel_m > 0:
+        return _assemble_merged(plan)
+    out = _allocate(plan.point_count, descriptor_dim, query.columns)
+    ego_T_city = query.city_T_ego.inverse()
+    row = 0
+    for (layer, cols), crop in zip(plan.sources, plan.crops, strict=True):
+        if crop.count == 0:
+            continue
+        for name, column in out.items():
+            rows = column[row : row + crop.count]
+            if name == "xyz_ego":
+                _fill_ego_rows(rows, cols["xyz_city"], crop, ego_T_city)
+            else:
+                _fill_rows(rows, layer, cols, name, crop)
+        row += crop.count
+    return Patch(out, plan.layers(), False, plan.excluded_traversal_ids, plan.tiles_considered)
+
+
+def _assemble_merged(plan: PatchPlan) -> Patch:
+    """The plan's rows merged into voxels of the query's size (a plain read where layers already are)."""
+    query = plan.query
     contributing = [layer for (layer, _), crop in zip(plan.sources, plan.crops, strict=True) if crop.count]
-    weighted = merging and any(layer.is_merged for layer in contributing)
+    weighted = any(layer.is_merged for layer in contributing)
     wanted = (
         "xyz_city",
         *[c for c in query.columns if c != "xyz_ego"],
         *([WEIGHT_COLUMN] if weighted else []),
     )
-    layout = column_layout(descriptor_dim)
-    out = {name: np.empty((plan.point_count, *layout[name][1]), dtype=layout[name][0]) for name in wanted}
+    out = _allocate(plan.point_count, plan.descriptor_dim, wanted)
     sources_of_rows = np.empty(plan.point_count, np.int64)  # (N,) index of each row's layer
     row = 0
     for index, ((layer, cols), crop) in enumerate(zip(plan.sources, plan.crops, strict=True)):
@@ -522,24 +551,14 @@ def assemble_patch(
         sources_of_rows[row : row + crop.count] = index
         row += crop.count
     xyz_city = out.pop("xyz_city")
-    if merging and contributing and all(layer.is_merged for layer in contributing):
+    excluded, considered = plan.excluded_traversal_ids, plan.tiles_considered
+    if contributing and all(layer.is_merged for layer in contributing):
         # Every row already is a voxel of the query's size: the merged layers are the merge.
         out.pop(WEIGHT_COLUMN)
-        return _merged_patch(xyz_city, out, query, excluded_traversal_ids, tiles_considered)
-    if merging:
-        weights = out.pop(WEIGHT_COLUMN) if weighted else None
-        merged = merge_voxels(xyz_city, out, query.merge_voxel_m, weights=weights, sources=sources_of_rows)
-        return _merged_patch(merged.pop("xyz_city"), merged, query, excluded_traversal_ids, tiles_considered)
-    ego = transform_points_f32(query.city_T_ego.inverse(), xyz_city, out=xyz_city)  # in place: ours
-    columns: dict[str, NDArrayAny] = {"xyz_ego": ego}
-    columns.update(out)
-    return Patch(
-        {c: columns[c] for c in query.columns},
-        plan.layers(),
-        False,
-        tuple(excluded_traversal_ids),
-        tiles_considered,
-    )
+        return _merged_patch(xyz_city, out, query, excluded, considered)
+    weights = out.pop(WEIGHT_COLUMN) if weighted else None
+    merged = merge_voxels(xyz_city, out, query.merge_voxel_m, weights=weights, sources=sources_of_rows)
+    return _merged_patch(merged.pop("xyz_city"), merged, query, excluded, considered)
 
 
 def _merged_patch(

@@ -11,7 +11,6 @@ import pytest
 from priormap.errors import InvalidArgument
 from priormap.geometry import (
     SE3,
-    TRANSFORM_BLOCK_ROWS,
     PinholeIntrinsics,
     transform_points_f32,
     yaw_from_quaternions,
@@ -112,15 +111,40 @@ def test_float32_points_are_the_same_for_any_batch_and_close_to_float64() -> Non
         pose.transform_points(points[:, :2])
 
 
-def test_float32_points_follow_the_documented_arithmetic_across_blocks() -> None:
-    rng = np.random.default_rng(5)
-    pose = _random_pose(rng)
-    points = rng.uniform(-600, 600, (2 * TRANSFORM_BLOCK_ROWS + 17, 3)).astype(np.float32)
+def _documented_arithmetic(pose: SE3, points: np.ndarray) -> np.ndarray:
+    """The transform's documented float64 arithmetic in elementwise numpy: the reference."""
     x, y, z = (points[:, i].astype(np.float64) for i in range(3))
     r, t = pose.rotation, pose.translation
-    expected = np.stack([((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i] for i in range(3)], axis=1)
-    np.testing.assert_array_equal(transform_points_f32(pose, points), expected.astype(np.float32))
+    ego = np.stack([((r[i, 0] * x + r[i, 1] * y) + r[i, 2] * z) + t[i] for i in range(3)], axis=1)
+    return ego.astype(np.float32)
+
+
+def test_float32_points_follow_the_documented_arithmetic_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    pose = _random_pose(rng)
+    points = rng.uniform(-600, 600, (200_017, 3)).astype(np.float32)
+    points[:5] = [[np.nan, 0, 0], [np.inf, 1, 2], [-np.inf, 0, 0], [1e30, -1e30, 3], [0, 0, 0]]
+    expected = _documented_arithmetic(pose, points)
+    got = transform_points_f32(pose, points)
+    assert np.array_equal(got.view(np.uint32), expected.view(np.uint32))  # NaN payloads included
+    in_place = points.copy()
+    assert transform_points_f32(pose, in_place, out=in_place) is in_place
+    assert np.array_equal(in_place.view(np.uint32), expected.view(np.uint32))
+    strided = np.asfortranarray(points)  # a column-major input is read correctly
+    assert np.array_equal(transform_points_f32(pose, strided).view(np.uint32), expected.view(np.uint32))
     assert transform_points_f32(pose, points[:0]).shape == (0, 3)
+
+
+def test_float32_transform_refuses_other_dtypes_and_shapes_naming_the_argument() -> None:
+    pose = _random_pose(np.random.default_rng(6))
+    with pytest.raises(InvalidArgument) as err:
+        transform_points_f32(pose, np.zeros((4, 3)))  # float64 would be rounded silently
+    assert err.value.field == "points" and "float32" in str(err.value)
+    with pytest.raises(InvalidArgument):
+        transform_points_f32(pose, np.zeros((4, 2), np.float32))
+    with pytest.raises(InvalidArgument) as err:
+        transform_points_f32(pose, np.zeros((4, 3), np.float32), out=np.zeros((3, 4), np.float32).T)
+    assert err.value.field == "out"
 
 
 def test_yaw_quaternion_round_trip() -> None:
