@@ -16,6 +16,7 @@ import numpy as np
 
 from priormap.typing import NDArrayF64
 from priormap_mapbuilder.voxel import cell_keys, voxel_sums, voxel_sums_numpy, voxel_sums_torch
+from priormap_mapbuilder.voxel_grid import default_threads
 
 VOXEL_M = 0.2
 GOAL_X_OPEN3D = 10.0
@@ -72,12 +73,22 @@ def _max_error(xyz: NDArrayF64, rgb: NDArrayF64, ref_xyz: NDArrayF64, ref_rgb: N
     return float(max(np.abs(xyz[a] - ref_xyz[b]).max(), np.abs(rgb[a] - ref_rgb[b]).max()))
 
 
-def measure(kind: str, n: int, repeats: int = 3) -> dict[str, Any]:
+REPEATS = 7
+"""Calls per path and input; each path's best counts (Open3D's best varies by ~1.5x between runs)."""
+
+
+def measure(kind: str, n: int, repeats: int = REPEATS) -> dict[str, Any]:
     """Times of the grid, torch and Open3D paths on one input, the grid's ratio and the errors."""
     xyz, rgb = make_input(kind, n)
     origin = xyz.min(axis=0) - VOXEL_M / 2  # Open3D's grid: half a voxel below the minimum bound
     ref_xyz, ref_rgb = voxel_sums_numpy(cell_keys(xyz, VOXEL_M, origin)[1], xyz, rgb).means()
-    out: dict[str, Any] = {"input": kind, "points": len(xyz), "voxels": len(ref_xyz)}
+    out: dict[str, Any] = {
+        "input": kind,
+        "points": len(xyz),
+        "voxels": len(ref_xyz),
+        "grid_threads": default_threads(),
+        "repeats": repeats,
+    }
     paths = {
         "grid": lambda: voxel_sums(xyz, rgb, VOXEL_M, origin),
         "torch": lambda: voxel_sums_torch(cell_keys(xyz, VOXEL_M, origin)[1], xyz, rgb),
@@ -107,7 +118,8 @@ def measure(kind: str, n: int, repeats: int = 3) -> dict[str, Any]:
 
 def table(rows: list[dict[str, Any]]) -> list[str]:
     """One line per input: times, the grid's speed-up over Open3D against the goal, the errors."""
-    lines = [f"voxel pooling at {VOXEL_M} m (best of the repeats; goal: grid >= {GOAL_X_OPEN3D:g}x Open3D)"]
+    runs = f"best of {rows[0]['repeats']}, grid on {rows[0]['grid_threads']} threads" if rows else ""
+    lines = [f"voxel pooling at {VOXEL_M} m ({runs}; goal: grid >= {GOAL_X_OPEN3D:g}x Open3D)"]
     for r in rows:
         line = f"  {r['input']:<17} {r['points']:>9} pts {r['voxels']:>9} voxels"
         line += f"  grid {r['grid_s'] * 1e3:7.1f} ms  torch {r['torch_s'] * 1e3:7.1f} ms"

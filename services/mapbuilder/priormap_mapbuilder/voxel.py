@@ -61,9 +61,15 @@ class VoxelSums:
 
 
 def voxel_sums(
-    xyz: NDArrayF64, attrs: NDArrayF64, size_m: float, origin_m: NDArrayF64 | None = None
+    xyz: NDArrayF64, attrs: NDArrayF64, size_m: float, origin_m: NDArrayF64 | None = None, threads: int = 0
 ) -> VoxelSums:
-    """Per-cell sums on the dense grid (`voxel_grid`), by sorting where the box is too wide for one."""
+    """Per-cell sums on the dense grid (`voxel_grid`), by sorting where the box is too wide for one.
+
+    `threads`: of the grid path; 0 takes every CPU the process has. The result is the same for any count.
+    """
+    if threads < 0:
+        raise InvalidArgument("threads", f"must be >= 0, got {threads}")
+    threads = threads or voxel_grid.default_threads()
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     attrs = np.ascontiguousarray(attrs, dtype=np.float64)
@@ -71,10 +77,10 @@ def voxel_sums(
         return VoxelSums(
             np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, attrs.shape[1])), np.zeros(0, np.int64)
         )
-    cells, lo, shape = voxel_grid.point_cells(xyz, size_m, origin, 1 << (_BITS - 1))
+    cells, lo, shape = voxel_grid.point_cells(xyz, size_m, origin, 1 << (_BITS - 1), threads)
     if not voxel_grid.fits(shape):
         return voxel_sums_torch(linear_keys(cells.astype(np.int64), size_m), xyz, attrs)
-    keys, sums, count = voxel_grid.grid_sums(xyz, attrs, cells, lo, shape, _BITS)
+    keys, sums, count = voxel_grid.grid_sums(xyz, attrs, cells, lo, shape, _BITS, threads)
     return VoxelSums(keys, sums[:, :3], sums[:, 3:], count)
 
 

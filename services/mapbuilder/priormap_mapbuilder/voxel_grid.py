@@ -12,16 +12,30 @@ input order, so the sums are bitwise those of `voxel.voxel_sums_torch` (and of a
 whose y-z plane alone exceeds `MAX_PLANE_CELLS` is refused (`fits`), and the caller pools it by sorting
 instead.
 
+Threads: the kernels release the GIL and run on a pool of Python threads (`threads`, by default every
+CPU the process has), each on its own share: a range of points (cells, the copy by slab, at positions
+counted per share so input order is kept), a set of slabs (numbering) or a range of voxels (sums: every
+thread reads all voxel indices and adds only its own voxels' points, so each voxel is still summed by
+one thread in input order). The result does not depend on the thread count (tests). Python threads,
+not numba's parallel layers: those are either not safe to call from several threads or not after a fork.
+
 Notation:
     N: input points.  M: occupied voxels.  W: summed columns (3 + attributes).
-    S: slabs.  P: cells of one x-slice of the box (ny * nz).
+    S: slabs.  P: cells of one x-slice of the box (ny * nz).  T: threads.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
 import numba
 import numpy as np
 
+from priormap.cpus import available_cpus
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayF64, NDArrayI32, NDArrayI64
 
@@ -37,8 +51,10 @@ division vectorises; reading (N, 3) by point does not)."""
 
 
 @numba.njit(cache=True, nogil=True)
-def _cells(flat: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, out: NDArrayI32) -> None:
-    """Fills (3N,) `out` with the cells of (3N,) point coordinates; `limit` where one is unfit.
+def _cells(
+    flat: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, out: NDArrayI32, bounds: NDArrayI64
+) -> None:
+    """Fills (3N,) `out` with the cells of (3N,) point coordinates, and (6,) `bounds` (lowest, highest).
 
     A cell must lie in [-limit, limit); a coordinate that is not finite or lands outside gets `limit`.
     """
@@ -46,24 +62,29 @@ def _cells(flat: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, ou
     origins = np.empty(BLOCK_VALUES)
     for k in range(BLOCK_VALUES):
         origins[k] = origin_m[k % 3]
+    lo0 = lo1 = lo2 = np.int32(np.iinfo(np.int32).max)
+    hi0 = hi1 = hi2 = np.int32(np.iinfo(np.int32).min)
     blocks = flat.shape[0] // BLOCK_VALUES
     for b in range(blocks + 1):
         base = b * BLOCK_VALUES
-        for k in range(min(BLOCK_VALUES, flat.shape[0] - base)):
+        count = min(BLOCK_VALUES, flat.shape[0] - base)
+        for k in range(count):
             v = np.floor((flat[base + k] - origins[k]) / size_m)
             out[base + k] = np.int32(v) if (v >= -bound) & (v < bound) else unfit
+        for k in range(base, base + count, 3):  # the block's cells are still in L1
+            lo0, hi0 = min(lo0, out[k]), max(hi0, out[k])
+            lo1, hi1 = min(lo1, out[k + 1]), max(hi1, out[k + 1])
+            lo2, hi2 = min(lo2, out[k + 2]), max(hi2, out[k + 2])
+    bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], bounds[5] = lo0, lo1, lo2, hi0, hi1, hi2
 
 
 @numba.njit(cache=True, nogil=True)
-def _bounds(cells: NDArrayI32) -> tuple[NDArrayI64, NDArrayI64]:
-    """The lowest and highest of (N, 3) `cells` per axis."""
-    lo0 = lo1 = lo2 = np.int32(np.iinfo(np.int32).max)
-    hi0 = hi1 = hi2 = np.int32(np.iinfo(np.int32).min)
+def _box_cells(cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, local: NDArrayI32) -> None:
+    """Fills (N,) `local`, the cell index inside a box of one slab, in int32 arithmetic (it vectorises)."""
+    ny, nz = np.int32(shape[1]), np.int32(shape[2])
+    first = np.int32((lo[0] * shape[1] + lo[1]) * shape[2] + lo[2])
     for i in range(cells.shape[0]):
-        lo0, hi0 = min(lo0, cells[i, 0]), max(hi0, cells[i, 0])
-        lo1, hi1 = min(lo1, cells[i, 1]), max(hi1, cells[i, 1])
-        lo2, hi2 = min(lo2, cells[i, 2]), max(hi2, cells[i, 2])
-    return np.array([lo0, lo1, lo2], np.int64), np.array([hi0, hi1, hi2], np.int64)
+        local[i] = (cells[i, 0] * ny + cells[i, 1]) * nz + cells[i, 2] - first
 
 
 @numba.njit(cache=True, nogil=True)
@@ -80,12 +101,10 @@ def _slab_cells(
 
 
 @numba.njit(cache=True, nogil=True)
-def _box_cells(cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, local: NDArrayI32) -> None:
-    """Fills (N,) `local`, the cell index inside a box of one slab, in int32 arithmetic (it vectorises)."""
-    ny, nz = np.int32(shape[1]), np.int32(shape[2])
-    first = np.int32((lo[0] * shape[1] + lo[1]) * shape[2] + lo[2])
-    for i in range(cells.shape[0]):
-        local[i] = (cells[i, 0] * ny + cells[i, 1]) * nz + cells[i, 2] - first
+def _count_slabs(slab: NDArrayI32, counts: NDArrayI64) -> None:
+    """Adds to zeroed (S,) `counts` the points of each slab."""
+    for i in range(slab.shape[0]):
+        counts[slab[i]] += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -94,19 +113,14 @@ def _group_by_slab(
     attrs: NDArrayF64,
     slab: NDArrayI32,
     local: NDArrayI32,
-    starts: NDArrayI64,
+    fill: NDArrayI64,
     out_xyz: NDArrayF64,
     out_attrs: NDArrayF64,
     cells: NDArrayI32,
 ) -> None:
-    """Copies points, attributes and cells slab after slab (input order inside); fills (S + 1,) starts."""
-    n, a = xyz.shape[0], attrs.shape[1]
-    for i in range(n):
-        starts[slab[i] + 1] += 1
-    for s in range(starts.shape[0] - 1):
-        starts[s + 1] += starts[s]
-    fill = starts[:-1].copy()
-    for i in range(n):
+    """Copies points, attributes and cells to their slab's rows, from (S,) `fill` on (input order)."""
+    a = attrs.shape[1]
+    for i in range(xyz.shape[0]):
         j = fill[slab[i]]
         fill[slab[i]] = j + 1
         cells[j] = local[i]
@@ -117,38 +131,111 @@ def _group_by_slab(
 
 
 @numba.njit(cache=True, nogil=True)
-def _number_voxels(
-    cells: NDArrayI32, starts: NDArrayI64, slab_cells: int, voxel: NDArrayI64, voxel_cell: NDArrayI64
-) -> int:
-    """Numbers the voxels in cell order; returns M.
+def _number_slabs(
+    cells: NDArrayI32,
+    starts: NDArrayI64,
+    slab_cells: int,
+    first: int,
+    step: int,
+    voxel: NDArrayI32,
+    occupied: NDArrayI32,
+    per_slab: NDArrayI64,
+) -> None:
+    """Numbers the voxels of slabs first, first + step, ... in cell order, each slab from 0.
 
-    Fills (N,) `voxel`, the voxel of every point, and `voxel_cell[v]`, the box cell of voxel v.
+    Fills, for a slab's rows [b, e): `voxel[j]`, the slab's voxel of point j; `occupied[b + v]`, the
+    slab cell of its voxel v (a slab has at most as many voxels as points); `per_slab[s]`, its voxels.
     """
     grid = np.zeros(slab_cells, np.int32)
-    m = 0
-    for s in range(starts.shape[0] - 1):
+    for s in range(first, starts.shape[0] - 1, step):
         b, e = starts[s], starts[s + 1]
         for j in range(b, e):
             grid[cells[j]] = 1
-        first = m
+        m = 0
         for c in range(slab_cells):
             if grid[c]:
-                grid[c] = m - first + 1
-                voxel_cell[m] = s * slab_cells + c
+                grid[c] = m + 1
+                occupied[b + m] = c
                 m += 1
         for j in range(b, e):
-            voxel[j] = first + grid[cells[j]] - 1
-        for v in range(first, m):
-            grid[voxel_cell[v] - s * slab_cells] = 0
+            voxel[j] = grid[cells[j]] - 1
+        for v in range(m):
+            grid[occupied[b + v]] = 0
+        per_slab[s] = m
+
+
+@numba.njit(cache=True, nogil=True)
+def _mark(cells: NDArrayI32, grid: NDArrayI32) -> None:
+    """Sets `grid` at the cell of every point (one share of one slab's points, its own grid)."""
+    for j in range(cells.shape[0]):
+        grid[cells[j]] = 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _number_marked(grids: NDArrayI32, voxel_cell: NDArrayI64) -> int:
+    """Numbers the cells that any of (T, C) `grids` marks, in cell order; returns M.
+
+    `grids[0]` becomes each cell's voxel + 1 (0: empty) and `voxel_cell[v]` the cell of voxel v.
+    """
+    m = 0
+    for c in range(grids.shape[1]):
+        marked = False
+        for t in range(grids.shape[0]):
+            marked |= grids[t, c] != 0
+        grids[0, c] = m + 1 if marked else 0
+        if marked:
+            voxel_cell[m] = c
+            m += 1
     return m
 
 
 @numba.njit(cache=True, nogil=True)
-def _sum(xyz: NDArrayF64, attrs: NDArrayF64, voxel: NDArrayI64, sums: NDArrayF64, count: NDArrayI64) -> None:
-    """Adds into zeroed (M, W) `sums` of xyz and attributes and (M,) `count`, each voxel's points in order."""
+def _look_up(cells: NDArrayI32, grid: NDArrayI32, voxel: NDArrayI32) -> None:
+    """Fills `voxel` with the voxel of every point's cell (`grid` as `_number_marked` leaves it)."""
+    for j in range(cells.shape[0]):
+        voxel[j] = grid[cells[j]] - 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _place_voxels(
+    starts: NDArrayI64,
+    offsets: NDArrayI64,
+    slab_cells: int,
+    first: int,
+    step: int,
+    voxel: NDArrayI32,
+    occupied: NDArrayI32,
+    voxel_cell: NDArrayI64,
+) -> None:
+    """Turns the slabs' own voxel numbers into the box's.
+
+    Adds each slab's first voxel (`offsets`) to its points' voxels and writes `voxel_cell[v]`, the box
+    cell of voxel v.
+    """
+    for s in range(first, starts.shape[0] - 1, step):
+        b, e, o = starts[s], starts[s + 1], offsets[s]
+        for j in range(b, e):
+            voxel[j] += o
+        for v in range(offsets[s + 1] - o):
+            voxel_cell[o + v] = s * slab_cells + occupied[b + v]
+
+
+@numba.njit(cache=True, nogil=True)
+def _sum(
+    xyz: NDArrayF64,
+    attrs: NDArrayF64,
+    voxel: NDArrayI32,
+    lo: int,
+    hi: int,
+    sums: NDArrayF64,
+    count: NDArrayI64,
+) -> None:
+    """Adds into zeroed (M, W) `sums` and (M,) `count` the points of voxels lo..hi - 1, each in order."""
     a = attrs.shape[1]
     for j in range(xyz.shape[0]):
         v = voxel[j]
+        if v < lo or v >= hi:
+            continue
         for k in range(3):
             sums[v, k] += xyz[j, k]
         for k in range(a):
@@ -178,18 +265,56 @@ def _voxel_keys(
         keys[v] = (cx << (2 * bits)) | (cy << bits) | cz
 
 
+def default_threads() -> int:
+    """Threads of a pooling call by default: every CPU this process has (`priormap.cpus`)."""
+    return available_cpus()
+
+
+@functools.cache
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's pool of `workers` threads (kept: a pooling call should not start threads)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="voxel-grid")
+
+
+def _in_parallel(calls: Sequence[Callable[[], Any]]) -> None:
+    """Runs the calls (kernels that release the GIL) at once, the first in this thread."""
+    if not calls:
+        return
+    futures = [_pool(len(calls) - 1).submit(call) for call in calls[1:]] if len(calls) > 1 else []
+    calls[0]()
+    for future in futures:
+        future.result()
+
+
+def _shares(n: int, threads: int) -> list[tuple[int, int]]:
+    """[lo, hi) ranges that cut n items into at most `threads` parts (none empty unless n is 0)."""
+    parts = max(1, min(threads, n))
+    edges = [n * p // parts for p in range(parts + 1)]
+    return list(itertools.pairwise(edges))
+
+
 def slab_width(shape: NDArrayI64) -> int:
     """x-cells per slab: as many whole x-slices as fit in `SLAB_CELLS` (at least one)."""
     return max(1, SLAB_CELLS // int(shape[1] * shape[2]))
 
 
 def point_cells(
-    xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int
+    xyz: NDArrayF64, size_m: float, origin_m: NDArrayF64, limit: int, threads: int = 1
 ) -> tuple[NDArrayI32, NDArrayI64, NDArrayI64]:
     """(N, 3) cells of N > 0 points, the lowest cell and the box shape; `InvalidArgument` if one is unfit."""
     cells = np.empty((len(xyz), 3), np.int32)
-    _cells(np.ascontiguousarray(xyz).ravel(), size_m, origin_m, limit, cells.ravel())
-    lo, hi = _bounds(cells)
+    flat, out = np.ascontiguousarray(xyz).ravel(), cells.ravel()
+    shares = _shares(len(xyz), threads)
+    bounds = np.empty((len(shares), 6), np.int64)
+    _in_parallel(
+        [
+            lambda a=a, b=b, i=i: _cells(
+                flat[3 * a : 3 * b], size_m, origin_m, limit, out[3 * a : 3 * b], bounds[i]
+            )
+            for i, (a, b) in enumerate(shares)
+        ]
+    )
+    lo, hi = bounds[:, :3].min(axis=0), bounds[:, 3:].max(axis=0)
     if hi.max() >= limit:
         if not np.isfinite(xyz).all():
             raise InvalidArgument("xyz", "a point coordinate is not finite")
@@ -203,33 +328,121 @@ def fits(shape: NDArrayI64) -> bool:
 
 
 def grid_sums(
-    xyz: NDArrayF64, attrs: NDArrayF64, cells: NDArrayI32, lo: NDArrayI64, shape: NDArrayI64, key_bits: int
+    xyz: NDArrayF64,
+    attrs: NDArrayF64,
+    cells: NDArrayI32,
+    lo: NDArrayI64,
+    shape: NDArrayI64,
+    key_bits: int,
+    threads: int = 1,
 ) -> tuple[NDArrayI64, NDArrayF64, NDArrayI64]:
     """(M,) sorted keys, (M, W) sums of xyz and attributes, (M,) counts of N > 0 points.
 
     A key holds a voxel's cell x, y, z in `key_bits` each, offset by 2^(key_bits - 1) (`voxel.linear_keys`;
     the cells must lie within that offset, as `point_cells` checks).
     """
+    if len(xyz) >= 1 << 31:
+        raise InvalidArgument("xyz", f"{len(xyz)} points in one call; pool at most 2^31 - 1 at a time")
     width = slab_width(shape)
     slabs = -(-int(shape[0]) // width)
+    xyz, attrs, local, starts = _by_slab(xyz, attrs, cells, lo, shape, width, slabs, threads)
+    slab_cells = width * int(shape[1] * shape[2])
+    voxel, voxel_cell = _number(local, starts, slab_cells, threads)
+    m = len(voxel_cell)
+    sums, count = np.zeros((m, 3 + attrs.shape[1])), np.zeros(m, np.int64)
+    voxels = _shares(m, threads)
+    _in_parallel([lambda a=a, b=b: _sum(xyz, attrs, voxel, a, b, sums, count) for a, b in voxels])
+    keys = np.empty(m, np.int64)
+    _in_parallel(
+        [
+            lambda a=a, b=b: _voxel_keys(voxel_cell[a:b], width, slab_cells, shape, lo, key_bits, keys[a:b])
+            for a, b in voxels
+        ]
+    )
+    return keys, sums, count
+
+
+def _by_slab(
+    xyz: NDArrayF64,
+    attrs: NDArrayF64,
+    cells: NDArrayI32,
+    lo: NDArrayI64,
+    shape: NDArrayI64,
+    width: int,
+    slabs: int,
+    threads: int,
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayI32, NDArrayI64]:
+    """The points, attributes and slab cells grouped by slab (input order inside), and (S + 1,) slab starts.
+
+    One slab: the inputs themselves. Each share of the input is copied to the rows counted for it (the
+    shares before it first, inside every slab), so the order does not depend on the threads.
+    """
     n = len(xyz)
+    shares = _shares(n, threads)
     local = np.empty(n, np.int32)
     if slabs == 1:  # the whole box in one cache-sized grid: no copy
-        _box_cells(cells, lo, shape, local)
-        starts = np.array([0, n], np.int64)
-    else:
-        slab = np.empty(n, np.int32)
-        _slab_cells(cells, lo, shape, width, slab, local)
-        starts, grouped = np.zeros(slabs + 1, np.int64), np.empty(n, np.int32)
-        out_xyz, out_attrs = np.empty_like(xyz), np.empty_like(attrs)
-        _group_by_slab(xyz, attrs, slab, local, starts, out_xyz, out_attrs, grouped)
-        xyz, attrs, local = out_xyz, out_attrs, grouped
-    slab_cells = width * int(shape[1] * shape[2])
-    voxel, voxel_cell = np.empty(n, np.int64), np.empty(n, np.int64)
-    m = _number_voxels(local, starts, slab_cells, voxel, voxel_cell)
-    voxel_cell = voxel_cell[:m]
-    sums, count = np.zeros((m, 3 + attrs.shape[1])), np.zeros(m, np.int64)
-    _sum(xyz, attrs, voxel, sums, count)
-    keys = np.empty(m, np.int64)
-    _voxel_keys(voxel_cell, width, slab_cells, shape, lo, key_bits, keys)
-    return keys, sums, count
+        _in_parallel([lambda a=a, b=b: _box_cells(cells[a:b], lo, shape, local[a:b]) for a, b in shares])
+        return xyz, attrs, local, np.array([0, n], np.int64)
+    slab = np.empty(n, np.int32)
+    _in_parallel(
+        [lambda a=a, b=b: _slab_cells(cells[a:b], lo, shape, width, slab[a:b], local[a:b]) for a, b in shares]
+    )
+    counts = np.zeros((len(shares), slabs), np.int64)
+    _in_parallel(
+        [lambda a=a, b=b, i=i: _count_slabs(slab[a:b], counts[i]) for i, (a, b) in enumerate(shares)]
+    )
+    starts = np.zeros(slabs + 1, np.int64)
+    np.cumsum(counts.sum(axis=0), out=starts[1:])
+    fills = starts[:-1] + np.cumsum(counts, axis=0) - counts  # (T, S) first row of share i in slab s
+    out_xyz, out_attrs, grouped = np.empty_like(xyz), np.empty_like(attrs), np.empty(n, np.int32)
+    _in_parallel(
+        [
+            lambda a=a, b=b, i=i: _group_by_slab(
+                xyz[a:b], attrs[a:b], slab[a:b], local[a:b], fills[i], out_xyz, out_attrs, grouped
+            )
+            for i, (a, b) in enumerate(shares)
+        ]
+    )
+    return out_xyz, out_attrs, grouped, starts
+
+
+def _number(
+    local: NDArrayI32, starts: NDArrayI64, slab_cells: int, threads: int
+) -> tuple[NDArrayI32, NDArrayI64]:
+    """Numbers the voxels in cell order, slab after slab: (N,) each point's voxel, (M,) each voxel's box cell.
+
+    Thread t takes slabs t, t + T, ...
+    """
+    n, slabs = len(local), len(starts) - 1
+    if slabs == 1 and threads > 1:
+        return _number_one_slab(local, slab_cells, threads)
+    step = max(1, min(threads, slabs))
+    voxel, occupied, per_slab = np.empty(n, np.int32), np.empty(n, np.int32), np.zeros(slabs, np.int64)
+    _in_parallel(
+        [
+            lambda t=t: _number_slabs(local, starts, slab_cells, t, step, voxel, occupied, per_slab)
+            for t in range(step)
+        ]
+    )
+    offsets = np.zeros(slabs + 1, np.int64)
+    np.cumsum(per_slab, out=offsets[1:])
+    voxel_cell = np.empty(int(offsets[-1]), np.int64)
+    _in_parallel(
+        [
+            lambda t=t: _place_voxels(starts, offsets, slab_cells, t, step, voxel, occupied, voxel_cell)
+            for t in range(step)
+        ]
+    )
+    return voxel, voxel_cell
+
+
+def _number_one_slab(local: NDArrayI32, slab_cells: int, threads: int) -> tuple[NDArrayI32, NDArrayI64]:
+    """`_number` for a box of one slab: each share of the points marks its own grid, then one scan."""
+    shares = _shares(len(local), threads)
+    grids = np.zeros((len(shares), slab_cells), np.int32)
+    _in_parallel([lambda a=a, b=b, i=i: _mark(local[a:b], grids[i]) for i, (a, b) in enumerate(shares)])
+    voxel_cell = np.empty(min(len(local), slab_cells), np.int64)
+    m = _number_marked(grids, voxel_cell)
+    voxel = np.empty(len(local), np.int32)
+    _in_parallel([lambda a=a, b=b: _look_up(local[a:b], grids[0], voxel[a:b]) for a, b in shares])
+    return voxel, voxel_cell[:m]

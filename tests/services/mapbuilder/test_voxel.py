@@ -85,18 +85,26 @@ def _assert_bitwise(a: VoxelSums, b: VoxelSums) -> None:
     assert np.array_equal(a.xyz_sum, b.xyz_sum) and np.array_equal(a.attr_sum, b.attr_sum)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
 @pytest.mark.parametrize("slab_cells", [voxel_grid.SLAB_CELLS, 64])
-def test_grid_sums_are_bitwise_the_torch_sums_in_one_slab_and_in_many(
-    slab_cells: int, monkeypatch: pytest.MonkeyPatch
+def test_grid_sums_are_bitwise_the_torch_sums_in_one_slab_and_in_many_on_any_threads(
+    slab_cells: int, threads: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # 64 cells per slab cuts the box into ~250 slabs of one x-slice each: exercises the copy by slab.
+    # Threads split points, slabs and voxels; each voxel must still be summed in input order.
     monkeypatch.setattr(voxel_grid, "SLAB_CELLS", slab_cells)
     rng = np.random.default_rng(4)
-    xyz = rng.uniform(-5, 5, (30_000, 3)) * np.array([10.0, 1.0, 0.3]) + np.array([1e3, -2e3, 0.0])
-    attrs = rng.uniform(0, 1, (30_000, 6))
-    grid = voxel_sums(xyz, attrs, 0.2)
+    xyz = rng.uniform(-5, 5, (30_001, 3)) * np.array([10.0, 1.0, 0.3]) + np.array([1e3, -2e3, 0.0])
+    xyz[::7] = xyz[3]  # one voxel holds points of every share
+    attrs = rng.uniform(0, 1, (30_001, 6))
+    grid = voxel_sums(xyz, attrs, 0.2, threads=threads)
     assert grid.count.sum() == len(xyz) and np.all(np.diff(grid.keys) > 0)
     _assert_bitwise(grid, voxel_sums_torch(cell_keys(xyz, 0.2)[1], xyz, attrs))
+
+
+def test_grid_refuses_a_negative_thread_count() -> None:
+    with pytest.raises(InvalidArgument, match="threads"):
+        voxel_sums(np.zeros((3, 3)), np.zeros((3, 1)), 0.2, threads=-1)
 
 
 def test_grid_keeps_the_origin_float32_input_and_no_attributes() -> None:
