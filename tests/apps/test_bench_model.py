@@ -28,7 +28,21 @@ def test_each_prior_size_gets_a_row_in_ascending_order(capsys: pytest.CaptureFix
     for row in rows:
         assert 0 < row["voxelise_ms"] < row["map_encoder_ms"]  # the encoder's time includes its voxeliser
         assert row["latency_ms_median"] > 0 and row["peak_memory_mb"] > 0
-    assert lines[-3].startswith("prior_points | voxels | voxelise_ms") and lines[-1].startswith("20000 | ")
+    assert lines[-4].startswith("prior_points | voxels | voxelise_ms") and lines[-2].startswith("20000 | ")
+    assert (
+        lines[-1].startswith("voxeliser per point at 20000 / at 500 points:") and "goal <= 1.5x" in lines[-1]
+    )
+
+
+def test_the_linear_goal_compares_the_cost_per_point_of_the_smallest_and_largest_prior() -> None:
+    def row(points: int, ms: float) -> dict[str, float]:
+        return {"prior_points": points, "voxelise_ms": ms}
+
+    linear = perception.linear_voxeliser_goal([row(0, 0.0), row(1000, 1.0), row(10_000, 12.0)])
+    assert linear is not None and "1.20x" in linear and linear.endswith(": met")
+    sorting = perception.linear_voxeliser_goal([row(1000, 1.0), row(10_000, 20.0)])
+    assert sorting is not None and "2.00x" in sorting and sorting.endswith("NOT met")
+    assert perception.linear_voxeliser_goal([row(0, 0.0), row(1000, 1.0)]) is None
 
 
 def test_a_camera_only_model_runs_once_without_a_prior(capsys: pytest.CaptureFixture[str]) -> None:

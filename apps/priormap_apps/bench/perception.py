@@ -84,7 +84,29 @@ def run(args: argparse.Namespace) -> int:
     print(" | ".join(columns))  # the command's output
     for row in rows:
         print(" | ".join(str(row[c]) for c in columns))
+    goal = linear_voxeliser_goal(rows)
+    if goal is not None:
+        print(goal)
     return 0
+
+
+LINEAR_GOAL_X = 1.5
+"""The voxeliser's cost per point at the largest prior may be at most this many times that at the smallest."""
+
+
+def linear_voxeliser_goal(rows: list[dict[str, Any]]) -> str | None:
+    """The line saying whether the voxeliser scales linearly over the sizes run (None: fewer than two)."""
+    sized = [r for r in rows if r["prior_points"] > 0 and r["voxelise_ms"] > 0]
+    if len(sized) < 2:
+        return None
+    small, large = sized[0], sized[-1]
+    per_point = [r["voxelise_ms"] / r["prior_points"] for r in (small, large)]
+    ratio = per_point[1] / per_point[0]
+    verdict = "met" if ratio <= LINEAR_GOAL_X else "NOT met"
+    return (
+        f"voxeliser per point at {large['prior_points']} / at {small['prior_points']} points: {ratio:.2f}x "
+        f"(goal <= {LINEAR_GOAL_X:g}x, linear): {verdict}"
+    )
 
 
 def _one_size(

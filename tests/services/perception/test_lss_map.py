@@ -186,6 +186,8 @@ def test_map_encoder_grid_and_empty_patch() -> None:
     assert not out[:, :, :8, :8].any()
     assert not enc(pts, torch.zeros_like(mask), 2).any()
     assert not enc(None, None, 2).any()
+    no_points = enc(torch.zeros(2, 0, 9), torch.zeros(2, 0, dtype=torch.bool), 2)  # a patch of 0 points
+    assert no_points.shape == (2, 4, 32, 32) and not no_points.any()
 
 
 def test_map_encoder_is_exact_with_several_threads() -> None:

@@ -76,7 +76,7 @@ class Voxelizer(nn.Module):
         instead of sorted; the result is the same, bit for bit, as with `torch.unique`.
         """
         B, N = points.shape[:2]
-        flat = points[..., : self.feature_channels].float().reshape(B * N, -1)  # (B N, 3 + F)
+        flat = points[..., : self.feature_channels].float().flatten(0, 1)  # (B N, 3 + F), also for N = 0
         size = torch.tensor(self.shape_xyz, device=points.device)
         cell = torch.floor((flat[:, :3] - self.lower_m) / self.voxel_m)  # (B N, 3) x, y, z
         inside = mask.reshape(-1) & ((cell >= 0) & (cell < size)).all(dim=-1)
