@@ -24,6 +24,6 @@ def test_measure_reports_equal_paths_and_the_table_prints_every_input() -> None:
     for row in rows:
         assert row["grid_bitwise_torch"] is True
         assert row["grid_max_error"] < 1e-12 and row["torch_max_error"] < 1e-12
-        assert row["grid_s"] > 0 and row["voxels"] > 0
+        assert row["grid_s"] > 0 and row["voxels"] > 0 and row["spconv_s"] > 0
     lines = voxel_pooling.table(rows)
     assert len(lines) == 1 + len(rows) and all(kind in "".join(lines) for kind in voxel_pooling.INPUTS)

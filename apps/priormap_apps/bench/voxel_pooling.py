@@ -1,5 +1,6 @@
 """Voxel pooling against Open3D's `voxel_down_sample`: time, ratio to the goal, and error of the means.
 
+Beside them spconv's `PointToVoxel` (float32, at most 32 points kept per voxel; the means taken after).
 Three inputs of the same size, each with RGB: `sparse` (uniform in 100 x 100 x 10 m, about one point per
 0.2 m voxel), `surface` (a street plane with 32 points per voxel, arriving in 32 sweeps, each one
 frame's scan over the whole street) and `surface-shuffled` (the same points in random order). The error
@@ -65,6 +66,32 @@ def _open3d(xyz: NDArrayF64, rgb: NDArrayF64, repeats: int) -> tuple[float, NDAr
     return seconds, np.asarray(down.points), np.asarray(down.colors)
 
 
+def _spconv(xyz: NDArrayF64, rgb: NDArrayF64, repeats: int) -> float:
+    """Seconds of spconv's `PointToVoxel` (float32, up to 32 points kept per voxel) and the means after."""
+    import torch
+
+    from priormap_perception.model.spconv_compat import import_spconv
+
+    import_spconv()
+    from spconv.pytorch.utils import PointToVoxel
+
+    lo, hi = xyz.min(axis=0) - VOXEL_M / 2, xyz.max(axis=0) + VOXEL_M
+    points = torch.from_numpy(np.concatenate([xyz, rgb], axis=1)).float()
+    pool = PointToVoxel(
+        vsize_xyz=[VOXEL_M] * 3,
+        coors_range_xyz=[*lo.tolist(), *hi.tolist()],
+        num_point_features=points.shape[1],
+        max_num_voxels=len(points),
+        max_num_points_per_voxel=POINTS_PER_SURFACE_VOXEL,
+    )
+
+    def means() -> object:
+        voxels, _coords, counts = pool(points)
+        return voxels.sum(dim=1) / counts[:, None]
+
+    return _best_s(means, repeats)[0]
+
+
 def _max_error(xyz: NDArrayF64, rgb: NDArrayF64, ref_xyz: NDArrayF64, ref_rgb: NDArrayF64) -> float | None:
     """Largest difference of position and colour means, matched by position order (None: counts differ)."""
     if xyz.shape != ref_xyz.shape:
@@ -104,6 +131,7 @@ def measure(kind: str, n: int, repeats: int = REPEATS) -> dict[str, Any]:
         and np.array_equal(g.xyz_sum, t.xyz_sum)
         and np.array_equal(g.attr_sum, t.attr_sum)
     )
+    out["spconv_s"] = _spconv(xyz, rgb, repeats)
     o3d = _open3d(xyz, rgb, repeats)
     if o3d is None:
         out["open3d"] = "not installed (pip install -e '.[bench]')"
@@ -123,6 +151,7 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         line = f"  {r['input']:<17} {r['points']:>9} pts {r['voxels']:>9} voxels"
         line += f"  grid {r['grid_s'] * 1e3:7.1f} ms  torch {r['torch_s'] * 1e3:7.1f} ms"
+        line += f"  spconv {r['spconv_s'] * 1e3:7.1f} ms"
         if "open3d_s" in r:
             verdict = "met" if r["goal_met"] else "NOT met"
             line += f"  Open3D {r['open3d_s'] * 1e3:7.1f} ms  grid {r['grid_x_open3d']:.1f}x ({verdict})"
