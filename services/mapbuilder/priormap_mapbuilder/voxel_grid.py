@@ -30,6 +30,7 @@ import functools
 import itertools
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import Any
 
 import numba
@@ -308,9 +309,7 @@ def point_cells(
     bounds = np.empty((len(shares), 6), np.int64)
     _in_parallel(
         [
-            lambda a=a, b=b, i=i: _cells(
-                flat[3 * a : 3 * b], size_m, origin_m, limit, out[3 * a : 3 * b], bounds[i]
-            )
+            partial(_cells, flat[3 * a : 3 * b], size_m, origin_m, limit, out[3 * a : 3 * b], bounds[i])
             for i, (a, b) in enumerate(shares)
         ]
     )
@@ -351,11 +350,11 @@ def grid_sums(
     m = len(voxel_cell)
     sums, count = np.zeros((m, 3 + attrs.shape[1])), np.zeros(m, np.int64)
     voxels = _shares(m, threads)
-    _in_parallel([lambda a=a, b=b: _sum(xyz, attrs, voxel, a, b, sums, count) for a, b in voxels])
+    _in_parallel([partial(_sum, xyz, attrs, voxel, a, b, sums, count) for a, b in voxels])
     keys = np.empty(m, np.int64)
     _in_parallel(
         [
-            lambda a=a, b=b: _voxel_keys(voxel_cell[a:b], width, slab_cells, shape, lo, key_bits, keys[a:b])
+            partial(_voxel_keys, voxel_cell[a:b], width, slab_cells, shape, lo, key_bits, keys[a:b])
             for a, b in voxels
         ]
     )
@@ -381,24 +380,30 @@ def _by_slab(
     shares = _shares(n, threads)
     local = np.empty(n, np.int32)
     if slabs == 1:  # the whole box in one cache-sized grid: no copy
-        _in_parallel([lambda a=a, b=b: _box_cells(cells[a:b], lo, shape, local[a:b]) for a, b in shares])
+        _in_parallel([partial(_box_cells, cells[a:b], lo, shape, local[a:b]) for a, b in shares])
         return xyz, attrs, local, np.array([0, n], np.int64)
     slab = np.empty(n, np.int32)
     _in_parallel(
-        [lambda a=a, b=b: _slab_cells(cells[a:b], lo, shape, width, slab[a:b], local[a:b]) for a, b in shares]
+        [partial(_slab_cells, cells[a:b], lo, shape, width, slab[a:b], local[a:b]) for a, b in shares]
     )
     counts = np.zeros((len(shares), slabs), np.int64)
-    _in_parallel(
-        [lambda a=a, b=b, i=i: _count_slabs(slab[a:b], counts[i]) for i, (a, b) in enumerate(shares)]
-    )
+    _in_parallel([partial(_count_slabs, slab[a:b], counts[i]) for i, (a, b) in enumerate(shares)])
     starts = np.zeros(slabs + 1, np.int64)
     np.cumsum(counts.sum(axis=0), out=starts[1:])
     fills = starts[:-1] + np.cumsum(counts, axis=0) - counts  # (T, S) first row of share i in slab s
     out_xyz, out_attrs, grouped = np.empty_like(xyz), np.empty_like(attrs), np.empty(n, np.int32)
     _in_parallel(
         [
-            lambda a=a, b=b, i=i: _group_by_slab(
-                xyz[a:b], attrs[a:b], slab[a:b], local[a:b], fills[i], out_xyz, out_attrs, grouped
+            partial(
+                _group_by_slab,
+                xyz[a:b],
+                attrs[a:b],
+                slab[a:b],
+                local[a:b],
+                fills[i],
+                out_xyz,
+                out_attrs,
+                grouped,
             )
             for i, (a, b) in enumerate(shares)
         ]
@@ -420,7 +425,7 @@ def _number(
     voxel, occupied, per_slab = np.empty(n, np.int32), np.empty(n, np.int32), np.zeros(slabs, np.int64)
     _in_parallel(
         [
-            lambda t=t: _number_slabs(local, starts, slab_cells, t, step, voxel, occupied, per_slab)
+            partial(_number_slabs, local, starts, slab_cells, t, step, voxel, occupied, per_slab)
             for t in range(step)
         ]
     )
@@ -429,7 +434,7 @@ def _number(
     voxel_cell = np.empty(int(offsets[-1]), np.int64)
     _in_parallel(
         [
-            lambda t=t: _place_voxels(starts, offsets, slab_cells, t, step, voxel, occupied, voxel_cell)
+            partial(_place_voxels, starts, offsets, slab_cells, t, step, voxel, occupied, voxel_cell)
             for t in range(step)
         ]
     )
@@ -440,9 +445,9 @@ def _number_one_slab(local: NDArrayI32, slab_cells: int, threads: int) -> tuple[
     """`_number` for a box of one slab: each share of the points marks its own grid, then one scan."""
     shares = _shares(len(local), threads)
     grids = np.zeros((len(shares), slab_cells), np.int32)
-    _in_parallel([lambda a=a, b=b, i=i: _mark(local[a:b], grids[i]) for i, (a, b) in enumerate(shares)])
+    _in_parallel([partial(_mark, local[a:b], grids[i]) for i, (a, b) in enumerate(shares)])
     voxel_cell = np.empty(min(len(local), slab_cells), np.int64)
     m = _number_marked(grids, voxel_cell)
     voxel = np.empty(len(local), np.int32)
-    _in_parallel([lambda a=a, b=b: _look_up(local[a:b], grids[0], voxel[a:b]) for a, b in shares])
+    _in_parallel([partial(_look_up, local[a:b], grids[0], voxel[a:b]) for a, b in shares])
     return voxel, voxel_cell[:m]
