@@ -80,8 +80,7 @@ def voxel_sums(
     cells, lo, shape = voxel_grid.point_cells(xyz, size_m, origin, 1 << (_BITS - 1), threads)
     if not voxel_grid.fits(shape):
         return voxel_sums_torch(linear_keys(cells.astype(np.int64), size_m), xyz, attrs)
-    keys, sums, count = voxel_grid.grid_sums(xyz, attrs, cells, lo, shape, _BITS, threads)
-    return VoxelSums(keys, sums[:, :3], sums[:, 3:], count)
+    return VoxelSums(*voxel_grid.grid_sums(xyz, attrs, cells, lo, shape, _BITS, threads))
 
 
 def voxel_sums_torch(keys: NDArrayI64, xyz: NDArrayF64, attrs: NDArrayF64) -> VoxelSums:

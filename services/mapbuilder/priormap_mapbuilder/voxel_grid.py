@@ -14,13 +14,14 @@ instead.
 
 Threads: the kernels release the GIL and run on a pool of Python threads (`threads`, by default every
 CPU the process has), each on its own share: a range of points (cells, the copy by slab, at positions
-counted per share so input order is kept), a set of slabs (numbering) or a range of voxels (sums: every
-thread reads all voxel indices and adds only its own voxels' points, so each voxel is still summed by
-one thread in input order). The result does not depend on the thread count (tests). Python threads,
+counted per share so input order is kept), a set of slabs (numbering) or a set of columns (sums: one
+thread adds the positions, another the attributes, each into its own array; beyond two threads each
+also takes a range of voxels). Every voxel's column is still summed by one thread in input order, so
+the result does not depend on the thread count (tests). Python threads,
 not numba's parallel layers: those are either not safe to call from several threads or not after a fork.
 
 Notation:
-    N: input points.  M: occupied voxels.  W: summed columns (3 + attributes).
+    N: input points.  M: occupied voxels.  A: attribute columns.
     S: slabs.  P: cells of one x-slice of the box (ny * nz).  T: threads.
 """
 
@@ -40,8 +41,9 @@ from priormap.cpus import available_cpus
 from priormap.errors import InvalidArgument
 from priormap.typing import NDArrayF64, NDArrayI32, NDArrayI64
 
-SLAB_CELLS = 1 << 18
-"""Cells of one slab's index grid (int32: 1 MiB, about a core's L2 cache)."""
+SLAB_CELLS = 1 << 16
+"""Cells of one slab's index grid (int32: 256 KiB, half a core's L2 cache on the development machine; 1 MiB
+grids took 30 % longer on the sparse input, 128 KiB ones cut a 251 x 251 street into two slabs)."""
 MAX_PLANE_CELLS = 1 << 24
 """Largest y-z plane (cells) pooled on a grid; wider boxes are sorted instead."""
 
@@ -132,37 +134,59 @@ def _group_by_slab(
 
 
 @numba.njit(cache=True, nogil=True)
+def _scan(
+    grid: NDArrayI32, x0: int, ny: int, nz: int, corner: NDArrayI64, bits: int, keys: NDArrayI64, base: int
+) -> int:
+    """Numbers the marked cells of a slab's grid in cell order; returns their count m.
+
+    A marked cell (non-zero) becomes its voxel + 1, an empty one stays 0, and `keys[base + v]` gets
+    voxel v's key: its cell x, y, z in `bits` each plus `corner` (the box's lowest cell, offset by
+    2^(bits - 1)); `x0` is the slab's first x-cell in the box. No division: the loops walk the cells.
+    """
+    m, c = 0, 0
+    for x in range(grid.shape[0] // (ny * nz)):
+        key_x = (x0 + x + corner[0]) << (2 * bits)
+        for y in range(ny):
+            key_xy = key_x | ((y + corner[1]) << bits)
+            for z in range(nz):
+                if grid[c]:
+                    keys[base + m] = key_xy | (z + corner[2])
+                    m += 1
+                    grid[c] = m
+                c += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
 def _number_slabs(
     cells: NDArrayI32,
     starts: NDArrayI64,
-    slab_cells: int,
+    box: NDArrayI64,
+    corner: NDArrayI64,
+    bits: int,
     first: int,
     step: int,
     voxel: NDArrayI32,
-    occupied: NDArrayI32,
+    slab_keys: NDArrayI64,
     per_slab: NDArrayI64,
 ) -> None:
     """Numbers the voxels of slabs first, first + step, ... in cell order, each slab from 0.
 
-    Fills, for a slab's rows [b, e): `voxel[j]`, the slab's voxel of point j; `occupied[b + v]`, the
-    slab cell of its voxel v (a slab has at most as many voxels as points); `per_slab[s]`, its voxels.
+    `box` is (slab width, ny, nz). Fills, for a slab's rows [b, e): `voxel[j]`, the slab's voxel of
+    point j; `slab_keys[b + v]`, the key of its voxel v (a slab has at most as many voxels as points);
+    `per_slab[s]`, its voxels.
     """
-    grid = np.zeros(slab_cells, np.int32)
+    width, ny, nz = box[0], box[1], box[2]
+    grid = np.zeros(width * ny * nz, np.int32)
     for s in range(first, starts.shape[0] - 1, step):
         b, e = starts[s], starts[s + 1]
         for j in range(b, e):
             grid[cells[j]] = 1
-        m = 0
-        for c in range(slab_cells):
-            if grid[c]:
-                grid[c] = m + 1
-                occupied[b + m] = c
-                m += 1
+        per_slab[s] = _scan(grid, s * width, ny, nz, corner, bits, slab_keys, b)
         for j in range(b, e):
             voxel[j] = grid[cells[j]] - 1
-        for v in range(m):
-            grid[occupied[b + v]] = 0
-        per_slab[s] = m
+        for j in range(b, e):
+            grid[cells[j]] = 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -173,21 +197,17 @@ def _mark(cells: NDArrayI32, grid: NDArrayI32) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _number_marked(grids: NDArrayI32, voxel_cell: NDArrayI64) -> int:
-    """Numbers the cells that any of (T, C) `grids` marks, in cell order; returns M.
+def _number_marked(
+    grids: NDArrayI32, ny: int, nz: int, corner: NDArrayI64, bits: int, keys: NDArrayI64
+) -> int:
+    """Numbers the cells that any of (T, C) `grids` marks (a one-slab box), as `_scan`; returns M.
 
-    `grids[0]` becomes each cell's voxel + 1 (0: empty) and `voxel_cell[v]` the cell of voxel v.
+    `grids[0]` becomes each cell's voxel + 1 (0: empty).
     """
-    m = 0
-    for c in range(grids.shape[1]):
-        marked = False
-        for t in range(grids.shape[0]):
-            marked |= grids[t, c] != 0
-        grids[0, c] = m + 1 if marked else 0
-        if marked:
-            voxel_cell[m] = c
-            m += 1
-    return m
+    for t in range(1, grids.shape[0]):
+        for c in range(grids.shape[1]):
+            grids[0, c] |= grids[t, c]
+    return _scan(grids[0], 0, ny, nz, corner, bits, keys, 0)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -201,69 +221,41 @@ def _look_up(cells: NDArrayI32, grid: NDArrayI32, voxel: NDArrayI32) -> None:
 def _place_voxels(
     starts: NDArrayI64,
     offsets: NDArrayI64,
-    slab_cells: int,
     first: int,
     step: int,
     voxel: NDArrayI32,
-    occupied: NDArrayI32,
-    voxel_cell: NDArrayI64,
+    slab_keys: NDArrayI64,
+    keys: NDArrayI64,
 ) -> None:
     """Turns the slabs' own voxel numbers into the box's.
 
-    Adds each slab's first voxel (`offsets`) to its points' voxels and writes `voxel_cell[v]`, the box
-    cell of voxel v.
+    Adds each slab's first voxel (`offsets`) to its points' voxels and moves its keys into place.
     """
     for s in range(first, starts.shape[0] - 1, step):
         b, e, o = starts[s], starts[s + 1], offsets[s]
         for j in range(b, e):
             voxel[j] += o
         for v in range(offsets[s + 1] - o):
-            voxel_cell[o + v] = s * slab_cells + occupied[b + v]
+            keys[o + v] = slab_keys[b + v]
 
 
 @numba.njit(cache=True, nogil=True)
 def _sum(
-    xyz: NDArrayF64,
-    attrs: NDArrayF64,
-    voxel: NDArrayI32,
-    lo: int,
-    hi: int,
-    sums: NDArrayF64,
-    count: NDArrayI64,
+    values: NDArrayF64, voxel: NDArrayI32, lo: int, hi: int, sums: NDArrayF64, count: NDArrayI64
 ) -> None:
-    """Adds into zeroed (M, W) `sums` and (M,) `count` the points of voxels lo..hi - 1, each in order."""
-    a = attrs.shape[1]
-    for j in range(xyz.shape[0]):
+    """Adds (N, C) `values` into zeroed (M, C) `sums` for the points of voxels lo..hi - 1, each in order.
+
+    Counts them in (M,) `count` too, unless it is empty.
+    """
+    c, counting = values.shape[1], count.shape[0] > 0
+    for j in range(values.shape[0]):
         v = voxel[j]
         if v < lo or v >= hi:
             continue
-        for k in range(3):
-            sums[v, k] += xyz[j, k]
-        for k in range(a):
-            sums[v, 3 + k] += attrs[j, k]
-        count[v] += 1
-
-
-@numba.njit(cache=True, nogil=True)
-def _voxel_keys(
-    voxel_cell: NDArrayI64,
-    width: int,
-    slab_cells: int,
-    shape: NDArrayI64,
-    lo: NDArrayI64,
-    bits: int,
-    keys: NDArrayI64,
-) -> None:
-    """Fills (M,) `keys` of the voxels' box cells: x, y, z in `bits` each, offset by 2^(bits - 1)."""
-    ny, nz, half = shape[1], shape[2], np.int64(1) << (bits - 1)
-    plane = ny * nz
-    for v in range(voxel_cell.shape[0]):
-        s = voxel_cell[v] // slab_cells
-        inside = voxel_cell[v] - s * slab_cells
-        cx = s * width + inside // plane + lo[0] + half
-        cy = (inside % plane) // nz + lo[1] + half
-        cz = inside % nz + lo[2] + half
-        keys[v] = (cx << (2 * bits)) | (cy << bits) | cz
+        for k in range(c):
+            sums[v, k] += values[j, k]
+        if counting:
+            count[v] += 1
 
 
 def default_threads() -> int:
@@ -334,8 +326,8 @@ def grid_sums(
     shape: NDArrayI64,
     key_bits: int,
     threads: int = 1,
-) -> tuple[NDArrayI64, NDArrayF64, NDArrayI64]:
-    """(M,) sorted keys, (M, W) sums of xyz and attributes, (M,) counts of N > 0 points.
+) -> tuple[NDArrayI64, NDArrayF64, NDArrayF64, NDArrayI64]:
+    """(M,) sorted keys, (M, 3) sums of xyz, (M, A) of attributes and (M,) counts of N > 0 points.
 
     A key holds a voxel's cell x, y, z in `key_bits` each, offset by 2^(key_bits - 1) (`voxel.linear_keys`;
     the cells must lie within that offset, as `point_cells` checks).
@@ -345,20 +337,30 @@ def grid_sums(
     width = slab_width(shape)
     slabs = -(-int(shape[0]) // width)
     xyz, attrs, local, starts = _by_slab(xyz, attrs, cells, lo, shape, width, slabs, threads)
-    slab_cells = width * int(shape[1] * shape[2])
-    voxel, voxel_cell = _number(local, starts, slab_cells, threads)
-    m = len(voxel_cell)
-    sums, count = np.zeros((m, 3 + attrs.shape[1])), np.zeros(m, np.int64)
-    voxels = _shares(m, threads)
-    _in_parallel([partial(_sum, xyz, attrs, voxel, a, b, sums, count) for a, b in voxels])
-    keys = np.empty(m, np.int64)
-    _in_parallel(
-        [
-            partial(_voxel_keys, voxel_cell[a:b], width, slab_cells, shape, lo, key_bits, keys[a:b])
-            for a, b in voxels
-        ]
-    )
-    return keys, sums, count
+    half = np.int64(1) << (key_bits - 1)
+    box = np.array([width, shape[1], shape[2]], np.int64)
+    voxel, keys = _number(local, starts, box, lo + half, key_bits, threads)
+    xyz_sum, attr_sum, count = _sums(xyz, attrs, voxel, len(keys), threads)
+    return keys, xyz_sum, attr_sum, count
+
+
+def _sums(
+    xyz: NDArrayF64, attrs: NDArrayF64, voxel: NDArrayI32, m: int, threads: int
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayI64]:
+    """(M, 3) and (M, A) sums of the voxels' positions and attributes, (M,) their points.
+
+    Positions and attributes are summed by different threads into separate arrays (each thread streams
+    only its own columns), each cut into voxel ranges when there are more threads than the two.
+    """
+    xyz_sum, attr_sum, count = np.zeros((m, 3)), np.zeros((m, attrs.shape[1])), np.zeros(m, np.int64)
+    no_count = np.zeros(0, np.int64)
+    units = [(xyz, xyz_sum, count)] + ([(attrs, attr_sum, no_count)] if attrs.shape[1] else [])
+    ranges = _shares(m, max(1, threads // len(units)))
+    calls = [
+        partial(_sum, values, voxel, a, b, sums, counts) for values, sums, counts in units for a, b in ranges
+    ]
+    _in_parallel(calls)
+    return xyz_sum, attr_sum, count
 
 
 def _by_slab(
@@ -412,42 +414,43 @@ def _by_slab(
 
 
 def _number(
-    local: NDArrayI32, starts: NDArrayI64, slab_cells: int, threads: int
+    local: NDArrayI32, starts: NDArrayI64, box: NDArrayI64, corner: NDArrayI64, bits: int, threads: int
 ) -> tuple[NDArrayI32, NDArrayI64]:
-    """Numbers the voxels in cell order, slab after slab: (N,) each point's voxel, (M,) each voxel's box cell.
+    """Numbers the voxels in cell order, slab after slab: (N,) each point's voxel, (M,) each voxel's key.
 
-    Thread t takes slabs t, t + T, ...
+    `box`: (slab width, ny, nz); `corner`: the box's lowest cell plus the keys' offset. Thread t takes
+    slabs t, t + T, ...
     """
     n, slabs = len(local), len(starts) - 1
     if slabs == 1 and threads > 1:
-        return _number_one_slab(local, slab_cells, threads)
+        return _number_one_slab(local, box, corner, bits, threads)
     step = max(1, min(threads, slabs))
-    voxel, occupied, per_slab = np.empty(n, np.int32), np.empty(n, np.int32), np.zeros(slabs, np.int64)
+    voxel, slab_keys, per_slab = np.empty(n, np.int32), np.empty(n, np.int64), np.zeros(slabs, np.int64)
     _in_parallel(
         [
-            partial(_number_slabs, local, starts, slab_cells, t, step, voxel, occupied, per_slab)
+            partial(_number_slabs, local, starts, box, corner, bits, t, step, voxel, slab_keys, per_slab)
             for t in range(step)
         ]
     )
     offsets = np.zeros(slabs + 1, np.int64)
     np.cumsum(per_slab, out=offsets[1:])
-    voxel_cell = np.empty(int(offsets[-1]), np.int64)
+    keys = np.empty(int(offsets[-1]), np.int64)
     _in_parallel(
-        [
-            partial(_place_voxels, starts, offsets, slab_cells, t, step, voxel, occupied, voxel_cell)
-            for t in range(step)
-        ]
+        [partial(_place_voxels, starts, offsets, t, step, voxel, slab_keys, keys) for t in range(step)]
     )
-    return voxel, voxel_cell
+    return voxel, keys
 
 
-def _number_one_slab(local: NDArrayI32, slab_cells: int, threads: int) -> tuple[NDArrayI32, NDArrayI64]:
+def _number_one_slab(
+    local: NDArrayI32, box: NDArrayI64, corner: NDArrayI64, bits: int, threads: int
+) -> tuple[NDArrayI32, NDArrayI64]:
     """`_number` for a box of one slab: each share of the points marks its own grid, then one scan."""
     shares = _shares(len(local), threads)
+    slab_cells = int(box.prod())
     grids = np.zeros((len(shares), slab_cells), np.int32)
     _in_parallel([partial(_mark, local[a:b], grids[i]) for i, (a, b) in enumerate(shares)])
-    voxel_cell = np.empty(min(len(local), slab_cells), np.int64)
-    m = _number_marked(grids, voxel_cell)
+    keys = np.empty(min(len(local), slab_cells), np.int64)
+    m = _number_marked(grids, int(box[1]), int(box[2]), corner, bits, keys)
     voxel = np.empty(len(local), np.int32)
     _in_parallel([partial(_look_up, local[a:b], grids[0], voxel[a:b]) for a, b in shares])
-    return voxel, voxel_cell[:m]
+    return voxel, keys[:m]

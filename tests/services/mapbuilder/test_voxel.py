@@ -85,7 +85,7 @@ def _assert_bitwise(a: VoxelSums, b: VoxelSums) -> None:
     assert np.array_equal(a.xyz_sum, b.xyz_sum) and np.array_equal(a.attr_sum, b.attr_sum)
 
 
-@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("threads", [1, 2, 3, 4])
 @pytest.mark.parametrize("slab_cells", [voxel_grid.SLAB_CELLS, 64])
 def test_grid_sums_are_bitwise_the_torch_sums_in_one_slab_and_in_many_on_any_threads(
     slab_cells: int, threads: int, monkeypatch: pytest.MonkeyPatch
@@ -154,8 +154,11 @@ def test_point_cells_are_the_floor_of_the_offset_over_the_size_at_any_length(n: 
     assert np.array_equal(lo, expected.min(axis=0)) and np.array_equal(shape, np.ptp(expected, axis=0) + 1)
 
 
-def test_one_slab_far_from_the_origin_keys_every_point_as_sorting_does() -> None:
+def test_one_slab_far_from_the_origin_keys_every_point_as_sorting_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # Cells near 5e5 on x times a 5000-cell y axis overflow 32 bits before the box corner is subtracted.
+    monkeypatch.setattr(voxel_grid, "SLAB_CELLS", 1 << 18)  # the 5 x 5000 x 10 box in one slab
     rng = np.random.default_rng(7)
     xyz = rng.uniform(0, 1, (20_000, 3)) * np.array([0.9, 1000.0, 2.0]) + np.array([1e5, -1e5, 5e3])
     attrs = rng.uniform(0, 1, (20_000, 2))
