@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -264,8 +265,11 @@ def default_threads() -> int:
 
 
 @functools.cache
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """The process's pool of `workers` threads (kept: a pooling call should not start threads)."""
+def _pool(workers: int, pid: int) -> ThreadPoolExecutor:
+    """The pool of `workers` threads of process `pid` (kept: a pooling call should not start threads).
+
+    Keyed by the process: a child forked after a call inherits the parent's pool without its threads.
+    """
     return ThreadPoolExecutor(workers, thread_name_prefix="voxel-grid")
 
 
@@ -273,7 +277,8 @@ def _in_parallel(calls: Sequence[Callable[[], Any]]) -> None:
     """Runs the calls (kernels that release the GIL) at once, the first in this thread."""
     if not calls:
         return
-    futures = [_pool(len(calls) - 1).submit(call) for call in calls[1:]] if len(calls) > 1 else []
+    pool = _pool(len(calls) - 1, os.getpid()) if len(calls) > 1 else None
+    futures = [pool.submit(call) for call in calls[1:]] if pool is not None else []
     calls[0]()
     for future in futures:
         future.result()

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import multiprocessing
+import os
 from collections import defaultdict
 
 import numpy as np
@@ -165,3 +167,19 @@ def test_one_slab_far_from_the_origin_keys_every_point_as_sorting_does(
     _cells, _lo, shape = voxel_grid.point_cells(xyz, 0.2, np.zeros(3), 1 << 20)
     assert -(-int(shape[0]) // voxel_grid.slab_width(shape)) == 1  # one slab
     _assert_bitwise(voxel_sums(xyz, attrs, 0.2), voxel_sums_torch(cell_keys(xyz, 0.2)[1], xyz, attrs))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_a_child_forked_after_a_call_pools_on_its_own_threads() -> None:
+    # The parent's thread pool does not survive a fork; the child must not wait on its dead threads.
+    rng = np.random.default_rng(8)
+    xyz, attrs = rng.uniform(0, 5, (5000, 3)), rng.uniform(0, 1, (5000, 2))
+    expected = voxel_sums(xyz, attrs, 0.2, threads=2)
+    context = multiprocessing.get_context("fork")
+    with context.Pool(1) as pool:
+        keys = pool.apply_async(_pooled_keys, (xyz, attrs)).get(timeout=60)
+    assert np.array_equal(keys, expected.keys)
+
+
+def _pooled_keys(xyz: np.ndarray, attrs: np.ndarray) -> np.ndarray:
+    return voxel_sums(xyz, attrs, 0.2, threads=2).keys
