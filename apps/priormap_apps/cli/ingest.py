@@ -73,6 +73,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--device", default="cpu", help="torch device of the reconstruction")
     p.add_argument("--planes", type=int, default=128, help="plane-sweep depth planes")
+    p.add_argument(
+        "--threads", type=int, default=0, help="compute threads (torch, voxel grid; 0: every CPU it has)"
+    )
     p.add_argument("--dry-run", action="store_true", help="build only, write nothing")
     p.add_argument("--json", action="store_true", help="print the job result as JSON")
     p.set_defaults(run=run_ingest)
@@ -92,6 +95,9 @@ def run_ingest(args: argparse.Namespace) -> int:
     )
     from priormap_mapbuilder.pipeline import StageCounts
     from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
+    from priormap_mapbuilder.threads import configure_threads
+
+    configure_threads(args.threads)
 
     options = IngestOptions(
         reconstruction=args.backend,

@@ -11,6 +11,7 @@ import threading
 from priormap_mapbuilder.grpc_server import follow_health, start_grpc_server
 from priormap_mapbuilder.nats_queue import JobQueue
 from priormap_mapbuilder.settings import MapBuilderSettings
+from priormap_mapbuilder.threads import configure_threads
 from priormap_mapbuilder.worker import MapBuilderService, queue_config
 from priormap_mapbuilder.zenoh_adapter import ZenohAdapter
 
@@ -69,6 +70,7 @@ async def serve(settings: MapBuilderSettings) -> None:
 def run(settings: MapBuilderSettings) -> None:
     """Blocking entry point of `priormap serve mapbuilder`."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    log.info("compute threads: %d", configure_threads(settings.threads))
     asyncio.run(serve(settings))
 
 

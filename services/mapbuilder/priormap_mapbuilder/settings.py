@@ -99,6 +99,9 @@ class MapBuilderSettings(BaseSettings):
     pi3x_weights: str = ""
     dinov3_weights: str = ""
     device: str = "cpu"
+    threads: int = Field(
+        0, ge=0, description="compute threads: torch's and the voxel grid's (0: every CPU the process has)"
+    )
     descriptor_dim: int = Field(64, ge=0, le=1024)
     planesweep_planes: int = Field(128, ge=3)
     min_consistent_views: int = Field(

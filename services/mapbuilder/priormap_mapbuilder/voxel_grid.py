@@ -259,9 +259,20 @@ def _sum(
             count[v] += 1
 
 
+_default_threads = 0  # 0: every CPU the process has
+
+
 def default_threads() -> int:
-    """Threads of a pooling call by default: every CPU this process has (`priormap.cpus`)."""
-    return available_cpus()
+    """Threads of a pooling call by default: as `set_default_threads` says, else every CPU of the process."""
+    return _default_threads or available_cpus()
+
+
+def set_default_threads(threads: int) -> None:
+    """The process's default (0: every CPU it has); `priormap_mapbuilder.threads` sets it once per process."""
+    global _default_threads  # noqa: PLW0603  # a process-wide setting, like torch's intra-op pool
+    if threads < 0:
+        raise InvalidArgument("threads", f"must be >= 0, got {threads}")
+    _default_threads = threads
 
 
 @functools.cache

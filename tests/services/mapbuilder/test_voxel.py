@@ -183,3 +183,22 @@ def test_a_child_forked_after_a_call_pools_on_its_own_threads() -> None:
 
 def _pooled_keys(xyz: np.ndarray, attrs: np.ndarray) -> np.ndarray:
     return voxel_sums(xyz, attrs, 0.2, threads=2).keys
+
+
+def test_the_process_threads_set_torch_and_the_grid_and_refuse_a_negative_count() -> None:
+    import torch
+
+    from priormap.cpus import available_cpus
+    from priormap_mapbuilder.threads import configure_threads
+
+    before = torch.get_num_threads()
+    try:
+        assert (
+            configure_threads(1) == 1 and torch.get_num_threads() == 1 and voxel_grid.default_threads() == 1
+        )
+        assert configure_threads(0) == available_cpus() == voxel_grid.default_threads()
+        with pytest.raises(InvalidArgument, match="threads"):
+            configure_threads(-2)
+    finally:
+        torch.set_num_threads(before)
+        voxel_grid.set_default_threads(0)
