@@ -53,6 +53,8 @@ KINDS = ("barrier", "divider_removed", "building", "parked_row")
 NEAR_M = 30.0  # a log drives near a change when its ego passes within this distance of the region
 TILE_M = 50.0  # side of the map tiles that `tile_keys` names
 CLEARANCE_M = 1.5  # closest an ego passes a keep-clear area in a log that has the change
+PERSISTENCE_LOGS = 2  # near logs wanted on each side of a dated change: a detector can then be asked to
+# confirm what one drive saw with the next (and a removal with the one after), not only to flag it
 CONE_SPACING_M = 1.5
 CONE_SIZE_M = (0.4, 0.4, 0.7)
 BARREL_SIZE_M = (0.6, 0.6, 0.95)
@@ -477,6 +479,11 @@ class _Scored:
         return [k for k in range(1, len(self.near)) if self.near[k - 1] >= last]
 
     @property
+    def balance(self) -> int:
+        """The most near logs on the thinner side of any split (0: no split)."""
+        return max((min(k, len(self.near) - k) for k in self.splits), default=0)
+
+    @property
     def feasible(self) -> bool:
         """Whether some near logs can see each state without an ego running into the change."""
         if self.change.kind == "parked_row":
@@ -507,8 +514,10 @@ def _timing(
         if len(pick.near) >= 2 and len(shown) == len(pick.near):
             present.discard(shown[int(rng.integers(len(shown)))])
         return None, tuple(sorted(present))
-    if pick.splits:
-        k = pick.splits[int(rng.integers(len(pick.splits)))]
+    if pick.splits:  # with PERSISTENCE_LOGS on each side where the near logs allow
+        side = min(PERSISTENCE_LOGS, pick.balance)
+        splits = [k for k in pick.splits if min(k, len(pick.near) - k) >= side]
+        k = splits[int(rng.integers(len(splits)))]
         return (starts[pick.near[k - 1]] + starts[pick.near[k]]) // 2, None
     # No two near logs to split: after the last blocked log (before the first log if none is).
     last = max(pick.blocked, default=-1)
@@ -527,8 +536,9 @@ def _place(
 ) -> WorldChange | None:
     """Choose a candidate clear of `taken` and time it.
 
-    Feasible candidates come first (None if `need_feasible` and there is none); the pick is by chance among
-    up to three of those that the most logs drive near.
+    Feasible candidates come first (None if `need_feasible` and there is none), then those whose near logs
+    can put `PERSISTENCE_LOGS` on each side of the date; the pick is by chance among up to three of those
+    that the most logs drive near.
     """
     scored = [
         _score(k, ch, paths)
@@ -538,8 +548,9 @@ def _place(
     pool = [s for s in scored if s.feasible] or ([] if need_feasible else scored)
     if not pool:
         return None
-    best = max(len(s.near) for s in pool)
-    top = [s for s in pool if len(s.near) == best][:3]
+    rank = {id(s): (min(PERSISTENCE_LOGS, s.balance), len(s.near)) for s in pool}
+    best = max(rank.values())
+    top = [s for s in pool if rank[id(s)] == best][:3]
     pick = top[int(rng.integers(len(top)))]
     from_time_ns, present = _timing(pick, starts, rng)
     return dataclasses.replace(pick.change, from_time_ns=from_time_ns, present_in_logs=present)

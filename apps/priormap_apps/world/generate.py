@@ -46,8 +46,10 @@ from priormap_apps.world.sensors import (
     landscape_height_px,
 )
 
-GENERATOR_VERSION = "1.1.0"
-"""1.1: a held-out drive drives again a train drive's streets (1.0 could start where no train drive ran)."""
+GENERATOR_VERSION = "1.2.0"
+"""1.1: a held-out drive drives again a train drive's streets (1.0 could start where no train drive ran).
+1.2: a dated change (`--changes`) keeps two near drives on each side of its date where the drives allow
+(1.1 could leave one after it); a world without changes is as in 1.1."""
 CITY_CODE = "SYN"
 CITY_LONG_NAME = "Synthetic Grid City"
 DEPTH_MAX_M = 65.535

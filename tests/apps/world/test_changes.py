@@ -239,3 +239,25 @@ def test_without_changes_world_json_is_as_before(changed_world: Path, tmp_path: 
     assert main(["world", "generate", *args, "--changes"]) == 0
     assert {c["kind"] for c in _desc(out)["changes"]} == set(KINDS)
     assert main(["world", "show", "--world", str(changed_world), "--out", str(tmp_path / "bev.png")]) == 0
+
+
+def test_a_dated_change_keeps_two_near_logs_on_each_side_where_the_logs_allow() -> None:
+    # Ten near logs, the first three blocked (their egos would run into the change): the date must fall
+    # after log 2 and leave at least two logs after it; with three near logs one side can hold only one.
+    from priormap_apps.world.changes import PERSISTENCE_LOGS, _Scored, _timing
+
+    region = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    change = WorldChange("barrier-0", "barrier", region, None, None, BoxSet.empty())
+    starts = [1000 * i for i in range(10)]
+    rng = np.random.default_rng(0)
+    wide = _Scored(0, change, list(range(10)), {0, 1, 2})
+    assert wide.balance == 5 and PERSISTENCE_LOGS == 2  # the split after log 4
+    for _ in range(50):
+        from_time, _present = _timing(wide, starts, rng)
+        assert from_time is not None
+        before = sum(s < from_time for s in starts)
+        assert before >= 3 and 10 - before >= PERSISTENCE_LOGS
+    narrow = _Scored(0, change, [0, 1, 2], set())
+    assert narrow.balance == 1
+    times = {_timing(narrow, starts, rng)[0] for _ in range(50)}
+    assert times == {500, 1500}  # either split: one side holds a single log
