@@ -100,7 +100,7 @@ class MapBuilderSettings(BaseSettings):
     dinov3_weights: str = ""
     device: str = "cpu"
     threads: int = Field(
-        0, ge=0, description="compute threads: torch's and the voxel grid's (0: every CPU the process has)"
+        0, ge=0, le=256, description="compute threads of torch and the voxel grid (0: every CPU it has)"
     )
     descriptor_dim: int = Field(64, ge=0, le=1024)
     planesweep_planes: int = Field(128, ge=3)

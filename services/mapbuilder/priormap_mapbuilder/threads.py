@@ -11,15 +11,12 @@ from __future__ import annotations
 import torch
 
 from priormap.cpus import available_cpus
-from priormap.errors import InvalidArgument
 from priormap_mapbuilder import voxel_grid
 
 
 def configure_threads(requested: int) -> int:
     """Sets torch's and the voxel grid's threads to `requested` (0: every CPU); returns the count."""
-    if requested < 0:
-        raise InvalidArgument("threads", f"must be >= 0, got {requested}")
-    threads = requested or available_cpus()
-    torch.set_num_threads(threads)
+    threads = voxel_grid.check_threads(requested) or available_cpus()
     voxel_grid.set_default_threads(threads)
+    torch.set_num_threads(threads)
     return threads

@@ -67,9 +67,7 @@ def voxel_sums(
 
     `threads`: of the grid path; 0 takes every CPU the process has. The result is the same for any count.
     """
-    if threads < 0:
-        raise InvalidArgument("threads", f"must be >= 0, got {threads}")
-    threads = threads or voxel_grid.default_threads()
+    threads = voxel_grid.check_threads(threads) or voxel_grid.default_threads()
     origin = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=np.float64)
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     attrs = np.ascontiguousarray(attrs, dtype=np.float64)

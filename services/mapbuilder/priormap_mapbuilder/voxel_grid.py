@@ -267,12 +267,21 @@ def default_threads() -> int:
     return _default_threads or available_cpus()
 
 
+MAX_THREADS = 256
+"""Most threads a pooling call may ask for (each is a pool thread: a typo must not start a million)."""
+
+
+def check_threads(threads: int) -> int:
+    """`threads` if it is a valid request (0: the default; 1..MAX_THREADS), else `InvalidArgument`."""
+    if not 0 <= threads <= MAX_THREADS:
+        raise InvalidArgument("threads", f"must be in [0, {MAX_THREADS}] (0: every CPU), got {threads}")
+    return threads
+
+
 def set_default_threads(threads: int) -> None:
     """The process's default (0: every CPU it has); `priormap_mapbuilder.threads` sets it once per process."""
     global _default_threads  # noqa: PLW0603  # a process-wide setting, like torch's intra-op pool
-    if threads < 0:
-        raise InvalidArgument("threads", f"must be >= 0, got {threads}")
-    _default_threads = threads
+    _default_threads = check_threads(threads)
 
 
 @functools.cache

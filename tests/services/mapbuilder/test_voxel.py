@@ -104,9 +104,13 @@ def test_grid_sums_are_bitwise_the_torch_sums_in_one_slab_and_in_many_on_any_thr
     _assert_bitwise(grid, voxel_sums_torch(cell_keys(xyz, 0.2)[1], xyz, attrs))
 
 
-def test_grid_refuses_a_negative_thread_count() -> None:
-    with pytest.raises(InvalidArgument, match="threads"):
-        voxel_sums(np.zeros((3, 3)), np.zeros((3, 1)), 0.2, threads=-1)
+def test_grid_refuses_a_negative_or_absurd_thread_count() -> None:
+    for bad in (-1, voxel_grid.MAX_THREADS + 1, 10**6):
+        with pytest.raises(InvalidArgument, match="threads"):
+            voxel_sums(np.zeros((3, 3)), np.zeros((3, 1)), 0.2, threads=bad)
+        with pytest.raises(InvalidArgument, match="threads"):
+            voxel_grid.set_default_threads(bad)
+    assert voxel_grid.default_threads() >= 1  # nothing changed
 
 
 def test_grid_keeps_the_origin_float32_input_and_no_attributes() -> None:
