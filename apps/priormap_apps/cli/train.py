@@ -141,6 +141,13 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         help="each batch slot walks shuffled pieces of this many samples of a log (0: whole logs)",
     )
     p.add_argument(
+        "--min-box-points",
+        type=int,
+        default=1,
+        help="train on the boxes with at least this many LiDAR points inside, the ones av2's evaluator "
+        "scores (0: every annotated box)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -204,6 +211,7 @@ def train_run(args: argparse.Namespace) -> Any:
             seed=args.seed,
             deterministic=args.deterministic,
             segment=args.segment,
+            min_box_points=args.min_box_points,
             augment=not args.no_augment,
             grid_mask=not args.no_grid_mask,
             threads=args.threads,

@@ -153,6 +153,6 @@ class LogAnnotations:
             num_interior_pts=(
                 frame["num_interior_pts"].to_numpy(dtype=np.int64)
                 if "num_interior_pts" in frame.columns
-                else np.zeros(len(frame), dtype=np.int64)
+                else np.full(len(frame), -1, dtype=np.int64)  # unknown
             ),
         )

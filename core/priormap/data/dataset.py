@@ -30,7 +30,7 @@ from priormap.data.augment import (
     draw_image_aug,
 )
 from priormap.data.av2_reader import AV2Reader
-from priormap.data.samples import Sample
+from priormap.data.samples import Boxes3D, Sample
 from priormap.data.splits import SampleKey
 from priormap.errors import InvalidArgument, NotFound
 from priormap.typing import NDArrayF32, NDArrayI64
@@ -86,6 +86,9 @@ class DatasetConfig:
             outside it after augmentation are dropped (the model's voxel grid would drop them anyway; a
             training patch is fetched wider than the grid so that a rotation leaves no corner empty, and
             carrying the rest costs time and memory). None: keep every point.
+        min_box_points: keep only boxes with at least this many LiDAR points inside (0: every box; a
+            box whose count is unknown is kept). av2's evaluator scores only boxes with a point inside;
+            trained on the others too, the model learns to place boxes where the scores count them false.
     """
 
     image: ImageAugConfig = field(default_factory=ImageAugConfig)
@@ -95,12 +98,15 @@ class DatasetConfig:
     bev_per_log: bool = True
     prior_drive_drop_prob: float = 0.0
     prior_box_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
+    min_box_points: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.prior_drive_drop_prob <= 1.0:
             raise InvalidArgument(
                 "prior_drive_drop_prob", f"must be in [0, 1], got {self.prior_drive_drop_prob}"
             )
+        if self.min_box_points < 0:
+            raise InvalidArgument("min_box_points", f"must be >= 0, got {self.min_box_points}")
 
 
 class AV2Dataset(torch.utils.data.Dataset[Sample]):
@@ -148,6 +154,9 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
     def __getitem__(self, index: int) -> Sample:
         key = self.keys[index]
         sample = self._readers[key.split].read_sample(key.log_id, key.timestamp_ns)
+        least = self.config.min_box_points
+        if least and sample.boxes is not None:
+            sample = dataclasses.replace(sample, boxes=visible_boxes(sample.boxes, least))
         if self.prior_provider is not None:
             sample = _with_prior(sample, self._prior(sample, index))
         rng = np.random.default_rng([self.config.seed, self.epoch, index]) if self.config.train else None
@@ -183,6 +192,12 @@ class AV2Dataset(torch.utils.data.Dataset[Sample]):
             keep[rng.integers(num_drives)] = True
         kept: NDArrayF32 = points[keep[drive]]
         return kept
+
+
+def visible_boxes(boxes: Boxes3D, min_points: int) -> Boxes3D:
+    """The boxes with at least `min_points` LiDAR points inside, and those whose count is unknown (< 0)."""
+    counts = boxes.num_interior_pts
+    return boxes.take((counts >= min_points) | (counts < 0))
 
 
 def _inside(points: NDArrayF32, box_m: tuple[tuple[float, float], ...]) -> NDArrayF32:

@@ -143,7 +143,7 @@ class Boxes3D:
         velocity_valid: (M,) bool, False where the track has no neighbouring annotated sweep (velocity 0).
         category: (M,) AV2 category names.
         track_id: (M,) AV2 track uuids.
-        num_interior_pts: (M,) int64 LiDAR points inside each box (AV2's `num_interior_pts`; 0 if unknown).
+        num_interior_pts: (M,) int64 LiDAR points inside each box (AV2's `num_interior_pts`; -1 if unknown).
     """
 
     center_m: NDArrayF64
@@ -181,6 +181,23 @@ class Boxes3D:
 
     def __len__(self) -> int:
         return int(self.center_m.shape[0])
+
+    def take(self, keep: NDArrayBool) -> Boxes3D:
+        """The boxes where the (M,) mask `keep` is True, in order."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (len(self),):
+            raise InvalidArgument("keep", f"expected ({len(self)},) bools, got shape {keep.shape}")
+        idx = np.flatnonzero(keep)
+        return Boxes3D(
+            self.center_m[idx],
+            self.size_lwh_m[idx],
+            self.yaw_rad[idx],
+            self.velocity_mps[idx],
+            self.velocity_valid[idx],
+            tuple(self.category[i] for i in idx),
+            tuple(self.track_id[i] for i in idx),
+            self.num_interior_pts[idx],
+        )
 
     @classmethod
     def empty(cls) -> Boxes3D:

@@ -17,8 +17,9 @@ from priormap.data.dataset import (
     DatasetConfig,
     collate,
     track_key,
+    visible_boxes,
 )
-from priormap.data.samples import Sample
+from priormap.data.samples import Boxes3D, Sample
 from priormap.data.splits import SampleKey, build_index, read_log_list, subsample
 from priormap.errors import InvalidArgument, NotFound
 
@@ -109,6 +110,45 @@ def test_dataset_and_collate_shapes_and_masks(root: Path) -> None:
     assert len(set(keys_a.values())) == len(set(a.track_id))
     assert all(0 <= k < 2**63 for k in keys_a.values())
     assert track_key("a") == track_key("a") != track_key("b")
+
+
+def test_training_keeps_the_boxes_the_evaluator_scores(root: Path) -> None:
+    """`min_box_points` drops exactly the boxes av2 leaves out (no LiDAR point inside), keeps the rest."""
+    reader = AV2Reader(root, "train")
+    keys = build_index(reader)[:2]
+    image = ImageAugConfig(64, 48)
+    every = AV2Dataset([reader], keys, DatasetConfig(image=image))
+    visible = AV2Dataset([reader], keys, DatasetConfig(image=image, min_box_points=1))
+    for i in range(len(keys)):
+        a, b = every[i].boxes, visible[i].boxes
+        assert a is not None and b is not None
+        seen = a.num_interior_pts > 0
+        assert 0 < seen.sum() < len(a)  # the real log has both kinds in each sample
+        assert b.track_id == tuple(t for t, s in zip(a.track_id, seen, strict=True) if s)
+        np.testing.assert_array_equal(b.center_m, a.center_m[seen])
+        np.testing.assert_array_equal(b.num_interior_pts, a.num_interior_pts[seen])
+        assert b.category == tuple(c for c, s in zip(a.category, seen, strict=True) if s)
+        batch = collate([visible[i]])
+        assert batch.box_mask.sum().item() == sum(c in DETECTION_CLASSES for c in b.category)
+    with pytest.raises(InvalidArgument, match="min_box_points"):
+        DatasetConfig(min_box_points=-1)
+
+
+def test_boxes_of_unknown_point_count_are_kept() -> None:
+    boxes = Boxes3D(
+        np.zeros((3, 3)),
+        np.ones((3, 3)),
+        np.zeros(3),
+        np.zeros((3, 3)),
+        np.zeros(3, bool),
+        ("PEDESTRIAN",) * 3,
+        ("a", "b", "c"),
+        np.array([-1, 0, 5]),
+    )
+    assert visible_boxes(boxes, 1).track_id == ("a", "c")
+    assert visible_boxes(boxes, 6).track_id == ("a",)
+    with pytest.raises(InvalidArgument, match="keep"):
+        boxes.take(np.ones(2, bool))
 
 
 def test_training_augmentation_is_seeded_and_consistent(root: Path) -> None:

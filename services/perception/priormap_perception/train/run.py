@@ -50,6 +50,8 @@ class TrainRun:
         deterministic: deterministic kernels (slower).
         segment: samples per piece of a log that a batch slot walks in order (0: whole logs;
             `StreamBatchSampler`).
+        min_box_points: train on the boxes with at least this many LiDAR points inside, the ones the
+            evaluator scores (0: every annotated box; `DatasetConfig.min_box_points`).
         augment: random image resize/crop and BEV augmentation.
         grid_mask: image and prior-point grid masking.
         threads: torch intra-op threads per process.
@@ -84,6 +86,7 @@ class TrainRun:
     seed: int = 0
     deterministic: bool = False
     segment: int = 0
+    min_box_points: int = 1
     augment: bool = True
     grid_mask: bool = True
     threads: int = 1
@@ -103,6 +106,7 @@ class TrainRun:
             "lr",
             "grad_clip",
             "segment",
+            "min_box_points",
         ):
             if getattr(self, name) < 0:
                 raise InvalidArgument(name, f"must be >= 0, got {getattr(self, name)}")
@@ -245,6 +249,7 @@ def _loader(
             seed=run.seed,
             prior_drive_drop_prob=config.grid_mask.prior_drive_drop_prob if provider is not None else 0.0,
             prior_box_m=prior_box_m(config) if provider is not None else None,
+            min_box_points=run.min_box_points,
         ),
         prior_provider=provider,
     )
