@@ -119,6 +119,8 @@ class AblationConfig:
         overlap_ks: the k of the coverage subsets.
         num_workers: data-loader processes of training.
         segment: training streams walk shuffled pieces of this many samples of a log (0: whole logs).
+        ranks: training processes (DDP; each takes `batch_size / ranks` samples a step): on a small CPU
+            two single-thread ranks use the second core that one process leaves idle.
     """
 
     preset: str
@@ -145,8 +147,13 @@ class AblationConfig:
     overlap_ks: tuple[int, ...] = (1, 2)
     num_workers: int = 0
     segment: int = 0
+    ranks: int = 1
 
     def __post_init__(self) -> None:
+        if self.ranks < 1 or self.batch_size % self.ranks:
+            raise InvalidArgument(
+                "ranks", f"need ranks >= 1 dividing the batch of {self.batch_size}, got {self.ranks}"
+            )
         unknown = [r for r in self.rows if r not in ROWS]
         if unknown:
             raise InvalidArgument("rows", f"unknown rows {unknown}; known: {', '.join(ROWS)}")
@@ -288,6 +295,7 @@ def preset(
     val_logs: int | None = None,
     lr: float | None = None,
     segment: int | None = None,
+    ranks: int | None = None,
 ) -> AblationConfig:
     """A preset by name with overrides; the `dinov3` row joins the default rows when weights are given.
 
@@ -312,6 +320,7 @@ def preset(
         ("val_logs", val_logs),
         ("lr", lr),
         ("segment", segment),
+        ("ranks", ranks),
     ):
         if value is not None:
             changes[key] = value

@@ -21,6 +21,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -35,6 +38,7 @@ if TYPE_CHECKING:
     from priormap_perception.train.run import TrainRun
 
 Say = Callable[[str], None]
+MIN_BOX_POINTS = 1  # `TrainRun.min_box_points` of every row
 
 
 def say_stdout(message: str) -> None:
@@ -103,6 +107,7 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
     # Rows trained on whole-log streams, or with SparseDrive's class target, keep the spec they were
     # made with before those settings existed.
     streams = {"segment": config.segment} if config.segment else {}
+    ranks = {"ranks": config.ranks} if config.ranks > 1 else {}
     model_dict = config_to_dict(model)
     if model.detection.cls_target == "one":
         detection = dataclasses.asdict(model.detection)
@@ -121,7 +126,9 @@ def row_spec(config: AblationConfig, row: RowSpec) -> dict[str, Any]:
         "deterministic": True,
         "interval": config.interval,
         "model": model_dict,
+        "min_box_points": MIN_BOX_POINTS,  # the boxes trained on: those av2 scores
         **streams,
+        **ranks,
     }
 
 
@@ -205,23 +212,58 @@ def train_run(config: AblationConfig, row: RowSpec, world: Path, out: Path, stor
         device="cpu",
         deterministic=True,  # paired rows then differ by their prior alone, and a rerun repeats a row
         segment=config.segment,
+        min_box_points=MIN_BOX_POINTS,
         resume="auto",
     )
 
 
 def train_row(config: AblationConfig, row: RowSpec, world: Path, out: Path, say: Say, stores: Path) -> Path:
-    """Train one row (claimed by `claim_row`) in process; skipped once its checkpoint is at the budget."""
+    """Train one row (claimed by `claim_row`); skipped once its checkpoint is at the budget.
+
+    One rank trains in process; more run under `torch.distributed.run`, each with its share of the batch.
+    """
     from priormap_perception.train.run import train
 
     run = train_run(config, row, world, out, stores)
     if run.checkpoint.is_file() and _train_step(run.checkpoint) >= config.steps:
         say(f"train {row.name}: done ({config.steps} steps), skipping")
         return run.checkpoint
-    say(f"train {row.name}: {run.config}, store {run.store or 'none'}, {run.steps} steps into {run.out}")
+    ranks = f", {config.ranks} ranks" if config.ranks > 1 else ""
+    store = run.store or "none"
+    say(f"train {row.name}: {run.config}, store {store}, {run.steps} steps{ranks} into {run.out}")
     started = time.perf_counter()
-    checkpoint = train(run)
+    if config.ranks > 1:
+        share = dataclasses.replace(run, batch_size=run.batch_size // config.ranks, progress=False)
+        checkpoint = train_in_ranks(share, config.ranks, out / "rows" / row.name / "train.log")
+    else:
+        checkpoint = train(run)
     say(f"train {row.name}: {config.steps} steps in {time.perf_counter() - started:.1f} s")
     return checkpoint
+
+
+def train_in_ranks(run: TrainRun, ranks: int, log: Path) -> Path:
+    """`run` under `torch.distributed.run` on this machine, in `ranks` processes.
+
+    Gloo on 127.0.0.1, `run.threads` threads and `run.batch_size` samples a step per rank; the ranks'
+    output goes to `log`.
+
+    Raises:
+        FailedPrecondition: a rank failed (the log's tail says why).
+    """
+    from priormap.processes import free_port
+    from priormap_apps.cli.train import train_argv
+
+    launch = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", str(ranks)]
+    launch += ["--master-addr", "127.0.0.1", "--master-port", str(free_port())]
+    command = [*launch, "-m", "priormap_apps.cli.main", "train", *train_argv(run)]
+    env = {**os.environ, "OMP_NUM_THREADS": str(run.threads), "GLOO_SOCKET_IFNAME": "lo"}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("ab") as sink:
+        done = subprocess.run(command, env=env, stdout=sink, stderr=subprocess.STDOUT, check=False)
+    if done.returncode != 0:
+        tail = log.read_text(errors="replace")[-2000:]
+        raise FailedPrecondition("train", f"{ranks} ranks exited with {done.returncode}; {log}:\n{tail}")
+    return run.checkpoint
 
 
 def prior_description(row: RowSpec, config: AblationConfig) -> str:

@@ -36,6 +36,13 @@ def register(subparsers: Any) -> None:
         "default: the preset's, 4 for small, 0 for the others)",
     )
     p.add_argument(
+        "--ranks",
+        type=int,
+        default=None,
+        help="training processes per row (DDP on this machine; each takes its share of the batch): "
+        "2 on a 2-core CPU trains about 1.6x faster than 1 (default: 1)",
+    )
+    p.add_argument(
         "--stores",
         type=Path,
         default=None,
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         val_logs=args.num_val_logs,
         lr=args.lr,
         segment=args.segment,
+        ranks=args.ranks,
     )
     if args.stores_only:
         run_ablation(config, args.world, args.out, stores=args.stores, stores_only=True)

@@ -173,7 +173,12 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 # TrainRun fields whose flag is not `--` + the field's name with dashes.
-TRAIN_FLAGS = {"augment": "--no-augment", "grid_mask": "--no-grid-mask", "overrides": "--set"}
+TRAIN_FLAGS = {
+    "augment": "--no-augment",
+    "grid_mask": "--no-grid-mask",
+    "progress": "--no-progress",
+    "overrides": "--set",
+}
 
 
 def train_run(args: argparse.Namespace) -> Any:
@@ -221,6 +226,32 @@ def train_run(args: argparse.Namespace) -> Any:
         )
     except InvalidArgument as exc:
         raise type(exc)(flag_of(exc.field), exc.message) from exc
+
+
+# Boolean TrainRun fields: the flag that sets them to the value it is given for.
+_SWITCHES = {"deterministic": True, "augment": False, "grid_mask": False, "progress": False}
+
+
+def train_argv(run: Any) -> list[str]:
+    """The `priormap train` arguments of a `TrainRun`: `train_run` of their parse is `run` again.
+
+    Every field is written, so the command line's defaults do not matter; None leaves a flag out.
+    """
+    import dataclasses
+
+    argv: list[str] = []
+    for field in dataclasses.fields(run):
+        value, flag = getattr(run, field.name), flag_of(field.name)
+        if field.name in _SWITCHES:
+            if value == _SWITCHES[field.name]:
+                argv.append(flag)
+        elif field.name == "overrides":
+            argv += [item for setting in value for item in ("--set", setting)]
+        elif isinstance(value, tuple):
+            argv += [flag, *map(str, value)]
+        elif value is not None:
+            argv += [flag, str(value)]
+    return argv
 
 
 def flag_of(field: str) -> str:

@@ -548,3 +548,22 @@ def test_a_row_recorded_before_the_class_target_existed_is_the_same_row(tmp_path
     assert row_spec(other, row)["model"]["detection"]["cls_target"] == "centerness"
     with pytest.raises(FailedPrecondition, match="model"):
         claim_row(other, row, tmp_path)
+
+
+def test_two_ranks_train_a_row_under_torch_distributed(
+    ablation: tuple[Path, Path, dict[str, Any], list[str]], tmp_path: Path
+) -> None:
+    import dataclasses
+
+    world, out, _, _ = ablation
+    config = dataclasses.replace(miniature(), rows=("no-prior",), batch_size=2, ranks=2)
+    messages: list[str] = []
+    results = run_ablation(config, world, tmp_path / "r2", say=messages.append, stores=out / "stores")
+    row = tmp_path / "r2" / "rows" / "no-prior"
+    assert any("2 ranks" in m for m in messages)
+    assert json.loads((row / "row.json").read_text())["ranks"] == 2
+    assert read_checkpoint(row / "train" / "last.pt")["state"]["step"] == config.steps
+    assert (row / "train.log").is_file()
+    assert [r["name"] for r in results["rows"]] == ["no-prior"]
+    with pytest.raises(InvalidArgument, match="ranks"):
+        dataclasses.replace(config, ranks=3)  # 2 samples a step do not split over 3 ranks
