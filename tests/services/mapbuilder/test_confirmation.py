@@ -1,0 +1,112 @@
+"""A second drive's verdict on an earlier change record, on the exact-geometry street of `test_changes`.
+
+Drive A found a change against the old prior; the prior drive B is compared with is the map after A
+(A's layer in it, the voxels A contradicted dropped, as a vehicle reads it). B either shows what A saw
+(the verdict confirms A's cells) or what was there before (it refutes them).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, TileChange
+from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, _concat, view_depth
+from priormap_mapbuilder.confirmation import EarlierRecord, Verdict, judge_records, view_counts
+from tests.services.mapbuilder.test_changes import (
+    BOX,
+    K,
+    _camera,
+    _changes,
+    _raycast,
+    _scene,
+    _tiles,
+    _views,
+)
+
+
+def _record(doc, kind: int) -> list[EarlierRecord]:
+    """A's record, keeping the cells of one kind (and the voxels it contradicted)."""
+    out = []
+    for change in doc.tiles:
+        keep = (change.kinds & kind) != 0
+        if keep.any():
+            cells, kinds = change.cells[keep], change.kinds[keep]
+            trimmed = TileChange(change.tile, cells, kinds, change.contradicted_voxels, change.observed_cells)
+            out.append(EarlierRecord("drive-a", trimmed))
+    assert out, "drive A found nothing of that kind"
+    return out
+
+
+def _cells(verdicts: list[Verdict], which: str) -> set[tuple[int, int]]:
+    return {(int(x), int(y)) for v in verdicts for x, y in getattr(v, which)}
+
+
+def _record_cells(records: list[EarlierRecord]) -> set[tuple[int, int]]:
+    return {(int(x), int(y)) for r in records for x, y in r.change.cells}
+
+
+def _judge(records, prior_xyz, prior_rgb, sources, new_box: bool, new_paint: bool = True):
+    prior = PriorPoints.from_layers(
+        [{"xyz_city": x, "rgb": c} for x, c in zip(prior_xyz, prior_rgb, strict=True)], sources
+    )
+    new_xyz, new_rgb = _scene(new_box, new_paint)
+    new = _concat(list(_tiles(new_xyz, new_rgb).values()))
+    return judge_records(records, prior, new, _views([BOX] if new_box else []))
+
+
+def test_a_new_box_seen_again_is_confirmed_and_gone_again_is_refuted() -> None:
+    records = _record(_changes(prior_box=False, new_box=True), KIND_ADDED)
+    old, after_a = _scene(False, True), _scene(True, True)  # the map after A: old layer + A's
+    layers = ([old[0], after_a[0]], [old[1], after_a[1]], ["old", "drive-a"])
+    found = _record_cells(records)
+    again = _judge(records, *layers, new_box=True)
+    assert len(_cells(again, "confirmed")) >= 0.5 * len(found) and not _cells(again, "refuted")
+    gone = _judge(records, *layers, new_box=False)  # a transient: B sees through where it stood
+    assert len(_cells(gone, "refuted")) >= 0.5 * len(found) and not _cells(gone, "confirmed")
+
+
+def test_a_removal_seen_again_is_confirmed_and_the_box_back_refutes_it() -> None:
+    records = _record(_changes(prior_box=True, new_box=False), KIND_REMOVED)
+    assert all(len(r.change.contradicted_voxels) for r in records)
+    after_a = _scene(False, True)  # the box's voxels dropped: the map holds A's look only
+    layers = ([after_a[0]], [after_a[1]], ["drive-a"])
+    found = _record_cells(records)
+    again = _judge(records, *layers, new_box=False)
+    assert len(_cells(again, "confirmed")) >= 0.5 * len(found) and not _cells(again, "refuted")
+    back = _judge(records, *layers, new_box=True)
+    assert len(_cells(back, "refuted")) >= 0.5 * len(found) and not _cells(back, "confirmed")
+
+
+def test_paint_gone_again_is_confirmed_and_paint_seen_again_refutes_it() -> None:
+    records = _record(_changes(False, False, prior_paint=True, new_paint=False), KIND_APPEARANCE)
+    after_a = _scene(False, False)  # the old painted ground dropped: A's plain ground
+    layers = ([after_a[0]], [after_a[1]], ["drive-a"])
+    found = _record_cells(records)
+    again = _judge(records, *layers, new_box=False, new_paint=False)
+    assert len(_cells(again, "confirmed")) >= 0.5 * len(found) and not _cells(again, "refuted")
+    painted = _judge(records, *layers, new_box=False, new_paint=True)
+    assert len(_cells(painted, "refuted")) >= 0.5 * len(found) and not _cells(painted, "confirmed")
+
+
+def test_a_drive_that_did_not_look_says_nothing() -> None:
+    records = _record(_changes(prior_box=False, new_box=True), KIND_ADDED)
+    xyz, rgb = _scene(True, True)
+    prior = PriorPoints.from_layers([{"xyz_city": xyz, "rgb": rgb}], ["drive-a"])
+    far = []
+    for x in (150.0, 151.0):  # 140 m on: the record's cells are out of reach
+        pose = _camera(x)
+        z = _raycast(pose, [])
+        far.append(view_depth(pose, K, z, np.isfinite(z), width_px=96))
+    far_xyz = xyz + np.array([145.0, 0.0, 0.0])
+    new = _concat(list(_tiles(far_xyz, rgb).values()))
+    assert judge_records(records, prior, new, far) == []
+    assert judge_records(records, prior, new, []) == []
+
+
+def test_view_counts_see_through_free_space_and_confirm_surfaces() -> None:
+    views = _views([])  # the wall at x = 26 and the ground
+    wall_front = np.array([[26.0, 0.0, 2.0]])
+    free = np.array([[15.0, 0.0, 2.0]])  # in front of the wall, nothing there
+    through, confirmed = view_counts(np.concatenate([wall_front, free]), views, ChangeConfig())
+    assert through[1] == len(views) and confirmed[1] == 0
+    assert confirmed[0] == len(views) and through[0] == 0
