@@ -119,8 +119,8 @@ class AblationConfig:
         overlap_ks: the k of the coverage subsets.
         num_workers: data-loader processes of training.
         segment: training streams walk shuffled pieces of this many samples of a log (0: whole logs).
-        ranks: training processes (DDP; each takes `batch_size / ranks` samples a step): on a small CPU
-            two single-thread ranks use the second core that one process leaves idle.
+        ranks: training processes (DDP; each takes `batch_size / ranks` samples a step; one process of
+            the small preset uses about 1.2 cores, and on 2 cores two ranks are no faster).
     """
 
     preset: str

@@ -39,8 +39,8 @@ def register(subparsers: Any) -> None:
         "--ranks",
         type=int,
         default=None,
-        help="training processes per row (DDP on this machine; each takes its share of the batch): "
-        "2 on a 2-core CPU trains about 1.6x faster than 1 (default: 1)",
+        help="training processes per row (DDP on this machine; each takes its share of the batch; "
+        "a gain only with more cores than ranks) (default: 1)",
     )
     p.add_argument(
         "--stores",
