@@ -105,6 +105,7 @@ def predict_row(
     log_ids: list[str] | None = None,
     decoding: BoxDecoding = SPARSEDRIVE,
     patch_options: PatchOptions = PLAIN_PATCH,
+    temporal: bool = True,
 ) -> PredictSummary:
     """Run a checkpoint on every `interval`-th sweep of `split` and write `out/` and `out/provenance.json`.
 
@@ -121,6 +122,8 @@ def predict_row(
         log_ids: only these logs of the split (None: all).
         decoding: how boxes are scored and thinned (recorded in `meta.json`; SparseDrive's by default).
         patch_options: how each prior patch is asked for (merged, with contradicted points).
+        temporal: carry the instance memory from sample to sample within a log (False: every sample
+            alone, as a first frame).
     """
     return predict_decodings(
         checkpoint,
@@ -133,6 +136,7 @@ def predict_row(
         split=split,
         log_ids=log_ids,
         patch_options=patch_options,
+        temporal=temporal,
     )
 
 
@@ -148,6 +152,7 @@ def predict_decodings(
     split: str = "val",
     log_ids: list[str] | None = None,
     patch_options: PatchOptions = PLAIN_PATCH,
+    temporal: bool = True,
 ) -> PredictSummary:
     """`predict_row` for several box decodings in one pass of the model.
 
@@ -174,9 +179,9 @@ def predict_decodings(
         ),
         prior_provider=provider,
     )
-    writers = _writers(outputs, config, checkpoint, prior, largest_k, split)
+    writers = _writers(outputs, config, checkpoint, prior, largest_k, split, temporal)
     try:
-        map_bev_channels = _predict_samples(model, dataset, outputs, writers)
+        map_bev_channels = _predict_samples(model, dataset, outputs, writers, temporal)
     finally:
         if service is not None:
             service.close()
@@ -211,6 +216,7 @@ def _writers(
     prior: str,
     largest_k: int,
     split: str,
+    temporal: bool,
 ) -> dict[Path, PredictionWriter]:
     """A writer per output directory, into `<out>.partial` until the run is done."""
     return {
@@ -221,6 +227,7 @@ def _writers(
             config={
                 "row": row,
                 "largest_k": largest_k,
+                "temporal": temporal,
                 "checkpoint": checkpoint.name,
                 "box_decoding": decoding.to_json(),
             },
@@ -235,8 +242,10 @@ def _predict_samples(
     dataset: AV2Dataset,
     outputs: Mapping[Path, tuple[str, BoxDecoding]],
     writers: Mapping[Path, PredictionWriter],
+    temporal: bool = True,
 ) -> int:
-    """Run the model on every sample, memory carried within a log; returns the map BEV's channels."""
+    """Run the model on every sample, memory carried within a log when `temporal`; returns the map BEV's
+    channels."""
     config = model.config
     memory: InstanceMemory | None = None
     previous: tuple[str, int] | None = None
@@ -245,7 +254,8 @@ def _predict_samples(
         for index in tqdm(range(len(dataset)), desc="predict", unit="sample", file=sys.stderr):
             batch = collate([dataset[index]])
             log_id, timestamp_ns = batch.log_ids[0], int(batch.timestamps_ns[0])
-            continues = previous is not None and previous[0] == log_id and previous[1] < timestamp_ns
+            follows = previous is not None and previous[0] == log_id and previous[1] < timestamp_ns
+            continues = temporal and follows
             inputs = ModelInputs.from_batch(batch, "cpu", torch.tensor([continues]))
             output = model(inputs, memory if continues else None)
             memory, previous = output.memory, (log_id, timestamp_ns)

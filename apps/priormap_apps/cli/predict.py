@@ -59,6 +59,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--max-boxes", type=int, default=0, help=BOXES_HELP)
     p.add_argument("--fuse-centers", type=float, default=0.0, help=FUSE_HELP)
     p.add_argument("--vote", type=float, default=0.0, help=VOTE_HELP)
+    p.add_argument(
+        "--no-temporal",
+        action="store_true",
+        help="run every sample alone, without the instance memory of the samples before it in its log",
+    )
     p.set_defaults(run=run)
 
     s = subparsers.add_parser(
@@ -133,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         log_ids=args.logs,
         decoding=decoding,
         patch_options=patch_options(args),
+        temporal=not args.no_temporal,
     )
     print(f"{summary.samples} samples in {summary.seconds:.1f} s -> {args.out}")  # CLI output
     return 0

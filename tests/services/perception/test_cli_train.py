@@ -148,3 +148,32 @@ def test_a_run_repeats_from_the_config_file_beside_its_checkpoint(tmp_path: Path
     for config in (str(bad), str(tmp_path / "missing.yaml")):
         assert main([*args, "--config", config, "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x" / "last.pt").exists()
+
+
+def test_predict_without_temporal_memory_runs_every_sample_alone(tmp_path: Path) -> None:
+    root = make_log_copy(tmp_path / "data", extra_sweeps=2)
+    out = tmp_path / "run"
+    common = ["--data", str(root), "--split", "train"]
+    train = ["train", "--config", "tiny:no-prior", *common, "--interval", "1", "--num-workers", "0"]
+    assert main([*train, "--warmup-steps", "1", "--no-progress", "--out", str(out), "--steps", "1"]) == 0
+
+    def boxes(interval: int, *flags: str) -> dict[int, list[tuple[float, ...]]]:
+        pred = tmp_path / f"pred-{interval}{''.join(flags)}"
+        argv = ["predict", "--checkpoint", str(out / "last.pt"), *common, "--out", str(pred)]
+        assert main([*argv, "--interval", str(interval), *flags]) == 0
+        det = read_predictions(pred).detections
+        assert det is not None
+        by_ts: dict[int, list[tuple[float, ...]]] = {}
+        for row in det.sort_values(["timestamp_ns", "score"]).itertuples():
+            by_ts.setdefault(int(row.timestamp_ns), []).append((row.tx_m, row.ty_m, row.score))
+        return by_ts
+
+    with_memory, alone = boxes(1), boxes(1, "--no-temporal")
+    first, second, third = sorted(with_memory)
+    assert alone[first] == with_memory[first]  # the first sample of a log has no memory either way
+    assert alone[second] != with_memory[second]  # the memory changes what the model answers
+    # alone, the third sample's answer does not depend on the sample run before it (the second or the first)
+    assert boxes(2, "--no-temporal")[third] == alone[third]
+    assert boxes(2)[third] != with_memory[third]
+    meta = json.loads((tmp_path / "pred-1--no-temporal" / "meta.json").read_text())
+    assert meta["config"]["temporal"] is False
