@@ -34,7 +34,8 @@ def track_speeds(log_dir: Path) -> dict[str, float]:
         ends = rows.iloc[[0, -1]]
         pose = poses.loc[ends.timestamp_ns]
         rot = Rotation.from_quat(pose[["qx", "qy", "qz", "qw"]].to_numpy())
-        city = rot.apply(ends[["tx_m", "ty_m", "tz_m"]].to_numpy(copy=True)) + pose[["tx_m", "ty_m", "tz_m"]].to_numpy()
+        centre_ego = ends[["tx_m", "ty_m", "tz_m"]].to_numpy(copy=True)
+        city = rot.apply(centre_ego) + pose[["tx_m", "ty_m", "tz_m"]].to_numpy()
         span_s = (ends.timestamp_ns.iloc[1] - ends.timestamp_ns.iloc[0]) * 1e-9
         speeds[str(track)] = float(np.linalg.norm(city[1, :2] - city[0, :2]) / span_s)
     return speeds
@@ -54,7 +55,8 @@ def found_objects(predictions: pd.DataFrame, world: Path, split: str) -> pd.Data
                 same = boxes[boxes.category == obj.category]
                 d = np.hypot(same.tx_m - obj.tx_m, same.ty_m - obj.ty_m)
                 moving = speeds[str(obj.track_uuid)] >= MOVING_MPS
-                rows.append((obj.category, moving, float(np.hypot(obj.tx_m, obj.ty_m)), bool((d < 2.0).any())))
+                range_m = float(np.hypot(obj.tx_m, obj.ty_m))
+                rows.append((obj.category, moving, range_m, bool((d < 2.0).any())))
     return pd.DataFrame(rows, columns=["category", "moving", "range_m", "found_2m"])
 
 

@@ -244,8 +244,10 @@ def _predict_samples(
     writers: Mapping[Path, PredictionWriter],
     temporal: bool = True,
 ) -> int:
-    """Run the model on every sample, memory carried within a log when `temporal`; returns the map BEV's
-    channels."""
+    """Run the model on every sample; returns the map BEV's channels.
+
+    With `temporal`, the instance memory is carried from sample to sample within a log.
+    """
     config = model.config
     memory: InstanceMemory | None = None
     previous: tuple[str, int] | None = None
