@@ -117,11 +117,7 @@ class TileChange:
             raise InvalidArgument("kinds", f"{self.kinds.shape[0]} kinds for {self.cells.shape[0]} cells")
         if np.any(self.kinds == 0) or np.any(self.kinds & ~np.uint8(ALL_KINDS)):
             raise InvalidArgument("kinds", f"each cell needs a kind mask within {ALL_KINDS}")
-        local = self.cells - np.array([t.tx, t.ty]) * CELLS_PER_TILE
-        if np.any((local < 0) | (local >= CELLS_PER_TILE)):
-            raise InvalidArgument("cells", f"a changed cell lies outside tile {t}")
-        if len(np.unique(local[:, 0] * CELLS_PER_TILE + local[:, 1])) != len(local):
-            raise InvalidArgument("cells", "changed cells repeat")
+        _cells_in_tile(self.cells, t, "cells")
         vx = self.contradicted_voxels[:, :2] - np.array([t.tx, t.ty]) * VOXELS_PER_TILE
         if np.any((vx < 0) | (vx >= VOXELS_PER_TILE)) or np.any(
             np.abs(self.contradicted_voxels[:, 2]) >= _Z_OFFSET
@@ -186,6 +182,69 @@ class TileChange:
             raise InvalidArgument("changes", f"malformed tile change: {exc}") from exc
 
 
+def _cells_in_tile(cells: NDArrayI64, tile: TileKey, name: str) -> NDArrayI64:
+    """Distinct 0.5 m cells inside `tile` as (M, 2) int64 (InvalidArgument naming `name` otherwise)."""
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    local = cells - np.array([tile.tx, tile.ty]) * CELLS_PER_TILE
+    if np.any((local < 0) | (local >= CELLS_PER_TILE)):
+        raise InvalidArgument(name, f"a cell lies outside tile {tile}")
+    if len(np.unique(local[:, 0] * CELLS_PER_TILE + local[:, 1])) != len(local):
+        raise InvalidArgument(name, "cells repeat")
+    return cells
+
+
+@dataclass(frozen=True, eq=False)
+class ChangeVerdict:
+    """What a later traversal says of an earlier traversal's change in one tile, cell by cell.
+
+    Attributes:
+        traversal_id: the earlier traversal whose change is judged.
+        tile: the tile of that change.
+        confirmed: (K, 2) cells of that change the later traversal agrees with.
+        refuted: (M, 2) cells it contradicts (none of them confirmed).
+    """
+
+    traversal_id: str
+    tile: TileKey
+    confirmed: NDArrayI64
+    refuted: NDArrayI64
+
+    def __post_init__(self) -> None:
+        validate_id(self.traversal_id, "traversal_id")
+        confirmed = _cells_in_tile(self.confirmed, self.tile, "confirmed")
+        refuted = _cells_in_tile(self.refuted, self.tile, "refuted")
+        both = np.concatenate([confirmed, refuted])
+        if len(np.unique(both, axis=0)) != len(both):
+            raise InvalidArgument("refuted", "a cell is both confirmed and refuted")
+        object.__setattr__(self, "confirmed", confirmed)
+        object.__setattr__(self, "refuted", refuted)
+
+    def to_json(self) -> dict[str, object]:
+        """The stored form (cells as base64 little-endian int32 pairs)."""
+        return {
+            "traversal_id": self.traversal_id,
+            "tx": self.tile.tx,
+            "ty": self.tile.ty,
+            "confirmed": _encode(self.confirmed),
+            "refuted": _encode(self.refuted),
+        }
+
+    @classmethod
+    def from_json(cls, city: str, data: Mapping[str, object]) -> ChangeVerdict:
+        """Parse the stored form (raises InvalidArgument on malformed input)."""
+        try:
+            return cls(
+                traversal_id=str(data["traversal_id"]),
+                tile=TileKey(city, int(str(data["tx"])), int(str(data["ty"]))),
+                confirmed=_decode(str(data["confirmed"]), 2, "confirmed"),
+                refuted=_decode(str(data["refuted"]), 2, "refuted"),
+            )
+        except InvalidArgument:
+            raise
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InvalidArgument("verdicts", f"malformed verdict: {exc}") from exc
+
+
 @dataclass(frozen=True, eq=False)
 class TraversalChanges:
     """Every tile change one traversal found, committed with its layers.
@@ -195,12 +254,15 @@ class TraversalChanges:
         city: its city.
         observed_time_ns: when it saw the changes (its start time).
         tiles: one change per tile, distinct tiles of the city.
+        verdicts: what this traversal says of earlier traversals' changes (`ChangeVerdict`), at most one
+            per earlier traversal and tile, none of its own.
     """
 
     traversal_id: str
     city: str
     observed_time_ns: int
     tiles: tuple[TileChange, ...]
+    verdicts: tuple[ChangeVerdict, ...] = ()
 
     def __post_init__(self) -> None:
         validate_id(self.traversal_id, "traversal_id")
@@ -212,6 +274,13 @@ class TraversalChanges:
             raise InvalidArgument("changes", f"a tile change is not in city {self.city}")
         if len(set(keys)) != len(keys):
             raise InvalidArgument("changes", "a tile has two changes")
+        judged = [(v.traversal_id, v.tile) for v in self.verdicts]
+        if any(tile.city != self.city for _, tile in judged):
+            raise InvalidArgument("verdicts", f"a verdict is not in city {self.city}")
+        if any(traversal_id == self.traversal_id for traversal_id, _ in judged):
+            raise InvalidArgument("verdicts", "a traversal cannot judge its own changes")
+        if len(set(judged)) != len(judged):
+            raise InvalidArgument("verdicts", "an earlier change has two verdicts")
 
     def to_json(self) -> dict[str, object]:
         """The stored document."""
@@ -221,6 +290,7 @@ class TraversalChanges:
             "city": self.city,
             "observed_time_ns": self.observed_time_ns,
             "tiles": [c.to_json() for c in self.tiles],
+            "verdicts": [v.to_json() for v in self.verdicts],
         }
 
     @classmethod
@@ -231,13 +301,17 @@ class TraversalChanges:
         try:
             city = str(data["city"])
             raw = data["tiles"]
-            if not isinstance(raw, list) or not all(isinstance(entry, Mapping) for entry in raw):
-                raise InvalidArgument("tiles", "must be a list of objects")
+            verdicts = data.get("verdicts", [])  # absent in documents written before verdicts
+            for name, entries in (("tiles", raw), ("verdicts", verdicts)):
+                if not isinstance(entries, list) or not all(isinstance(e, Mapping) for e in entries):
+                    raise InvalidArgument(name, "must be a list of objects")
+            assert isinstance(raw, list) and isinstance(verdicts, list)
             return cls(
                 traversal_id=str(data["traversal_id"]),
                 city=city,
                 observed_time_ns=int(str(data["observed_time_ns"])),
                 tiles=tuple(TileChange.from_json(city, entry) for entry in raw),
+                verdicts=tuple(ChangeVerdict.from_json(city, entry) for entry in verdicts),
             )
         except InvalidArgument:
             raise
@@ -306,3 +380,56 @@ def changes_since(
         if change.score >= min_score
     ]
     return sorted(found, key=lambda dc: (dc[0].observed_time_ns, dc[1].tile.tx, dc[1].tile.ty))
+
+
+def _cell_key(cells: NDArrayI64) -> NDArrayI64:
+    """One int64 per 0.5 m cell (x, y within +-2^31)."""
+    c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    return (c[:, 0] << 32) + (c[:, 1] & 0xFFFFFFFF)
+
+
+def confirmed_cells(docs: Iterable[TraversalChanges]) -> dict[tuple[str, TileKey], NDArrayI64]:
+    """Per earlier change (traversal, tile): its cells whose latest verdict confirms them.
+
+    Verdicts are taken in the order their traversals were observed (then by id), so a later drive's
+    refutation undoes an earlier confirmation and the other way round.
+    """
+    latest: dict[tuple[str, TileKey], dict[int, bool]] = {}
+    for doc in sorted(docs, key=lambda d: (d.observed_time_ns, d.traversal_id)):
+        for v in doc.verdicts:
+            cells = latest.setdefault((v.traversal_id, v.tile), {})
+            cells.update(dict.fromkeys(_cell_key(v.confirmed).tolist(), True))
+            cells.update(dict.fromkeys(_cell_key(v.refuted).tolist(), False))
+    return {
+        judged: np.array(sorted(k for k, ok in cells.items() if ok), dtype=np.int64)
+        for judged, cells in latest.items()
+    }
+
+
+def confirmed_part(change: TileChange, confirmed: NDArrayI64) -> TileChange | None:
+    """The part of `change` in its `confirmed` cells (`confirmed_cells` keys; None: no cell is)."""
+    keep = np.isin(_cell_key(change.cells), confirmed)
+    if not keep.any():
+        return None
+    voxel_centres = (change.contradicted_voxels[:, :2] + 0.5) * VOXEL_SIZE_M
+    voxels_kept = np.isin(_cell_key(cells_of(voxel_centres)), _cell_key(change.cells[keep]))
+    return TileChange(
+        change.tile,
+        change.cells[keep],
+        change.kinds[keep],
+        change.contradicted_voxels[voxels_kept],
+        change.observed_cells,
+    )
+
+
+def confirmed_changes(
+    docs: Sequence[TraversalChanges], since_ns: int = 0, min_score: float = 0.0
+) -> list[tuple[TraversalChanges, TileChange]]:
+    """`changes_since`, each change cut to its confirmed cells (changes with none left out)."""
+    confirmed = confirmed_cells(docs)
+    found = []
+    for doc, change in changes_since(docs, since_ns):
+        part = confirmed_part(change, confirmed.get((doc.traversal_id, change.tile), np.zeros(0, np.int64)))
+        if part is not None and part.score >= min_score:
+            found.append((doc, part))
+    return found

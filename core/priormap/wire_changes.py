@@ -11,7 +11,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from priormap.changes import TileChange, TraversalChanges
+from priormap.changes import ChangeVerdict, TileChange, TraversalChanges
 from priormap.errors import InvalidArgument
 from priormap.mapformat import TileKey, validate_city, validate_id
 from priormap.typing import NDArrayI64
@@ -77,24 +77,57 @@ def tile_changes_from_proto(messages: Iterable[maptile_pb2.TileChange]) -> tuple
     return tuple(tile_change_from_proto(m, f"tile_changes[{i}]") for i, m in enumerate(messages))
 
 
+def verdict_to_proto(verdict: ChangeVerdict) -> maptile_pb2.ChangeVerdict:
+    """The wire form of one verdict."""
+    t = verdict.tile
+    return maptile_pb2.ChangeVerdict(
+        traversal_id=verdict.traversal_id,
+        tile=common_pb2.TileKey(city=t.city, tx=t.tx, ty=t.ty),
+        confirmed_cells=_int32_bytes(verdict.confirmed, "confirmed_cells"),
+        refuted_cells=_int32_bytes(verdict.refuted, "refuted_cells"),
+    )
+
+
+def verdict_from_proto(message: maptile_pb2.ChangeVerdict, field: str) -> ChangeVerdict:
+    """One validated verdict; errors name `field` and the part at fault."""
+    if not message.HasField("tile"):
+        raise InvalidArgument(f"{field}.tile", "is required")
+    city = validate_city(message.tile.city, f"{field}.tile.city")
+    try:
+        return ChangeVerdict(
+            traversal_id=validate_id(message.traversal_id, f"{field}.traversal_id"),
+            tile=TileKey(city, int(message.tile.tx), int(message.tile.ty)),
+            confirmed=_int32_rows(message.confirmed_cells, 2, f"{field}.confirmed_cells"),
+            refuted=_int32_rows(message.refuted_cells, 2, f"{field}.refuted_cells"),
+        )
+    except InvalidArgument as exc:
+        name = exc.field if exc.field.startswith(field) else f"{field}.{exc.field}"
+        raise InvalidArgument(name, exc.message) from exc
+
+
 def changes_from_request(
     request: maptile_pb2.CommitTraversalRequest,
 ) -> TraversalChanges | tuple[TileChange, ...] | None:
     """What a commit request says of changes, validated (None: it carries none).
 
     A request that names the traversal the changes were computed for (`changes_traversal_id`) gives
-    the whole document, for the service to check against the session; one that does not gives the
-    bare tile changes, which are then the session's traversal's.
+    the whole document, tile changes and verdicts, for the service to check against the session; one
+    that does not gives the bare tile changes, which are then the session's traversal's (verdicts need
+    the named form).
     """
     tiles = tile_changes_from_proto(request.tile_changes)
-    if not tiles:
-        return None
+    verdicts = tuple(verdict_from_proto(v, f"verdicts[{i}]") for i, v in enumerate(request.verdicts))
     if not request.changes_traversal_id:
-        return tiles
+        if verdicts:
+            raise InvalidArgument("changes_traversal_id", "verdicts need the traversal they are of")
+        return tiles or None
+    if not tiles and not verdicts:
+        return None
     traversal_id = validate_id(request.changes_traversal_id, "changes_traversal_id")
+    city = tiles[0].tile.city if tiles else verdicts[0].tile.city
     try:
         observed_ns = int(request.changes_observed_time_ns)
-        return TraversalChanges(traversal_id, tiles[0].tile.city, observed_ns, tiles)
+        return TraversalChanges(traversal_id, city, observed_ns, tiles, verdicts)
     except InvalidArgument as exc:
         raise InvalidArgument(f"tile_changes.{exc.field}", exc.message) from exc
 
@@ -102,9 +135,31 @@ def changes_from_request(
 def changes_to_request(
     request: maptile_pb2.CommitTraversalRequest, changes: TraversalChanges
 ) -> maptile_pb2.CommitTraversalRequest:
-    """Put a traversal's changes into its commit request (nothing for a document without tiles)."""
-    if changes.tiles:
+    """Put a traversal's changes and verdicts into its commit request (nothing for an empty document)."""
+    if changes.tiles or changes.verdicts:
         request.tile_changes.extend(tile_changes_to_proto(changes))
+        request.verdicts.extend(verdict_to_proto(v) for v in changes.verdicts)
         request.changes_traversal_id = changes.traversal_id
         request.changes_observed_time_ns = changes.observed_time_ns
     return request
+
+
+def record_to_proto(doc: TraversalChanges, tiles: Iterable[TileKey]) -> maptile_pb2.ChangeRecord:
+    """A traversal's committed changes in `tiles`, for `ListChanges`."""
+    wanted = set(tiles)
+    return maptile_pb2.ChangeRecord(
+        traversal_id=doc.traversal_id,
+        observed_time_ns=doc.observed_time_ns,
+        tile_changes=[tile_change_to_proto(c) for c in doc.tiles if c.tile in wanted],
+    )
+
+
+def record_from_proto(message: maptile_pb2.ChangeRecord, field: str) -> TraversalChanges:
+    """One validated `ListChanges` record (its tile changes only)."""
+    tiles = tuple(
+        tile_change_from_proto(m, f"{field}.tile_changes[{i}]") for i, m in enumerate(message.tile_changes)
+    )
+    if not tiles:
+        raise InvalidArgument(f"{field}.tile_changes", "a record holds at least one tile change")
+    traversal_id = validate_id(message.traversal_id, f"{field}.traversal_id")
+    return TraversalChanges(traversal_id, tiles[0].tile.city, int(message.observed_time_ns), tiles)

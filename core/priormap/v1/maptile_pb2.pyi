@@ -644,6 +644,41 @@ class TileChange(_message.Message):
 Global___TileChange: _TypeAlias = TileChange  # noqa: Y015
 
 @_typing.final
+class ChangeVerdict(_message.Message):
+    """What a traversal says of an earlier traversal's change in one tile: the cells of that change it
+    agrees with and those it contradicts (little-endian int32 (x, y) pairs, each inside the tile, distinct,
+    no cell in both).
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TRAVERSAL_ID_FIELD_NUMBER: _builtins.int
+    TILE_FIELD_NUMBER: _builtins.int
+    CONFIRMED_CELLS_FIELD_NUMBER: _builtins.int
+    REFUTED_CELLS_FIELD_NUMBER: _builtins.int
+    traversal_id: _builtins.str
+    """the earlier traversal whose change is judged"""
+    confirmed_cells: _builtins.bytes
+    refuted_cells: _builtins.bytes
+    @_builtins.property
+    def tile(self) -> _common_pb2.TileKey: ...
+    def __init__(
+        self,
+        *,
+        traversal_id: _builtins.str = ...,
+        tile: _common_pb2.TileKey | None = ...,
+        confirmed_cells: _builtins.bytes = ...,
+        refuted_cells: _builtins.bytes = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["tile", b"tile"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["confirmed_cells", b"confirmed_cells", "refuted_cells", b"refuted_cells", "tile", b"tile", "traversal_id", b"traversal_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ChangeVerdict: _TypeAlias = ChangeVerdict  # noqa: Y015
+
+@_typing.final
 class CommitTraversalRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
@@ -652,6 +687,7 @@ class CommitTraversalRequest(_message.Message):
     TILE_CHANGES_FIELD_NUMBER: _builtins.int
     CHANGES_TRAVERSAL_ID_FIELD_NUMBER: _builtins.int
     CHANGES_OBSERVED_TIME_NS_FIELD_NUMBER: _builtins.int
+    VERDICTS_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     changes_traversal_id: _builtins.str
     """When set, the traversal and start time the changes were computed for: a commit whose session is
@@ -668,6 +704,10 @@ class CommitTraversalRequest(_message.Message):
         the session's traversal's, observed at its start time.
         """
 
+    @_builtins.property
+    def verdicts(self) -> _containers.RepeatedCompositeFieldContainer[Global___ChangeVerdict]:
+        """The traversal's verdicts on earlier traversals' changes (at most one per traversal and tile)."""
+
     def __init__(
         self,
         *,
@@ -676,10 +716,11 @@ class CommitTraversalRequest(_message.Message):
         tile_changes: _abc.Iterable[Global___TileChange] | None = ...,
         changes_traversal_id: _builtins.str = ...,
         changes_observed_time_ns: _builtins.int = ...,
+        verdicts: _abc.Iterable[Global___ChangeVerdict] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["changes_observed_time_ns", b"changes_observed_time_ns", "changes_traversal_id", b"changes_traversal_id", "layer_ids", b"layer_ids", "session_id", b"session_id", "tile_changes", b"tile_changes"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["changes_observed_time_ns", b"changes_observed_time_ns", "changes_traversal_id", b"changes_traversal_id", "layer_ids", b"layer_ids", "session_id", b"session_id", "tile_changes", b"tile_changes", "verdicts", b"verdicts"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -834,6 +875,85 @@ class ListTraversalsResponse(_message.Message):
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___ListTraversalsResponse: _TypeAlias = ListTraversalsResponse  # noqa: Y015
+
+@_typing.final
+class ListChangesRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CITY_FIELD_NUMBER: _builtins.int
+    TILES_FIELD_NUMBER: _builtins.int
+    BEFORE_NS_FIELD_NUMBER: _builtins.int
+    city: _builtins.str
+    before_ns: _builtins.int
+    """only records observed before this time (0: all)"""
+    @_builtins.property
+    def tiles(self) -> _containers.RepeatedCompositeFieldContainer[_common_pb2.TileKey]:
+        """at most 4096, all of `city`"""
+
+    def __init__(
+        self,
+        *,
+        city: _builtins.str = ...,
+        tiles: _abc.Iterable[_common_pb2.TileKey] | None = ...,
+        before_ns: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["before_ns", b"before_ns", "city", b"city", "tiles", b"tiles"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ListChangesRequest: _TypeAlias = ListChangesRequest  # noqa: Y015
+
+@_typing.final
+class ChangeRecord(_message.Message):
+    """One traversal's committed changes in the requested tiles."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TRAVERSAL_ID_FIELD_NUMBER: _builtins.int
+    OBSERVED_TIME_NS_FIELD_NUMBER: _builtins.int
+    TILE_CHANGES_FIELD_NUMBER: _builtins.int
+    traversal_id: _builtins.str
+    observed_time_ns: _builtins.int
+    @_builtins.property
+    def tile_changes(self) -> _containers.RepeatedCompositeFieldContainer[Global___TileChange]: ...
+    def __init__(
+        self,
+        *,
+        traversal_id: _builtins.str = ...,
+        observed_time_ns: _builtins.int = ...,
+        tile_changes: _abc.Iterable[Global___TileChange] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["observed_time_ns", b"observed_time_ns", "tile_changes", b"tile_changes", "traversal_id", b"traversal_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ChangeRecord: _TypeAlias = ChangeRecord  # noqa: Y015
+
+@_typing.final
+class ListChangesResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    RECORDS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def records(self) -> _containers.RepeatedCompositeFieldContainer[Global___ChangeRecord]:
+        """oldest first"""
+
+    def __init__(
+        self,
+        *,
+        records: _abc.Iterable[Global___ChangeRecord] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["records", b"records"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ListChangesResponse: _TypeAlias = ListChangesResponse  # noqa: Y015
 
 @_typing.final
 class CoverageRequest(_message.Message):

@@ -74,6 +74,11 @@ class MapTileServiceStub:
                 request_serializer=priormap_dot_v1_dot_maptile__pb2.ListTraversalsRequest.SerializeToString,
                 response_deserializer=priormap_dot_v1_dot_maptile__pb2.ListTraversalsResponse.FromString,
                 _registered_method=True)
+        self.ListChanges = channel.unary_unary(
+                '/priormap.v1.MapTileService/ListChanges',
+                request_serializer=priormap_dot_v1_dot_maptile__pb2.ListChangesRequest.SerializeToString,
+                response_deserializer=priormap_dot_v1_dot_maptile__pb2.ListChangesResponse.FromString,
+                _registered_method=True)
         self.GetCoverage = channel.unary_unary(
                 '/priormap.v1.MapTileService/GetCoverage',
                 request_serializer=priormap_dot_v1_dot_maptile__pb2.CoverageRequest.SerializeToString,
@@ -142,6 +147,13 @@ class MapTileServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ListChanges(self, request, context):
+        """The change records committed for some tiles (read scope): what a builder's new drive judges.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetCoverage(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -196,6 +208,11 @@ def add_MapTileServiceServicer_to_server(servicer, server):
                     servicer.ListTraversals,
                     request_deserializer=priormap_dot_v1_dot_maptile__pb2.ListTraversalsRequest.FromString,
                     response_serializer=priormap_dot_v1_dot_maptile__pb2.ListTraversalsResponse.SerializeToString,
+            ),
+            'ListChanges': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListChanges,
+                    request_deserializer=priormap_dot_v1_dot_maptile__pb2.ListChangesRequest.FromString,
+                    response_serializer=priormap_dot_v1_dot_maptile__pb2.ListChangesResponse.SerializeToString,
             ),
             'GetCoverage': grpc.unary_unary_rpc_method_handler(
                     servicer.GetCoverage,
@@ -424,6 +441,33 @@ class MapTileService:
             '/priormap.v1.MapTileService/ListTraversals',
             priormap_dot_v1_dot_maptile__pb2.ListTraversalsRequest.SerializeToString,
             priormap_dot_v1_dot_maptile__pb2.ListTraversalsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListChanges(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/priormap.v1.MapTileService/ListChanges',
+            priormap_dot_v1_dot_maptile__pb2.ListChangesRequest.SerializeToString,
+            priormap_dot_v1_dot_maptile__pb2.ListChangesResponse.FromString,
             options,
             channel_credentials,
             insecure,

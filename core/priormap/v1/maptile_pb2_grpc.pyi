@@ -46,6 +46,8 @@ class MapTileServiceStub:
     AbortTraversal: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.AbortTraversalRequest, _maptile_pb2.AbortTraversalResponse]
     DeleteTraversal: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.DeleteTraversalRequest, _maptile_pb2.DeleteTraversalResponse]
     ListTraversals: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.ListTraversalsRequest, _maptile_pb2.ListTraversalsResponse]
+    ListChanges: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.ListChangesRequest, _maptile_pb2.ListChangesResponse]
+    """The change records committed for some tiles (read scope): what a builder's new drive judges."""
     GetCoverage: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.CoverageRequest, _maptile_pb2.CoverageResponse]
     GetMapInfo: _grpc.UnaryUnaryMultiCallable[_maptile_pb2.MapInfoRequest, _maptile_pb2.MapInfo]
 
@@ -67,6 +69,8 @@ class MapTileServiceAsyncStub(MapTileServiceStub):
     AbortTraversal: _aio.UnaryUnaryMultiCallable[_maptile_pb2.AbortTraversalRequest, _maptile_pb2.AbortTraversalResponse]  # type: ignore[assignment]
     DeleteTraversal: _aio.UnaryUnaryMultiCallable[_maptile_pb2.DeleteTraversalRequest, _maptile_pb2.DeleteTraversalResponse]  # type: ignore[assignment]
     ListTraversals: _aio.UnaryUnaryMultiCallable[_maptile_pb2.ListTraversalsRequest, _maptile_pb2.ListTraversalsResponse]  # type: ignore[assignment]
+    ListChanges: _aio.UnaryUnaryMultiCallable[_maptile_pb2.ListChangesRequest, _maptile_pb2.ListChangesResponse]  # type: ignore[assignment]
+    """The change records committed for some tiles (read scope): what a builder's new drive judges."""
     GetCoverage: _aio.UnaryUnaryMultiCallable[_maptile_pb2.CoverageRequest, _maptile_pb2.CoverageResponse]  # type: ignore[assignment]
     GetMapInfo: _aio.UnaryUnaryMultiCallable[_maptile_pb2.MapInfoRequest, _maptile_pb2.MapInfo]  # type: ignore[assignment]
 
@@ -133,6 +137,14 @@ class MapTileServiceServicer(metaclass=_abc_1.ABCMeta):
         request: _maptile_pb2.ListTraversalsRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_maptile_pb2.ListTraversalsResponse, _abc.Awaitable[_maptile_pb2.ListTraversalsResponse]]: ...
+
+    @_abc_1.abstractmethod
+    def ListChanges(
+        self,
+        request: _maptile_pb2.ListChangesRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_maptile_pb2.ListChangesResponse, _abc.Awaitable[_maptile_pb2.ListChangesResponse]]:
+        """The change records committed for some tiles (read scope): what a builder's new drive judges."""
 
     @_abc_1.abstractmethod
     def GetCoverage(

@@ -402,7 +402,7 @@ class TraversalWrites:
                 raise InvalidArgument(
                     f"changes.{name}", f"{theirs!r} is not the session's traversal's {ours!r}"
                 )
-        return changes if changes.tiles else None
+        return changes if changes.tiles or changes.verdicts else None
 
     def _delete_changes(self, traversal_id: str) -> None:
         """Remove a changes document no manifest names; what fails is left to garbage collection."""
