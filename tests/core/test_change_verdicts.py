@@ -36,7 +36,8 @@ EARLY = TraversalChanges(
 
 
 def _judge(name: str, time_ns: int, confirmed: list[list[int]], refuted: list[list[int]]) -> TraversalChanges:
-    verdict = ChangeVerdict("early", TILE, np.array(confirmed).reshape(-1, 2), np.array(refuted).reshape(-1, 2))
+    yes, no = np.array(confirmed).reshape(-1, 2), np.array(refuted).reshape(-1, 2)
+    verdict = ChangeVerdict("early", TILE, yes, no)
     return TraversalChanges(name, "SYN", time_ns, (), (verdict,))
 
 

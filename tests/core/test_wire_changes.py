@@ -108,7 +108,8 @@ def test_a_change_record_lists_only_the_asked_tiles() -> None:
     other = TileChange(TileKey("SYN", 5, 5), np.array([[500, 500]]), [KIND_ADDED], observed_cells=1)
     doc = TraversalChanges("trav-1", "SYN", 123, (CHANGE, other))
     message = wire_changes.record_to_proto(doc, [TILE])
-    back = wire_changes.record_from_proto(maptile_pb2.ChangeRecord.FromString(message.SerializeToString()), "r")
+    wired = maptile_pb2.ChangeRecord.FromString(message.SerializeToString())
+    back = wire_changes.record_from_proto(wired, "r")
     assert back.traversal_id == "trav-1" and back.observed_time_ns == 123
     assert [c.to_json() for c in back.tiles] == [CHANGE.to_json()]
     with pytest.raises(InvalidArgument) as refused:
