@@ -147,6 +147,21 @@ class MapTileClient:
         )
         return list(response.traversals)
 
+    def list_changes(
+        self, city: str, tiles: Sequence[TileKey], before_ns: int = 0, timeout_s: float | None = None
+    ) -> list[TraversalChanges]:
+        """The committed change records of `tiles`, each cut to those tiles, oldest first.
+
+        Only records observed before `before_ns` are listed (0: any time).
+        """
+        request = maptile_pb2.ListChangesRequest(
+            city=city, tiles=[wire.tile_to_proto(t) for t in tiles], before_ns=before_ns
+        )
+        response = self._retry(
+            lambda t: self._stub.ListChanges(request, timeout=t, metadata=self._metadata), timeout_s
+        )
+        return [wire_changes.record_from_proto(r, f"records[{i}]") for i, r in enumerate(response.records)]
+
     def coverage(self, city: str, timeout_s: float | None = None) -> list[maptile_pb2.TileCoverage]:
         """Traversals per tile of a city."""
         request = maptile_pb2.CoverageRequest(city=city)

@@ -15,11 +15,11 @@ import hashlib
 import logging
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 from priormap.changes import TileChange, TraversalChanges
-from priormap.errors import NotFound
+from priormap.errors import InvalidArgument, NotFound
 from priormap.mapformat import (
     CompactionManifest,
     LayerRecord,
@@ -32,6 +32,8 @@ from priormap.mapformat import (
 from priormap.retrieval import MergedTile
 from priormap_maptile.change_index import EMPTY, CityChanges, check_change_filter, city_changes
 from priormap_maptile.store import MapStore, StoreCorrupt
+
+MAX_RECORD_TILES = 4096  # tiles per ListChanges request (a drive spans tens)
 
 ByTile = Mapping[TileKey, Sequence[LayerRecord]]
 Listing = tuple[dict[str, TraversalManifest], dict[str, TraversalChanges], dict[TileKey, CompactionManifest]]
@@ -466,14 +468,32 @@ class Catalog:
         return rows
 
     def changes(
-        self, city: str, since_ns: int = 0, min_score: float = 0.0
+        self, city: str, since_ns: int = 0, min_score: float = 0.0, confirmed: bool = False
     ) -> list[tuple[TraversalChanges, TileChange]]:
-        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
+
+        With `confirmed`, each is cut to the cells a later drive's latest verdict confirms.
+        """
         check_change_filter(since_ns, min_score)
         with self.lock:
             self.check_city_readable(city)
             changes = self._city_changes.get(city, EMPTY)
-        return changes.changes(since_ns, min_score)
+        return changes.changes(since_ns, min_score, confirmed)
+
+    def change_records(
+        self, city: str, tiles: Collection[TileKey], before_ns: int = 0
+    ) -> list[TraversalChanges]:
+        """The changes documents of a city with a change in `tiles`, observed before `before_ns` (0: any)."""
+        if before_ns < 0:
+            raise InvalidArgument("before_ns", "must be >= 0")
+        if len(tiles) > MAX_RECORD_TILES:
+            raise InvalidArgument("tiles", f"at most {MAX_RECORD_TILES} tiles, got {len(tiles)}")
+        if any(t.city != city for t in tiles):
+            raise InvalidArgument("tiles", f"a tile is not in city {city}")
+        with self.lock:
+            self.check_city_readable(city)
+            changes = self._city_changes.get(city, EMPTY)
+        return changes.records(tiles, before_ns)
 
     def committed_changes(self) -> set[str]:
         """Traversals whose changes document a committed manifest names (kept from garbage collection)."""

@@ -16,7 +16,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from priormap.changes import ContradictionIndex, TileChange, TraversalChanges, changes_since
+from priormap.changes import (
+    ContradictionIndex,
+    TileChange,
+    TraversalChanges,
+    changes_since,
+    confirmed_changes,
+)
 from priormap.errors import InvalidArgument
 from priormap.mapformat import LayerRecord, TileKey, TraversalManifest
 from priormap.retrieval import PatchQuery, is_excluded
@@ -54,9 +60,26 @@ class CityChanges:
     contradicting: Mapping[TileKey, tuple[LayerRecord, ...]]
     manifests: Mapping[str, TraversalManifest]
 
-    def changes(self, since_ns: int, min_score: float) -> list[tuple[TraversalChanges, TileChange]]:
-        """The tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+    def changes(
+        self, since_ns: int, min_score: float, confirmed: bool = False
+    ) -> list[tuple[TraversalChanges, TileChange]]:
+        """The tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
+
+        With `confirmed`, each change is cut to the cells a later drive's latest verdict confirms.
+        """
+        if confirmed:
+            return confirmed_changes(self.docs, since_ns, min_score)
         return changes_since(self.docs, since_ns, min_score)
+
+    def records(self, tiles: Collection[TileKey], before_ns: int) -> list[TraversalChanges]:
+        """The documents with a change in `tiles`, observed before `before_ns` (0: any time), oldest first."""
+        wanted = set(tiles)
+        return [
+            doc
+            for doc in self.docs
+            if (before_ns == 0 or doc.observed_time_ns < before_ns)
+            and any(c.tile in wanted for c in doc.tiles)
+        ]
 
     def contradicted_after(self, tile: TileKey, start_time_ns: int) -> bool:
         """Whether a traversal started after `start_time_ns` contradicted a voxel of the tile."""

@@ -17,7 +17,7 @@ from grpc_reflection.v1alpha import reflection
 
 from priormap import frames, wire, wire_changes
 from priormap.errors import InvalidArgument, PriormapError
-from priormap.mapformat import TileKey
+from priormap.mapformat import TileKey, validate_city
 from priormap.retrieval import Patch
 from priormap.transport import (
     RefuseUndecodable,
@@ -270,6 +270,21 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             context, "ListTraversals", False, lambda: self.service.list_traversals(request.city)
         )
         return maptile_pb2.ListTraversalsResponse(traversals=[wire.manifest_to_proto(m) for m in manifests])
+
+    async def ListChanges(  # noqa: N802
+        self, request: maptile_pb2.ListChangesRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> maptile_pb2.ListChangesResponse:
+        """The change records committed for some tiles (what a builder's new drive judges)."""
+
+        def run() -> maptile_pb2.ListChangesResponse:
+            city = validate_city(request.city, "city")
+            tiles = [wire.tile_from_proto(t) for t in request.tiles]
+            docs = self.service.change_records(city, tiles, int(request.before_ns))
+            return maptile_pb2.ListChangesResponse(
+                records=[wire_changes.record_to_proto(doc, tiles) for doc in docs]
+            )
+
+        return await self._call(context, "ListChanges", False, run)
 
     async def GetCoverage(  # noqa: N802
         self, request: maptile_pb2.CoverageRequest, context: grpc.aio.ServicerContext[Any, Any]

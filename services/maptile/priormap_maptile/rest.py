@@ -168,9 +168,12 @@ def _catalog_router(service: MapTileService, read: Any, write: Any) -> APIRouter
         since: Annotated[int, Query(ge=0, description="only changes observed at or after, ns")] = 0,
         min_score: Annotated[float, Query(ge=0, le=1, description="only tiles changed this much")] = 0.0,
         max_cells: Annotated[int, Query(ge=0, le=MAX_LISTED_CELLS, description="cells per item")] = 1000,
+        confirmed: Annotated[
+            bool, Query(description="only the cells a later traversal confirmed (tiles with none left out)")
+        ] = False,
     ) -> list[ChangeOut]:
         """The map changes committed traversals found, per tile, oldest first."""
-        found = await asyncio.to_thread(service.changes, city, since, min_score)
+        found = await asyncio.to_thread(service.changes, city, since, min_score, confirmed)
         return [ChangeOut.of(doc, change, max_cells) for doc, change in found]
 
     return router

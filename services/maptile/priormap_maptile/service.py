@@ -13,7 +13,7 @@ synchronous and thread-safe; the asyncio transports call them in worker threads.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -243,10 +243,19 @@ class MapTileService:
         return self.catalog.coverage(city)
 
     def changes(
-        self, city: str, since_ns: int = 0, min_score: float = 0.0
+        self, city: str, since_ns: int = 0, min_score: float = 0.0, confirmed: bool = False
     ) -> list[tuple[TraversalChanges, TileChange]]:
-        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
-        return self.catalog.changes(city, since_ns, min_score)
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
+
+        With `confirmed`, each is cut to the cells a later drive's latest verdict confirms.
+        """
+        return self.catalog.changes(city, since_ns, min_score, confirmed)
+
+    def change_records(
+        self, city: str, tiles: Collection[TileKey], before_ns: int = 0
+    ) -> list[TraversalChanges]:
+        """The changes documents with a change in `tiles`, observed before `before_ns` (0: any time)."""
+        return self.catalog.change_records(city, tiles, before_ns)
 
     def traversal_changes(self, traversal_id: str) -> TraversalChanges | None:
         """The changes a committed traversal was committed with, if any."""

@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from priormap.changes import TileChange, TraversalChanges
+from priormap.changes import KIND_REMOVED, ChangeVerdict, TileChange, TraversalChanges, cells_of
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
+from priormap.mapformat import TileKey
 from priormap.retrieval import PatchQuery
 from priormap_maptile.service import MapTileService, TileEvent
 from priormap_maptile.store import MapStore
@@ -257,3 +258,30 @@ def test_a_merged_tile_of_later_drives_only_stays_merged(service: MapTileService
     service.compact(CITY)
     patch = service.get_patch(_query(service))
     assert patch.layers and all(pl.layer.is_merged for pl in patch.layers)
+
+
+def _verdict_of_trav2(confirmed: np.ndarray, refuted: np.ndarray) -> TraversalChanges:
+    return TraversalChanges(
+        "trav-2", CITY, meta(2).start_time_ns, (), (ChangeVerdict("trav-1", U, confirmed, refuted),)
+    )
+
+
+def test_a_later_drive_confirms_part_of_a_change(changed: MapTileService, store_path: Path) -> None:
+    assert changed.changes(CITY, confirmed=True) == []  # one drive's flags are not confirmed
+    r_cell, paint = cells_of(np.array([R])), np.array([[140, 60], [141, 60], [142, 61]])
+    commit(changed, 2, {T: [(45.0, 45.0, 0.1)]}, _verdict_of_trav2(r_cell, paint[:1]))
+    assert [(d.traversal_id, c.tile) for d, c in changed.changes(CITY)] == [("trav-1", T), ("trav-1", U)]
+    ((doc, part),) = changed.changes(CITY, confirmed=True)
+    assert doc.traversal_id == "trav-1" and part.tile == U
+    assert part.cells.tolist() == r_cell.tolist() and part.kinds.tolist() == [KIND_REMOVED]
+    assert len(part.contradicted_voxels) == 1 and part.score == pytest.approx(0.01)
+    stored = json.loads((store_path / "changes" / "trav-2.json").read_text())
+    assert stored["tiles"] == [] and stored["verdicts"][0]["traversal_id"] == "trav-1"
+    # the records a fourth drive would judge: those with a change in its tiles, observed before it
+    assert [d.traversal_id for d in changed.change_records(CITY, [U], meta(3).start_time_ns)] == ["trav-1"]
+    assert changed.change_records(CITY, [U], meta(1).start_time_ns) == []
+    assert changed.change_records(CITY, [TileKey(CITY, 9, 9)]) == []
+    with pytest.raises(InvalidArgument, match="city"):
+        changed.change_records(CITY, [TileKey("OTH", 0, 0)])
+    with pytest.raises(InvalidArgument, match="before_ns"):
+        changed.change_records(CITY, [U], -1)

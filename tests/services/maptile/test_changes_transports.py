@@ -20,8 +20,9 @@ import pytest
 import zenoh
 
 from priormap import keys, wire, wire_changes
-from priormap.errors import FailedPrecondition, InvalidArgument
+from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
 from priormap.geometry import SE3
+from priormap.mapformat import TileKey
 from priormap.retrieval import PatchQuery
 from priormap.transport import zenoh_config, zenoh_token_attachment
 from priormap.v1 import maptile_pb2, maptile_pb2_grpc
@@ -232,3 +233,23 @@ def test_delete_removes_a_traversals_changes(scene: Scene, http: httpx.Client) -
         assert {i["traversal_id"] for i in listed} == {"trav-1", "trav-7"}
         client.delete_traversal("trav-7")
     assert {i["traversal_id"] for i in http.get("/v1/changes", params={"city": CITY}).json()} == {"trav-1"}
+
+
+def test_grpc_lists_the_change_records_of_some_tiles(reader: MapTileClient, http: httpx.Client) -> None:
+    (record,) = reader.list_changes(CITY, [U])
+    assert record.traversal_id == "trav-1" and record.observed_time_ns == meta(1).start_time_ns
+    assert [c.tile for c in record.tiles] == [U]  # cut to the asked tiles
+    assert record.tiles[0].to_json() == trav1_changes().tiles[1].to_json()
+    assert [c.tile for c in reader.list_changes(CITY, [T, U])[0].tiles] == [T, U]
+    assert reader.list_changes(CITY, [U], before_ns=meta(1).start_time_ns) == []
+    with pytest.raises(InvalidArgument, match="tiles"):
+        reader.list_changes(CITY, [TileKey("OTH", 0, 0)])
+    with pytest.raises(NotFound):
+        reader.list_changes("XYZ", [])
+    # no later drive judged trav-1's record: nothing is confirmed yet
+    assert http.get("/v1/changes", params={"city": CITY, "confirmed": "true"}).json() == []
+
+
+def test_change_records_need_the_read_token(scene: Scene) -> None:
+    with MapTileClient(scene.mp.grpc_target) as anonymous, pytest.raises(PermissionDenied):
+        anonymous.list_changes(CITY, [U])
