@@ -27,9 +27,9 @@ from priormap_mapbuilder.changes import (
     PriorPoints,
     _cell_ids,
     _cell_min_z,
-    _concat,
     _road_ground,
     clear_points,
+    merge_layers,
     visibility,
 )
 
@@ -66,7 +66,7 @@ def main(world_dir: Path, builds: Path, change_id: str) -> None:
     drive = load_build(builds, first)
     prior = prior_before(world, builds, first, set(drive.layers))
     cfg = ChangeConfig()
-    new = _concat(list(drive.layers.values()))
+    new = merge_layers(list(drive.layers.values()))
     cams = np.stack([v.cam_T_city.inverse().translation for v in drive.views])
     ground = _road_ground(prior.xyz_city, cams, cfg)
     xyz = new.xyz_city.astype(np.float64)

@@ -10,6 +10,7 @@ writing aborts the session, so a failed ingest leaves the map as it was.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -27,7 +28,8 @@ from priormap.transport import ClientTls
 from priormap.wire import tile_records_from_header
 from priormap_mapbuilder.backends import FEATURE_BACKENDS, RECONSTRUCTION_BACKENDS, make_features
 from priormap_mapbuilder.backends import make_reconstruction as make_backend
-from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, detect_changes
+from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, detect_changes, merge_layers
+from priormap_mapbuilder.confirmation import earlier_records, judge_records
 from priormap_mapbuilder.drive import Drive, DriveConfig, resolve_log_dir
 from priormap_mapbuilder.features.base import FeatureBackend
 from priormap_mapbuilder.pca import PcaStore
@@ -237,6 +239,7 @@ class LayerWriter:
                 prior_points = len(prior.xyz_city)
                 seconds["prior"] = time.monotonic() - started
                 changes = detect_changes(built.meta, prior, built.layers, built.views, self.change_config)
+                changes = self._with_verdicts(client, changes, prior, built)
                 seconds["compare"] = time.monotonic() - started - seconds["prior"]
             started = time.monotonic()
             session = client.begin_traversal(built.meta)
@@ -260,6 +263,19 @@ class LayerWriter:
             "prior_points": prior_points,
             "seconds": {**seconds, "commit": time.monotonic() - started},
         }
+
+    def _with_verdicts(
+        self, client: MapTileClient, changes: TraversalChanges, prior: PriorPoints, built: BuiltTraversal
+    ) -> TraversalChanges:
+        """`changes` with the drive's verdicts on the earlier change records of its tiles."""
+        meta = built.meta
+        if not len(prior.xyz_city):
+            return changes
+        docs = client.list_changes(meta.city, sorted(built.layers), before_ns=meta.start_time_ns)
+        records = earlier_records(docs, meta.traversal_id)
+        new = merge_layers(list(built.layers.values()))
+        verdicts = judge_records(records, prior, new, built.views, self.change_config)
+        return dataclasses.replace(changes, verdicts=tuple(verdicts))
 
 
 def fetch_prior(client: MapTileClient, meta: TraversalMeta, tiles: Iterable[TileKey]) -> PriorPoints:
@@ -307,6 +323,11 @@ def change_summary(changes: TraversalChanges) -> dict[str, Any]:
     return {
         "tiles": [{"tx": c.tile.tx, "ty": c.tile.ty, "score": round(c.score, 4)} for c in changes.tiles],
         "area_m2": kinds,
+        "verdicts": {
+            "records": len(changes.verdicts),
+            "confirmed_cells": sum(len(v.confirmed) for v in changes.verdicts),
+            "refuted_cells": sum(len(v.refuted) for v in changes.verdicts),
+        },
     }
 
 

@@ -494,7 +494,7 @@ def detect_changes(
     cfg = cfg or ChangeConfig()
     if not len(prior.xyz_city) or not new_layers:
         return TraversalChanges(meta.traversal_id, meta.city, meta.start_time_ns, ())
-    merged = _concat(list(new_layers.values()))
+    merged = merge_layers(list(new_layers.values()))
     cams = np.stack([v.cam_T_city.inverse().translation for v in views]) if views else np.zeros((0, 3))
     prior_ground = _road_ground(prior.xyz_city, cams, cfg)
     clear = np.flatnonzero(clear_points(prior, prior_ground, merged, cKDTree(prior.xyz_city), cfg))
@@ -554,7 +554,8 @@ def _dilate(ids: NDArrayI64) -> NDArrayI64:
     return np.unique(_cell_ids(cells))
 
 
-def _concat(layers: list[LayerPoints]) -> LayerPoints:
+def merge_layers(layers: list[LayerPoints]) -> LayerPoints:
+    """The points of several layers as one."""
     return LayerPoints(
         np.concatenate([p.xyz_city for p in layers]),
         np.concatenate([p.confidence for p in layers]),

@@ -24,8 +24,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, TileChange, cells_of
-from priormap.mapformat import VOXEL_SIZE_M, LayerPoints, TileKey
+from priormap.changes import (
+    KIND_ADDED,
+    KIND_APPEARANCE,
+    KIND_REMOVED,
+    ChangeVerdict,
+    TileChange,
+    TraversalChanges,
+    cells_of,
+)
+from priormap.mapformat import VOXEL_SIZE_M, LayerPoints
 from priormap.typing import NDArrayBool, NDArrayF64, NDArrayI64
 from priormap_mapbuilder.changes import (
     ChangeConfig,
@@ -53,21 +61,14 @@ class EarlierRecord:
     change: TileChange
 
 
-@dataclass(frozen=True, eq=False)
-class Verdict:
-    """What the new drive says of one earlier record in one tile.
-
-    Attributes:
-        traversal_id: the drive whose record it judges.
-        tile: the record's tile.
-        confirmed: (K, 2) cells of the record the new drive agrees with.
-        refuted: (M, 2) cells it contradicts.
-    """
-
-    traversal_id: str
-    tile: TileKey
-    confirmed: NDArrayI64
-    refuted: NDArrayI64
+def earlier_records(docs: Sequence[TraversalChanges], own_traversal_id: str) -> list[EarlierRecord]:
+    """The records a new drive judges: every tile change of the other traversals' documents."""
+    return [
+        EarlierRecord(doc.traversal_id, change)
+        for doc in docs
+        if doc.traversal_id != own_traversal_id
+        for change in doc.tiles
+    ]
 
 
 def view_counts(
@@ -95,7 +96,7 @@ def judge_records(
     new: LayerPoints,
     views: Sequence[ViewDepth],
     cfg: ChangeConfig | None = None,
-) -> list[Verdict]:
+) -> list[ChangeVerdict]:
     """The new drive's verdict on every record (records it says nothing of are left out).
 
     `prior` is the prior the new drive was compared with, as a vehicle reads it (contradicted voxels
@@ -120,7 +121,9 @@ def judge_records(
                 votes[of_kind] += judge(change.cells[of_kind], change)
         if (votes != UNKNOWN).any():
             verdicts.append(
-                Verdict(record.traversal_id, change.tile, change.cells[votes > 0], change.cells[votes < 0])
+                ChangeVerdict(
+                    record.traversal_id, change.tile, change.cells[votes > 0], change.cells[votes < 0]
+                )
             )
     return verdicts
 

@@ -7,14 +7,23 @@ Drive A found a change against the old prior; the prior drive B is compared with
 
 from __future__ import annotations
 
+import json
+import urllib.request
+
 import numpy as np
 
-from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, TileChange
-from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, _concat, view_depth
-from priormap_mapbuilder.confirmation import EarlierRecord, Verdict, judge_records, view_counts
+from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, ChangeVerdict, TileChange
+from priormap.mapformat import TraversalMeta
+from priormap_client import MapTileClient
+from priormap_mapbuilder.builder import LayerWriter
+from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, merge_layers, view_depth
+from priormap_mapbuilder.confirmation import EarlierRecord, judge_records, view_counts
+from priormap_mapbuilder.pipeline import BuiltTraversal, StageCounts
 from tests.services.mapbuilder.test_changes import (
     BOX,
+    CITY,
     K,
+    _box_cells,
     _camera,
     _changes,
     _raycast,
@@ -22,6 +31,7 @@ from tests.services.mapbuilder.test_changes import (
     _tiles,
     _views,
 )
+from tests.support.procs import MapTileProcess
 
 
 def _record(doc, kind: int) -> list[EarlierRecord]:
@@ -37,7 +47,7 @@ def _record(doc, kind: int) -> list[EarlierRecord]:
     return out
 
 
-def _cells(verdicts: list[Verdict], which: str) -> set[tuple[int, int]]:
+def _cells(verdicts: list[ChangeVerdict], which: str) -> set[tuple[int, int]]:
     return {(int(x), int(y)) for v in verdicts for x, y in getattr(v, which)}
 
 
@@ -50,7 +60,7 @@ def _judge(records, prior_xyz, prior_rgb, sources, new_box: bool, new_paint: boo
         [{"xyz_city": x, "rgb": c} for x, c in zip(prior_xyz, prior_rgb, strict=True)], sources
     )
     new_xyz, new_rgb = _scene(new_box, new_paint)
-    new = _concat(list(_tiles(new_xyz, new_rgb).values()))
+    new = merge_layers(list(_tiles(new_xyz, new_rgb).values()))
     return judge_records(records, prior, new, _views([BOX] if new_box else []))
 
 
@@ -98,7 +108,7 @@ def test_a_drive_that_did_not_look_says_nothing() -> None:
         z = _raycast(pose, [])
         far.append(view_depth(pose, K, z, np.isfinite(z), width_px=96))
     far_xyz = xyz + np.array([145.0, 0.0, 0.0])
-    new = _concat(list(_tiles(far_xyz, rgb).values()))
+    new = merge_layers(list(_tiles(far_xyz, rgb).values()))
     assert judge_records(records, prior, new, far) == []
     assert judge_records(records, prior, new, []) == []
 
@@ -110,3 +120,44 @@ def test_view_counts_see_through_free_space_and_confirm_surfaces() -> None:
     through, confirmed = view_counts(np.concatenate([wall_front, free]), views, ChangeConfig())
     assert through[1] == len(views) and confirmed[1] == 0
     assert confirmed[0] == len(views) and through[0] == 0
+
+
+def _drive(name: str, start_ns: int, with_box: bool) -> BuiltTraversal:
+    xyz, rgb = _scene(with_box, True)
+    meta = TraversalMeta(name, name, CITY, start_time_ns=start_ns, end_time_ns=start_ns + 500)
+    return BuiltTraversal(meta, _tiles(xyz, rgb), StageCounts(), tuple(_views([BOX] if with_box else [])))
+
+
+def _confirmed(maptile: MapTileProcess) -> list[dict]:
+    url = f"{maptile.http_base}/v1/changes?city={CITY}&confirmed=true"
+    with urllib.request.urlopen(url, timeout=30) as response:
+        return json.load(response)
+
+
+def test_the_writer_commits_the_verdicts_and_the_service_reports_what_is_confirmed(
+    maptile: MapTileProcess,
+) -> None:
+    """Builder -> a real map-tile process: A finds a new box, B sees it again, C finds it gone."""
+    old_xyz, old_rgb = _scene(False, True)
+    with MapTileClient(maptile.grpc_target) as client:
+        client.ingest_traversal(
+            TraversalMeta("old", "old", CITY, start_time_ns=1_000, end_time_ns=1_500),
+            _tiles(old_xyz, old_rgb),
+        )
+    writer = LayerWriter(maptile.grpc_target)
+    a = writer.write(_drive("drive-a", 2_000, with_box=True))["changes"]
+    assert a["area_m2"]["added"] > 0 and a["verdicts"]["records"] == 0  # nothing earlier to judge
+    assert _confirmed(maptile) == []  # one drive's finding is not confirmed
+    b = writer.write(_drive("drive-b", 3_000, with_box=True))["changes"]
+    assert b["verdicts"]["confirmed_cells"] > 0 and b["verdicts"]["refuted_cells"] == 0
+    (item,) = _confirmed(maptile)
+    assert item["traversal_id"] == "drive-a" and item["kinds"] == ["added"]
+    cells = {(round(x / 0.5), round(y / 0.5)) for x, y in item["cells_m"]}
+    assert cells and cells <= _box_cells() | _around(_box_cells())
+    c = writer.write(_drive("drive-c", 4_000, with_box=False))["changes"]
+    assert c["verdicts"]["refuted_cells"] > 0
+    assert all(i["traversal_id"] != "drive-a" for i in _confirmed(maptile))  # the latest verdict refutes
+
+
+def _around(cells: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    return {(x + dx, y + dy) for x, y in cells for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
