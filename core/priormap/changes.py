@@ -388,22 +388,43 @@ def _cell_key(cells: NDArrayI64) -> NDArrayI64:
     return (c[:, 0] << 32) + (c[:, 1] & 0xFFFFFFFF)
 
 
-def confirmed_cells(docs: Iterable[TraversalChanges]) -> dict[tuple[str, TileKey], NDArrayI64]:
-    """Per earlier change (traversal, tile): its cells whose latest verdict confirms them.
+@dataclass(frozen=True)
+class Confirmation:
+    """The cells of an earlier change whose latest verdict confirms them, and since when.
+
+    Attributes:
+        cells: their cell keys (`_cell_key`), sorted.
+        time_ns: when the earliest of them was confirmed (the judging traversal's observed time) and
+            stayed so.
+        traversal_id: the traversal that confirmed it then.
+    """
+
+    cells: NDArrayI64
+    time_ns: int
+    traversal_id: str
+
+
+def confirmed_cells(docs: Iterable[TraversalChanges]) -> dict[tuple[str, TileKey], Confirmation]:
+    """Per earlier change (traversal, tile) with a confirmed cell: which, and since when.
 
     Verdicts are taken in the order their traversals were observed (then by id), so a later drive's
-    refutation undoes an earlier confirmation and the other way round.
+    refutation undoes an earlier confirmation and the other way round; a cell confirmed again keeps the
+    time it was first confirmed since its last refutation.
     """
-    latest: dict[tuple[str, TileKey], dict[int, bool]] = {}
+    latest: dict[tuple[str, TileKey], dict[int, tuple[int, str] | None]] = {}
     for doc in sorted(docs, key=lambda d: (d.observed_time_ns, d.traversal_id)):
         for v in doc.verdicts:
             cells = latest.setdefault((v.traversal_id, v.tile), {})
-            cells.update(dict.fromkeys(_cell_key(v.confirmed).tolist(), True))
-            cells.update(dict.fromkeys(_cell_key(v.refuted).tolist(), False))
-    return {
-        judged: np.array(sorted(k for k, ok in cells.items() if ok), dtype=np.int64)
-        for judged, cells in latest.items()
-    }
+            for key in _cell_key(v.confirmed).tolist():
+                cells[key] = cells.get(key) or (doc.observed_time_ns, doc.traversal_id)
+            cells.update(dict.fromkeys(_cell_key(v.refuted).tolist()))
+    found = {}
+    for judged, cells in latest.items():
+        since = {key: when for key, when in cells.items() if when is not None}
+        if since:
+            first = min(since.values())
+            found[judged] = Confirmation(np.array(sorted(since), dtype=np.int64), *first)
+    return found
 
 
 def confirmed_part(change: TileChange, confirmed: NDArrayI64) -> TileChange | None:
@@ -422,14 +443,29 @@ def confirmed_part(change: TileChange, confirmed: NDArrayI64) -> TileChange | No
     )
 
 
+@dataclass(frozen=True)
+class ConfirmedChange:
+    """The confirmed part of an earlier traversal's change in one tile (`confirmed_changes`)."""
+
+    doc: TraversalChanges
+    change: TileChange
+    confirmation: Confirmation
+
+
 def confirmed_changes(
     docs: Sequence[TraversalChanges], since_ns: int = 0, min_score: float = 0.0
-) -> list[tuple[TraversalChanges, TileChange]]:
-    """`changes_since`, each change cut to its confirmed cells (changes with none left out)."""
-    confirmed = confirmed_cells(docs)
+) -> list[ConfirmedChange]:
+    """Each change cut to its confirmed cells, by confirmation time (those with none left out).
+
+    Only changes confirmed at or after `since_ns` with at least `min_score` left are listed.
+    """
+    confirmations = confirmed_cells(docs)
     found = []
-    for doc, change in changes_since(docs, since_ns):
-        part = confirmed_part(change, confirmed.get((doc.traversal_id, change.tile), np.zeros(0, np.int64)))
+    for doc, change in changes_since(docs):
+        confirmation = confirmations.get((doc.traversal_id, change.tile))
+        if confirmation is None or confirmation.time_ns < since_ns:
+            continue
+        part = confirmed_part(change, confirmation.cells)
         if part is not None and part.score >= min_score:
-            found.append((doc, part))
-    return found
+            found.append(ConfirmedChange(doc, part, confirmation))
+    return sorted(found, key=lambda c: (c.confirmation.time_ns, c.change.tile.tx, c.change.tile.ty))

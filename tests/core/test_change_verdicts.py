@@ -44,23 +44,30 @@ def _judge(name: str, time_ns: int, confirmed: list[list[int]], refuted: list[li
 def test_a_change_counts_where_a_later_drive_confirmed_it() -> None:
     assert confirmed_changes([EARLY]) == []  # one drive alone confirms nothing
     docs = [EARLY, _judge("second", 200, [[1, 1]], [])]
-    ((doc, part),) = confirmed_changes(docs)
-    assert doc.traversal_id == "early"
+    (found,) = confirmed_changes(docs)
+    part = found.change
+    assert found.doc.traversal_id == "early"
+    assert (found.confirmation.time_ns, found.confirmation.traversal_id) == (200, "second")
     assert part.cells.tolist() == [[1, 1]] and part.kinds.tolist() == [KIND_REMOVED]
     assert part.contradicted_voxels.tolist() == [[3, 3, 0], [4, 4, 1]]  # only the confirmed cell's voxels
     assert part.observed_cells == 100 and part.score == pytest.approx(0.01)
     assert confirmed_changes(docs, min_score=0.02) == []
+    assert confirmed_changes(docs, since_ns=201) == []  # `since` counts from the confirmation
+    assert len(confirmed_changes(docs, since_ns=200)) == 1
 
 
-def test_the_latest_verdict_on_a_cell_wins() -> None:
+def test_the_latest_verdict_on_a_cell_wins_and_a_confirmation_keeps_its_first_time() -> None:
     confirm, refute = _judge("second", 200, [[1, 1], [40, 40]], []), _judge("third", 300, [], [[40, 40]])
     cells = confirmed_cells([refute, EARLY, confirm])  # in any order given: by observed time
-    assert cells[("early", TILE)].size == 1
-    ((_, part),) = confirmed_changes([EARLY, confirm, refute])
-    assert part.cells.tolist() == [[1, 1]]
-    again = _judge("fourth", 400, [[40, 40]], [])
-    ((_, part),) = confirmed_changes([EARLY, confirm, refute, again])
-    assert sorted(part.cells.tolist()) == [[1, 1], [40, 40]]
+    assert cells[("early", TILE)].cells.size == 1
+    (found,) = confirmed_changes([EARLY, confirm, refute])
+    assert found.change.cells.tolist() == [[1, 1]] and found.confirmation.time_ns == 200
+    again = _judge("fourth", 400, [[40, 40], [1, 1]], [])
+    (found,) = confirmed_changes([EARLY, confirm, refute, again])
+    assert sorted(found.change.cells.tolist()) == [[1, 1], [40, 40]]
+    assert found.confirmation.time_ns == 200  # (1, 1) stayed confirmed since the second drive
+    gone = _judge("fifth", 500, [], [[1, 1], [40, 40]])
+    assert confirmed_changes([EARLY, confirm, refute, again, gone]) == []
 
 
 def test_verdicts_survive_the_stored_form_and_old_documents_have_none() -> None:

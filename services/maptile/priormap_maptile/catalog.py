@@ -18,7 +18,7 @@ import time
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
-from priormap.changes import TileChange, TraversalChanges
+from priormap.changes import ConfirmedChange, TileChange, TraversalChanges
 from priormap.errors import InvalidArgument, NotFound
 from priormap.mapformat import (
     CompactionManifest,
@@ -468,17 +468,22 @@ class Catalog:
         return rows
 
     def changes(
-        self, city: str, since_ns: int = 0, min_score: float = 0.0, confirmed: bool = False
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
     ) -> list[tuple[TraversalChanges, TileChange]]:
-        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+        return self._city_index(city, since_ns, min_score).changes(since_ns, min_score)
 
-        With `confirmed`, each is cut to the cells a later drive's latest verdict confirms.
-        """
+    def confirmed_changes(
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
+    ) -> list[ConfirmedChange]:
+        """The confirmed parts of a city's changes, confirmed at or after `since_ns` (`confirmed_changes`)."""
+        return self._city_index(city, since_ns, min_score).confirmed(since_ns, min_score)
+
+    def _city_index(self, city: str, since_ns: int, min_score: float) -> CityChanges:
         check_change_filter(since_ns, min_score)
         with self.lock:
             self.check_city_readable(city)
-            changes = self._city_changes.get(city, EMPTY)
-        return changes.changes(since_ns, min_score, confirmed)
+            return self._city_changes.get(city, EMPTY)
 
     def change_records(
         self, city: str, tiles: Collection[TileKey], before_ns: int = 0

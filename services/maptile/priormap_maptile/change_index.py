@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from priormap.changes import (
+    ConfirmedChange,
     ContradictionIndex,
     TileChange,
     TraversalChanges,
@@ -60,16 +61,13 @@ class CityChanges:
     contradicting: Mapping[TileKey, tuple[LayerRecord, ...]]
     manifests: Mapping[str, TraversalManifest]
 
-    def changes(
-        self, since_ns: int, min_score: float, confirmed: bool = False
-    ) -> list[tuple[TraversalChanges, TileChange]]:
-        """The tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
-
-        With `confirmed`, each change is cut to the cells a later drive's latest verdict confirms.
-        """
-        if confirmed:
-            return confirmed_changes(self.docs, since_ns, min_score)
+    def changes(self, since_ns: int, min_score: float) -> list[tuple[TraversalChanges, TileChange]]:
+        """The tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
         return changes_since(self.docs, since_ns, min_score)
+
+    def confirmed(self, since_ns: int, min_score: float) -> list[ConfirmedChange]:
+        """The confirmed parts of the changes, confirmed at or after `since_ns` (`confirmed_changes`)."""
+        return confirmed_changes(self.docs, since_ns, min_score)
 
     def records(self, tiles: Collection[TileKey], before_ns: int) -> list[TraversalChanges]:
         """The documents with a change in `tiles`, observed before `before_ns` (0: any time), oldest first."""

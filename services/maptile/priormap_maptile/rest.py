@@ -169,11 +169,18 @@ def _catalog_router(service: MapTileService, read: Any, write: Any) -> APIRouter
         min_score: Annotated[float, Query(ge=0, le=1, description="only tiles changed this much")] = 0.0,
         max_cells: Annotated[int, Query(ge=0, le=MAX_LISTED_CELLS, description="cells per item")] = 1000,
         confirmed: Annotated[
-            bool, Query(description="only the cells a later traversal confirmed (tiles with none left out)")
+            bool,
+            Query(
+                description="only the cells a later traversal confirmed, by confirmation time (`since` "
+                "then counts from it; changes with none left out)"
+            ),
         ] = False,
     ) -> list[ChangeOut]:
         """The map changes committed traversals found, per tile, oldest first."""
-        found = await asyncio.to_thread(service.changes, city, since, min_score, confirmed)
+        if confirmed:
+            parts = await asyncio.to_thread(service.confirmed_changes, city, since, min_score)
+            return [ChangeOut.confirmed(part, max_cells) for part in parts]
+        found = await asyncio.to_thread(service.changes, city, since, min_score)
         return [ChangeOut.of(doc, change, max_cells) for doc, change in found]
 
     return router

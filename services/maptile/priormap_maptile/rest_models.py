@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from pydantic import BaseModel, Field
 
-from priormap.changes import CHANGE_CELL_M, KIND_NAMES, TileChange, TraversalChanges, kind_names
+from priormap.changes import (
+    CHANGE_CELL_M,
+    KIND_NAMES,
+    ConfirmedChange,
+    TileChange,
+    TraversalChanges,
+    kind_names,
+)
 from priormap.mapformat import LayerRecord, TraversalManifest
 from priormap.retrieval import KNOWN_PATCH_COLUMNS, PATCH_COLUMNS
 from priormap_maptile.catalog import TileDetail
@@ -173,6 +180,18 @@ class ChangeOut(BaseModel):
     )
     cell_kinds: list[list[str]] = Field(description="the kinds of each listed cell")
     truncated: bool = Field(description="whether cells were left out of `cells_m`")
+    confirmed_time_ns: int | None = Field(
+        default=None, description="with `confirmed`: since when a later traversal confirms these cells"
+    )
+    confirmed_by: str | None = Field(default=None, description="with `confirmed`: the traversal that did")
+
+    @classmethod
+    def confirmed(cls, found: ConfirmedChange, max_cells: int) -> ChangeOut:
+        """The item of one change's confirmed part."""
+        item = cls.of(found.doc, found.change, max_cells)
+        item.confirmed_time_ns = found.confirmation.time_ns
+        item.confirmed_by = found.confirmation.traversal_id
+        return item
 
     @classmethod
     def of(cls, doc: TraversalChanges, change: TileChange, max_cells: int) -> ChangeOut:

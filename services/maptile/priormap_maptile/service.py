@@ -17,7 +17,7 @@ from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from priormap.changes import TileChange, TraversalChanges
+from priormap.changes import ConfirmedChange, TileChange, TraversalChanges
 from priormap.geometry import SE3
 from priormap.mapformat import (
     CompactionManifest,
@@ -243,13 +243,16 @@ class MapTileService:
         return self.catalog.coverage(city)
 
     def changes(
-        self, city: str, since_ns: int = 0, min_score: float = 0.0, confirmed: bool = False
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
     ) -> list[tuple[TraversalChanges, TileChange]]:
-        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first.
+        """A city's tile changes observed at or after `since_ns` with at least `min_score`, oldest first."""
+        return self.catalog.changes(city, since_ns, min_score)
 
-        With `confirmed`, each is cut to the cells a later drive's latest verdict confirms.
-        """
-        return self.catalog.changes(city, since_ns, min_score, confirmed)
+    def confirmed_changes(
+        self, city: str, since_ns: int = 0, min_score: float = 0.0
+    ) -> list[ConfirmedChange]:
+        """The parts of a city's changes a later drive confirmed, confirmed at or after `since_ns`."""
+        return self.catalog.confirmed_changes(city, since_ns, min_score)
 
     def change_records(
         self, city: str, tiles: Collection[TileKey], before_ns: int = 0

@@ -152,6 +152,7 @@ def test_the_writer_commits_the_verdicts_and_the_service_reports_what_is_confirm
     assert b["verdicts"]["confirmed_cells"] > 0 and b["verdicts"]["refuted_cells"] == 0
     (item,) = _confirmed(maptile)
     assert item["traversal_id"] == "drive-a" and item["kinds"] == ["added"]
+    assert (item["confirmed_by"], item["confirmed_time_ns"]) == ("drive-b", 3_000)
     cells = {(round(x / 0.5), round(y / 0.5)) for x, y in item["cells_m"]}
     assert cells and cells <= _box_cells() | _around(_box_cells())
     c = writer.write(_drive("drive-c", 4_000, with_box=False))["changes"]

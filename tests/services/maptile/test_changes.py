@@ -267,12 +267,14 @@ def _verdict_of_trav2(confirmed: np.ndarray, refuted: np.ndarray) -> TraversalCh
 
 
 def test_a_later_drive_confirms_part_of_a_change(changed: MapTileService, store_path: Path) -> None:
-    assert changed.changes(CITY, confirmed=True) == []  # one drive's flags are not confirmed
+    assert changed.confirmed_changes(CITY) == []  # one drive's flags are not confirmed
     r_cell, paint = cells_of(np.array([R])), np.array([[140, 60], [141, 60], [142, 61]])
     commit(changed, 2, {T: [(45.0, 45.0, 0.1)]}, _verdict_of_trav2(r_cell, paint[:1]))
     assert [(d.traversal_id, c.tile) for d, c in changed.changes(CITY)] == [("trav-1", T), ("trav-1", U)]
-    ((doc, part),) = changed.changes(CITY, confirmed=True)
-    assert doc.traversal_id == "trav-1" and part.tile == U
+    (found,) = changed.confirmed_changes(CITY)
+    part = found.change
+    assert found.doc.traversal_id == "trav-1" and part.tile == U
+    assert (found.confirmation.traversal_id, found.confirmation.time_ns) == ("trav-2", meta(2).start_time_ns)
     assert part.cells.tolist() == r_cell.tolist() and part.kinds.tolist() == [KIND_REMOVED]
     assert len(part.contradicted_voxels) == 1 and part.score == pytest.approx(0.01)
     stored = json.loads((store_path / "changes" / "trav-2.json").read_text())
