@@ -66,31 +66,39 @@ def _near_changes(built: BuiltTraversal, truths: list[ChangeTruth]) -> list[str]
     return out
 
 
-def fetch_changes(http_base: str, city: str) -> list[TraversalChanges]:
-    """Every committed change of a city, read back through the service's REST API (`GET /v1/changes`)."""
+def fetch_changes(http_base: str, city: str, confirmed: bool = False) -> list[TraversalChanges]:
+    """Every committed change of a city, read back through the service's REST API (`GET /v1/changes`).
+
+    With `confirmed`, only the cells a later drive confirmed, each as a change of the confirming drive
+    observed when it confirmed them: scored like the flags, its latency counts to the confirmation.
+    """
     url = f"{http_base}/v1/changes?city={city}&since=0&max_cells={CELLS_PER_TILE**2}"
-    with urllib.request.urlopen(url, timeout=60) as response:
+    with urllib.request.urlopen(url + ("&confirmed=true" if confirmed else ""), timeout=60) as response:
         items = json.load(response)
-    by_traversal: dict[str, list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for item in items:
         if item["truncated"]:
             raise FailedPrecondition("changes", f"tile {item['tx']},{item['ty']}: cells were left out")
-        by_traversal.setdefault(item["traversal_id"], []).append(item)
+        by = item["confirmed_by"] if confirmed else item["traversal_id"]
+        groups.setdefault((by, item["traversal_id"]), []).append(item)
+    return [_doc_of(city, by, entries, confirmed) for (by, _), entries in groups.items()]
+
+
+def _doc_of(city: str, traversal_id: str, entries: list[dict[str, Any]], confirmed: bool) -> TraversalChanges:
+    """One traversal's REST items as a changes document (cells and kinds only)."""
     bits = {name: bit for bit, name in KIND_NAMES.items()}
-    docs = []
-    for traversal_id, entries in by_traversal.items():
-        tiles = tuple(
-            TileChange(
-                TileKey(city, e["tx"], e["ty"]),
-                np.floor(np.asarray(e["cells_m"], np.float64).reshape(-1, 2) / CHANGE_CELL_M + 0.5).astype(
-                    np.int64
-                ),
-                np.array([sum(bits[k] for k in ks) for ks in e["cell_kinds"]], np.uint8),
-            )
-            for e in entries
+    tiles = tuple(
+        TileChange(
+            TileKey(city, e["tx"], e["ty"]),
+            np.floor(np.asarray(e["cells_m"], np.float64).reshape(-1, 2) / CHANGE_CELL_M + 0.5).astype(
+                np.int64
+            ),
+            np.array([sum(bits[k] for k in ks) for ks in e["cell_kinds"]], np.uint8),
         )
-        docs.append(TraversalChanges(traversal_id, city, entries[0]["observed_time_ns"], tiles))
-    return docs
+        for e in entries
+    )
+    observed = entries[0]["confirmed_time_ns" if confirmed else "observed_time_ns"]
+    return TraversalChanges(traversal_id, city, observed, tiles)
 
 
 def run_change_eval(
@@ -157,10 +165,10 @@ def run_change_eval(
                 f"{compacted} ({time.monotonic() - t0:.0f} s: {_parts_line(build_s, summary)})"
             )
         docs = fetch_changes(http_base, city)
+        confirmed = fetch_changes(http_base, city, confirmed=True)
     finally:
         service.stop()
-    figures = score_changes(truths, docs, near, log_times)
-    figures["settings"] = {
+    settings = {
         "reconstruction": options.reconstruction,
         "features": options.features,
         "frame_stride": options.frame_stride,
@@ -168,9 +176,29 @@ def run_change_eval(
         "compact_every": compact_every,
         "detector": dataclasses.asdict(detector or ChangeConfig()),
     }
+    return _write_report(out, truths, (docs, confirmed), (near, log_times), settings)
+
+
+def _write_report(
+    out: Path,
+    truths: list[ChangeTruth],
+    found: tuple[list[TraversalChanges], list[TraversalChanges]],
+    drives: tuple[dict[str, list[str]], dict[str, int]],
+    settings: dict[str, Any],
+) -> dict[str, Any]:
+    """Score the flags and their confirmed part; write `changes.json`, `changes.md` and the pictures."""
+    (docs, confirmed), (near, log_times) = found, drives
+    figures = score_changes(truths, docs, near, log_times)
+    figures["confirmed"] = score_changes(truths, confirmed, near, log_times)
+    figures["settings"] = settings
     (out / "changes.json").write_text(json.dumps(figures, indent=2))
-    (out / "changes.md").write_text(report_markdown(figures))
+    (out / "changes.md").write_text(
+        report_markdown(figures)
+        + "\n## Confirmed by a later drive\n\n"
+        + report_markdown(figures["confirmed"])
+    )
     plot_changes(truths, docs, out / "changes.png")
+    plot_changes(truths, confirmed, out / "changes-confirmed.png")
     return figures
 
 

@@ -27,6 +27,12 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     assert set(figures["kinds"]) == {"barrier", "divider_removed", "building", "parked_row"}
     assert figures["settings"]["logs"] == 4 and figures["tiles"]["expected"] >= 0
     assert "| kind |" in (out / "changes.md").read_text() and (out / "changes.png").stat().st_size > 5_000
+    # the flags a later drive confirmed: scored the same way, a part of what was flagged
+    confirmed = figures["confirmed"]
+    assert set(confirmed["kinds"]) == set(figures["kinds"])
+    assert 0 <= confirmed["flagged_area_m2"] <= figures["flagged_area_m2"]
+    assert "## Confirmed by a later drive" in (out / "changes.md").read_text()
+    assert (out / "changes-confirmed.png").stat().st_size > 5_000
     printed = done.stdout + done.stderr
     assert "log 4/4" in printed
     for part in ("build", "prior read", "compare", "write"):  # each drive's time, split
