@@ -2,8 +2,9 @@
 
 One Zenoh session per process. Events are published from the service's commit/delete listener: a
 `tile updated` event per tile whose version moved (`keys.TILE_EVENTS`), then a `tile changed` event
-per tile the commit's map changes name (`keys.CHANGE_EVENTS`);
-queries are received on a channel and answered by a worker thread (Zenoh callbacks must not block).
+per tile the commit's map changes name and per earlier change its verdicts judge (`keys.CHANGE_EVENTS`;
+kinds `changed`, `confirmed`, `refuted`); queries are received on a channel and answered by a worker
+thread (Zenoh callbacks must not block).
 Events from other replicas sharing the store trigger a catalog refresh here, coalesced so that a
 flood costs one reload per `event_refresh_interval_s`.
 
@@ -24,7 +25,7 @@ from typing import Any
 import zenoh
 
 from priormap import keys, wire
-from priormap.changes import TileChange, kind_names
+from priormap.changes import ChangeVerdict, TileChange, kind_names
 from priormap.errors import PermissionDenied, PriormapError
 from priormap.tile_events import accept_tile_event, event_signature
 from priormap.transport import zenoh_authorized, zenoh_config
@@ -62,6 +63,25 @@ def change_payload(event: TileEvent, change: TileChange, origin: str) -> dict[st
         "kinds": kind_names(change.kind_mask),
         "contradicted_voxels": len(change.contradicted_voxels),
         "version": event.versions.get(change.tile, ""),
+        "time_ns": event.time_ns,
+        "origin": origin,
+    }
+
+
+def verdict_payload(event: TileEvent, verdict: ChangeVerdict, origin: str) -> dict[str, Any]:
+    """JSON body of one `tile changed` event that says a drive confirmed or refuted an earlier change."""
+    observed = event.changes.observed_time_ns if event.changes is not None else 0
+    return {
+        "kind": "confirmed" if len(verdict.confirmed) else "refuted",
+        "city": event.city,
+        "tx": verdict.tile.tx,
+        "ty": verdict.tile.ty,
+        "traversal_id": verdict.traversal_id,
+        "judged_by": event.traversal_id,
+        "observed_time_ns": observed,
+        "confirmed_cells": len(verdict.confirmed),
+        "refuted_cells": len(verdict.refuted),
+        "version": event.versions.get(verdict.tile, ""),
         "time_ns": event.time_ns,
         "origin": origin,
     }
@@ -158,15 +178,23 @@ class ZenohAdapter:
         self._session = None
 
     def publish(self, event: TileEvent) -> None:
-        """One `tile updated` message per changed tile, then one `tile changed` per tile changes name."""
+        """One `tile updated` message per changed tile, then the `tile changed` ones.
+
+        Those are one per tile the changes name, and one per verdict on an earlier change (kind
+        `confirmed` or `refuted`).
+        """
         if self._session is None:
             return
         payload = event_payload(event, self.origin)
         for tile in event.tiles:
             body = dict(payload, tx=tile.tx, ty=tile.ty, version=event.versions.get(tile, ""))
             self._put(keys.tile_event_key(tile), body)
-        for change in event.changes.tiles if event.changes is not None else ():
+        if event.changes is None:
+            return
+        for change in event.changes.tiles:
             self._put(keys.change_event_key(change.tile), change_payload(event, change, self.origin))
+        for verdict in event.changes.verdicts:
+            self._put(keys.change_event_key(verdict.tile), verdict_payload(event, verdict, self.origin))
 
     def _put(self, key: str, body: dict[str, Any]) -> None:
         """Publish one event, signed when an event token is set."""

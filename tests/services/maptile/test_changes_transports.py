@@ -20,6 +20,7 @@ import pytest
 import zenoh
 
 from priormap import keys, wire, wire_changes
+from priormap.changes import ChangeVerdict, TraversalChanges, cells_of
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey
@@ -69,7 +70,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Scene]:
 
         def on_sample(sample: Any) -> None:
             found.events.append(dict(json.loads(sample.payload.to_bytes()), key=str(sample.key_expr)))
-            if len(found.events) >= 2:
+            if len(found.events) >= 3:
                 arrived.set()
 
         with zenoh.open(zenoh_config("peer", [mp.zenoh_endpoint], [], False)) as session:
@@ -78,6 +79,10 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Scene]:
             with MapTileClient(mp.grpc_target, token=WRITE) as client:
                 client.ingest_traversal(meta(0), layers(T0_POINTS))
                 client.ingest_traversal(meta(1), layers(T1_POINTS), changes=trav1_changes())
+                # trav-2 drives elsewhere in the city and judges trav-1's change of U
+                client.ingest_traversal(
+                    meta(2), layers({FAR: [(260.0, 10.0, 0.1)]}), changes=trav2_verdicts()
+                )
             assert arrived.wait(10), found.events
             yield found
 
@@ -94,8 +99,27 @@ def reader(scene: Scene) -> Iterator[MapTileClient]:
         yield c
 
 
-def test_zenoh_announces_each_changed_tile(scene: Scene) -> None:
-    by_tile = {keys.parse_tile_event_key(e["key"], keys.CHANGE_EVENTS): e for e in scene.events}
+FAR = TileKey(CITY, 5, 0)  # away from every query of this module
+
+
+def trav2_verdicts() -> TraversalChanges:
+    """trav-2 confirms trav-1's removal of R and refutes one of its repainted cells."""
+    r_cell, paint = cells_of(np.array([R])), np.array([[140, 60]])
+    return TraversalChanges(
+        "trav-2", CITY, meta(2).start_time_ns, (), (ChangeVerdict("trav-1", U, r_cell, paint),)
+    )
+
+
+def test_zenoh_announces_each_changed_tile_and_each_verdict(scene: Scene) -> None:
+    changed = [e for e in scene.events if e["kind"] == "changed"]
+    by_tile = {keys.parse_tile_event_key(e["key"], keys.CHANGE_EVENTS): e for e in changed}
+    (verdict,) = [e for e in scene.events if e["kind"] != "changed"]
+    assert keys.parse_tile_event_key(verdict["key"], keys.CHANGE_EVENTS) == U
+    assert verdict["kind"] == "confirmed" and verdict["traversal_id"] == "trav-1"
+    assert verdict["judged_by"] == "trav-2" and (verdict["confirmed_cells"], verdict["refuted_cells"]) == (
+        1,
+        1,
+    )
     assert set(by_tile) == {T, U}
     assert by_tile[U]["kind"] == "changed" and by_tile[U]["traversal_id"] == "trav-1"
     assert by_tile[U]["score"] == pytest.approx(0.04) and by_tile[U]["kinds"] == ["removed", "appearance"]
@@ -246,8 +270,13 @@ def test_grpc_lists_the_change_records_of_some_tiles(reader: MapTileClient, http
         reader.list_changes(CITY, [TileKey("OTH", 0, 0)])
     with pytest.raises(NotFound):
         reader.list_changes("XYZ", [])
-    # no later drive judged trav-1's record: nothing is confirmed yet
-    assert http.get("/v1/changes", params={"city": CITY, "confirmed": "true"}).json() == []
+    # trav-2's verdict went over the SDK's commit: R's removal is confirmed, by trav-2
+    (item,) = http.get("/v1/changes", params={"city": CITY, "confirmed": "true"}).json()
+    assert (item["tx"], item["ty"], item["traversal_id"]) == (1, 0, "trav-1")
+    assert item["kinds"] == ["removed"] and item["cell_count"] == 1 and item["contradicted_voxels"] == 1
+    assert (item["confirmed_by"], item["confirmed_time_ns"]) == ("trav-2", meta(2).start_time_ns)
+    after = {"city": CITY, "confirmed": "true", "since": meta(2).start_time_ns + 1}
+    assert http.get("/v1/changes", params=after).json() == []
 
 
 def test_change_records_need_the_read_token(scene: Scene) -> None:
