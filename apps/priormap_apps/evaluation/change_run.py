@@ -207,7 +207,7 @@ def _parts_line(build: str, summary: dict[str, Any]) -> str:
     parts = summary["seconds"]
     return (
         f"build {build}, prior read {parts['prior']:.1f} s ({summary['prior_points'] / 1e6:.2f} M points), "
-        f"compare {parts['compare']:.1f} s, write {parts['commit']:.1f} s"
+        f"compare {parts['compare']:.1f} s, judge {parts['judge']:.1f} s, write {parts['commit']:.1f} s"
     )
 
 

@@ -229,7 +229,7 @@ class LayerWriter:
         """
         from priormap_client.maptile import MapTileClient
 
-        seconds = {"prior": 0.0, "compare": 0.0}
+        seconds = {"prior": 0.0, "compare": 0.0, "judge": 0.0}
         prior_points = 0
         with MapTileClient(self.target, token=self.token, timeout_s=self.timeout_s, tls=self.tls) as client:
             changes = None
@@ -239,8 +239,9 @@ class LayerWriter:
                 prior_points = len(prior.xyz_city)
                 seconds["prior"] = time.monotonic() - started
                 changes = detect_changes(built.meta, prior, built.layers, built.views, self.change_config)
-                changes = self._with_verdicts(client, changes, prior, built)
                 seconds["compare"] = time.monotonic() - started - seconds["prior"]
+                changes = self._with_verdicts(client, changes, prior, built)
+                seconds["judge"] = time.monotonic() - started - seconds["prior"] - seconds["compare"]
             started = time.monotonic()
             session = client.begin_traversal(built.meta)
             try:

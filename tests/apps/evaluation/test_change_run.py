@@ -35,7 +35,7 @@ def test_eval_changes_ingests_in_time_order_and_scores_every_kind(tmp_path: Path
     assert (out / "changes-confirmed.png").stat().st_size > 5_000
     printed = done.stdout + done.stderr
     assert "log 4/4" in printed
-    for part in ("build", "prior read", "compare", "write"):  # each drive's time, split
+    for part in ("build", "prior read", "compare", "judge", "write"):  # each drive's time, split
         assert f"{part} " in printed.split("log 4/4")[1].splitlines()[0]
     # a second run reads every drive's build from the cache and finds the same changes
     again = run_priormap(*argv, "--out", str(tmp_path / "again"), timeout=600)

@@ -353,7 +353,7 @@ def test_the_writer_detects_against_the_served_prior_and_commits_the_changes(map
     built = BuiltTraversal(_meta(), _tiles(new_xyz, new_rgb), StageCounts(), tuple(_views([])))
     written = LayerWriter(maptile.grpc_target).write(built)
     assert written["changes"]["area_m2"]["removed"] >= 2.0
-    assert set(written["seconds"]) == {"prior", "compare", "commit"}  # where an ingest's time goes
+    assert set(written["seconds"]) == {"prior", "compare", "judge", "commit"}  # where an ingest's time goes
     assert all(s >= 0 for s in written["seconds"].values()) and written["seconds"]["compare"] > 0
     assert written["prior_points"] == 2 * len(prior_xyz)  # what it compared against
     with urllib.request.urlopen(f"{maptile.http_base}/v1/changes?city={CITY}", timeout=30) as response:
