@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +40,8 @@ from priormap_mapbuilder.reconstruction.planesweep import PlaneSweepConfig
 
 if TYPE_CHECKING:
     from priormap_client.maptile import MapTileClient
+
+log = logging.getLogger(__name__)
 
 # What change detection reads of the prior: where, its colour, and how many drives each voxel stands for.
 PRIOR_COLUMNS = ("xyz_city", "rgb", "traversal_count")
@@ -272,8 +275,14 @@ class LayerWriter:
         meta = built.meta
         if not len(prior.xyz_city):
             return changes
-        docs = client.list_changes(meta.city, sorted(built.layers), before_ns=meta.start_time_ns)
-        records = earlier_records(docs, meta.traversal_id)
+        records = []
+        for tile in sorted(built.layers):  # a tile a call: each answer stays one message
+            try:
+                docs = client.list_changes(meta.city, [tile], before_ns=meta.start_time_ns)
+            except FailedPrecondition as exc:  # its records outgrew a message: judge the other tiles
+                log.warning("%s: no verdicts on tile %s: %s", meta.traversal_id, tile, exc)
+                continue
+            records += earlier_records(docs, meta.traversal_id)
         new = merge_layers(list(built.layers.values()))
         verdicts = judge_records(records, prior, new, built.views, self.change_config)
         return dataclasses.replace(changes, verdicts=tuple(verdicts))

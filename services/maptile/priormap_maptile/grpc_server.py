@@ -16,7 +16,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from priormap import frames, wire, wire_changes
-from priormap.errors import InvalidArgument, PriormapError
+from priormap.errors import FailedPrecondition, InvalidArgument, PriormapError
 from priormap.mapformat import TileKey, validate_city
 from priormap.retrieval import Patch
 from priormap.transport import (
@@ -35,6 +35,7 @@ from priormap_maptile.uploads import LayerUpload
 SERVICE_NAME = maptile_pb2.DESCRIPTOR.services_by_name["MapTileService"].full_name
 # Frames a patch stream encodes ahead of the one on the wire (two batches of this many bytes at most).
 _PREFETCH_BYTES = 16 << 20
+MESSAGE_HEADROOM_BYTES = 4096  # a response's framing beside its payload
 
 T = TypeVar("T")
 
@@ -280,9 +281,16 @@ class MapTileGrpc(maptile_pb2_grpc.MapTileServiceServicer):
             city = validate_city(request.city, "city")
             tiles = [wire.tile_from_proto(t) for t in request.tiles]
             docs = self.service.change_records(city, tiles, int(request.before_ns))
-            return maptile_pb2.ListChangesResponse(
+            response = maptile_pb2.ListChangesResponse(
                 records=[wire_changes.record_to_proto(doc, tiles) for doc in docs]
             )
+            size, limit = response.ByteSize(), self.settings.max_message_bytes - MESSAGE_HEADROOM_BYTES
+            if size > limit:
+                raise FailedPrecondition(
+                    "tiles",
+                    f"their change records take {size} bytes, more than one message ({limit}); ask for fewer",
+                )
+            return response
 
         return await self._call(context, "ListChanges", False, run)
 

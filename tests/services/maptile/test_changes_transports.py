@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -20,7 +21,7 @@ import pytest
 import zenoh
 
 from priormap import keys, wire, wire_changes
-from priormap.changes import ChangeVerdict, TraversalChanges, cells_of
+from priormap.changes import KIND_REMOVED, ChangeVerdict, TileChange, TraversalChanges, cells_of
 from priormap.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
 from priormap.geometry import SE3
 from priormap.mapformat import TileKey
@@ -282,3 +283,26 @@ def test_grpc_lists_the_change_records_of_some_tiles(reader: MapTileClient, http
 def test_change_records_need_the_read_token(scene: Scene) -> None:
     with MapTileClient(scene.mp.grpc_target) as anonymous, pytest.raises(PermissionDenied):
         anonymous.list_changes(CITY, [U])
+
+
+def test_change_records_that_outgrow_a_message_are_refused_naming_the_tiles(tmp_path: Path) -> None:
+    """Two records of 50,000 contradicted voxels each in U: 1.2 MB, above a 1 MiB message limit."""
+    MapStore(str(tmp_path / "map.zarr"), descriptor_dim=D).close()
+    env = {"PRIORMAP_MAPTILE_MAX_MESSAGE_BYTES": str(1 << 20)}
+    vx, vy = np.meshgrid(np.arange(250, 500), np.arange(0, 200), indexing="ij")
+    voxels = np.stack([vx.ravel(), vy.ravel(), np.zeros(vx.size, int)], axis=1)
+    cell = cells_of(np.array([R]))
+    with (
+        maptile_process(tmp_path / "map.zarr", tmp_path, env=env, zenoh=False) as mp,
+        MapTileClient(mp.grpc_target) as client,
+    ):
+        client.ingest_traversal(meta(0), layers(T0_POINTS))
+        for i in (1, 2):
+            big = TileChange(U, cell, [KIND_REMOVED], voxels, observed_cells=100)
+            doc = TraversalChanges(f"trav-{i}", CITY, meta(i).start_time_ns, (big,))
+            client.ingest_traversal(meta(i), layers(T1_POINTS), changes=doc)
+        with pytest.raises(FailedPrecondition, match="ask for fewer") as refused:
+            client.list_changes(CITY, [U])
+        assert refused.value.field == "tiles"
+        assert client.list_changes(CITY, [T]) == []  # the other tile answers
+        assert len(client.list_changes(CITY, [U], before_ns=meta(2).start_time_ns)) == 1
