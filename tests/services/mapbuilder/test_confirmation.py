@@ -7,13 +7,15 @@ Drive A found a change against the old prior; the prior drive B is compared with
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import urllib.request
 
 import numpy as np
 
 from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, ChangeVerdict, TileChange
-from priormap.mapformat import TraversalMeta
+from priormap.errors import FailedPrecondition
+from priormap.mapformat import TileKey, TraversalMeta
 from priormap_client import MapTileClient
 from priormap_mapbuilder.builder import LayerWriter
 from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, merge_layers, view_depth
@@ -162,3 +164,39 @@ def test_the_writer_commits_the_verdicts_and_the_service_reports_what_is_confirm
 
 def _around(cells: set[tuple[int, int]]) -> set[tuple[int, int]]:
     return {(x + dx, y + dy) for x, y in cells for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+
+
+class _TooLargeHere:
+    """A map-tile client whose records of one tile outgrow a message."""
+
+    def __init__(self, records: list, too_large: TileKey) -> None:
+        self.records, self.too_large, self.asked = records, too_large, []
+
+    def list_changes(self, city: str, tiles: list[TileKey], before_ns: int = 0) -> list:
+        self.asked.append(tuple(tiles))
+        if self.too_large in tiles:
+            raise FailedPrecondition("tiles", "their change records take too many bytes; ask for fewer")
+        return [d for d in self.records if any(c.tile in tiles for c in d.tiles)]
+
+
+def test_a_tile_whose_records_are_too_large_is_not_judged_and_the_others_are() -> None:
+    found = _changes(prior_box=False, new_box=True)  # A's record: the box added, in one or two tiles
+    doc = dataclasses.replace(found, traversal_id="drive-a", observed_time_ns=1_500)
+    old, after_a = _scene(False, True), _scene(True, True)
+    prior = PriorPoints.from_layers(
+        [{"xyz_city": old[0], "rgb": old[1]}, {"xyz_city": after_a[0], "rgb": after_a[1]}], ["old", "drive-a"]
+    )
+    built = _drive("drive-b", 3_000, with_box=True)
+    writer = LayerWriter("unused:0")
+    judged = {
+        v.tile
+        for v in writer._with_verdicts(
+            _TooLargeHere([doc], TileKey("NONE", 0, 0)), found, prior, built
+        ).verdicts
+    }  # type: ignore[arg-type]
+    assert judged == {c.tile for c in doc.tiles}
+    blocked = next(iter(judged))
+    client = _TooLargeHere([doc], blocked)
+    left = {v.tile for v in writer._with_verdicts(client, found, prior, built).verdicts}  # type: ignore[arg-type]
+    assert blocked not in left and left == judged - {blocked}
+    assert all(len(tiles) == 1 for tiles in client.asked)  # a tile a call
