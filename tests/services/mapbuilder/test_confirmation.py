@@ -188,15 +188,15 @@ def test_a_tile_whose_records_are_too_large_is_not_judged_and_the_others_are() -
     )
     built = _drive("drive-b", 3_000, with_box=True)
     writer = LayerWriter("unused:0")
-    judged = {
-        v.tile
-        for v in writer._with_verdicts(
-            _TooLargeHere([doc], TileKey("NONE", 0, 0)), found, prior, built
-        ).verdicts
-    }  # type: ignore[arg-type]
+
+    def judged_tiles(client: _TooLargeHere) -> set[TileKey]:
+        verdicts = writer._with_verdicts(client, found, prior, built).verdicts  # type: ignore[arg-type]
+        return {v.tile for v in verdicts}
+
+    judged = judged_tiles(_TooLargeHere([doc], TileKey("NONE", 0, 0)))
     assert judged == {c.tile for c in doc.tiles}
     blocked = next(iter(judged))
     client = _TooLargeHere([doc], blocked)
-    left = {v.tile for v in writer._with_verdicts(client, found, prior, built).verdicts}  # type: ignore[arg-type]
+    left = judged_tiles(client)
     assert blocked not in left and left == judged - {blocked}
     assert all(len(tiles) == 1 for tiles in client.asked)  # a tile a call
