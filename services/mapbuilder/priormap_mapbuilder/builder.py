@@ -27,6 +27,7 @@ from priormap.geometry import SE3
 from priormap.mapformat import TileKey, TraversalMeta
 from priormap.transport import ClientTls
 from priormap.wire import tile_records_from_header
+from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.backends import FEATURE_BACKENDS, RECONSTRUCTION_BACKENDS, make_features
 from priormap_mapbuilder.backends import make_reconstruction as make_backend
 from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, detect_changes, merge_layers
@@ -282,6 +283,13 @@ class LayerWriter:
             except FailedPrecondition as exc:  # its records outgrew a message: judge the other tiles
                 log.warning("%s: no verdicts on tile %s: %s", meta.traversal_id, tile, exc)
                 continue
+            except ServiceUnavailable as exc:
+                if exc.field != "UNIMPLEMENTED":
+                    raise
+                log.warning(
+                    "%s: the map-tile service lists no change records; no verdicts", meta.traversal_id
+                )
+                return changes  # an older service: the drive commits its own changes only
             records += earlier_records(docs, meta.traversal_id)
         new = merge_layers(list(built.layers.values()))
         verdicts = judge_records(records, prior, new, built.views, self.change_config)

@@ -17,6 +17,7 @@ from priormap.changes import KIND_ADDED, KIND_APPEARANCE, KIND_REMOVED, ChangeVe
 from priormap.errors import FailedPrecondition
 from priormap.mapformat import TileKey, TraversalMeta
 from priormap_client import MapTileClient
+from priormap_client.errors import ServiceUnavailable
 from priormap_mapbuilder.builder import LayerWriter
 from priormap_mapbuilder.changes import ChangeConfig, PriorPoints, merge_layers, view_depth
 from priormap_mapbuilder.confirmation import EarlierRecord, judge_records, view_counts
@@ -169,11 +170,13 @@ def _around(cells: set[tuple[int, int]]) -> set[tuple[int, int]]:
 class _TooLargeHere:
     """A map-tile client whose records of one tile outgrow a message."""
 
-    def __init__(self, records: list, too_large: TileKey) -> None:
-        self.records, self.too_large, self.asked = records, too_large, []
+    def __init__(self, records: list, too_large: TileKey, implemented: bool = True) -> None:
+        self.records, self.too_large, self.asked, self.implemented = records, too_large, [], implemented
 
     def list_changes(self, city: str, tiles: list[TileKey], before_ns: int = 0) -> list:
         self.asked.append(tuple(tiles))
+        if not self.implemented:
+            raise ServiceUnavailable("UNIMPLEMENTED", "Method not found!")
         if self.too_large in tiles:
             raise FailedPrecondition("tiles", "their change records take too many bytes; ask for fewer")
         return [d for d in self.records if any(c.tile in tiles for c in d.tiles)]
@@ -200,3 +203,6 @@ def test_a_tile_whose_records_are_too_large_is_not_judged_and_the_others_are() -
     left = judged_tiles(client)
     assert blocked not in left and left == judged - {blocked}
     assert all(len(tiles) == 1 for tiles in client.asked)  # a tile a call
+    # a service of a version without ListChanges: the drive's own changes, no verdicts
+    older = writer._with_verdicts(_TooLargeHere([doc], blocked, implemented=False), found, prior, built)  # type: ignore[arg-type]
+    assert older.verdicts == () and older.tiles == found.tiles
