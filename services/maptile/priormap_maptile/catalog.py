@@ -495,10 +495,7 @@ class Catalog:
             raise InvalidArgument("tiles", f"at most {MAX_RECORD_TILES} tiles, got {len(tiles)}")
         if any(t.city != city for t in tiles):
             raise InvalidArgument("tiles", f"a tile is not in city {city}")
-        with self.lock:
-            self.check_city_readable(city)
-            changes = self._city_changes.get(city, EMPTY)
-        return changes.records(tiles, before_ns)
+        return self._city_index(city, 0, 0.0).records(tiles, before_ns)
 
     def committed_changes(self) -> set[str]:
         """Traversals whose changes document a committed manifest names (kept from garbage collection)."""

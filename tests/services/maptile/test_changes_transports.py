@@ -306,3 +306,22 @@ def test_change_records_that_outgrow_a_message_are_refused_naming_the_tiles(tmp_
         assert refused.value.field == "tiles"
         assert client.list_changes(CITY, [T]) == []  # the other tile answers
         assert len(client.list_changes(CITY, [U], before_ns=meta(2).start_time_ns)) == 1
+
+
+@pytest.mark.parametrize(
+    ("request_", "detail"),
+    [
+        (maptile_pb2.ListChangesRequest(city=CITY, tiles=[wire.tile_to_proto(U)] * 4097), "tiles:"),
+        (maptile_pb2.ListChangesRequest(city="not a city!", tiles=[wire.tile_to_proto(U)]), "city:"),
+        (maptile_pb2.ListChangesRequest(city=CITY, before_ns=-1), "before_ns:"),
+    ],
+)
+def test_hostile_change_record_requests_are_refused_by_name(
+    scene: Scene, request_: maptile_pb2.ListChangesRequest, detail: str
+) -> None:
+    with grpc.insecure_channel(scene.mp.grpc_target) as channel:
+        stub = maptile_pb2_grpc.MapTileServiceStub(channel)
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.ListChanges(request_, metadata=(("authorization", f"Bearer {READ}"),), timeout=10)
+    assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert refused.value.details().startswith(detail)
