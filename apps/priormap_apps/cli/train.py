@@ -148,6 +148,13 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         "scores (0: every annotated box)",
     )
     p.add_argument(
+        "--repeat-threshold",
+        type=float,
+        default=0.0,
+        help="repeat the pieces that hold rare kinds of object (moving ones apart from standing ones) "
+        "within an epoch: a kind in a fraction f of the pieces gives max(1, sqrt(t / f)) copies (0: none)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -217,6 +224,7 @@ def train_run(args: argparse.Namespace) -> Any:
             deterministic=args.deterministic,
             segment=args.segment,
             min_box_points=args.min_box_points,
+            repeat_threshold=args.repeat_threshold,
             augment=not args.no_augment,
             grid_mask=not args.no_grid_mask,
             threads=args.threads,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from priormap.data.samples import Boxes3D
 from priormap.data.splits import SampleKey
 from priormap.errors import InvalidArgument
 from priormap.geometry import SE3
@@ -20,7 +21,7 @@ from priormap_perception.model.model import PerceptionModel
 from priormap_perception.model.presets import preset
 from priormap_perception.train.gridmask import grid_mask_batch
 from priormap_perception.train.loop import TrainConfig, Trainer, lr_factor
-from priormap_perception.train.sampler import StreamBatchSampler
+from priormap_perception.train.sampler import StreamBatchSampler, box_kinds, repeat_factors
 
 from .fixtures import make_batch
 
@@ -123,6 +124,61 @@ def test_stream_sampler_deals_shuffled_pieces_of_logs_when_asked() -> None:
     assert [keys[b[0]] for b in sampler] != pieces
     with pytest.raises(InvalidArgument, match="segment"):
         StreamBatchSampler(keys, batch_size=1, segment=-1)
+
+
+def test_repeat_factors_follow_the_share_of_pieces_that_hold_a_kind() -> None:
+    units = [frozenset({"car"}), frozenset({"car", "bus"}), frozenset({"car"}), frozenset()]
+    car = (4 / 3) ** 0.5  # car in 3 of the 4 pieces
+    assert repeat_factors(units, 1.0) == pytest.approx([car, 2.0, car, 1.0])
+    assert repeat_factors(units, 0.25) == [1.0, 1.0, 1.0, 1.0]  # bus in 1/4 of them: at the threshold
+    with pytest.raises(InvalidArgument, match="repeat_threshold"):
+        repeat_factors(units, -0.1)
+
+
+def test_box_kinds_count_the_trained_boxes_moving_apart_from_standing() -> None:
+    boxes = Boxes3D(
+        np.array([[10.0, 0, 0], [20.0, 5, 0], [5.0, 1, 0], [60.0, 0, 0], [3.0, 0, 0]]),
+        np.ones((5, 3)),
+        np.zeros(5),
+        np.array([[8.0, 0, 0], [0.1, 0.1, 0], [0, 0, 0], [9.0, 0, 0], [5.0, 0, 0]]),
+        np.array([True, True, True, True, False]),
+        ("REGULAR_VEHICLE", "REGULAR_VEHICLE", "PEDESTRIAN", "BUS", "BICYCLIST"),
+        tuple("abcde"),
+        np.array([4, 2, 0, 9, 3]),
+    )
+    # a box without points and one beyond the range draw no target; a track without velocity stands
+    assert box_kinds(boxes, min_points=1, range_m=50.0) == {
+        "REGULAR_VEHICLE:moving",
+        "REGULAR_VEHICLE",
+        "BICYCLIST",
+    }
+    assert "PEDESTRIAN" in box_kinds(boxes, min_points=0, range_m=50.0)
+    assert box_kinds(None, min_points=1, range_m=50.0) == frozenset()
+
+
+def test_stream_sampler_repeats_the_pieces_of_rare_kinds() -> None:
+    keys = [SampleKey("train", f"log{log}", 1000 * t + log) for log in range(4) for t in range(6)]
+    kinds = [
+        frozenset({"BUS:moving"}) if k.log_id == "log0" and k.timestamp_ns < 2000 else frozenset()
+        for k in keys
+    ]
+    plain = StreamBatchSampler(keys, batch_size=1, seed=3, segment=2)
+    off = StreamBatchSampler(keys, batch_size=1, seed=3, segment=2, kinds=kinds, repeat_threshold=0.0)
+    assert list(off) == list(plain)  # no threshold: the order without repeats
+    sampler = StreamBatchSampler(keys, batch_size=1, seed=3, segment=2, kinds=kinds, repeat_threshold=0.5)
+    rare = {i for i, k in enumerate(kinds) if k}
+    seen = []
+    for epoch in range(40):
+        sampler.set_epoch(epoch)
+        batches = [b[0] for b in sampler]
+        assert set(batches) == set(range(len(keys)))  # every sample still comes each epoch
+        seen.append(sum(i in rare for i in batches) / len(rare))
+    # the bus piece is 1 of 12: sqrt(0.5 * 12) = 2.45 copies an epoch on average, the others once
+    assert set(seen) <= {2.0, 3.0} and 2.3 < float(np.mean(seen)) < 2.6
+    with pytest.raises(InvalidArgument, match="kinds"):
+        StreamBatchSampler(keys, batch_size=1, segment=2, kinds=kinds[:-1], repeat_threshold=0.5)
+    with pytest.raises(InvalidArgument, match="repeat_threshold"):
+        StreamBatchSampler(keys, batch_size=1, segment=2, kinds=kinds, repeat_threshold=-1.0)
 
 
 def test_grid_mask_removes_image_squares_and_point_stripes() -> None:

@@ -52,6 +52,8 @@ class TrainRun:
             `StreamBatchSampler`).
         min_box_points: train on the boxes with at least this many LiDAR points inside, the ones the
             evaluator scores (0: every annotated box; `DatasetConfig.min_box_points`).
+        repeat_threshold: repeat pieces holding rare kinds of object, moving ones apart from standing
+            ones (`train.sampler.repeat_factors`; 0: every piece once an epoch).
         augment: random image resize/crop and BEV augmentation.
         grid_mask: image and prior-point grid masking.
         threads: torch intra-op threads per process.
@@ -87,6 +89,7 @@ class TrainRun:
     deterministic: bool = False
     segment: int = 0
     min_box_points: int = 1
+    repeat_threshold: float = 0.0
     augment: bool = True
     grid_mask: bool = True
     threads: int = 1
@@ -107,6 +110,7 @@ class TrainRun:
             "grad_clip",
             "segment",
             "min_box_points",
+            "repeat_threshold",
         ):
             if getattr(self, name) < 0:
                 raise InvalidArgument(name, f"must be >= 0, got {getattr(self, name)}")
@@ -260,6 +264,8 @@ def _loader(
         rank=ctx.rank,
         world_size=ctx.world_size,
         segment=run.segment,
+        kinds=_sample_kinds(run, config, reader, keys) if run.repeat_threshold > 0 else None,
+        repeat_threshold=run.repeat_threshold,
     )
     if len(sampler) == 0:
         raise InvalidArgument("batch_size", f"{len(keys)} samples cannot fill batches of {run.batch_size}")
@@ -277,6 +283,22 @@ def _loader(
         return loader
 
     return epoch
+
+
+def _sample_kinds(
+    run: TrainRun, config: ModelConfig, reader: Any, keys: Sequence[Any]
+) -> list[frozenset[str]]:
+    """The kinds of object each sample trains on (`train.sampler.box_kinds`)."""
+    from priormap_perception.train.sampler import box_kinds
+
+    return [
+        box_kinds(
+            reader.boxes(k.log_id, k.timestamp_ns),
+            min_points=run.min_box_points,
+            range_m=config.detection.range_m,
+        )
+        for k in keys
+    ]
 
 
 def _train_config(run: TrainRun) -> Any:
