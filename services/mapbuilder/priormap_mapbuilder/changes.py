@@ -50,6 +50,7 @@ from priormap.errors import InvalidArgument
 from priormap.geometry import SE3, PinholeIntrinsics
 from priormap.mapformat import LayerPoints, TileKey, TraversalMeta
 from priormap.typing import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI64, NDArrayU8
+from priormap_mapbuilder.view_cull import PointCells
 
 
 @dataclass(frozen=True)
@@ -222,14 +223,6 @@ def _voxel_keys(voxels: NDArrayI64) -> NDArrayI64:
     return keys
 
 
-def _in_reach(order: NDArrayI64, xyz: NDArrayF64, xs: NDArrayF64, centre: NDArrayF64, r: float) -> NDArrayI64:
-    """Indices of the points within r of `centre` in x and y (`xs`: x of the points in `order`)."""
-    lo, hi = np.searchsorted(xs, [centre[0] - r, centre[0] + r])
-    idx = order[lo:hi]
-    near: NDArrayI64 = idx[np.abs(xyz[idx, 1] - centre[1]) <= r]
-    return near
-
-
 @dataclass(frozen=True, eq=False)
 class CandidateViews:
     """Per candidate new point (P,), counts of the new drive's views.
@@ -271,12 +264,9 @@ def visibility(
     confirmed = np.zeros(len(prior), np.int32)
     occludes = np.zeros(len(candidates), np.int64)
     c_through, c_confirmed = np.zeros_like(occludes), np.zeros_like(occludes)
-    order = np.argsort(prior[:, 0], kind="stable")
-    c_order = np.argsort(candidates[:, 0], kind="stable")
-    xs, c_xs = prior[order, 0], candidates[c_order, 0]
+    cells, c_cells = PointCells(prior), PointCells(candidates)
     for view in views:
-        centre = view.cam_T_city.inverse().translation
-        idx = _in_reach(order, prior, xs, centre, cfg.background_depth_m)
+        idx = cells.in_view(view.cam_T_city, view.intrinsics, cfg.background_depth_m)
         if not idx.size:
             continue
         hit, pixel, depth_at, z = _project(view, prior[idx], cfg.background_depth_m)
@@ -284,7 +274,7 @@ def visibility(
         tested = z <= cfg.max_depth_m
         through[idx[hit[tested]]] += (depth_at > z + tol)[tested]
         confirmed[idx[hit[tested]]] += (np.abs(depth_at - z) <= tol)[tested]
-        c_idx = _in_reach(c_order, candidates, c_xs, centre, cfg.max_depth_m)
+        c_idx = c_cells.in_view(view.cam_T_city, view.intrinsics, cfg.max_depth_m)
         if c_idx.size and hit.size:
             farthest = np.zeros(view.depth_m.size)
             ground = prior_ground[idx[hit]]

@@ -44,11 +44,11 @@ from priormap_mapbuilder.changes import (
     _cell_min_z,
     _cell_xy,
     _ground_brightness,
-    _in_reach,
     _project,
     _road_ground,
     _within,
 )
+from priormap_mapbuilder.view_cull import PointCells
 
 AGREE, DISAGREE, UNKNOWN = 1, -1, 0
 
@@ -77,10 +77,9 @@ def view_counts(
     """Per point, the views whose depth at its pixel lies beyond it (through) and at it (confirmed)."""
     through = np.zeros(len(xyz), np.int64)
     confirmed = np.zeros(len(xyz), np.int64)
-    order = np.argsort(xyz[:, 0], kind="stable")
-    xs = xyz[order, 0]
+    cells = PointCells(xyz)
     for view in views:
-        idx = _in_reach(order, xyz, xs, view.cam_T_city.inverse().translation, cfg.max_depth_m)
+        idx = cells.in_view(view.cam_T_city, view.intrinsics, cfg.max_depth_m)
         if not idx.size:
             continue
         hit, _, depth_at, z = _project(view, xyz[idx], cfg.max_depth_m)
