@@ -12,6 +12,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "world": ("priormap_apps.bench.world", "synthetic world generation speed (images per second)"),
     "mapbuilder": ("priormap_apps.bench.mapbuilder", "map-builder frames per second and depth error"),
     "model": ("priormap_apps.bench.perception", "perception model latency and peak memory"),
+    "changes": (
+        "priormap_apps.bench.changes",
+        "change detection's visibility test: seconds per drive as the prior grows, culled and not",
+    ),
     "depth": (
         "priormap_apps.bench.data",
         "sparse-depth cache: CPU seconds per sample read, uncached, cold and warm",

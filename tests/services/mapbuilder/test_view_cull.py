@@ -42,7 +42,9 @@ def _seen(view: ViewDepth, xyz: np.ndarray, idx: np.ndarray) -> set[int]:
 
 
 def test_a_forward_camera_sees_the_wedge_of_its_field_of_view() -> None:
-    first, span = view_wedge(_camera(0.0, 0.0, 0.0, (0, 0, 1.5)), _intrinsics(96.0))  # type: ignore[misc]
+    wedge = view_wedge(_camera(0.0, 0.0, 0.0, (0, 0, 1.5)), _intrinsics(96.0))
+    assert wedge is not None
+    first, span = wedge
     assert span == pytest.approx(math.pi / 2) and first == pytest.approx(-math.pi / 4)
     assert view_wedge(_camera(0.3, math.pi / 2, 0.0, (0, 0, 1.5)), _intrinsics(96.0)) is None  # down
     wide = view_wedge(_camera(0.3, 0.0, 0.0, (0, 0, 1.5)), _intrinsics(20.0))
