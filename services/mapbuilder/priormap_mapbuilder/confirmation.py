@@ -144,6 +144,8 @@ class _Evidence:
         self.confident = new.confidence.astype(np.float32) >= cfg.min_confidence
         self.ground = _road_ground(prior.xyz_city, cams, cfg)
         self.floor_ids, self.floor_z = _cell_min_z(prior.xyz_city[self.ground])
+        self._brightness: tuple[tuple[NDArrayI64, NDArrayF64, NDArrayF64], ...] | None = None
+        self._standing: tuple[NDArrayI64, NDArrayF64, NDArrayI64] | None = None
 
     def _floor(self, ids: NDArrayI64) -> tuple[NDArrayBool, NDArrayF64]:
         """Per cell id, whether the prior saw ground there, and its height."""
@@ -156,12 +158,18 @@ class _Evidence:
         """Votes on new space: the drive's points stand there, or its views see through the record's."""
         cfg = self.cfg
         wanted = _cell_ids(cells)
-        standing = self._above_floor(self.new_xyz[self.confident])
-        support = _count_around(_cell_ids(cells_of(self.new_xyz[self.confident][standing])), wanted)
-        surface = self._above_floor(self.prior.xyz_city)
-        surface_ids = _cell_ids(cells_of(self.prior.xyz_city[surface]))
+        if self._standing is None:  # every record asks the same cells of standing points
+            new = self.new_xyz[self.confident]
+            surface = self._above_floor(self.prior.xyz_city)
+            self._standing = (
+                _cell_ids(cells_of(new[self._above_floor(new)])),
+                self.prior.xyz_city[surface],
+                _cell_ids(cells_of(self.prior.xyz_city[surface])),
+            )
+        new_ids, surface_xyz, surface_ids = self._standing
+        support = _count_around(new_ids, wanted)
         here = np.isin(surface_ids, wanted)
-        through, confirmed = view_counts(self.prior.xyz_city[surface][here], self.views, cfg)
+        through, confirmed = view_counts(surface_xyz[here], self.views, cfg)
         seen = (through >= cfg.min_through_views) & (confirmed == 0)
         total = _count_in(surface_ids[here], wanted)
         gone = _count_in(surface_ids[here][seen], wanted)
@@ -186,23 +194,21 @@ class _Evidence:
     def appearance(self, cells: NDArrayI64, change: TileChange) -> NDArrayI64:
         """Votes on a new look: the drive's ground is painted as the prior's (the record's look) or not."""
         cfg = self.cfg
-        prior_state = self._paint(self.prior.xyz_city, self.prior.rgb, self.ground, self.prior.source, cells)
-        new_ground = _road_ground(self.new_xyz, self.cams, cfg)
-        new_state = self._paint(self.new_xyz, self.new_rgb, new_ground, None, cells)
+        if self._brightness is None:  # every record asks the same two tables
+            prior = self.prior
+            new_ground = _road_ground(self.new_xyz, self.cams, cfg)
+            self._brightness = (
+                _ground_brightness(prior.xyz_city, prior.rgb, self.ground, prior.source),
+                _ground_brightness(self.new_xyz, self.new_rgb, new_ground, None),
+            )
+        prior_state, new_state = (self._paint(table, cells) for table in self._brightness)
         near = np.isin(_cell_ids(cells), _within(_cell_ids(cells), self.cams, cfg.appearance_range_m))
         known = near & (prior_state != UNKNOWN) & (new_state != UNKNOWN)
         return _votes(known & (prior_state == new_state), known & (prior_state != new_state))
 
-    def _paint(
-        self,
-        xyz: NDArrayF64,
-        rgb: np.ndarray,
-        ground: NDArrayBool,
-        source: NDArrayI64 | None,
-        cells: NDArrayI64,
-    ) -> NDArrayI64:
+    def _paint(self, brightness: tuple[NDArrayI64, NDArrayF64, NDArrayF64], cells: NDArrayI64) -> NDArrayI64:
         """Per cell: 1 painted (its brightest ground is paint), -1 plain (nothing bright around), else 0."""
-        ids, _, rel = _ground_brightness(xyz, rgb, ground, source)
+        ids, _, rel = brightness
         wanted = _cell_ids(cells)
         if not len(ids):
             return np.zeros(len(cells), np.int64)
