@@ -3,6 +3,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from priormap_apps.bench import changes
 from priormap_apps.cli.main import main
 
@@ -20,3 +22,10 @@ def test_the_command_prints_and_writes_one_row_per_prior_size(tmp_path: Path, ca
     rows = json.loads(out.read_text())
     assert [r["layers"] for r in rows] == [1, 2] and rows[1]["prior_points"] == 2 * rows[0]["prior_points"]
     assert capsys.readouterr().out.count("| True |") == 2
+
+
+@pytest.mark.parametrize("flags", [["--layers", "0"], ["--frames", "-1"], ["--layers", "x"]])
+def test_a_bad_size_exits_2_naming_the_flag(flags: list[str], capsys) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "changes", *flags])
+    assert exc.value.code == 2 and flags[0] in capsys.readouterr().err

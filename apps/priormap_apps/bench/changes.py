@@ -30,10 +30,19 @@ STREET_M = (400.0, 24.0)  # length, width between the facades
 FACADE_M = 8.0
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's flags."""
-    parser.add_argument("--layers", type=int, nargs="+", default=[1, 4, 8], help="prior layers (drives)")
-    parser.add_argument("--frames", type=int, default=20, help="frames of the new drive")
+    parser.add_argument(
+        "--layers", type=_positive, nargs="+", default=[1, 4, 8], help="prior layers (drives)"
+    )
+    parser.add_argument("--frames", type=_positive, default=20, help="frames of the new drive")
     parser.add_argument("--out", default="", help="also write the rows to this JSON file")
 
 
