@@ -21,6 +21,7 @@ from priormap_perception.model.model import PerceptionModel
 from priormap_perception.model.presets import preset
 from priormap_perception.train.gridmask import grid_mask_batch
 from priormap_perception.train.loop import TrainConfig, Trainer, lr_factor
+from priormap_perception.train.run import TrainRun
 from priormap_perception.train.sampler import StreamBatchSampler, box_kinds, repeat_factors
 
 from .fixtures import make_batch
@@ -177,8 +178,11 @@ def test_stream_sampler_repeats_the_pieces_of_rare_kinds() -> None:
     assert set(seen) <= {2.0, 3.0} and 2.3 < float(np.mean(seen)) < 2.6
     with pytest.raises(InvalidArgument, match="kinds"):
         StreamBatchSampler(keys, batch_size=1, segment=2, kinds=kinds[:-1], repeat_threshold=0.5)
-    with pytest.raises(InvalidArgument, match="repeat_threshold"):
-        StreamBatchSampler(keys, batch_size=1, segment=2, kinds=kinds, repeat_threshold=-1.0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(InvalidArgument, match="repeat_threshold"):
+            StreamBatchSampler(keys, batch_size=1, segment=2, kinds=kinds, repeat_threshold=bad)
+    with pytest.raises(InvalidArgument, match="finite"):
+        TrainRun(data=Path("d"), out=Path("o"), repeat_threshold=float("inf"))
 
 
 def test_grid_mask_removes_image_squares_and_point_stripes() -> None:

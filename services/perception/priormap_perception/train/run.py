@@ -7,6 +7,7 @@ checked when it is made, so a bad value is refused before torch, data or a model
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,6 +115,8 @@ class TrainRun:
         ):
             if getattr(self, name) < 0:
                 raise InvalidArgument(name, f"must be >= 0, got {getattr(self, name)}")
+        if not math.isfinite(self.repeat_threshold):
+            raise InvalidArgument("repeat_threshold", f"must be a finite number, got {self.repeat_threshold}")
         if self.log_every <= 0:
             raise InvalidArgument("log_every", f"must be positive, got {self.log_every}")
         if self.backbone_lr_mult is not None and self.backbone_lr_mult < 0:

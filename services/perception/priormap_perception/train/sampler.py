@@ -44,7 +44,7 @@ def repeat_factors(kinds: Sequence[frozenset[str]], threshold: float) -> list[fl
 
     Units without any kind, and every unit at `threshold` 0, get 1.
     """
-    if threshold < 0:
+    if not threshold >= 0:  # also NaN
         raise InvalidArgument("repeat_threshold", f"must be >= 0, got {threshold}")
     counts: dict[str, int] = defaultdict(int)
     for unit in kinds:
@@ -107,7 +107,7 @@ class StreamBatchSampler(torch.utils.data.Sampler[list[int]]):
         self.segment = segment
         self.epoch = 0
         self.repeats: dict[int, float] = {}
-        if repeat_threshold < 0:
+        if not repeat_threshold >= 0:  # also NaN
             raise InvalidArgument("repeat_threshold", f"must be >= 0, got {repeat_threshold}")
         if repeat_threshold > 0:
             if kinds is None or len(kinds) != len(keys):
